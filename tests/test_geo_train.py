@@ -186,6 +186,27 @@ def test_lambda_base_flag_rescales_the_table(hopper, tmp_path):
     np.testing.assert_allclose(replay.penalty.numpy(), P * 4.0, rtol=1e-6)
 
 
+def test_threads_flag_sets_torch_threads_and_a_resume_keeps_them(hopper, tmp_path, monkeypatch):
+    _, table, tiny = hopper
+    run = tmp_path / "run"
+    torch.set_num_threads(2)
+    _interrupt_at(monkeypatch, 2)
+    result = invoke("--penalties", table, "--threads", 1, "--steps", 4, "--env", "none", "--config", tiny,
+                    "--out", run, "--no-progress")  # fmt: skip
+    assert result.exit_code == 128 + signal.SIGINT, result.output
+    config = json.loads((run / "config.json").read_text())
+    assert config["train"]["threads"] == 1 and config["torch_threads"] == 1
+    assert torch.get_num_threads() == 2  # restored for whoever called train()
+    monkeypatch.undo()
+    seen = []
+    original = DeviceReplay.sample
+    monkeypatch.setattr(DeviceReplay, "sample", lambda self, *a, **k: seen.append(torch.get_num_threads()) or original(self, *a, **k))
+    train(TrainConfig(resume=str(run), progress=False))
+    assert seen == [1, 1]  # steps 3 and 4, with the run's own thread count
+    bad = CliRunner().invoke(main, ["--penalties", str(table), "--threads", "0", "--env", "none"])
+    assert bad.exit_code == 2 and "--threads" in bad.output
+
+
 def _interrupt_at(monkeypatch, step: int) -> None:
     """Deliver SIGINT to this process during step `step` (as Ctrl-C would)."""
     calls = {"n": 0}

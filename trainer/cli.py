@@ -8,6 +8,7 @@ import click
 
 from geo_data.errors import UserError, cli_errors
 from trainer.algos import NAMES
+from trainer.threads import threads_option
 from trainer.train import TrainConfig, train
 
 FROM_TASK = "(default: configs/<task>.toml, else CORL's)"
@@ -42,6 +43,7 @@ def _seeds(ctx, param, value: str) -> tuple[int, ...]:
 @click.option("--log-every", type=int, default=TrainConfig.log_every, help="Append training metrics to metrics.csv every N steps.")
 @click.option("--config", "config_file", type=click.Path(dir_okay=False), help="A TOML file layered over configs/<task>.toml ([common], [iql], [geo-iql], [bc], [cql]).")
 @click.option("--progress/--no-progress", default=True, help="Show a progress bar (steps/s, ETA).")
+@click.option("--threads", callback=threads_option, help="torch CPU threads: a count, or 'auto' for the cores no other process is using now (default: torch's own, every core). Results are exact per thread count; a resumed run keeps its own unless given.")
 @click.pass_context
 @cli_errors
 def main(ctx: click.Context, config_file, **options) -> None:
@@ -56,7 +58,7 @@ def main(ctx: click.Context, config_file, **options) -> None:
     if options["resume"]:
         given = [
             name for name in options
-            if name not in ("resume", "device", "progress")
+            if name not in ("resume", "device", "progress", "threads")
             and ctx.get_parameter_source(name) == click.core.ParameterSource.COMMANDLINE
         ]  # fmt: skip
         if given or config_file:

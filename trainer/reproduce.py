@@ -30,6 +30,7 @@ import numpy as np
 
 from geo_data.atomic import write_text_atomic
 from geo_data.errors import UserError, cli_errors
+from trainer.threads import threads_option
 
 MUJOCO = ("hopper", "walker2d", "halfcheetah")
 SEPSIS = "icu-sepsis-v2"
@@ -631,8 +632,8 @@ def main(argv: list[str] | None = None) -> None:
     @click.option("--algos", default=",".join(ALGOS), help="Comma-separated subset of the algorithms.")
     @click.option("--artifacts", default="artifacts", type=click.Path(file_okay=False, path_type=Path),
                   help="Where tables, runs (reproduce/<hash>/) and the report go.")
-    @click.option("--threads", type=int, help="torch CPU threads (default: torch's own). On a shared machine 1 is "
-                  "much faster than oversubscribed cores.")
+    @click.option("--threads", callback=threads_option, help="torch CPU threads: a count, or 'auto' for the cores no "
+                  "other process is using now (default: torch's own). Oversubscribed cores train tens of times slower.")
     @cli_errors
     def cli(profile: str, dry_run: bool, report_only: bool, measure: bool | None, tasks: str, algos: str, artifacts: Path,
             threads: int | None) -> None:

@@ -39,6 +39,7 @@ from trainer.algos import NAMES, algorithm_class
 from trainer.config import from_dict, layered
 from trainer.replay import DeviceReplay, rescaled_penalty, sample_generators
 from trainer.run import RunDir, default_run_dir
+from trainer.threads import oversubscription, torch_threads
 
 RUNS_ROOT = Path("artifacts/runs")
 
@@ -65,6 +66,7 @@ class TrainConfig:
     log_every: int = 1_000
     config: str | None = None  # a TOML file layered over configs/<task>.toml
     progress: bool = True
+    threads: int | None = None  # torch CPU threads; None: torch's default (every core). Results are exact per count.
 
 
 def resolve_device(device: str) -> torch.device:
@@ -249,6 +251,7 @@ def run_config(setup: Setup) -> dict:
         },  # fmt: skip
         "versions": _versions(),
         "device": str(setup.device) + (f" ({torch.cuda.get_device_name(setup.device)})" if setup.device.type == "cuda" else ""),
+        "torch_threads": torch.get_num_threads(),
         "command": sys.argv,
     }
 
@@ -280,15 +283,21 @@ def train(config: TrainConfig) -> Path:
     """Train (or resume) one run of every seed at once; return its run directory."""
     stored = None
     if config.resume:
-        run = RunDir(config.resume)
-        stored = run.read_config()
+        stored = RunDir(config.resume).read_config()
         saved = from_dict(TrainConfig, stored["train"])
-        config = dataclasses.replace(saved, resume=config.resume, device=config.device, progress=config.progress)
+        config = dataclasses.replace(saved, resume=config.resume, device=config.device, progress=config.progress,
+                                     threads=config.threads or saved.threads)
+    with torch_threads(config.threads) as threads:
+        if (warning := oversubscription(threads)) and resolve_device(config.device).type == "cpu":
+            print(f"warning: {warning}", file=sys.stderr)
+        return _train(config, stored)
+
+
+def _train(config: TrainConfig, stored: dict | None) -> Path:
     setup = prepare(config, stored)
     cfg = setup.cfg
     t = setup.transitions
-    if not config.resume:
-        run = RunDir(cfg.out or default_run_dir(RUNS_ROOT, t.name, cfg.algo))
+    run = RunDir(config.resume or cfg.out or default_run_dir(RUNS_ROOT, t.name, cfg.algo))
     replay = DeviceReplay(t, setup.device, penalty=setup.penalty, reward_scale=setup.reward_scale)
     seeds = list(cfg.seeds)
     action_dim = t.n_actions if t.action_kind == DISCRETE else t.action_dim
