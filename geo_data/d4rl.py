@@ -28,14 +28,13 @@ from tqdm.auto import tqdm
 
 from geo_data.atomic import atomic_path
 from geo_data.errors import UserError
-from geo_data.registry import DatasetInfo
+from geo_data.registry import DatasetInfo, store_dir
 from geo_data.scores import GYMNASIUM_ENV, task_family
 from geo_data.transitions import Transitions
 
 AGENTS = ("hopper", "walker2d", "halfcheetah", "ant")
 KINDS = ("random", "medium", "expert", "medium-replay", "medium-expert", "full-replay")
 BASE_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco_v2/"
-LOCAL_STORE = Path(__file__).resolve().parents[1] / "datasets"
 REQUIRED_KEYS = ("observations", "actions", "rewards", "terminals")
 DOWNLOAD_TIMEOUT_S = 60
 # metadata/* values larger than this (e.g. the behaviour policy's weights) are summarised, not copied.
@@ -60,11 +59,11 @@ def env_id_for(name: str) -> str | None:
 
 def search_dirs() -> list[Path]:
     dirs = [Path(os.environ["D4RL_DATASET_DIR"]).expanduser()] if os.environ.get("D4RL_DATASET_DIR") else []
-    return dirs + [Path("~/.d4rl/datasets").expanduser(), LOCAL_STORE]
+    return dirs + [Path("~/.d4rl/datasets").expanduser(), store_dir()]
 
 
 def download_dir() -> Path:
-    return Path(os.environ["D4RL_DATASET_DIR"]).expanduser() if os.environ.get("D4RL_DATASET_DIR") else LOCAL_STORE
+    return Path(os.environ["D4RL_DATASET_DIR"]).expanduser() if os.environ.get("D4RL_DATASET_DIR") else store_dir()
 
 
 def locate(name: str) -> Path | None:

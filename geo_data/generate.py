@@ -29,7 +29,7 @@ import numpy as np
 
 from geo_data.atomic import atomic_path
 from geo_data.errors import UserError
-from geo_data.registry import DatasetInfo
+from geo_data.registry import DatasetInfo, store_dir
 from geo_data.scores import GYMNASIUM_ENV, normalized_score
 
 # Task → the D4RL-normalised score that counts as "medium": the mean normalised return of D4RL's
@@ -71,12 +71,6 @@ class Settings:
     gradient_steps: int = 1
     ent_coef: str = "auto"
     max_episode_steps: int = 1000  # D4RL's; tests shorten it to see time-limit ends
-
-
-def store_dir() -> Path:
-    """The local dataset store: `$GEO_DATASETS_DIR`, else the repository's `datasets/`."""
-    env = os.environ.get("GEO_DATASETS_DIR")
-    return Path(env).expanduser() if env else Path(__file__).resolve().parents[1] / "datasets"
 
 
 def dataset_name(task: str) -> str:

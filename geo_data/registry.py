@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import importlib
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -17,6 +18,12 @@ PATH_LOADERS = {
     ".h5": "geo_data.d4rl:load_hdf5",
     ".csv": "geo_data.mimic_csv:load_csv",
 }
+
+
+def store_dir() -> Path:
+    """The local dataset store (generated and downloaded files): `$GEO_DATASETS_DIR`, else the repository's `datasets/`."""
+    env = os.environ.get("GEO_DATASETS_DIR")
+    return Path(env).expanduser() if env else Path(__file__).resolve().parents[1] / "datasets"
 
 
 @dataclass(frozen=True)

@@ -145,7 +145,7 @@ def isolated_store(tmp_path, monkeypatch):
     d4rl_dir.mkdir()
     monkeypatch.setenv("D4RL_DATASET_DIR", str(d4rl_dir))
     monkeypatch.setenv("HOME", str(tmp_path / "home"))
-    monkeypatch.setattr(d4rl, "LOCAL_STORE", tmp_path / "store")
+    monkeypatch.setenv("GEO_DATASETS_DIR", str(tmp_path / "store"))
 
     def offline(*args, **kwargs):
         raise urllib.error.URLError("offline")
@@ -160,6 +160,15 @@ def test_registry_finds_a_file_by_name_in_d4rl_dataset_dir(isolated_store):
     t = load_dataset("hopper-medium-replay-v2")
     assert t.name == "hopper-medium-replay-v2" and t.source == str(path) and t.env_id == "Hopper-v5"
     np.testing.assert_array_equal(t.rewards, data["rewards"])
+
+
+def test_the_store_is_searched_and_downloaded_into_when_no_d4rl_dir_is_set(isolated_store, tmp_path, monkeypatch):
+    monkeypatch.delenv("D4RL_DATASET_DIR")
+    store = tmp_path / "store"  # $GEO_DATASETS_DIR, as isolated_store set it
+    assert d4rl.download_dir() == store and d4rl.search_dirs()[-1] == store
+    store.mkdir()
+    path = write(store / "walker2d_medium-v2.hdf5", arrays())
+    assert load_dataset("walker2d-medium-v2").source == str(path)
 
 
 def test_a_local_regeneration_never_stands_in_for_d4rl(isolated_store):

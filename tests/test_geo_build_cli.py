@@ -121,7 +121,7 @@ def test_d4rl_name_offline_says_where_to_put_the_file(tmp_path, capsys, monkeypa
     monkeypatch.chdir(tmp_path)
     monkeypatch.delenv("D4RL_DATASET_DIR", raising=False)
     monkeypatch.setenv("HOME", str(tmp_path))
-    monkeypatch.setattr(d4rl, "LOCAL_STORE", tmp_path / "datasets")
+    monkeypatch.setenv("GEO_DATASETS_DIR", str(tmp_path / "datasets"))
 
     def offline(*args, **kwargs):
         raise urllib.error.URLError("[Errno -2] Name or service not known")

@@ -201,7 +201,7 @@ def _stop_note(path: Path | None) -> str:
 
 def capped_path(task: str, cap: int) -> Path:
     """A capped regeneration keeps the full one's file name (so configs/<task>.toml applies) in its own folder."""
-    from geo_data.generate import store_dir
+    from geo_data.registry import store_dir
 
     return store_dir() / f"capped-{cap}" / f"{task}-gen.hdf5"
 
