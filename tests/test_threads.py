@@ -57,6 +57,8 @@ def test_warning_only_when_threads_and_others_exceed_the_cores(monkeypatch, tmp_
     assert warning is not None and "--threads 1" in warning and "1 runnable" in warning
     fake_loadavg(monkeypatch, tmp_path, runnable=1)
     assert threads.oversubscription(2) is None
+    fake_loadavg(monkeypatch, tmp_path, runnable=5)
+    assert threads.oversubscription(1) is None  # one thread shares its core; nothing better to suggest
 
 
 def test_a_busy_process_is_counted():

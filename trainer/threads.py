@@ -67,7 +67,12 @@ def threads_option(ctx, param, value):
 
 
 def oversubscription(threads: int) -> str | None:
-    """A one-line warning when `threads` torch threads plus other runnable threads exceed the cores, else None."""
+    """A one-line warning when `threads` > 1 torch threads plus other runnable threads exceed the cores, else None.
+
+    One thread just shares its core fairly; only several threads wait on each other's stalls.
+    """
+    if threads < 2:
+        return None
     busy, cores = other_runnable(), usable_cores()
     if not busy or threads + busy <= cores:
         return None
