@@ -111,13 +111,16 @@ def _print_summary(path) -> None:
 
 @main.command()
 @click.argument("dataset")
+@click.option("--plot", type=click.Path(dir_okay=False), help="Also write a PNG: each episode's normalised score (else return) "
+              "by where it starts, their histogram, and a regeneration's evaluation curve.")
 @cli_errors
-def info(dataset: str) -> None:
+def info(dataset: str, plot: str | None) -> None:
     """Transitions, episodes, return and normalised-score quantiles of DATASET (a name or a path)."""
     from geo_data.registry import load_dataset
     from geo_data.scores import normalized_score, task_family
 
     data = load_dataset(dataset)
+    scores = None
     returns = data.episode_returns()
     lengths = np.array([s.stop - s.start for s in data.episode_slices()])
     qs = (0, 25, 50, 75, 100)
@@ -135,3 +138,8 @@ def info(dataset: str) -> None:
     for key in ("generated_locally", "algorithm", "env_id", "seed", "stop_score", "reached_target", "steps", "wall_time_s", "note"):
         if key in data.metadata:
             click.echo(f"{key}: {_text(data.metadata[key])}")
+    if plot:
+        from geo_data.figures import dataset_figure
+
+        unit = "return" if scores is None else "normalised score"
+        click.echo(f"figure: {dataset_figure(data, plot, scores, unit)}")

@@ -193,9 +193,10 @@ def test_cli_list_info_fetch(reference, tmp_path, monkeypatch):
     assert rows["walker2d-medium-replay-gen"][1:] == ["generated", "-", "no", "yes"]
     assert rows["hopper-medium-replay-v2"][1] == "D4RL" and rows["hopper-medium-replay-v2"][-2:] == ["yes", "no"]
 
-    result = runner.invoke(main, ["info", "hopper-medium-replay-gen"])
+    result = runner.invoke(main, ["info", "hopper-medium-replay-gen", "--plot", str(tmp_path / "fig" / "hopper.png")])
     assert result.exit_code == 0, result.output
     assert f"transitions: {CAP}" in result.output and "normalised" in result.output and "generated_locally: True" in result.output
+    assert (tmp_path / "fig" / "hopper.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
     def offline(*args, **kwargs):
         raise urllib.error.URLError("no route to host")
@@ -208,6 +209,26 @@ def test_cli_list_info_fetch(reference, tmp_path, monkeypatch):
     assert not list(tmp_path.glob("hopper_medium_replay*"))  # no half-written file
     result = runner.invoke(main, ["fetch", "hopper-medium-replay-v9"])
     assert result.exit_code == 2 and result.output.startswith("error: unknown D4RL dataset")
+
+
+def test_dataset_figure_draws_every_episode_and_the_evaluation_curve(reference, tmp_path, monkeypatch):
+    from geo_data import figures
+    from geo_data.registry import load_dataset
+    from geo_data.scores import normalized_score
+
+    drawn = []
+    monkeypatch.setattr(figures, "save_figure", lambda fig, path: drawn.append(fig) or path)
+    data = load_dataset(str(reference))
+    scores = normalized_score("hopper", data.episode_returns())
+    figures.dataset_figure(data, tmp_path / "unused.png", scores, "normalised score")
+    left, right = drawn[0].axes
+    points = left.collections[0].get_offsets()
+    np.testing.assert_array_equal(points[:, 0], [s.start for s in data.episode_slices()])
+    np.testing.assert_allclose(points[:, 1], scores)
+    curve = left.lines[0]
+    np.testing.assert_array_equal(curve.get_xdata(), data.metadata["learning_curve_steps"])
+    np.testing.assert_allclose(curve.get_ydata(), data.metadata["learning_curve_scores"])
+    assert sum(p.get_height() for p in right.patches) == len(scores)
 
 
 def test_stage1_and_stage2_read_the_generated_file(reference, tmp_path, monkeypatch):

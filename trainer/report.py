@@ -22,7 +22,8 @@ from typing import Any, Callable, Iterable
 
 import numpy as np
 
-from geo_data.atomic import atomic_path, write_text_atomic
+from geo_data.atomic import write_text_atomic
+from geo_data.figures import pyplot, save_figure
 from geo_data.table import PenaltyTable, read_table
 
 PAPER_RESULTS = Path(__file__).resolve().parent.parent / "configs" / "paper_results.toml"
@@ -590,22 +591,6 @@ def verdicts_table(found: list[Verdict]) -> TableSet:
 
 # ----------------------------------------------------------------------------- figures
 
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _save(fig, path: Path) -> Path:
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=120, bbox_inches="tight")
-    _pyplot().close(fig)
-    return path
-
-
 def _band(ax, steps: np.ndarray, values: np.ndarray, algo: str) -> None:
     """Seed mean with a ±1 std band."""
     mean, std = np.nanmean(values, axis=1), np.nanstd(values, axis=1)
@@ -618,7 +603,7 @@ def fig_learning_curves(runs: dict[tuple[str, str], Run], path: Path) -> Path | 
     tasks = [t for t in MUJOCO_TASKS if any((t, a) in runs for a in ALGOS)]
     if not tasks:
         return None
-    plt = _pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 4), squeeze=False)
     for ax, task in zip(axes[0], tasks):
         stamp = ""
@@ -632,7 +617,7 @@ def fig_learning_curves(runs: dict[tuple[str, str], Run], path: Path) -> Path | 
         ax.set_xlabel("gradient steps")
         ax.set_ylabel("D4RL normalised score")
         ax.legend(fontsize=8)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def fig_delta_q(runs: dict[tuple[str, str], Run], path: Path) -> Path | None:
@@ -642,7 +627,7 @@ def fig_delta_q(runs: dict[tuple[str, str], Run], path: Path) -> Path | None:
     curves = [c for c in curves if c[2] is not None]
     if not curves:
         return None
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6, 4))
     for algo, run, curve in curves:
         _band(ax, *curve, algo)
@@ -651,7 +636,7 @@ def fig_delta_q(runs: dict[tuple[str, str], Run], path: Path) -> Path | None:
     ax.set_xlabel("gradient steps")
     ax.set_ylabel("ΔQ (held-out patients)")
     ax.legend(fontsize=8)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def pca_3d(points: np.ndarray, *others: np.ndarray) -> list[np.ndarray]:
@@ -671,7 +656,7 @@ def fig_embedding(table: PenaltyTable, embedding: np.ndarray, path: Path, policy
     keep = rng.choice(len(embedding), size=min(max_points, len(embedding)), replace=False)
     others = [] if policy_embedding is None else [policy_embedding[rng.permutation(len(policy_embedding))[:max_points // 10]]]
     projected = pca_3d(embedding[keep], *others)
-    plt = _pyplot()
+    plt = pyplot()
     fig = plt.figure(figsize=(7, 6))
     ax = fig.add_subplot(projection="3d")
     dots = ax.scatter(*projected[0].T, c=table.penalty[keep], cmap="viridis", s=2, alpha=0.5)
@@ -681,13 +666,13 @@ def fig_embedding(table: PenaltyTable, embedding: np.ndarray, path: Path, policy
         ax.legend(fontsize=8)
     ax.set_title(f"{labelled(table.meta.get('dataset'))}: φ(s, a), first 3 principal axes\n"
                  f"{len(keep):,} of {len(embedding):,} points", fontsize=9)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def fig_penalty_histogram(table: PenaltyTable, path: Path) -> Path:
     """Ũ with the safe threshold τ marked (left) and the penalty P of the penalised rows (right)."""
     stats = penalty_stats(table)
-    plt = _pyplot()
+    plt = pyplot()
     fig, (left, right) = plt.subplots(1, 2, figsize=(10, 3.5))
     left.hist(table.columns["knn_distance"], bins=100, color="tab:blue")
     left.axvline(stats["tau"], color="red", label=f"τ = {stats['tau']:.3g} (α = {stats['alpha']})")
@@ -697,7 +682,7 @@ def fig_penalty_histogram(table: PenaltyTable, path: Path) -> Path:
     right.hist(penalised if len(penalised) else [0.0], bins=100, color="tab:orange", log=True)
     right.set_xlabel(f"penalty P > 0 ({100 * stats['share_penalised']:.1f} % of {stats['N']:,} rows)")
     fig.suptitle(labelled(table.meta.get("dataset")), fontsize=10)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 # ----------------------------------------------------------------------------- the report

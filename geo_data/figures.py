@@ -1,0 +1,54 @@
+"""Figures: matplotlib without a display, written atomically; and a dataset's own figure for `geo-data info`."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from geo_data.atomic import atomic_path
+from geo_data.transitions import Transitions
+
+
+def pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def save_figure(fig, path: str | Path) -> Path:
+    """Write `fig` as PNG through a temp file and close it."""
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=120, bbox_inches="tight")
+    pyplot().close(fig)
+    return path
+
+
+def dataset_figure(data: Transitions, path: str | Path, scores: np.ndarray | None = None, unit: str = "return") -> Path:
+    """Each episode's `unit` by the step it started at, their histogram, and a generator's evaluation curve.
+
+    `scores` are per-episode values (default: returns). A replay buffer shows its policy improving from
+    left to right; the evaluation curve (metadata/learning_curve_*, written by geo-data generate) is drawn
+    over it with the target that stopped the run.
+    """
+    plt = pyplot()
+    slices = data.episode_slices()
+    values = data.episode_returns() if scores is None else np.asarray(scores)
+    starts = np.array([s.start for s in slices])
+    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4), gridspec_kw={"width_ratios": [2, 1]})
+    left.scatter(starts, values, s=4, alpha=0.5, color="tab:blue", label=f"episode {unit} (recorded)")
+    meta = data.metadata
+    if "learning_curve_steps" in meta and unit == "normalised score":
+        steps, curve = np.asarray(meta["learning_curve_steps"]), np.asarray(meta["learning_curve_scores"])
+        left.plot(steps, curve, color="tab:orange", marker="o", ms=3, label="evaluation (deterministic policy)")
+        if "target_score" in meta:
+            left.axhline(float(np.asarray(meta["target_score"])), color="gray", ls="--", label="target")
+    left.set(xlabel="transition index (env step)", ylabel=unit, title=data.name)
+    left.legend(loc="upper left", fontsize=8)
+    right.hist(values, bins=40, color="tab:blue", alpha=0.8)
+    right.set(xlabel=unit, ylabel="episodes", title=f"{len(values):,} episodes, {len(data):,} transitions")
+    fig.tight_layout()
+    return save_figure(fig, path)
