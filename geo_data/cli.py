@@ -44,7 +44,11 @@ def list_() -> None:
     rows = [("NAME", "SOURCE", "LOCAL", "DOWNLOADABLE", "GENERATABLE")]
     for name, info in sorted(known().items()):
         path = info.locate()
-        local = f"{path} ({_size(path.stat().st_size)})" if path is not None else "-"
+        if path is not None:
+            local = f"{path} ({_size(path.stat().st_size)})"
+        else:  # a regeneration under way, or killed (rerunning it continues), says how far it got
+            progress = gen.unfinished(name) if info.source == "generated" else None
+            local = f"- (unfinished: {progress})" if progress else "-"
         rows.append((name, info.source, local, "yes" if info.downloadable else "no", "yes" if info.generatable else "no"))
     widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]) - 1)]
     for row in rows:

@@ -307,6 +307,17 @@ def _find_checkpoint(ckpt: Path) -> Path | None:
     return None
 
 
+def unfinished(task: str, out: Path | None = None) -> str | None:
+    """'checkpoint at 45,000 steps, last score 7.3' for a run of `task` that can be continued, else None."""
+    found = _find_checkpoint(checkpoint_dir(Path(out) if out else default_path(task)))
+    if found is None:
+        return None
+    with open(found / "state.pkl", "rb") as fh:
+        state = pickle.load(fh)
+    curve = state.get("curve") or []
+    return f"checkpoint at {state['steps']:,} steps" + (f", last score {curve[-1]['score']:.1f}" if curve else "")
+
+
 def _evaluate(model, env, episodes: int, seed: int) -> np.ndarray:
     """Returns of the deterministic policy over `episodes` episodes from fixed start seeds."""
     returns = np.zeros(episodes)

@@ -6,6 +6,7 @@ path of a full regeneration is taken: the random warm-up, SAC updates, evaluatio
 from __future__ import annotations
 
 import json
+import shutil
 
 import h5py
 import numpy as np
@@ -84,6 +85,8 @@ def test_resume_is_bit_identical(reference, tmp_path, monkeypatch):
     ckpt = gen.checkpoint_dir(out)
     gen.generate("hopper-medium-replay", max_steps=400, out=out, **SMALL)
     assert read(out)[1]["steps"] == 400 and (ckpt / "state.pkl").is_file()
+    assert gen.unfinished("hopper-medium-replay", out) == "checkpoint at 400 steps, last score " + f"{read(out)[1]['learning_curve_scores'][-1]:.1f}"
+    assert gen.unfinished("hopper-medium-replay", tmp_path / "never.hdf5") is None
 
     with pytest.raises(UserError, match="other settings.*seed"):
         gen.generate("hopper-medium-replay", max_steps=CAP, out=out, **{**SMALL, "seed": 4})
@@ -185,12 +188,14 @@ def test_cli_list_info_fetch(reference, tmp_path, monkeypatch):
     runner = CliRunner()
     monkeypatch.setenv("GEO_DATASETS_DIR", str(tmp_path))
     (tmp_path / "hopper-medium-replay-gen.hdf5").write_bytes(reference.read_bytes())
+    shutil.copytree(gen.checkpoint_dir(reference), tmp_path / ".halfcheetah-medium-replay-gen.ckpt")  # a run under way
     result = runner.invoke(main, ["list"])
     assert result.exit_code == 0, result.output
     rows = {line.split()[0]: line.split() for line in result.output.splitlines()[1:]}
     assert rows["hopper-medium-replay-gen"][1:3] == ["generated", str(tmp_path / "hopper-medium-replay-gen.hdf5")]
     assert rows["hopper-medium-replay-gen"][-2:] == ["no", "yes"]
     assert rows["walker2d-medium-replay-gen"][1:] == ["generated", "-", "no", "yes"]
+    assert f"- (unfinished: checkpoint at {CAP} steps, last score" in result.output.split("halfcheetah-medium-replay-gen", 1)[1].splitlines()[0]
     assert rows["hopper-medium-replay-v2"][1] == "D4RL" and rows["hopper-medium-replay-v2"][-2:] == ["yes", "no"]
 
     result = runner.invoke(main, ["info", "hopper-medium-replay-gen", "--plot", str(tmp_path / "fig" / "hopper.png")])
