@@ -37,8 +37,9 @@ KINDS = ("random", "medium", "expert", "medium-replay", "medium-expert", "full-r
 BASE_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco_v2/"
 REQUIRED_KEYS = ("observations", "actions", "rewards", "terminals")
 DOWNLOAD_TIMEOUT_S = 60
-# metadata/* values larger than this (e.g. the behaviour policy's weights) are summarised, not copied.
-METADATA_MAX_ELEMENTS = 64
+# metadata/* matrices (the behaviour policy's weights) and vectors longer than this are summarised, not
+# copied; a regeneration's learning curves (one value per evaluation) are kept.
+METADATA_MAX_ELEMENTS = 10_000
 
 
 def d4rl_filename(name: str) -> str:
@@ -168,7 +169,7 @@ def _to_plain(value: Any) -> Any:
     if isinstance(value, bytes):
         return value.decode("utf-8", "replace")
     if isinstance(value, np.ndarray):
-        if value.size > METADATA_MAX_ELEMENTS:
+        if value.ndim > 1 or value.size > METADATA_MAX_ELEMENTS:
             return f"<array {value.dtype} {list(value.shape)}>"
         return [_to_plain(v) for v in value.tolist()] if value.ndim else _to_plain(value.item())
     if isinstance(value, np.generic):

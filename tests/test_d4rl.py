@@ -40,7 +40,8 @@ def test_load_with_next_observations_and_timeouts(tmp_path):
     data = arrays()
     qpos = np.arange(N * 2, dtype=np.float64).reshape(N, 2)
     path = write(tmp_path / "hopper_medium_replay-v2.hdf5", data,
-                 metadata={"algorithm": b"SAC", "iteration": 7, "policy/fc0/weight": np.zeros((256, 11))}, infos={"qpos": qpos})
+                 metadata={"algorithm": b"SAC", "iteration": 7, "policy/fc0/weight": np.zeros((256, 11)),
+                           "learning_curve_steps": np.arange(1, 201) * 5000}, infos={"qpos": qpos})
     t = d4rl.load_hdf5(path)
     assert t.name == "hopper-medium-replay-v2" and t.env_id == "Hopper-v5" and t.source == str(path)
     np.testing.assert_array_equal(t.observations, data["observations"])
@@ -48,7 +49,8 @@ def test_load_with_next_observations_and_timeouts(tmp_path):
     np.testing.assert_array_equal(t.terminals, data["terminals"])  # timeouts bootstrap: not terminal
     np.testing.assert_array_equal(t.episode_ends, data["terminals"] | data["timeouts"])
     np.testing.assert_array_equal(t.extras["infos/qpos"], qpos)
-    assert t.metadata == {"algorithm": "SAC", "iteration": 7, "policy/fc0/weight": "<array float64 [256, 11]>"}
+    assert t.metadata == {"algorithm": "SAC", "iteration": 7, "policy/fc0/weight": "<array float64 [256, 11]>",
+                          "learning_curve_steps": list(range(5000, 1_000_001, 5000))}  # 200 evaluations, all kept
 
 
 def test_load_without_next_observations_drops_rows_without_a_successor(tmp_path):
