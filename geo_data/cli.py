@@ -145,5 +145,4 @@ def info(dataset: str, plot: str | None) -> None:
     if plot:
         from geo_data.figures import dataset_figure
 
-        unit = "return" if scores is None else "normalised score"
-        click.echo(f"figure: {dataset_figure(data, plot, scores, unit)}")
+        click.echo(f"figure: {dataset_figure(data, plot, scores)}")

@@ -27,21 +27,22 @@ def save_figure(fig, path: str | Path) -> Path:
     return path
 
 
-def dataset_figure(data: Transitions, path: str | Path, scores: np.ndarray | None = None, unit: str = "return") -> Path:
-    """Each episode's `unit` by the step it started at, their histogram, and a generator's evaluation curve.
+def dataset_figure(data: Transitions, path: str | Path, scores: np.ndarray | None = None) -> Path:
+    """Each episode's normalised score (or, without `scores`, its return) by the step it started at, their
+    histogram, and a generator's evaluation curve.
 
-    `scores` are per-episode values (default: returns). A replay buffer shows its policy improving from
-    left to right; the evaluation curve (metadata/learning_curve_*, written by geo-data generate) is drawn
-    over it with the target that stopped the run.
+    A replay buffer shows its policy improving from left to right; the evaluation curve
+    (metadata/learning_curve_*, written by geo-data generate, in normalised score) is drawn over the
+    scores with the target that stopped the run.
     """
     plt = pyplot()
-    slices = data.episode_slices()
+    unit = "return" if scores is None else "normalised score"
     values = data.episode_returns() if scores is None else np.asarray(scores)
-    starts = np.array([s.start for s in slices])
+    starts = np.array([s.start for s in data.episode_slices()])
     fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4), gridspec_kw={"width_ratios": [2, 1]})
     left.scatter(starts, values, s=4, alpha=0.5, color="tab:blue", label=f"episode {unit} (recorded)")
     meta = data.metadata
-    if "learning_curve_steps" in meta and unit == "normalised score":
+    if "learning_curve_steps" in meta and scores is not None:
         steps, curve = np.asarray(meta["learning_curve_steps"]), np.asarray(meta["learning_curve_scores"])
         left.plot(steps, curve, color="tab:orange", marker="o", ms=3, label="evaluation (deterministic policy)")
         if "target_score" in meta:

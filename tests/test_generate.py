@@ -225,7 +225,7 @@ def test_dataset_figure_draws_every_episode_and_the_evaluation_curve(reference, 
     monkeypatch.setattr(figures, "save_figure", lambda fig, path: drawn.append(fig) or path)
     data = load_dataset(str(reference))
     scores = normalized_score("hopper", data.episode_returns())
-    figures.dataset_figure(data, tmp_path / "unused.png", scores, "normalised score")
+    figures.dataset_figure(data, tmp_path / "unused.png", scores)
     left, right = drawn[0].axes
     points = left.collections[0].get_offsets()
     np.testing.assert_array_equal(points[:, 0], [s.start for s in data.episode_slices()])
