@@ -1,4 +1,4 @@
-"""How many CPU threads torch trains with, and a warning when other processes already hold the cores.
+"""CPU threads: the cores this process may use, torch's --threads, and a warning when others hold the cores.
 
 Torch splits each CPU op across its OpenMP threads and waits for the slowest one. When another process
 holds a core, that wait becomes a scheduler time slice: on this project's 2-core machines, training with

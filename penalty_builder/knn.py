@@ -11,13 +11,14 @@ FAISS returns *squared* L2 distances; `penalty.mean_knn_distance` takes the root
 from __future__ import annotations
 
 import math
-import os
 import time
 from dataclasses import dataclass, field
 
 import faiss
 import numpy as np
 from tqdm.auto import tqdm
+
+from geo_data.threads import usable_cores
 
 INDEX_KINDS = ("auto", "flat", "ivf")
 # Below this many points `auto` uses the exact flat index: a flat self-search of 100k points
@@ -61,7 +62,7 @@ class KnnResult:
 
 def set_threads() -> int:
     """Use every core this process may run on."""
-    n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    n = usable_cores()
     faiss.omp_set_num_threads(n)
     return n
 

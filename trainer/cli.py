@@ -8,7 +8,7 @@ import click
 
 from geo_data.errors import UserError, cli_errors
 from trainer.algos import NAMES
-from trainer.threads import threads_option
+from geo_data.threads import threads_option
 from trainer.train import TrainConfig, train
 
 FROM_TASK = "(default: configs/<task>.toml, else CORL's)"

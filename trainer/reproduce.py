@@ -30,7 +30,7 @@ import numpy as np
 
 from geo_data.atomic import write_text_atomic
 from geo_data.errors import UserError, cli_errors
-from trainer.threads import threads_option
+from geo_data.threads import threads_option
 
 MUJOCO = ("hopper", "walker2d", "halfcheetah")
 SEPSIS = "icu-sepsis-v2"

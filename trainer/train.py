@@ -39,7 +39,7 @@ from trainer.algos import NAMES, algorithm_class
 from trainer.config import from_dict, layered
 from trainer.replay import DeviceReplay, rescaled_penalty, sample_generators
 from trainer.run import RunDir, default_run_dir
-from trainer.threads import oversubscription, torch_threads
+from geo_data.threads import oversubscription, torch_threads
 
 RUNS_ROOT = Path("artifacts/runs")
 
