@@ -4,18 +4,33 @@ Member i's weights are drawn from a generator seeded with seeds[i], in the same 
 the ensemble size, so member 0 of a 5-seed run starts exactly where a 1-seed run would.
 Losses are summed over members (each member's own mean), so each member's gradient is the
 gradient it would get alone.
+
+Precision (`set_precision`): "fp32" computes everything in float32. "bf16" computes the matmuls
+between hidden layers (forward and backward; ~95% of the FLOPs of a 256-wide MLP) on bfloat16
+inputs with float32 accumulation, oneDNN's implicit reduced precision (AMX on recent Xeons), like
+TF32 on GPUs. Every tensor stays float32: weights, gradients, Adam's state, activations, and the
+input and output layers are exact, so TD targets, advantages and losses are float32 sums of
+float32 outputs (a bf16 *stored* Q of ~300 would resolve only steps of ~2, too coarse for a TD error).
 """
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from contextlib import contextmanager
+from typing import Iterable, Sequence
 
 import torch
 from torch import nn
 
+PRECISIONS = ("fp32", "bf16")
+
 
 def member_generators(seeds: Sequence[int]) -> list[torch.Generator]:
     return [torch.Generator().manual_seed(int(s)) for s in seeds]
+
+
+def adam(params: Iterable[torch.Tensor], lr: float) -> torch.optim.Adam:
+    """Adam with the fused kernel (one pass over each tensor instead of ~10 elementwise ones)."""
+    return torch.optim.Adam(params, lr=lr, fused=True)
 
 
 class EnsembleLinear(nn.Module):
@@ -33,8 +48,40 @@ class EnsembleLinear(nn.Module):
                 self.weight[m].copy_(torch.rand(in_features, out_features, generator=g) * 2 * bound - bound)
                 self.bias[m].copy_(torch.rand(1, out_features, generator=g) * 2 * bound - bound)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, reduced: bool = False) -> torch.Tensor:
+        if reduced:
+            return _ReducedPrecisionBaddbmm.apply(self.bias, x, self.weight)
         return torch.baddbmm(self.bias, x, self.weight)
+
+
+@contextmanager
+def _matmul_precision(precision: str):
+    """oneDNN's float32 matmul mode for the block ("bf16": bfloat16 inputs, float32 accumulate and output)."""
+    flags = torch.backends.mkldnn.matmul
+    previous, flags.fp32_precision = flags.fp32_precision, precision
+    try:
+        yield
+    finally:
+        flags.fp32_precision = previous
+
+
+class _ReducedPrecisionBaddbmm(torch.autograd.Function):
+    """b + x @ W with its three backward matmuls in oneDNN's bf16 mode; float32 tensors throughout."""
+
+    @staticmethod
+    def forward(ctx, bias, x, weight):
+        ctx.save_for_backward(x, weight)
+        with _matmul_precision("bf16"):
+            return torch.baddbmm(bias, x, weight)
+
+    @staticmethod
+    def backward(ctx, grad):
+        x, weight = ctx.saved_tensors
+        need_bias, need_x, need_weight = ctx.needs_input_grad
+        with _matmul_precision("bf16"):
+            grad_x = torch.bmm(grad, weight.transpose(1, 2)) if need_x else None
+            grad_weight = torch.bmm(x.transpose(1, 2), grad) if need_weight else None
+        return grad.sum(1, keepdim=True) if need_bias else None, grad_x, grad_weight
 
 
 class EnsembleMLP(nn.Module):
@@ -57,7 +104,41 @@ class EnsembleMLP(nn.Module):
                 layers.append(nn.ReLU())
         if output_activation is not None:
             layers.append(output_activation)
-        self.net = nn.Sequential(*layers)
+        self.net = nn.Sequential(*layers)  # kept as one Sequential: checkpoints name its entries
+        self.linears = [m for m in layers if isinstance(m, EnsembleLinear)]
+        self.output_activation = output_activation
+        self.precision = "fp32"
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net(x)
+        reduced = self.precision == "bf16"
+        for i, layer in enumerate(self.linears):
+            x = layer(x, reduced=reduced and 0 < i < len(self.linears) - 1)  # hidden → hidden only
+            if i < len(self.linears) - 1:
+                x = torch.relu_(x)  # in place: a matmul's backward does not need its output
+        return x if self.output_activation is None else self.output_activation(x)
+
+
+def fast_bf16() -> bool:
+    """Whether this CPU has bf16 matmul units (AMX-BF16 or AVX512-BF16), from /proc/cpuinfo's flags."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = next((line.split(":", 1)[1].split() for line in f if line.startswith("flags")), [])
+    except OSError:
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
+def set_precision(modules: Iterable[nn.Module], precision: str) -> None:
+    """Every EnsembleMLP inside `modules` computes its hidden layers in `precision` (fp32 | bf16)."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision {precision!r}: expected one of {', '.join(PRECISIONS)}")
+    for module in modules:
+        for m in module.modules():
+            if isinstance(m, EnsembleMLP):
+                m.precision = precision
+
+
+@torch.no_grad()
+def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
+    """Q̄ ← (1 − τ)Q̄ + τQ, every tensor in one foreach call."""
+    torch._foreach_lerp_(list(target.parameters()), list(source.parameters()), tau)

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from trainer.nets import EnsembleMLP, member_generators
+from trainer.nets import EnsembleMLP, adam, member_generators
 from trainer.replay import Batch
 
 
@@ -25,7 +25,7 @@ class BC:
     def __init__(self, cfg: Config, obs_dim: int, action_dim: int, seeds: list[int], device, total_steps: int):
         self.cfg = cfg
         self.actor = EnsembleMLP(obs_dim, action_dim, member_generators(seeds), cfg.hidden, nn.Tanh()).to(device)
-        self.optimizer = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr)
+        self.optimizer = adam(self.actor.parameters(), cfg.actor_lr)
 
     def update(self, batch: Batch) -> dict[str, torch.Tensor]:
         loss = ((self.actor(batch.observations) - batch.actions) ** 2).mean(dim=(1, 2))

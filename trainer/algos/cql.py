@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from trainer.nets import EnsembleLinear, EnsembleMLP, member_generators
+from trainer.nets import EnsembleLinear, EnsembleMLP, adam, member_generators, soft_update
 from trainer.replay import Batch
 
 
@@ -96,11 +96,9 @@ class CQL:
         self.log_std_offset = full(cfg.policy_log_std_offset)
         self.log_alpha = nn.Parameter(torch.zeros(S, device=self.device))
         self.target_entropy = -float(action_dim)
-        self.actor_optimizer = torch.optim.Adam(
-            [*self.actor.parameters(), self.log_std_multiplier, self.log_std_offset], lr=cfg.policy_lr
-        )
-        self.critic_optimizer = torch.optim.Adam(self.critics.parameters(), lr=cfg.qf_lr)
-        self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=cfg.policy_lr)
+        self.actor_optimizer = adam([*self.actor.parameters(), self.log_std_multiplier, self.log_std_offset], cfg.policy_lr)
+        self.critic_optimizer = adam(self.critics.parameters(), cfg.qf_lr)
+        self.alpha_optimizer = adam([self.log_alpha], cfg.policy_lr)
         # Noise streams, one per seed, apart from the replay's sampling streams.
         self.noise = [
             torch.Generator(device=self.device).manual_seed(int(np.random.SeedSequence([int(s), 1]).generate_state(1)[0]))
@@ -188,9 +186,7 @@ class CQL:
         q_loss.sum().backward()
         self.critic_optimizer.step()
         if self.total_it % cfg.target_update_period == 0:
-            with torch.no_grad():
-                for target, source in zip(self.target_critics.parameters(), self.critics.parameters()):
-                    target.lerp_(source, cfg.soft_target_update_rate)
+            soft_update(self.target_critics, self.critics, cfg.soft_target_update_rate)
 
         return {
             "q_loss": td_loss.detach().mean(dim=1),

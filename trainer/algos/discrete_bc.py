@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from trainer.nets import EnsembleMLP, member_generators
+from trainer.nets import EnsembleMLP, adam, member_generators
 
 
 @dataclass
@@ -26,7 +26,7 @@ class DiscreteBC:
     def __init__(self, cfg: Config, obs_dim: int, action_dim: int, seeds: list[int], device, total_steps: int):
         self.cfg = cfg
         self.actor = EnsembleMLP(obs_dim, action_dim, member_generators(seeds), cfg.hidden).to(device)  # logits
-        self.optimizer = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr)
+        self.optimizer = adam(self.actor.parameters(), cfg.actor_lr)
 
     def update(self, batch) -> dict[str, torch.Tensor]:
         log_probs = F.log_softmax(self.actor(batch.observations), dim=-1)

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import torch
 
 from trainer.algos.discrete_iql import DiscreteTwinQ
-from trainer.nets import member_generators
+from trainer.nets import adam, member_generators, soft_update
 
 
 @dataclass
@@ -36,7 +36,7 @@ class DiscreteCQL:
         self.cfg = cfg
         self.qf = DiscreteTwinQ(obs_dim, action_dim, member_generators(seeds), cfg.hidden).to(device)
         self.q_target = copy.deepcopy(self.qf).requires_grad_(False)
-        self.q_optimizer = torch.optim.Adam(self.qf.parameters(), lr=cfg.qf_lr)
+        self.q_optimizer = adam(self.qf.parameters(), cfg.qf_lr)
 
     def update(self, batch) -> dict[str, torch.Tensor]:
         cfg = self.cfg
@@ -54,9 +54,7 @@ class DiscreteCQL:
         self.q_optimizer.zero_grad(set_to_none=True)
         q_loss.sum().backward()  # sum over members: each keeps its own gradient
         self.q_optimizer.step()
-        with torch.no_grad():  # Q̄ ← (1 − t)Q̄ + tQ
-            for target, source in zip(self.q_target.parameters(), self.qf.parameters()):
-                target.lerp_(source, cfg.tau)
+        soft_update(self.q_target, self.qf, cfg.tau)  # Q̄ ← (1 − t)Q̄ + tQ
 
         return {
             "q_loss": q_loss.detach(),

@@ -20,7 +20,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from trainer.algos.iql import expectile_loss
-from trainer.nets import EnsembleMLP, member_generators
+from trainer.nets import EnsembleMLP, adam, member_generators, soft_update
 
 
 @dataclass
@@ -64,9 +64,9 @@ class DiscreteIQL:
         self.vf = EnsembleMLP(obs_dim, 1, gens, cfg.hidden).to(self.device)
         self.actor = EnsembleMLP(obs_dim, action_dim, gens, cfg.hidden).to(self.device)  # logits
         self.q_target = copy.deepcopy(self.qf).requires_grad_(False)
-        self.v_optimizer = torch.optim.Adam(self.vf.parameters(), lr=cfg.vf_lr)
-        self.q_optimizer = torch.optim.Adam(self.qf.parameters(), lr=cfg.qf_lr)
-        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr)
+        self.v_optimizer = adam(self.vf.parameters(), cfg.vf_lr)
+        self.q_optimizer = adam(self.qf.parameters(), cfg.qf_lr)
+        self.actor_optimizer = adam(self.actor.parameters(), cfg.actor_lr)
         self.actor_lr_schedule = torch.optim.lr_scheduler.CosineAnnealingLR(self.actor_optimizer, total_steps)
 
     def update(self, batch) -> dict[str, torch.Tensor]:
@@ -91,9 +91,7 @@ class DiscreteIQL:
         self.q_optimizer.zero_grad(set_to_none=True)
         q_loss.sum().backward()
         self.q_optimizer.step()
-        with torch.no_grad():  # Q̄ ← (1 − t)Q̄ + tQ
-            for target, source in zip(self.q_target.parameters(), self.qf.parameters()):
-                target.lerp_(source, cfg.tau)
+        soft_update(self.q_target, self.qf, cfg.tau)  # Q̄ ← (1 − t)Q̄ + tQ
 
         # π: advantage-weighted likelihood, weights exp(β·u) clipped at 100.
         weights = torch.exp(cfg.beta * adv.detach()).clamp(max=cfg.exp_adv_max)

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from trainer.nets import EnsembleMLP, member_generators
+from trainer.nets import EnsembleMLP, adam, member_generators, soft_update
 from trainer.replay import Batch
 
 
@@ -73,10 +73,10 @@ class IQL:
         # Gaussian actor: tanh mean, state-independent log-std (one per member and action dimension).
         self.log_std = nn.Parameter(torch.zeros(len(seeds), 1, action_dim, device=self.device))
         self.q_target = copy.deepcopy(self.qf).requires_grad_(False)
-        self.v_optimizer = torch.optim.Adam(self.vf.parameters(), lr=cfg.vf_lr)
-        self.q_optimizer = torch.optim.Adam(self.qf.parameters(), lr=cfg.qf_lr)
+        self.v_optimizer = adam(self.vf.parameters(), cfg.vf_lr)
+        self.q_optimizer = adam(self.qf.parameters(), cfg.qf_lr)
         actor_params = list(self.actor.parameters()) + ([] if cfg.deterministic else [self.log_std])
-        self.actor_optimizer = torch.optim.Adam(actor_params, lr=cfg.actor_lr)
+        self.actor_optimizer = adam(actor_params, cfg.actor_lr)
         self.actor_lr_schedule = torch.optim.lr_scheduler.CosineAnnealingLR(self.actor_optimizer, total_steps)
 
     def _bc_losses(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
@@ -110,9 +110,7 @@ class IQL:
         self.q_optimizer.zero_grad(set_to_none=True)
         q_loss.sum().backward()
         self.q_optimizer.step()
-        with torch.no_grad():  # Q̄ ← (1 − t)Q̄ + tQ
-            for target, source in zip(self.q_target.parameters(), self.qf.parameters()):
-                target.lerp_(source, cfg.tau)
+        soft_update(self.q_target, self.qf, cfg.tau)  # Q̄ ← (1 − t)Q̄ + tQ
 
         # π: advantage-weighted regression, weights exp(β·u) clipped at 100.
         weights = torch.exp(cfg.beta * adv.detach()).clamp(max=cfg.exp_adv_max)
