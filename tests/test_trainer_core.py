@@ -139,3 +139,39 @@ def test_task_names_and_hopper_overrides(tmp_path):
     extra.write_text("[iql]\ndeterministic = 1\n")
     with pytest.raises(UserError, match="deterministic must be bool"):
         layered("iql", iql.Config, "hopper-medium-replay-v2", extra)
+
+
+@pytest.mark.parametrize("algo", ["iql", "bc", "cql"])
+def test_bf16_gives_the_fp32_losses_on_a_fixed_batch(algo):
+    """--precision bf16 (bf16 inputs, float32 accumulation in the hidden matmuls) stays within 1% of fp32."""
+    from trainer.nets import set_precision
+
+    t = synthetic(n=2000)
+    cls = algorithm_class("continuous", algo)
+    replay = DeviceReplay(t, "cpu", penalty=np.full(len(t), 0.2, np.float32))
+    batch = replay.sample(256, sample_generators([0, 1], "cpu"))
+    losses = {}
+    for precision in ("fp32", "bf16"):
+        model = cls(cls.Config(), t.obs_dim, t.action_dim, [0, 1], "cpu", total_steps=100)
+        set_precision([m for m in vars(model).values() if isinstance(m, torch.nn.Module)], precision)
+        losses[precision] = [model.update(batch) for _ in range(3)]  # the same batch: updates compound any gap
+    for fp32, bf16 in zip(losses["fp32"], losses["bf16"]):
+        for name, value in fp32.items():
+            torch.testing.assert_close(bf16[name], value, rtol=1e-2, atol=1e-3, msg=f"{algo} {name}")
+    assert any(not torch.equal(losses["bf16"][-1][k], losses["fp32"][-1][k]) for k in losses["fp32"][-1])  # bf16 ran
+
+
+def test_bf16_keeps_every_tensor_float32_and_the_output_layer_exact():
+    from trainer.nets import EnsembleMLP, member_generators, set_precision
+
+    net = EnsembleMLP(5, 1, member_generators([0, 1]), hidden=(64, 64))
+    x = torch.randn(2, 32, 5)
+    exact = net(x)
+    set_precision([net], "bf16")
+    y = net(x)
+    y.sum().backward()
+    assert y.dtype == torch.float32 and all(p.grad.dtype == torch.float32 for p in net.parameters())
+    assert not torch.equal(y, exact)
+    torch.testing.assert_close(y, exact, rtol=2e-2, atol=2e-2)
+    with pytest.raises(ValueError):
+        set_precision([net], "fp16")

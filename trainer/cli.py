@@ -8,6 +8,7 @@ import click
 
 from geo_data.errors import UserError, cli_errors
 from trainer.algos import NAMES
+from trainer.nets import PRECISIONS
 from geo_data.threads import threads_option
 from trainer.train import TrainConfig, train
 
@@ -43,7 +44,8 @@ def _seeds(ctx, param, value: str) -> tuple[int, ...]:
 @click.option("--log-every", type=int, default=TrainConfig.log_every, help="Append training metrics to metrics.csv every N steps.")
 @click.option("--config", "config_file", type=click.Path(dir_okay=False), help="A TOML file layered over configs/<task>.toml ([common], [iql], [geo-iql], [bc], [cql]).")
 @click.option("--progress/--no-progress", default=True, help="Show a progress bar (steps/s, ETA).")
-@click.option("--threads", callback=threads_option, help="torch CPU threads: a count, or 'auto' for the cores no other process is using now (default: torch's own, every core). Results are exact per thread count; a resumed run keeps its own unless given.")
+@click.option("--threads", callback=threads_option, help="torch CPU threads: a count, or 'auto' for the cores no other process is using now (default: 1 on a CPU: it cannot be slowed by other processes, and parallel runs use the other cores). Results are exact per thread count; a resumed run keeps its own unless given.")
+@click.option("--precision", type=click.Choice(PRECISIONS), default=TrainConfig.precision, help="fp32, or bf16: the matmuls between hidden layers on bfloat16 inputs with float32 accumulation (oneDNN; AMX CPUs), every tensor and the input and output layers float32. A resumed run keeps its own.")
 @click.pass_context
 @cli_errors
 def main(ctx: click.Context, config_file, **options) -> None:

@@ -37,6 +37,7 @@ from geo_data.table import PenaltyTable, read_meta, read_table
 from geo_data.transitions import DISCRETE, Transitions
 from trainer.algos import NAMES, algorithm_class
 from trainer.config import from_dict, layered
+from trainer.nets import PRECISIONS, fast_bf16, set_precision
 from trainer.replay import DeviceReplay, rescaled_penalty, sample_generators
 from trainer.run import RunDir, default_run_dir
 from geo_data.threads import oversubscription, torch_threads
@@ -66,7 +67,8 @@ class TrainConfig:
     log_every: int = 1_000
     config: str | None = None  # a TOML file layered over configs/<task>.toml
     progress: bool = True
-    threads: int | None = None  # torch CPU threads; None: torch's default (every core). Results are exact per count.
+    threads: int | None = None  # torch CPU threads; None: one on a CPU (never oversubscribed). Results are exact per count.
+    precision: str = "fp32"  # fp32 | bf16: the hidden layers' matmuls in oneDNN's bf16 mode (trainer/nets.py)
 
 
 def resolve_device(device: str) -> torch.device:
@@ -78,6 +80,15 @@ def resolve_device(device: str) -> torch.device:
         return torch.device(device)
     except RuntimeError:
         raise UserError(f"--device {device!r}: expected auto, cpu or cuda[:i]") from None
+
+
+def check_precision(precision: str, device: torch.device) -> None:
+    if precision not in PRECISIONS:
+        raise UserError(f"--precision {precision!r}: expected one of {', '.join(PRECISIONS)}")
+    if precision == "bf16" and device.type != "cpu":
+        raise UserError("--precision bf16 is oneDNN's CPU mode; on CUDA train with --precision fp32")
+    if precision == "bf16" and not fast_bf16():
+        warnings.warn("this CPU has neither AMX-BF16 nor AVX512-BF16: --precision bf16 will be slower than fp32", stacklevel=2)
 
 
 def reward_scale(transitions: Transitions, settings: dict) -> float:
@@ -149,6 +160,8 @@ def prepare(cfg: TrainConfig, stored: dict | None = None) -> Setup:
             raise UserError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(resolved, name)}")
     if not resolved.seeds or len(set(resolved.seeds)) != len(resolved.seeds):
         raise UserError(f"--seeds must be distinct integers, got {','.join(map(str, resolved.seeds))}")
+    device = resolve_device(cfg.device)
+    check_precision(resolved.precision, device)
     return Setup(
         cfg=resolved,
         transitions=transitions,
@@ -156,7 +169,7 @@ def prepare(cfg: TrainConfig, stored: dict | None = None) -> Setup:
         algo_cfg=algo_cfg,
         settings=settings,
         config_files=files,
-        device=resolve_device(cfg.device),
+        device=device,
         reward_scale=reward_scale(transitions, settings),
         penalty=penalty,
     )
@@ -287,8 +300,11 @@ def train(config: TrainConfig) -> Path:
         saved = from_dict(TrainConfig, stored["train"])
         config = dataclasses.replace(saved, resume=config.resume, device=config.device, progress=config.progress,
                                      threads=config.threads or saved.threads)
-    with torch_threads(config.threads) as threads:
-        if (warning := oversubscription(threads)) and resolve_device(config.device).type == "cpu":
+    # One thread unless asked: torch's default (every core) collapses when another process holds a core,
+    # and parallel runs (trainer.reproduce --jobs) are how a CPU's cores are used.
+    cpu = resolve_device(config.device).type == "cpu"
+    with torch_threads(config.threads or (1 if cpu else None)) as threads:
+        if (warning := oversubscription(threads)) and cpu:
             print(f"warning: {warning}", file=sys.stderr)
         return _train(config, stored)
 
@@ -303,6 +319,7 @@ def _train(config: TrainConfig, stored: dict | None) -> Path:
     action_dim = t.n_actions if t.action_kind == DISCRETE else t.action_dim
     cls = algorithm_class(t.action_kind, cfg.algo)
     algo = cls(setup.algo_cfg, t.obs_dim, action_dim, seeds, setup.device, cfg.steps)
+    set_precision([m for m in vars(algo).values() if isinstance(m, torch.nn.Module)], cfg.precision)
     generators = sample_generators(seeds, setup.device)
     evaluator = make_evaluator(setup, replay.obs_mean, replay.obs_std)
     batch_size = int(setup.settings["batch_size"])
