@@ -1,0 +1,66 @@
+"""trainer.stats against direct computations: rliable's CIs, the difference bootstrap, P(improvement), verdicts."""
+import numpy as np
+import pytest
+
+from trainer import stats
+
+
+def direct_percentile_ci(x, aggregate, reps=20_000, seed=1):
+    rng = np.random.default_rng(seed)
+    boot = aggregate(x[rng.integers(len(x), size=(reps, len(x)))])
+    return np.percentile(boot, [2.5, 97.5])
+
+
+def test_iqm_of_five_is_the_mean_of_the_middle_three():
+    x = np.array([100.0, 1.0, 3.0, 2.0, -50.0])
+    assert stats.AGGREGATES["iqm"](x) == pytest.approx(2.0)
+
+
+def test_rliable_intervals_match_a_direct_bootstrap():
+    x = np.array([12.0, 30.5, 18.2, 25.0, 41.3])
+    est = stats.interval_estimates({"a": x}, reps=4000)["a"]
+    assert est["mean"].point == pytest.approx(x.mean())
+    assert est["iqm"].point == pytest.approx(np.mean(np.sort(x)[1:4]))
+    for name in ("iqm", "mean"):
+        low, high = direct_percentile_ci(x, stats.AGGREGATES[name])
+        spread = x.max() - x.min()
+        assert est[name].low == pytest.approx(low, abs=0.02 * spread)
+        assert est[name].high == pytest.approx(high, abs=0.02 * spread)
+
+
+def test_difference_against_a_constant_is_the_other_ci_shifted():
+    x = np.array([12.0, 30.5, 18.2, 25.0, 41.3])
+    delta = stats.difference(x, np.full(5, 10.0))
+    low, high = direct_percentile_ci(x, stats.AGGREGATES["iqm"])
+    assert delta.point == pytest.approx(np.mean(np.sort(x)[1:4]) - 10.0)
+    assert delta.low == pytest.approx(low - 10.0, abs=0.5) and delta.high == pytest.approx(high - 10.0, abs=0.5)
+
+
+def test_verdicts_name_their_test():
+    assert stats.verdict(stats.difference(np.array([50.0, 52, 51, 53, 49]), np.array([10.0, 12, 11, 9, 13]))) == "held"
+    assert stats.verdict(stats.difference(np.array([10.0, 12, 11, 9, 13]), np.array([50.0, 52, 51, 53, 49]))) == "not held"
+    noisy = stats.difference(np.array([10.0, 60, 30, 45, 20]), np.array([15.0, 50, 35, 40, 25]))
+    assert noisy.low < 0 < noisy.high and stats.verdict(noisy) == "inconclusive at this budget"
+
+
+def test_probability_of_improvement_bounds():
+    high, low = np.array([50.0, 52, 51, 53, 49]), np.array([10.0, 12, 11, 9, 13])
+    dominant = stats.probability_of_improvement(high, low, reps=500)
+    assert dominant.point == 1.0 and dominant.low == 1.0
+    same = stats.probability_of_improvement(high, high.copy(), reps=500)
+    assert same.point == 0.5
+    assert stats.probability_of_improvement(low, high, reps=500).point == 0.0
+
+
+def test_sample_std_is_ddof_1():
+    assert stats.sample_std(np.array([1.0, 2.0, 3.0])) == pytest.approx(1.0)
+
+
+def test_steps_to_reach_and_curve_bands():
+    steps = np.array([10, 20, 30])
+    values = np.array([[0.0, 5.0], [6.0, 5.0], [7.0, 5.5]])  # seed 0 reaches 6 at step 20; seed 1 never
+    np.testing.assert_array_equal(stats.steps_to_reach(steps, values, 6.0), [20.0, np.inf])
+    iqm, low, high = stats.curve_bands(np.tile(np.arange(3.0)[:, None], (1, 5)))
+    np.testing.assert_allclose(iqm, [0, 1, 2])
+    np.testing.assert_allclose(low, iqm)
+    np.testing.assert_allclose(high, iqm)

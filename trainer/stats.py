@@ -1,0 +1,114 @@
+"""Statistics over seeds as the field reports them now (Agarwal et al., NeurIPS 2021, the `rliable` package).
+
+Scores are one number per run (seed): a final or best evaluation score. Every estimate comes with a
+stratified-bootstrap 95% confidence interval over seeds (percentile method):
+  IQM        interquartile mean (the middle 50% of runs; with 5 seeds, the mean of the middle 3)
+  mean       with its CI, and the sample std (ddof 1) that papers mean by "± over 5 seeds"
+  Δ IQM      IQM(x) − IQM(y), each algorithm's seeds resampled on their own (runs are independent)
+  P(x > y)   probability of improvement (Mann-Whitney U / n_x n_y) with its CI
+A claim "x beats y" is **held** when the CI of Δ lies above 0, **not held** when it lies below 0, and
+**inconclusive at this budget** when it spans 0: overlapping noise is never a verdict.
+"""
+from __future__ import annotations
+
+import warnings
+from contextlib import contextmanager
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.stats import trim_mean
+
+REPS = 20_000  # bootstrap replications (rliable's default is 50,000; 20,000 moves a bound by < 0.1 point here)
+SEED = 0  # the bootstrap's own random state: a report is reproducible
+
+
+@dataclass(frozen=True)
+class Estimate:
+    point: float
+    low: float
+    high: float
+
+    def __str__(self) -> str:
+        return f"{self.point:.2f} [{self.low:.2f}, {self.high:.2f}]"
+
+
+@contextmanager
+def _quiet():
+    """rliable passes arch a RandomState, which arch 7 deprecates with a warning per call; the results are the same."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", category=FutureWarning, module="arch")
+        yield
+
+
+def _column(scores) -> np.ndarray:
+    """rliable's layout: [runs, tasks], one task here."""
+    return np.asarray(scores, dtype=np.float64).reshape(-1, 1)
+
+
+def interval_estimates(scores: dict[str, np.ndarray], reps: int = REPS, seed: int = SEED) -> dict[str, dict[str, Estimate]]:
+    """{algo: {"iqm": Estimate, "mean": Estimate}} from rliable's stratified bootstrap."""
+    from rliable import library as rly
+    from rliable import metrics
+
+    aggregate = lambda x: np.array([metrics.aggregate_iqm(x), metrics.aggregate_mean(x)])  # noqa: E731
+    with _quiet():
+        points, cis = rly.get_interval_estimates({k: _column(v) for k, v in scores.items()}, aggregate, reps=reps,
+                                                 random_state=np.random.RandomState(seed))
+    return {k: {name: Estimate(float(points[k][i]), float(cis[k][0][i]), float(cis[k][1][i]))
+                for i, name in enumerate(("iqm", "mean"))} for k in scores}
+
+
+# Aggregates over the last axis (runs), so a whole bootstrap sample [reps, runs] is one call.
+AGGREGATES = {"iqm": lambda a: trim_mean(a, 0.25, axis=-1), "mean": lambda a: np.mean(a, axis=-1)}
+
+
+def difference(x: np.ndarray, y: np.ndarray, statistic: str = "iqm", reps: int = REPS, seed: int = SEED) -> Estimate:
+    """statistic(x) − statistic(y) with a percentile-bootstrap 95% CI, x's and y's runs resampled independently."""
+    x, y = np.asarray(x, dtype=np.float64).ravel(), np.asarray(y, dtype=np.float64).ravel()
+    aggregate, rng = AGGREGATES[statistic], np.random.default_rng(seed)
+    boot = aggregate(x[rng.integers(len(x), size=(reps, len(x)))]) - aggregate(y[rng.integers(len(y), size=(reps, len(y)))])
+    low, high = np.percentile(boot, [2.5, 97.5])
+    return Estimate(float(aggregate(x) - aggregate(y)), float(low), float(high))
+
+
+def probability_of_improvement(x: np.ndarray, y: np.ndarray, reps: int = REPS, seed: int = SEED) -> Estimate:
+    """P(X > Y) over runs, with rliable's bootstrap CI."""
+    from rliable import library as rly
+    from rliable import metrics
+
+    with _quiet():
+        points, cis = rly.get_interval_estimates({"x,y": (_column(x), _column(y))}, metrics.probability_of_improvement,
+                                                 reps=reps, random_state=np.random.RandomState(seed))
+    return Estimate(float(points["x,y"]), float(cis["x,y"][0][0]), float(cis["x,y"][1][0]))
+
+
+def sample_std(scores: np.ndarray) -> float:
+    """The std papers mean by "± over seeds": ddof 1."""
+    scores = np.asarray(scores, dtype=np.float64).ravel()
+    return float(scores.std(ddof=1)) if len(scores) > 1 else float("nan")
+
+
+def verdict(delta: Estimate) -> str:
+    """held | not held | inconclusive at this budget, from the CI of x − y for the claim x > y."""
+    if delta.low > 0:
+        return "held"
+    if delta.high < 0:
+        return "not held"
+    return "inconclusive at this budget"
+
+
+def steps_to_reach(steps: np.ndarray, values: np.ndarray, threshold: float) -> np.ndarray:
+    """Per seed, the first evaluation step whose score is ≥ threshold; inf where it never is. values: [T, seeds]."""
+    reached = np.asarray(values) >= threshold
+    first = np.where(reached.any(axis=0), np.asarray(steps)[reached.argmax(axis=0)], np.inf)
+    return first.astype(np.float64)
+
+
+def curve_bands(values: np.ndarray, reps: int = 2_000, seed: int = SEED) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """IQM over seeds at each evaluation and its bootstrap 95% band: (iqm [T], low [T], high [T]). values: [T, seeds]."""
+    values = np.asarray(values, dtype=np.float64)
+    rng = np.random.default_rng(seed)
+    picks = rng.integers(values.shape[1], size=(reps, values.shape[1]))
+    boot = AGGREGATES["iqm"](values[:, picks])  # [T, reps]
+    low, high = np.percentile(boot, [2.5, 97.5], axis=1)
+    return AGGREGATES["iqm"](values), low, high
