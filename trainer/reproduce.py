@@ -54,13 +54,18 @@ class Profile:
     checkpoint_every: int = 50_000
     # Continuous CQL's own step budget where it differs (it is ~20× slower per step than IQL on a CPU).
     mujoco_cql_steps: int | None = None
+    precision: str = "fp32"  # geo-train --precision of every run
+    # What `--tasks` and `--algos` default to.
+    families: tuple[str, ...] = ("hopper", "walker2d", "halfcheetah", "sepsis")
+    algos: tuple[str, ...] = ("bc", "cql", "iql", "geo-iql")
 
     def budget(self, domain: str, algo: str) -> dict[str, Any]:
         steps, every = (self.mujoco_steps, self.mujoco_eval_every) if domain == "mujoco" else (self.sepsis_steps, self.sepsis_eval_every)
         if domain == "mujoco" and algo == "cql" and self.mujoco_cql_steps:
             steps, every = self.mujoco_cql_steps, min(every, self.mujoco_cql_steps)
         return {"profile": self.name, "steps": steps, "eval_every": every, "checkpoint_every": self.checkpoint_every,
-                "eval_episodes": self.eval_episodes if domain == "mujoco" else None, "seeds": list(self.seeds)}
+                "eval_episodes": self.eval_episodes if domain == "mujoco" else None, "seeds": list(self.seeds),
+                "precision": self.precision}
 
 
 PROFILES = {
@@ -71,6 +76,11 @@ PROFILES = {
     # ~4× an unshared machine gives: about 40 minutes, of which 15 are the three capped regenerations.
     "quick": Profile("quick", 2_000, 2_000, 500, 500, 5, generation_cap=12_000, checkpoint_every=500,
                      mujoco_cql_steps=100),
+    # The largest hopper test one 2-core CPU machine finishes in about 2.5 hours (docs/results/):
+    # BC, IQL and Geo-IQL × 5 seeds on the full regeneration (or D4RL's file), bf16, two runs at once
+    # (--jobs 2). Sized from the speeds measured by bench/bench_train.py, recorded in speed.json.
+    "cpu": Profile("cpu", 200_000, 200_000, 10_000, 10_000, 10, checkpoint_every=10_000, precision="bf16",
+                   families=("hopper",), algos=("bc", "iql", "geo-iql")),
     # A pipeline check in minutes: the quick profile's data, token training.
     "smoke": Profile("smoke", 200, 200, 100, 100, 2, generation_cap=12_000, checkpoint_every=100, mujoco_cql_steps=20),
 }
@@ -154,6 +164,7 @@ class TrainJob:
             dataset=self.data.dataset, algo=self.algo, steps=self.budget["steps"], seeds=tuple(self.budget["seeds"]),
             eval_every=self.budget["eval_every"], eval_episodes=self.budget["eval_episodes"] or 10,
             checkpoint_every=self.budget["checkpoint_every"], out=None if out is None else str(out), progress=progress,
+            precision=self.budget.get("precision", "fp32"),
         )  # fmt: skip
 
     def command(self, out: Path) -> str:
@@ -162,7 +173,7 @@ class TrainJob:
                f"--seeds {','.join(map(str, b['seeds']))} --eval-every {b['eval_every']} ")
         if b["eval_episodes"]:
             cmd += f"--eval-episodes {b['eval_episodes']} "
-        return cmd + f"--checkpoint-every {b['checkpoint_every']} --out {out}"
+        return cmd + f"--checkpoint-every {b['checkpoint_every']} --precision {b.get('precision', 'fp32')} --out {out}"
 
 
 @dataclass
@@ -395,6 +406,10 @@ class Stage:
     estimate: Callable[[], float]
     run: Callable[[], str]  # returns what happened, e.g. "finished", "skipped (finished)"
     command: str
+    # Training stages split `run` for the parallel runner: `prepare` returns the TrainConfig to train
+    # (None: nothing to do), anyone may train it, then `complete` says what happened.
+    prepare: Callable[[bool], Any] | None = None
+    complete: Callable[[], str] | None = None
 
 
 def generation_stage(data: DataJob, rates: Rates) -> Stage:
@@ -472,29 +487,40 @@ def train_stage(job: TrainJob, plan: Plan, fps: Fingerprints, rates: Rates, trai
         path = run_dir()
         return 0.0 if path is not None and run_state(path) == "finished" else train_seconds(job, rates)
 
-    def run() -> str:
+    begun: dict[str, str] = {}
+
+    def prepare(progress: bool):
         path = run_dir()
         if path is None:
             raise UserError(f"{job.data.dataset}: its data or penalty table is missing; the stages before this one failed")
-        state = run_state(path)
+        state = begun["state"] = run_state(path)
+        if state == "finished":
+            return None
+        if state == "restart":  # begun but killed before its first checkpoint: nothing to continue
+            shutil.rmtree(path)
+        if state == "resume":
+            return job.train_config(resume=path, progress=progress)
+        path.mkdir(parents=True)
+        stamp = {"budget": job.budget, "dataset_source": job.data.describe(), "machine": machine(),
+                 "load_average_at_start": round(os.getloadavg()[0], 2),
+                 "identity": job_identity(job, fps.dataset(job.data), fps.table(job.table)), "command": job.command(path)}
+        write_text_atomic(path / "reproduce.json", json.dumps(stamp, indent=2, default=str) + "\n")
+        return job.train_config(out=path, progress=progress)
+
+    def complete() -> str:
+        state = begun["state"]
         if state != "finished":
-            train = train_fn or _train
-            if state == "restart":  # begun but killed before its first checkpoint: nothing to continue
-                shutil.rmtree(path)
-            if state == "resume":
-                train(job.train_config(resume=path, progress=sys.stderr.isatty()))
-            else:
-                path.mkdir(parents=True)
-                stamp = {"budget": job.budget, "dataset_source": job.data.describe(), "machine": machine(),
-                         "load_average_at_start": round(os.getloadavg()[0], 2),
-                         "identity": job_identity(job, fps.dataset(job.data), fps.table(job.table)), "command": job.command(path)}
-                write_text_atomic(path / "reproduce.json", json.dumps(stamp, indent=2, default=str) + "\n")
-                train(job.train_config(out=path, progress=sys.stderr.isatty()))
-            rates.learn_from_run(job, json.loads((path / "summary.json").read_text()))
+            rates.learn_from_run(job, json.loads((run_dir() / "summary.json").read_text()))
         return {"finished": "skipped (finished)", "resume": "resumed and finished"}.get(state, "trained")
 
+    def run() -> str:
+        config = prepare(sys.stderr.isatty())
+        if config is not None:
+            (train_fn or _train)(config)
+        return complete()
+
     name = f"train {job.data.label} {job.algo} ({len(job.budget['seeds'])} seeds × {job.budget['steps']:,} steps)"
-    return Stage(name, estimate, run, job.command(plan.runs_root / "<hash>"))
+    return Stage(name, estimate, run, job.command(plan.runs_root / "<hash>"), prepare, complete)
 
 
 def _train(config) -> Path:
@@ -542,6 +568,64 @@ def execute(plan: Plan, all_stages: list[Stage], rates: Rates, first: int, total
         timings[stage.name] = f"{outcome} in {hms(took)}"
         rates.save(plan.runs_root / "speed.json")
         log(f"[{n}/{total}] {stage.name}: {outcome} in {hms(took)} | elapsed {hms(time.perf_counter() - started)}")
+    return timings
+
+
+class RayExecutor:
+    """The `concurrent.futures` face of Ray (`pip install '.[ray]'`): one CPU per run, on a local or joined cluster."""
+
+    def __init__(self, jobs: int):
+        try:
+            import ray
+        except ImportError:
+            raise UserError("--executor ray needs Ray: pip install '.[ray]'") from None
+        if not ray.is_initialized():
+            ray.init(num_cpus=jobs, include_dashboard=False, log_to_driver=False)
+        self._remote = ray.remote(num_cpus=1)(_train)
+
+    def submit(self, fn, *args):
+        assert fn is _train, "the Ray executor runs training jobs only"
+        return self._remote.remote(*args).future()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return None
+
+
+def make_executor(kind: str, jobs: int):
+    """Where parallel training runs go: a local pool of spawned processes (each trains with one torch thread), or Ray."""
+    if kind == "ray":
+        return RayExecutor(jobs)
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    return ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"))
+
+
+def execute_parallel(plan: Plan, training: list[Stage], rates: Rates, first: int, total: int, started: float,
+                     executor, log: Callable[[str], None] = print) -> dict[str, str]:
+    """Training stages side by side on `executor`, longest first; each run is the same as it would be alone."""
+    from concurrent.futures import as_completed
+
+    timings, pending = {}, {}
+    order = sorted(range(len(training)), key=lambda i: -training[i].estimate())
+    for i in order:
+        stage, n = training[i], first + i
+        config = stage.prepare(False)
+        if config is None:
+            timings[stage.name] = stage.complete()
+            log(f"[{n}/{total}] {stage.name}: {timings[stage.name]}")
+            continue
+        log(f"[{n}/{total}] {stage.name} … queued | elapsed {hms(time.perf_counter() - started)}")
+        pending[executor.submit(_train, config)] = (n, stage, time.perf_counter())
+    for future in as_completed(pending):
+        n, stage, queued = pending[future]
+        future.result()  # a failed run stops the profile with its own error
+        timings[stage.name] = f"{stage.complete()} in {hms(time.perf_counter() - queued)} (queued + trained)"
+        rates.save(plan.runs_root / "speed.json")
+        log(f"[{n}/{total}] {stage.name}: {timings[stage.name]} | elapsed {hms(time.perf_counter() - started)}")
     return timings
 
 
@@ -628,18 +712,27 @@ def main(argv: list[str] | None = None) -> None:
     @click.option("--report-only", is_flag=True, help="Build the report from the plan's runs as they stand; train nothing.")
     @click.option("--measure/--no-measure", default=None,
                   help="Time short probe runs before estimating (default: on for paper, off for quick and --dry-run).")
-    @click.option("--tasks", default=",".join((*MUJOCO, "sepsis")), help="Comma-separated subset of the datasets.")
-    @click.option("--algos", default=",".join(ALGOS), help="Comma-separated subset of the algorithms.")
+    @click.option("--tasks", help="Comma-separated subset of hopper, walker2d, halfcheetah, sepsis (default: the profile's).")
+    @click.option("--algos", help="Comma-separated subset of bc, cql, iql, geo-iql (default: the profile's).")
+    @click.option("--precision", type=click.Choice(("fp32", "bf16")), help="geo-train --precision of every run (default: the profile's). Part of each run's hash.")
+    @click.option("--jobs", default="1", help="Training runs side by side: a count, or 'auto' for the cores no other process is using now. Each run trains with one torch thread and gives the same results as alone.")
+    @click.option("--executor", "executor_kind", type=click.Choice(("local", "ray")), default="local",
+                  help="Where parallel runs go: local processes, or Ray (pip install '.[ray]').")
     @click.option("--artifacts", default="artifacts", type=click.Path(file_okay=False, path_type=Path),
                   help="Where tables, runs (reproduce/<hash>/) and the report go.")
     @click.option("--threads", callback=threads_option, help="torch CPU threads: a count, or 'auto' for the cores no "
                   "other process is using now (default: torch's own). Oversubscribed cores train tens of times slower.")
     @cli_errors
-    def cli(profile: str, dry_run: bool, report_only: bool, measure: bool | None, tasks: str, algos: str, artifacts: Path,
-            threads: int | None) -> None:
+    def cli(profile: str, dry_run: bool, report_only: bool, measure: bool | None, tasks: str | None, algos: str | None,
+            precision: str | None, jobs: str, executor_kind: str, artifacts: Path, threads: int | None) -> None:
         set_threads(threads)
-        families, chosen = tuple(_split(tasks, (*MUJOCO, "sepsis"))), tuple(_split(algos, ALGOS))
-        plan = make_plan(PROFILES[profile], artifacts, families, chosen)
+        chosen_profile = PROFILES[profile]
+        if precision:
+            chosen_profile = dataclasses.replace(chosen_profile, precision=precision)
+        families = tuple(_split(tasks, (*MUJOCO, "sepsis"))) if tasks else chosen_profile.families
+        chosen = tuple(_split(algos, ALGOS)) if algos else chosen_profile.algos
+        n_jobs = parse_jobs(jobs)
+        plan = make_plan(chosen_profile, artifacts, families, chosen)
         rates, fps = Rates.load(plan.runs_root / "speed.json"), Fingerprints()
         measure = (profile == "paper" and not dry_run) if measure is None else measure
         prep, training = stages(plan, fps, rates)
@@ -658,7 +751,11 @@ def main(argv: list[str] | None = None) -> None:
             set_threads(threads)
             _measure_when_ready(plan, fps, rates)
             print(f"estimated training time: {hms(sum(s.estimate() for s in training))} ({rates.source})", flush=True)
-        timings.update(execute(plan, training, rates, len(prep) + 1, total, started, threads))
+        if n_jobs > 1:
+            with make_executor(executor_kind, n_jobs) as pool:
+                timings.update(execute_parallel(plan, training, rates, len(prep) + 1, total, started, pool))
+        else:
+            timings.update(execute(plan, training, rates, len(prep) + 1, total, started, threads))
         timings["total"] = hms(time.perf_counter() - started)
         print(f"report: {report(plan, fps, timings, commands(plan, prep, fps))}")
 
@@ -680,6 +777,21 @@ def _measure_when_ready(plan: Plan, fps: Fingerprints, rates: Rates) -> None:
         return
     measure(plan, fps, rates)
     rates.save(plan.runs_root / "speed.json")
+
+
+def parse_jobs(value: str) -> int:
+    """--jobs: a count ≥ 1, or 'auto' (the cores no other process is using now)."""
+    from geo_data.threads import AUTO, free_cores
+
+    if value.strip().lower() == AUTO:
+        return free_cores()
+    try:
+        jobs = int(value)
+    except ValueError:
+        jobs = 0
+    if jobs < 1:
+        raise UserError(f"--jobs {value!r}: expected a positive integer or 'auto'")
+    return jobs
 
 
 def _split(value: str, allowed: tuple[str, ...]) -> list[str]:

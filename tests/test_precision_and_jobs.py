@@ -1,0 +1,83 @@
+"""geo-train --precision and the one-thread default; trainer.reproduce --jobs gives each run the results it has alone."""
+from __future__ import annotations
+
+import json
+from concurrent.futures import ThreadPoolExecutor
+
+import pytest
+import torch
+from click.testing import CliRunner
+
+from test_geo_train import TINY, collect_hopper, read_rows
+from trainer import reproduce as rp
+from trainer.cli import main
+from trainer.train import TrainConfig, train
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("jobs")
+    tiny = root / "tiny.toml"
+    tiny.write_text(TINY)
+    return collect_hopper(root / "hopper-collected.hdf5", 1500), tiny
+
+
+def config(data, out, **extra) -> TrainConfig:
+    dataset, tiny = data
+    return TrainConfig(dataset=str(dataset), algo="iql", env="none", steps=30, log_every=10, config=str(tiny),
+                       out=str(out), progress=False, **extra)
+
+
+def test_precision_is_recorded_and_kept_on_resume(data, tmp_path, monkeypatch):
+    torch.set_num_threads(2)
+    run = train(config(data, tmp_path / "bf16", precision="bf16", checkpoint_every=10))
+    stored = json.loads((run / "config.json").read_text())
+    assert stored["train"]["precision"] == "bf16"
+    assert stored["torch_threads"] == 1  # the CPU default: one thread, whatever torch had
+    assert torch.get_num_threads() == 2
+    seen = []
+    import trainer.train as train_module
+
+    original = train_module.set_precision
+    monkeypatch.setattr(train_module, "set_precision", lambda modules, p: seen.append(p) or original(modules, p))
+    (run / "checkpoints" / "latest.pt").write_bytes((run / "checkpoints" / "step_20.pt").read_bytes())  # back to step 20
+    train(TrainConfig(resume=str(run), progress=False))
+    assert seen == ["bf16"]
+    fp32 = train(config(data, tmp_path / "fp32"))
+    assert read_rows(fp32) != read_rows(run)  # bf16 really ran
+    bad = CliRunner().invoke(main, ["--dataset", str(data[0]), "--precision", "fp16", "--env", "none"])
+    assert bad.exit_code == 2 and "--precision" in bad.output
+
+
+def test_parallel_runs_match_serial_runs(data, tmp_path):
+    configs = lambda root: [config(data, root / f"seed{s}", seeds=(s,), precision=p) for s, p in ((0, "fp32"), (1, "bf16"))]  # noqa: E731
+    serial = [train(c) for c in configs(tmp_path / "serial")]
+    with rp.make_executor("local", 2) as pool:
+        parallel = [f.result() for f in [pool.submit(rp._train, c) for c in configs(tmp_path / "parallel")]]
+    for a, b in zip(serial, parallel):
+        assert read_rows(a) == read_rows(b)  # bit for bit, in another process beside another run
+
+
+
+
+def test_execute_parallel_runs_longest_first_and_skips_finished(tmp_path, monkeypatch):
+    trained, log = [], []
+    monkeypatch.setattr(rp, "_train", lambda c: trained.append(c) or c)
+
+    def stage(name, seconds, todo):
+        return rp.Stage(name, lambda: seconds, lambda: "unused", "cmd", prepare=lambda progress: todo,
+                        complete=lambda: "trained" if todo else "skipped (finished)")
+
+    stages = [stage("short", 1.0, "a"), stage("done", 0.0, None), stage("long", 9.0, "b")]
+    plan = rp.Plan(rp.PROFILES["smoke"], [], [], tmp_path)
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        timings = rp.execute_parallel(plan, stages, rp.Rates(), 1, 3, 0.0, pool, log=log.append)
+    assert trained == ["b", "a"]
+    assert timings["done"] == "skipped (finished)" and timings["long"].startswith("trained")
+
+
+def test_jobs_values():
+    assert rp.parse_jobs("2") == 2 and rp.parse_jobs("auto") >= 1
+    for bad in ("0", "x", "-1"):
+        with pytest.raises(rp.UserError):
+            rp.parse_jobs(bad)
