@@ -30,7 +30,7 @@ import pyarrow
 
 from geo_data.atomic import atomic_path
 from geo_data.errors import UserError
-from geo_data.registry import load_dataset
+from geo_data.registry import known, load_dataset
 from geo_data.table import write_table
 from geo_data.transitions import Transitions
 from penalty_builder import knn
@@ -190,6 +190,27 @@ def _load(dataset: str | Path | Transitions) -> tuple[Transitions, str]:
     return load_dataset(dataset), label
 
 
+def _input_files(dataset: str | Path | Transitions) -> set[Path]:
+    """The resolved files a dataset is read from, as far as known without loading it (as load_dataset finds them)."""
+    if isinstance(dataset, Transitions):
+        candidates = [dataset.source]
+    else:
+        info = None if Path(dataset).expanduser().is_file() else known().get(str(dataset))
+        candidates = [dataset, info.locate() if info else None]
+    return {Path(c).expanduser().resolve() for c in candidates if c and Path(c).expanduser().is_file()}
+
+
+def check_outputs(table_path: Path, inputs: set[Path]) -> None:
+    """Refuse outputs that would destroy data: the table or its index replacing an input, or the index the table."""
+    table, index = table_path.resolve(), index_path_for(table_path).resolve()
+    if table == index:
+        raise UserError(f"{table_path}: the table would be its own FAISS index ({index_path_for(table_path)}); "
+                        "give it another suffix, e.g. .parquet")
+    for what, path in (("table", table), ("FAISS index", index)):
+        if path in inputs:
+            raise UserError(f"{table_path}: the {what} would overwrite the input dataset {path}; choose another --out")
+
+
 def write_result(result: BuildResult, table_path: str | Path) -> Path:
     """Write the table and, beside it, the FAISS index; each atomically (temp file + rename)."""
     table_path = Path(table_path)
@@ -208,18 +229,22 @@ def build_and_write(dataset: str | Path | Transitions, out: str | Path | None = 
                "index": "auto", "nlist": None, "nprobe": None}
     checked.update({key: v for key, v in params.items() if key in checked})
     validate_params(None, **checked)  # before a possibly slow load; N-dependent checks follow in the build
+    out_path = None if out is None else Path(out).expanduser()
+    folder = out_path is not None and (out_path.is_dir() or str(out).endswith(("/", os.sep)))
+    inputs = _input_files(dataset)
+    if out_path is not None and not folder:
+        check_outputs(out_path, inputs)  # before any work; a folder's or the default's file name needs the dataset's name
     t0 = time.perf_counter()
     transitions, label = _load(dataset)
     load_s = time.perf_counter() - t0
+    default = default_table_path(transitions.name, checked["k"], checked["alpha"])
+    table_path = default if out_path is None else out_path / default.name if folder else out_path
+    check_outputs(table_path, inputs | _input_files(transitions))  # before the build
     result = build_penalties(transitions, **params)
     result.timings = {"load": load_s, **result.timings}
     result.meta["dataset"] = label
     result.meta["stats"]["timings_s"] = {key: round(v, 4) for key, v in result.timings.items()}
 
-    default = default_table_path(transitions.name, checked["k"], checked["alpha"])
-    table_path = default if out is None else Path(out).expanduser()
-    if out is not None and (table_path.is_dir() or str(out).endswith(("/", os.sep))):
-        table_path = table_path / default.name
     t0 = time.perf_counter()
     write_result(result, table_path)
     result.timings["write"] = time.perf_counter() - t0

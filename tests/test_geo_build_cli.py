@@ -80,6 +80,8 @@ BAD_FILES = {
     "NaN": lambda p: d4rl_file(p, rewards=np.full(N, np.nan, np.float32)),
     "inf": lambda p: d4rl_file(p, observations=np.full((N, 3), np.inf, np.float32)),
     "wrong shape": lambda p: d4rl_file(p, actions=np.zeros((N, 2, 2), np.float32)),
+    "obs dim 0": lambda p: d4rl_file(p, observations=np.zeros((N, 0), np.float32), next_observations=np.zeros((N, 0), np.float32)),
+    "action dim 0": lambda p: d4rl_file(p, actions=np.zeros((N, 0), np.float32)),
 }
 
 
@@ -161,3 +163,38 @@ def test_d4rl_name_exactly_as_the_issue_writes_it(tmp_path, capsys, monkeypatch)
     assert len(table) == N and table.meta["dataset"] == "hopper-medium-replay-v2"
     assert table.meta["params"]["k"] == 10 and table.meta["params"]["alpha"] == 0.3
     assert (tmp_path / "artifacts" / "hopper-medium-replay-v2-k10-a0.3.faiss").is_file()
+
+
+def _symlink_to(data):
+    (data.parent / "link").symlink_to(data)
+    return data.parent / "link"
+
+
+OUTS_THAT_LOSE_DATA = {  # --out, from the dataset's path → what the error says
+    "the dataset itself": (lambda data: data, "the input dataset"),
+    "the dataset by another spelling": (lambda data: data.parent / "." / "out" / ".." / data.name, "the input dataset"),
+    "a symlink to the dataset": (_symlink_to, "the input dataset"),
+    "a .faiss table, its own index": (lambda data: data.parent / "x.faiss", "FAISS index"),
+}
+
+
+@pytest.mark.parametrize("case", list(OUTS_THAT_LOSE_DATA))
+def test_an_output_that_is_an_input_is_refused_before_any_work(tmp_path, capsys, monkeypatch, case):
+    data = d4rl_file(tmp_path / "toy.hdf5")
+    before = data.read_bytes()
+    make_out, expect = OUTS_THAT_LOSE_DATA[case]
+    monkeypatch.setattr(cli.B, "_load", lambda *a: pytest.fail("loaded the dataset before checking --out"))
+    assert_one_error_line(*run(capsys, "--dataset", str(data), "--out", str(make_out(data))), tmp_path, expect)
+    assert data.read_bytes() == before
+
+
+def test_an_output_that_is_a_registered_datasets_file_is_refused(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    store = tmp_path / "d4rl"
+    store.mkdir()
+    monkeypatch.setenv("D4RL_DATASET_DIR", str(store))
+    data = d4rl_file(store / "hopper_medium_replay-v2.hdf5")
+    before = data.read_bytes()
+    assert_one_error_line(*run(capsys, "--dataset", "hopper-medium-replay-v2", "--out", str(data)), tmp_path,
+                          "the input dataset")
+    assert data.read_bytes() == before
