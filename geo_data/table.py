@@ -91,18 +91,39 @@ def read_meta(path: str | Path) -> dict[str, Any]:
     return meta
 
 
-def read_table(path: str | Path, fingerprint: str | None = None, dataset_where: str = "the dataset") -> PenaltyTable:
-    """Read (memory-mapped) and check a table: schema version, columns, keys 0..N-1, fingerprint if given."""
+def read_table(path: str | Path, fingerprint: str | None = None, dataset_where: str = "the dataset",
+               n: int | None = None) -> PenaltyTable:
+    """Read (memory-mapped) and check a table: schema version, columns, keys 0..N-1, penalties finite and >= 0,
+    one row per transition (n: the dataset's count, else the footer's), fingerprint if given."""
     path = Path(path)
     meta = read_meta(path)
     table = pq.read_table(path, memory_map=True)
     for name, dtype in COLUMNS.items():
-        if name not in table.column_names or table.schema.field(name).type != dtype:
+        if name not in table.column_names:
             raise UserError(f"{path}: column {name!r} of type {dtype} is missing")
+        if table.schema.field(name).type != dtype:
+            raise UserError(f"{path}: column {name!r} is {table.schema.field(name).type}, expected {dtype}")
+
+    def bad_penalties(count: int, what: str) -> UserError:
+        return UserError(f"{path}: {count} {what} {'penalty' if count == 1 else 'penalties'}; "
+                         "P must be finite and >= 0 (rebuild the table with geo-build)")
+
+    # Every reward becomes r − P: one NaN, infinite or negative P trains on garbage. Nulls would read back as NaN.
+    if nulls := table.column("penalty").null_count:
+        raise bad_penalties(nulls, "null")
     columns = {name: table.column(name).to_numpy() for name in COLUMNS}
+    p = columns["penalty"]
+    for bad, what in ((np.isnan(p), "NaN"), (np.isinf(p), "infinite"), (p < 0, "negative")):
+        if bad.any():
+            raise bad_penalties(int(bad.sum()), what)
     if not np.array_equal(columns["transition_index"], np.arange(len(table))):
         raise UserError(f"{path}: transition_index is not 0..N-1 in order")
+    declared = meta["stats"].get("n")
+    if declared is not None and declared != len(table):
+        raise UserError(f"{path}: {len(table)} rows for the {declared} transitions its metadata names; a table has one row per transition")
     result = PenaltyTable(columns=columns, meta=meta, path=path)
     if fingerprint is not None:
         result.check_fingerprint(fingerprint, dataset_where)
+    if n is not None and n != len(table):
+        raise UserError(f"{path}: {len(table)} rows, but {dataset_where} has {n} transitions; a table has one row per transition")
     return result

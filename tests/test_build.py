@@ -5,6 +5,7 @@ import warnings
 
 import faiss
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
@@ -155,3 +156,29 @@ def test_manifold_scorer_needs_its_index(tmp_path):
     (tmp_path / "toy.faiss").unlink()
     with pytest.raises(UserError, match="index"):
         ManifoldScorer.from_table(path)
+
+
+def _rewritten(src, dst, penalty=None, rows=None):
+    """A copy of the table at `src`, footer kept, with another penalty column or only its first `rows` rows."""
+    t = pq.read_table(src)
+    if penalty is not None:
+        t = t.set_column(t.column_names.index("penalty"), "penalty", penalty)
+    pq.write_table(t if rows is None else t.slice(0, rows), dst)
+    return dst
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda p: {"penalty": pa.array(np.where(np.isin(np.arange(len(p)), [1, 5, 9]), np.nan, p), pa.float32())}, "3 NaN penalties"),
+    (lambda p: {"penalty": pa.array(np.where(np.arange(len(p)) == 7, np.inf, p), pa.float32())}, "1 infinite penalty"),
+    (lambda p: {"penalty": pa.array(p, pa.float32(), mask=np.arange(len(p)) < 2)}, "2 null penalties"),
+    (lambda p: {"penalty": pa.array(np.where(np.arange(len(p)) < 4, -0.5, p), pa.float32())}, "4 negative penalties"),
+    (lambda p: {"penalty": pa.array(p, pa.float64())}, "'penalty' is double"),
+    (lambda p: {"rows": len(p) - 10}, "590 rows"),
+])
+def test_read_table_refuses_bad_penalty_columns(tmp_path, change, message):
+    t = toy()
+    path = B.build_table(t, out=tmp_path / "good.parquet", k=5, progress=False)
+    bad = _rewritten(path, tmp_path / "bad.parquet", **change(read_table(path).penalty.astype(np.float64)))
+    with pytest.raises(UserError, match=message) as info:
+        read_table(bad, fingerprint=t.fingerprint)
+    assert str(bad) in str(info.value)

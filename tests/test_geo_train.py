@@ -13,6 +13,7 @@ from pathlib import Path
 import gymnasium as gym
 import h5py
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import torch
@@ -115,7 +116,7 @@ def test_geo_iql_end_to_end_on_hopper_with_evaluation(hopper, tmp_path):
         per_seed = summary["metrics"][name]["per_seed"]
         assert len(per_seed) == 2 and all(np.isfinite(per_seed)), name
         assert summary["metrics"][name]["mean"] == pytest.approx(np.mean(per_seed))
-        assert summary["metrics"][name]["std"] == pytest.approx(np.std(per_seed))
+        assert summary["metrics"][name]["std"] == pytest.approx(np.std(per_seed, ddof=1))  # the sample std
     score = summary["metrics"]["score"]["per_seed"]
     ret = summary["metrics"]["return"]["per_seed"]
     np.testing.assert_allclose(score, 100 * (np.array(ret) + 20.272305) / (3234.3 + 20.272305))
@@ -309,3 +310,53 @@ def test_steps_and_eval_every_come_from_the_task_file_unless_flagged(hopper, tmp
     assert (flagged.cfg.steps, flagged.cfg.eval_every) == (50, 321)
     plain = prepare(TrainConfig(penalties=str(table), env="none"))  # no task file: the paper's protocol
     assert (plain.cfg.steps, plain.cfg.eval_every) == (1_000_000, 5_000)
+
+
+def _with_penalty(table: Path, out: Path, penalty: np.ndarray) -> Path:
+    """A copy of `table` (footer and all) with another penalty column."""
+    t = pq.read_table(table)
+    pq.write_table(t.set_column(t.column_names.index("penalty"), "penalty", pa.array(penalty, pa.float32())), out)
+    return out
+
+
+def test_a_table_with_nan_penalties_is_refused(hopper, tmp_path):
+    _, table, tiny = hopper
+    P = pq.read_table(table).column("penalty").to_numpy().copy()
+    P[[3, 10, 20]] = np.nan
+    bad = _with_penalty(table, tmp_path / "nan.parquet", P)
+    line = one_error_line(invoke("--penalties", bad, "--steps", 2, "--env", "none", "--config", tiny, "--out", tmp_path / "never"))
+    assert str(bad) in line and "3 NaN penalties" in line
+    assert not (tmp_path / "never").exists()
+
+
+@pytest.mark.parametrize("value", ["nan", "inf", "-1"])
+def test_lambda_base_must_be_finite_and_non_negative(hopper, tmp_path, value):
+    _, table, tiny = hopper
+    line = one_error_line(invoke("--penalties", table, "--lambda-base", value, "--steps", 2, "--env", "none",
+                                 "--config", tiny, "--out", tmp_path / "never"))  # fmt: skip
+    assert "--lambda-base" in line and value in line
+    assert not (tmp_path / "never").exists()
+
+
+def test_a_non_finite_loss_stops_the_run_unfinished(hopper, tmp_path, monkeypatch):
+    _, table, tiny = hopper
+    calls = {"n": 0}
+    original = DeviceReplay.sample
+
+    def sample(self, *args, **kwargs):  # NaN rewards from step 3: the loss logged at step 4 is NaN
+        calls["n"] += 1
+        batch = original(self, *args, **kwargs)
+        if calls["n"] >= 3:
+            batch.rewards = torch.full_like(batch.rewards, float("nan"))
+        return batch
+
+    monkeypatch.setattr(DeviceReplay, "sample", sample)
+    run = tmp_path / "run"
+    result = invoke("--penalties", table, "--steps", 10, "--log-every", 2, "--checkpoint-every", 2, "--env", "none",
+                    "--config", tiny, "--out", run, "--no-progress")  # fmt: skip
+    line = one_error_line(result)
+    assert result.exit_code == 2 and "non-finite loss" in line and "at step 4" in line
+    summary = json.loads((run / "summary.json").read_text())
+    assert not summary["finished"] and summary["steps_done"] == 4
+    assert summary["stopped"].startswith("non-finite loss ") and summary["stopped"].endswith(" at step 4")
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["latest.pt", "step_2.pt"]  # no NaN state saved

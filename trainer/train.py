@@ -132,7 +132,7 @@ def prepare(cfg: TrainConfig, stored: dict | None = None) -> Setup:
         raise UserError("--algo geo-iql needs a penalty table: --penalties TABLE (build one with geo-build)")
     transitions = load_dataset(dataset)
     if cfg.penalties:
-        table = read_table(cfg.penalties, fingerprint=transitions.fingerprint, dataset_where=transitions.where)
+        table = read_table(cfg.penalties, fingerprint=transitions.fingerprint, dataset_where=transitions.where, n=len(transitions))
     cls = algorithm_class(transitions.action_kind, algo)
     if stored is None:
         flags = {"batch_size": cfg.batch_size, "lambda_base": cfg.lambda_base, "steps": cfg.steps, "eval_every": cfg.eval_every}
@@ -143,8 +143,8 @@ def prepare(cfg: TrainConfig, stored: dict | None = None) -> Setup:
         raise UserError(f"batch_size must be >= 1, got {settings['batch_size']}")
     penalty = None
     if algo == "geo-iql":
-        if settings["lambda_base"] is not None and settings["lambda_base"] < 0:
-            raise UserError(f"--lambda-base must be >= 0, got {settings['lambda_base']}")
+        if settings["lambda_base"] is not None and not (np.isfinite(settings["lambda_base"]) and settings["lambda_base"] >= 0):
+            raise UserError(f"--lambda-base must be a finite number >= 0, got {settings['lambda_base']}")  # NaN passes `< 0`
         try:
             penalty = rescaled_penalty(table.penalty, table.lambda_base, settings["lambda_base"])
         except ValueError as exc:
@@ -337,11 +337,12 @@ def _train(config: TrainConfig, stored: dict | None) -> Path:
     else:
         run.create(run_config(setup))
 
-    def summary(finished: bool) -> None:
+    def summary(finished: bool, stopped: str | None = None) -> None:
         base = {
             "algo": cfg.algo, "dataset": cfg.dataset, "steps": cfg.steps, "steps_done": step, "finished": finished,
             "wall_time_s": wall_time + (time.perf_counter() - session_start),
             "steps_per_s": step / train_time if train_time > 0 else None, "device": str(setup.device),
+            **({"stopped": stopped} if stopped else {}),
         }  # fmt: skip
         run.write_summary(
             base, seeds, getattr(evaluator, "maximise", ()), evaluator.reference() if hasattr(evaluator, "reference") else None
@@ -375,6 +376,13 @@ def _train(config: TrainConfig, stored: dict | None) -> Path:
                     rate = window_steps / (time.perf_counter() - window_start)
                     values["steps_per_s"] = np.full(len(seeds), rate)
                     run.append_metrics(step, seeds, "train", values)
+                    # Checked only here, where the losses are on the CPU anyway. No checkpoint: it would save the NaN
+                    # state; latest.pt stays the last periodic one.
+                    if bad := next((k for k in losses if not np.isfinite(values[k]).all()), None):
+                        stopped = f"non-finite loss {bad} at step {step}"
+                        summary(finished=False, stopped=stopped)
+                        which = ",".join(str(s) for s, v in zip(seeds, values[bad]) if not np.isfinite(v))
+                        raise UserError(f"{stopped} (seeds {which}); the run stopped unfinished: {run.path}")
                     bar.set_postfix(**{k: f"{float(np.mean(v)):.3g}" for k, v in values.items() if k in ("q_loss", "actor_loss")})
                     window_start, window_steps = time.perf_counter(), 0
                 else:
