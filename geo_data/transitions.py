@@ -75,13 +75,16 @@ class Transitions:
     def validate(self) -> None:
         """Raise UserError naming the dataset and the first problem found."""
         n = self.observations.shape[0] if self.observations.ndim >= 1 else 0
-        if self.observations.ndim != 2 or n == 0:
-            raise UserError(f"{self.where}: observations must be a non-empty [N, obs_dim] array, got shape {self.observations.shape}")
+        if self.observations.ndim != 2 or n == 0 or self.observations.shape[1] == 0:
+            raise UserError(f"{self.where}: observations must be a non-empty [N, obs_dim] array with obs_dim >= 1, "
+                            f"got shape {self.observations.shape}")
         if self.next_observations.shape != self.observations.shape:
             raise UserError(f"{self.where}: next_observations shape {self.next_observations.shape} != observations shape {self.observations.shape}")
         expected_action_ndim = 1 if self.action_kind == DISCRETE else 2
         if self.actions.ndim != expected_action_ndim:
             raise UserError(f"{self.where}: actions must be {expected_action_ndim}-D for {self.action_kind} actions, got shape {self.actions.shape}")
+        if expected_action_ndim == 2 and self.actions.shape[1] == 0:  # a policy with nothing to choose would "train"
+            raise UserError(f"{self.where}: continuous actions need action_dim >= 1, got shape {self.actions.shape}")
         for key in ("actions", "rewards", "terminals", "episode_ends"):
             if getattr(self, key).shape[0] != n:
                 raise UserError(f"{self.where}: ragged lengths: {key} has {getattr(self, key).shape[0]} rows, observations {n}")

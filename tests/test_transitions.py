@@ -79,3 +79,15 @@ def test_episode_slices_and_returns():
     t = make(rewards=np.ones(20), episode_ends=np.isin(np.arange(20), [4, 11]))
     assert t.episode_slices() == [slice(0, 5), slice(5, 12), slice(12, 20)]
     np.testing.assert_array_equal(t.episode_returns(), [5, 7, 8])
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        ({"observations": np.zeros((20, 0)), "next_observations": np.zeros((20, 0))}, "obs_dim >= 1"),
+        ({"actions": np.zeros((20, 0))}, "action_dim >= 1"),
+    ],
+)
+def test_zero_width_observations_or_actions_are_refused(overrides, message):
+    with pytest.raises(UserError, match=message):
+        make(**overrides)
