@@ -14,13 +14,13 @@ PNG = b"\x89PNG\r\n\x1a\n"
 
 def summary_metric(values):
     values = [float(v) for v in values]
-    return {"per_seed": values, "mean": float(np.mean(values)), "std": float(np.std(values))}
+    return {"per_seed": values, "mean": float(np.mean(values)), "std": float(np.std(values, ddof=1))}
 
 
 def seeds_around(mean, std, n=3):
-    """n values with exactly this mean and (ddof 0) std."""
+    """n values with exactly this mean and sample (ddof 1) std."""
     z = np.array([-1.0, 0.0, 1.0])[:n]
-    return mean + std * z / z.std()
+    return mean + std * z / z.std(ddof=1)
 
 
 def write_run(root: Path, dataset: str, algo: str, metrics: dict, curves: dict | None = None, *,
@@ -50,11 +50,11 @@ def mujoco(root, task, algo, mean, std, **kw):
     return write_run(root, f"{task}-gen", algo, {"score": scores, "score_best": scores + 1, "return": scores * 30}, curves, **kw)
 
 
-def sepsis(root, algo, delta_q, agreement=0.6, terminal=0.8, entropy=0.7, vaso=0.5, dq_curve=None, **kw):
+def sepsis(root, algo, delta_q, agreement=0.6, terminal=0.8, entropy=0.7, vaso=0.5, dq_curve=None, survival=(0.80, 0.81, 0.82), **kw):
     metrics = {"agreement": [agreement] * 3, "p_clinician_action": [0.55] * 3, "kl_divergence": [0.005] * 3,
                "delta_q": seeds_around(delta_q, 0.001), "entropy": [entropy] * 3, "terminal_agreement": [terminal] * 3,
                "vaso_deviation": [vaso] * 3, "fluid_deviation": [0.03] * 3, "extreme_agreement": [0.98] * 3,
-               "true_survival": [0.80, 0.81, 0.82], report.WIS_METRIC: [0.79, 0.8, 0.81]}
+               "true_survival": list(survival), report.WIS_METRIC: [0.79, 0.8, 0.81]}
     curve = {"delta_q": {s: [v] * 3 for s, v in zip((100, 200, 300), dq_curve or [delta_q] * 3)}}
     return write_run(root, "icu-sepsis-v2", algo, metrics, curve,
                      reference={"clinician_survival": 0.78, "optimal_survival": 0.9}, **kw)
@@ -91,7 +91,8 @@ def built(tmp_path):
     mujoco(runs, "walker2d-medium-replay", "geo-iql", 70.0, 5.0)
     mujoco(runs, "walker2d-medium-replay", "iql", 90.0, 5.0)  # gap 20 > std sum 10: not equivalent
     sepsis(runs, "iql", -0.02, agreement=0.7, terminal=0.75, entropy=0.8, vaso=0.4, dq_curve=[-0.01, -0.02, -0.02])
-    sepsis(runs, "geo-iql", 0.01, agreement=0.6, terminal=0.86, entropy=0.7, vaso=0.6, dq_curve=[-0.01, 0.01, 0.01])
+    sepsis(runs, "geo-iql", 0.01, agreement=0.6, terminal=0.86, entropy=0.7, vaso=0.6, dq_curve=[-0.01, 0.01, 0.01],
+           survival=(0.84, 0.85, 0.86))
     table = tiny_table(tmp_path / "hopper.parquet")
     phi = np.random.default_rng(1).normal(size=(200, 5)).astype(np.float32)
     out = tmp_path / "report"
@@ -128,7 +129,7 @@ def test_sepsis_tables_in_the_papers_units(built):
     t3 = {(r["algo"], r["metric"]): r for r in read_csv(out / "table3.csv")}
     assert float(t3[("geo-iql", "extreme_agreement")]["mean"]) == pytest.approx(98.0)
     surv = {r["algo"]: r for r in read_csv(out / "survival.csv")}
-    assert float(surv["geo-iql"]["true_survival_mean"]) == pytest.approx(0.81)
+    assert float(surv["geo-iql"]["true_survival_mean"]) == pytest.approx(0.85)
     assert float(surv["geo-iql"]["clinician_survival"]) == 0.78
     assert "| Geo-IQL | ΔQ | 0.0100 ± 0.0010 | 0.0138 | -0.0038 |" in text
 
@@ -141,8 +142,8 @@ def test_verdicts_on_crafted_numbers(built):
         (hit,) = [r for c, r in status.items() if fragment in c]
         return hit
 
-    hopper = find("by > 18 points")
-    assert hopper["status"] == "held" and "+20.00 points" in hopper["evidence"] and "4.20" in hopper["evidence"]
+    hopper = find("Geo-IQL beats IQL on hopper")
+    assert hopper["status"] == "held" and "IQM Geo-IQL − IQL = +20.00 [" in hopper["evidence"] and "4.20" in hopper["evidence"]
     assert find("surpasses CQL")["status"] == "held"
     assert find("IQL on walker2d")["status"] == "not held"
     assert find("IQL on halfcheetah")["status"] == "not tested"
@@ -157,12 +158,31 @@ def test_verdicts_on_crafted_numbers(built):
     assert "**not held**" in text and "**held**" in text
 
 
-def test_hopper_claim_not_held_when_the_gain_is_small(tmp_path):
+def test_hopper_claim_is_inconclusive_when_the_ci_spans_zero(tmp_path):
     mujoco(tmp_path, "hopper-medium-replay", "geo-iql", 90.0, 5.0)
     mujoco(tmp_path, "hopper-medium-replay", "iql", 80.0, 21.0)
     runs = {(r.task, r.algo): r for r in report.find_runs([tmp_path])}
     v = report.verdict_hopper_gain(runs)
-    assert v.status == "not held" and "+10.00 points" in v.evidence
+    assert v.status == "inconclusive at this budget" and "= +10.00 [-" in v.evidence  # a mean gain of 10, CI below 0
+
+
+def test_statistics_comparisons_and_convergence_tables(built):
+    out, text = built
+    rows = {(r["task"], r["algo"]): r for r in read_csv(out / "statistics.csv")}
+    geo = rows[("hopper-medium-replay", "geo-iql")]
+    assert float(geo["iqm"]) == pytest.approx(100.0) and float(geo["sample_std"]) == pytest.approx(5.0)
+    assert float(geo["iqm_low"]) < 100.0 < float(geo["iqm_high"])
+    pairs = {(r["task"], r["other"]): r for r in read_csv(out / "comparisons.csv")}
+    assert pairs[("hopper-medium-replay", "bc")]["verdict"] == "held"
+    assert float(pairs[("hopper-medium-replay", "bc")]["p_improvement"]) == 1.0
+    assert pairs[("walker2d-medium-replay", "iql")]["verdict"] == "not held"
+    conv = {(r["task"], r["algo"]): r for r in read_csv(out / "convergence.csv")}
+    # Threshold: half of the best final IQM on hopper (Geo-IQL's 100); every curve is (score/2 at 500, score at 1000).
+    assert float(conv[("hopper-medium-replay", "geo-iql")]["threshold"]) == pytest.approx(50.0)
+    # Geo-IQL's seeds are at 47.5, 50, 52.5 by step 500: two reach 50 there, one at step 1000.
+    assert float(conv[("hopper-medium-replay", "geo-iql")]["steps_iqm"]) == pytest.approx(2000 / 3)
+    assert int(conv[("hopper-medium-replay", "bc")]["reached"]) == 2  # BC ends at 40, 50, 60: two of three seeds reach 50
+    assert (out / "figures" / "performance_profiles.png").read_bytes().startswith(PNG)
 
 
 def test_speed_claim_not_held_when_geo_iql_is_slower(tmp_path):

@@ -16,16 +16,22 @@ def test_iqm_of_five_is_the_mean_of_the_middle_three():
     assert stats.AGGREGATES["iqm"](x) == pytest.approx(2.0)
 
 
-def test_rliable_intervals_match_a_direct_bootstrap():
+def test_intervals_match_rliable():
+    from rliable import library as rly
+    from rliable import metrics
+
     x = np.array([12.0, 30.5, 18.2, 25.0, 41.3])
-    est = stats.interval_estimates({"a": x}, reps=4000)["a"]
+    est = stats.interval_estimates({"a": x})["a"]
     assert est["mean"].point == pytest.approx(x.mean())
     assert est["iqm"].point == pytest.approx(np.mean(np.sort(x)[1:4]))
-    for name in ("iqm", "mean"):
-        low, high = direct_percentile_ci(x, stats.AGGREGATES[name])
-        spread = x.max() - x.min()
-        assert est[name].low == pytest.approx(low, abs=0.02 * spread)
-        assert est[name].high == pytest.approx(high, abs=0.02 * spread)
+    aggregate = lambda s: np.array([metrics.aggregate_iqm(s), metrics.aggregate_mean(s)])  # noqa: E731
+    with stats._quiet():
+        points, cis = rly.get_interval_estimates({"a": x[:, None]}, aggregate, reps=5000, random_state=np.random.RandomState(3))
+    spread = x.max() - x.min()
+    for i, name in enumerate(("iqm", "mean")):
+        assert est[name].point == pytest.approx(points["a"][i])
+        assert est[name].low == pytest.approx(cis["a"][0][i], abs=0.02 * spread)
+        assert est[name].high == pytest.approx(cis["a"][1][i], abs=0.02 * spread)
 
 
 def test_difference_against_a_constant_is_the_other_ci_shifted():
@@ -43,13 +49,17 @@ def test_verdicts_name_their_test():
     assert noisy.low < 0 < noisy.high and stats.verdict(noisy) == "inconclusive at this budget"
 
 
-def test_probability_of_improvement_bounds():
+def test_probability_of_improvement_bounds_and_rliable():
+    from rliable import metrics
+
     high, low = np.array([50.0, 52, 51, 53, 49]), np.array([10.0, 12, 11, 9, 13])
-    dominant = stats.probability_of_improvement(high, low, reps=500)
+    dominant = stats.probability_of_improvement(high, low)
     assert dominant.point == 1.0 and dominant.low == 1.0
-    same = stats.probability_of_improvement(high, high.copy(), reps=500)
-    assert same.point == 0.5
-    assert stats.probability_of_improvement(low, high, reps=500).point == 0.0
+    same = stats.probability_of_improvement(high, high.copy())
+    assert same.point == 0.5 and same.low < 0.5 < same.high
+    assert stats.probability_of_improvement(low, high).point == 0.0
+    x, y = np.array([10.0, 60, 30, 45, 20]), np.array([15.0, 50, 30, 40, 25])  # a tie at 30
+    assert stats.probability_of_improvement(x, y).point == pytest.approx(metrics.probability_of_improvement(x[:, None], y[:, None]))
 
 
 def test_sample_std_is_ddof_1():

@@ -74,5 +74,6 @@ def summary_lines(run_dir) -> str:
     """The run's headline numbers (mean ± std over seeds) and where its files are."""
     summary = json.loads((Path(run_dir) / "summary.json").read_text())
     head = f"{summary['algo']} on {summary['dataset']}: {summary['steps_done']:,} steps × {len(summary['seeds'])} seeds"
-    rows = [f"  {name:<24} {m['mean']:.4f} ± {m['std']:.4f}" for name, m in summary["metrics"].items()]
+    rows = [f"  {name:<24} {m['mean']:.4f}" + (f" ± {m['std']:.4f}" if m["std"] is not None else "")
+            for name, m in summary["metrics"].items()]
     return "\n".join([head, *rows, f"run: {run_dir}"])

@@ -25,6 +25,7 @@ import numpy as np
 from geo_data.atomic import write_text_atomic
 from geo_data.figures import pyplot, save_figure
 from geo_data.table import PenaltyTable, read_table
+from trainer import stats
 
 PAPER_RESULTS = Path(__file__).resolve().parent.parent / "configs" / "paper_results.toml"
 ALGOS = ("bc", "cql", "iql", "geo-iql")
@@ -397,12 +398,94 @@ def penalties_table(tables: list[PenaltyTable]) -> TableSet:
     return TableSet(md, keys, [[s[k] if s[k] is not None else "" for k in keys] for s in stats])
 
 
+# ----------------------------------------------------------------------------- statistics over seeds
+
+def _ci(e: stats.Estimate, digits: int = 2) -> str:
+    return f"{e.point:.{digits}f} [{e.low:.{digits}f}, {e.high:.{digits}f}]"
+
+
+def statistics_table(runs: dict[tuple[str, str], Run], paper: dict[tuple[str, str], Stat]) -> TableSet:
+    """Per task and algorithm: IQM and mean of the final score with 95% stratified-bootstrap CIs, the sample std."""
+    md_rows, csv_rows = [], []
+    for task in MUJOCO_TASKS:
+        for algo in ALGOS:
+            run = runs.get((task, algo))
+            last, best = _scores(run), _scores(run, "score_best")
+            if last is None:
+                continue
+            est = stats.interval_estimates({"last": last, **({"best": best} if best is not None else {})})
+            ref = paper.get((task, algo))
+            md_rows.append([task, ALGO_NAMES[algo], len(last), _ci(est["last"]["iqm"]), _ci(est["last"]["mean"]),
+                            fmt(stats.sample_std(last)), _ci(est["best"]["iqm"]) if best is not None else "—",
+                            fmt_stat(ref), budget_of(run)])
+            csv_rows.append([task, algo, len(last), *(_num(getattr(est["last"][k], a)) for k in ("iqm", "mean")
+                                                      for a in ("point", "low", "high")),
+                             _num(stats.sample_std(last)), _mean(ref), _std(ref), budget_of(run)])
+    md = Table("Statistics", ["Task", "Algorithm", "Seeds", "IQM [95% CI]", "Mean [95% CI]", "Sample std (ddof 1)",
+                              "IQM of best [95% CI]", "Paper (mean ± std)", "Budget"], md_rows)
+    columns = ["task", "algo", "seeds", "iqm", "iqm_low", "iqm_high", "mean", "mean_low", "mean_high", "sample_std",
+               "paper_mean", "paper_std", "budget"]
+    return TableSet(md, columns, csv_rows)
+
+
+def comparisons_table(runs: dict[tuple[str, str], Run]) -> TableSet:
+    """Geo-IQL against each baseline per task: Δ IQM with its CI, P(Geo-IQL > baseline), the verdict it gives."""
+    md_rows, csv_rows = [], []
+    for task in MUJOCO_TASKS:
+        geo = _scores(runs.get((task, "geo-iql")))
+        for algo in ("iql", "cql", "bc"):
+            other = _scores(runs.get((task, algo)))
+            if geo is None or other is None:
+                continue
+            delta, poi = stats.difference(geo, other), stats.probability_of_improvement(geo, other)
+            md_rows.append([task, f"Geo-IQL vs {ALGO_NAMES[algo]}", _ci(delta), _ci(poi), f"**{stats.verdict(delta)}**"])
+            csv_rows.append([task, algo, *(_num(getattr(e, a)) for e in (delta, poi) for a in ("point", "low", "high")),
+                             stats.verdict(delta)])
+    md = Table("Comparisons", ["Task", "Pair", "Δ IQM [95% CI]", "P(Geo-IQL > other) [95% CI]", "Geo-IQL > other"], md_rows)
+    columns = ["task", "other", "delta_iqm", "delta_low", "delta_high", "p_improvement", "p_low", "p_high", "verdict"]
+    return TableSet(md, columns, csv_rows)
+
+
+CONVERGENCE_SHARE = 0.5  # the threshold: this share of the best final IQM among a task's algorithms
+
+
+def convergence_table(runs: dict[tuple[str, str], Run]) -> TableSet:
+    """Steps until the score first reaches a threshold common to a task's algorithms, per seed; IQM with its CI.
+
+    A seed that never reaches it counts at its last evaluation step, so such an IQM is a lower bound (said so).
+    """
+    md_rows, csv_rows = [], []
+    for task in MUJOCO_TASKS:
+        finals = {a: _scores(runs.get((task, a))) for a in ALGOS}
+        finals = {a: v for a, v in finals.items() if v is not None}
+        if not finals:
+            continue
+        threshold = CONVERGENCE_SHARE * max(stats.AGGREGATES["iqm"](v) for v in finals.values())
+        reached = {}
+        for algo in finals:
+            curve = runs[(task, algo)].curve("score")
+            if curve is None:
+                continue
+            steps = stats.steps_to_reach(*curve, threshold)
+            n = int(np.isfinite(steps).sum())
+            reached[algo] = np.where(np.isfinite(steps), steps, curve[0][-1])
+            est = stats.interval_estimates({"s": reached[algo]})["s"]["iqm"]
+            bound = "" if n == len(steps) else " (lower bound)"
+            md_rows.append([task, ALGO_NAMES[algo], f"{threshold:.1f}", f"{n}/{len(steps)}", _ci(est, 0) + bound])
+            csv_rows.append([task, algo, _num(threshold), n, len(steps), _num(est.point), _num(est.low), _num(est.high)])
+        if "geo-iql" in reached and "iql" in reached:
+            delta = stats.difference(reached["iql"], reached["geo-iql"])
+            md_rows.append([task, "IQL − Geo-IQL (steps saved)", "", "", f"{_ci(delta, 0)}: Geo-IQL faster **{stats.verdict(delta)}**"])
+    md = Table("Convergence", ["Task", "Algorithm", "Threshold (score)", "Seeds reaching it", "Steps to reach, IQM [95% CI]"], md_rows)
+    return TableSet(md, ["task", "algo", "threshold", "reached", "seeds", "steps_iqm", "steps_low", "steps_high"], csv_rows)
+
+
 # ----------------------------------------------------------------------------- verdicts
 
 @dataclass
 class Verdict:
     claim: str
-    status: str  # "held" | "not held" | "not tested"
+    status: str  # "held" | "not held" | "inconclusive at this budget" (CI of the difference spans 0) | "not tested"
     evidence: str
     ran_on: str = ""  # the datasets and budgets behind the numbers
 
@@ -415,78 +498,97 @@ def _status(ok: bool) -> str:
     return "held" if ok else "not held"
 
 
+def _scores(run: Run | None, metric: str = "score") -> np.ndarray | None:
+    stat = run.stat(metric) if run else None
+    return None if stat is None or not stat.per_seed else np.asarray(stat.per_seed, dtype=np.float64)
+
+
+def _greater(x: np.ndarray, y: np.ndarray, x_name: str, y_name: str, digits: int = 2) -> tuple[str, str]:
+    """(verdict, evidence) for "x > y": the bootstrap CI of Δ IQM decides; P(x > y) and the means stand beside it."""
+    delta, poi = stats.difference(x, y), stats.probability_of_improvement(x, y)
+    f = lambda e: f"{e.point:+.{digits}f} [{e.low:+.{digits}f}, {e.high:+.{digits}f}]"  # noqa: E731
+    return stats.verdict(delta), (f"IQM {x_name} − {y_name} = {f(delta)} (95% CI); P({x_name} > {y_name}) = "
+                                  f"{poi.point:.2f} [{poi.low:.2f}, {poi.high:.2f}]; means {x.mean():.{digits}f} vs {y.mean():.{digits}f}")
+
+
 def verdict_hopper_gain(runs: dict[tuple[str, str], Run]) -> Verdict:
-    claim = "Geo-IQL beats IQL on hopper-medium-replay by > 18 points with ≈ 4× lower std (Table 1)"
-    geo, iql = (runs.get(("hopper-medium-replay", a)) for a in ("geo-iql", "iql"))
-    if not (geo and iql and geo.stat("score") and iql.stat("score")):
+    claim = "Geo-IQL beats IQL on hopper-medium-replay (paper: +18.85 points, IQL's std ≈ 4× Geo-IQL's) (Table 1)"
+    g, i = (_scores(runs.get(("hopper-medium-replay", a))) for a in ("geo-iql", "iql"))
+    if g is None or i is None:
         return _missing(claim, "hopper-medium-replay IQL and Geo-IQL")
-    g, i = geo.stat("score"), iql.stat("score")
-    gain = g.mean - i.mean
-    std_ratio = i.std / g.std if g.std > 0 else float("inf")
-    return Verdict(claim, _status(gain > 18 and std_ratio >= 4),
-                   f"Geo-IQL {fmt_stat(g)} vs IQL {fmt_stat(i)}: {gain:+.2f} points, IQL's std / Geo-IQL's = {std_ratio:.2f}")
+    status, evidence = _greater(g, i, "Geo-IQL", "IQL")
+    sg, si = stats.sample_std(g), stats.sample_std(i)
+    ratio = si / sg if sg > 0 else float("inf")
+    return Verdict(claim, status, f"{evidence}; sample std (ddof 1) Geo-IQL {sg:.2f}, IQL {si:.2f}: "
+                                  f"IQL's / Geo-IQL's = {ratio:.2f}")
+
+
+EQUIVALENCE_MARGIN = 5.0  # points of normalised score: "≈" in the paper's sense; stated, not tuned
 
 
 def verdict_equivalent(runs: dict[tuple[str, str], Run], task: str) -> Verdict:
-    claim = f"Geo-IQL ≈ IQL on {task}: means within their overlapping ±1 std bands (Table 1)"
-    geo, iql = (runs.get((task, a)) for a in ("geo-iql", "iql"))
-    if not (geo and iql and geo.stat("score") and iql.stat("score")):
+    claim = f"Geo-IQL ≈ IQL on {task}: the 95% CI of Δ IQM inside ±{EQUIVALENCE_MARGIN:g} points (Table 1)"
+    g, i = (_scores(runs.get((task, a))) for a in ("geo-iql", "iql"))
+    if g is None or i is None:
         return _missing(claim, f"{task} IQL and Geo-IQL")
-    g, i = geo.stat("score"), iql.stat("score")
-    gap, band = abs(g.mean - i.mean), g.std + i.std
-    return Verdict(claim, _status(gap <= band),
-                   f"Geo-IQL {fmt_stat(g)} vs IQL {fmt_stat(i)}: |Δ| = {gap:.2f}, std sum = {band:.2f}")
+    delta = stats.difference(g, i)
+    if -EQUIVALENCE_MARGIN <= delta.low and delta.high <= EQUIVALENCE_MARGIN:
+        status = "held"
+    elif delta.low > 0 or delta.high < 0:
+        status = "not held"
+    else:
+        status = "inconclusive at this budget"
+    return Verdict(claim, status, f"IQM Geo-IQL − IQL = {delta.point:+.2f} [{delta.low:+.2f}, {delta.high:+.2f}] (95% CI)")
 
 
 def verdict_beats(runs: dict[tuple[str, str], Run], task: str, winner: str, loser: str, claim: str) -> Verdict:
-    a, b = runs.get((task, winner)), runs.get((task, loser))
-    if not (a and b and a.stat("score") and b.stat("score")):
+    a, b = _scores(runs.get((task, winner))), _scores(runs.get((task, loser)))
+    if a is None or b is None:
         return _missing(claim, f"{task} {ALGO_NAMES[winner]} and {ALGO_NAMES[loser]}")
-    sa, sb = a.stat("score"), b.stat("score")
-    return Verdict(claim, _status(sa.mean > sb.mean),
-                   f"{ALGO_NAMES[winner]} {fmt_stat(sa)} vs {ALGO_NAMES[loser]} {fmt_stat(sb)}")
+    return Verdict(claim, *_greater(a, b, ALGO_NAMES[winner], ALGO_NAMES[loser]))
 
 
 def verdict_bc_floor(runs: dict[tuple[str, str], Run]) -> Verdict:
     claim = "BC is the floor: CQL, IQL and Geo-IQL each score above BC on every task (Table 1)"
-    lines, ok, tested = [], True, False
+    found = []
     for task in MUJOCO_TASKS:
-        bc = runs.get((task, "bc"))
-        if not (bc and bc.stat("score")):
-            continue
+        bc = _scores(runs.get((task, "bc")))
         for algo in ("cql", "iql", "geo-iql"):
-            run = runs.get((task, algo))
-            if run and run.stat("score"):
-                tested = True
-                above = run.stat("score").mean > bc.stat("score").mean
-                ok &= above
-                if not above:
-                    lines.append(f"{ALGO_NAMES[algo]} {run.stat('score').mean:.2f} ≤ BC {bc.stat('score').mean:.2f} on {task}")
-    if not tested:
+            other = _scores(runs.get((task, algo)))
+            if bc is not None and other is not None:
+                delta = stats.difference(other, bc)
+                found.append((stats.verdict(delta), f"{ALGO_NAMES[algo]} − BC on {task}: {delta}"))
+    if not found:
         return _missing(claim, "BC and an offline RL algorithm on one task")
-    return Verdict(claim, _status(ok), "; ".join(lines) or "every comparison run is above BC")
-
-
-def _sepsis_stats(runs: dict[tuple[str, str], Run], metric: str) -> tuple[Stat | None, Stat | None]:
-    geo, iql = (runs.get((SEPSIS_TASK, a)) for a in ("geo-iql", "iql"))
-    return (geo.stat(metric) if geo else None), (iql.stat(metric) if iql else None)
+    statuses = {v for v, _ in found}
+    status = "not held" if "not held" in statuses else "held" if statuses == {"held"} else "inconclusive at this budget"
+    return Verdict(claim, status, "; ".join(text for _, text in found) + " (IQM differences, 95% CIs)")
 
 
 def verdict_delta_q_signs(runs: dict[tuple[str, str], Run]) -> Verdict:
     claim = "On sepsis IQL's ΔQ < 0 and Geo-IQL's ΔQ > 0 (Table 2)"
-    g, i = _sepsis_stats(runs, "delta_q")
+    g, i = (_scores(runs.get((SEPSIS_TASK, a)), "delta_q") for a in ("geo-iql", "iql"))
     if g is None or i is None:
         return _missing(claim, "sepsis IQL and Geo-IQL")
-    return Verdict(claim, _status(i.mean < 0 < g.mean), f"IQL ΔQ {fmt_stat(i, 4)}, Geo-IQL ΔQ {fmt_stat(g, 4)}")
+    est = stats.interval_estimates({"geo": g, "iql": i})
+    ge, ie = est["geo"]["iqm"], est["iql"]["iqm"]
+    if ie.high < 0 < ge.low:
+        status = "held"
+    elif ie.low > 0 or ge.high < 0:
+        status = "not held"
+    else:
+        status = "inconclusive at this budget"
+    return Verdict(claim, status, f"IQM ΔQ (95% CI): IQL {ie.point:.4f} [{ie.low:.4f}, {ie.high:.4f}], "
+                                  f"Geo-IQL {ge.point:.4f} [{ge.low:.4f}, {ge.high:.4f}]")
 
 
 def verdict_sepsis_order(runs: dict[tuple[str, str], Run], metric: str, higher: str, claim: str, digits: int = 4) -> Verdict:
-    """`higher` ('geo-iql' or 'iql') has the larger mean of `metric`."""
-    g, i = _sepsis_stats(runs, metric)
+    """`higher` ('geo-iql' or 'iql') has the larger `metric`, by the CI of the IQM difference."""
+    g, i = (_scores(runs.get((SEPSIS_TASK, a)), metric) for a in ("geo-iql", "iql"))
     if g is None or i is None:
         return _missing(claim, "sepsis IQL and Geo-IQL")
-    ok = g.mean > i.mean if higher == "geo-iql" else i.mean > g.mean
-    return Verdict(claim, _status(ok), f"Geo-IQL {fmt_stat(g, digits)} vs IQL {fmt_stat(i, digits)}")
+    pair = (g, i, "Geo-IQL", "IQL") if higher == "geo-iql" else (i, g, "IQL", "Geo-IQL")
+    return Verdict(claim, *_greater(*pair, digits=digits))
 
 
 def verdict_delta_q_curves(runs: dict[tuple[str, str], Run]) -> Verdict:
@@ -505,13 +607,21 @@ def verdict_delta_q_curves(runs: dict[tuple[str, str], Run]) -> Verdict:
 def verdict_survival(runs: dict[tuple[str, str], Run]) -> Verdict:
     claim = ("Geo-IQL improves on the clinicians ('active policy improvement'), tested beyond the paper by exact "
              "survival in the ICU-Sepsis MDP: Geo-IQL's true survival > clinicians' and ≥ IQL's")
-    g, i = _sepsis_stats(runs, "true_survival")
+    g, i = (_scores(runs.get((SEPSIS_TASK, a)), "true_survival") for a in ("geo-iql", "iql"))
     geo = runs.get((SEPSIS_TASK, "geo-iql"))
     clin = geo.summary.get("reference", {}).get("clinician_survival") if geo else None
     if g is None or i is None or clin is None:
         return _missing(claim, "sepsis IQL and Geo-IQL with true survival")
-    return Verdict(claim, _status(g.mean > clin and g.mean >= i.mean),
-                   f"Geo-IQL {fmt_stat(g, 4)}, IQL {fmt_stat(i, 4)}, clinicians {clin:.4f}")
+    above = stats.difference(g, np.array([clin]))  # the clinicians' survival is exact: one value, no spread
+    vs_iql = stats.difference(g, i)
+    if above.low > 0 and vs_iql.low >= 0:
+        status = "held"
+    elif above.high < 0 or vs_iql.high < 0:
+        status = "not held"
+    else:
+        status = "inconclusive at this budget"
+    return Verdict(claim, status, f"IQM Geo-IQL − clinicians = {above.point:+.4f} [{above.low:+.4f}, {above.high:+.4f}], "
+                                  f"Geo-IQL − IQL = {vs_iql.point:+.4f} [{vs_iql.low:+.4f}, {vs_iql.high:+.4f}] (95% CIs)")
 
 
 def machine_of(run: Run) -> str:
@@ -592,14 +702,14 @@ def verdicts_table(found: list[Verdict]) -> TableSet:
 # ----------------------------------------------------------------------------- figures
 
 def _band(ax, steps: np.ndarray, values: np.ndarray, algo: str) -> None:
-    """Seed mean with a ±1 std band."""
-    mean, std = np.nanmean(values, axis=1), np.nanstd(values, axis=1)
-    ax.plot(steps, mean, label=ALGO_NAMES[algo], color=ALGO_COLORS[algo])
-    ax.fill_between(steps, mean - std, mean + std, alpha=0.2, color=ALGO_COLORS[algo])
+    """IQM over seeds with its 95% stratified-bootstrap band."""
+    iqm, low, high = stats.curve_bands(values)
+    ax.plot(steps, iqm, label=ALGO_NAMES[algo], color=ALGO_COLORS[algo])
+    ax.fill_between(steps, low, high, alpha=0.2, color=ALGO_COLORS[algo])
 
 
 def fig_learning_curves(runs: dict[tuple[str, str], Run], path: Path) -> Path | None:
-    """Fig. 6: normalised score over training, mean ± std over seeds, one panel per task."""
+    """Fig. 6: normalised score over training, IQM over seeds with a 95% bootstrap band, one panel per task."""
     tasks = [t for t in MUJOCO_TASKS if any((t, a) in runs for a in ALGOS)]
     if not tasks:
         return None
@@ -615,7 +725,34 @@ def fig_learning_curves(runs: dict[tuple[str, str], Run], path: Path) -> Path | 
                 stamp = f"{dataset_short(run)}\n{budget_of(run)}"
         ax.set_title(f"{task}\n{stamp}", fontsize=9)
         ax.set_xlabel("gradient steps")
-        ax.set_ylabel("D4RL normalised score")
+        ax.set_ylabel("D4RL normalised score (IQM, 95% CI band)")
+        ax.legend(fontsize=8)
+    return save_figure(fig, path)
+
+
+def fig_performance_profiles(runs: dict[tuple[str, str], Run], path: Path) -> Path | None:
+    """rliable's performance profile per task: the share of runs whose final score exceeds τ, with 95% CIs."""
+    tasks = [t for t in MUJOCO_TASKS if any(_scores(runs.get((t, a))) is not None for a in ALGOS)]
+    if not tasks:
+        return None
+    from rliable import library as rly
+
+    plt = pyplot()
+    fig, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 4), squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        scores = {ALGO_NAMES[a]: v[:, None] for a in ALGOS if (v := _scores(runs.get((task, a)))) is not None}
+        top = max(float(v.max()) for v in scores.values())
+        taus = np.linspace(0.0, max(top * 1.05, 1.0), 101)
+        with stats._quiet():
+            profiles, cis = rly.create_performance_profile(scores, taus, reps=2000)
+        for name, profile in profiles.items():
+            algo = next(a for a, n in ALGO_NAMES.items() if n == name)
+            ax.plot(taus, profile, label=name, color=ALGO_COLORS[algo])
+            ax.fill_between(taus, cis[name][0], cis[name][1], alpha=0.2, color=ALGO_COLORS[algo])
+        run = next(runs[(task, a)] for a in ALGOS if (task, a) in runs)
+        ax.set_title(f"{task}\n{dataset_short(run)}, {budget_of(run)}", fontsize=9)
+        ax.set_xlabel("final D4RL normalised score τ")
+        ax.set_ylabel("fraction of runs with score > τ")
         ax.legend(fontsize=8)
     return save_figure(fig, path)
 
@@ -710,7 +847,13 @@ def build_report(runs: Iterable[Run], tables: Iterable[Path], out: Path, *, pape
     t2_paper, t2_units = paper_sepsis(paper, "table2")
     t3_paper, t3_units = paper_sepsis(paper, "table3")
     sections = {
-        "table1": ("Table 1: D4RL normalised score (mean ± std over seeds)", table1(by_key, paper_table1(paper))),
+        "table1": ("Table 1: D4RL normalised score (mean ± sample std over seeds)", table1(by_key, paper_table1(paper))),
+        "statistics": ("Table 1 as the field reports it now: IQM and mean with 95% stratified-bootstrap CIs over seeds "
+                       "(rliable); the paper prints mean ± std (its ddof is not stated)", statistics_table(by_key, paper_table1(paper))),
+        "comparisons": ("Geo-IQL against each baseline: the CI of the IQM difference decides (held / not held / "
+                        "inconclusive at this budget)", comparisons_table(by_key)),
+        "convergence": (f"Convergence: steps until the score first reaches {CONVERGENCE_SHARE:.0%} of the task's best final IQM",
+                        convergence_table(by_key)),
         "table2": ("Table 2: clinician agreement and policy quality (sepsis)",
                    sepsis_table("Table 2", TABLE2_METRICS, by_key, t2_paper, t2_units)),
         "table3": ("Table 3: safety (sepsis)", sepsis_table("Table 3", TABLE3_METRICS, by_key, t3_paper, t3_units)),
@@ -729,7 +872,8 @@ def build_report(runs: Iterable[Run], tables: Iterable[Path], out: Path, *, pape
 
 def write_figures(runs: dict[tuple[str, str], Run], tables: list[PenaltyTable], folder: Path,
                   embeddings: EmbeddingFn | None) -> list[Path]:
-    written = [fig_learning_curves(runs, folder / "fig6_learning_curves.png"), fig_delta_q(runs, folder / "fig7_delta_q.png")]
+    written = [fig_learning_curves(runs, folder / "fig6_learning_curves.png"), fig_delta_q(runs, folder / "fig7_delta_q.png"),
+               fig_performance_profiles(runs, folder / "performance_profiles.png")]
     for table in tables:
         name = slug(table.meta.get("dataset"))
         written.append(fig_penalty_histogram(table, folder / f"penalty_hist_{name}.png"))

@@ -2,7 +2,7 @@
 
     DIR/config.json                 every hyperparameter, fingerprints, versions, device
     DIR/metrics.csv                 step,seed,phase,metric,value   (phase: train | eval)
-    DIR/summary.json                per-seed last/best, mean ± std over seeds (numpy std, ddof 0)
+    DIR/summary.json                per-seed last/best, mean ± std over seeds (sample std, ddof 1; null for one seed)
     DIR/checkpoints/step_<N>.pt     every --checkpoint-every steps, at the end, and on SIGINT/SIGTERM
     DIR/checkpoints/latest.pt       the newest of them: what --resume reads
 
@@ -141,6 +141,6 @@ def _stats(values: np.ndarray) -> dict:
     return {
         "per_seed": [_finite(v) for v in values],
         "mean": _finite(float(np.mean(values))),
-        "std": _finite(float(np.std(values))),
+        "std": _finite(float(np.std(values, ddof=1))) if len(values) > 1 else None,  # what papers mean by ± over seeds
     }
 

@@ -1,7 +1,8 @@
 """Statistics over seeds as the field reports them now (Agarwal et al., NeurIPS 2021, the `rliable` package).
 
 Scores are one number per run (seed): a final or best evaluation score. Every estimate comes with a
-stratified-bootstrap 95% confidence interval over seeds (percentile method):
+stratified-bootstrap 95% confidence interval over seeds (percentile method), computed as rliable does
+but vectorised (tests/test_stats.py checks it against rliable itself):
   IQM        interquartile mean (the middle 50% of runs; with 5 seeds, the mean of the middle 3)
   mean       with its CI, and the sample std (ddof 1) that papers mean by "± over 5 seeds"
   Δ IQM      IQM(x) − IQM(y), each algorithm's seeds resampled on their own (runs are independent)
@@ -18,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.stats import trim_mean
 
-REPS = 20_000  # bootstrap replications (rliable's default is 50,000; 20,000 moves a bound by < 0.1 point here)
+REPS = 50_000  # bootstrap replications, rliable's default
 SEED = 0  # the bootstrap's own random state: a report is reproducible
 
 
@@ -40,46 +41,53 @@ def _quiet():
         yield
 
 
-def _column(scores) -> np.ndarray:
-    """rliable's layout: [runs, tasks], one task here."""
-    return np.asarray(scores, dtype=np.float64).reshape(-1, 1)
+# Aggregates over the last axis (runs), so a whole bootstrap sample [reps, runs] is one call.
+AGGREGATES = {"iqm": lambda a: trim_mean(a, 0.25, axis=-1), "mean": lambda a: np.mean(a, axis=-1)}
+
+
+def _resample(x: np.ndarray, reps: int, rng: np.random.Generator) -> np.ndarray:
+    """[reps, runs]: the runs drawn with replacement, one bootstrap sample a row (one task: one stratum)."""
+    return x[rng.integers(len(x), size=(reps, len(x)))]
+
+
+def _percentile_ci(boot: np.ndarray) -> tuple[float, float]:
+    low, high = np.percentile(boot, [2.5, 97.5])
+    return float(low), float(high)
 
 
 def interval_estimates(scores: dict[str, np.ndarray], reps: int = REPS, seed: int = SEED) -> dict[str, dict[str, Estimate]]:
-    """{algo: {"iqm": Estimate, "mean": Estimate}} from rliable's stratified bootstrap."""
-    from rliable import library as rly
-    from rliable import metrics
+    """{algo: {"iqm": Estimate, "mean": Estimate}}: rliable's stratified percentile bootstrap, vectorised.
 
-    aggregate = lambda x: np.array([metrics.aggregate_iqm(x), metrics.aggregate_mean(x)])  # noqa: E731
-    with _quiet():
-        points, cis = rly.get_interval_estimates({k: _column(v) for k, v in scores.items()}, aggregate, reps=reps,
-                                                 random_state=np.random.RandomState(seed))
-    return {k: {name: Estimate(float(points[k][i]), float(cis[k][0][i]), float(cis[k][1][i]))
-                for i, name in enumerate(("iqm", "mean"))} for k in scores}
-
-
-# Aggregates over the last axis (runs), so a whole bootstrap sample [reps, runs] is one call.
-AGGREGATES = {"iqm": lambda a: trim_mean(a, 0.25, axis=-1), "mean": lambda a: np.mean(a, axis=-1)}
+    (rliable's own loop over replications takes seconds per call; tests check this against it.)
+    """
+    rng, out = np.random.default_rng(seed), {}
+    for key, x in scores.items():
+        x = np.asarray(x, dtype=np.float64).ravel()
+        boot = _resample(x, reps, rng)
+        out[key] = {name: Estimate(float(f(x)), *_percentile_ci(f(boot))) for name, f in AGGREGATES.items()}
+    return out
 
 
 def difference(x: np.ndarray, y: np.ndarray, statistic: str = "iqm", reps: int = REPS, seed: int = SEED) -> Estimate:
     """statistic(x) − statistic(y) with a percentile-bootstrap 95% CI, x's and y's runs resampled independently."""
     x, y = np.asarray(x, dtype=np.float64).ravel(), np.asarray(y, dtype=np.float64).ravel()
     aggregate, rng = AGGREGATES[statistic], np.random.default_rng(seed)
-    boot = aggregate(x[rng.integers(len(x), size=(reps, len(x)))]) - aggregate(y[rng.integers(len(y), size=(reps, len(y)))])
-    low, high = np.percentile(boot, [2.5, 97.5])
-    return Estimate(float(aggregate(x) - aggregate(y)), float(low), float(high))
+    boot = aggregate(_resample(x, reps, rng)) - aggregate(_resample(y, reps, rng))
+    return Estimate(float(aggregate(x) - aggregate(y)), *_percentile_ci(boot))
+
+
+def _p_improvement(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """P(X > Y) over all pairs of runs, ties counting ½ (Mann-Whitney's U / n_x n_y); batched over a leading axis."""
+    diff = x[..., :, None] - y[..., None, :]
+    return ((diff > 0) + 0.5 * (diff == 0)).mean(axis=(-2, -1))
 
 
 def probability_of_improvement(x: np.ndarray, y: np.ndarray, reps: int = REPS, seed: int = SEED) -> Estimate:
-    """P(X > Y) over runs, with rliable's bootstrap CI."""
-    from rliable import library as rly
-    from rliable import metrics
-
-    with _quiet():
-        points, cis = rly.get_interval_estimates({"x,y": (_column(x), _column(y))}, metrics.probability_of_improvement,
-                                                 reps=reps, random_state=np.random.RandomState(seed))
-    return Estimate(float(points["x,y"]), float(cis["x,y"][0][0]), float(cis["x,y"][1][0]))
+    """P(X > Y) over runs (rliable's probability_of_improvement) with a bootstrap CI, x's and y's runs resampled apart."""
+    x, y = np.asarray(x, dtype=np.float64).ravel(), np.asarray(y, dtype=np.float64).ravel()
+    rng = np.random.default_rng(seed)
+    boot = _p_improvement(_resample(x, reps, rng), _resample(y, reps, rng))
+    return Estimate(float(_p_improvement(x, y)), *_percentile_ci(boot))
 
 
 def sample_std(scores: np.ndarray) -> float:
