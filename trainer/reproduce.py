@@ -76,10 +76,10 @@ PROFILES = {
     # ~4× an unshared machine gives: about 40 minutes, of which 15 are the three capped regenerations.
     "quick": Profile("quick", 2_000, 2_000, 500, 500, 5, generation_cap=12_000, checkpoint_every=500,
                      mujoco_cql_steps=100),
-    # The largest hopper test one 2-core CPU machine finishes in about 2.5 hours (docs/results/):
+    # The largest hopper test one 2-core CPU machine finishes in under 2 hours (docs/results/):
     # BC, IQL and Geo-IQL × 5 seeds on the full regeneration (or D4RL's file), bf16, two runs at once
     # (--jobs 2). Sized from the speeds measured by bench/bench_train.py, recorded in speed.json.
-    "cpu": Profile("cpu", 200_000, 200_000, 10_000, 10_000, 10, checkpoint_every=10_000, precision="bf16",
+    "cpu": Profile("cpu", 150_000, 150_000, 10_000, 10_000, 10, checkpoint_every=10_000, precision="bf16",
                    families=("hopper",), algos=("bc", "iql", "geo-iql")),
     # A pipeline check in minutes: the quick profile's data, token training.
     "smoke": Profile("smoke", 200, 200, 100, 100, 2, generation_cap=12_000, checkpoint_every=100, mujoco_cql_steps=20),
@@ -446,7 +446,7 @@ def _torch_threads() -> int:
 
 def penalty_stage(data: DataJob, plan: Plan, fps: Fingerprints, rates: Rates) -> Stage:
     table = data.table_path(plan.artifacts)
-    cmd = f"geo-build --dataset {data.dataset} --k {K} --alpha {ALPHA} --out {table}"
+    cmd = f"geo-build --dataset {data.dataset} --k {K} --alpha {ALPHA} --index flat --out {table}"
 
     def run() -> str:
         if table_matches(table, fps.dataset(data)):
@@ -454,7 +454,8 @@ def penalty_stage(data: DataJob, plan: Plan, fps: Fingerprints, rates: Rates) ->
         from penalty_builder.build import build_table
 
         started = time.perf_counter()
-        build_table(data.dataset, out=table, k=K, alpha=ALPHA, progress=sys.stderr.isatty())
+        # Exact neighbours: every penalty as the paper defines it (IVF's approximation would need its error reported).
+        build_table(data.dataset, out=table, k=K, alpha=ALPHA, index="flat", progress=sys.stderr.isatty())
         fps.forget(table)
         rates.build_s_per_row = (time.perf_counter() - started) / _rows(table)
         return "built"
