@@ -1,35 +1,43 @@
-"""geo-train speed, side by side in one run on the same synthetic data (issue 3, section 7).
+"""geo-train speed, side by side in one run on the same synthetic data, against this CPU's own peak.
 
-    python bench/bench_train.py [--quick] [--threads N] [--rows N]
+    python bench/bench_train.py [--quick] [--baseline-rev REV] [--algos iql,geo-iql,bc,cql] [--seeds 1,5,10]
 
-Prints steps/s of iql, geo-iql, bc and cql with 1 and 5 seeds (CORL's network sizes, batch 256),
-and the issue's targets:
-  geo-iql / iql ≥ 0.97                     the penalty is one gather: Geo-IQL trains at IQL's speed
-  5 batched seeds ≥ 2× 5 sequential runs   in seed-steps/s
-  P[I] gather flat (±10 %) from 1e4 to 1e7 rows
-  CQL's cost relative to IQL               the paper's efficiency argument
+Rows: seed-steps/s of each algorithm × precision (fp32, bf16) × seeds per run (1, 5, 10) × processes
+side by side (1, or 2 each with one thread: `trainer.reproduce --jobs 2`). Every measurement runs in
+its own fresh process with one torch thread, as real runs do; "2 procs" is the sum of two at once.
+Beside each row: the share of the compute limit, seed-steps/s × FLOPs per seed-step (counted by
+torch's FlopCounterMode on one update) ÷ the measured matmul peak of the cores it used.
+The baseline row ("today's") is the code at --baseline-rev (default: the commit before the fast
+path), fp32, one process, torch's default threads (every core), timed in this same run.
+
+Targets (issue 10; ratios from one run on idle cores):
+  IQL 5 seeds on both cores ≥ 4× the baseline      geo-iql / iql ≥ 0.97 per precision
+  5 batched seeds ≥ 2× five 1-seed runs            CQL ≥ 4× the baseline's CQL
 A step is what the training loop does: sample I [S, B], gather the batch (r' = c·(r − P[I])), update.
-iql and geo-iql are timed in alternating blocks of 4 steps, so machine load hits both alike.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import os
-import statistics
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
-import torch
 
-from geo_data.transitions import Transitions
-from trainer.algos import algorithm_class
-from trainer.replay import DeviceReplay, sample_generators
-
+REPO = Path(__file__).resolve().parent.parent
 BATCH = 256
+BASELINE_REV = "c044237"  # the last commit before fp32/bf16 precision, fused Adam and the one-thread default
+STEPS = {"iql": 60, "geo-iql": 60, "bc": 300, "cql": 4}  # per measurement at 5 seeds (scaled by 5/S)
 
 
-def synthetic(n: int, ds: int = 11, da: int = 3) -> tuple[Transitions, np.ndarray]:
+def synthetic(n: int, ds: int = 11, da: int = 3):
     """hopper-medium-replay's shapes (ds 11, da 3), and a penalty column shaped like geo-build's."""
+    from geo_data.transitions import Transitions
+
     rng = np.random.default_rng(0)
     obs = rng.normal(size=(n, ds)).astype(np.float32)
     t = Transitions(
@@ -41,125 +49,193 @@ def synthetic(n: int, ds: int = 11, da: int = 3) -> tuple[Transitions, np.ndarra
     return t, penalty
 
 
-class Trainer:
-    """One algorithm's training loop on the shared data, timed in blocks of steps."""
+# ----------------------------------------------------------------------------- one measurement (a worker process)
 
-    def __init__(self, algo: str, seeds: list[int], t: Transitions, penalty: np.ndarray, device):
-        cls = algorithm_class("continuous", algo)
-        self.model = cls(cls.Config(), t.obs_dim, t.action_dim, seeds, device, total_steps=10**6)
-        self.replay = DeviceReplay(t, device, penalty=penalty if algo == "geo-iql" else None)
-        self.gens = sample_generators(seeds, device)
-        self.device = device
+def worker(algo: str, seeds: int, precision: str, steps: int, rows: int, threads: int | None) -> dict:
+    """Seed-steps/s of one training loop; FLOPs per seed-step from one counted update."""
+    import torch
 
-    def run(self, steps: int) -> float:
-        """Seconds for `steps` training steps."""
-        sync(self.device)
+    if threads:
+        torch.set_num_threads(threads)
+    from trainer.algos import algorithm_class
+    from trainer.replay import DeviceReplay, sample_generators
+
+    t, penalty = synthetic(rows)
+    cls = algorithm_class("continuous", algo)
+    model = cls(cls.Config(), t.obs_dim, t.action_dim, list(range(seeds)), "cpu", total_steps=10**6)
+    try:
+        from trainer.nets import set_precision
+    except ImportError:  # the baseline revision has fp32 only
+        if precision != "fp32":
+            raise
+    else:
+        set_precision([m for m in vars(model).values() if isinstance(m, torch.nn.Module)], precision)
+    replay = DeviceReplay(t, "cpu", penalty=penalty if algo == "geo-iql" else None)
+    gens = sample_generators(range(seeds), "cpu")
+
+    def run(n: int) -> float:
         start = time.perf_counter()
-        for _ in range(steps):
-            self.model.update(self.replay.sample(BATCH, self.gens))
-        sync(self.device)
+        for _ in range(n):
+            model.update(replay.sample(BATCH, gens))
         return time.perf_counter() - start
 
+    run(max(2, steps // 10))  # warm-up: allocator, Adam state
+    from torch.utils.flop_counter import FlopCounterMode
 
-def steps_per_s(algo: str, seeds: list[int], steps: int, t: Transitions, penalty: np.ndarray, device) -> float:
-    trainer = Trainer(algo, seeds, t, penalty, device)
-    trainer.run(max(2, steps // 10))  # warm-up: allocator, Adam state
-    return steps / trainer.run(steps)
-
-
-def paired_steps_per_s(algos: tuple[str, ...], seeds, steps: int, t, penalty, device, block: int = 4) -> dict[str, float]:
-    """Steps/s of several algorithms timed in alternating blocks, so machine load hits each alike."""
-    trainers = {algo: Trainer(algo, seeds, t, penalty, device) for algo in algos}
-    for trainer in trainers.values():
-        trainer.run(2)
-    seconds = dict.fromkeys(algos, 0.0)
-    for _ in range(max(1, steps // block)):
-        for algo, trainer in trainers.items():
-            seconds[algo] += trainer.run(block)
-    return {algo: max(1, steps // block) * block / s for algo, s in seconds.items()}
+    with FlopCounterMode(display=False) as counter:
+        run(1)
+    return {"seed_steps_per_s": seeds * steps / run(steps), "flops_per_seed_step": counter.get_total_flops() / seeds,
+            "threads": torch.get_num_threads()}
 
 
-def sync(device) -> None:
-    if torch.device(device).type == "cuda":
-        torch.cuda.synchronize()
+def matmul_peak() -> dict:
+    """GFLOP/s of batched 256×256 matmuls on one thread: float32, float32 in oneDNN's bf16 mode, native bf16."""
+    import torch
+
+    torch.set_num_threads(1)
+    x, w = torch.randn(10, 256, 256), torch.randn(10, 256, 256)
+    flops = 2 * 10 * 256**3
+
+    def rate(a, b) -> float:
+        for _ in range(10):
+            torch.bmm(a, b)
+        start = time.perf_counter()
+        for _ in range(100):
+            torch.bmm(a, b)
+        return flops * 100 / (time.perf_counter() - start) / 1e9
+
+    fp32 = rate(x, w)
+    flags = torch.backends.mkldnn.matmul
+    flags.fp32_precision = "bf16"
+    fp32_as_bf16 = rate(x, w)
+    flags.fp32_precision = "none"
+    return {"fp32": fp32, "fp32_bf16_mode": fp32_as_bf16, "bf16": rate(x.bfloat16(), w.bfloat16())}
 
 
-def gather_cost_us(rows: int, seeds: int, reps: int, device) -> float:
-    """Median µs of the penalty lookup P[I] for I [seeds, 256] drawn uniformly from `rows` rows."""
-    penalty = torch.rand(rows, device=device)
-    gens = sample_generators(range(seeds), device)
-    indices = [torch.stack([torch.randint(rows, (BATCH,), generator=g, device=device) for g in gens]) for _ in range(reps)]
-    for idx in indices[:50]:
-        penalty[idx]
+# ----------------------------------------------------------------------------- the orchestrator
+
+def spawn(args: list[str], pythonpath: Path) -> subprocess.Popen:
+    env = {**os.environ, "PYTHONPATH": str(pythonpath)}
+    return subprocess.Popen([sys.executable, __file__, *args], stdout=subprocess.PIPE, text=True, env=env, cwd=REPO)
+
+
+def measure(algo: str, seeds: int, precision: str, procs: int, steps: int, rows: int,
+            code: Path = REPO, threads: int | None = 1) -> dict:
+    """`procs` identical workers at once; their seed-steps/s summed."""
+    cmd = ["--worker", json.dumps([algo, seeds, precision, steps, rows, threads])]
+    running = [spawn(cmd, code) for _ in range(procs)]
+    results = []
+    for p in running:
+        out, _ = p.communicate()
+        if p.returncode != 0:
+            raise SystemExit(f"worker {algo} S={seeds} {precision} failed (exit {p.returncode})")
+        results.append(json.loads(out.strip().splitlines()[-1]))
+    return {"seed_steps_per_s": sum(r["seed_steps_per_s"] for r in results),
+            "flops_per_seed_step": results[0]["flops_per_seed_step"], "threads": results[0]["threads"]}
+
+
+def gather_cost_us(rows: int, seeds: int = 5, reps: int = 3000) -> float:
+    """Median µs of the penalty lookup P[I] for I [seeds, 256] drawn uniformly from `rows` rows (O(1) in rows)."""
+    import statistics
+
+    import torch
+
+    torch.set_num_threads(1)
+    penalty = torch.rand(rows)
+    indices = [torch.randint(rows, (seeds, BATCH)) for _ in range(reps)]
     times = []
     for block in range(0, reps, 100):  # 100 gathers a sample, so timer resolution does not matter
-        sync(device)
         start = time.perf_counter()
         for idx in indices[block : block + 100]:
             penalty[idx]
-        sync(device)
         times.append((time.perf_counter() - start) / 100 * 1e6)
     return statistics.median(times)
 
 
+def export_revision(rev: str, into: Path) -> Path:
+    """The tree of `rev` (its Python packages) under `into`, for the baseline rows."""
+    archive = subprocess.run(["git", "-C", str(REPO), "archive", rev, "geo_data", "trainer", "penalty_builder"],
+                             check=True, capture_output=True).stdout
+    subprocess.run(["tar", "-x", "-C", str(into)], input=archive, check=True)
+    return into
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="fewer steps (a smoke run; noisier numbers)")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (1: no oversubscription on a shared machine)")
-    parser.add_argument("--rows", type=int, default=400_000, help="dataset rows for the training-speed part")
-    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--quick", action="store_true", help="a fifth of the steps (a smoke run; noisier numbers)")
+    parser.add_argument("--algos", default="iql,geo-iql,bc,cql", help="comma-separated algorithms")
+    parser.add_argument("--seeds", default="1,5,10", help="comma-separated seeds-per-run counts")
+    parser.add_argument("--rows", type=int, default=400_000, help="dataset rows (hopper-medium-replay: ~400k)")
+    parser.add_argument("--baseline-rev", default=BASELINE_REV, help="git revision timed as today's baseline ('' to skip)")
+    parser.add_argument("--worker", help=argparse.SUPPRESS)
+    parser.add_argument("--peak", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    device = args.device
-    steps = {"iql": 20, "bc": 100, "cql": 3} if args.quick else {"iql": 200, "bc": 400, "cql": 12}
-    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    print(f"geo-train bench: device {device}, torch {torch.__version__}, {torch.get_num_threads()} threads, "
-          f"{os.cpu_count()} cores, load average {load:.1f}; data {args.rows} × 11 (da 3), batch {BATCH}")  # fmt: skip
-    t, penalty = synthetic(args.rows)
+    if args.worker:
+        print(json.dumps(worker(*json.loads(args.worker))))
+        return
+    if args.peak:
+        print(json.dumps(matmul_peak()))
+        return
 
-    # 1. Steps/s, 1 and 5 seeds; iql and geo-iql alternate within each round.
-    results: dict[tuple[str, int], float] = {}
-    for S in (1, 5):
-        seeds = list(range(S))
-        scale = 1 if S == 1 else 2
-        for algo, rate in paired_steps_per_s(("iql", "geo-iql"), seeds, steps["iql"] // scale, t, penalty, device).items():
-            results[(algo, S)] = rate
-        for algo in ("bc", "cql"):
-            results[(algo, S)] = steps_per_s(algo, seeds, max(2, steps[algo] // scale), t, penalty, device)
-    print("\nsteps/s (every seed takes each step)      1 seed    5 seeds   seed-steps/s at 5")
-    for algo in ("iql", "geo-iql", "bc", "cql"):
-        print(f"  {algo:<38} {results[(algo, 1)]:8.2f} {results[(algo, 5)]:10.2f} {5 * results[(algo, 5)]:14.2f}")
+    algos, seed_counts = args.algos.split(","), [int(s) for s in args.seeds.split(",")]
+    scale = 0.2 if args.quick else 1.0
+    steps_for = lambda algo, S: max(2, int(STEPS[algo] * scale * 5 / S))  # noqa: E731
+    load = os.getloadavg()[0]
+    print(f"geo-train bench: {os.cpu_count()} cores, load average {load:.2f} at start; data {args.rows:,} × 11 (da 3), batch {BATCH}")
+    peak = json.loads(subprocess.run([sys.executable, __file__, "--peak"], capture_output=True, text=True, check=True,
+                                     cwd=REPO).stdout.strip().splitlines()[-1])
+    print(f"matmul peak, one core (bmm 10×256×256): fp32 {peak['fp32']:.0f} GFLOP/s, fp32 in oneDNN bf16 mode "
+          f"{peak['fp32_bf16_mode']:.0f}, native bf16 {peak['bf16']:.0f}")
 
-    # 2. Five batched seeds against five single-seed runs one after another, same total seed-steps.
-    n = steps["iql"] // 2
-    start = time.perf_counter()
-    for seed in range(5):
-        steps_per_s("iql", [seed], n, t, penalty, device)
-    sequential = 5 * n / (time.perf_counter() - start)  # includes each run's set-up and warm-up, as real runs do
-    start = time.perf_counter()
-    steps_per_s("iql", list(range(5)), n, t, penalty, device)
-    batched = 5 * n / (time.perf_counter() - start)
+    baseline: dict[str, dict] = {}
+    if args.baseline_rev:
+        with tempfile.TemporaryDirectory() as tmp:
+            code = export_revision(args.baseline_rev, Path(tmp))
+            for algo in ("iql", "cql"):
+                if algo in algos:
+                    baseline[algo] = measure(algo, 5, "fp32", 1, steps_for(algo, 5), args.rows, code, threads=None)
 
-    # 3. The gather alone, from 1e4 to 1e7 rows.
-    reps = 1000 if args.quick else 5000
-    sizes = (10**4, 10**5, 10**6, 10**7)
-    gather = {rows: gather_cost_us(rows, 5, reps, device) for rows in sizes}
+    rows = []
+    for algo in algos:
+        for precision in ("fp32", "bf16"):
+            for S in seed_counts:
+                for procs in (1, 2):
+                    r = measure(algo, S, precision, procs, steps_for(algo, S), args.rows)
+                    limit = peak["fp32"] if precision == "fp32" else peak["bf16"]
+                    share = r["seed_steps_per_s"] * r["flops_per_seed_step"] / (procs * limit * 1e9)
+                    rows.append((algo, precision, S, procs, r["seed_steps_per_s"], share))
+                    print(f"  {algo:<8} {precision}  {S:2d} seeds  {procs} proc  {r['seed_steps_per_s']:9.1f} seed-steps/s"
+                          f"  {100 * share:5.1f} % of the {precision} matmul peak"
+                          f"  ({r['flops_per_seed_step'] / 1e9:.3f} GFLOP/seed-step)", flush=True)
 
-    ratio1 = results[("geo-iql", 1)] / results[("iql", 1)]
-    ratio5 = results[("geo-iql", 5)] / results[("iql", 5)]
-    spread = max(gather.values()) / min(gather.values()) - 1
-    print("\nP[I] gather, I [5, 256]:  " + "   ".join(f"{rows:.0e} rows {us:6.1f} µs" for rows, us in gather.items()))
-    step_us = 1e6 / results[("geo-iql", 5)]
-    print(f"  fresh random indices each time; at 1e7 rows the lookup is {100 * gather[10**7] / step_us:.3f} % of a 5-seed geo-iql step ({step_us / 1e3:.1f} ms)")
+    rate = {(a, p, S, n): v for a, p, S, n, v, _ in rows}
+    print("\nseed-steps/s (rows: algorithm, precision; columns: seeds per run × processes)")
+    cols = [(S, n) for S in seed_counts for n in (1, 2)]
+    print(f"  {'':<16}" + "".join(f"{f'{S}s×{n}p':>10}" for S, n in cols))
+    for algo in algos:
+        for precision in ("fp32", "bf16"):
+            print(f"  {algo + ' ' + precision:<16}" + "".join(f"{rate[(algo, precision, S, n)]:10.1f}" for S, n in cols))
+    for algo, b in baseline.items():
+        print(f"  {algo + ' baseline':<16}{b['seed_steps_per_s']:10.1f}  (5 seeds, fp32, 1 process, "
+              f"{b['threads']} threads, code at {args.baseline_rev})")
+
     print("\ntargets")
-    print(f"  geo-iql / iql steps/s             1 seed {ratio1:.3f}, 5 seeds {ratio5:.3f}   (target ≥ 0.97: {'met' if min(ratio1, ratio5) >= 0.97 else 'NOT met'})")
-    steady = 5 * results[("iql", 5)] / results[("iql", 1)]
-    print(f"  5 batched vs 5 sequential seeds   {batched:.2f} vs {sequential:.2f} seed-steps/s = {batched / sequential:.2f}× with each run's set-up, "
-          f"{steady:.2f}× in steady state (iql above)   (target ≥ 2×: {'met' if min(steady, batched / sequential) >= 2 else 'NOT met'})")  # fmt: skip
-    print(f"  gather 1e4 → 1e7 rows             spread {100 * spread:.1f} % max/min   (target ≤ 10 %: {'met' if spread <= 0.10 else 'NOT met'})")
-    print(f"  CQL cost relative to IQL          {results[('iql', 1)] / results[('cql', 1)]:.1f}× per step at 1 seed, "
-          f"{results[('iql', 5)] / results[('cql', 5)]:.1f}× at 5 seeds")  # fmt: skip
+    for algo in ("iql", "cql"):
+        if algo in baseline and 5 in seed_counts:
+            best = max(rate[(algo, p, 5, 2)] for p in ("fp32", "bf16"))
+            ratio = best / baseline[algo]["seed_steps_per_s"]
+            print(f"  {algo} 5 seeds, both cores vs baseline   {ratio:.2f}×   (target ≥ 4×: {'met' if ratio >= 4 else 'NOT met'})")
+    if {"iql", "geo-iql"} <= set(algos):
+        worst = min(rate[("geo-iql", p, S, 1)] / rate[("iql", p, S, 1)] for p in ("fp32", "bf16") for S in seed_counts)
+        print(f"  geo-iql / iql, worst cell           {worst:.3f}   (target ≥ 0.97: {'met' if worst >= 0.97 else 'NOT met'})")
+    if "iql" in algos and {1, 5} <= set(seed_counts):
+        batched = min(rate[("iql", p, 5, 1)] / rate[("iql", p, 1, 1)] for p in ("fp32", "bf16"))
+        print(f"  5 batched seeds vs 1-seed runs      {batched:.2f}× seed-steps/s, steady state   (target ≥ 2×: {'met' if batched >= 2 else 'NOT met'})")
+    gather = {n: gather_cost_us(n) for n in (10**4, 10**5, 10**6, 10**7)}
+    spread = max(gather.values()) / min(gather.values()) - 1
+    print("  P[I] gather, I [5, 256]           " + ", ".join(f"{n:.0e} rows {us:.1f} µs" for n, us in gather.items())
+          + f"   (flat ±10 %: {'met' if spread <= 0.10 else 'NOT met'}, spread {100 * spread:.0f} %)")
+    print(f"load average at end {os.getloadavg()[0]:.2f} (a number above the cores used means the timing shared them)")
 
 
 if __name__ == "__main__":
