@@ -192,6 +192,9 @@ def budget_of(run: Run) -> str:
     text = f"{int(done):,}" + (f"/{int(steps):,}" if steps is not None and done != steps else "") + f" steps × {seeds} seeds"
     if budget.get("eval_episodes"):
         text += f", {budget['eval_episodes']} eval ep"
+    precision = run.config.get("train", {}).get("precision")
+    if precision and precision != "fp32":
+        text += f", {precision}"
     if budget.get("profile"):
         text = f"{budget['profile']}: {text}"
     if not run.summary.get("finished", False):
@@ -889,9 +892,13 @@ def render(sections: dict[str, tuple[str, TableSet]], figures: list[Path], runs:
     lines = [
         f"# Reproduction report: Geometric Pessimism (profile `{profile}`)",
         "",
+        f"**Budget:** {'; '.join(sorted({budget_of(r) for r in runs.values()})) or 'no runs'}. "
+        f"**Data:** {'; '.join(sorted({dataset_source(r) for r in runs.values()})) or 'none'}.",
+        "",
         f"Written {datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}. Every number below carries the budget it "
         "ran on; the paper's numbers are from 5 seeds × 1M steps on D4RL's files and the MIMIC-III cohort.",
         "",
+        *([context["note"], ""] if context.get("note") else []),
         "## Datasets used",
         "",
         *sorted({f"- {dataset_source(r)}" for r in runs.values()}),

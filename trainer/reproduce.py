@@ -58,6 +58,7 @@ class Profile:
     # What `--tasks` and `--algos` default to.
     families: tuple[str, ...] = ("hopper", "walker2d", "halfcheetah", "sepsis")
     algos: tuple[str, ...] = ("bc", "cql", "iql", "geo-iql")
+    note: str = ""  # what the report says this profile cannot tell
 
     def budget(self, domain: str, algo: str) -> dict[str, Any]:
         steps, every = (self.mujoco_steps, self.mujoco_eval_every) if domain == "mujoco" else (self.sepsis_steps, self.sepsis_eval_every)
@@ -80,7 +81,10 @@ PROFILES = {
     # BC, IQL and Geo-IQL × 5 seeds on the full regeneration (or D4RL's file), bf16, two runs at once
     # (--jobs 2). Sized from the speeds measured by bench/bench_train.py, recorded in speed.json.
     "cpu": Profile("cpu", 150_000, 150_000, 10_000, 10_000, 10, checkpoint_every=10_000, precision="bf16",
-                   families=("hopper",), algos=("bc", "iql", "geo-iql")),
+                   families=("hopper",), algos=("bc", "iql", "geo-iql"),
+                   note="What a GPU run of the paper profile (`--profile paper`: 1M steps × 5 seeds, four algorithms, "
+                        "three MuJoCo tasks and sepsis) would add: the paper's budget (this profile trains 15% of it), "
+                        "CQL, walker2d and halfcheetah, and D4RL's own files wherever they can be downloaded."),
     # A pipeline check in minutes: the quick profile's data, token training.
     "smoke": Profile("smoke", 200, 200, 100, 100, 2, generation_cap=12_000, checkpoint_every=100, mujoco_cql_steps=20),
 }
@@ -656,7 +660,8 @@ def report(plan: Plan, fps: Fingerprints, timings: dict[str, str], commands: lis
         if key and (plan.runs_root / key / "summary.json").is_file():
             runs.append(rep.load_run(plan.runs_root / key))
     tables = [d.table_path(plan.artifacts) for d in plan.data if d.table_path(plan.artifacts).is_file()]
-    context = {"profile": plan.profile.name, "commands": commands, "timings": timings, "machine": machine()}
+    context = {"profile": plan.profile.name, "commands": commands, "timings": timings, "machine": machine(),
+               "note": plan.profile.note}
     return rep.build_report(runs, tables, plan.artifacts / "report", context=context, embeddings=embedding_loader(plan, runs))
 
 
