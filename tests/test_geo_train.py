@@ -360,3 +360,15 @@ def test_a_non_finite_loss_stops_the_run_unfinished(hopper, tmp_path, monkeypatc
     assert not summary["finished"] and summary["steps_done"] == 4
     assert summary["stopped"].startswith("non-finite loss ") and summary["stopped"].endswith(" at step 4")
     assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["latest.pt", "step_2.pt"]  # no NaN state saved
+
+
+def test_geo_iql_at_lambda_zero_is_iql_exactly(hopper, tmp_path):
+    """λ_base = 0 makes r' = c·r: the same code on the same reward, so every logged number must match IQL's."""
+    data, table, tiny = hopper
+    common = dict(penalties=str(table), dataset=str(data), steps=30, seeds=(0, 1), env="none", log_every=10,
+                  config=str(tiny), progress=False)
+    iql = train(TrainConfig(algo="iql", out=str(tmp_path / "iql"), **common))
+    geo = train(TrainConfig(algo="geo-iql", lambda_base=0.0, out=str(tmp_path / "geo0"), **common))
+    assert read_rows(geo) == read_rows(iql)
+    geo_default = train(TrainConfig(algo="geo-iql", out=str(tmp_path / "geo"), **common))
+    assert read_rows(geo_default) != read_rows(iql)  # the table's own λ_base does change the run

@@ -81,3 +81,17 @@ def test_jobs_values():
     for bad in ("0", "x", "-1"):
         with pytest.raises(rp.UserError):
             rp.parse_jobs(bad)
+
+
+@pytest.mark.slow
+def test_ray_executor_matches_a_serial_run(data, tmp_path):
+    pytest.importorskip("ray")
+    import ray
+
+    serial = train(config(data, tmp_path / "serial", seeds=(2,)))
+    try:
+        pool = rp.make_executor("ray", 2)  # a local ray.init(num_cpus=2)
+        remote = pool.submit(rp._train, config(data, tmp_path / "ray", seeds=(2,))).result(timeout=300)
+    finally:
+        ray.shutdown()
+    assert read_rows(remote) == read_rows(serial)
