@@ -29,7 +29,7 @@ from tqdm.auto import tqdm
 from geo_data.atomic import atomic_path
 from geo_data.errors import UserError
 from geo_data.registry import DatasetInfo, store_dir
-from geo_data.scores import GYMNASIUM_ENV, task_family
+from geo_data.scores import evaluation_env
 from geo_data.transitions import Transitions
 
 AGENTS = ("hopper", "walker2d", "halfcheetah", "ant")
@@ -53,9 +53,11 @@ DATASET_URLS = {name: BASE_URL + d4rl_filename(name) for name in NAMES}
 _BY_FILENAME = {d4rl_filename(name): name for name in NAMES}
 
 
-def env_id_for(name: str) -> str | None:
-    """The Gymnasium environment a dataset's task is evaluated in (None for tasks without one here)."""
-    return GYMNASIUM_ENV.get(task_family(name.replace("_", "-")))
+def env_id_for(name: str, metadata: dict[str, Any] | None = None) -> str | None:
+    """The Gymnasium environment a dataset is evaluated in: its file's metadata/env_id when it records one
+    (a local regeneration does), else by name: D4RL's `*-v2` files → the v4 env of their collection model
+    (`Walker2d-v4`), other names of a MuJoCo family → its v5 env; None for tasks without one here."""
+    return evaluation_env(name, (metadata or {}).get("env_id"))
 
 
 def search_dirs() -> list[Path]:
@@ -247,7 +249,7 @@ def load_hdf5(path: str | Path, name: str | None = None) -> Transitions:
         terminals=terminals[keep],
         episode_ends=ends[keep],
         name=name,
-        env_id=env_id_for(name),
+        env_id=env_id_for(name, metadata),
         extras={key: a[keep] for key, a in extras.items()},
         metadata=metadata,
         source=str(path),

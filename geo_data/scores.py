@@ -9,8 +9,14 @@ REFERENCE_SCORES = {
     "walker2d": (1.629008, 4592.3),
     "halfcheetah": (-280.178953, 12135.0),
 }
-# The Gymnasium environment a task is evaluated in (MuJoCo v5: the maintained successor of v2).
+# The family's current Gymnasium environment (MuJoCo v5): what `geo-data generate` collects the local
+# regenerations on (their files record it as metadata/env_id), and the default for files that name no env.
 GYMNASIUM_ENV = {"hopper": "Hopper-v5", "walker2d": "Walker2d-v5", "halfcheetah": "HalfCheetah-v5"}
+# D4RL's own gym-mujoco files (`*-v2`) were collected with mujoco-py on gym's v3 models; Gymnasium's v4
+# envs are those models and reward definitions on the `mujoco` bindings. v5 changed Walker2d's physics
+# (right-foot friction 0.9 → 1.9) and, for hopper and walker2d, the fall step's reward (docs/datasets.md,
+# "Evaluation envs"); HalfCheetah-v4 and -v5 give identical episodes.
+D4RL_ENV = {"hopper": "Hopper-v4", "walker2d": "Walker2d-v4", "halfcheetah": "HalfCheetah-v4"}
 
 
 def task_family(name: str | None) -> str | None:
@@ -25,3 +31,20 @@ def normalized_score(family: str, returns: np.ndarray | float) -> np.ndarray:
     """100 · (R − random) / (expert − random)."""
     low, high = REFERENCE_SCORES[family]
     return 100.0 * (np.asarray(returns, dtype=np.float64) - low) / (high - low)
+
+
+def is_d4rl_name(name: str | None) -> bool:
+    """True for D4RL's own gym-mujoco dataset names, 'walker2d-medium-replay-v2' (or D4RL's file stem, with '_')."""
+    return bool(name) and task_family(name.replace("_", "-")) is not None and name.lower().endswith("-v2")
+
+
+def evaluation_env(name: str | None, recorded: str | None = None) -> str | None:
+    """The Gymnasium env a policy trained on dataset `name` is scored in: the env its file records
+    (`recorded`, e.g. metadata/env_id of a local regeneration), else for D4RL's own files the env of their
+    collection model (D4RL_ENV), else the family's v5 env; None for a dataset of no MuJoCo family."""
+    if isinstance(recorded, str) and recorded:
+        return recorded
+    family = task_family(name.replace("_", "-") if name else name)
+    if family is None:
+        return None
+    return (D4RL_ENV if is_d4rl_name(name) else GYMNASIUM_ENV)[family]

@@ -43,7 +43,7 @@ def test_load_with_next_observations_and_timeouts(tmp_path):
                  metadata={"algorithm": b"SAC", "iteration": 7, "policy/fc0/weight": np.zeros((256, 11)),
                            "learning_curve_steps": np.arange(1, 201) * 5000}, infos={"qpos": qpos})
     t = d4rl.load_hdf5(path)
-    assert t.name == "hopper-medium-replay-v2" and t.env_id == "Hopper-v5" and t.source == str(path)
+    assert t.name == "hopper-medium-replay-v2" and t.env_id == "Hopper-v4" and t.source == str(path)  # D4RL's model
     np.testing.assert_array_equal(t.observations, data["observations"])
     np.testing.assert_array_equal(t.next_observations, data["next_observations"])
     np.testing.assert_array_equal(t.terminals, data["terminals"])  # timeouts bootstrap: not terminal
@@ -73,7 +73,7 @@ def test_without_timeouts_key_only_terminals_end_episodes(tmp_path):
     del data["timeouts"]
     t = d4rl.load_hdf5(write(tmp_path / "walker2d_medium-v2.hdf5", data))
     np.testing.assert_array_equal(t.episode_ends, data["terminals"])
-    assert t.env_id == "Walker2d-v5"
+    assert t.env_id == "Walker2d-v4"  # D4RL's file: the old model (docs/datasets.md, "Evaluation envs")
 
 
 def test_generated_locally_file_loads_the_same_by_path(tmp_path):
@@ -160,7 +160,7 @@ def test_registry_finds_a_file_by_name_in_d4rl_dataset_dir(isolated_store):
     data = arrays()
     path = write(isolated_store / "hopper_medium_replay-v2.hdf5", data)
     t = load_dataset("hopper-medium-replay-v2")
-    assert t.name == "hopper-medium-replay-v2" and t.source == str(path) and t.env_id == "Hopper-v5"
+    assert t.name == "hopper-medium-replay-v2" and t.source == str(path) and t.env_id == "Hopper-v4"
     np.testing.assert_array_equal(t.rewards, data["rewards"])
 
 

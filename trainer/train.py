@@ -32,7 +32,6 @@ from tqdm import tqdm
 
 from geo_data.errors import UserError
 from geo_data.registry import load_dataset
-from geo_data.scores import GYMNASIUM_ENV, task_family
 from geo_data.table import PenaltyTable, read_meta, read_table
 from geo_data.transitions import DISCRETE, Transitions
 from trainer.algos import NAMES, algorithm_class
@@ -200,6 +199,11 @@ def is_sepsis(transitions: Transitions) -> bool:
 
 
 def make_evaluator(setup: Setup, obs_mean: np.ndarray, obs_std: np.ndarray):
+    """The run's evaluator. A MuJoCo policy is scored in the env whose physics its data came from:
+    `--env` when given; else the env the dataset file records (metadata/env_id: the local `*-gen`
+    regenerations, collected on v5); else the dataset's own env id (for D4RL's `*-v2` files the v4 env
+    of their collection model, geo_data.scores.D4RL_ENV; a Minari dataset's env spec); else by name.
+    The id used is the summary's reference["env"]."""
     cfg, t = setup.cfg, setup.transitions
     if cfg.env == "none":
         return None
@@ -209,20 +213,26 @@ def make_evaluator(setup: Setup, obs_mean: np.ndarray, obs_std: np.ndarray):
 
             return SepsisEvaluator(t, obs_mean, obs_std, list(cfg.seeds), setup.device)
         raise UserError(f"{t.where}: no evaluator for this discrete dataset; pass --env none")
-    env_id = cfg.env or GYMNASIUM_ENV.get(task_family(t.name) or task_family(t.env_id) or "")
+    recorded = t.metadata.get("env_id")
+    recorded = recorded if isinstance(recorded, str) and recorded else None
+    env_id = cfg.env or recorded or t.env_id or evaluation_env(t.name)
     if env_id is None:
         raise UserError(f"{t.where}: no evaluation env known for this dataset; pass --env ENV_ID or --env none")
     from trainer.evaluation import MujocoEvaluator
 
     try:
-        return MujocoEvaluator(
-            env_id, obs_mean, obs_std, list(cfg.seeds), cfg.eval_episodes, setup.device,
-            scorer=_manifold_scorer(cfg.penalties), max_episode_steps=cfg.eval_max_steps,
-        )  # fmt: skip
+        with warnings.catch_warnings():
+            # The v4 envs for D4RL's files are chosen on purpose (docs/datasets.md, "Evaluation envs").
+            warnings.filterwarnings("ignore", message=r".*is out of date", category=DeprecationWarning)
+            return MujocoEvaluator(
+                env_id, obs_mean, obs_std, list(cfg.seeds), cfg.eval_episodes, setup.device,
+                scorer=_manifold_scorer(cfg.penalties), max_episode_steps=cfg.eval_max_steps,
+            )  # fmt: skip
     except Exception as exc:  # gymnasium's errors for unknown ids / missing extras have no common base
         if isinstance(exc, UserError):
             raise
-        raise UserError(f"--env {env_id}: cannot make it ({type(exc).__name__}: {exc})") from None
+        where = f"--env {env_id}" if cfg.env else f"evaluation env {env_id} (of {t.where}; --env overrides)"
+        raise UserError(f"{where}: cannot make it ({type(exc).__name__}: {exc})") from None
 
 
 def _versions() -> dict:
