@@ -145,6 +145,10 @@ def test_verdicts_on_crafted_numbers(built):
     hopper = find("Geo-IQL beats IQL on hopper")
     assert hopper["status"] == "held" and "IQM Geo-IQL − IQL = +20.00 [" in hopper["evidence"] and "4.20" in hopper["evidence"]
     assert find("surpasses CQL")["status"] == "held"
+    spread = find("spread across seeds")
+    assert "ratio 4.20" in spread["evidence"] and spread["status"] in ("held", "inconclusive at this budget")
+    converge = find("fewer gradient steps")
+    assert "threshold 50.0" in converge["evidence"] and converge["status"] == "inconclusive at this budget"
     assert find("IQL on walker2d")["status"] == "not held"
     assert find("IQL on halfcheetah")["status"] == "not tested"
     assert find("BC is the floor")["status"] == "held"

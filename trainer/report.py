@@ -452,33 +452,36 @@ def comparisons_table(runs: dict[tuple[str, str], Run]) -> TableSet:
 CONVERGENCE_SHARE = 0.5  # the threshold: this share of the best final IQM among a task's algorithms
 
 
-def convergence_table(runs: dict[tuple[str, str], Run]) -> TableSet:
-    """Steps until the score first reaches a threshold common to a task's algorithms, per seed; IQM with its CI.
+def steps_to_threshold(runs: dict[tuple[str, str], Run], task: str) -> tuple[float, dict[str, np.ndarray], dict[str, int]]:
+    """(threshold, {algo: steps per seed}, {algo: seeds that reached it}) for a task's algorithms with curves.
 
-    A seed that never reaches it counts at its last evaluation step, so such an IQM is a lower bound (said so).
+    The threshold is common to the task: CONVERGENCE_SHARE of the best final IQM among its algorithms. A seed
+    that never reaches it counts at its last evaluation step, so an estimate over such seeds is a lower bound.
     """
+    finals = {a: v for a in ALGOS if (v := _scores(runs.get((task, a)))) is not None}
+    if not finals:
+        return float("nan"), {}, {}
+    threshold = CONVERGENCE_SHARE * max(stats.AGGREGATES["iqm"](v) for v in finals.values())
+    steps, reached = {}, {}
+    for algo in finals:
+        curve = runs[(task, algo)].curve("score")
+        if curve is not None:
+            first = stats.steps_to_reach(*curve, threshold)
+            reached[algo] = int(np.isfinite(first).sum())
+            steps[algo] = np.where(np.isfinite(first), first, curve[0][-1])
+    return threshold, steps, reached
+
+
+def convergence_table(runs: dict[tuple[str, str], Run]) -> TableSet:
+    """Steps until the score first reaches the task's common threshold, per seed; IQM with its CI."""
     md_rows, csv_rows = [], []
     for task in MUJOCO_TASKS:
-        finals = {a: _scores(runs.get((task, a))) for a in ALGOS}
-        finals = {a: v for a, v in finals.items() if v is not None}
-        if not finals:
-            continue
-        threshold = CONVERGENCE_SHARE * max(stats.AGGREGATES["iqm"](v) for v in finals.values())
-        reached = {}
-        for algo in finals:
-            curve = runs[(task, algo)].curve("score")
-            if curve is None:
-                continue
-            steps = stats.steps_to_reach(*curve, threshold)
-            n = int(np.isfinite(steps).sum())
-            reached[algo] = np.where(np.isfinite(steps), steps, curve[0][-1])
-            est = stats.interval_estimates({"s": reached[algo]})["s"]["iqm"]
-            bound = "" if n == len(steps) else " (lower bound)"
-            md_rows.append([task, ALGO_NAMES[algo], f"{threshold:.1f}", f"{n}/{len(steps)}", _ci(est, 0) + bound])
-            csv_rows.append([task, algo, _num(threshold), n, len(steps), _num(est.point), _num(est.low), _num(est.high)])
-        if "geo-iql" in reached and "iql" in reached:
-            delta = stats.difference(reached["iql"], reached["geo-iql"])
-            md_rows.append([task, "IQL − Geo-IQL (steps saved)", "", "", f"{_ci(delta, 0)}: Geo-IQL faster **{stats.verdict(delta)}**"])
+        threshold, steps, reached = steps_to_threshold(runs, task)
+        for algo, per_seed in steps.items():
+            est = stats.interval_estimates({"s": per_seed})["s"]["iqm"]
+            bound = "" if reached[algo] == len(per_seed) else " (lower bound)"
+            md_rows.append([task, ALGO_NAMES[algo], f"{threshold:.1f}", f"{reached[algo]}/{len(per_seed)}", _ci(est, 0) + bound])
+            csv_rows.append([task, algo, _num(threshold), reached[algo], len(per_seed), _num(est.point), _num(est.low), _num(est.high)])
     md = Table("Convergence", ["Task", "Algorithm", "Threshold (score)", "Seeds reaching it", "Steps to reach, IQM [95% CI]"], md_rows)
     return TableSet(md, ["task", "algo", "threshold", "reached", "seeds", "steps_iqm", "steps_low", "steps_high"], csv_rows)
 
@@ -524,6 +527,29 @@ def verdict_hopper_gain(runs: dict[tuple[str, str], Run]) -> Verdict:
     ratio = si / sg if sg > 0 else float("inf")
     return Verdict(claim, status, f"{evidence}; sample std (ddof 1) Geo-IQL {sg:.2f}, IQL {si:.2f}: "
                                   f"IQL's / Geo-IQL's = {ratio:.2f}")
+
+
+def verdict_hopper_spread(runs: dict[tuple[str, str], Run]) -> Verdict:
+    claim = "Geo-IQL's spread across seeds is lower than IQL's on hopper-medium-replay (paper: ≈ 4× lower std) (Table 1)"
+    g, i = (_scores(runs.get(("hopper-medium-replay", a))) for a in ("geo-iql", "iql"))
+    if g is None or i is None or len(g) < 3 or len(i) < 3:
+        return _missing(claim, "hopper-medium-replay IQL and Geo-IQL with 3 or more seeds")
+    delta = stats.difference(i, g, statistic="std")
+    ratio = stats.sample_std(i) / stats.sample_std(g) if stats.sample_std(g) > 0 else float("inf")
+    return Verdict(claim, stats.verdict(delta), f"sample std IQL − Geo-IQL = {delta.point:+.2f} [{delta.low:+.2f}, "
+                                                f"{delta.high:+.2f}] (95% CI); ratio {ratio:.2f}")
+
+
+def verdict_convergence(runs: dict[tuple[str, str], Run], task: str = "hopper-medium-replay") -> Verdict:
+    claim = (f"Geo-IQL reaches {CONVERGENCE_SHARE:.0%} of the best final IQM in fewer gradient steps than IQL "
+             f"on {task} (Fig. 6)")
+    threshold, steps, _ = steps_to_threshold(runs, task)
+    if "geo-iql" not in steps or "iql" not in steps:
+        return _missing(claim, f"{task} IQL and Geo-IQL learning curves")
+    delta = stats.difference(steps["iql"], steps["geo-iql"])
+    return Verdict(claim, stats.verdict(delta), f"threshold {threshold:.1f}; IQM steps IQL − Geo-IQL = {delta.point:+,.0f} "
+                                                f"[{delta.low:+,.0f}, {delta.high:+,.0f}] (95% CI; a seed that never "
+                                                "reaches it counts at its last evaluation)")
 
 
 EQUIVALENCE_MARGIN = 5.0  # points of normalised score: "≈" in the paper's sense; stated, not tuned
@@ -673,6 +699,8 @@ def verdicts(runs: dict[tuple[str, str], Run]) -> list[Verdict]:
     groups = [
         (MUJOCO_TASKS, [
             verdict_hopper_gain(runs),
+            verdict_hopper_spread(runs),
+            verdict_convergence(runs),
             verdict_beats(runs, hopper, "geo-iql", "cql", "Geo-IQL surpasses CQL on hopper-medium-replay (Table 1)"),
             verdict_equivalent(runs, "halfcheetah-medium-replay"),
             verdict_equivalent(runs, "walker2d-medium-replay"),

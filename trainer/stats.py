@@ -42,7 +42,8 @@ def _quiet():
 
 
 # Aggregates over the last axis (runs), so a whole bootstrap sample [reps, runs] is one call.
-AGGREGATES = {"iqm": lambda a: trim_mean(a, 0.25, axis=-1), "mean": lambda a: np.mean(a, axis=-1)}
+AGGREGATES = {"iqm": lambda a: trim_mean(a, 0.25, axis=-1), "mean": lambda a: np.mean(a, axis=-1),
+              "std": lambda a: np.std(a, axis=-1, ddof=1)}
 
 
 def _resample(x: np.ndarray, reps: int, rng: np.random.Generator) -> np.ndarray:
@@ -64,7 +65,7 @@ def interval_estimates(scores: dict[str, np.ndarray], reps: int = REPS, seed: in
     for key, x in scores.items():
         x = np.asarray(x, dtype=np.float64).ravel()
         boot = _resample(x, reps, rng)
-        out[key] = {name: Estimate(float(f(x)), *_percentile_ci(f(boot))) for name, f in AGGREGATES.items()}
+        out[key] = {name: Estimate(float(AGGREGATES[name](x)), *_percentile_ci(AGGREGATES[name](boot))) for name in ("iqm", "mean")}
     return out
 
 
