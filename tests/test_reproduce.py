@@ -187,3 +187,11 @@ def test_estimates_add_up(tmp_path):
     assert rp.train_seconds(job, rates) == pytest.approx(expected)
     assert rp.generation_seconds(plan.data[0], rates) == pytest.approx(QUICK.generation_cap / rates.sac_steps_per_s)
     assert rp.hms(3725) == "1h02m" and rp.hms(65) == "1m05s"
+
+
+def test_wall_estimate_spreads_training_over_jobs_but_not_below_the_longest_run():
+    stage = lambda seconds, training: rp.Stage("s", lambda: seconds, lambda: "", "", prepare=(lambda p: None) if training else None)  # noqa: E731
+    prep, training = [stage(10.0, False)], [stage(100.0, True), stage(40.0, True), stage(20.0, True)]
+    assert rp.wall_estimate(prep, training, 1) == 170.0
+    assert rp.wall_estimate(prep, training, 2) == 110.0  # 160 / 2 = 80 < the longest run's 100
+    assert rp.wall_estimate(prep, [stage(50.0, True)] * 4, 2) == 110.0

@@ -543,7 +543,13 @@ def stages(plan: Plan, fps: Fingerprints, rates: Rates, train_fn: Callable | Non
 
 # ----------------------------------------------------------------------------- running
 
-def describe_plan(plan: Plan, all_stages: list[Stage], rates: Rates, fps: Fingerprints) -> str:
+def wall_estimate(prep: list[Stage], training: list[Stage], jobs: int) -> float:
+    """Seconds for the plan: preparation in order, then training on `jobs` slots (no better than its longest run)."""
+    runs = [s.estimate() for s in training]
+    return sum(s.estimate() for s in prep) + max(max(runs, default=0.0), sum(runs) / jobs)
+
+
+def describe_plan(plan: Plan, all_stages: list[Stage], rates: Rates, fps: Fingerprints, jobs: int = 1) -> str:
     lines = [f"reproduce: profile {plan.profile.name} on {machine()}", f"estimates: {rates.source}", "datasets:"]
     lines += [f"  - {d.describe()}" for d in plan.data]
     lines.append("stages:")
@@ -554,7 +560,10 @@ def describe_plan(plan: Plan, all_stages: list[Stage], rates: Rates, fps: Finger
         key = fps.key(job)
         where = f"{plan.runs_root / key} [{run_state(plan.runs_root / key)}]" if key else "(hash pending: data or table not built yet)"
         lines.append(f"  - {job.data.label} {job.algo}: {where}")
-    lines.append(f"estimated total: {hms(sum(s.estimate() for s in all_stages))} (+ the report, under a minute)")
+    prep = [s for s in all_stages if s.prepare is None]
+    training = [s for s in all_stages if s.prepare is not None]
+    lines.append(f"estimated total: {hms(wall_estimate(prep, training, jobs))} with --jobs {jobs} "
+                 f"({hms(sum(s.estimate() for s in all_stages))} one stage at a time; + the report, under a minute)")
     return "\n".join(lines)
 
 
@@ -744,7 +753,7 @@ def main(argv: list[str] | None = None) -> None:
         prep, training = stages(plan, fps, rates)
         if measure and dry_run:
             _measure_when_ready(plan, fps, rates)
-        print(describe_plan(plan, prep + training, rates, fps), flush=True)
+        print(describe_plan(plan, prep + training, rates, fps, n_jobs), flush=True)
         if dry_run:
             return
         if report_only:
