@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import importlib
 import os
+import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -20,10 +21,47 @@ PATH_LOADERS = {
 }
 
 
+PROJECT = "geo-pessimism"
+# The repository folder the code lives in (an editable install, or a checkout on sys.path); in a
+# wheel install this is site-packages, which holds no pyproject.toml of ours.
+_SOURCE_ROOT = Path(__file__).resolve().parents[1]
+
+
+def _is_checkout(folder: Path) -> bool:
+    """Whether `folder` holds a pyproject.toml whose project is geo-pessimism."""
+    try:
+        with open(folder / "pyproject.toml", "rb") as f:
+            return tomllib.load(f).get("project", {}).get("name") == PROJECT
+    except (OSError, tomllib.TOMLDecodeError):
+        return False
+
+
+def user_data_dir() -> Path:
+    """The per-user data folder: `$XDG_DATA_HOME/geo-pessimism`, else `~/.local/share/geo-pessimism`
+    (`%LOCALAPPDATA%\\geo-pessimism` on Windows)."""
+    if os.name == "nt" and os.environ.get("LOCALAPPDATA"):
+        return Path(os.environ["LOCALAPPDATA"]) / PROJECT
+    xdg = os.environ.get("XDG_DATA_HOME")
+    return (Path(xdg).expanduser() if xdg else Path.home() / ".local" / "share") / PROJECT
+
+
 def store_dir() -> Path:
-    """The local dataset store (generated and downloaded files): `$GEO_DATASETS_DIR`, else the repository's `datasets/`."""
+    """The local dataset store (generated and downloaded files), the first of:
+
+    `$GEO_DATASETS_DIR`; `./datasets` when the current directory is a checkout (a pyproject.toml
+    naming geo-pessimism beside a datasets/ folder); the `datasets/` of the repository the code
+    lives in (an editable install); else `datasets/` in the user data folder (`user_data_dir()`),
+    never inside site-packages.
+    """
     env = os.environ.get("GEO_DATASETS_DIR")
-    return Path(env).expanduser() if env else Path(__file__).resolve().parents[1] / "datasets"
+    if env:
+        return Path(env).expanduser()
+    here = Path.cwd()
+    if (here / "datasets").is_dir() and _is_checkout(here):
+        return (here / "datasets").resolve()
+    if _is_checkout(_SOURCE_ROOT):
+        return _SOURCE_ROOT / "datasets"
+    return user_data_dir() / "datasets"
 
 
 @dataclass(frozen=True)

@@ -1,5 +1,9 @@
 """Hyperparameter layering: the algorithm's Config defaults ← configs/<task>.toml ← --config FILE ← flags.
 
+`configs/` is `trainer.task_files.configs_dir()`: $GEO_CONFIGS_DIR, else ./configs (a checkout), else
+the copy installed with the package. `layered` returns the files it read as absolute paths (the
+installed copy's under site-packages), which the run's config.json records as `config_files`.
+
 Within a file: `[common]`, then the algorithm's own sections (geo-iql reads `[iql]` then `[geo-iql]`).
 A key is either a trainer setting (TRAINER_DEFAULTS) or a field of the algorithm's Config.
 `[common]` may hold keys meant for other algorithms (skipped); an algorithm's own section may not
@@ -10,13 +14,14 @@ from __future__ import annotations
 import dataclasses
 import re
 import tomllib
+from importlib.resources.abc import Traversable
 from pathlib import Path
 from typing import Any
 
 from geo_data.errors import UserError
 from trainer.algos import CONFIG_SECTIONS
+from trainer.task_files import configs_dir as _configs_dir
 
-CONFIGS_DIR = Path(__file__).resolve().parents[1] / "configs"
 # Settings of the trainer itself that a task file may set, with their defaults.
 TRAINER_DEFAULTS: dict[str, Any] = {
     "steps": 1_000_000,  # the paper's protocol; short tasks (sepsis) set their own
@@ -36,16 +41,18 @@ def task_name(dataset: str) -> str:
     return re.sub(r"-(v\d+|gen)$", "", name)
 
 
-def task_file(dataset: str, configs_dir: Path = CONFIGS_DIR) -> Path | None:
-    for candidate in (configs_dir / f"{task_name(dataset)}.toml", configs_dir / "default.toml"):
+def task_file(dataset: str, configs_dir: Path | Traversable | None = None) -> Path | Traversable | None:
+    """configs/<task>.toml, else configs/default.toml, in `configs_dir` (default: the lookup's folder)."""
+    folder = _configs_dir() if configs_dir is None else configs_dir
+    for candidate in (folder / f"{task_name(dataset)}.toml", folder / "default.toml"):
         if candidate.is_file():
             return candidate
     return None
 
 
-def _read(path: Path) -> dict[str, dict[str, Any]]:
+def _read(path: Path | Traversable) -> dict[str, dict[str, Any]]:
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise UserError(f"{path}: no such config file") from None
     except tomllib.TOMLDecodeError as exc:
@@ -69,11 +76,11 @@ def _coerce(path: Path, key: str, value: Any, default: Any) -> Any:
 
 
 def layered(algo: str, algo_config: type, dataset: str, extra: str | Path | None = None, flags: dict | None = None):
-    """(algorithm Config instance, trainer settings dict, [files read]) after every layer."""
+    """(algorithm Config instance, trainer settings dict, [files read, as absolute paths]) after every layer."""
     fields = {f.name: f for f in dataclasses.fields(algo_config)}
     algo_values = {name: getattr(algo_config(), name) for name in fields}
     settings = dict(TRAINER_DEFAULTS)
-    files = [p for p in (task_file(dataset), Path(extra) if extra else None) if p is not None]
+    files = [p for p in (task_file(dataset), Path(extra).expanduser().resolve() if extra else None) if p is not None]
     for path in files:
         data = _read(path)
         for section in ("common", *CONFIG_SECTIONS[algo]):

@@ -26,8 +26,9 @@ from geo_data.atomic import write_text_atomic
 from geo_data.figures import pyplot, save_figure
 from geo_data.table import PenaltyTable, read_table
 from trainer import stats
+from trainer.task_files import paper_results_path
 
-PAPER_RESULTS = Path(__file__).resolve().parent.parent / "configs" / "paper_results.toml"
+PAPER_RESULTS = paper_results_path()
 ALGOS = ("bc", "cql", "iql", "geo-iql")
 ALGO_NAMES = {"bc": "BC", "cql": "CQL", "iql": "IQL", "geo-iql": "Geo-IQL"}
 ALGO_COLORS = {"bc": "tab:gray", "cql": "tab:blue", "iql": "tab:orange", "geo-iql": "tab:green"}
