@@ -31,6 +31,7 @@ def _text(value) -> str:
 
 
 @click.group(context_settings=CONTEXT)
+@click.version_option(package_name="geo-pessimism", prog_name="geo-data")  # importlib.metadata's version
 def main() -> None:
     """Datasets for the Geo-IQL toolkit: D4RL files, ICU-Sepsis, Minari, and local regenerations of D4RL medium-replay."""
 

@@ -31,6 +31,7 @@ def _summary(result: B.BuildResult, table_path: Path) -> str:
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
+@click.version_option(package_name="geo-pessimism", prog_name="geo-build")  # importlib.metadata's version
 @click.option("--dataset", required=True, metavar="NAME|PATH",
               help="A registered dataset name (`geo-data list`) or a file: D4RL-layout .hdf5/.h5, or a MIMIC cohort .csv.")
 @click.option("--k", type=int, default=B.DEFAULT_K, show_default=True, help="Neighbours averaged in Ũ (the point itself excluded).")

@@ -26,9 +26,10 @@ def _seeds(ctx, param, value: str) -> tuple[int, ...]:
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"], "show_default": True})
+@click.version_option(package_name="geo-pessimism", prog_name="geo-train")  # importlib.metadata's version
 @click.option("--penalties", type=click.Path(dir_okay=False), help="Penalty table from geo-build; its metadata names the dataset. With another --algo it only scores the policy's OOD distance.")
 @click.option("--dataset", help="Dataset name or path (default: the table's geo.dataset).")
-@click.option("--env", help="Evaluation env id, or 'none' to train without evaluation (default: from the dataset, e.g. Hopper-v5).")
+@click.option("--env", help="Evaluation env id, or 'none' to train without evaluation (default: the dataset file's metadata/env_id, e.g. Walker2d-v5 for a -gen regeneration; for D4RL's -v2 files the v4 env of the model they were collected on, e.g. Walker2d-v4; see docs/datasets.md).")
 @click.option("--algo", type=click.Choice(NAMES), help="Algorithm (default: geo-iql with --penalties, else iql).")
 @click.option("--steps", type=int, help="Gradient steps, every seed takes each (default: configs/<task>.toml's, else 1000000).")
 @click.option("--seeds", default="0", callback=_seeds, help="Comma-separated seeds, trained at once as a batched ensemble.")
