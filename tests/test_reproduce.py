@@ -195,3 +195,18 @@ def test_wall_estimate_spreads_training_over_jobs_but_not_below_the_longest_run(
     assert rp.wall_estimate(prep, training, 1) == 170.0
     assert rp.wall_estimate(prep, training, 2) == 110.0  # 160 / 2 = 80 < the longest run's 100
     assert rp.wall_estimate(prep, [stage(50.0, True)] * 4, 2) == 110.0
+
+
+def test_published_runs_are_found_and_not_redone(d4rl_plan, tmp_path):
+    plan, _ = d4rl_plan
+    plan = dataclasses.replace(plan, published=tmp_path / "results")
+    job, fps = plan.train[0], rp.Fingerprints()
+    key = fps.key(job)
+    assert plan.run_path(key) == plan.runs_root / key  # nothing anywhere: the local directory
+    committed = tmp_path / "results" / "cpu-2026-12-14" / "runs" / key
+    committed.mkdir(parents=True)
+    (committed / "summary.json").write_text(json.dumps({"finished": False}))
+    assert plan.run_path(key) == plan.runs_root / key  # an unfinished copy is not a result
+    (committed / "summary.json").write_text(json.dumps({"finished": True}))
+    assert plan.run_path(key) == committed
+    assert rp.train_stage(job, plan, fps, rp.Rates(), train_fn=never_train).run() == "skipped (finished)"

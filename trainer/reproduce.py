@@ -180,16 +180,35 @@ class TrainJob:
         return cmd + f"--checkpoint-every {b['checkpoint_every']} --precision {b.get('precision', 'fp32')} --out {out}"
 
 
+PUBLISHED = Path("docs/results")  # committed results: <name>/runs/<hash>/ holds a finished run's small files
+RUN_FILES = ("config.json", "summary.json", "metrics.csv", "reproduce.json")  # what publishing keeps of a run
+
+
 @dataclass
 class Plan:
     profile: Profile
     data: list[DataJob]
     train: list[TrainJob]
     artifacts: Path
+    published: Path | None = PUBLISHED
 
     @property
     def runs_root(self) -> Path:
         return self.artifacts / "reproduce"
+
+    def run_path(self, key: str) -> Path:
+        """The run's directory: the local one, else a finished copy committed under docs/results/*/runs/<key>/.
+
+        So a fresh machine redoes only what is not committed (a run's hash covers its data's fingerprint:
+        other data, such as another machine's regeneration, is another run).
+        """
+        local = self.runs_root / key
+        if local.exists() or self.published is None:
+            return local
+        for summary in sorted(self.published.glob(f"*/runs/{key}/summary.json")):
+            if json.loads(summary.read_text()).get("finished"):
+                return summary.parent
+        return local
 
 
 def _located(name: str) -> Path | None:
@@ -486,7 +505,7 @@ def table_matches(table: Path, fingerprint: str | None) -> bool:
 def train_stage(job: TrainJob, plan: Plan, fps: Fingerprints, rates: Rates, train_fn: Callable | None = None) -> Stage:
     def run_dir() -> Path | None:
         key = fps.key(job)
-        return None if key is None else plan.runs_root / key
+        return None if key is None else plan.run_path(key)
 
     def estimate() -> float:
         path = run_dir()
@@ -558,7 +577,7 @@ def describe_plan(plan: Plan, all_stages: list[Stage], rates: Rates, fps: Finger
     lines.append("runs:")
     for job in plan.train:
         key = fps.key(job)
-        where = f"{plan.runs_root / key} [{run_state(plan.runs_root / key)}]" if key else "(hash pending: data or table not built yet)"
+        where = f"{plan.run_path(key)} [{run_state(plan.run_path(key))}]" if key else "(hash pending: data or table not built yet)"
         lines.append(f"  - {job.data.label} {job.algo}: {where}")
     prep = [s for s in all_stages if s.prepare is None]
     training = [s for s in all_stages if s.prepare is not None]
@@ -660,18 +679,36 @@ def measure(plan: Plan, fps: Fingerprints, rates: Rates, steps: int = 200) -> No
     rates.source = f"measured on this machine ({steps}-step probes)"
 
 
-def report(plan: Plan, fps: Fingerprints, timings: dict[str, str], commands: list[str]) -> Path:
+def report(plan: Plan, fps: Fingerprints, timings: dict[str, str], commands: list[str], out: Path | None = None,
+           run_dirs: list[Path] | None = None) -> Path:
+    """REPORT.md and its tables and figures under `out` (default artifacts/report/) from the plan's runs."""
     from trainer import report as rep
 
-    runs = []
-    for job in plan.train:
-        key = fps.key(job)
-        if key and (plan.runs_root / key / "summary.json").is_file():
-            runs.append(rep.load_run(plan.runs_root / key))
+    if run_dirs is None:
+        run_dirs = [plan.run_path(key) for job in plan.train if (key := fps.key(job))]
+    runs = [rep.load_run(path) for path in run_dirs if (path / "summary.json").is_file()]
     tables = [d.table_path(plan.artifacts) for d in plan.data if d.table_path(plan.artifacts).is_file()]
     context = {"profile": plan.profile.name, "commands": commands, "timings": timings, "machine": machine(),
                "note": plan.profile.note}
-    return rep.build_report(runs, tables, plan.artifacts / "report", context=context, embeddings=embedding_loader(plan, runs))
+    return rep.build_report(runs, tables, out or plan.artifacts / "report", context=context,
+                            embeddings=embedding_loader(plan, runs))
+
+
+def publish(plan: Plan, fps: Fingerprints, out: Path, commands: list[str]) -> Path:
+    """Commit-sized results under `out`: each finished run's small files (runs/<hash>/) and the report built from them."""
+    targets = []
+    for job in plan.train:
+        key = fps.key(job)
+        source = plan.run_path(key) if key else None
+        if source is None or run_state(source) != "finished":
+            raise UserError(f"{job.data.label} {job.algo}: no finished run to publish ({source or 'data or table missing'})")
+        target = out / "runs" / key
+        target.mkdir(parents=True, exist_ok=True)
+        for name in RUN_FILES:
+            if (source / name).is_file() and source.resolve() != target.resolve():
+                shutil.copy2(source / name, target / name)
+        targets.append(target)
+    return report(plan, fps, {}, commands, out, run_dirs=targets)
 
 
 def embedding_loader(plan: Plan, runs: list) -> Callable:
@@ -725,6 +762,9 @@ def main(argv: list[str] | None = None) -> None:
                   help="paper: the paper's protocol (1M steps); quick: the same pipeline on reduced budgets.")
     @click.option("--dry-run", is_flag=True, help="Print the plan, the run hashes and the estimated time; run nothing.")
     @click.option("--report-only", is_flag=True, help="Build the report from the plan's runs as they stand; train nothing.")
+    @click.option("--publish", "publish_to", type=click.Path(file_okay=False, path_type=Path),
+                  help="Copy every finished run's small files (config, summary, metrics) to DIR/runs/<hash>/ and build the "
+                       "report there, e.g. docs/results/cpu-2026-12-14; train nothing. Committed runs are not redone.")
     @click.option("--measure/--no-measure", default=None,
                   help="Time short probe runs before estimating (default: on for paper, off for quick and --dry-run).")
     @click.option("--tasks", help="Comma-separated subset of hopper, walker2d, halfcheetah, sepsis (default: the profile's).")
@@ -738,7 +778,7 @@ def main(argv: list[str] | None = None) -> None:
     @click.option("--threads", callback=threads_option, help="torch CPU threads: a count, or 'auto' for the cores no "
                   "other process is using now (default: torch's own). Oversubscribed cores train tens of times slower.")
     @cli_errors
-    def cli(profile: str, dry_run: bool, report_only: bool, measure: bool | None, tasks: str | None, algos: str | None,
+    def cli(profile: str, dry_run: bool, report_only: bool, publish_to: Path | None, measure: bool | None, tasks: str | None, algos: str | None,
             precision: str | None, jobs: str, executor_kind: str, artifacts: Path, threads: int | None) -> None:
         set_threads(threads)
         chosen_profile = PROFILES[profile]
@@ -758,6 +798,9 @@ def main(argv: list[str] | None = None) -> None:
             return
         if report_only:
             print(f"report: {report(plan, fps, {}, commands(plan, prep, fps))}")
+            return
+        if publish_to:
+            print(f"published: {publish(plan, fps, publish_to, commands(plan, prep, fps))}")
             return
         started = time.perf_counter()
         total = len(prep) + len(training)
