@@ -115,6 +115,17 @@ class Transitions:
             h.update(arr.tobytes())
         return h.hexdigest()
 
+    def training_rows(self) -> np.ndarray | None:
+        """Split 0 (train) where the dataset has a per-row split, else None (every row): what is trained on,
+        and the only rows any statistic (state normalisation, the kNN index, τ, σ_MAD) may be fitted on."""
+        split = self.extras.get("split")
+        if split is None:
+            return None
+        rows = np.flatnonzero(np.asarray(split) == 0)
+        if len(rows) == 0:
+            raise UserError(f"{self.where}: no rows with split == 0 to train on or fit statistics on")
+        return rows
+
     def action_features(self) -> np.ndarray:
         """Actions as float32 [N, d] numbers for the embedding φ(s, a): raw, as the paper keeps them."""
         return encode_actions(self.actions, self.action_kind, self.action_encoding)

@@ -13,6 +13,13 @@ step's reward, a nudge inside the data), the 90th percentile at ≈ 5 λ_base (0
 ≈ 10-15 λ_base (1-1.5: a whole step's reward, which the critic cannot ignore). For other reward
 scales (sparse terminal rewards, e.g. sepsis) scale λ_base with them; P is linear in λ_base, so
 a trainer may also rescale a built table without rebuilding it.
+
+A dataset with a split (`extras["split"]`: 0 train, 1 validation, 2 test, by patient) has every
+statistic fitted on its training rows alone, so no held-out patient shapes the penalty: φ's μ, σ,
+the FAISS index (split-0 points only), τ and σ_MAD. A split-0 row's Ũ is its mean distance to its k
+nearest other split-0 rows; any other row is scored against the same index, as a new point
+(penalty_builder.scoring), with the k nearest split-0 rows. The table still has one row per
+transition; `stats["fit_rows"]` and `stats["n_fit"]` record the fit.
 """
 from __future__ import annotations
 
@@ -35,6 +42,7 @@ from geo_data.table import write_table
 from geo_data.transitions import Transitions
 from penalty_builder import knn
 from penalty_builder import penalty as pm
+from penalty_builder.scoring import file_sha256
 
 DEFAULT_K = 10
 DEFAULT_ALPHA = 0.3
@@ -49,9 +57,9 @@ METRIC = "euclidean"  # FAISS searches squared L2; Ũ takes the root
 class BuildResult:
     columns: dict[str, np.ndarray]  # the table's float32 columns (transition_index is added on write)
     meta: dict[str, Any]  # dataset, dataset_fingerprint, params, stats, embedding, versions
-    index: faiss.Index  # the fitted index over φ of every transition
+    index: faiss.Index  # the fitted index over φ of every transition (with a split: of the split-0 rows)
     timings: dict[str, float]  # seconds per stage
-    neighbours: knn.KnnResult = field(repr=False)  # the raw k+1 self-search (squared distances, ids)
+    neighbours: knn.KnnResult = field(repr=False)  # the raw k+1 search of every row (squared distances, ids = rows)
 
     @property
     def stats(self) -> dict[str, Any]:
@@ -106,18 +114,27 @@ def build_penalties(
 
     A DegenerateSpreadWarning (penalty.robust_standardise) is issued when the kNN distances have
     ~no spread; `stats["standardisation"]` records which rule was used.
+
+    With a split (`extras["split"]`) every statistic is fitted on the split-0 rows (module docstring);
+    the summaries in `stats` (fraction penalised, quantiles, mean) are then over those rows too.
     """
     n = len(transitions)
     validate_params(n, k, alpha, lambda_base, epsilon, index, nlist, nprobe)
+    fit = transitions.training_rows()  # None: every row
+    n_fit = n if fit is None else len(fit)
+    if fit is not None and k >= n_fit:
+        raise UserError(f"k must be below the number of split-0 (training) transitions the index holds, {n_fit}, got k = {k}")
+    if fit is not None and nlist is not None and nlist > n_fit:
+        raise UserError(f"nlist must not exceed the number of split-0 (training) transitions the index holds, {n_fit}, got {nlist}")
     timings: dict[str, float] = {}
 
     t0 = time.perf_counter()
-    mean, std = pm.state_stats(transitions.observations)
+    mean, std = pm.state_stats(transitions.observations if fit is None else transitions.observations[fit])
     z = pm.embed(transitions.observations, transitions.action_features(), mean, std)  # eq. 1
     timings["embed"] = time.perf_counter() - t0
 
-    spec = knn.choose_index(n, index, nlist, nprobe)
-    found = knn.self_search(z, k, spec, progress=progress)
+    spec = knn.choose_index(n_fit, index, nlist, nprobe)
+    found = knn.self_search(z, k, spec, progress=progress, fit_rows=fit)
     timings.update(found.timings)
     if (found.ids < 0).any():
         short = int((found.ids < 0).any(axis=1).sum())
@@ -125,16 +142,24 @@ def build_penalties(
                         f"(nlist {spec.nlist}, nprobe {spec.nprobe}); raise --nprobe or use --index flat")
 
     t0 = time.perf_counter()
-    u_tilde = pm.mean_knn_distance(found.sq_distances, found.ids)  # eq. 2
-    standard = pm.robust_standardise(u_tilde, alpha, epsilon)  # eqs. 3-4
-    rho = pm.density(standard.uncertainty)  # eq. 5
+    if fit is None:
+        u_tilde = pm.mean_knn_distance(found.sq_distances, found.ids)  # eq. 2
+        standard = pm.robust_standardise(u_tilde, alpha, epsilon)  # eqs. 3-4
+        u = standard.uncertainty
+    else:
+        u_tilde = pm.mean_knn_distance(found.sq_distances, found.ids, knn.query_ids(n, fit))  # eq. 2
+        standard = pm.robust_standardise(u_tilde[fit], alpha, epsilon)  # eqs. 3-4, on split 0 alone
+        u = (u_tilde - standard.tau) / standard.sigma_mad  # held-out rows: as ManifoldScorer scores new points
+        u[fit] = standard.uncertainty  # the same numbers, but also the "constant" rule's zeros
+    rho = pm.density(u)  # eq. 5
     lam = pm.lambda_adapt(rho, lambda_base)  # eq. 6
-    p = pm.penalty(standard.uncertainty, lam)  # eq. 8
+    p = pm.penalty(u, lam)  # eq. 8
     timings["penalty"] = time.perf_counter() - t0
+    p_fit, u_fit = (p, u) if fit is None else (p[fit], u[fit])
 
     columns = {
         "knn_distance": u_tilde.astype(np.float32),
-        "uncertainty": standard.uncertainty.astype(np.float32),
+        "uncertainty": u.astype(np.float32),
         "density": rho.astype(np.float32),
         "lambda_adapt": lam.astype(np.float32),
         "penalty": p.astype(np.float32),
@@ -149,11 +174,13 @@ def build_penalties(
             "tau": standard.tau,
             "sigma_mad": standard.sigma_mad,
             "standardisation": standard.rule,
-            "fraction_penalised": float(np.mean(p > 0)),
-            "penalty_quantiles": _quantiles(p),
-            "uncertainty_quantiles": _quantiles(standard.uncertainty),
-            "penalty_mean": float(p.mean()),
+            "fraction_penalised": float(np.mean(p_fit > 0)),
+            "penalty_quantiles": _quantiles(p_fit),
+            "uncertainty_quantiles": _quantiles(u_fit),
+            "penalty_mean": float(p_fit.mean()),
             "timings_s": {key: round(v, 4) for key, v in timings.items()},
+            # With a split: the rows every statistic (μ, σ, index, τ, σ_MAD, the summaries) was fitted on.
+            **({} if fit is None else {"fit_rows": "split == 0", "n_fit": n_fit}),
         },
         "embedding": {
             "state_mean": mean.tolist(),
@@ -218,6 +245,7 @@ def write_result(result: BuildResult, table_path: str | Path) -> Path:
     result.meta["params"]["index_file"] = index_path.name
     with atomic_path(index_path) as tmp:  # renamed only once the table itself is in place
         faiss.write_index(result.index, str(tmp))
+        result.meta["params"]["index_sha256"] = file_sha256(tmp)  # ManifoldScorer.from_table takes no other index
         write_table(table_path, result.columns, result.meta)
     return table_path
 

@@ -18,11 +18,14 @@ def _summary(result: B.BuildResult, table_path: Path) -> str:
     index = pa["index"] + (f" (nlist {pa['nlist']}, nprobe {pa['nprobe']})" if pa["index"] == "ivf" else " (exact)")
     q = st["penalty_quantiles"]
     seconds = "  ".join(f"{stage} {s:.2f}" for stage, s in result.timings.items())
+    fit = ([f"  fitted on {st['fit_rows']}: {st['n_fit']:,} of {st['n']:,} rows (μ, σ, index, τ, σ_MAD); "
+            "the others scored against them"] if "fit_rows" in st else [])
     return "\n".join([
         f"geo-build  {result.meta['dataset']}   N = {st['n']:,}   φ dim {result.meta['embedding']['dim']}",
         f"  k {pa['k']}   alpha {pa['alpha']:g}   lambda_base {pa['lambda_base']:g}   index {index}",
+        *fit,
         f"  tau {st['tau']:.4g}   sigma_MAD {st['sigma_mad']:.4g}   (rule: {st['standardisation']})",
-        f"  penalised {100 * st['fraction_penalised']:.1f} % of transitions",
+        f"  penalised {100 * st['fraction_penalised']:.1f} % of {'split-0 ' if fit else ''}transitions",
         f"  penalty   p50 {q['0.5']:.4g}   p90 {q['0.9']:.4g}   p99 {q['0.99']:.4g}   max {q['1']:.4g}",
         f"  seconds   {seconds}",
         f"  wrote     {table_path}",

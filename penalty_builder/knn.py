@@ -7,6 +7,7 @@ fraction of the cost (bench/bench_build.py measures both). `auto` picks flat up 
 AUTO_IVF_MIN_N points (exact and still only seconds) and IVF above it.
 
 FAISS returns *squared* L2 distances; `penalty.mean_knn_distance` takes the root and drops self.
+With a training split only its rows are indexed (`fit_rows`) and every row is searched against them.
 """
 from __future__ import annotations
 
@@ -58,6 +59,7 @@ class KnnResult:
     index: faiss.Index
     spec: IndexSpec
     timings: dict[str, float] = field(default_factory=dict)  # seconds: "index" (train + add), "search"
+    fit_rows: np.ndarray | None = None  # the rows in the index (None: every row)
 
 
 def set_threads() -> int:
@@ -119,18 +121,44 @@ def cell_order(index: faiss.Index, z: np.ndarray) -> np.ndarray:
     return np.concatenate([faiss.rev_swig_ptr(lists.get_ids(c), lists.list_size(c)) for c in range(index.nlist)])
 
 
-def self_search(z: np.ndarray, k: int, spec: IndexSpec, progress: bool = True) -> KnnResult:
-    """Search every point of z against z itself for k+1 neighbours (self included, dropped later)."""
+def self_search(z: np.ndarray, k: int, spec: IndexSpec, progress: bool = True,
+                fit_rows: np.ndarray | None = None) -> KnnResult:
+    """Search every point of z against z itself for k+1 neighbours (self included, dropped later).
+
+    `fit_rows` (sorted row numbers, e.g. a dataset's training split): only those rows are indexed
+    (and train IVF's k-means); every row of z is still searched, for k+1 neighbours among them.
+    `ids` are then rows of z (so an indexed row still finds itself and a held-out row never does);
+    `penalty.mean_knn_distance` with query_ids = `query_ids(len(z), fit_rows)` drops self where
+    there is one and keeps the k nearest otherwise.
+    """
     set_threads()
     z = np.ascontiguousarray(z, dtype=np.float32)
     t0 = time.perf_counter()
-    index = build_index(z, spec)
-    t1 = time.perf_counter()
-    order = cell_order(index, z)
+    if fit_rows is None:
+        index = build_index(z, spec)
+        t1 = time.perf_counter()
+        order = cell_order(index, z)
+    else:
+        fit_rows = np.asarray(fit_rows, dtype=np.int64)
+        index = build_index(z[fit_rows], spec)
+        t1 = time.perf_counter()
+        held_out = np.setdiff1d(np.arange(len(z)), fit_rows, assume_unique=True)
+        order = np.concatenate([fit_rows[cell_order(index, z[fit_rows])], held_out])
     sq, ids = np.empty((len(z), k + 1), np.float32), np.empty((len(z), k + 1), np.int64)
     sq[order], ids[order] = search(index, z[order], k + 1, progress=progress)
+    if fit_rows is not None:
+        ids = np.where(ids >= 0, fit_rows[np.maximum(ids, 0)], ids)  # index positions → rows of z (−1: none found)
     t2 = time.perf_counter()
-    return KnnResult(sq, ids, index, spec, {"index": t1 - t0, "search": t2 - t1})
+    return KnnResult(sq, ids, index, spec, {"index": t1 - t0, "search": t2 - t1}, fit_rows)
+
+
+def query_ids(n: int, fit_rows: np.ndarray | None) -> np.ndarray:
+    """Each row's own id in a `self_search` result: the row itself if it is indexed, else −1."""
+    if fit_rows is None:
+        return np.arange(n, dtype=np.int64)
+    own = np.full(n, -1, dtype=np.int64)
+    own[fit_rows] = fit_rows
+    return own
 
 
 def recall_at_k(ids_approx: np.ndarray, ids_exact: np.ndarray, query_ids: np.ndarray | None = None) -> float:

@@ -28,16 +28,25 @@ def embed(observations: np.ndarray, action_features: np.ndarray, mean: np.ndarra
     return np.concatenate([states, np.asarray(action_features, dtype=np.float64)], axis=1).astype(np.float32)
 
 
-def mean_knn_distance(sq_distances: np.ndarray, ids: np.ndarray) -> np.ndarray:
+def mean_knn_distance(sq_distances: np.ndarray, ids: np.ndarray, query_ids: np.ndarray | None = None) -> np.ndarray:
     """Ũ_i (eq. 2): mean Euclidean distance to the k nearest *other* points.
 
-    Inputs are a k+1 search of the data against itself (squared L2, as FAISS returns them, ascending).
-    Exactly one copy of the query is dropped: its own id where the search returned it, else the
-    nearest result (a duplicate at distance 0 that pushed the query out of the list).
+    Inputs are a k+1 search of the queries against the indexed points (squared L2, as FAISS returns
+    them, ascending). `query_ids` is each query's own id among the indexed points, or −1 for a query
+    that is not indexed; by default query i is indexed point i (the data searched against itself).
+    For an indexed query exactly one copy of itself is dropped: its own id where the search returned
+    it, else the nearest result (a duplicate at distance 0 that pushed the query out of the list).
+    A query that is not indexed has no copy to drop: Ũ is the mean over its k nearest (the first k).
     """
     n, k1 = ids.shape
-    own = ids == np.arange(n)[:, None]
-    first_own = np.where(own.any(axis=1), own.argmax(axis=1), 0)
+    if query_ids is None:
+        own = ids == np.arange(n)[:, None]
+        first_own = np.where(own.any(axis=1), own.argmax(axis=1), 0)
+    else:
+        query_ids = np.asarray(query_ids)
+        indexed = query_ids >= 0
+        own = (ids == query_ids[:, None]) & indexed[:, None]
+        first_own = np.where(own.any(axis=1), own.argmax(axis=1), np.where(indexed, 0, k1 - 1))
     keep = np.ones((n, k1), dtype=bool)
     keep[np.arange(n), first_own] = False
     dist = np.sqrt(np.maximum(np.asarray(sq_distances, dtype=np.float64), 0.0))

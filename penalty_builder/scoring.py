@@ -13,6 +13,7 @@ then scores a huge U, which is what it is relative to data with no spread at all
 """
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,6 +25,42 @@ from geo_data.table import read_meta
 from geo_data.transitions import encode_actions
 from penalty_builder import knn
 from penalty_builder import penalty as pm
+
+
+def file_sha256(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def find_index(table_path: Path, params: dict) -> Path:
+    """The table's FAISS index: beside it (same stem, .faiss) first, then the file it records (geo.params.index_file,
+    a name beside the table it was built as: what a renamed or copied table still points at).
+
+    geo-build records the index's sha256 (geo.params.index_sha256): only a file with that checksum is taken, so
+    another build's index of the same N and dimension is refused, not used silently. A table built before the
+    checksum was recorded is not checked: the first file found is used as it is.
+    """
+    beside = table_path.with_suffix(".faiss")
+    candidates = [beside]
+    if isinstance(params.get("index_file"), str) and params["index_file"]:
+        candidates.append(table_path.parent / params["index_file"])
+    found = list(dict.fromkeys(p for p in candidates if p.is_file()))
+    if not found:
+        named = " or ".join(dict.fromkeys(str(p) for p in candidates))
+        raise UserError(f"{named}: the FAISS index of {table_path} is missing; rebuild the table with geo-build")
+    expected = params.get("index_sha256")
+    if not expected:
+        return found[0]
+    sums = {path: file_sha256(path) for path in found}
+    for path, digest in sums.items():
+        if digest == expected:
+            return path
+    got = "; ".join(f"{path} has sha256 {digest[:16]}…" for path, digest in sums.items())
+    raise UserError(f"{table_path}: no FAISS index with the sha256 {expected[:16]}… it records ({got}): "
+                    "an index of another build; rebuild the table with geo-build")
 
 
 @dataclass
@@ -39,20 +76,19 @@ class ManifoldScorer:
 
     @classmethod
     def from_table(cls, table_path: str | Path) -> "ManifoldScorer":
-        """Load the index saved beside a table (geo.params.index_file) and the table's statistics."""
+        """Load the table's FAISS index (find_index: checked against its recorded sha256) and its statistics."""
         table_path = Path(table_path)
         meta = read_meta(table_path)
         params, stats, emb = meta["params"], meta["stats"], meta["embedding"]
-        index_path = table_path.parent / params.get("index_file", table_path.with_suffix(".faiss").name)
-        if not index_path.is_file():
-            raise UserError(f"{index_path}: the FAISS index of {table_path} is missing; rebuild the table with geo-build")
+        index_path = find_index(table_path, params)
         try:
             index = faiss.read_index(str(index_path))
         except RuntimeError as exc:
             raise UserError(f"{index_path}: not a readable FAISS index ({str(exc).splitlines()[0]})") from None
-        if index.ntotal != stats["n"] or index.d != emb["dim"]:
+        fitted = stats.get("n_fit", stats["n"])  # a split table's index holds its training rows only
+        if index.ntotal != fitted or index.d != emb["dim"]:
             raise UserError(f"{index_path}: index holds {index.ntotal} points of dimension {index.d}, "
-                            f"but {table_path} has N = {stats['n']}, dimension {emb['dim']}; rebuild it")
+                            f"but {table_path} was fitted on {fitted} points of dimension {emb['dim']}; rebuild it")
         if params.get("nprobe"):
             index.nprobe = int(params["nprobe"])
         knn.set_threads()

@@ -182,3 +182,267 @@ def test_read_table_refuses_bad_penalty_columns(tmp_path, change, message):
     with pytest.raises(UserError, match=message) as info:
         read_table(bad, fingerprint=t.fingerprint)
     assert str(bad) in str(info.value)
+
+
+# --- A dataset with a split (sepsis, MIMIC CSVs): every statistic fitted on split 0 alone ---
+
+def with_split(t: Transitions, split: np.ndarray, observations: np.ndarray | None = None) -> Transitions:
+    obs = t.observations if observations is None else observations
+    return Transitions(observations=obs, actions=t.actions, rewards=t.rewards, next_observations=obs + 0.01,
+                       terminals=t.terminals, episode_ends=t.episode_ends, name=t.name, extras={"split": split})
+
+
+def toy_split(n=300, seed=0):
+    split = np.random.default_rng(seed + 1).choice([0, 1, 2], size=n, p=[0.7, 0.1, 0.2])
+    return with_split(toy(n=n, seed=seed), split)
+
+
+def reference_split_columns(t: Transitions, k: int, alpha: float, lam: float, eps: float) -> dict[str, np.ndarray]:
+    """Section 4 by hand with the statistics fitted on split 0: a full [N, N_train] distance matrix (float64)."""
+    train = np.flatnonzero(t.extras["split"] == 0)
+    s = t.observations.astype(np.float64)
+    mu, sd = s[train].mean(0), s[train].std(0)
+    phi = np.hstack([(s - mu) / (sd + 1e-3), t.actions.astype(np.float64)])
+    d = np.sqrt(((phi[:, None, :] - phi[None, train, :]) ** 2).sum(-1))  # every row to every split-0 row
+    d[train, np.arange(len(train))] = np.inf  # a split-0 row is not its own neighbour
+    u_tilde = np.sort(d, axis=1)[:, :k].mean(axis=1)
+    tau = np.quantile(u_tilde[train], alpha)
+    sigma = np.median(np.abs(u_tilde[train] - tau)) + eps
+    u = (u_tilde - tau) / sigma
+    rho = 1 / (1 + np.clip(u, 0, None))
+    lam_adapt = lam * (2 - 1.5 * rho)
+    return {"knn_distance": u_tilde, "uncertainty": u, "density": rho, "lambda_adapt": lam_adapt,
+            "penalty": lam_adapt * np.clip(u, 0, None), "tau": tau, "sigma": sigma, "mean": mu, "std": sd,
+            "train": train}
+
+
+@pytest.mark.parametrize("index, nlist, nprobe", [("flat", None, None), ("ivf", 4, 4)])
+def test_split_every_statistic_is_fitted_on_split_0_alone(index, nlist, nprobe):
+    t = toy_split()
+    k, alpha, lam, eps = 5, 0.3, 0.25, 1e-6
+    result = B.build_penalties(t, k=k, alpha=alpha, lambda_base=lam, epsilon=eps, index=index, nlist=nlist,
+                               nprobe=nprobe, progress=False)
+    ref = reference_split_columns(t, k, alpha, lam, eps)
+    train = ref["train"]
+    assert 150 < len(train) < len(t)
+    # Split-0 rows: mean distance to their k nearest *other* split-0 rows; the rest: to their k nearest split-0 rows.
+    for name in ("knn_distance", "uncertainty", "density", "lambda_adapt", "penalty"):
+        assert len(result.columns[name]) == len(t)  # still one row per transition
+        np.testing.assert_allclose(result.columns[name], ref[name], rtol=1e-4, atol=1e-4, err_msg=name)
+    # τ and σ_MAD: the numpy quantile and MAD over split-0 rows only.
+    assert result.stats["tau"] == pytest.approx(ref["tau"], rel=1e-5)
+    assert result.stats["sigma_mad"] == pytest.approx(ref["sigma"], rel=1e-4)
+    u0 = result.columns["knn_distance"][train].astype(np.float64)
+    assert result.stats["tau"] == pytest.approx(np.quantile(u0, alpha), rel=1e-6)
+    assert result.stats["sigma_mad"] == pytest.approx(np.median(np.abs(u0 - np.quantile(u0, alpha))) + eps, rel=1e-5)
+    # φ's μ, σ from split 0; the index holds the split-0 points alone; the metadata says so.
+    np.testing.assert_allclose(result.meta["embedding"]["state_mean"], ref["mean"], rtol=1e-6)
+    np.testing.assert_allclose(result.meta["embedding"]["state_std"], ref["std"], rtol=1e-6)
+    assert result.index.ntotal == len(train)
+    assert result.stats["fit_rows"] == "split == 0" and result.stats["n_fit"] == len(train) and result.stats["n"] == len(t)
+    assert result.stats["fraction_penalised"] == pytest.approx(np.mean(ref["penalty"][train] > 0))
+    # Neighbour ids are rows of the dataset, all in split 0; a split-0 row finds itself (then dropped), no other row does.
+    ids = result.neighbours.ids
+    assert np.isin(ids, train).all()
+    found_self = (ids == np.arange(len(t))[:, None]).any(axis=1)
+    np.testing.assert_array_equal(found_self, t.extras["split"] == 0)
+
+
+def test_split_moving_a_test_row_changes_nothing_for_split_0():
+    t = toy_split()
+    train, test = np.flatnonzero(t.extras["split"] == 0), np.flatnonzero(t.extras["split"] == 2)
+    moved_obs = t.observations.copy()
+    moved_obs[test[:3]] += 1e3 * t.observations.std(0)  # three test patients' records, far off
+    moved = with_split(t, t.extras["split"], moved_obs)
+    a, b = (B.build_penalties(x, k=5, index="flat", progress=False) for x in (t, moved))
+    for name in a.columns:
+        np.testing.assert_array_equal(a.columns[name][train], b.columns[name][train], err_msg=name)
+    for key in ("tau", "sigma_mad", "fraction_penalised", "penalty_quantiles", "uncertainty_quantiles", "penalty_mean"):
+        assert a.stats[key] == b.stats[key], key
+    assert a.meta["embedding"]["state_mean"] == b.meta["embedding"]["state_mean"]
+    assert a.meta["embedding"]["state_std"] == b.meta["embedding"]["state_std"]
+    # The moved rows themselves are now far from the (unchanged) training manifold.
+    assert (b.columns["uncertainty"][test[:3]] > 100 * a.columns["uncertainty"].max()).all()
+
+
+def test_split_all_train_is_bit_identical_to_no_split():
+    t = toy(n=300)
+    plain = B.build_penalties(t, k=5, index="flat", progress=False)
+    split = B.build_penalties(with_split(t, np.zeros(len(t), np.int64)), k=5, index="flat", progress=False)
+    for name in plain.columns:
+        np.testing.assert_array_equal(plain.columns[name], split.columns[name], err_msg=name)
+    np.testing.assert_array_equal(plain.neighbours.ids, split.neighbours.ids)
+    assert "fit_rows" not in plain.stats and "n_fit" not in plain.stats
+    extra = {key: split.stats.pop(key) for key in ("fit_rows", "n_fit")}
+    assert extra == {"fit_rows": "split == 0", "n_fit": len(t)}
+    for key in ("timings_s",):
+        plain.stats.pop(key), split.stats.pop(key)
+    assert plain.stats == split.stats and plain.meta["embedding"] == split.meta["embedding"]
+
+
+def test_split_table_round_trip_and_errors(tmp_path):
+    t = toy_split()
+    path, result = B.build_and_write(t, tmp_path / "split.parquet", k=5, progress=False)
+    table = read_table(path, fingerprint=t.fingerprint, n=len(t))
+    np.testing.assert_array_equal(table.columns["transition_index"], np.arange(len(t)))
+    np.testing.assert_array_equal(table.penalty, result.columns["penalty"])
+    assert table.meta["stats"]["fit_rows"] == "split == 0" and table.meta["stats"]["n_fit"] == result.index.ntotal
+    assert faiss.read_index(str(tmp_path / "split.faiss")).ntotal == table.meta["stats"]["n_fit"]
+    n_fit = int((t.extras["split"] == 0).sum())
+    with pytest.raises(UserError, match="split-0"):
+        B.build_penalties(t, k=n_fit, progress=False)
+    with pytest.raises(UserError, match="split == 0"):
+        B.build_penalties(with_split(t, np.ones(len(t), np.int64)), progress=False)
+
+
+def test_split_duplicates_count_as_neighbours_only_the_row_itself_is_dropped():
+    base = toy_split()
+    split = base.extras["split"].copy()
+    train, test = np.flatnonzero(split == 0), np.flatnonzero(split == 2)
+    obs, acts = base.observations.copy(), base.actions.copy()
+    obs[test[:4]], acts[test[:4]] = obs[train[:4]], acts[train[:4]]  # test records identical to training ones
+    obs[train[5:8]], acts[train[5:8]] = obs[train[4]], acts[train[4]]  # a 4-fold duplicate inside split 0
+    t = Transitions(observations=obs, actions=acts, rewards=base.rewards, next_observations=obs, terminals=base.terminals,
+                    episode_ends=base.episode_ends, name="dup-split", extras={"split": split})
+    result = B.build_penalties(t, k=5, index="flat", progress=False)
+    ref = reference_split_columns(t, 5, 0.3, B.DEFAULT_LAMBDA_BASE, B.DEFAULT_EPSILON)
+    np.testing.assert_allclose(result.columns["knn_distance"], ref["knn_distance"], rtol=1e-4, atol=1e-4)
+    assert result.neighbours.sq_distances[test[:4], 0].max() == 0.0  # the copy is the nearest, at distance 0, and kept
+
+
+def _with_footer(src, dst, changes: dict):
+    """A copy of the table at `src` with footer entries replaced (bytes) or dropped (None)."""
+    t = pq.read_table(src)
+    meta = dict(t.schema.metadata)
+    for key, value in changes.items():
+        if value is None:
+            meta.pop(key, None)
+        else:
+            meta[key] = value
+    pq.write_table(t.replace_schema_metadata(meta), dst)
+    return dst
+
+
+def _params_without(path, *keys) -> bytes:
+    params = json.loads(pq.read_schema(path).metadata[b"geo.params"])
+    return json.dumps({key: v for key, v in params.items() if key not in keys}).encode()
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda path: {b"geo.stats": b'{"n": 600, "tau": '}, "geo.stats is not valid JSON"),
+    (lambda path: {b"geo.params": b"\xff\xfe not utf-8"}, "geo.params is not valid JSON"),
+    (lambda path: {b"geo.embedding": b"[1, 2]"}, "geo.embedding is list, not a JSON object"),
+    (lambda path: {b"geo.params": _params_without(path, "lambda_base")}, "geo.params has no lambda_base"),
+])
+def test_a_damaged_footer_is_a_user_error_naming_the_table(tmp_path, change, message):
+    path = B.build_table(toy(), out=tmp_path / "good.parquet", k=5, progress=False)
+    bad = _with_footer(path, tmp_path / "bad.parquet", change(path))
+    for read in (table_mod.read_meta, read_table, ManifoldScorer.from_table):
+        with pytest.raises(UserError, match=message) as info:
+            read(bad)
+        assert str(bad) in str(info.value)
+
+
+def _chunk(path, column: str) -> tuple[int, int]:
+    """(first byte, size) of a column's only column chunk."""
+    md = pq.read_metadata(path)
+    chunk = md.row_group(0).column(md.schema.names.index(column))
+    start = chunk.dictionary_page_offset if chunk.has_dictionary_page else chunk.data_page_offset
+    return start, chunk.total_compressed_size
+
+
+@pytest.mark.parametrize("damage", ["flipped-bit", "junk-page-header", "junk-page-header-old-table"])
+def test_corrupted_data_pages_are_a_user_error_naming_the_table(tmp_path, damage):
+    path = B.build_table(toy(), out=tmp_path / "good.parquet", k=5, progress=False)
+    if damage.endswith("old-table"):  # written before tables had page checksums
+        pq.write_table(pq.read_table(path), tmp_path / "old.parquet")
+        path = tmp_path / "old.parquet"
+        assert read_table(path).penalty.shape == (600,)
+    raw = bytearray(path.read_bytes())
+    start, size = _chunk(path, "penalty")
+    bad = tmp_path / "bad.parquet"
+    if damage == "flipped-bit":  # a bit of the values that still decodes, to other numbers: only the page's CRC tells
+        good = pq.read_table(path).column("penalty").to_numpy()
+        for at in range(start + size - 1, start, -1):
+            raw[at] ^= 0x01
+            bad.write_bytes(bytes(raw))
+            try:
+                if not np.array_equal(pq.read_table(bad).column("penalty").to_numpy(), good):
+                    break
+            except (pa.ArrowException, OSError):
+                pass
+            raw[at] ^= 0x01
+        else:
+            pytest.fail("no bit of the penalty column decodes to other values")
+    else:
+        raw[start:start + 16] = b"\xff" * 16
+        bad.write_bytes(bytes(raw))
+    assert table_mod.read_meta(bad)["stats"]["n"] == 600  # the footer is intact
+    with pytest.raises(UserError, match="data is unreadable, the file is damaged") as info:
+        read_table(bad)
+    assert str(bad) in str(info.value)
+
+
+def _two_tables(tmp_path):
+    """Tables of two datasets of the same N and dimension: each index fits the other's shape."""
+    a = B.build_table(toy(seed=0), out=tmp_path / "a.parquet", k=5, progress=False)
+    b = B.build_table(toy(seed=1), out=tmp_path / "other" / "b.parquet", k=5, progress=False)
+    return a, b
+
+
+def test_the_index_checksum_is_recorded_and_a_wrong_index_refused(tmp_path):
+    from penalty_builder.scoring import file_sha256
+
+    a, b = _two_tables(tmp_path)
+    params = read_table(a).meta["params"]
+    assert params["index_sha256"] == file_sha256(tmp_path / "a.faiss")
+    assert len(params["index_sha256"]) == 64
+    ManifoldScorer.from_table(a)
+    (tmp_path / "a.faiss").write_bytes((tmp_path / "other" / "b.faiss").read_bytes())  # same N, same dimension
+    with pytest.raises(UserError, match="no FAISS index with the sha256") as info:
+        ManifoldScorer.from_table(a)
+    assert str(a) in str(info.value) and str(tmp_path / "a.faiss") in str(info.value)
+
+
+def test_the_trainer_turns_a_wrong_index_into_a_warning(tmp_path):
+    from trainer.train import _manifold_scorer
+
+    a, b = _two_tables(tmp_path)
+    (tmp_path / "a.faiss").write_bytes((tmp_path / "other" / "b.faiss").read_bytes())
+    with pytest.warns(UserWarning, match="no OOD signal: .*sha256"):
+        assert _manifold_scorer(str(a)) is None
+
+
+def test_a_copied_table_reads_its_own_index_first_then_the_recorded_one(tmp_path):
+    import shutil
+
+    from penalty_builder.scoring import find_index
+
+    a, b = _two_tables(tmp_path)
+    copy = tmp_path / "copy.parquet"
+    shutil.copyfile(a, copy)
+    params = read_table(copy).meta["params"]
+    assert params["index_file"] == "a.faiss"
+    assert find_index(copy, params) == tmp_path / "a.faiss"  # no copy.faiss: the recorded index, checksum and all
+    shutil.copyfile(tmp_path / "a.faiss", tmp_path / "copy.faiss")
+    (tmp_path / "a.faiss").write_bytes((tmp_path / "other" / "b.faiss").read_bytes())  # the original's index replaced
+    assert find_index(copy, params) == tmp_path / "copy.faiss"
+    scorer = ManifoldScorer.from_table(copy)
+    assert scorer.index.ntotal == 600
+    with pytest.raises(UserError, match="sha256"):
+        ManifoldScorer.from_table(a)
+
+
+def test_a_table_without_an_index_checksum_still_loads_unchecked(tmp_path):
+    from penalty_builder.scoring import find_index
+
+    a, b = _two_tables(tmp_path)
+    old = _with_footer(a, tmp_path / "old.parquet", {b"geo.params": _params_without(a, "index_sha256")})
+    params = read_table(old).meta["params"]
+    assert "index_sha256" not in params
+    assert find_index(old, params) == tmp_path / "a.faiss"  # no old.faiss: the recorded name
+    ManifoldScorer.from_table(old)
+    (tmp_path / "a.faiss").write_bytes((tmp_path / "other" / "b.faiss").read_bytes())
+    ManifoldScorer.from_table(old)  # nothing to check it against: used as before
+    (tmp_path / "old.faiss").write_bytes((tmp_path / "other" / "b.faiss").read_bytes())
+    assert find_index(old, params) == tmp_path / "old.faiss"  # beside the table first

@@ -9,7 +9,7 @@ from geo_data.errors import UserError
 from geo_data.transitions import Transitions
 from trainer.algos import algorithm_class
 from trainer.config import layered, task_name
-from trainer.replay import DeviceReplay, rescaled_penalty, sample_generators
+from trainer.replay import DeviceReplay, rescaled_penalty, sample_generators, state_normalisation
 
 torch.set_num_threads(1)
 
@@ -66,6 +66,35 @@ def test_split_column_restricts_sampling_to_train_rows_but_keys_the_full_table()
     assert set(split[idx]) == {0}
     assert len(np.unique(idx)) > 900  # covers the train rows, not a fixed few
     np.testing.assert_array_equal(batch.penalties.numpy().ravel(), penalty[idx])
+
+
+def test_state_normalisation_is_fitted_on_split_0_alone():
+    split = np.random.default_rng(2).choice([0, 1, 2], size=3000, p=[0.7, 0.1, 0.2])
+    t = synthetic(extras={"split": split})
+    train, held = split == 0, split != 0
+    replay = DeviceReplay(t, "cpu")
+    obs = t.observations.astype(np.float64)
+    np.testing.assert_allclose(replay.obs_mean, obs[train].mean(0), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(replay.obs_std, obs[train].std(0) + 1e-3, rtol=1e-6, atol=1e-6)
+    assert replay.obs_mean.dtype == replay.obs_std.dtype == np.float32
+    # The held-out rows are normalised with the same μ, σ (the evaluators get replay.obs_mean / obs_std).
+    np.testing.assert_allclose(replay.observations.numpy()[held], (t.observations[held] - replay.obs_mean) / replay.obs_std,
+                               rtol=1e-5, atol=1e-5)
+    # Moving held-out records far away changes nothing the trainer sees.
+    moved = t.observations.copy()
+    moved[held] += 1e3
+    t2 = Transitions(observations=moved, actions=t.actions, rewards=t.rewards, next_observations=t.next_observations,
+                     terminals=t.terminals, episode_ends=t.episode_ends, name=t.name, extras={"split": split})
+    other = DeviceReplay(t2, "cpu")
+    np.testing.assert_array_equal(other.obs_mean, replay.obs_mean)
+    np.testing.assert_array_equal(other.obs_std, replay.obs_std)
+    np.testing.assert_array_equal(other.observations.numpy()[train], replay.observations.numpy()[train])
+    # Without a split: every row, exactly as state_normalisation always did.
+    plain = DeviceReplay(synthetic(), "cpu")
+    mean, std = state_normalisation(synthetic().observations)
+    np.testing.assert_array_equal(plain.obs_mean, mean)
+    np.testing.assert_array_equal(plain.obs_std, std)
+    np.testing.assert_allclose(plain.obs_mean, obs.mean(0), rtol=1e-6, atol=1e-6)  # synthetic() is t without its split
 
 
 def test_lambda_rescale_equals_a_rebuild_at_the_new_lambda():

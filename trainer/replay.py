@@ -33,9 +33,12 @@ class Batch:
     penalties: torch.Tensor  # [S, B]: P[I] in raw reward units (zeros without a table)
 
 
-def state_normalisation(observations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """μ and σ + 1e-3 per state dimension (ddof 0), float32: applied in training and evaluation."""
-    obs = np.asarray(observations, dtype=np.float64)
+def state_normalisation(observations: np.ndarray, rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """μ and σ + 1e-3 per state dimension (ddof 0), float32: applied in training and evaluation.
+
+    `rows`: fit on those rows only (the training split, so no held-out patient shapes it); default all.
+    """
+    obs = np.asarray(observations if rows is None else np.asarray(observations)[rows], dtype=np.float64)
     return obs.mean(axis=0).astype(np.float32), (obs.std(axis=0) + STATE_STD_EPS).astype(np.float32)
 
 
@@ -65,8 +68,11 @@ class DeviceReplay:
         reward_scale: float = 1.0,
     ):
         self.device = torch.device(device)
-        self.obs_mean, self.obs_std = state_normalisation(transitions.observations)
         n = len(transitions)
+        # Sepsis-style splits: train on split 0 only; indices still key the full table.
+        train_rows = transitions.training_rows()
+        # μ, σ from the training rows alone; the evaluators get replay.obs_mean / obs_std.
+        self.obs_mean, self.obs_std = state_normalisation(transitions.observations, train_rows)
 
         def put(array: np.ndarray, dtype: torch.dtype) -> torch.Tensor:
             return torch.tensor(np.asarray(array), dtype=dtype, device=self.device)  # one copy, contiguous
@@ -83,14 +89,7 @@ class DeviceReplay:
             if len(penalty) != n:
                 raise ValueError(f"penalty table has {len(penalty)} rows, the dataset {n}")
             self.penalty = put(penalty, torch.float32)
-        # Sepsis-style splits: train on split 0 only; indices still key the full table.
-        split = transitions.extras.get("split")
-        self.rows: torch.Tensor | None = None
-        if split is not None:
-            rows = np.flatnonzero(np.asarray(split) == 0)
-            if len(rows) == 0:
-                raise ValueError(f"{transitions.where}: no rows with split == 0 to train on")
-            self.rows = put(rows, torch.long)
+        self.rows: torch.Tensor | None = None if train_rows is None else put(train_rows, torch.long)
         self.size = n if self.rows is None else len(self.rows)
 
     def sample_indices(self, batch_size: int, generators: Sequence[torch.Generator]) -> torch.Tensor:

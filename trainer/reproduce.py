@@ -747,7 +747,9 @@ def policy_embedding(run_dir: Path, t, mean: np.ndarray, std: np.ndarray, n: int
     algo.load_state_dict(torch.load(ckpt, map_location="cpu", weights_only=False)["algo"])
     rows = np.random.default_rng(0).choice(len(t), size=min(n, len(t)), replace=False)
     obs = t.observations[rows]
-    obs_mean, obs_std = t.observations.mean(axis=0), t.observations.std(axis=0) + 1e-3  # the trainer's normalisation
+    from trainer.replay import state_normalisation
+
+    obs_mean, obs_std = state_normalisation(t.observations, t.training_rows())  # the trainer's own
     x = torch.as_tensor((obs - obs_mean) / obs_std, dtype=torch.float32).unsqueeze(0).repeat(len(seeds), 1, 1)
     with torch.no_grad():
         actions = algo.act(x)[0].cpu().numpy()
