@@ -5,6 +5,7 @@ Stage 1 writes it, stage 2 reads it; neither looks at the other's internals.
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -68,7 +69,7 @@ def write_table(path: str | Path, columns: dict[str, np.ndarray], meta: dict[str
     table = table.replace_schema_metadata(footer)
     path = Path(path)
     with atomic_path(path) as tmp:
-        pq.write_table(table, tmp)
+        pq.write_table(table, tmp, write_page_checksum=True)  # read_table verifies each data page's CRC
     return path
 
 
@@ -79,16 +80,47 @@ def read_meta(path: str | Path) -> dict[str, Any]:
         raise UserError(f"{path}: no such penalty table")
     try:
         raw = pq.read_schema(path).metadata or {}
-    except (pa.ArrowInvalid, OSError) as exc:
-        raise UserError(f"{path}: not a Parquet penalty table ({exc})") from None
-    meta = {k.decode()[4:]: json.loads(v) for k, v in raw.items() if k.startswith(b"geo.")}
+    except (pa.ArrowException, OSError) as exc:
+        raise UserError(f"{path}: not a Parquet penalty table ({_first_line(exc)})") from None
+    meta = {}
+    for key, value in raw.items():
+        if key.startswith(b"geo."):
+            name = key.decode(errors="replace")[4:]
+            try:
+                meta[name] = json.loads(value)
+            except ValueError as exc:  # JSONDecodeError, UnicodeDecodeError
+                raise UserError(f"{path}: the footer's geo.{name} is not valid JSON ({exc}); "
+                                "the table is damaged, rebuild it with geo-build") from None
     version = meta.get("schema_version")
     if version != SCHEMA_VERSION:
         raise UserError(f"{path}: penalty table schema version {version!r} is not supported (this reader knows {SCHEMA_VERSION})")
     missing = set(META_KEYS) - set(meta)
     if missing:
         raise UserError(f"{path}: penalty table metadata is missing {sorted(missing)}")
+    for name in ("params", "stats", "embedding", "versions"):
+        if not isinstance(meta[name], dict):
+            raise UserError(f"{path}: the footer's geo.{name} is {type(meta[name]).__name__}, not a JSON object; "
+                            "the table is damaged, rebuild it with geo-build")
+    if "lambda_base" not in meta["params"]:
+        raise UserError(f"{path}: the footer's geo.params has no lambda_base; the table is damaged, rebuild it with geo-build")
+    lam = meta["params"]["lambda_base"]
+    if isinstance(lam, bool) or not isinstance(lam, (int, float)) or not math.isfinite(lam) or lam < 0:
+        raise UserError(f"{path}: the footer's geo.params.lambda_base is {lam!r}, not a finite number >= 0; "
+                        "the table is damaged, rebuild it with geo-build")
     return meta
+
+
+def _first_line(exc: BaseException) -> str:
+    return (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+
+
+def _read_data(path: Path) -> pa.Table:
+    """Every column, decoded; the pages' CRCs verified where the writer stored them (write_table does)."""
+    try:
+        return pq.read_table(path, memory_map=True, page_checksum_verification=True)
+    except (pa.ArrowException, OSError) as exc:
+        raise UserError(f"{path}: the table's data is unreadable, the file is damaged ({_first_line(exc)}); "
+                        "rebuild it with geo-build") from None
 
 
 def read_table(path: str | Path, fingerprint: str | None = None, dataset_where: str = "the dataset",
@@ -97,7 +129,7 @@ def read_table(path: str | Path, fingerprint: str | None = None, dataset_where: 
     one row per transition (n: the dataset's count, else the footer's), fingerprint if given."""
     path = Path(path)
     meta = read_meta(path)
-    table = pq.read_table(path, memory_map=True)
+    table = _read_data(path)
     for name, dtype in COLUMNS.items():
         if name not in table.column_names:
             raise UserError(f"{path}: column {name!r} of type {dtype} is missing")

@@ -198,3 +198,15 @@ def test_an_output_that_is_a_registered_datasets_file_is_refused(tmp_path, capsy
     assert_one_error_line(*run(capsys, "--dataset", "hopper-medium-replay-v2", "--out", str(data)), tmp_path,
                           "the input dataset")
     assert data.read_bytes() == before
+
+
+def test_the_table_records_the_sha256_of_the_index_written_beside_it(tmp_path, capsys):
+    import hashlib
+
+    data = d4rl_file(tmp_path / "toy.hdf5")
+    code, out, err = run(capsys, "--dataset", str(data), "--k", "5", "--out", str(tmp_path / "t.parquet"), "--quiet")
+    assert code == 0, err
+    params = read_table(tmp_path / "t.parquet").meta["params"]
+    assert params["index_file"] == "t.faiss"
+    assert params["index_sha256"] == hashlib.sha256((tmp_path / "t.faiss").read_bytes()).hexdigest()
+    assert not list(tmp_path.glob("*.tmp")) and not list(tmp_path.glob(".*.tmp"))

@@ -372,3 +372,217 @@ def test_geo_iql_at_lambda_zero_is_iql_exactly(hopper, tmp_path):
     assert read_rows(geo) == read_rows(iql)
     geo_default = train(TrainConfig(algo="geo-iql", out=str(tmp_path / "geo"), **common))
     assert read_rows(geo_default) != read_rows(iql)  # the table's own λ_base does change the run
+
+
+# -- damaged files: one error line naming the file ------------------------------------------------------------
+
+
+def _footer_changed(table: Path, out: Path, key: bytes, value: bytes) -> Path:
+    t = pq.read_table(table)
+    pq.write_table(t.replace_schema_metadata({**t.schema.metadata, key: value}), out)
+    return out
+
+
+def _no_lambda_base(table: Path, out: Path) -> Path:
+    params = json.loads(pq.read_schema(table).metadata[b"geo.params"])
+    del params["lambda_base"]
+    return _footer_changed(table, out, b"geo.params", json.dumps(params).encode())
+
+
+def _pages_damaged(table: Path, out: Path) -> Path:
+    md = pq.read_metadata(table)
+    chunk = md.row_group(0).column(md.schema.names.index("penalty"))
+    start = chunk.dictionary_page_offset if chunk.has_dictionary_page else chunk.data_page_offset
+    raw = bytearray(table.read_bytes())
+    raw[start:start + 16] = b"\xff" * 16
+    out.write_bytes(bytes(raw))
+    return out
+
+
+@pytest.mark.parametrize("damage, expect", [
+    (lambda t, o: _footer_changed(t, o, b"geo.stats", b'{"n": 3000, '), "geo.stats is not valid JSON"),
+    (_no_lambda_base, "geo.params has no lambda_base"),
+    (_pages_damaged, "data is unreadable, the file is damaged"),
+])
+def test_a_damaged_table_ends_in_one_error_line_naming_it(hopper, tmp_path, damage, expect):
+    _, table, tiny = hopper
+    bad = damage(Path(table), tmp_path / "bad.parquet")
+    line = one_error_line(invoke("--penalties", bad, "--steps", 2, "--env", "none", "--config", tiny,
+                                 "--out", tmp_path / "never", "--no-progress"))  # fmt: skip
+    assert str(bad) in line and expect in line
+    assert not (tmp_path / "never").exists()
+
+
+@pytest.fixture(scope="module")
+def short_run(hopper, tmp_path_factory):
+    """A finished 4-step run with checkpoints at steps 2 and 4, and its metrics rows; tests copy it."""
+    _, table, tiny = hopper
+    run = tmp_path_factory.mktemp("short") / "run"
+    result = invoke("--penalties", table, "--steps", 4, "--log-every", 1, "--checkpoint-every", 2, "--env", "none",
+                    "--config", tiny, "--out", run, "--no-progress")  # fmt: skip
+    assert result.exit_code == 0, result.output
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["latest.pt", "step_2.pt", "step_4.pt"]
+    assert not (run / ".lock").exists()  # released on a normal exit
+    return run, read_rows(run)
+
+
+def _copy_run(short_run, tmp_path) -> Path:
+    import shutil
+
+    return Path(shutil.copytree(short_run[0], tmp_path / "run"))
+
+
+DAMAGED_CHECKPOINTS = {
+    "truncated": lambda p: p.write_bytes(p.read_bytes()[: p.stat().st_size // 2]),
+    "junk": lambda p: p.write_bytes(b"not a checkpoint\n" * 64),
+    "empty": lambda p: p.write_bytes(b""),
+}
+
+
+@pytest.mark.parametrize("damage", list(DAMAGED_CHECKPOINTS))
+def test_resume_with_every_checkpoint_damaged_ends_in_one_error_line(short_run, tmp_path, damage):
+    run = _copy_run(short_run, tmp_path)
+    for path in (run / "checkpoints").iterdir():
+        DAMAGED_CHECKPOINTS[damage](path)
+    result = invoke("--resume", run, "--no-progress")
+    line = one_error_line(result)
+    assert result.exit_code == 2 and str(run / "checkpoints" / "latest.pt") in line and "damaged" in line
+    assert read_rows(run) == short_run[1] and not (run / ".lock").exists()
+
+
+@pytest.mark.parametrize("damage", list(DAMAGED_CHECKPOINTS))
+def test_a_damaged_latest_checkpoint_falls_back_to_the_newest_intact_step(short_run, tmp_path, damage):
+    run = _copy_run(short_run, tmp_path)
+    DAMAGED_CHECKPOINTS[damage](run / "checkpoints" / "latest.pt")
+    DAMAGED_CHECKPOINTS["truncated"](run / "checkpoints" / "step_4.pt")
+    result = invoke("--resume", run, "--no-progress")
+    assert result.exit_code == 0, result.output
+    warnings_ = [line for line in result.output.splitlines() if line.startswith("warning: ")]
+    assert len(warnings_) == 1, result.output
+    assert str(run / "checkpoints" / "latest.pt") in warnings_[0] and str(run / "checkpoints" / "step_2.pt") in warnings_[0]
+    assert read_rows(run) == short_run[1]  # steps 3 and 4 again, exactly as the first time
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["finished"] and summary["steps_done"] == 4
+    from trainer.run import RunDir
+
+    assert RunDir(run).load_latest("cpu")["step"] == 4  # rewritten intact
+
+
+@pytest.mark.parametrize("content", ['{"train": {"steps": ', "", "[1, 2]", '{"train": {}}', b"\x80\x81\x00"])
+def test_resume_with_a_damaged_config_json_ends_in_one_error_line(short_run, tmp_path, content):
+    run = _copy_run(short_run, tmp_path)
+    config = run / "config.json"
+    config.write_bytes(content if isinstance(content, bytes) else content.encode())
+    line = one_error_line(invoke("--resume", run, "--no-progress"))
+    assert str(config) in line and "cannot be resumed" in line
+    assert read_rows(run) == short_run[1]
+
+
+# -- run directories are exclusive -------------------------------------------------------------------------
+
+
+def test_a_run_directory_in_use_is_refused(hopper, short_run, tmp_path):
+    from trainer.run import RunDir
+
+    _, table, tiny = hopper
+    run = _copy_run(short_run, tmp_path)
+    with RunDir(run).lock():
+        assert (run / ".lock").read_text().split()[0] == str(os.getpid())
+        line = one_error_line(invoke("--resume", run, "--no-progress"))
+        assert f"{run} is in use by pid {os.getpid()}" in line
+        line = one_error_line(invoke("--penalties", table, "--steps", 2, "--env", "none", "--config", tiny, "--out", run,
+                                     "--no-progress"))  # fmt: skip
+        assert "is in use by pid" in line
+        assert read_rows(run) == short_run[1]
+    assert not (run / ".lock").exists()
+    assert invoke("--resume", run, "--no-progress").exit_code == 0
+
+
+HOLDER = "import sys\nfrom trainer.runlock import RunLock\nwith RunLock(sys.argv[1]):\n    print('locked', flush=True)\n    sys.stdin.read()\n"
+
+
+@pytest.mark.parametrize("how", ["SIGTERM", "SIGKILL"])
+def test_a_lock_is_removed_on_sigterm_and_a_killed_owners_lock_taken_over(short_run, tmp_path, how):
+    run = _copy_run(short_run, tmp_path)
+    holder = subprocess.Popen([sys.executable, "-c", HOLDER, str(run)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                              text=True, cwd=Path(__file__).parents[1], env={**os.environ, "OMP_NUM_THREADS": "1"})
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        line = one_error_line(invoke("--resume", run, "--no-progress"))
+        assert f"{run} is in use by pid {holder.pid}" in line
+        holder.send_signal(getattr(signal, how))
+        holder.wait(timeout=30)
+    finally:
+        holder.kill()
+        holder.wait()
+    assert (run / ".lock").exists() == (how == "SIGKILL")  # SIGTERM unwinds and removes it; SIGKILL cannot
+    result = invoke("--resume", run, "--no-progress")
+    assert result.exit_code == 0, result.output
+    stale = [line for line in result.output.splitlines() if "stale lock" in line]
+    assert len(stale) == (how == "SIGKILL") and all(line.startswith("warning: ") and f"pid {holder.pid}" in line for line in stale)
+    assert not (run / ".lock").exists()
+
+
+def _signal_at(monkeypatch, step: int, sig: int) -> None:
+    calls = {"n": 0}
+    original = DeviceReplay.sample
+
+    def sample(self, *args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == step:
+            os.kill(os.getpid(), sig)
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(DeviceReplay, "sample", sample)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_the_lock_goes_when_a_signal_stops_the_run(hopper, tmp_path, monkeypatch, sig):
+    _, table, tiny = hopper
+    run = tmp_path / "run"
+    _signal_at(monkeypatch, 2, sig)
+    with pytest.raises(SystemExit) as stop:
+        train(TrainConfig(penalties=str(table), steps=5, env="none", config=str(tiny), out=str(run), progress=False))
+    assert stop.value.code == 128 + sig
+    assert (run / "checkpoints" / "step_2.pt").is_file() and not (run / ".lock").exists()
+
+
+def test_a_failed_new_run_leaves_no_folder_and_no_lock(hopper, tmp_path, monkeypatch):
+    import trainer.train as train_mod
+
+    _, table, tiny = hopper
+    monkeypatch.setattr(train_mod, "RUNS_ROOT", tmp_path / "runs")
+    for out in (None, tmp_path / "out"):  # the default folder, and --out
+        args = ["--out", out] if out else []
+        line = one_error_line(invoke("--penalties", table, "--steps", 2, "--env", "NoSuchEnv-v0", "--config", tiny,
+                                     "--no-progress", *args))  # fmt: skip
+        assert "NoSuchEnv-v0" in line
+    assert not (tmp_path / "out").exists()
+    assert list((tmp_path / "runs" / "hopper-collected" / "geo-iql").iterdir()) == []  # no timestamped folder left
+
+
+def test_default_run_dirs_are_never_shared(tmp_path, monkeypatch):
+    import threading
+    from datetime import datetime as real_datetime
+
+    import trainer.run as run_mod
+
+    class Frozen:  # every run starts in the same second
+        @staticmethod
+        def now(tz=None):
+            return real_datetime(2026, 1, 2, 3, 4, 5, tzinfo=tz)
+
+    monkeypatch.setattr(run_mod, "datetime", Frozen)
+    got, barrier = [], threading.Barrier(8)
+
+    def start():
+        barrier.wait()
+        got.append(run_mod.default_run_dir(tmp_path, "data", "iql"))
+
+    threads = [threading.Thread(target=start) for _ in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(set(got)) == 8 and all(p.is_dir() for p in got)
+    assert sorted(p.name for p in got) == sorted(["20260102-030405"] + [f"20260102-030405-{i}" for i in range(1, 8)])

@@ -4,7 +4,8 @@
     DIR/metrics.csv                 step,seed,phase,metric,value   (phase: train | eval)
     DIR/summary.json                per-seed last/best, mean ± std over seeds (sample std, ddof 1; null for one seed)
     DIR/checkpoints/step_<N>.pt     every --checkpoint-every steps, at the end, and on SIGINT/SIGTERM
-    DIR/checkpoints/latest.pt       the newest of them: what --resume reads
+    DIR/checkpoints/latest.pt       the newest of them: what --resume reads (a damaged one: the newest intact step_<N>.pt)
+    DIR/.lock                       while a process writes the run: its pid and host (RunLock)
 
 summary.json is derived from metrics.csv, so a resumed run's summary covers the whole run.
 Every file but metrics.csv is written to a temp file and renamed.
@@ -14,7 +15,9 @@ from __future__ import annotations
 import csv
 import json
 import math
+import re
 import shutil
+import sys
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Iterable
@@ -24,19 +27,49 @@ import torch
 
 from geo_data.atomic import atomic_path, write_text_atomic
 from geo_data.errors import UserError
+from trainer.runlock import RunLock
 
 METRICS_HEADER = ("step", "seed", "phase", "metric", "value")
 CHECKPOINT_FORMAT = 1
 
 
+CONFIG_KEYS = {"train": dict, "hyperparameters": dict, "settings": dict, "config_files": list}  # what a resume reads
+CHECKPOINT_KEYS = ("format", "step", "algo", "sample_generators", "device_type", "train_time_s", "wall_time_s")
+
+
 def default_run_dir(root: Path, dataset: str, algo: str) -> Path:
+    """root/dataset/algo/<UTC timestamp>[-<n>], created here: mkdir is atomic, so two runs started
+    in the same second (or two processes at once) never get the same folder."""
     stamp = datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
-    path = root / dataset / algo / stamp
-    suffix = 1
-    while path.exists():  # two runs started in the same second
-        path = root / dataset / algo / f"{stamp}-{suffix}"
-        suffix += 1
-    return path
+    parent = root / dataset / algo
+    parent.mkdir(parents=True, exist_ok=True)
+    suffix = 0
+    while True:
+        path = parent / (stamp if suffix == 0 else f"{stamp}-{suffix}")
+        try:
+            path.mkdir(exist_ok=False)
+            return path
+        except FileExistsError:
+            suffix += 1
+
+
+class DamagedCheckpoint(Exception):
+    """A checkpoint file that cannot be read back (truncated, junk, empty, not a geo-train checkpoint)."""
+
+
+def _load_checkpoint(path: Path, map_location) -> dict:
+    if path.stat().st_size == 0:
+        raise DamagedCheckpoint("empty file")
+    try:
+        state = torch.load(path, map_location=map_location, weights_only=False)
+    except Exception as exc:  # truncated or junk: EOFError, RuntimeError, UnpicklingError, ... have no common base
+        first = (str(exc).strip().splitlines() or [""])[0]
+        raise DamagedCheckpoint(f"{type(exc).__name__}: {first}" if first else type(exc).__name__) from None
+    if not isinstance(state, dict):
+        raise DamagedCheckpoint(f"holds a {type(state).__name__}, not a geo-train checkpoint")
+    if missing := [key for key in CHECKPOINT_KEYS if key not in state]:
+        raise DamagedCheckpoint(f"not a geo-train checkpoint (no {', '.join(missing)})")
+    return state
 
 
 def _json_default(value: Any):
@@ -75,7 +108,24 @@ class RunDir:
     def read_config(self) -> dict:
         if not self.config_path.is_file():
             raise UserError(f"{self.path}: not a run directory (no config.json)")
-        return json.loads(self.config_path.read_text())
+        try:
+            config = json.loads(self.config_path.read_text())
+        except (OSError, ValueError) as exc:  # ValueError: JSONDecodeError, UnicodeDecodeError
+            raise UserError(f"{self.config_path}: not a readable run config ({exc}); "
+                            "the run cannot be resumed, start a new one") from None
+        bad = list(CONFIG_KEYS) if not isinstance(config, dict) else [
+            key for key, kind in CONFIG_KEYS.items() if not isinstance(config.get(key), kind)]
+        if bad:
+            raise UserError(f"{self.config_path}: a damaged run config ({', '.join(bad)} missing or malformed); "
+                            "the run cannot be resumed, start a new one")
+        return config
+
+    def lock(self, remove_if_unused: bool = False) -> RunLock:
+        """The run's exclusive lock (a context manager), taken now; the folder is created if need be."""
+        self.path.mkdir(parents=True, exist_ok=True)
+        lock = RunLock(self.path, remove_if_unused=remove_if_unused)
+        lock.acquire()
+        return lock
 
     # -- metrics ----------------------------------------------------------------------------------
     def append_metrics(self, step: int, seeds: list[int], phase: str, values: dict[str, np.ndarray]) -> None:
@@ -108,14 +158,33 @@ class RunDir:
             shutil.copyfile(target, tmp)
         return target
 
+    def step_checkpoints(self) -> list[Path]:
+        """checkpoints/step_<N>.pt, newest (largest N) first."""
+        found = [(int(m.group(1)), p) for p in self.checkpoints.glob("step_*.pt") if (m := re.fullmatch(r"step_(\d+)\.pt", p.name))]
+        return [p for _, p in sorted(found, reverse=True)]
+
     def load_latest(self, map_location) -> dict:
-        path = self.checkpoints / "latest.pt"
-        if not path.is_file():
+        """checkpoints/latest.pt; if it is damaged or missing, the newest intact step_<N>.pt (a warning on stderr)."""
+        latest = self.checkpoints / "latest.pt"
+        steps = self.step_checkpoints()
+        if not latest.is_file() and not steps:
             raise UserError(f"{self.path}: no checkpoints/latest.pt to resume from")
-        state = torch.load(path, map_location=map_location, weights_only=False)
-        if state.get("format") != CHECKPOINT_FORMAT:
-            raise UserError(f"{path}: checkpoint format {state.get('format')!r} is not {CHECKPOINT_FORMAT}")
-        return state
+        problem = "is missing"
+        for path in ([latest] if latest.is_file() else []) + steps:
+            try:
+                state = _load_checkpoint(path, map_location)
+            except DamagedCheckpoint as exc:
+                if path == latest:
+                    problem = f"is damaged ({exc})"
+                continue
+            if state["format"] != CHECKPOINT_FORMAT:
+                raise UserError(f"{path}: checkpoint format {state['format']!r} is not {CHECKPOINT_FORMAT}")
+            if path != latest:
+                print(f"warning: {latest} {problem}; resuming from {path} (step {state['step']}), "
+                      "the newest intact checkpoint", file=sys.stderr)
+            return state
+        raise UserError(f"{latest} {problem}, and no checkpoints/step_<N>.pt is intact to resume from; "
+                        "the run cannot be resumed, start a new one")
 
     # -- summary ----------------------------------------------------------------------------------
     def write_summary(self, base: dict, seeds: list[int], maximise: Iterable[str], reference: dict | None) -> dict:

@@ -12,6 +12,7 @@ the same losses an uninterrupted run would have had).
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import importlib
@@ -303,7 +304,10 @@ class _Signals:
 
 
 def train(config: TrainConfig) -> Path:
-    """Train (or resume) one run of every seed at once; return its run directory."""
+    """Train (or resume) one run of every seed at once; return its run directory.
+
+    The run directory is locked (trainer.run.RunLock) while this call writes it: a second process
+    gets a UserError, not a shared metrics.csv."""
     stored = None
     if config.resume:
         stored = RunDir(config.resume).read_config()
@@ -313,17 +317,21 @@ def train(config: TrainConfig) -> Path:
     # One thread unless asked: torch's default (every core) collapses when another process holds a core,
     # and parallel runs (trainer.reproduce --jobs) are how a CPU's cores are used.
     cpu = resolve_device(config.device).type == "cpu"
-    with torch_threads(config.threads or (1 if cpu else None)) as threads:
+    with torch_threads(config.threads or (1 if cpu else None)) as threads, contextlib.ExitStack() as held:
         if (warning := oversubscription(threads)) and cpu:
             print(f"warning: {warning}", file=sys.stderr)
-        return _train(config, stored)
+        return _train(config, stored, held)  # `held`: the run directory's lock, released however the run ends
 
 
-def _train(config: TrainConfig, stored: dict | None) -> Path:
+def _train(config: TrainConfig, stored: dict | None, held: contextlib.ExitStack) -> Path:
     setup = prepare(config, stored)
     cfg = setup.cfg
     t = setup.transitions
+    # Locked before anything is written, until train() returns. default_run_dir makes a fresh folder; a new
+    # run's folder is removed again if the run fails before writing to it.
+    made = not config.resume and (not cfg.out or not Path(cfg.out).exists())
     run = RunDir(config.resume or cfg.out or default_run_dir(RUNS_ROOT, t.name, cfg.algo))
+    held.enter_context(run.lock(remove_if_unused=made))
     replay = DeviceReplay(t, setup.device, penalty=setup.penalty, reward_scale=setup.reward_scale)
     seeds = list(cfg.seeds)
     action_dim = t.n_actions if t.action_kind == DISCRETE else t.action_dim
