@@ -210,3 +210,21 @@ def test_published_runs_are_found_and_not_redone(d4rl_plan, tmp_path):
     (committed / "summary.json").write_text(json.dumps({"finished": True}))
     assert plan.run_path(key) == committed
     assert rp.train_stage(job, plan, fps, rp.Rates(), train_fn=never_train).run() == "skipped (finished)"
+
+
+def test_publish_copies_finished_runs_and_reports_from_the_copies(d4rl_plan, tmp_path, monkeypatch):
+    plan, _ = d4rl_plan
+    fps = rp.Fingerprints()
+    for job in plan.train:
+        rp.train_stage(job, plan, fps, rp.Rates(), train_fn=fake_train([])).run()
+        (plan.runs_root / fps.key(job) / "checkpoints").mkdir()  # big files stay behind
+    seen = {}
+    monkeypatch.setattr(rp, "report", lambda plan, fps, timings, commands, out, run_dirs: seen.update(out=out, runs=run_dirs) or out / "REPORT.md")
+    out = tmp_path / "docs" / "results" / "cpu-test"
+    rp.publish(plan, fps, out, ["cmd"])
+    assert seen["out"] == out and seen["runs"] == [out / "runs" / fps.key(job) for job in plan.train]
+    for run in seen["runs"]:
+        assert sorted(p.name for p in run.iterdir()) == ["reproduce.json", "summary.json"]  # what the fake run wrote
+    with pytest.raises(rp.UserError, match="no finished run"):
+        (plan.runs_root / fps.key(plan.train[0]) / "summary.json").write_text(json.dumps({"finished": False}))
+        rp.publish(plan, fps, tmp_path / "again", ["cmd"])
