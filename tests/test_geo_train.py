@@ -231,9 +231,9 @@ def test_resume_continues_exactly(hopper, tmp_path, monkeypatch, algo):
     )  # fmt: skip
     straight = train(TrainConfig(out=str(tmp_path / "straight"), **common))
     _interrupt_at(monkeypatch, 23)
-    with pytest.raises(SystemExit) as stop:
+    with pytest.raises(KeyboardInterrupt) as stop:  # from Python; geo-train exits 128 + SIGINT
         train(TrainConfig(out=str(tmp_path / "cut"), **common))
-    assert stop.value.code == 128 + signal.SIGINT
+    assert stop.value.step == 23
     cut = tmp_path / "cut"
     assert (cut / "checkpoints" / "step_23.pt").is_file()
     assert json.loads((cut / "summary.json").read_text())["steps_done"] == 23
@@ -541,9 +541,10 @@ def test_the_lock_goes_when_a_signal_stops_the_run(hopper, tmp_path, monkeypatch
     _, table, tiny = hopper
     run = tmp_path / "run"
     _signal_at(monkeypatch, 2, sig)
-    with pytest.raises(SystemExit) as stop:
+    # From Python SIGINT is a KeyboardInterrupt (a notebook's interrupt), SIGTERM SystemExit(128 + 15).
+    with pytest.raises(KeyboardInterrupt if sig == signal.SIGINT else SystemExit) as stop:
         train(TrainConfig(penalties=str(table), steps=5, env="none", config=str(tiny), out=str(run), progress=False))
-    assert stop.value.code == 128 + sig
+    assert stop.value.signum == sig if sig == signal.SIGINT else stop.value.code == 128 + sig
     assert (run / "checkpoints" / "step_2.pt").is_file() and not (run / ".lock").exists()
 
 

@@ -182,7 +182,7 @@ def test_store_dir_lookup_order(tmp_path, monkeypatch):
 
 
 @pytest.mark.parametrize("module, prog", [("penalty_builder.cli:geo_build", "geo-build"), ("trainer.cli:main", "geo-train"),
-                                          ("geo_data.cli:main", "geo-data")])
+                                          ("geo_data.cli:main", "geo-data"), ("trainer.cli:export_main", "geo-export")])
 def test_every_cli_has_version(module, prog):
     name, attr = module.split(":")
     command = getattr(__import__(name, fromlist=[attr]), attr)

@@ -1,7 +1,9 @@
-"""`geo-train`: train Geo-IQL (or IQL, BC, CQL) on a dataset and its penalty table, every seed at once."""
+"""`geo-train`: train Geo-IQL (or IQL, BC, CQL) on a dataset and its penalty table, every seed at once.
+`geo-export`: one seed's trained policy as a TorchScript file (trainer/policy.py)."""
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import click
@@ -10,7 +12,7 @@ from geo_data.errors import UserError, cli_errors
 from trainer.algos import NAMES
 from trainer.nets import PRECISIONS
 from geo_data.threads import threads_option
-from trainer.train import TrainConfig, train
+from trainer.train import RunInterrupted, TrainConfig, train
 
 FROM_TASK = "(default: configs/<task>.toml, else CORL's)"
 
@@ -67,7 +69,11 @@ def main(ctx: click.Context, config_file, **options) -> None:
         if given or config_file:
             flags = ", ".join("--" + n.replace("_", "-") for n in given + (["config"] if config_file else []))
             raise UserError(f"--resume continues a run with its own config.json; drop {flags}")
-    run_dir = train(TrainConfig(config=config_file, **options))
+    try:
+        run_dir = train(TrainConfig(config=config_file, **options))
+    except RunInterrupted as stop:  # train() raises it for Python callers; the command's contract is 128 + signal
+        print(f"\n{stop}", file=sys.stderr)
+        sys.exit(128 + stop.signum)
     click.echo(summary_lines(run_dir))
 
 
@@ -78,3 +84,25 @@ def summary_lines(run_dir) -> str:
     rows = [f"  {name:<24} {m['mean']:.4f}" + (f" ± {m['std']:.4f}" if m["std"] is not None else "")
             for name, m in summary["metrics"].items()]
     return "\n".join([head, *rows, f"run: {run_dir}"])
+
+
+@click.command(context_settings={"help_option_names": ["-h", "--help"], "show_default": True})
+@click.version_option(package_name="geo-pessimism", prog_name="geo-export")
+@click.argument("run", type=click.Path(file_okay=False))
+@click.option("--seed", type=int, help="Which seed's policy (default: the run's only seed).")
+@click.option("--format", "fmt", type=click.Choice(("torchscript",)), default="torchscript", help="Output format.")
+@click.option("--out", required=True, type=click.Path(dir_okay=False), help="File to write, e.g. policy.pt.")
+@cli_errors
+def export_main(run, seed, fmt, out) -> None:
+    """Export one seed's policy of a geo-train run directory as a file that runs without this package.
+
+    \b
+    The TorchScript module maps raw observations [M, ds] (float32 or float64) to deterministic actions,
+    [M, da] float32 (continuous) or [M] int64 indices (discrete), the run's state normalisation inside:
+      geo-export artifacts/runs/hopper-medium-replay-v2/geo-iql/20260101-120000 --seed 0 --out policy.pt
+      python -c "import torch; print(torch.jit.load('policy.pt')(torch.zeros(1, 11)))"
+    """
+    from trainer.policy import export_policy
+
+    path = export_policy(run, seed, out, fmt)
+    click.echo(f"{fmt}: {path}")

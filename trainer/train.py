@@ -5,10 +5,14 @@ Python API (what `geo-train` and `make reproduce` call):
     from trainer.train import TrainConfig, train
     run_dir = train(TrainConfig(penalties="artifacts/hopper.parquet", steps=100_000, seeds=(0, 1, 2)))
 
+`dataset` may also be a `Transitions` in memory (config.json then records its name, where and
+fingerprint; a resume is given the same Transitions again).
+
 Step t (1-based) does one update of every seed; metrics are logged when t % log_every == 0,
 evaluation runs when t % eval_every == 0 and at the end, checkpoints when t % checkpoint_every == 0,
-at the end, and on SIGINT/SIGTERM (then the run exits non-zero; `--resume DIR` continues it with
-the same losses an uninterrupted run would have had).
+at the end, and on SIGINT/SIGTERM. Then SIGINT raises RunInterrupted (a KeyboardInterrupt, which
+geo-train turns into exit status 130) and SIGTERM SystemExit(143); `resume=DIR` continues the run
+with the same losses an uninterrupted run would have had.
 """
 from __future__ import annotations
 
@@ -22,6 +26,7 @@ import signal
 import sys
 import threading
 import time
+import types
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,7 +43,7 @@ from geo_data.transitions import DISCRETE, Transitions
 from trainer.algos import NAMES, algorithm_class
 from trainer.config import from_dict, layered
 from trainer.nets import PRECISIONS, fast_bf16, set_precision
-from trainer.replay import DeviceReplay, rescaled_penalty, sample_generators
+from trainer.replay import STATE_STD_EPS, DeviceReplay, rescaled_penalty, sample_generators
 from trainer.run import RunDir, default_run_dir
 from geo_data.threads import oversubscription, torch_threads
 
@@ -50,7 +55,7 @@ class TrainConfig:
     """Every `geo-train` option. None means: from the table / dataset / configs/<task>.toml."""
 
     penalties: str | None = None  # geo-build table; names its dataset
-    dataset: str | None = None  # name or path; default: the table's geo.dataset
+    dataset: str | Transitions | None = None  # name, path, or Transitions in memory; default: the table's geo.dataset
     env: str | None = None  # evaluation env id, or "none"; default from the dataset
     algo: str | None = None  # geo-iql | iql | bc | cql; default geo-iql with a table, else iql
     steps: int | None = None  # default: the task file's, else 1M (the paper's protocol)
@@ -122,15 +127,15 @@ def prepare(cfg: TrainConfig, stored: dict | None = None) -> Setup:
     dataset = cfg.dataset
     if cfg.penalties:
         meta = read_meta(cfg.penalties)  # schema version first: an unknown one stops here
-        dataset = dataset or meta["dataset"]
-    if not dataset:
+        dataset = meta["dataset"] if dataset is None or dataset == "" else dataset
+    if dataset is None or dataset == "":
         raise UserError("no dataset: give --dataset NAME|PATH, or --penalties TABLE (its metadata names the dataset)")
     algo = cfg.algo or ("geo-iql" if cfg.penalties else "iql")
     if algo not in NAMES:
         raise UserError(f"--algo {algo!r}: expected one of {', '.join(NAMES)}")
     if algo == "geo-iql" and not cfg.penalties:
         raise UserError("--algo geo-iql needs a penalty table: --penalties TABLE (build one with geo-build)")
-    transitions = load_dataset(dataset)
+    transitions = dataset if isinstance(dataset, Transitions) else load_dataset(dataset)
     if cfg.penalties:
         table = read_table(cfg.penalties, fingerprint=transitions.fingerprint, dataset_where=transitions.where, n=len(transitions))
     cls = algorithm_class(transitions.action_kind, algo)
@@ -254,10 +259,13 @@ def _file_sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def run_config(setup: Setup) -> dict:
+def run_config(setup: Setup, obs_mean: np.ndarray, obs_std: np.ndarray) -> dict:
     t, table = setup.transitions, setup.table
+    in_memory = isinstance(setup.cfg.dataset, Transitions)
+    # asdict would deep-copy an in-memory dataset; its name, where and fingerprint are under "dataset".
+    train_options = dataclasses.asdict(dataclasses.replace(setup.cfg, dataset=None if in_memory else setup.cfg.dataset))
     return {
-        "train": dataclasses.asdict(setup.cfg),
+        "train": train_options,
         "hyperparameters": dataclasses.asdict(setup.algo_cfg),
         "settings": setup.settings,
         "config_files": setup.config_files,
@@ -266,6 +274,12 @@ def run_config(setup: Setup) -> dict:
             "name": t.name, "where": t.where, "fingerprint": t.fingerprint, "transitions": len(t),
             "obs_dim": t.obs_dim, "action_kind": t.action_kind,
             "action_dim": t.n_actions if t.action_kind == DISCRETE else t.action_dim, "env_id": t.env_id,
+            "in_memory": in_memory,
+        },  # fmt: skip
+        # What a policy needs besides its weights (trainer/policy.py): x = (s − mean) / std, std already σ + 1e-3.
+        "state_normalisation": {
+            "mean": np.asarray(obs_mean, dtype=np.float32).tolist(), "std": np.asarray(obs_std, dtype=np.float32).tolist(),
+            "std_eps": STATE_STD_EPS, "fitted_on": "all rows" if t.training_rows() is None else "split 0",
         },  # fmt: skip
         "table": None if table is None else {
             "path": str(table.path), "sha256": _file_sha256(table.path), "dataset_fingerprint": table.meta["dataset_fingerprint"],
@@ -278,6 +292,15 @@ def run_config(setup: Setup) -> dict:
         "torch_threads": torch.get_num_threads(),
         "command": sys.argv,
     }
+
+
+class RunInterrupted(KeyboardInterrupt):
+    """SIGINT stopped train() after writing a checkpoint: a KeyboardInterrupt for Python callers
+    (a notebook's interrupt), exit status 128 + signum from geo-train (trainer/cli.py)."""
+
+    def __init__(self, message: str, run_dir: Path, step: int, signum: int = signal.SIGINT):
+        super().__init__(message)
+        self.run_dir, self.step, self.signum = run_dir, step, signum
 
 
 class _Signals:
@@ -313,7 +336,8 @@ def train(config: TrainConfig) -> Path:
         stored = RunDir(config.resume).read_config()
         saved = from_dict(TrainConfig, stored["train"])
         config = dataclasses.replace(saved, resume=config.resume, device=config.device, progress=config.progress,
-                                     threads=config.threads or saved.threads)
+                                     threads=config.threads or saved.threads,
+                                     dataset=_resumed_dataset(config, stored, saved.dataset))
     # One thread unless asked: torch's default (every core) collapses when another process holds a core,
     # and parallel runs (trainer.reproduce --jobs) are how a CPU's cores are used.
     cpu = resolve_device(config.device).type == "cpu"
@@ -321,6 +345,21 @@ def train(config: TrainConfig) -> Path:
         if (warning := oversubscription(threads)) and cpu:
             print(f"warning: {warning}", file=sys.stderr)
         return _train(config, stored, held)  # `held`: the run directory's lock, released however the run ends
+
+
+def _resumed_dataset(config: TrainConfig, stored: dict, saved: str | None):
+    """The dataset a resume trains on: the run's own, or, for a run trained on a Transitions in memory,
+    the same Transitions given again (checked by fingerprint)."""
+    recorded = stored.get("dataset") or {}
+    if not isinstance(config.dataset, Transitions):
+        if recorded.get("in_memory"):
+            raise UserError(f"{config.resume} trained on a dataset in memory ({recorded.get('where')}); resume it from "
+                            "Python with TrainConfig(resume=DIR, dataset=<the same Transitions>)")
+        return saved
+    if config.dataset.fingerprint != recorded.get("fingerprint"):
+        raise UserError(f"{config.resume} trained on {recorded.get('where')} (fingerprint {recorded.get('fingerprint')}); "
+                        f"the dataset given, {config.dataset.where}, has fingerprint {config.dataset.fingerprint}")
+    return config.dataset
 
 
 def _train(config: TrainConfig, stored: dict | None, held: contextlib.ExitStack) -> Path:
@@ -353,11 +392,13 @@ def _train(config: TrainConfig, stored: dict | None, held: contextlib.ExitStack)
         step, train_time, wall_time = state["step"], state["train_time_s"], state["wall_time_s"]
         run.truncate_metrics(step)
     else:
-        run.create(run_config(setup))
+        run.create(run_config(setup, replay.obs_mean, replay.obs_std))
+
+    in_memory = isinstance(cfg.dataset, Transitions)
 
     def summary(finished: bool, stopped: str | None = None) -> None:
         base = {
-            "algo": cfg.algo, "dataset": cfg.dataset, "steps": cfg.steps, "steps_done": step, "finished": finished,
+            "algo": cfg.algo, "dataset": t.name if in_memory else cfg.dataset, "steps": cfg.steps, "steps_done": step, "finished": finished,
             "wall_time_s": wall_time + (time.perf_counter() - session_start),
             "steps_per_s": step / train_time if train_time > 0 else None, "device": str(setup.device),
             **({"stopped": stopped} if stopped else {}),
@@ -419,10 +460,27 @@ def _train(config: TrainConfig, stored: dict | None, held: contextlib.ExitStack)
                 checkpoint()
                 summary(finished=False)
                 name = signal.Signals(signals.received).name
-                print(f"\n{name}: checkpoint at step {step} written; continue with geo-train --resume {run.path}", file=sys.stderr)
+                how = (f"train(TrainConfig(resume={str(run.path)!r}, dataset=<the same Transitions>))" if in_memory
+                       else f"geo-train --resume {run.path}")
+                message = f"{name}: checkpoint at step {step} written; continue with {how}"
+                if signals.received == signal.SIGINT:  # Python callers get a KeyboardInterrupt; geo-train exits 130
+                    raise RunInterrupted(message, run.path, step)
+                print(f"\n{message}", file=sys.stderr)
                 raise SystemExit(128 + signals.received)
     finally:
         bar.close()
         if evaluator is not None and hasattr(evaluator, "close"):
             evaluator.close()
     return run.path
+
+
+class _CallableModule(types.ModuleType):
+    """`from trainer import train` is this module (a package's attribute named like a submodule is the
+    submodule once it is imported), so calling the module calls train(): the package re-exports the function
+    without shadowing `import trainer.train as m`, mock.patch("trainer.train.X") or pickled TrainConfigs."""
+
+    def __call__(self, config: TrainConfig) -> Path:
+        return train(config)
+
+
+sys.modules[__name__].__class__ = _CallableModule

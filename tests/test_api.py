@@ -1,0 +1,114 @@
+"""The Python API (docs/api.md): the re-exports, lazy imports, in-memory datasets, KeyboardInterrupt."""
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from geo_data import Transitions, UserError
+from trainer import RunInterrupted, TrainConfig, train
+from trainer.replay import DeviceReplay
+
+DOCS = Path(__file__).resolve().parent.parent / "docs" / "api.md"
+pytestmark = pytest.mark.filterwarnings("ignore:`torch.jit.load` is deprecated:DeprecationWarning")
+
+
+def toy(n: int = 600, seed: int = 0) -> Transitions:
+    rng = np.random.default_rng(seed)
+    obs = rng.normal(size=(n, 3)).astype(np.float32)
+    actions = np.tanh(obs[:, :1]).astype(np.float32)
+    return Transitions(observations=obs, actions=actions, rewards=obs[:, 0], next_observations=obs[::-1].copy(),
+                       terminals=np.zeros(n, bool), episode_ends=np.arange(n) % 50 == 49, name="toy")  # fmt: skip
+
+
+def test_the_docs_example_runs(tmp_path, monkeypatch):
+    blocks = re.findall(r"```python\n(.*?)```", DOCS.read_text(), re.S)
+    assert len(blocks) == 1
+    monkeypatch.chdir(tmp_path)
+    threads = torch.get_num_threads()
+    try:
+        exec(compile(blocks[0], str(DOCS), "exec"), {"__name__": "docs_api"})
+    finally:
+        torch.set_num_threads(threads)  # FAISS sets OpenMP's (shared) thread count
+    config = json.loads((tmp_path / "runs" / "toy" / "config.json").read_text())
+    assert config["train"]["dataset"] is None and config["dataset"]["in_memory"]
+    assert (tmp_path / "toy-policy.pt").is_file()
+
+
+def test_the_package_names_are_lazy_and_the_clis_do_not_import_torch():
+    import geo_data
+    import penalty_builder
+    import trainer
+    from geo_data.registry import load_dataset
+    from geo_data.table import read_table
+    from penalty_builder.build import build_penalties, build_table
+    from trainer.policy import load_policy
+    import trainer.train as train_module
+
+    assert (geo_data.load_dataset, geo_data.read_table) == (load_dataset, read_table)
+    assert (penalty_builder.build_penalties, penalty_builder.build_table) == (build_penalties, build_table)
+    assert trainer.load_policy is load_policy and trainer.TrainConfig is train_module.TrainConfig
+    assert trainer.train is train_module and callable(trainer.train)  # the module, callable: train(config)
+    assert {"load_dataset", "read_table"} <= set(dir(geo_data)) and "load_policy" in dir(trainer)
+    code = ("import sys, geo_data, geo_data.cli, penalty_builder, trainer\n"
+            "print(sorted(m for m in ('torch', 'faiss') if m in sys.modules))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                          env={**os.environ, "OMP_NUM_THREADS": "1"})  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "[]"
+
+
+def test_an_in_memory_dataset_trains_is_recorded_and_resumes_with_the_same_data(tmp_path, monkeypatch):
+    data, run = toy(), tmp_path / "run"
+    common = dict(algo="bc", env="none", steps=6, log_every=2, out=str(run), progress=False)
+    calls = {"n": 0}
+    original = DeviceReplay.sample
+
+    def sample(self, *args, **kwargs):  # Ctrl-C during step 3
+        calls["n"] += 1
+        if calls["n"] == 3:
+            os.kill(os.getpid(), signal.SIGINT)
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(DeviceReplay, "sample", sample)
+    with pytest.raises(KeyboardInterrupt) as stop:  # not SystemExit: a notebook's interrupt, with a checkpoint
+        train(TrainConfig(dataset=data, **common))
+    assert isinstance(stop.value, RunInterrupted) and stop.value.step == 3 and stop.value.run_dir == run
+    assert "resume=" in str(stop.value) and "the same Transitions" in str(stop.value)  # not geo-train --resume: no file
+    assert (run / "checkpoints" / "step_3.pt").is_file()
+    monkeypatch.undo()
+    config = json.loads((run / "config.json").read_text())
+    assert config["train"]["dataset"] is None
+    assert config["dataset"]["in_memory"] and config["dataset"]["where"] == "toy"
+    assert config["dataset"]["fingerprint"] == data.fingerprint
+    assert json.loads((run / "summary.json").read_text())["dataset"] == "toy"
+    with pytest.raises(UserError, match="in memory"):
+        train(TrainConfig(resume=str(run), progress=False))
+    with pytest.raises(UserError, match="fingerprint"):
+        train(TrainConfig(resume=str(run), dataset=toy(seed=1), progress=False))
+    assert train(TrainConfig(resume=str(run), dataset=data, progress=False)) == run
+    assert json.loads((run / "summary.json").read_text())["finished"]
+
+
+def test_a_discrete_policy_acts_with_indices(tmp_path):
+    from trainer import load_policy
+
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(400, 3)).astype(np.float32)
+    data = Transitions(observations=obs, actions=(obs[:, 0] > 0).astype(np.int64) + 2 * (obs[:, 1] > 0),
+                       rewards=np.zeros(400), next_observations=obs, terminals=np.zeros(400, bool),
+                       episode_ends=np.arange(400) % 40 == 39, name="toy-discrete", action_kind="discrete", n_actions=4)  # fmt: skip
+    run = train(TrainConfig(dataset=data, algo="bc", env="none", steps=30, seeds=(3, 4), out=str(tmp_path / "run"), progress=False))
+    policy = load_policy(run, seed=4)
+    actions = policy(obs[:10])
+    assert actions.shape == (10,) and actions.dtype == np.int64 and policy(obs[0]).shape == ()
+    out = policy.export(tmp_path / "p.pt")
+    np.testing.assert_array_equal(torch.jit.load(str(out))(torch.from_numpy(obs[:10])).numpy(), actions)

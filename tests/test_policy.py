@@ -1,0 +1,125 @@
+"""load_policy and geo-export: a trained run's policy acts outside the trainer as the run's evaluation did."""
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+from geo_data.errors import UserError
+from geo_data.registry import load_dataset
+from test_geo_train import TINY, collect_hopper
+from trainer.cli import export_main
+from trainer.policy import load_policy
+from trainer.replay import DeviceReplay
+from trainer.train import TrainConfig, train
+
+torch.set_num_threads(1)
+pytestmark = pytest.mark.filterwarnings("ignore:`torch.jit.load` is deprecated:DeprecationWarning")
+EPISODES, MAX_STEPS, SEEDS = 2, 120, (0, 1)
+
+
+@pytest.fixture(scope="module")
+def hopper_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("policy")
+    data = collect_hopper(root / "hopper-collected.hdf5", 2000)
+    tiny = root / "tiny.toml"
+    tiny.write_text(TINY)
+    run = train(TrainConfig(
+        dataset=str(data), algo="iql", env="Hopper-v5", steps=150, seeds=SEEDS, eval_every=150, eval_episodes=EPISODES,
+        eval_max_steps=MAX_STEPS, log_every=50, config=str(tiny), out=str(root / "run"), progress=False,
+    ))  # fmt: skip
+    return data, run
+
+
+def final_returns(run) -> dict[int, float]:
+    with (run / "metrics.csv").open() as f:
+        rows = [r for r in csv.DictReader(f) if r["phase"] == "eval" and r["metric"] == "return"]
+    last = max(int(r["step"]) for r in rows)
+    return {int(r["seed"]): float(r["value"]) for r in rows if int(r["step"]) == last}
+
+
+def rollout(act, seed: int) -> float:
+    """The evaluator's protocol (trainer/evaluation.py): env e of seed s reset with 1000·s + e, mean return."""
+    envs = gym.vector.SyncVectorEnv([lambda: gym.make("Hopper-v5", max_episode_steps=MAX_STEPS) for _ in range(EPISODES)])
+    obs, _ = envs.reset(seed=[1000 * seed + e for e in range(EPISODES)])
+    returns, active = np.zeros(EPISODES), np.ones(EPISODES, dtype=bool)
+    while active.any():
+        obs, reward, terminated, truncated, _ = envs.step(act(obs))
+        returns += np.where(active, reward, 0.0)
+        active &= ~(terminated | truncated)
+    envs.close()
+    return float(returns.mean())
+
+
+def test_config_json_saves_the_state_normalisation(hopper_run):
+    data, run = hopper_run
+    saved = json.loads((run / "config.json").read_text())["state_normalisation"]
+    replay = DeviceReplay(load_dataset(str(data)), "cpu")
+    np.testing.assert_array_equal(np.float32(saved["mean"]), replay.obs_mean)  # exactly: float32 → JSON → float32
+    np.testing.assert_array_equal(np.float32(saved["std"]), replay.obs_std)
+    assert saved["std_eps"] == 1e-3 and saved["fitted_on"] == "all rows"
+
+
+def test_load_policy_and_the_torchscript_export_reproduce_the_runs_evaluation(hopper_run, tmp_path):
+    _, run = hopper_run
+    expected = final_returns(run)
+    assert set(expected) == set(SEEDS)
+    for seed in SEEDS:
+        policy = load_policy(run, seed)
+        assert policy.step == 150 and policy.member == SEEDS.index(seed)
+        assert rollout(policy, seed) == expected[seed]  # the same actions, to the bit
+        out = tmp_path / f"seed{seed}.pt"
+        result = CliRunner().invoke(export_main, [str(run), "--seed", str(seed), "--format", "torchscript", "--out", str(out)])
+        assert result.exit_code == 0, result.output
+        scripted = torch.jit.load(str(out))
+        assert rollout(lambda obs: scripted(torch.from_numpy(obs)).numpy(), seed) == expected[seed]
+        rng = np.random.default_rng(seed)
+        for m in (1, 7):  # any batch size, float32 and float64 observations
+            obs = rng.normal(size=(m, policy.obs_dim))
+            for x in (obs, obs.astype(np.float32)):
+                np.testing.assert_array_equal(scripted(torch.from_numpy(x)).numpy(), policy(x))
+        single = policy(obs[0])
+        assert single.shape == (3,) and single.dtype == np.float32
+        np.testing.assert_array_equal(single, policy(obs[:1])[0])
+    # A run from before config.json held the normalisation: refitted on its dataset, the same policy.
+    config = json.loads((run / "config.json").read_text())
+    old = tmp_path / "old-run"
+    (old / "checkpoints").mkdir(parents=True)
+    (old / "checkpoints" / "latest.pt").write_bytes((run / "checkpoints" / "latest.pt").read_bytes())
+    del config["state_normalisation"]
+    (old / "config.json").write_text(json.dumps(config))
+    obs = np.random.default_rng(5).normal(size=(4, 11))
+    np.testing.assert_array_equal(load_policy(old, 1)(obs), load_policy(run, 1)(obs))
+
+
+def test_the_export_runs_without_this_package(hopper_run, tmp_path):
+    _, run = hopper_run
+    out = tmp_path / "policy.pt"
+    load_policy(run, 0).export(out)
+    blocked = "import sys\nfor m in ('trainer', 'geo_data', 'penalty_builder'): sys.modules[m] = None\n"
+    code = blocked + f"import torch\nprint(tuple(torch.jit.load({str(out)!r})(torch.zeros(5, 11)).shape))\n"
+    proc = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120,
+                          env={**os.environ, "OMP_NUM_THREADS": "1"})  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "(5, 3)"
+
+
+def test_bad_seeds_and_runs_are_one_error_line(hopper_run, tmp_path):
+    _, run = hopper_run
+    with pytest.raises(UserError, match="no seed 7"):
+        load_policy(run, 7)
+    with pytest.raises(UserError, match="pick one with seed="):
+        load_policy(run)
+    for args in ([str(run), "--seed", "7", "--out", str(tmp_path / "p.pt")], [str(tmp_path), "--out", str(tmp_path / "p.pt")]):
+        result = CliRunner().invoke(export_main, args)
+        lines = [line for line in result.output.splitlines() if line.strip()]
+        assert result.exit_code == 2 and len(lines) == 1 and lines[0].startswith("error: "), result.output
+    assert not (tmp_path / "p.pt").exists()
