@@ -1,11 +1,12 @@
 """Does bf16 train like fp32? Two runs that differ only in --precision, compared seed set against seed set.
 
-    python bench/compare_precision.py FP32_RUN BF16_RUN [--out DIR]
+    python bench/compare_precision.py FP32_RUN BF16_RUN [--step N] [--out DIR]
 
-Prints, per precision: the final and best score (IQM and mean with 95% bootstrap CIs over seeds),
-the mean Q at the end of training, and the bootstrap CI of each bf16 − fp32 difference; writes
-`precision.csv` and `precision_curves.png` (IQM learning curves with bootstrap bands) under --out.
-"Within seed noise" means every difference's CI contains 0.
+Compares the runs at evaluation step N (default: the last evaluation both have reached, so
+unfinished runs compare too: both follow the same schedule). Prints, per precision: the score at N
+and the best score up to N (IQM with 95% bootstrap CIs over seeds), the mean Q logged at N, and
+the bootstrap CI of each bf16 − fp32 difference; writes `precision.csv` and `precision_curves.png`
+(IQM learning curves with bootstrap bands) under --out. "Within seed noise": the CI contains 0.
 """
 from __future__ import annotations
 
@@ -20,15 +21,22 @@ from trainer import stats
 from trainer.report import csv_text, load_run
 
 
-def last_train_value(run, metric: str) -> np.ndarray:
-    steps, values = run.curve(metric, phase="train")
-    return values[-1]
+def at_step(run, metric: str, step: int, phase: str) -> np.ndarray:
+    """Per-seed value of `metric` logged at `step` (train metrics: the last log at or before it)."""
+    steps, values = run.curve(metric, phase=phase)
+    return values[np.flatnonzero(steps <= step)[-1]]
+
+
+def best_until(run, step: int) -> np.ndarray:
+    steps, values = run.curve("score")
+    return values[steps <= step].max(axis=0)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("fp32", type=Path, help="the fp32 run directory")
     parser.add_argument("bf16", type=Path, help="the bf16 run directory (same data, algorithm, seeds and budget)")
+    parser.add_argument("--step", type=int, help="the evaluation step to compare at (default: the last both reached)")
     parser.add_argument("--out", type=Path, default=Path("artifacts/precision"), help="where the CSV and figure go")
     args = parser.parse_args()
     runs = {"fp32": load_run(args.fp32), "bf16": load_run(args.bf16)}
@@ -40,13 +48,14 @@ def main() -> None:
     if any(runs["fp32"].summary.get(k) != runs["bf16"].summary.get(k) for k in keys):
         raise SystemExit(f"the runs differ in more than precision: {[{k: r.summary.get(k) for k in keys} for r in runs.values()]}")
 
+    step = args.step or min(int(r.curve("score")[0][-1]) for r in runs.values())
     quantities = {
-        "final score": {p: np.asarray(r.stat("score").per_seed) for p, r in runs.items()},
-        "best score": {p: np.asarray(r.stat("score_best").per_seed) for p, r in runs.items()},
-        "final mean Q": {p: last_train_value(r, "q_mean") for p, r in runs.items()},
+        "score": {p: at_step(r, "score", step, "eval") for p, r in runs.items()},
+        "best score": {p: best_until(r, step) for p, r in runs.items()},
+        "mean Q": {p: at_step(r, "q_mean", step, "train") for p, r in runs.items()},
     }
     s = runs["fp32"].summary
-    print(f"{s['algo']} on {s['dataset']}: {s['steps']:,} steps × {len(s['seeds'])} seeds, fp32 vs bf16")
+    print(f"{s['algo']} on {s['dataset']}, {len(s['seeds'])} seeds, fp32 vs bf16 at step {step:,} of a {s['steps']:,}-step schedule")
     rows = []
     for name, values in quantities.items():
         est = stats.interval_estimates(values)
@@ -54,10 +63,10 @@ def main() -> None:
         within = delta.low <= 0 <= delta.high
         print(f"  {name:<13} fp32 IQM {est['fp32']['iqm']}  bf16 IQM {est['bf16']['iqm']}  "
               f"bf16 − fp32 {delta}  {'within seed noise' if within else 'BEYOND seed noise'}")
-        rows.append([name, *(round(getattr(est[p]['iqm'], a), 4) for p in ("fp32", "bf16") for a in ("point", "low", "high")),
+        rows.append([step, name, *(round(getattr(est[p]['iqm'], a), 4) for p in ("fp32", "bf16") for a in ("point", "low", "high")),
                      round(delta.point, 4), round(delta.low, 4), round(delta.high, 4), within])
     args.out.mkdir(parents=True, exist_ok=True)
-    columns = ["quantity", "fp32_iqm", "fp32_low", "fp32_high", "bf16_iqm", "bf16_low", "bf16_high",
+    columns = ["step", "quantity", "fp32_iqm", "fp32_low", "fp32_high", "bf16_iqm", "bf16_low", "bf16_high",
                "delta", "delta_low", "delta_high", "within_noise"]
     (args.out / "precision.csv").write_text(csv_text(columns, rows))
 
@@ -66,7 +75,7 @@ def main() -> None:
     for (precision, run), color in zip(runs.items(), ("tab:blue", "tab:red")):
         steps, values = run.curve("score")
         iqm, low, high = stats.curve_bands(values)
-        ax.plot(steps, iqm, color=color, label=precision)
+        ax.plot(steps, iqm, color=color, label=precision, marker="o")
         ax.fill_between(steps, low, high, color=color, alpha=0.2)
     ax.set_title(f"{s['algo']} on {s['dataset']}, {len(s['seeds'])} seeds: IQM, 95% bootstrap band", fontsize=9)
     ax.set_xlabel("gradient steps")
