@@ -4,10 +4,17 @@ no local datasets, this provider lists nothing and never fails: Minari is an ext
 
 Each episode's T+1 observations give T transitions (s_t, s_{t+1}); terminations are the
 non-bootstrapping terminals and every episode's last step is an episode end (truncated or not).
+
+What the dataset says about itself goes into the Transitions: `env_id` is its env spec's id (the env
+the data came from), `metadata["env_id"]` the env to evaluate in (its eval env spec, else that env),
+which geo-train uses when no --env is given, and `metadata["ref_min_score"]`, `["ref_max_score"]` its
+reference returns, which the normalised score then uses instead of D4RL's.
 """
 from __future__ import annotations
 
 import importlib
+import json
+import math
 from typing import Any
 
 import numpy as np
@@ -36,9 +43,48 @@ def datasets() -> list[DatasetInfo]:
                         description=f"Minari {dataset_id} (local)") for dataset_id in ids]
 
 
-def _env_id(dataset: Any) -> str | None:
-    spec = getattr(dataset, "env_spec", None) or getattr(getattr(dataset, "spec", None), "env_spec", None)
-    return getattr(spec, "id", None)
+def _spec_id(spec: Any) -> str | None:
+    """An EnvSpec's id; Minari's metadata holds specs as JSON strings (EnvSpec.to_json())."""
+    if isinstance(spec, str):
+        try:
+            spec = json.loads(spec)
+        except ValueError:
+            return spec or None
+    if isinstance(spec, dict):
+        spec = spec.get("id")
+        return spec if isinstance(spec, str) and spec else None
+    found = getattr(spec, "id", None)
+    return found if isinstance(found, str) and found else None
+
+
+def _metadata(dataset: Any) -> dict:
+    storage = getattr(dataset, "storage", None)
+    meta = getattr(storage, "metadata", None)
+    return dict(meta) if isinstance(meta, dict) else {}
+
+
+def _env_id(dataset: Any, key: str = "env_spec") -> str | None:
+    """The dataset's `key` env spec's id (env_spec or eval_env_spec): the dataset's attribute, its spec's, its metadata's."""
+    for spec in (getattr(dataset, key, None), getattr(getattr(dataset, "spec", None), key, None), _metadata(dataset).get(key)):
+        if (found := _spec_id(spec)) is not None:
+            return found
+    return None
+
+
+def _reference_scores(dataset: Any) -> dict:
+    """ref_min_score / ref_max_score, when the dataset has both as finite numbers."""
+    meta = _metadata(dataset)
+    spec = getattr(dataset, "spec", None)
+    found = {}
+    for key in ("ref_min_score", "ref_max_score"):
+        value = meta.get(key, getattr(spec, key, None))
+        try:
+            value = float(np.asarray(value).reshape(-1)[0]) if value is not None else None
+        except (TypeError, ValueError, IndexError):
+            value = None
+        if value is not None and math.isfinite(value):
+            found[key] = value
+    return found if len(found) == 2 else {}
 
 
 def load(dataset_id: str) -> Transitions:
@@ -60,6 +106,11 @@ def load(dataset_id: str) -> Transitions:
     ends = np.concatenate([np.arange(len(ep.rewards)) == len(ep.rewards) - 1 for ep in episodes])
     space = getattr(dataset, "action_space", None)
     discrete = hasattr(space, "n")
+    env_id = _env_id(dataset)
+    eval_env_id = _env_id(dataset, "eval_env_spec") or env_id
+    metadata = {"minari_total_episodes": len(episodes), **_reference_scores(dataset)}
+    if eval_env_id is not None:
+        metadata["env_id"] = eval_env_id  # the evaluation env geo-train defaults to (trainer/train.py make_evaluator)
     return Transitions(
         observations=obs.reshape(len(obs), -1),
         actions=np.concatenate([ep.actions for ep in episodes]),
@@ -68,10 +119,10 @@ def load(dataset_id: str) -> Transitions:
         terminals=np.concatenate([ep.terminations for ep in episodes]),
         episode_ends=ends,
         name=dataset_id,
-        env_id=_env_id(dataset),
+        env_id=env_id,
         action_kind=DISCRETE if discrete else CONTINUOUS,
         n_actions=int(space.n) if discrete else None,
         action_encoding="index" if discrete else "raw",
-        metadata={"minari_total_episodes": len(episodes)},
+        metadata=metadata,
         source=f"minari:{dataset_id}",
     )

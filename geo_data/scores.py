@@ -27,9 +27,21 @@ def task_family(name: str | None) -> str | None:
     return head if head in REFERENCE_SCORES else None
 
 
-def normalized_score(family: str, returns: np.ndarray | float) -> np.ndarray:
-    """100 · (R − random) / (expert − random)."""
-    low, high = REFERENCE_SCORES[family]
+def dataset_reference_scores(metadata: dict | None) -> tuple[float, float] | None:
+    """A dataset's own (random, expert) returns: Minari's ref_min_score / ref_max_score, when it has both
+    (finite, max > min); else None."""
+    meta = metadata or {}
+    try:
+        low, high = float(np.asarray(meta["ref_min_score"])), float(np.asarray(meta["ref_max_score"]))
+    except (KeyError, TypeError, ValueError):
+        return None
+    return (low, high) if np.isfinite(low) and np.isfinite(high) and high > low else None
+
+
+def normalized_score(family: str | None, returns: np.ndarray | float, reference: tuple[float, float] | None = None) -> np.ndarray:
+    """100 · (R − random) / (expert − random): `reference` (a dataset's own, e.g. Minari's) when given,
+    else D4RL's for the family."""
+    low, high = reference if reference is not None else REFERENCE_SCORES[family]
     return 100.0 * (np.asarray(returns, dtype=np.float64) - low) / (high - low)
 
 

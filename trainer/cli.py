@@ -12,7 +12,7 @@ from geo_data.errors import UserError, cli_errors
 from trainer.algos import NAMES
 from trainer.nets import PRECISIONS
 from geo_data.threads import threads_option
-from trainer.train import RunInterrupted, TrainConfig, train
+from trainer.train import LOGGERS, RunInterrupted, TrainConfig, describe_config, train
 
 FROM_TASK = "(default: configs/<task>.toml, else CORL's)"
 
@@ -25,6 +25,13 @@ def _seeds(ctx, param, value: str) -> tuple[int, ...]:
     if not seeds:
         raise click.BadParameter("give at least one seed")
     return seeds
+
+
+def _loggers(ctx, param, value: str) -> tuple[str, ...]:
+    names = [n.strip() for n in value.split(",") if n.strip()]
+    if bad := [n for n in names if n not in LOGGERS]:
+        raise click.BadParameter(f"{value!r}: unknown {', '.join(bad)} (expected a comma-separated list of {', '.join(LOGGERS)})")
+    return tuple(dict.fromkeys(["csv", *names]))
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"], "show_default": True})
@@ -46,12 +53,16 @@ def _seeds(ctx, param, value: str) -> tuple[int, ...]:
 @click.option("--checkpoint-every", type=int, default=TrainConfig.checkpoint_every, help="Write checkpoints/step_<N>.pt every N steps (and at the end).")
 @click.option("--log-every", type=int, default=TrainConfig.log_every, help="Append training metrics to metrics.csv every N steps.")
 @click.option("--config", "config_file", type=click.Path(dir_okay=False), help="A TOML file layered over configs/<task>.toml ([common], [iql], [geo-iql], [bc], [cql]).")
+@click.option("--set", "overrides", multiple=True, metavar="SECTION.KEY=VALUE", help="Override one setting or hyperparameter, layered last over configs/<task>.toml and --config; repeatable, VALUE a TOML value: --set iql.beta=5 --set common.batch_size=128 --set iql.hidden=[64,64].")
+@click.option("--print-config", is_flag=True, help="Print the resolved settings and hyperparameters with the file or flag each came from, then exit without training.")
+@click.option("--logger", default="csv", callback=_loggers, help="Comma-separated: csv (metrics.csv, always written) and tensorboard (DIR/tensorboard/seed_<s>/; pip install 'geo-pessimism[tensorboard]').")
+@click.option("--run-name", help="The default run directory's last component: artifacts/runs/<dataset>/<algo>/NAME/ instead of a timestamp.")
 @click.option("--progress/--no-progress", default=True, help="Show a progress bar (steps/s, ETA).")
 @click.option("--threads", callback=threads_option, help="torch CPU threads: a count, or 'auto' for the cores no other process is using now (default: 1 on a CPU: it cannot be slowed by other processes, and parallel runs use the other cores). Results are exact per thread count; a resumed run keeps its own unless given.")
 @click.option("--precision", type=click.Choice(PRECISIONS), default=TrainConfig.precision, help="fp32, or bf16: the matmuls between hidden layers on bfloat16 inputs with float32 accumulation (oneDNN; AMX CPUs), every tensor and the input and output layers float32. A resumed run keeps its own.")
 @click.pass_context
 @cli_errors
-def main(ctx: click.Context, config_file, **options) -> None:
+def main(ctx: click.Context, config_file, print_config, **options) -> None:
     """Train Geo-IQL (IQL on r' = c·(r − P[I]) from a geo-build table), or IQL, BC or CQL, every seed at once.
 
     \b
@@ -59,6 +70,7 @@ def main(ctx: click.Context, config_file, **options) -> None:
       geo-train --penalties artifacts/hopper-medium-replay-v2-k10-a0.3.parquet --seeds 0,1,2,3,4
       geo-train --dataset hopper-medium-replay-v2 --algo cql --steps 100000
       geo-train --resume artifacts/runs/hopper-medium-replay-v2/geo-iql/20260101-120000
+      geo-train --dataset hopper-medium-replay-v2 --set iql.beta=5 --run-name beta5 --print-config
     """
     if options["resume"]:
         given = [
@@ -67,8 +79,12 @@ def main(ctx: click.Context, config_file, **options) -> None:
             and ctx.get_parameter_source(name) == click.core.ParameterSource.COMMANDLINE
         ]  # fmt: skip
         if given or config_file:
-            flags = ", ".join("--" + n.replace("_", "-") for n in given + (["config"] if config_file else []))
+            opts = {p.name: p.opts[0] for p in ctx.command.params}
+            flags = ", ".join(dict.fromkeys(opts[n] for n in given + (["config_file"] if config_file else [])))
             raise UserError(f"--resume continues a run with its own config.json; drop {flags}")
+    if print_config:
+        click.echo(describe_config(TrainConfig(config=config_file, **options)))
+        return
     try:
         run_dir = train(TrainConfig(config=config_file, **options))
     except RunInterrupted as stop:  # train() raises it for Python callers; the command's contract is 128 + signal

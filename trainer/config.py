@@ -8,6 +8,12 @@ Within a file: `[common]`, then the algorithm's own sections (geo-iql reads `[iq
 A key is either a trainer setting (TRAINER_DEFAULTS) or a field of the algorithm's Config.
 `[common]` may hold keys meant for other algorithms (skipped); an algorithm's own section may not
 hold a key nobody knows (a typo must not pass silently).
+
+`--set SECTION.KEY=VALUE` (`overrides`) is layered last, over the files: VALUE is a TOML value
+(`5`, `true`, `[64, 64]`, `"text"`; a bare word is a string), checked by the same rules, and stricter
+for a flag: the section must be one this run reads and the key one it knows, even in `[common]`.
+A dedicated flag (`--batch-size`, `--steps`, ...) and `--set` of the same key is an error.
+`resolve` also says where each value came from (`sources`), for `--print-config` and config.json.
 """
 from __future__ import annotations
 
@@ -63,8 +69,10 @@ def _read(path: Path | Traversable) -> dict[str, dict[str, Any]]:
     return data
 
 
-def _coerce(path: Path, key: str, value: Any, default: Any) -> Any:
+def _coerce(path: Path | str, key: str, value: Any, default: Any) -> Any:
     if isinstance(default, tuple):
+        if not isinstance(value, (list, tuple)):
+            raise UserError(f"{path}: {key} must be a list, e.g. {list(default)}, got {value!r}")
         return tuple(value)
     if isinstance(default, bool) != isinstance(value, bool):
         raise UserError(f"{path}: {key} must be {type(default).__name__}, got {value!r}")
@@ -75,26 +83,87 @@ def _coerce(path: Path, key: str, value: Any, default: Any) -> Any:
     return value
 
 
-def layered(algo: str, algo_config: type, dataset: str, extra: str | Path | None = None, flags: dict | None = None):
-    """(algorithm Config instance, trainer settings dict, [files read, as absolute paths]) after every layer."""
+DEFAULT_SOURCE = "default"
+
+
+def parse_override(text: str) -> tuple[str, str, Any]:
+    """'iql.beta=5' → ('iql', 'beta', 5): SECTION.KEY=VALUE with VALUE a TOML value (a bare word: a string)."""
+    head, equals, raw = text.partition("=")
+    section, dot, key = head.strip().rpartition(".")
+    section, key, raw = section.strip(), key.strip(), raw.strip()
+    if not equals or not dot or not section or not key or not raw:
+        raise UserError(f"--set {text!r}: expected SECTION.KEY=VALUE, e.g. --set iql.beta=5 or --set common.batch_size=128")
+    try:
+        value = tomllib.loads(f"value = {raw}")["value"]
+    except tomllib.TOMLDecodeError:
+        value = raw  # a bare word, e.g. --set cql.name=foo
+    return section, key, value
+
+
+@dataclasses.dataclass
+class Resolved:
+    """Every layer applied: the algorithm's Config, the trainer settings, the files read (absolute paths),
+    and where each setting and hyperparameter came from ("default", "<file> [section]", "--set ...", "--flag")."""
+
+    algo_cfg: Any
+    settings: dict[str, Any]
+    files: list[str]
+    sources: dict[str, str]
+
+
+def resolve(algo: str, algo_config: type, dataset: str, extra: str | Path | None = None, flags: dict | None = None,
+            overrides: tuple[str, ...] | list[str] = ()) -> Resolved:
+    """Config defaults ← configs/<task>.toml ← `extra` (--config) ← `overrides` (--set) ← `flags` (never both)."""
     fields = {f.name: f for f in dataclasses.fields(algo_config)}
     algo_values = {name: getattr(algo_config(), name) for name in fields}
     settings = dict(TRAINER_DEFAULTS)
+    sources = {name: DEFAULT_SOURCE for name in (*settings, *algo_values)}
+
+    def put(where: str, key: str, value: Any) -> None:
+        if key in settings:
+            settings[key] = _coerce(where, key, value, TRAINER_DEFAULTS[key] if TRAINER_DEFAULTS[key] is not None else 0.0)
+        else:
+            algo_values[key] = _coerce(where, key, value, algo_values[key])
+
     files = [p for p in (task_file(dataset), Path(extra).expanduser().resolve() if extra else None) if p is not None]
     for path in files:
         data = _read(path)
         for section in ("common", *CONFIG_SECTIONS[algo]):
             for key, value in data.get(section, {}).items():
-                if key in settings:
-                    settings[key] = _coerce(path, key, value, TRAINER_DEFAULTS[key] if TRAINER_DEFAULTS[key] is not None else 0.0)
-                elif key in fields:
-                    algo_values[key] = _coerce(path, key, value, algo_values[key])
+                if key in settings or key in fields:
+                    put(path, key, value)
+                    sources[key] = f"{path} [{section}]"
                 elif section != "common":
                     raise UserError(f"{path}: [{section}] {key!r} is neither a trainer setting nor a {algo} hyperparameter")
+    known = ("common", *dict.fromkeys(s for sections in CONFIG_SECTIONS.values() for s in sections))
+    overridden: dict[str, str] = {}
+    for text in overrides:
+        section, key, value = parse_override(text)
+        where = f"--set {text}"
+        if section not in known:
+            raise UserError(f"{where}: no section [{section}] (known: {', '.join(known)})")
+        if section != "common" and section not in CONFIG_SECTIONS[algo]:
+            reads = ", ".join(f"[{s}]" for s in ("common", *CONFIG_SECTIONS[algo]))
+            raise UserError(f"{where}: a {algo} run does not read [{section}] (it reads {reads})")
+        if key not in settings and key not in fields:
+            raise UserError(f"{where}: [{section}] {key!r} is neither a trainer setting nor a {algo} hyperparameter")
+        put(where, key, value)
+        sources[key] = overridden[key] = where
     for key, value in (flags or {}).items():
         if value is not None:
+            flag = "--" + key.replace("_", "-")
+            if key in overridden:
+                raise UserError(f"{flag} and {overridden[key]} both set {key}; give one of them")
             settings[key] = value
-    return algo_config(**algo_values), settings, [str(p) for p in files]
+            sources[key] = flag
+    return Resolved(algo_config(**algo_values), settings, [str(p) for p in files], sources)
+
+
+def layered(algo: str, algo_config: type, dataset: str, extra: str | Path | None = None, flags: dict | None = None,
+            overrides: tuple[str, ...] | list[str] = ()):
+    """(algorithm Config instance, trainer settings dict, [files read, as absolute paths]) after every layer."""
+    r = resolve(algo, algo_config, dataset, extra, flags, overrides)
+    return r.algo_cfg, r.settings, r.files
 
 
 def from_dict(config_cls: type, values: dict) -> Any:

@@ -17,6 +17,8 @@ import torch
 
 from geo_data.scores import REFERENCE_SCORES, normalized_score, task_family
 
+MINARI_SCORE = "Minari normalised: 100·(R − ref_min_score)/(ref_max_score − ref_min_score), the dataset's own reference"
+
 # The OOD signal scores at most this many of each seed's visited (s, π(s)) pairs (a uniform subset).
 OOD_PAIRS_PER_SEED = 2000
 
@@ -32,6 +34,7 @@ class MujocoEvaluator:
         device,
         scorer=None,
         max_episode_steps: int | None = None,
+        reference_scores: tuple[float, float] | None = None,
     ):
         self.env_id = env_id
         self.family = task_family(env_id)
@@ -44,13 +47,20 @@ class MujocoEvaluator:
         kwargs = {} if max_episode_steps is None else {"max_episode_steps": int(max_episode_steps)}
         n = len(self.seeds) * self.episodes
         self.envs = gym.vector.SyncVectorEnv([lambda: gym.make(env_id, **kwargs) for _ in range(n)])
-        self.maximise = ("score",) if self.family else ("return",)
+        # A dataset's own reference returns (Minari's ref_min_score / ref_max_score) win over D4RL's for the family.
+        self.dataset_reference = None if reference_scores is None else (float(reference_scores[0]), float(reference_scores[1]))
+        self.scored = self.dataset_reference is not None or self.family is not None
+        self.maximise = ("score",) if self.scored else ("return",)
 
     def reference(self) -> dict:
         ref = {"env": self.env_id, "episodes_per_seed": self.episodes}
-        if self.family:
+        if self.dataset_reference is not None:
+            low, high = self.dataset_reference
+            ref.update({"score": MINARI_SCORE, "random": low, "expert": high, "source": "dataset"})
+        elif self.family:
             low, high = REFERENCE_SCORES[self.family]
-            ref.update({"score": "D4RL normalised: 100·(R − random)/(expert − random)", "random": low, "expert": high})
+            ref.update({"score": "D4RL normalised: 100·(R − random)/(expert − random)", "random": low, "expert": high,
+                        "source": "d4rl"})
         return ref
 
     @torch.no_grad()
@@ -76,8 +86,8 @@ class MujocoEvaluator:
             active &= ~(terminated | truncated)
         per_seed = returns.reshape(S, E)
         result = {"return": per_seed.mean(axis=1), "length": lengths.reshape(S, E).mean(axis=1).astype(np.float64)}
-        if self.family:
-            result["score"] = normalized_score(self.family, per_seed).mean(axis=1)
+        if self.scored:
+            result["score"] = normalized_score(self.family, per_seed, self.dataset_reference).mean(axis=1)
         if self.scorer is not None:
             result["ood_distance"] = self._ood(step, visited_obs, visited_actions, visited_seed)
         return result

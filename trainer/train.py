@@ -38,10 +38,11 @@ from tqdm import tqdm
 
 from geo_data.errors import UserError
 from geo_data.registry import load_dataset
+from geo_data.scores import dataset_reference_scores, evaluation_env
 from geo_data.table import PenaltyTable, read_meta, read_table
 from geo_data.transitions import DISCRETE, Transitions
 from trainer.algos import NAMES, algorithm_class
-from trainer.config import from_dict, layered
+from trainer.config import DEFAULT_SOURCE, from_dict, resolve
 from trainer.nets import PRECISIONS, fast_bf16, set_precision
 from trainer.replay import STATE_STD_EPS, DeviceReplay, rescaled_penalty, sample_generators
 from trainer.run import RunDir, default_run_dir
@@ -74,6 +75,12 @@ class TrainConfig:
     progress: bool = True
     threads: int | None = None  # torch CPU threads; None: one on a CPU (never oversubscribed). Results are exact per count.
     precision: str = "fp32"  # fp32 | bf16: the hidden layers' matmuls in oneDNN's bf16 mode (trainer/nets.py)
+    overrides: tuple[str, ...] = ()  # --set SECTION.KEY=VALUE, layered over configs/<task>.toml and `config`
+    logger: tuple[str, ...] = ("csv",)  # csv (metrics.csv, always) and optionally tensorboard (DIR/tensorboard/seed_<s>/)
+    run_name: str | None = None  # the default run directory's last component instead of a timestamp
+
+
+LOGGERS = ("csv", "tensorboard")
 
 
 def resolve_device(device: str) -> torch.device:
@@ -120,6 +127,73 @@ class Setup:
     device: torch.device
     reward_scale: float
     penalty: np.ndarray | None
+    sources: dict = dataclasses.field(default_factory=dict)  # setting/hyperparameter → the file or flag it came from
+
+
+def check_loggers(logger) -> tuple[str, ...]:
+    """("csv", ...): csv always first; tensorboard only when torch.utils.tensorboard imports."""
+    names = [logger] if isinstance(logger, str) else list(logger)
+    names = [n.strip() for name in names for n in name.split(",") if n.strip()]
+    if bad := [n for n in names if n not in LOGGERS]:
+        raise UserError(f"--logger {','.join(names)}: unknown {', '.join(bad)} (expected a comma-separated list of {', '.join(LOGGERS)})")
+    loggers = tuple(dict.fromkeys(["csv", *names]))
+    if "tensorboard" in loggers:
+        tensorboard_writer()
+    return loggers
+
+
+def tensorboard_writer():
+    """torch.utils.tensorboard.SummaryWriter, or the one-line error saying what to install."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        raise UserError("--logger tensorboard needs the tensorboard package: pip install 'geo-pessimism[tensorboard]'") from None
+    return SummaryWriter
+
+
+class _TensorBoard:
+    """One event folder per seed, DIR/tensorboard/seed_<s>/, tags `<phase>/<metric>`: TensorBoard overlays the
+    seeds of a run. A resume purges events after the checkpoint it starts from, as metrics.csv drops its rows."""
+
+    def __init__(self, folder: Path, seeds: list[int], purge_step: int | None):
+        writer = tensorboard_writer()
+        self.seeds = seeds
+        self.writers = [writer(log_dir=str(folder / f"seed_{s}"), purge_step=purge_step, flush_secs=10) for s in seeds]
+
+    def log(self, step: int, phase: str, values: dict) -> None:
+        for name, per_seed in values.items():
+            for w, value in zip(self.writers, np.asarray(per_seed, dtype=np.float64).reshape(-1)):
+                w.add_scalar(f"{phase}/{name}", float(value), step)
+        if phase == "eval":
+            for w in self.writers:
+                w.flush()
+
+    def close(self) -> None:
+        for w in self.writers:
+            w.close()
+
+
+def _check_run_name(name: str | None, out: str | None) -> None:
+    if name is None:
+        return
+    if out:
+        raise UserError("--run-name names the default run directory; with --out give the whole path instead")
+    if not name.strip() or name in (".", "..") or "/" in name or "\\" in name or name.startswith("."):
+        raise UserError(f"--run-name {name!r}: expected a plain folder name, e.g. beta5")
+
+
+def new_run_dir(dataset: str, algo: str, name: str | None) -> Path:
+    """RUNS_ROOT/<dataset>/<algo>/<timestamp> (trainer.run.default_run_dir), or .../<name> with --run-name;
+    created here (mkdir is atomic, so a name is never shared)."""
+    if name is None:
+        return default_run_dir(RUNS_ROOT, dataset, algo)
+    path = RUNS_ROOT / dataset / algo / name
+    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        path.mkdir()
+    except FileExistsError:
+        raise UserError(f"{path} exists already: pick another --run-name, or continue it with --resume {path}") from None
+    return path
 
 
 def prepare(cfg: TrainConfig, stored: dict | None = None) -> Setup:
@@ -141,9 +215,11 @@ def prepare(cfg: TrainConfig, stored: dict | None = None) -> Setup:
     cls = algorithm_class(transitions.action_kind, algo)
     if stored is None:
         flags = {"batch_size": cfg.batch_size, "lambda_base": cfg.lambda_base, "steps": cfg.steps, "eval_every": cfg.eval_every}
-        algo_cfg, settings, files = layered(algo, cls.Config, transitions.name, cfg.config, flags)
+        r = resolve(algo, cls.Config, transitions.name, cfg.config, flags, tuple(cfg.overrides))
+        algo_cfg, settings, files, sources = r.algo_cfg, r.settings, r.files, r.sources
     else:  # a resumed run keeps the hyperparameters it started with, whatever the files say now
         algo_cfg, settings, files = from_dict(cls.Config, stored["hyperparameters"]), stored["settings"], stored["config_files"]
+        sources = stored.get("config_sources") or {k: "config.json" for k in (*settings, *stored["hyperparameters"])}
     if settings["batch_size"] < 1:
         raise UserError(f"batch_size must be >= 1, got {settings['batch_size']}")
     penalty = None
@@ -165,6 +241,10 @@ def prepare(cfg: TrainConfig, stored: dict | None = None) -> Setup:
             raise UserError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(resolved, name)}")
     if not resolved.seeds or len(set(resolved.seeds)) != len(resolved.seeds):
         raise UserError(f"--seeds must be distinct integers, got {','.join(map(str, resolved.seeds))}")
+    resolved = dataclasses.replace(resolved, logger=check_loggers(resolved.logger),
+                                   overrides=tuple(resolved.overrides))  # fmt: skip
+    if stored is None:
+        _check_run_name(resolved.run_name, resolved.out)
     device = resolve_device(cfg.device)
     check_precision(resolved.precision, device)
     return Setup(
@@ -177,7 +257,38 @@ def prepare(cfg: TrainConfig, stored: dict | None = None) -> Setup:
         device=device,
         reward_scale=reward_scale(transitions, settings),
         penalty=penalty,
+        sources=sources,
     )
+
+
+def _value(value: Any) -> str:
+    if value is None:
+        return "none"
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, (tuple, list)):
+        return "[" + ", ".join(_value(v) for v in value) + "]"
+    return repr(value) if isinstance(value, str) else str(value)
+
+
+def describe_config(config: TrainConfig) -> str:
+    """`--print-config`: the run's resolved settings and hyperparameters, each with the file or flag it came
+    from (a resumed run: its config.json's), without training or writing anything."""
+    config, stored = _with_stored(config)
+    setup = prepare(config, stored)
+    cfg, t = setup.cfg, setup.transitions
+    settings = {**setup.settings, "steps": cfg.steps, "eval_every": cfg.eval_every}
+    hyper = dataclasses.asdict(setup.algo_cfg)
+    width = max(len(k) for k in (*settings, *hyper))
+    vwidth = max(len(_value(v)) for v in (*settings.values(), *hyper.values()))
+
+    def rows(values: dict) -> list[str]:
+        return [f"  {k:<{width}} = {_value(v):<{vwidth}}  # {setup.sources.get(k, DEFAULT_SOURCE)}" for k, v in values.items()]
+
+    head = f"{cfg.algo} on {t.name}" + (f" (resumed: {config.resume})" if config.resume else "")
+    files = [f"  {f}" for f in setup.config_files] or ["  (none: the algorithm's defaults)"]
+    return "\n".join([head, "config files:", *files, *(["overrides:", *(f"  --set {o}" for o in cfg.overrides)] if cfg.overrides else []),
+                      "settings:", *rows(settings), f"hyperparameters ({type(setup.algo_cfg).__module__}):", *rows(hyper)])
 
 
 def _manifold_scorer(table_path: str | None):
@@ -208,8 +319,10 @@ def make_evaluator(setup: Setup, obs_mean: np.ndarray, obs_std: np.ndarray):
     """The run's evaluator. A MuJoCo policy is scored in the env whose physics its data came from:
     `--env` when given; else the env the dataset file records (metadata/env_id: the local `*-gen`
     regenerations, collected on v5); else the dataset's own env id (for D4RL's `*-v2` files the v4 env
-    of their collection model, geo_data.scores.D4RL_ENV; a Minari dataset's env spec); else by name.
-    The id used is the summary's reference["env"]."""
+    of their collection model, geo_data.scores.D4RL_ENV; a Minari dataset's eval env spec, else its env spec,
+    geo_data/minari_store.py); else by name. The id used is the summary's reference["env"]. The normalised
+    score uses the dataset's own reference returns when it has them (Minari's ref_min_score / ref_max_score,
+    in its metadata), else D4RL's for the task family."""
     cfg, t = setup.cfg, setup.transitions
     if cfg.env == "none":
         return None
@@ -233,6 +346,7 @@ def make_evaluator(setup: Setup, obs_mean: np.ndarray, obs_std: np.ndarray):
             return MujocoEvaluator(
                 env_id, obs_mean, obs_std, list(cfg.seeds), cfg.eval_episodes, setup.device,
                 scorer=_manifold_scorer(cfg.penalties), max_episode_steps=cfg.eval_max_steps,
+                reference_scores=dataset_reference_scores(t.metadata),
             )  # fmt: skip
     except Exception as exc:  # gymnasium's errors for unknown ids / missing extras have no common base
         if isinstance(exc, UserError):
@@ -269,6 +383,8 @@ def run_config(setup: Setup, obs_mean: np.ndarray, obs_std: np.ndarray) -> dict:
         "hyperparameters": dataclasses.asdict(setup.algo_cfg),
         "settings": setup.settings,
         "config_files": setup.config_files,
+        "overrides": list(setup.cfg.overrides),  # --set, in order, layered over config_files
+        "config_sources": setup.sources,  # each setting and hyperparameter → the file or flag it came from
         "reward_scale": setup.reward_scale,
         "dataset": {
             "name": t.name, "where": t.where, "fingerprint": t.fingerprint, "transitions": len(t),
@@ -331,13 +447,7 @@ def train(config: TrainConfig) -> Path:
 
     The run directory is locked (trainer.run.RunLock) while this call writes it: a second process
     gets a UserError, not a shared metrics.csv."""
-    stored = None
-    if config.resume:
-        stored = RunDir(config.resume).read_config()
-        saved = from_dict(TrainConfig, stored["train"])
-        config = dataclasses.replace(saved, resume=config.resume, device=config.device, progress=config.progress,
-                                     threads=config.threads or saved.threads,
-                                     dataset=_resumed_dataset(config, stored, saved.dataset))
+    config, stored = _with_stored(config)
     # One thread unless asked: torch's default (every core) collapses when another process holds a core,
     # and parallel runs (trainer.reproduce --jobs) are how a CPU's cores are used.
     cpu = resolve_device(config.device).type == "cpu"
@@ -345,6 +455,17 @@ def train(config: TrainConfig) -> Path:
         if (warning := oversubscription(threads)) and cpu:
             print(f"warning: {warning}", file=sys.stderr)
         return _train(config, stored, held)  # `held`: the run directory's lock, released however the run ends
+
+
+def _with_stored(config: TrainConfig) -> tuple[TrainConfig, dict | None]:
+    """A resume's TrainConfig is the run's own (config.json), but for device, progress, threads and dataset."""
+    if not config.resume:
+        return config, None
+    stored = RunDir(config.resume).read_config()
+    saved = from_dict(TrainConfig, stored["train"])
+    return dataclasses.replace(saved, resume=config.resume, device=config.device, progress=config.progress,
+                               threads=config.threads or saved.threads,
+                               dataset=_resumed_dataset(config, stored, saved.dataset)), stored
 
 
 def _resumed_dataset(config: TrainConfig, stored: dict, saved: str | None):
@@ -369,7 +490,7 @@ def _train(config: TrainConfig, stored: dict | None, held: contextlib.ExitStack)
     # Locked before anything is written, until train() returns. default_run_dir makes a fresh folder; a new
     # run's folder is removed again if the run fails before writing to it.
     made = not config.resume and (not cfg.out or not Path(cfg.out).exists())
-    run = RunDir(config.resume or cfg.out or default_run_dir(RUNS_ROOT, t.name, cfg.algo))
+    run = RunDir(config.resume or cfg.out or new_run_dir(t.name, cfg.algo, cfg.run_name))
     held.enter_context(run.lock(remove_if_unused=made))
     replay = DeviceReplay(t, setup.device, penalty=setup.penalty, reward_scale=setup.reward_scale)
     seeds = list(cfg.seeds)
@@ -393,6 +514,14 @@ def _train(config: TrainConfig, stored: dict | None, held: contextlib.ExitStack)
         run.truncate_metrics(step)
     else:
         run.create(run_config(setup, replay.obs_mean, replay.obs_std))
+    tensorboard = _TensorBoard(run.path / "tensorboard", seeds, step + 1 if config.resume else None) if "tensorboard" in cfg.logger else None
+    if tensorboard is not None:
+        held.callback(tensorboard.close)
+
+    def log_metrics(at: int, phase: str, values: dict) -> None:
+        run.append_metrics(at, seeds, phase, values)  # metrics.csv: always
+        if tensorboard is not None:
+            tensorboard.log(at, phase, values)
 
     in_memory = isinstance(cfg.dataset, Transitions)
 
@@ -434,7 +563,7 @@ def _train(config: TrainConfig, stored: dict | None, held: contextlib.ExitStack)
                     train_time += time.perf_counter() - tick
                     rate = window_steps / (time.perf_counter() - window_start)
                     values["steps_per_s"] = np.full(len(seeds), rate)
-                    run.append_metrics(step, seeds, "train", values)
+                    log_metrics(step, "train", values)
                     # Checked only here, where the losses are on the CPU anyway. No checkpoint: it would save the NaN
                     # state; latest.pt stays the last periodic one.
                     if bad := next((k for k in losses if not np.isfinite(values[k]).all()), None):
@@ -449,7 +578,7 @@ def _train(config: TrainConfig, stored: dict | None, held: contextlib.ExitStack)
                 bar.update(1)
                 if evaluator is not None and (step % cfg.eval_every == 0 or step == cfg.steps):
                     results = evaluator.evaluate(algo, step)
-                    run.append_metrics(step, seeds, "eval", results)
+                    log_metrics(step, "eval", results)
                     if "score" in results:
                         bar.set_postfix(score=f"{float(np.mean(results['score'])):.1f}")
                     window_start, window_steps = time.perf_counter(), 0

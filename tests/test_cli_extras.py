@@ -1,0 +1,236 @@
+"""geo-train's --set / --print-config, --logger / --run-name, geo-plot, and Minari's own env and reference scores."""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import sys
+import types
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+from geo_data import UserError, minari_store
+from geo_data.registry import load_dataset
+from trainer import plot
+from trainer.algos import algorithm_class
+from trainer.cli import main
+from trainer.config import resolve
+from trainer.train import TrainConfig, train
+
+from test_geo_train import TINY, collect_hopper
+
+torch.set_num_threads(1)
+IQL = algorithm_class("continuous", "iql").Config
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("extras")
+    path = collect_hopper(root / "hopper-collected.hdf5", 600)
+    tiny = root / "tiny.toml"
+    tiny.write_text(TINY)
+    return path, tiny
+
+
+def invoke(*args):
+    return CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
+
+
+def one_error_line(result) -> str:
+    assert result.exit_code == 2, result.output
+    lines = [line for line in result.output.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: "), result.output
+    return lines[0]
+
+
+def base(data, *extra):
+    path, tiny = data
+    return ("--dataset", path, "--algo", "iql", "--env", "none", "--steps", 4, "--log-every", 2, "--config", tiny,
+            "--no-progress", *extra)  # fmt: skip
+
+
+# -- item 5: --set and --print-config ---------------------------------------------------------------------------
+
+
+def test_set_is_layered_last_recorded_and_kept_on_resume(data, tmp_path):
+    run = tmp_path / "run"
+    result = invoke(*base(data, "--set", "iql.beta=5", "--set", "common.batch_size=16", "--set", "iql.hidden=[16, 16]",
+                          "--out", run))  # fmt: skip
+    assert result.exit_code == 0, result.output
+    config = json.loads((run / "config.json").read_text())
+    assert config["hyperparameters"]["beta"] == 5.0 and config["hyperparameters"]["hidden"] == [16, 16]
+    assert config["settings"]["batch_size"] == 16  # over the --config file's 64
+    assert config["overrides"] == ["iql.beta=5", "common.batch_size=16", "iql.hidden=[16, 16]"]
+    assert config["train"]["overrides"] == config["overrides"]
+    assert config["config_sources"]["beta"] == "--set iql.beta=5"
+    assert config["config_sources"]["steps"] == "--steps"
+    assert config["config_sources"]["iql_tau"] == "default"
+    # A resume keeps them and refuses new ones, like other flags.
+    error = one_error_line(invoke("--resume", run, "--set", "iql.beta=1"))
+    assert "drop --set" in error
+    result = invoke("--resume", run, "--print-config")
+    assert result.exit_code == 0 and "--set iql.beta=5" in result.output, result.output
+
+
+@pytest.mark.parametrize("override, expect", [
+    ("iql.betta=5", "'betta' is neither a trainer setting nor a iql hyperparameter"),
+    ("common.bach_size=5", "'bach_size' is neither"),
+    ("iqll.beta=5", "no section [iqll]"),
+    ("cql.alpha=5", "a iql run does not read [cql]"),
+    ("iql.deterministic=1", "deterministic must be bool"),
+    ("iql.hidden=64", "hidden must be a list"),
+    ("iql.beta=high", "beta must be float"),
+    ("beta=5", "expected SECTION.KEY=VALUE"),
+    ("iql.beta=", "expected SECTION.KEY=VALUE"),
+])  # fmt: skip
+def test_set_mistakes_are_the_task_files_errors(override, expect):
+    with pytest.raises(UserError, match=expect.replace("[", r"\[").replace("]", r"\]")):
+        resolve("iql", IQL, "hopper-medium-replay-v2", overrides=(override,))
+
+
+def test_set_values_are_toml_and_a_flag_conflict_is_an_error():
+    r = resolve("geo-iql", IQL, "hopper-medium-replay-v2", overrides=("iql.deterministic=false", "geo-iql.lambda_base=1",
+                                                                      "iql.tau=1e-2"))  # fmt: skip
+    assert (r.algo_cfg.deterministic, r.settings["lambda_base"], r.algo_cfg.tau) == (False, 1.0, 0.01)
+    assert r.sources["tau"] == "--set iql.tau=1e-2" and r.sources["normalize_reward"].endswith("hopper-medium-replay.toml [iql]")
+    with pytest.raises(UserError, match="--batch-size and --set common.batch_size=8 both set batch_size"):
+        resolve("iql", IQL, "hopper-medium-replay-v2", flags={"batch_size": 32}, overrides=("common.batch_size=8",))
+
+
+def test_a_bad_set_is_one_error_line(data, tmp_path):
+    assert "betta" in one_error_line(invoke(*base(data, "--set", "iql.betta=5", "--out", tmp_path / "run")))
+    assert not (tmp_path / "run").exists()
+
+
+def test_print_config_names_each_source_and_trains_nothing(data, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    result = invoke(*base(data, "--set", "iql.beta=5", "--print-config"))
+    assert result.exit_code == 0, result.output
+    lines = result.output.splitlines()
+    assert lines[0] == "iql on hopper-collected"
+    line = {ln.split("=")[0].strip(): ln for ln in lines if " = " in ln}
+    assert line["beta"].split("#")[1].strip() == "--set iql.beta=5" and "= 5.0" in line["beta"]
+    assert line["hidden"].endswith(f"# {data[1]} [iql]") and "[32, 32]" in line["hidden"]
+    assert line["steps"].endswith("# --steps") and line["iql_tau"].endswith("# default")
+    assert not (tmp_path / "artifacts").exists()
+
+
+# -- item 4: --logger, --run-name, geo-plot ---------------------------------------------------------------------
+
+
+def test_run_name_names_the_default_run_directory(data, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert invoke(*base(data, "--run-name", "beta5")).exit_code == 0
+    run = tmp_path / "artifacts/runs/hopper-collected/iql/beta5"
+    assert (run / "config.json").is_file() and json.loads((run / "config.json").read_text())["train"]["run_name"] == "beta5"
+    assert "--run-name" in one_error_line(invoke(*base(data, "--run-name", "beta5")))  # taken: never shared
+    assert "plain folder name" in one_error_line(invoke(*base(data, "--run-name", "a/b")))
+    assert "--out" in one_error_line(invoke(*base(data, "--run-name", "x", "--out", tmp_path / "o")))
+
+
+def test_tensorboard_without_the_package_is_one_error_line(data, tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "tensorboard", None)  # import tensorboard → ImportError
+    monkeypatch.delitem(sys.modules, "torch.utils.tensorboard", raising=False)
+    error = one_error_line(invoke(*base(data, "--logger", "csv,tensorboard", "--out", tmp_path / "run")))
+    assert "geo-pessimism[tensorboard]" in error and not (tmp_path / "run").exists()
+    assert "unknown wandb" in CliRunner().invoke(main, ["--logger", "wandb"]).output
+
+
+def test_tensorboard_gets_what_metrics_csv_gets(data, tmp_path, monkeypatch):
+    import trainer.train as train_module
+
+    events = []
+
+    class Writer:  # torch.utils.tensorboard.SummaryWriter's calls, recorded
+        def __init__(self, log_dir, purge_step=None, flush_secs=120):
+            self.log_dir = Path(log_dir)
+            events.append(("open", self.log_dir.name, purge_step))
+
+        def add_scalar(self, tag, value, step):
+            events.append((self.log_dir.name, tag, step, value))
+
+        def flush(self):
+            pass
+
+        def close(self):
+            events.append(("close", self.log_dir.name, None))
+
+    monkeypatch.setattr(train_module, "tensorboard_writer", lambda: Writer)
+    run = tmp_path / "run"
+    assert invoke(*base(data, "--logger", "tensorboard", "--seeds", "0,3", "--out", run)).exit_code == 0
+    assert json.loads((run / "config.json").read_text())["train"]["logger"] == ["csv", "tensorboard"]
+    with (run / "metrics.csv").open() as f:
+        rows = {(f"seed_{r['seed']}", f"{r['phase']}/{r['metric']}", int(r["step"]), float(r["value"])) for r in csv.DictReader(f)}
+    scalars = {e for e in events if e[0].startswith("seed_")}
+    assert scalars == rows and len(rows) > 0
+    assert ("open", "seed_3", None) in events and ("close", "seed_3", None) in events
+
+
+def _fake_run(path: Path, curves: dict[int, list[float]], algo="iql") -> Path:
+    path.mkdir(parents=True)
+    (path / "config.json").write_text(json.dumps({"train": {"algo": algo}}))
+    with (path / "metrics.csv").open("w") as f:
+        f.write("step,seed,phase,metric,value\n")
+        for seed, values in curves.items():
+            for i, v in enumerate(values):
+                f.write(f"{100 * (i + 1)},{seed},eval,score,{v}\n{100 * (i + 1)},{seed},train,q_loss,1.0\n")
+    return path
+
+
+def test_geo_plot_draws_mean_and_band_over_seeds(tmp_path):
+    a = _fake_run(tmp_path / "a", {0: [1.0, 2.0, 3.0], 1: [3.0, 4.0, 5.0]})
+    b = _fake_run(tmp_path / "b", {0: [0.0, 1.0]}, algo="bc")
+    steps, values, seeds = plot.curve(a, "score")
+    mean, low, high = plot.band(values, "std")
+    np.testing.assert_allclose(mean, [2, 3, 4])
+    np.testing.assert_allclose(high - mean, np.std([1, 3], ddof=1))
+    assert list(steps) == [100, 200, 300] and seeds == [0, 1]
+    out = tmp_path / "fig.png"
+    result = CliRunner().invoke(plot.main, [str(a), str(b), "--metric", "score", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    result = CliRunner().invoke(plot.main, [str(a)])  # default: <first RUN>/score.png
+    assert result.exit_code == 0 and (a / "score.png").is_file()
+    result = CliRunner().invoke(plot.main, [str(a), "--metric", "scor"])
+    assert result.exit_code == 2 and "error: " in result.output and "score" in result.output
+    assert "not a geo-train run" in CliRunner().invoke(plot.main, [str(tmp_path / "nope")]).output
+
+
+# -- item 7: Minari's own env and reference scores --------------------------------------------------------------
+
+
+def test_minari_metadata_gives_the_eval_env_and_reference_scores(monkeypatch):
+    rng = np.random.default_rng(0)
+    episodes = [types.SimpleNamespace(observations=rng.normal(size=(5, 3)), actions=rng.normal(size=(4, 2)),
+                                      rewards=rng.normal(size=4), terminations=np.zeros(4, bool))]
+    metadata = {"env_spec": json.dumps({"id": "Hopper-v5"}), "eval_env_spec": json.dumps({"id": "Hopper-v4"}),
+                "ref_min_score": -20.0, "ref_max_score": np.float32(3000.0)}
+    dataset = types.SimpleNamespace(iterate_episodes=lambda: iter(episodes), action_space=types.SimpleNamespace(shape=(2,)),
+                                    storage=types.SimpleNamespace(metadata=metadata))
+    monkeypatch.setitem(sys.modules, "minari", types.SimpleNamespace(load_dataset=lambda name: dataset))
+    t = minari_store.load("mujoco/hopper/medium-v0")
+    assert t.env_id == "Hopper-v5" and t.metadata["env_id"] == "Hopper-v4"
+    assert (t.metadata["ref_min_score"], t.metadata["ref_max_score"]) == (-20.0, 3000.0)
+    metadata.pop("ref_max_score")
+    metadata.pop("eval_env_spec")
+    t = minari_store.load("mujoco/hopper/medium-v0")
+    assert "ref_min_score" not in t.metadata and t.metadata["env_id"] == "Hopper-v5"
+
+
+def test_a_minari_dataset_is_evaluated_in_its_env_with_its_reference_scores(data, tmp_path):
+    d4rl_style = load_dataset(str(data[0]))
+    low, high = 5.0, 500.0
+    t = dataclasses.replace(d4rl_style, name="mujoco/hopper/fake-v0", env_id="Hopper-v5", source="minari:fake",
+                            metadata={"env_id": "Hopper-v5", "ref_min_score": low, "ref_max_score": high})
+    run = train(TrainConfig(dataset=t, algo="bc", steps=4, log_every=2, eval_episodes=1, eval_max_steps=10,
+                            config=str(data[1]), progress=False, out=str(tmp_path / "run")))  # no env given
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["reference"]["env"] == "Hopper-v5" and summary["reference"]["source"] == "dataset"
+    assert (summary["reference"]["random"], summary["reference"]["expert"]) == (low, high)
+    ret = summary["metrics"]["return"]["per_seed"][0]
+    assert summary["metrics"]["score"]["per_seed"][0] == pytest.approx(100 * (ret - low) / (high - low))
+    assert "score_best" in summary["metrics"]

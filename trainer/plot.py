@@ -1,0 +1,106 @@
+"""`geo-plot`: one metric of geo-train runs by step, the mean over seeds with a band, from metrics.csv.
+
+    geo-plot artifacts/runs/hopper-medium-replay-v2/geo-iql/beta5 artifacts/runs/hopper-medium-replay-v2/iql/* --metric score
+
+Each run is one line (its mean over seeds at each step) and a shaded band (± the sample std over seeds,
+ddof 1, what papers mean by ± over seeds; `--band minmax` for the seeds' range, `none` for no band).
+Rows come from metrics.csv's eval phase (`--phase train` for losses). A run's label is its algo and folder name.
+"""
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import click
+import numpy as np
+
+from geo_data.errors import UserError, cli_errors
+
+BANDS = ("std", "minmax", "none")
+
+
+def curve(run: str | Path, metric: str, phase: str = "eval") -> tuple[np.ndarray, np.ndarray, list[int]]:
+    """(steps [T], values [T, S] (NaN where a seed has no row), seeds) of one run's metric."""
+    path = Path(run) / "metrics.csv"
+    if not path.is_file():
+        raise UserError(f"{run}: not a geo-train run directory (no metrics.csv)")
+    by: dict[int, dict[int, float]] = {}
+    names: set[str] = set()
+    with path.open(newline="") as f:
+        for row in csv.DictReader(f):
+            if row.get("phase") != phase:
+                continue
+            names.add(row["metric"])
+            if row["metric"] == metric:
+                by.setdefault(int(row["step"]), {})[int(row["seed"])] = float(row["value"])
+    if not by:
+        known = ", ".join(sorted(names)) or "none yet"
+        raise UserError(f"{run}: no {phase} rows of {metric!r} in metrics.csv ({phase} metrics: {known})")
+    steps = np.array(sorted(by))
+    seeds = sorted({s for values in by.values() for s in values})
+    values = np.array([[by[t].get(s, np.nan) for s in seeds] for t in steps], dtype=np.float64)
+    return steps, values, seeds
+
+
+def band(values: np.ndarray, kind: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(mean, low, high) per step over the seeds present."""
+    mean = np.nanmean(values, axis=1)
+    if kind == "minmax":
+        return mean, np.nanmin(values, axis=1), np.nanmax(values, axis=1)
+    if kind == "std":
+        counts = np.sum(~np.isnan(values), axis=1)
+        std = np.zeros_like(mean)
+        many = counts > 1
+        std[many] = np.nanstd(values[many], axis=1, ddof=1)
+        return mean, mean - std, mean + std
+    return mean, mean, mean
+
+
+def _label(run: Path) -> str:
+    try:
+        algo = json.loads((run / "config.json").read_text())["train"]["algo"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return run.name
+    return f"{algo} {run.name}"
+
+
+def plot_runs(runs: list[str | Path], metric: str = "score", out: str | Path | None = None, phase: str = "eval",
+              kind: str = "std") -> Path:
+    """Draw every run's mean ± band over seeds per step into one PNG; return its path."""
+    from geo_data.figures import pyplot, save_figure
+
+    if kind not in BANDS:
+        raise UserError(f"--band {kind!r}: expected one of {', '.join(BANDS)}")
+    curves = [(Path(run), *curve(run, metric, phase)) for run in runs]  # every run checked before drawing
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for run, steps, values, seeds in curves:
+        mean, low, high = band(values, kind)
+        (line,) = ax.plot(steps, mean, marker="o" if len(steps) < 30 else None, ms=3,
+                          label=f"{_label(run)} ({len(seeds)} seed{'s' if len(seeds) != 1 else ''})")
+        if kind != "none":
+            ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.2, linewidth=0)
+    what = {"std": "mean ± std over seeds", "minmax": "mean, min–max over seeds", "none": "mean over seeds"}[kind]
+    ax.set(xlabel="step", ylabel=metric, title=f"{metric} ({phase}): {what}")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    target = Path(out) if out else Path(runs[0]) / f"{metric}.png"
+    return save_figure(fig, target)
+
+
+@click.command(context_settings={"help_option_names": ["-h", "--help"], "show_default": True})
+@click.version_option(package_name="geo-pessimism", prog_name="geo-plot")
+@click.argument("runs", nargs=-1, required=True, type=click.Path(file_okay=False))
+@click.option("--metric", default="score", help="Which metric of metrics.csv (eval: score, return, length, ood_distance; sepsis: agreement, ...).")
+@click.option("--phase", type=click.Choice(("eval", "train")), default="eval", help="metrics.csv rows to read (train: losses).")
+@click.option("--band", "kind", type=click.Choice(BANDS), default="std", help="The shaded band: ± sample std over seeds, the seeds' min–max, or none.")
+@click.option("--out", type=click.Path(dir_okay=False), help="PNG to write (default: <first RUN>/<metric>.png).")
+@cli_errors
+def main(runs, metric, phase, kind, out) -> None:
+    """Plot METRIC of one or more geo-train run directories by step: each run's mean over seeds with a band."""
+    click.echo(plot_runs(list(runs), metric, out, phase, kind))
+
+
+if __name__ == "__main__":
+    main()
