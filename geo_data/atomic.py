@@ -1,29 +1,170 @@
-"""Every write is a temp file beside the target, renamed over it on success."""
+"""Every write is a temp file beside the target, renamed over it on success.
+
+Temp files are named `.<target name>.<pid>.<random>.tmp`. A writer killed hard (kill -9, power loss)
+leaves its temp file behind; the next write of the same target removes it: one whose pid no longer
+runs here, or, for a name without a pid (an older writer's), one untouched for STALE_TMP_AGE_S.
+
+Filesystem errors (a full or read-only disk, no permission, a parent that is a file) become one
+UserError naming the path (`write_error`); `check_writable` finds most of them before a long job.
+"""
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
+import re
 import tempfile
+import time
 from pathlib import Path
 from typing import Iterator
+
+from geo_data.errors import UserError
+
+STALE_TMP_AGE_S = 60.0
+
+_REASONS = {
+    errno.ENOSPC: "no space left on the device",
+    errno.EDQUOT: "disk quota exceeded",
+    errno.EROFS: "read-only file system",
+    errno.EACCES: "permission denied",
+    errno.EPERM: "permission denied",
+    errno.EFBIG: "file too large for the file system",
+    errno.EISDIR: "it is a folder",
+}
+
+
+def _file_ancestor(path: Path) -> Path | None:
+    """The first ancestor of `path` (or `path`'s own parent chain) that exists and is not a folder."""
+    for parent in reversed(Path(path).parents):
+        if parent.exists() and not parent.is_dir():
+            return parent
+    return None
+
+
+def reason(path: str | os.PathLike, exc: BaseException) -> str:
+    """A short, plain reason for a filesystem error while writing `path`."""
+    code = getattr(exc, "errno", None)
+    if code in (errno.ENOTDIR, errno.EEXIST) or isinstance(exc, (NotADirectoryError, FileExistsError)):
+        blocker = _file_ancestor(Path(path))
+        if blocker is not None:
+            return f"{blocker} is a file, not a folder"
+    if code in _REASONS:
+        return _REASONS[code]
+    return getattr(exc, "strerror", None) or (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+
+
+def write_error(path: str | os.PathLike, exc: BaseException, what: str = "") -> UserError:
+    """UserError: cannot write PATH (reason)[; what]."""
+    return UserError(f"cannot write {path} ({reason(path, exc)}){'; ' + what if what else ''}")
+
+
+def _pid_alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def clean_stale_temps(target: str | os.PathLike) -> list[Path]:
+    """Remove the temp files a killed writer of `target` left beside it (module docstring); the removed paths."""
+    target = Path(target)
+    pattern = re.compile(re.escape(f".{target.name}.") + r"(?:(\d+)\.)?[A-Za-z0-9_]+\.tmp")
+    removed = []
+    try:
+        candidates = list(target.parent.glob(f".{glob_escape(target.name)}.*.tmp"))
+    except OSError:
+        return removed
+    now = time.time()
+    for path in candidates:
+        match = pattern.fullmatch(path.name)
+        if match is None:
+            continue
+        pid = match.group(1)
+        try:
+            # A pid-named temp file: stale once its writer is gone. Without a pid (mkstemp's random part alone):
+            # stale once untouched for a minute (a live writer keeps touching it).
+            stale = not _pid_alive(int(pid)) if pid is not None else now - path.stat().st_mtime > STALE_TMP_AGE_S
+            if stale and path.is_file():
+                path.unlink()
+                removed.append(path)
+        except OSError:
+            continue
+    return removed
+
+
+def glob_escape(name: str) -> str:
+    return re.sub(r"([*?\[])", r"[\1]", name)
+
+
+def _ensure_folder(folder: Path, target: Path) -> None:
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise write_error(target, exc) from None
+    if not folder.is_dir():
+        raise UserError(f"cannot write {target} ({folder} is a file, not a folder)")
+
+
+def check_writable(target: str | os.PathLike, what: str = "", folder: bool = False) -> None:
+    """Raise a UserError now if `target` (a file; with folder=True, a folder to write files in) could not be
+    written later: a probe file is created and removed in its folder, or, where that folder does not exist
+    yet, in the nearest existing ancestor (nothing is created)."""
+    target = Path(target)
+    tail = f"; {what}" if what else ""
+    if not folder and target.is_dir():
+        raise UserError(f"cannot write {target} (it is a folder){tail}")
+    blocker = _file_ancestor(target / "x" if folder else target)
+    if blocker is not None:
+        raise UserError(f"cannot write {target} ({blocker} is a file, not a folder){tail}")
+    place = target if folder else target.parent
+    while not place.exists() and place != place.parent:
+        place = place.parent
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".geo-write-probe.", dir=place)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise write_error(target, exc, what) from None
 
 
 @contextlib.contextmanager
 def atomic_path(target: str | os.PathLike) -> Iterator[Path]:
-    """Yield a temp path in the target's folder; rename it onto `target` only if the block succeeds."""
+    """Yield a temp path in the target's folder; rename it onto `target` only if the block succeeds.
+
+    An OSError in the block or the rename (the writer's: disk full, read-only, ...) becomes a UserError naming
+    `target`; the temp file is removed and an earlier `target` is left as it was.
+    """
     target = Path(target)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    os.close(fd)
+    _ensure_folder(target.parent, target)
+    clean_stale_temps(target)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.{os.getpid()}.", suffix=".tmp", dir=target.parent)
+        os.close(fd)
+    except OSError as exc:
+        raise write_error(target, exc) from None
     tmp = Path(tmp)
     umask = os.umask(0)
     os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 would make every output private to its writer
     try:
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 would make every output private to its writer
         yield tmp
+        if target.is_dir():
+            raise IsADirectoryError(errno.EISDIR, "Is a directory", str(target))
         os.replace(tmp, target)
+    except UserError:
+        raise
+    except OSError as exc:
+        raise write_error(target, exc) from None
     finally:
-        tmp.unlink(missing_ok=True)
+        try:
+            tmp.unlink(missing_ok=True)
+        except OSError:
+            pass
 
 
 def write_text_atomic(target: str | os.PathLike, text: str) -> None:

@@ -58,13 +58,18 @@ def list_() -> None:
 
 @main.command()
 @click.argument("name")
+@click.option("--timeout", type=float, default=3600.0, metavar="SECONDS",
+              help="Give up when the whole download (connection included) takes longer than this.")
+@click.option("--stall-timeout", type=float, default=60.0, metavar="SECONDS",
+              help="Give up when no byte arrives for this long (connecting or mid-transfer).")
+@click.option("--progress/--no-progress", default=True, help="Show a progress bar (bytes, rate, ETA).")
 @cli_errors
-def fetch(name: str) -> None:
+def fetch(name: str, timeout: float, stall_timeout: float, progress: bool) -> None:
     """Download the D4RL file NAME (e.g. hopper-medium-replay-v2) into the local store."""
     from geo_data import d4rl
 
     try:
-        path = d4rl.download(name)
+        path = d4rl.download(name, timeout=timeout, stall_timeout=stall_timeout, progress=progress)
     except OSError as exc:  # network errors (urllib's URLError is an OSError) and disk errors
         raise UserError(f"could not download {name}: {exc}") from None
     click.echo(f"{name}: {path}")
@@ -124,6 +129,10 @@ def info(dataset: str, plot: str | None) -> None:
     from geo_data.registry import load_dataset
     from geo_data.scores import normalized_score, task_family
 
+    if plot:
+        from geo_data.atomic import check_writable
+
+        check_writable(plot, "no figure written")  # before loading the dataset
     data = load_dataset(dataset)
     scores = None
     returns = data.episode_returns()

@@ -16,7 +16,9 @@ and the row before becomes the episode's end. A terminal row's s' is never boots
 """
 from __future__ import annotations
 
+import http.client
 import os
+import time
 import urllib.error
 import urllib.request
 from pathlib import Path
@@ -26,7 +28,7 @@ import h5py
 import numpy as np
 from tqdm.auto import tqdm
 
-from geo_data.atomic import atomic_path
+from geo_data.atomic import atomic_path, write_error
 from geo_data.errors import UserError
 from geo_data.registry import DatasetInfo, store_dir
 from geo_data.scores import evaluation_env
@@ -36,7 +38,8 @@ AGENTS = ("hopper", "walker2d", "halfcheetah", "ant")
 KINDS = ("random", "medium", "expert", "medium-replay", "medium-expert", "full-replay")
 BASE_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco_v2/"
 REQUIRED_KEYS = ("observations", "actions", "rewards", "terminals")
-DOWNLOAD_TIMEOUT_S = 60
+DOWNLOAD_TIMEOUT_S = 3600.0  # the whole download: D4RL's largest files are ~1-2 GB
+STALL_TIMEOUT_S = 60.0  # no byte for this long: the server has gone silent
 # metadata/* matrices (the behaviour policy's weights) and vectors longer than this are summarised, not
 # copied; a regeneration's learning curves (one value per evaluation) are kept.
 METADATA_MAX_ELEMENTS = 10_000
@@ -79,40 +82,97 @@ def _unknown(name: str) -> UserError:
     return UserError(f"unknown D4RL dataset {name!r}; known: {', '.join(NAMES)}")
 
 
-def download(name: str, dest_dir: str | Path | None = None, timeout: float = DOWNLOAD_TIMEOUT_S) -> Path:
+class _Deadline(Exception):
+    pass
+
+
+def download(name: str, dest_dir: str | Path | None = None, timeout: float = DOWNLOAD_TIMEOUT_S,
+             stall_timeout: float = STALL_TIMEOUT_S, progress: bool = True) -> Path:
     """Download `name` from D4RL's address into dest_dir (default download_dir()) and check it.
 
-    The bytes go to a temp file beside the target, renamed only once complete and readable as a
-    D4RL HDF5 file, so an interrupted or bad download never leaves a file under D4RL's name.
+    `timeout`: seconds for the whole download (connection included); `stall_timeout`: seconds without a
+    single byte (connecting, or mid-transfer) before giving up. A server that trickles bytes hits the
+    first, one that goes silent the second; either ends in a UserError. The bytes go to a temp file beside
+    the target, renamed only once complete and readable as a D4RL HDF5 file, so an interrupted or bad
+    download never leaves a file under D4RL's name.
     """
     if name not in DATASET_URLS:
         raise _unknown(name)
+    for flag, value in (("timeout", timeout), ("stall timeout", stall_timeout)):
+        if not value > 0 or value != value:
+            raise UserError(f"the download {flag} must be a number of seconds > 0, got {value}")
     url = DATASET_URLS[name]
     target = Path(dest_dir).expanduser() if dest_dir is not None else download_dir()
     target = target / d4rl_filename(name)
-    with atomic_path(target) as tmp:
+    deadline = time.monotonic() + timeout
+    received, total = 0, None
+    with atomic_path(target) as tmp, open(tmp, "wb") as f:
         try:
-            with urllib.request.urlopen(url, timeout=timeout) as response, open(tmp, "wb") as f:
+            with urllib.request.urlopen(url, timeout=min(stall_timeout, timeout)) as response:
                 total = int(response.headers.get("Content-Length") or 0) or None
-                with tqdm(total=total, unit="B", unit_scale=True, desc=target.name, leave=False) as bar:
-                    while chunk := response.read(1 << 20):
-                        f.write(chunk)
+                read = getattr(response, "read1", response.read)
+                with tqdm(total=total, unit="B", unit_scale=True, desc=target.name, leave=False,
+                          disable=not progress, mininterval=0.5) as bar:
+                    while True:
+                        left = deadline - time.monotonic()
+                        if left <= 0:
+                            raise _Deadline
+                        _set_read_timeout(response, min(stall_timeout, left))
+                        chunk = read(1 << 20)  # whatever has arrived: the deadline is checked between reads
+                        if not chunk:
+                            break
+                        try:
+                            f.write(chunk)
+                        except OSError as exc:  # the local disk's (full, ...), not the network's
+                            raise write_error(target, exc, "the download stopped") from None
+                        received += len(chunk)
                         bar.update(len(chunk))
-                received = f.tell()
-        except (urllib.error.URLError, OSError) as exc:
-            raise UserError(f"could not download {url}: {getattr(exc, 'reason', exc)}") from None
+        except _Deadline:
+            raise UserError(f"could not download {url}: not complete within the {timeout:g} s timeout (--timeout), "
+                            f"{_size(received)}{f' of {_size(total)}' if total else ''} received") from None
+        except TimeoutError:  # socket.timeout: a read waited stall_timeout (or the deadline) for a byte
+            if time.monotonic() >= deadline - 0.05:
+                raise UserError(f"could not download {url}: not complete within the {timeout:g} s timeout (--timeout), "
+                                f"{_size(received)}{f' of {_size(total)}' if total else ''} received") from None
+            raise UserError(f"could not download {url}: no data for {stall_timeout:g} s (--stall-timeout) after "
+                            f"{_size(received)}{f' of {_size(total)}' if total else ''}") from None
+        except (urllib.error.URLError, http.client.HTTPException, OSError) as exc:
+            why = getattr(exc, "reason", exc)
+            if isinstance(why, TimeoutError):
+                raise UserError(f"could not download {url}: no answer within {min(stall_timeout, timeout):g} s") from None
+            raise UserError(f"could not download {url}: {why}") from None
+        f.close()
         if total is not None and received != total:
             raise UserError(f"download of {url} is incomplete: {received} of {total} bytes")
         check_file(tmp, where=url)
     return target
 
 
+def _set_read_timeout(response, seconds: float) -> None:
+    """The socket's timeout for the next read: the stall timeout, or less when the deadline is nearer."""
+    sock = getattr(getattr(getattr(response, "fp", None), "raw", None), "_sock", None)
+    if sock is not None:
+        sock.settimeout(max(seconds, 0.01))
+
+
+def _size(n: int) -> str:
+    for unit in ("B", "KiB", "MiB"):
+        if n < 1024:
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024
+    return f"{n:.1f} GiB"
+
+
 def _missing_message(name: str, reason: str) -> str:
     family = name.rsplit("-", 1)[0]
     places = ", ".join(str(d) for d in search_dirs())
-    return (f"{name}: D4RL file {d4rl_filename(name)} not found (looked in {places}) and {reason}. "
-            f"Put the file in one of those folders (D4RL_DATASET_DIR chooses one), or run "
-            f"`geo-data generate {family}` for a local regeneration, a different dataset named {family}-gen")
+    from geo_data.generate import TASKS  # only these can be regenerated locally
+
+    where = (f"{name}: D4RL file {d4rl_filename(name)} not found (looked in {places}) and {reason}. "
+             f"Put the file in one of those folders (D4RL_DATASET_DIR chooses one)")
+    if family in TASKS:
+        return where + f", or run `geo-data generate {family}` for a local regeneration, a different dataset named {family}-gen"
+    return where + f" (`geo-data generate` cannot make {family}: it regenerates only {', '.join(TASKS)})"
 
 
 def load(name: str) -> Transitions:

@@ -21,9 +21,11 @@ def pyplot():
 def save_figure(fig, path: str | Path) -> Path:
     """Write `fig` as PNG through a temp file and close it."""
     path = Path(path)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=120, bbox_inches="tight")
-    pyplot().close(fig)
+    try:
+        with atomic_path(path) as tmp:  # a filesystem error: a UserError naming `path`
+            fig.savefig(tmp, format="png", dpi=120, bbox_inches="tight")
+    finally:
+        pyplot().close(fig)
     return path
 
 

@@ -92,6 +92,9 @@ def read_meta(path: str | Path) -> dict[str, Any]:
                 raise UserError(f"{path}: the footer's geo.{name} is not valid JSON ({exc}); "
                                 "the table is damaged, rebuild it with geo-build") from None
     version = meta.get("schema_version")
+    if isinstance(version, str) and version.strip().isdigit():
+        raise UserError(f"{path}: the footer's geo.schema_version is the string {version!r}, not the number "
+                        f"{SCHEMA_VERSION}; the table was not written by geo-build (rebuild it with geo-build)")
     if version != SCHEMA_VERSION:
         raise UserError(f"{path}: penalty table schema version {version!r} is not supported (this reader knows {SCHEMA_VERSION})")
     missing = set(META_KEYS) - set(meta)
@@ -108,6 +111,14 @@ def read_meta(path: str | Path) -> dict[str, Any]:
         raise UserError(f"{path}: the footer's geo.params.lambda_base is {lam!r}, not a finite number >= 0; "
                         "the table is damaged, rebuild it with geo-build")
     return meta
+
+
+def _type_name(dtype: pa.DataType) -> str:
+    """numpy's names (float64, float32, int64), which say the width; pyarrow's own say "double", "float"."""
+    try:
+        return str(np.dtype(dtype.to_pandas_dtype()))
+    except (NotImplementedError, TypeError):
+        return str(dtype)
 
 
 def _first_line(exc: BaseException) -> str:
@@ -134,7 +145,8 @@ def read_table(path: str | Path, fingerprint: str | None = None, dataset_where: 
         if name not in table.column_names:
             raise UserError(f"{path}: column {name!r} of type {dtype} is missing")
         if table.schema.field(name).type != dtype:
-            raise UserError(f"{path}: column {name!r} is {table.schema.field(name).type}, expected {dtype}")
+            raise UserError(f"{path}: column {name!r} is {_type_name(table.schema.field(name).type)}, expected "
+                            f"{_type_name(dtype)}; rebuild the table with geo-build")
 
     def bad_penalties(count: int, what: str) -> UserError:
         return UserError(f"{path}: {count} {what} {'penalty' if count == 1 else 'penalties'}; "

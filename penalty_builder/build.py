@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import importlib.metadata
 import os
+import shutil
 import sys
 import time
 from dataclasses import dataclass, field
@@ -35,7 +36,7 @@ import faiss
 import numpy as np
 import pyarrow
 
-from geo_data.atomic import atomic_path
+from geo_data.atomic import atomic_path, check_writable
 from geo_data.errors import UserError
 from geo_data.registry import known, load_dataset
 from geo_data.table import write_table
@@ -244,10 +245,46 @@ def write_result(result: BuildResult, table_path: str | Path) -> Path:
     index_path = index_path_for(table_path)
     result.meta["params"]["index_file"] = index_path.name
     with atomic_path(index_path) as tmp:  # renamed only once the table itself is in place
-        faiss.write_index(result.index, str(tmp))
+        try:
+            faiss.write_index(result.index, str(tmp))
+        except RuntimeError as exc:  # faiss reports a failed fwrite (disk full, ...) as a RuntimeError
+            raise UserError(f"cannot write {index_path} ({_faiss_reason(exc)})") from None
         result.meta["params"]["index_sha256"] = file_sha256(tmp)  # ManifoldScorer.from_table takes no other index
         write_table(table_path, result.columns, result.meta)
     return table_path
+
+
+def _faiss_reason(exc: BaseException) -> str:
+    """faiss's message ends with the C library's reason, e.g. "... write error in f: 0 != 1 (No space left on device)"."""
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    return f"the FAISS index write failed: {lines[-1]}" if lines else "the FAISS index write failed"
+
+
+def check_writable_outputs(table_path: Path) -> None:
+    """Before any work: the table and its index can be created in their folder (module atomic's probe)."""
+    what = "nothing was built"
+    check_writable(table_path, what)
+    check_writable(index_path_for(table_path), what)
+
+
+def estimated_bytes(transitions: Transitions) -> int:
+    """A generous estimate of table + index size: 28 bytes a row, 4 a float of φ, 1 MiB of headroom."""
+    dim = transitions.obs_dim + max(transitions.action_dim or 0, transitions.n_actions or 0)
+    return len(transitions) * (28 + 4 * dim) + (1 << 20)
+
+
+def check_free_space(table_path: Path, transitions: Transitions) -> None:
+    folder = table_path.parent
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    try:
+        free = shutil.disk_usage(folder).free
+    except OSError:
+        return  # unknown: the write itself will say
+    need = estimated_bytes(transitions)
+    if free < need:
+        raise UserError(f"cannot write {table_path} (no space left on the device: about {need / 2**20:.1f} MiB needed "
+                        f"for the table and its index, {free / 2**20:.1f} MiB free in {folder}); nothing was built")
 
 
 def build_and_write(dataset: str | Path | Transitions, out: str | Path | None = None,
@@ -262,12 +299,17 @@ def build_and_write(dataset: str | Path | Transitions, out: str | Path | None = 
     inputs = _input_files(dataset)
     if out_path is not None and not folder:
         check_outputs(out_path, inputs)  # before any work; a folder's or the default's file name needs the dataset's name
+        check_writable_outputs(out_path)
+    elif out_path is not None:
+        check_writable(out_path, "nothing was built", folder=True)
     t0 = time.perf_counter()
     transitions, label = _load(dataset)
     load_s = time.perf_counter() - t0
     default = default_table_path(transitions.name, checked["k"], checked["alpha"])
     table_path = default if out_path is None else out_path / default.name if folder else out_path
     check_outputs(table_path, inputs | _input_files(transitions))  # before the build
+    check_writable_outputs(table_path)
+    check_free_space(table_path, transitions)
     result = build_penalties(transitions, **params)
     result.timings = {"load": load_s, **result.timings}
     result.meta["dataset"] = label

@@ -99,7 +99,7 @@ def test_failed_write_leaves_no_file_and_no_temp(tmp_path, monkeypatch):
         raise OSError("disk full")
 
     monkeypatch.setattr(table_mod.pq, "write_table", broken_write)
-    with pytest.raises(OSError, match="disk full"):
+    with pytest.raises(UserError, match=r"cannot write .*t\.parquet \(disk full\)"):  # one line naming the table
         B.build_table(toy(), out=tmp_path / "t.parquet", progress=False)
     assert list(tmp_path.iterdir()) == []  # neither the table, nor the index, nor a temp file
 
@@ -172,7 +172,7 @@ def _rewritten(src, dst, penalty=None, rows=None):
     (lambda p: {"penalty": pa.array(np.where(np.arange(len(p)) == 7, np.inf, p), pa.float32())}, "1 infinite penalty"),
     (lambda p: {"penalty": pa.array(p, pa.float32(), mask=np.arange(len(p)) < 2)}, "2 null penalties"),
     (lambda p: {"penalty": pa.array(np.where(np.arange(len(p)) < 4, -0.5, p), pa.float32())}, "4 negative penalties"),
-    (lambda p: {"penalty": pa.array(p, pa.float64())}, "'penalty' is double"),
+    (lambda p: {"penalty": pa.array(p, pa.float64())}, "'penalty' is float64, expected float32"),
     (lambda p: {"rows": len(p) - 10}, "590 rows"),
 ])
 def test_read_table_refuses_bad_penalty_columns(tmp_path, change, message):
@@ -446,3 +446,15 @@ def test_a_table_without_an_index_checksum_still_loads_unchecked(tmp_path):
     ManifoldScorer.from_table(old)  # nothing to check it against: used as before
     (tmp_path / "old.faiss").write_bytes((tmp_path / "other" / "b.faiss").read_bytes())
     assert find_index(old, params) == tmp_path / "old.faiss"  # beside the table first
+
+
+def test_a_string_schema_version_is_named_as_a_string(tmp_path):
+    path = B.build_table(toy(), out=tmp_path / "good.parquet", k=5, progress=False)
+    t = pq.read_table(path)
+    footer = dict(t.schema.metadata)
+    footer[b"geo.schema_version"] = b'"1"'
+    pq.write_table(t.replace_schema_metadata(footer), tmp_path / "bad.parquet")
+    with pytest.raises(UserError) as info:
+        read_table(tmp_path / "bad.parquet")
+    message = str(info.value)
+    assert "is the string '1', not the number 1" in message and "this reader knows 1" not in message

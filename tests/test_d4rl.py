@@ -233,3 +233,147 @@ def test_minari_episodes_become_transitions(monkeypatch):
     np.testing.assert_array_equal(t.next_observations[:4], episodes[0].observations[1:].astype(np.float32))
     np.testing.assert_array_equal(t.episode_ends, [i in (3, 9) for i in range(10)])
     np.testing.assert_array_equal(t.terminals, [i == 3 for i in range(10)])
+
+
+# ---------------------------------------------------------------- download deadlines (a local server only)
+
+
+@pytest.fixture
+def trickle_server():
+    """An HTTP server on 127.0.0.1 whose one file announces 10 kB and then sends `mode`'s bytes:
+    "trickle": one byte every 20 ms (never stalls, never finishes in time); "stall": 100 bytes, then silence."""
+    import http.server
+    import threading
+
+    stop = threading.Event()
+    state = {"mode": "trickle"}
+
+    class Handler(http.server.BaseHTTPRequestHandler):
+        def do_GET(self):
+            self.send_response(200)
+            self.send_header("Content-Length", "10000")
+            self.end_headers()
+            try:
+                if state["mode"] == "stall":
+                    self.wfile.write(b"x" * 100)
+                    self.wfile.flush()
+                    stop.wait(10)
+                else:
+                    while not stop.is_set():
+                        self.wfile.write(b"x")
+                        self.wfile.flush()
+                        stop.wait(0.02)
+            except OSError:  # the client gave up
+                pass
+
+        def log_message(self, *args):
+            pass
+
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+    server.daemon_threads = True
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    yield server, state
+    stop.set()
+    server.shutdown()
+    server.server_close()
+    thread.join(5)
+
+
+def _served(monkeypatch, server, name="hopper-medium-v2"):
+    host, port = server.server_address[:2]
+    assert host == "127.0.0.1"
+    monkeypatch.setitem(d4rl.DATASET_URLS, name, f"http://127.0.0.1:{port}/{d4rl.d4rl_filename(name)}")
+
+
+def test_a_trickling_server_hits_the_total_timeout(trickle_server, tmp_path, monkeypatch):
+    import time
+
+    server, state = trickle_server
+    _served(monkeypatch, server)
+    t0 = time.monotonic()
+    with pytest.raises(UserError, match=r"not complete within the 0.6 s timeout \(--timeout\), \d+ B of 9.8 KiB received"):
+        d4rl.download("hopper-medium-v2", dest_dir=tmp_path / "dest", timeout=0.6, stall_timeout=5, progress=False)
+    assert time.monotonic() - t0 < 3
+    assert list((tmp_path / "dest").iterdir()) == []  # no temp file, no file under D4RL's name
+
+
+def test_a_silent_server_hits_the_stall_timeout(trickle_server, tmp_path, monkeypatch):
+    import time
+
+    server, state = trickle_server
+    state["mode"] = "stall"
+    _served(monkeypatch, server)
+    t0 = time.monotonic()
+    with pytest.raises(UserError, match=r"no data for 0.4 s \(--stall-timeout\) after 100 B of 9.8 KiB"):
+        d4rl.download("hopper-medium-v2", dest_dir=tmp_path / "dest", timeout=30, stall_timeout=0.4, progress=False)
+    assert time.monotonic() - t0 < 3
+    assert list((tmp_path / "dest").iterdir()) == []
+
+
+def test_geo_data_fetch_takes_both_timeouts(trickle_server, tmp_path, monkeypatch):
+    from click.testing import CliRunner
+
+    from geo_data.cli import main
+
+    server, state = trickle_server
+    _served(monkeypatch, server)
+    monkeypatch.setenv("D4RL_DATASET_DIR", str(tmp_path / "d4rl"))
+    result = CliRunner().invoke(main, ["fetch", "hopper-medium-v2", "--timeout", "0.5", "--stall-timeout", "5", "--no-progress"])
+    assert result.exit_code == 2, result.output
+    lines = result.output.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error:") and "0.5 s timeout" in lines[0], result.output
+    result = CliRunner().invoke(main, ["fetch", "hopper-medium-v2", "--timeout", "0"])
+    assert result.exit_code == 2 and "timeout must be a number of seconds > 0" in result.output
+    assert not list((tmp_path / "d4rl").glob("*"))
+
+
+def test_the_missing_file_hint_names_generate_only_for_generatable_tasks(isolated_store):
+    with pytest.raises(UserError) as info:
+        load_dataset("ant-expert-v2")
+    message = str(info.value)
+    assert "geo-data generate ant-expert`" not in message and "cannot make ant-expert" in message
+    assert "hopper-medium-replay" in message  # what it can make
+
+
+# ---------------------------------------------------------------- geo-data info --plot: filesystem errors
+
+
+@pytest.mark.parametrize("case", ["read-only", "parent is a file", "full disk"])
+def test_info_plot_filesystem_errors_are_one_line(tmp_path, monkeypatch, case):
+    import errno
+    import os
+
+    from click.testing import CliRunner
+
+    from geo_data.cli import main
+
+    data = write(tmp_path / "toy.hdf5", arrays())
+    if case == "read-only":  # chmod cannot make a folder read-only for root: os.open refuses as a read-only mount would
+        ro = tmp_path / "ro"
+        ro.mkdir()
+        real_open = os.open
+
+        def open_(path, flags, *args, **kwargs):
+            if os.path.abspath(os.fspath(path)).startswith(str(ro) + os.sep) and flags & os.O_CREAT:
+                raise OSError(errno.EROFS, "Read-only file system", os.fspath(path))
+            return real_open(path, flags, *args, **kwargs)
+
+        monkeypatch.setattr(os, "open", open_)
+        plot, expect = ro / "fig.png", f"error: cannot write {ro / 'fig.png'} (read-only file system); no figure written"
+    elif case == "parent is a file":
+        (tmp_path / "notes.txt").write_text("x")
+        plot, expect = tmp_path / "notes.txt" / "fig.png", f"({tmp_path / 'notes.txt'} is a file, not a folder)"
+    else:
+        import matplotlib.figure
+
+        def full(self, *args, **kwargs):
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        monkeypatch.setattr(matplotlib.figure.Figure, "savefig", full)
+        plot, expect = tmp_path / "out" / "fig.png", f"error: cannot write {tmp_path / 'out' / 'fig.png'} (no space left on the device)"
+    result = CliRunner().invoke(main, ["info", str(data), "--plot", str(plot)])
+    assert result.exit_code == 2, result.output
+    errors = [line for line in result.output.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and expect in errors[0] and "Traceback" not in result.output, result.output
+    assert not list(tmp_path.glob("**/*.png")) and not list(tmp_path.glob("**/*.tmp"))

@@ -210,3 +210,140 @@ def test_the_table_records_the_sha256_of_the_index_written_beside_it(tmp_path, c
     assert params["index_file"] == "t.faiss"
     assert params["index_sha256"] == hashlib.sha256((tmp_path / "t.faiss").read_bytes()).hexdigest()
     assert not list(tmp_path.glob("*.tmp")) and not list(tmp_path.glob(".*.tmp"))
+
+
+# ---------------------------------------------------------------- filesystem errors (issue 13, item 5) and debris (item 9)
+
+
+def _read_only(monkeypatch, folder):
+    """`folder` as on a read-only mount: creating anything in it fails with EROFS (chmod cannot: tests run as root)."""
+    import errno
+    import os
+
+    real_open, real_mkdir = os.open, os.mkdir
+    folder = str(folder)
+
+    def inside(path):
+        return os.path.abspath(os.fspath(path)).startswith(folder + os.sep)
+
+    def open_(path, flags, *args, **kwargs):
+        if inside(path) and flags & os.O_CREAT:
+            raise OSError(errno.EROFS, "Read-only file system", os.fspath(path))
+        return real_open(path, flags, *args, **kwargs)
+
+    def mkdir_(path, *args, **kwargs):
+        if inside(path):
+            raise OSError(errno.EROFS, "Read-only file system", os.fspath(path))
+        return real_mkdir(path, *args, **kwargs)
+
+    monkeypatch.setattr(os, "open", open_)
+    monkeypatch.setattr(os, "mkdir", mkdir_)
+
+
+def _no_build(monkeypatch):
+    from penalty_builder import build
+
+    def fail(*args, **kwargs):
+        raise AssertionError("the build ran although the output cannot be written")
+
+    monkeypatch.setattr(build, "build_penalties", fail)
+
+
+@pytest.mark.parametrize("where", ["file", "folder", "missing subfolder"])
+def test_a_read_only_out_is_refused_before_the_build(tmp_path, capsys, monkeypatch, where):
+    data = d4rl_file(tmp_path / "toy.hdf5")
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    out = {"file": ro / "t.parquet", "folder": f"{ro}/", "missing subfolder": ro / "sub" / "t.parquet"}[where]
+    _read_only(monkeypatch, ro)
+    _no_build(monkeypatch)
+    code, out_, err = run(capsys, "--dataset", str(data), "--out", str(out))
+    assert code == 2
+    assert_one_error_line(code, out_, err, tmp_path, f"cannot write {str(out).rstrip('/')} (read-only file system)")
+    assert list(ro.iterdir()) == []
+
+
+def test_an_out_under_a_file_is_refused_before_the_build(tmp_path, capsys, monkeypatch):
+    data = d4rl_file(tmp_path / "toy.hdf5")
+    blocker = tmp_path / "notes.txt"
+    blocker.write_text("a file, not a folder\n")
+    _no_build(monkeypatch)
+    for out in (blocker / "t.parquet", blocker / "deeper" / "t.parquet", f"{blocker}/"):
+        code, out_, err = run(capsys, "--dataset", str(data), "--out", str(out))
+        assert code == 2
+        assert_one_error_line(code, out_, err, tmp_path, f"({blocker} is a file, not a folder)")
+    assert blocker.read_text() == "a file, not a folder\n"
+
+
+def test_an_index_path_that_is_a_folder_is_refused_before_the_build(tmp_path, capsys, monkeypatch):
+    data = d4rl_file(tmp_path / "toy.hdf5")
+    (tmp_path / "t.faiss").mkdir()
+    _no_build(monkeypatch)
+    code, out, err = run(capsys, "--dataset", str(data), "--out", str(tmp_path / "t.parquet"))
+    assert code == 2 and err.strip() == f"error: cannot write {tmp_path / 't.faiss'} (it is a folder); nothing was built"
+
+
+def test_too_little_free_space_is_refused_before_the_build(tmp_path, capsys, monkeypatch):
+    import collections
+
+    from penalty_builder import build
+
+    data = d4rl_file(tmp_path / "toy.hdf5")
+    usage = collections.namedtuple("usage", "total used free")
+    monkeypatch.setattr(build.shutil, "disk_usage", lambda path: usage(10 << 20, 10 << 20, 4096))
+    _no_build(monkeypatch)
+    code, out, err = run(capsys, "--dataset", str(data), "--out", str(tmp_path / "t.parquet"))
+    assert_one_error_line(code, out, err, tmp_path, "no space left on the device: about 1.0 MiB needed")
+
+
+@pytest.mark.parametrize("writer", ["table", "index"])
+def test_a_full_disk_during_the_write_is_one_line_and_keeps_the_earlier_output(tmp_path, capsys, monkeypatch, writer):
+    import errno
+
+    from geo_data import table as table_module
+    from penalty_builder import build
+
+    data = d4rl_file(tmp_path / "toy.hdf5")
+    out = tmp_path / "out" / "t.parquet"
+    assert run(capsys, "--dataset", str(data), "--out", str(out), "--quiet")[0] == 0
+    before = {p.name: p.read_bytes() for p in out.parent.iterdir()}
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    if writer == "table":
+        monkeypatch.setattr(table_module.pq, "write_table", full)
+        expect = f"error: cannot write {out} (no space left on the device)"
+    else:
+        def faiss_full(index, path):
+            raise RuntimeError("Error in void faiss::write_index(...) at impl/index_write.cpp:822: "
+                               "Error: 'ret == (1)' failed: write error in t.faiss: 0 != 1 (No space left on device)")
+        monkeypatch.setattr(build.faiss, "write_index", faiss_full)
+        expect = f"error: cannot write {out.with_suffix('.faiss')} (the FAISS index write failed:"
+    code, out_, err = run(capsys, "--dataset", str(data), "--out", str(out), "--lambda-base", "0.5", "--quiet")
+    assert code == 2 and len(err.strip().splitlines()) == 1 and err.startswith(expect), err
+    assert "Traceback" not in err
+    assert {p.name: p.read_bytes() for p in out.parent.iterdir()} == before  # no temp file, the old table and index intact
+
+
+def test_temp_files_of_a_killed_writer_are_cleaned_on_the_next_write(tmp_path, capsys):
+    import os
+    import subprocess
+    import time
+
+    data = d4rl_file(tmp_path / "toy.hdf5")
+    out = tmp_path / "out" / "t.parquet"
+    out.parent.mkdir()
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead_pid = int(dead.stdout)  # a pid that ran and is gone
+    stale = [out.parent / f".t.parquet.{dead_pid}.abc123.tmp", out.parent / f".t.faiss.{dead_pid}.x_9.tmp"]
+    old = out.parent / ".t.parquet.k2j3h4.tmp"  # an older writer's name, no pid: stale after a minute untouched
+    live = [out.parent / f".t.parquet.{os.getpid()}.zz.tmp", out.parent / ".t.parquet.fresh1.tmp"]
+    other = [out.parent / ".other.parquet.123.ab.tmp", out.parent / "notes.tmp"]
+    for p in stale + [old] + live + other:
+        p.write_bytes(b"partial")
+    os.utime(old, (time.time() - 120, time.time() - 120))
+    os.utime(other[0], (time.time() - 120, time.time() - 120))
+    assert run(capsys, "--dataset", str(data), "--out", str(out), "--quiet")[0] == 0
+    left = {p.name for p in out.parent.iterdir()}
+    assert left == {"t.parquet", "t.faiss", *(p.name for p in live + other)}

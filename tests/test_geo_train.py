@@ -587,3 +587,130 @@ def test_default_run_dirs_are_never_shared(tmp_path, monkeypatch):
         t.join()
     assert len(set(got)) == 8 and all(p.is_dir() for p in got)
     assert sorted(p.name for p in got) == sorted(["20260102-030405"] + [f"20260102-030405-{i}" for i in range(1, 8)])
+
+
+# ---------------------------------------------------------------- filesystem errors (issue 13, item 5)
+
+
+def _read_only(monkeypatch, folder: Path) -> None:
+    """`folder` as on a read-only mount: creating anything in it fails with EROFS (chmod cannot: tests run as root)."""
+    import errno
+
+    real_open, real_mkdir = os.open, os.mkdir
+
+    def inside(path) -> bool:
+        return os.path.abspath(os.fspath(path)).startswith(str(folder) + os.sep)
+
+    def open_(path, flags, *args, **kwargs):
+        if inside(path) and flags & os.O_CREAT:
+            raise OSError(errno.EROFS, "Read-only file system", os.fspath(path))
+        return real_open(path, flags, *args, **kwargs)
+
+    def mkdir_(path, *args, **kwargs):
+        if inside(path):
+            raise OSError(errno.EROFS, "Read-only file system", os.fspath(path))
+        return real_mkdir(path, *args, **kwargs)
+
+    monkeypatch.setattr(os, "open", open_)
+    monkeypatch.setattr(os, "mkdir", mkdir_)
+
+
+def _tiny_run(hopper, *args):
+    _, table, tiny = hopper
+    return invoke("--penalties", table, "--steps", 4, "--log-every", 1, "--checkpoint-every", 2, "--env", "none",
+                  "--config", tiny, "--no-progress", *args)  # fmt: skip
+
+
+def test_a_read_only_run_directory_is_one_error_line(hopper, tmp_path, monkeypatch):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    existing = ro / "existing"
+    existing.mkdir()
+    _read_only(monkeypatch, ro)
+    for out in (ro / "run", existing):
+        line = one_error_line(_tiny_run(hopper, "--out", out))
+        assert line.startswith(f"error: cannot write {out}") and "read-only file system" in line, line
+    assert [p.name for p in ro.iterdir()] == ["existing"] and list(existing.iterdir()) == []
+
+
+def test_a_run_directory_under_a_file_is_one_error_line(hopper, tmp_path, monkeypatch):
+    import trainer.train as train_mod
+
+    blocker = tmp_path / "notes.txt"
+    blocker.write_text("a file\n")
+    line = one_error_line(_tiny_run(hopper, "--out", blocker / "run"))
+    assert f"({blocker} is a file, not a folder)" in line, line
+    # (--out FILE itself: click's own "is a file" usage error)
+    monkeypatch.setattr(train_mod, "RUNS_ROOT", blocker / "runs")  # the default place
+    line = one_error_line(_tiny_run(hopper))
+    assert f"({blocker} is a file, not a folder)" in line and "no run directory could be made" in line, line
+    assert blocker.read_text() == "a file\n"
+
+
+def test_a_full_disk_at_a_checkpoint_stops_the_run_with_one_line(hopper, tmp_path, monkeypatch):
+    import trainer.run as run_mod
+
+    real_save = torch.save
+
+    def save(obj, path, *args, **kwargs):
+        if obj["step"] == 4:  # the second checkpoint: torch's writer reports ENOSPC as a RuntimeError
+            raise RuntimeError("[enforce fail at inline_container.cc:595] . PytorchStreamWriter failed writing file "
+                               "data/3: file write failed")
+        return real_save(obj, path, *args, **kwargs)
+
+    monkeypatch.setattr(run_mod.torch, "save", save)
+    run = tmp_path / "run"
+    line = one_error_line(_tiny_run(hopper, "--out", run))
+    assert line.startswith(f"error: cannot write {run / 'checkpoints' / 'step_4.pt'} (") and "file write failed" in line
+    assert f"the run stopped at step 4; make room (or fix the folder) and continue it with geo-train --resume {run}" in line
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["latest.pt", "step_2.pt"]  # no temp file
+    assert not (run / ".lock").exists()
+    monkeypatch.setattr(run_mod.torch, "save", real_save)
+    result = invoke("--resume", run, "--no-progress")  # once there is room, the run continues from step 2
+    assert result.exit_code == 0, result.output
+    assert json.loads((run / "summary.json").read_text())["finished"] is True
+
+
+def test_a_full_disk_while_appending_metrics_keeps_whole_rows(hopper, tmp_path, monkeypatch):
+    import errno
+
+    import trainer.run as run_mod
+
+    run = tmp_path / "run"
+    real_open = Path.open
+    calls = {"n": 0}
+
+    class Full:
+        """metrics.csv opened for appending, on a disk that fills up after 7 bytes of the third append."""
+
+        def __init__(self, f):
+            self.f = f
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            self.f.close()
+
+        def write(self, text):
+            self.f.write(text[:7])
+            self.f.flush()
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        def __getattr__(self, name):
+            return getattr(self.f, name)
+
+    def open_(self, mode="r", *args, **kwargs):
+        f = real_open(self, mode, *args, **kwargs)
+        if self.name == "metrics.csv" and mode == "a":
+            calls["n"] += 1
+            if calls["n"] == 3:
+                return Full(f)
+        return f
+
+    monkeypatch.setattr(run_mod.Path, "open", open_)
+    line = one_error_line(_tiny_run(hopper, "--out", run))
+    assert line.startswith(f"error: cannot write {run / 'metrics.csv'} (no space left on the device); the run stopped at step 3")
+    monkeypatch.setattr(run_mod.Path, "open", real_open)
+    text = (run / "metrics.csv").read_text()
+    assert text.endswith("\n") and {int(r[0]) for r in read_rows(run)} == {1, 2}  # rows of steps 1-2 whole, none of 3

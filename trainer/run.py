@@ -12,7 +12,10 @@ Every file but metrics.csv is written to a temp file and renamed.
 """
 from __future__ import annotations
 
+import contextlib
 import csv
+import errno
+import io
 import json
 import math
 import re
@@ -25,7 +28,7 @@ from typing import Any, Iterable
 import numpy as np
 import torch
 
-from geo_data.atomic import atomic_path, write_text_atomic
+from geo_data.atomic import atomic_path, write_error, write_text_atomic
 from geo_data.errors import UserError
 from trainer.runlock import RunLock
 
@@ -42,7 +45,10 @@ def default_run_dir(root: Path, dataset: str, algo: str) -> Path:
     in the same second (or two processes at once) never get the same folder."""
     stamp = datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
     parent = root / dataset / algo
-    parent.mkdir(parents=True, exist_ok=True)
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise write_error(parent, exc, "no run directory could be made; pick another --out") from None
     suffix = 0
     while True:
         path = parent / (stamp if suffix == 0 else f"{stamp}-{suffix}")
@@ -51,6 +57,8 @@ def default_run_dir(root: Path, dataset: str, algo: str) -> Path:
             return path
         except FileExistsError:
             suffix += 1
+        except OSError as exc:
+            raise write_error(path, exc, "no run directory could be made; pick another --out") from None
 
 
 class DamagedCheckpoint(Exception):
@@ -100,10 +108,18 @@ class RunDir:
     def create(self, config: dict) -> None:
         if self.config_path.exists():
             raise UserError(f"{self.path} already holds a run; continue it with --resume {self.path} or pick another --out")
-        self.checkpoints.mkdir(parents=True, exist_ok=True)
-        write_text_atomic(self.config_path, json.dumps(config, indent=2, default=_json_default) + "\n")
-        with atomic_path(self.metrics_path) as tmp:
-            tmp.write_text(",".join(METRICS_HEADER) + "\n")
+        made = not self.checkpoints.exists()
+        self._mkdir(self.checkpoints)
+        try:
+            write_text_atomic(self.config_path, json.dumps(config, indent=2, default=_json_default) + "\n")
+            with atomic_path(self.metrics_path) as tmp:
+                tmp.write_text(",".join(METRICS_HEADER) + "\n")
+        except UserError:
+            with contextlib.suppress(OSError):
+                self.config_path.unlink(missing_ok=True)
+                if made:
+                    self.checkpoints.rmdir()  # a new run's folder is then empty again: RunLock removes it
+            raise
 
     def read_config(self) -> dict:
         if not self.config_path.is_file():
@@ -122,18 +138,43 @@ class RunDir:
 
     def lock(self, remove_if_unused: bool = False) -> RunLock:
         """The run's exclusive lock (a context manager), taken now; the folder is created if need be."""
-        self.path.mkdir(parents=True, exist_ok=True)
+        if self.path.exists() and not self.path.is_dir():
+            raise UserError(f"{self.path} is a file, not a folder; a run directory is a folder (pick another --out)")
+        self._mkdir(self.path)
         lock = RunLock(self.path, remove_if_unused=remove_if_unused)
         lock.acquire()
         return lock
 
+    def _mkdir(self, folder: Path) -> None:
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise write_error(folder, exc) from None
+
+    def _stopped(self, step: int | None = None) -> str:
+        at = f" at step {step}" if step is not None else ""
+        return f"the run stopped{at}; make room (or fix the folder) and continue it with geo-train --resume {self.path}"
+
     # -- metrics ----------------------------------------------------------------------------------
     def append_metrics(self, step: int, seeds: list[int], phase: str, values: dict[str, np.ndarray]) -> None:
-        with self.metrics_path.open("a", newline="") as f:
-            writer = csv.writer(f)
-            for name, per_seed in values.items():
-                for seed, value in zip(seeds, np.asarray(per_seed, dtype=np.float64).reshape(-1)):
-                    writer.writerow((step, seed, phase, name, repr(float(value))))
+        """Append whole rows or none: a failed write (disk full) is cut back to the rows before it."""
+        buffer = io.StringIO(newline="")
+        writer = csv.writer(buffer)
+        for name, per_seed in values.items():
+            for seed, value in zip(seeds, np.asarray(per_seed, dtype=np.float64).reshape(-1)):
+                writer.writerow((step, seed, phase, name, repr(float(value))))
+        try:
+            with self.metrics_path.open("a", newline="") as f:
+                size = f.tell()
+                try:
+                    f.write(buffer.getvalue())
+                    f.flush()
+                except OSError:
+                    with contextlib.suppress(OSError):
+                        f.truncate(size)
+                    raise
+        except OSError as exc:
+            raise write_error(self.metrics_path, exc, self._stopped(step)) from None
 
     def read_metrics(self) -> list[dict]:
         with self.metrics_path.open(newline="") as f:
@@ -150,12 +191,20 @@ class RunDir:
 
     # -- checkpoints ------------------------------------------------------------------------------
     def save_checkpoint(self, state: dict, step: int) -> Path:
-        self.checkpoints.mkdir(parents=True, exist_ok=True)
+        self._mkdir(self.checkpoints)
         target = self.checkpoints / f"step_{step}.pt"
-        with atomic_path(target) as tmp:
-            torch.save({"format": CHECKPOINT_FORMAT, "step": step, **state}, tmp)
-        with atomic_path(self.checkpoints / "latest.pt") as tmp:
-            shutil.copyfile(target, tmp)
+        try:
+            with atomic_path(target) as tmp:
+                try:
+                    torch.save({"format": CHECKPOINT_FORMAT, "step": step, **state}, tmp)
+                except RuntimeError as exc:  # torch's writer reports a failed write (disk full) as a RuntimeError
+                    if "writ" not in str(exc).lower():
+                        raise
+                    raise OSError(errno.EIO, (str(exc).strip().splitlines() or ["write failed"])[-1]) from None
+            with atomic_path(self.checkpoints / "latest.pt") as tmp:
+                shutil.copyfile(target, tmp)
+        except UserError as exc:
+            raise UserError(f"{exc}; {self._stopped(step)}") from None
         return target
 
     def step_checkpoints(self) -> list[Path]:
@@ -202,7 +251,10 @@ class RunDir:
             if name in maximise:
                 metrics[f"{name}_best"] = _stats(np.array([max(by_seed[s].values()) for s in seeds]))
         summary = {**base, "seeds": list(seeds), "metrics": metrics, "reference": reference or {}}
-        write_text_atomic(self.summary_path, json.dumps(summary, indent=2, default=_json_default) + "\n")
+        try:
+            write_text_atomic(self.summary_path, json.dumps(summary, indent=2, default=_json_default) + "\n")
+        except UserError as exc:
+            raise UserError(f"{exc}; {self._stopped(base.get('steps_done'))}") from None
         return summary
 
 

@@ -14,6 +14,7 @@ import sys
 import threading
 from pathlib import Path
 
+from geo_data.atomic import write_error
 from geo_data.errors import UserError
 
 
@@ -45,7 +46,10 @@ class RunLock:
     def acquire(self) -> None:
         me = f"{os.getpid()} {socket.gethostname()}"
         for _ in range(20):  # retried only while the file is swapped under us (its owner removing it)
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            except OSError as exc:  # a read-only folder, no permission, a parent that is a file
+                raise write_error(self.path, exc, "a run directory must be writable") from None
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
                 flocked = True
@@ -79,7 +83,10 @@ class RunLock:
         self._restore_sigterm()
         try:
             if _same_file(self._fd, self.path):
-                self.path.unlink()  # before the flock goes: a waiting process then finds the file gone and retries
+                try:
+                    self.path.unlink()
+                except OSError:  # the folder turned read-only under us: the flock still goes with the fd
+                    pass  # before the flock goes: a waiting process then finds the file gone and retries
         finally:
             os.close(self._fd)
             self._fd = None
