@@ -432,10 +432,18 @@ def _copy_run(short_run, tmp_path) -> Path:
     return Path(shutil.copytree(short_run[0], tmp_path / "run"))
 
 
+class _Code:
+    """Pickles as a call: what weights_only=True refuses to unpickle (a harmless os.getpid here)."""
+
+    def __reduce__(self):
+        return (os.getpid, ())
+
+
 DAMAGED_CHECKPOINTS = {
     "truncated": lambda p: p.write_bytes(p.read_bytes()[: p.stat().st_size // 2]),
     "junk": lambda p: p.write_bytes(b"not a checkpoint\n" * 64),
     "empty": lambda p: p.write_bytes(b""),
+    "code": lambda p: torch.save({**torch.load(p, weights_only=True), "payload": _Code()}, p),  # never unpickled
 }
 
 

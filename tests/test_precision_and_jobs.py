@@ -90,7 +90,12 @@ def test_ray_executor_matches_a_serial_run(data, tmp_path):
 
     serial = train(config(data, tmp_path / "serial", seeds=(2,)))
     try:
-        pool = rp.make_executor("ray", 2)  # a local ray.init(num_cpus=2)
+        try:
+            pool = rp.make_executor("ray", 2)  # a local ray.init(num_cpus=2)
+        except Exception as exc:  # Ray's own node start-up (it times out on an overloaded machine), not ours
+            if "timed out during startup" not in str(exc):
+                raise
+            pytest.skip(f"Ray could not start a local node here: {exc}")
         remote = pool.submit(rp._train, config(data, tmp_path / "ray", seeds=(2,))).result(timeout=300)
     finally:
         ray.shutdown()

@@ -744,7 +744,7 @@ def policy_embedding(run_dir: Path, t, mean: np.ndarray, std: np.ndarray, n: int
     cls = algorithm_class(t.action_kind, config["train"]["algo"])
     action_dim = t.n_actions if t.action_kind == "discrete" else t.action_dim
     algo = cls(from_dict(cls.Config, config["hyperparameters"]), t.obs_dim, action_dim, seeds, torch.device("cpu"), config["train"]["steps"])
-    algo.load_state_dict(torch.load(ckpt, map_location="cpu", weights_only=False)["algo"])
+    algo.load_state_dict(torch.load(ckpt, map_location="cpu", weights_only=True)["algo"])
     rows = np.random.default_rng(0).choice(len(t), size=min(n, len(t)), replace=False)
     obs = t.observations[rows]
     from trainer.replay import state_normalisation

@@ -69,8 +69,9 @@ def _load_checkpoint(path: Path, map_location) -> dict:
     if path.stat().st_size == 0:
         raise DamagedCheckpoint("empty file")
     try:
-        state = torch.load(path, map_location=map_location, weights_only=False)
-    except Exception as exc:  # truncated or junk: EOFError, RuntimeError, UnpicklingError, ... have no common base
+        # weights_only: tensors, numbers, strings and containers only, so a run directory cannot run code
+        state = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as exc:  # truncated, junk or code: EOFError, RuntimeError, UnpicklingError, ... have no common base
         first = (str(exc).strip().splitlines() or [""])[0]
         raise DamagedCheckpoint(f"{type(exc).__name__}: {first}" if first else type(exc).__name__) from None
     if not isinstance(state, dict):
