@@ -7,7 +7,7 @@ import click
 import numpy as np
 
 from geo_data import generate as gen
-from geo_data.errors import UserError, cli_errors
+from geo_data.errors import UserError, cli_errors, console_script
 
 CONTEXT = {"help_option_names": ["-h", "--help"], "show_default": True}
 
@@ -156,3 +156,6 @@ def info(dataset: str, plot: str | None) -> None:
         from geo_data.figures import dataset_figure
 
         click.echo(f"figure: {dataset_figure(data, plot, scores)}")
+
+
+entry = console_script(main, "geo-data")  # the console entry point: click's usage errors are one `error:` line too

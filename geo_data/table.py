@@ -95,6 +95,10 @@ def read_meta(path: str | Path) -> dict[str, Any]:
     if isinstance(version, str) and version.strip().isdigit():
         raise UserError(f"{path}: the footer's geo.schema_version is the string {version!r}, not the number "
                         f"{SCHEMA_VERSION}; the table was not written by geo-build (rebuild it with geo-build)")
+    if version is None and not any(key.startswith(b"geo.") for key in raw):
+        raise UserError(f"{path}: a Parquet file without a penalty table's geo.* footer; if it was saved with pandas "
+                        "(DataFrame.to_parquet drops that footer), rebuild it with geo-build, or read tables with "
+                        "penalty_builder.read_dataframe, which keeps the metadata in df.attrs")
     if version != SCHEMA_VERSION:
         raise UserError(f"{path}: penalty table schema version {version!r} is not supported (this reader knows {SCHEMA_VERSION})")
     missing = set(META_KEYS) - set(meta)
@@ -171,3 +175,12 @@ def read_table(path: str | Path, fingerprint: str | None = None, dataset_where: 
     if n is not None and n != len(table):
         raise UserError(f"{path}: {len(table)} rows, but {dataset_where} has {n} transitions; a table has one row per transition")
     return result
+
+
+def read_dataframe(path: str | Path):
+    """The table as a pandas DataFrame indexed by transition_index, every check of read_table done and the
+    footer's metadata in `df.attrs` (pandas' own Parquet round trip drops that footer)."""
+    table = read_table(path)
+    frame = pq.read_table(table.path).to_pandas().set_index("transition_index")
+    frame.attrs.update(table.meta)
+    return frame

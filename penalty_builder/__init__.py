@@ -1,12 +1,14 @@
 """Stage 1: φ(s, a) → kNN → robust standardisation → density-adaptive penalty table.
 
-`build_penalties` and `build_table` (penalty_builder/build.py) are imported on first use (PEP 562), so
+`build_penalties`, `build_table` (penalty_builder/build.py) and `read_dataframe` (geo_data/table.py: the table
+as a pandas DataFrame, its metadata in df.attrs) are imported on first use (PEP 562), so
 importing a submodule does not load FAISS (docs/api.md)."""
 from __future__ import annotations
 
 import importlib
 
-_LAZY = {"build_penalties": "penalty_builder.build", "build_table": "penalty_builder.build"}
+_LAZY = {"build_penalties": "penalty_builder.build", "build_table": "penalty_builder.build",
+         "read_dataframe": "geo_data.table"}
 __all__ = list(_LAZY)
 
 

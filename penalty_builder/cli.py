@@ -1,13 +1,12 @@
 """`geo-build`: a dataset in, a penalty table (+ its FAISS index) out, and a short summary."""
 from __future__ import annotations
 
-import sys
 import warnings
 from pathlib import Path
 
 import click
 
-from geo_data.errors import cli_errors
+from geo_data.errors import cli_errors, console_script
 from penalty_builder import build as B
 from penalty_builder import knn
 from penalty_builder.penalty import DegenerateSpreadWarning
@@ -67,16 +66,7 @@ def geo_build(dataset, k, alpha, lambda_base, epsilon, index, nlist, nprobe, out
     click.echo(table_path if quiet else _summary(result, table_path))
 
 
-def main(argv: list[str] | None = None) -> None:
-    """Console entry point: click's own usage errors also end in one `error: ...` line."""
-    try:
-        geo_build.main(args=argv, prog_name="geo-build", standalone_mode=False)
-    except click.ClickException as exc:
-        print(f"error: {exc.format_message()}", file=sys.stderr)
-        sys.exit(exc.exit_code)
-    except click.Abort:
-        print("error: aborted", file=sys.stderr)
-        sys.exit(130)
+main = console_script(geo_build, "geo-build")  # the console entry point
 
 
 if __name__ == "__main__":

@@ -189,3 +189,36 @@ def test_every_cli_has_version(module, prog):
     result = CliRunner().invoke(command, ["--version"])
     assert result.exit_code == 0
     assert result.output.strip() == f"{prog}, version {importlib.metadata.version('geo-pessimism')}"
+
+
+SCRIPTS = tomllib.loads((Path(__file__).resolve().parent.parent / "pyproject.toml").read_text())["project"]["scripts"]
+
+
+@pytest.mark.parametrize("script", sorted(SCRIPTS))
+def test_every_console_script_turns_a_usage_error_into_one_line(script, capsys):
+    module, attr = SCRIPTS[script].split(":")
+    entry = getattr(__import__(module, fromlist=[attr]), attr)
+    with pytest.raises(SystemExit) as stop:
+        entry(["--no-such-flag"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert stop.value.code == 2 and len(err) == 1 and err[0].startswith("error: ") and "--no-such-flag" in err[0], err
+
+
+def test_read_dataframe_keeps_the_metadata_and_a_pandas_copy_says_what_happened(tmp_path):
+    import numpy as np
+
+    from geo_data.table import write_table
+    from penalty_builder import read_dataframe
+
+    n = 20
+    p = np.linspace(0, 1, n, dtype=np.float32)
+    meta = {"dataset": "toy", "dataset_fingerprint": "f" * 64, "params": {"k": 10, "alpha": 0.3, "lambda_base": 0.1},
+            "stats": {"n": n, "tau": 0.0, "sigma_mad": 1.0}, "embedding": {}, "versions": {}}
+    path = write_table(tmp_path / "t.parquet", {"knn_distance": p, "uncertainty": p, "density": p, "lambda_adapt": p,
+                                                "penalty": p}, meta)
+    frame = read_dataframe(path)
+    assert list(frame.index) == list(range(n)) and np.array_equal(frame["penalty"].to_numpy(), p)
+    assert frame.attrs["dataset"] == "toy" and frame.attrs["params"]["lambda_base"] == 0.1
+    frame.to_parquet(tmp_path / "copy.parquet")  # pandas' round trip: the geo.* footer is gone
+    with pytest.raises(UserError, match="saved with pandas"):
+        read_dataframe(tmp_path / "copy.parquet")

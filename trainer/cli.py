@@ -8,7 +8,7 @@ from pathlib import Path
 
 import click
 
-from geo_data.errors import UserError, cli_errors
+from geo_data.errors import UserError, cli_errors, console_script
 from trainer.algos import NAMES
 from trainer.nets import PRECISIONS
 from geo_data.threads import threads_option
@@ -122,3 +122,8 @@ def export_main(run, seed, fmt, out) -> None:
 
     path = export_policy(run, seed, out, fmt)
     click.echo(f"{fmt}: {path}")
+
+
+# Console entry points (pyproject.toml): click's usage errors are one `error:` line there too.
+entry = console_script(main, "geo-train")
+export_entry = console_script(export_main, "geo-export")

@@ -15,7 +15,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from geo_data.errors import UserError, cli_errors
+from geo_data.errors import UserError, cli_errors, console_script
 
 BANDS = ("std", "minmax", "none")
 
@@ -102,5 +102,7 @@ def main(runs, metric, phase, kind, out) -> None:
     click.echo(plot_runs(list(runs), metric, out, phase, kind))
 
 
+entry = console_script(main, "geo-plot")  # the console entry point: click's usage errors are one `error:` line too
+
 if __name__ == "__main__":
-    main()
+    entry()
