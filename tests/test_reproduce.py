@@ -228,3 +228,10 @@ def test_publish_copies_finished_runs_and_reports_from_the_copies(d4rl_plan, tmp
     with pytest.raises(rp.UserError, match="no finished run"):
         (plan.runs_root / fps.key(plan.train[0]) / "summary.json").write_text(json.dumps({"finished": False}))
         rp.publish(plan, fps, tmp_path / "again", ["cmd"])
+
+
+def test_run_identity_leaves_out_what_does_not_change_the_numbers(d4rl_plan):
+    plan, _ = d4rl_plan
+    identity = rp.job_identity(plan.train[0], "f" * 64, "a" * 64)["train"]
+    assert not {"logger", "run_name", "out", "progress", "overrides"} & set(identity)  # no --set: hashes stay as before it
+    assert identity["precision"] == "fp32" and identity["seeds"] == [0, 1, 2, 3, 4]

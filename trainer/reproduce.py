@@ -278,8 +278,11 @@ def _sha(obj: Any) -> str:
 def job_identity(job: TrainJob, dataset_fingerprint: str | None, penalty_sha: str | None) -> dict[str, Any]:
     """The full configuration of a run, location-independent: the data by fingerprint, not by path."""
     cfg = dataclasses.asdict(job.train_config())
-    for key in ("out", "resume", "progress", "device", "dataset", "penalties"):
+    # Where, how it is watched and what it is called do not change a run's numbers.
+    for key in ("out", "resume", "progress", "device", "dataset", "penalties", "logger", "run_name"):
         cfg.pop(key)
+    if not cfg["overrides"]:  # hashes from before --set existed stay valid
+        cfg.pop("overrides")
     identity = {"train": cfg, "dataset_fingerprint": dataset_fingerprint, "penalty_sha256": penalty_sha}
     identity["hyperparameters"], identity["settings"] = resolved_hyperparameters(job)
     return identity
