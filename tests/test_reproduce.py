@@ -234,4 +234,4 @@ def test_run_identity_leaves_out_what_does_not_change_the_numbers(d4rl_plan):
     plan, _ = d4rl_plan
     identity = rp.job_identity(plan.train[0], "f" * 64, "a" * 64)["train"]
     assert not {"logger", "run_name", "out", "progress", "overrides"} & set(identity)  # no --set: hashes stay as before it
-    assert identity["precision"] == "fp32" and identity["seeds"] == [0, 1, 2, 3, 4]
+    assert identity["precision"] == "fp32" and list(identity["seeds"]) == [0, 1, 2, 3, 4]
