@@ -58,7 +58,8 @@ def write_error(path: str | os.PathLike, exc: BaseException, what: str = "") -> 
     return UserError(f"cannot write {path} ({reason(path, exc)}){'; ' + what if what else ''}")
 
 
-def _pid_alive(pid: int) -> bool:
+def pid_alive(pid: int) -> bool:
+    """Whether a process with this pid runs on this machine (one we may not signal counts as alive)."""
     if pid == os.getpid():
         return True
     try:
@@ -88,7 +89,7 @@ def clean_stale_temps(target: str | os.PathLike) -> list[Path]:
         try:
             # A pid-named temp file: stale once its writer is gone. Without a pid (mkstemp's random part alone):
             # stale once untouched for a minute (a live writer keeps touching it).
-            stale = not _pid_alive(int(pid)) if pid is not None else now - path.stat().st_mtime > STALE_TMP_AGE_S
+            stale = not pid_alive(int(pid)) if pid is not None else now - path.stat().st_mtime > STALE_TMP_AGE_S
             if stale and path.is_file():
                 path.unlink()
                 removed.append(path)

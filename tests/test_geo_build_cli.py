@@ -11,6 +11,7 @@ import pytest
 from geo_data import d4rl
 from geo_data.table import read_table
 from penalty_builder import cli
+from fs_faults import read_only
 
 N = 300
 
@@ -215,31 +216,6 @@ def test_the_table_records_the_sha256_of_the_index_written_beside_it(tmp_path, c
 # ---------------------------------------------------------------- filesystem errors (issue 13, item 5) and debris (item 9)
 
 
-def _read_only(monkeypatch, folder):
-    """`folder` as on a read-only mount: creating anything in it fails with EROFS (chmod cannot: tests run as root)."""
-    import errno
-    import os
-
-    real_open, real_mkdir = os.open, os.mkdir
-    folder = str(folder)
-
-    def inside(path):
-        return os.path.abspath(os.fspath(path)).startswith(folder + os.sep)
-
-    def open_(path, flags, *args, **kwargs):
-        if inside(path) and flags & os.O_CREAT:
-            raise OSError(errno.EROFS, "Read-only file system", os.fspath(path))
-        return real_open(path, flags, *args, **kwargs)
-
-    def mkdir_(path, *args, **kwargs):
-        if inside(path):
-            raise OSError(errno.EROFS, "Read-only file system", os.fspath(path))
-        return real_mkdir(path, *args, **kwargs)
-
-    monkeypatch.setattr(os, "open", open_)
-    monkeypatch.setattr(os, "mkdir", mkdir_)
-
-
 def _no_build(monkeypatch):
     from penalty_builder import build
 
@@ -255,7 +231,7 @@ def test_a_read_only_out_is_refused_before_the_build(tmp_path, capsys, monkeypat
     ro = tmp_path / "ro"
     ro.mkdir()
     out = {"file": ro / "t.parquet", "folder": f"{ro}/", "missing subfolder": ro / "sub" / "t.parquet"}[where]
-    _read_only(monkeypatch, ro)
+    read_only(monkeypatch, ro)
     _no_build(monkeypatch)
     code, out_, err = run(capsys, "--dataset", str(data), "--out", str(out))
     assert code == 2

@@ -22,6 +22,7 @@ from click.testing import CliRunner
 from trainer.cli import main
 from trainer.replay import DeviceReplay
 from trainer.train import TrainConfig, train
+from fs_faults import read_only
 
 torch.set_num_threads(1)
 TINY = "[common]\nbatch_size = 64\n[iql]\nhidden = [32, 32]\n[bc]\nhidden = [32, 32]\n[cql]\nq_hidden = [32, 32]\nactor_hidden = [32, 32]\n"
@@ -600,29 +601,6 @@ def test_default_run_dirs_are_never_shared(tmp_path, monkeypatch):
 # ---------------------------------------------------------------- filesystem errors (issue 13, item 5)
 
 
-def _read_only(monkeypatch, folder: Path) -> None:
-    """`folder` as on a read-only mount: creating anything in it fails with EROFS (chmod cannot: tests run as root)."""
-    import errno
-
-    real_open, real_mkdir = os.open, os.mkdir
-
-    def inside(path) -> bool:
-        return os.path.abspath(os.fspath(path)).startswith(str(folder) + os.sep)
-
-    def open_(path, flags, *args, **kwargs):
-        if inside(path) and flags & os.O_CREAT:
-            raise OSError(errno.EROFS, "Read-only file system", os.fspath(path))
-        return real_open(path, flags, *args, **kwargs)
-
-    def mkdir_(path, *args, **kwargs):
-        if inside(path):
-            raise OSError(errno.EROFS, "Read-only file system", os.fspath(path))
-        return real_mkdir(path, *args, **kwargs)
-
-    monkeypatch.setattr(os, "open", open_)
-    monkeypatch.setattr(os, "mkdir", mkdir_)
-
-
 def _tiny_run(hopper, *args):
     _, table, tiny = hopper
     return invoke("--penalties", table, "--steps", 4, "--log-every", 1, "--checkpoint-every", 2, "--env", "none",
@@ -634,7 +612,7 @@ def test_a_read_only_run_directory_is_one_error_line(hopper, tmp_path, monkeypat
     ro.mkdir()
     existing = ro / "existing"
     existing.mkdir()
-    _read_only(monkeypatch, ro)
+    read_only(monkeypatch, ro)
     for out in (ro / "run", existing):
         line = one_error_line(_tiny_run(hopper, "--out", out))
         assert line.startswith(f"error: cannot write {out}") and "read-only file system" in line, line

@@ -14,7 +14,7 @@ import sys
 import threading
 from pathlib import Path
 
-from geo_data.atomic import write_error
+from geo_data.atomic import pid_alive, write_error
 from geo_data.errors import UserError
 
 
@@ -138,12 +138,4 @@ def _same_file(fd: int, path: Path) -> bool:
 
 def _alive_here(pid: int, host: str) -> bool:
     """Whether pid runs on this host; a lock of another host counts as alive (it cannot be checked from here)."""
-    if host != socket.gethostname():
-        return True
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
+    return host != socket.gethostname() or pid_alive(pid)
