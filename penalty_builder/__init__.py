@@ -5,20 +5,9 @@ as a pandas DataFrame, its metadata in df.attrs) are imported on first use (PEP 
 importing a submodule does not load FAISS (docs/api.md)."""
 from __future__ import annotations
 
-import importlib
+from geo_data.lazy import lazy_attributes
 
 _LAZY = {"build_penalties": "penalty_builder.build", "build_table": "penalty_builder.build",
          "read_dataframe": "geo_data.table"}
 __all__ = list(_LAZY)
-
-
-def __getattr__(name: str):
-    if name in _LAZY:
-        value = getattr(importlib.import_module(_LAZY[name]), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_attributes(globals(), _LAZY)

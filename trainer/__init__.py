@@ -7,20 +7,17 @@ from __future__ import annotations
 
 import importlib
 
+from geo_data.lazy import lazy_attributes
+
 _LAZY = {"TrainConfig": "trainer.train", "RunInterrupted": "trainer.train",
          "load_policy": "trainer.policy", "Policy": "trainer.policy"}
 __all__ = ["train", *_LAZY]
 
 
+_lazy_getattr, __dir__ = lazy_attributes(globals(), _LAZY)
+
+
 def __getattr__(name: str):
     if name == "train":  # the submodule, callable (trainer/train.py, _CallableModule)
         return importlib.import_module("trainer.train")
-    if name in _LAZY:
-        value = getattr(importlib.import_module(_LAZY[name]), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+    return _lazy_getattr(name)
