@@ -9,15 +9,20 @@ Beside each row: the share of the compute limit, seed-steps/s × FLOPs per seed-
 torch's FlopCounterMode on one update) ÷ the measured matmul peak of the cores it used.
 The baseline row ("today's") is the code at --baseline-rev (default: the commit before the fast
 path), fp32, one process, torch's default threads (every core), timed in this same run.
+The peer row, when d3rlpy is installed (`pip install '.[peers]'`; it pins gymnasium 1.0.0, so use a
+separate environment): d3rlpy's IQL (its defaults: 2×256 MLPs, batch 256, τ 0.7, β 3) on the same
+data, one seed, one thread, fp32, its own sampler and update — against geo-train's 1-seed IQL.
 
 Targets (issue 10; ratios from one run on idle cores):
   IQL 5 seeds on both cores ≥ 4× the baseline      geo-iql / iql ≥ 0.97 per precision
   5 batched seeds ≥ 2× five 1-seed runs            CQL ≥ 4× the baseline's CQL
+  geo-train's IQL ≥ 3× d3rlpy's, one seed and one thread each
 A step is what the training loop does: sample I [S, B], gather the batch (r' = c·(r − P[I])), update.
 """
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import subprocess
@@ -86,6 +91,30 @@ def worker(algo: str, seeds: int, precision: str, steps: int, rows: int, threads
         run(1)
     return {"seed_steps_per_s": seeds * steps / run(steps), "flops_per_seed_step": counter.get_total_flops() / seeds,
             "threads": torch.get_num_threads()}
+
+
+def peer_worker(steps: int, rows: int) -> dict:
+    """Seed-steps/s of d3rlpy's IQL: its replay sampling and update, one seed, one thread, fp32."""
+    import d3rlpy
+    import torch
+
+    torch.set_num_threads(1)
+    t, _ = synthetic(rows)
+    dataset = d3rlpy.dataset.MDPDataset(
+        observations=t.observations, actions=np.asarray(t.actions, np.float32), rewards=np.asarray(t.rewards, np.float32),
+        terminals=t.terminals.astype(np.float32), timeouts=(t.episode_ends & ~t.terminals).astype(np.float32),
+    )  # fmt: skip
+    iql = d3rlpy.algos.IQLConfig(batch_size=BATCH).create(device="cpu:0")
+    iql.build_with_dataset(dataset)
+
+    def run(n: int) -> float:
+        start = time.perf_counter()
+        for _ in range(n):
+            iql.update(dataset.sample_transition_batch(BATCH))
+        return time.perf_counter() - start
+
+    run(max(2, steps // 10))
+    return {"seed_steps_per_s": steps / run(steps), "version": d3rlpy.__version__}
 
 
 def matmul_peak() -> dict:
@@ -169,9 +198,13 @@ def main() -> None:
     parser.add_argument("--baseline-rev", default=BASELINE_REV, help="git revision timed as today's baseline ('' to skip)")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     parser.add_argument("--peak", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--peer", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:
         print(json.dumps(worker(*json.loads(args.worker))))
+        return
+    if args.peer:
+        print(json.dumps(peer_worker(*json.loads(args.peer))))
         return
     if args.peak:
         print(json.dumps(matmul_peak()))
@@ -218,6 +251,11 @@ def main() -> None:
     for algo, b in baseline.items():
         print(f"  {algo + ' baseline':<16}{b['seed_steps_per_s']:10.1f}  (5 seeds, fp32, 1 process, "
               f"{b['threads']} threads, code at {args.baseline_rev})")
+    peer = None
+    if "iql" in algos and 1 in seed_counts and importlib.util.find_spec("d3rlpy"):
+        cmd = [sys.executable, __file__, "--peer", json.dumps([steps_for("iql", 1), args.rows])]
+        peer = json.loads(subprocess.run(cmd, capture_output=True, text=True, check=True, cwd=REPO).stdout.strip().splitlines()[-1])
+        print(f"  {'d3rlpy iql':<16}{peer['seed_steps_per_s']:10.1f}  (peer: d3rlpy {peer['version']}, 1 seed, fp32, 1 process, 1 thread)")
 
     print("\ntargets")
     for algo in ("iql", "cql"):
@@ -225,6 +263,10 @@ def main() -> None:
             best = max(rate[(algo, p, 5, 2)] for p in ("fp32", "bf16"))
             ratio = best / baseline[algo]["seed_steps_per_s"]
             print(f"  {algo} 5 seeds, both cores vs baseline   {ratio:.2f}×   (target ≥ 4×: {'met' if ratio >= 4 else 'NOT met'})")
+    if peer is not None:
+        ratio = max(rate[("iql", p, 1, 1)] for p in ("fp32", "bf16")) / peer["seed_steps_per_s"]
+        fp32 = rate[("iql", "fp32", 1, 1)] / peer["seed_steps_per_s"]
+        print(f"  geo-train iql vs d3rlpy, 1 seed 1 thread   {ratio:.2f}× (fp32 alone {fp32:.2f}×)   (target ≥ 3×: {'met' if ratio >= 3 else 'NOT met'})")
     if {"iql", "geo-iql"} <= set(algos):
         worst = min(rate[("geo-iql", p, S, 1)] / rate[("iql", p, S, 1)] for p in ("fp32", "bf16") for S in seed_counts)
         print(f"  geo-iql / iql, worst cell           {worst:.3f}   (target ≥ 0.97: {'met' if worst >= 0.97 else 'NOT met'})")

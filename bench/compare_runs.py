@@ -1,0 +1,119 @@
+"""Compare run directories trained on one schedule, seed set against seed set: bf16 vs fp32, or λ_base values.
+
+    python bench/compare_runs.py fp32=RUN bf16=RUN [--baseline fp32] [--step N] [--out DIR]
+    python bench/compare_runs.py λ0=IQL_RUN λ0.1=RUN λ0.3=RUN λ1=RUN --baseline λ0 --out DIR
+
+The runs must share dataset, seeds and step budget (so their schedules, e.g. IQL's cosine actor lr,
+agree); the script prints what else differs between them (algorithm, precision, λ_base). At
+evaluation step N (default: the last one every run has reached, so unfinished runs compare too) it
+reports per run the score, the best score up to N and the mean Q logged at N, each as an IQM with a
+95% stratified-bootstrap CI over seeds, and for every other run the CI of its difference from the
+baseline (the first run unless --baseline) with P(run > baseline). "Within seed noise": the CI of the
+difference contains 0. Writes comparison.csv, curves.png (IQM learning curves with bootstrap bands)
+and runs.json under --out.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from geo_data.figures import pyplot, save_figure
+from trainer import stats
+from trainer.report import csv_text, load_run
+
+SHARED = ("dataset", "steps", "seeds")  # a schedule: runs that differ here are not comparable step by step
+DIFFERING = ("algo", "precision", "lambda_base")
+
+
+def at_step(run, metric: str, step: int, phase: str) -> np.ndarray:
+    """Per-seed value of `metric` logged at `step` (train metrics: the last log at or before it)."""
+    steps, values = run.curve(metric, phase=phase)
+    return values[np.flatnonzero(steps <= step)[-1]]
+
+
+def best_until(run, step: int) -> np.ndarray:
+    steps, values = run.curve("score")
+    return values[steps <= step].max(axis=0)
+
+
+def labelled(spec: str) -> tuple[str, Path]:
+    label, sep, path = spec.partition("=")
+    if not sep or not label:
+        raise argparse.ArgumentTypeError(f"{spec!r}: expected LABEL=RUN_DIR")
+    return label, Path(path)
+
+
+def setting(run, key: str):
+    """From config.json, which a run writes first: the dataset by its fingerprint, the rest as flagged."""
+    return run.config["dataset"]["fingerprint"] if key == "dataset" else run.config["train"].get(key)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("runs", nargs="+", type=labelled, metavar="LABEL=RUN", help="a label and a run directory")
+    parser.add_argument("--baseline", help="the label every other run is compared with (default: the first)")
+    parser.add_argument("--step", type=int, help="the evaluation step to compare at (default: the last all reached)")
+    parser.add_argument("--out", type=Path, default=Path("artifacts/comparison"), help="where the CSV, figure and runs.json go")
+    args = parser.parse_args()
+    runs = {label: load_run(path) for label, path in args.runs}
+    baseline = args.baseline or next(iter(runs))
+    if baseline not in runs:
+        raise SystemExit(f"--baseline {baseline}: not one of {', '.join(runs)}")
+    for key in SHARED:
+        if len({json.dumps(setting(r, key)) for r in runs.values()}) > 1:
+            raise SystemExit(f"the runs differ in {key}: {({label: setting(r, key) for label, r in runs.items()})}")
+
+    step = args.step or min(int(r.curve("score")[0][-1]) for r in runs.values())
+    s = runs[baseline].config["train"]
+    print(f"{s['dataset']}, {len(s['seeds'])} seeds, at step {step:,} of a {s['steps']:,}-step schedule; baseline {baseline}")
+    for label, run in runs.items():
+        print(f"  {label}: {run.path} ({', '.join(f'{k} {setting(run, k)}' for k in DIFFERING)})")
+    quantities = {
+        "score": {label: at_step(r, "score", step, "eval") for label, r in runs.items()},
+        "best score": {label: best_until(r, step) for label, r in runs.items()},
+        "mean Q": {label: at_step(r, "q_mean", step, "train") for label, r in runs.items()},
+    }
+    rows = []
+    for name, values in quantities.items():
+        est = stats.interval_estimates(values)
+        print(f"  {name}")
+        for label in runs:
+            row = [step, name, label, *(round(getattr(est[label]["iqm"], a), 4) for a in ("point", "low", "high"))]
+            line = f"    {label:<8} IQM {est[label]['iqm']}"
+            if label == baseline:
+                row += [""] * 7
+            else:
+                delta = stats.difference(values[label], values[baseline])
+                better = stats.probability_of_improvement(values[label], values[baseline])
+                within = delta.low <= 0 <= delta.high
+                row += [round(delta.point, 4), round(delta.low, 4), round(delta.high, 4),
+                        round(better.point, 3), round(better.low, 3), round(better.high, 3), within]
+                line += f"  − {baseline} {delta}  P(>) {better}  {'within seed noise' if within else 'BEYOND seed noise'}"
+            rows.append(row)
+            print(line)
+    args.out.mkdir(parents=True, exist_ok=True)
+    columns = ["step", "quantity", "run", "iqm", "iqm_low", "iqm_high", "delta", "delta_low", "delta_high",
+               "p_improvement", "p_low", "p_high", "within_noise"]
+    (args.out / "comparison.csv").write_text(csv_text(columns, rows))
+
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for (label, run), color in zip(runs.items(), plt.rcParams["axes.prop_cycle"].by_key()["color"]):
+        steps, values = run.curve("score")
+        iqm, low, high = stats.curve_bands(values)
+        ax.plot(steps, iqm, color=color, label=label, marker="o", markersize=3)
+        ax.fill_between(steps, low, high, color=color, alpha=0.2)
+    ax.set_title(f"{s['dataset']}, {len(s['seeds'])} seeds: score IQM, 95% bootstrap band", fontsize=9)
+    ax.set_xlabel("gradient steps")
+    ax.set_ylabel("D4RL normalised score")
+    ax.legend(fontsize=8)
+    save_figure(fig, args.out / "curves.png")
+    (args.out / "runs.json").write_text(json.dumps({label: str(r.path) for label, r in runs.items()}, indent=2) + "\n")
+    print(f"wrote {args.out / 'comparison.csv'} and {args.out / 'curves.png'}")
+
+
+if __name__ == "__main__":
+    main()
