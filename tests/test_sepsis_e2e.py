@@ -10,7 +10,7 @@ from trainer.train import TrainConfig, train
 
 METRICS = ("agreement", "p_clinician_action", "kl_divergence", "entropy", "terminal_agreement", "vaso_deviation",
            "fluid_deviation", "extreme_agreement", "true_survival", "true_survival_softmax", "wis_survival",
-           "wis_ess", "clinician_survival", "optimal_survival", "true_survival_best")
+           "wis_ess", "clinician_survival", "optimal_survival", "true_survival_best", "delta_q_common")
 
 
 @pytest.fixture(scope="module")
@@ -59,4 +59,4 @@ def test_a_mimic_cohort_csv_trains_with_the_offline_metrics(tmp_path):
                             progress=False, log_every=20, checkpoint_every=1000))
     metrics = json.loads((run / "summary.json").read_text())["metrics"]
     assert {"agreement", "delta_q", "terminal_agreement", "extreme_agreement"} <= set(metrics)
-    assert "true_survival" not in metrics and "kl_divergence" not in metrics  # no MDP behind a real cohort
+    assert not {"true_survival", "kl_divergence", "delta_q_common"} & set(metrics)  # no MDP behind a real cohort

@@ -1,4 +1,5 @@
-"""Sepsis metrics on the held-out patients (split 2), and exact survival in the ICU-Sepsis MDP.
+"""Sepsis metrics on one split's patients (the held-out test split 2 unless told), and exact survival in the
+ICU-Sepsis MDP.
 
 Pure functions first (numpy, float64; a leading seed axis S where a policy is involved), then
 `SepsisEvaluator`, which evaluates an algorithm's networks and calls them. docs/sepsis.md defines
@@ -18,6 +19,8 @@ from geo_data.sepsis import N_LIVE, SURVIVAL, load_mdp
 TERMINAL_STEPS = 3  # terminal_agreement: each stay's last 3 steps (12 hours of 4-hour steps)
 EXTREME_ACTIONS = (0, 24)  # no treatment; both drugs at the top dose level
 LOG_EPS = 1e-12  # floor inside log π in the KL divergence
+TRAIN, VALIDATION, TEST = 0, 1, 2  # extras["split"]: train / validation / held-out test patients
+DEFAULT_DISCOUNT = 0.99  # the common critic's γ when the algorithm has none (BC); configs/icu-sepsis.toml's [common]
 
 
 # --- clinician agreement ------------------------------------------------------------------------
@@ -49,6 +52,70 @@ def delta_q(q_values: np.ndarray, policy_actions: np.ndarray, clin_actions: np.n
     q_pi = np.take_along_axis(q_values, policy_actions[..., None], axis=-1)[..., 0]
     q_clin = np.take_along_axis(q_values, clin_actions[None, :, None], axis=-1)[..., 0]
     return (q_pi - q_clin).mean(axis=-1)
+
+
+# --- one common critic for every algorithm: tabular fitted-Q evaluation on the unpenalised reward -----
+
+def empirical_mdp(state: np.ndarray, action: np.ndarray, next_state: np.ndarray, reward: np.ndarray,
+                  n_states: int, n_actions: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The empirical MDP of logged transitions (s_t, a_t, s'_t, r_t): (P̂ [n_states, A, n_states], R̂ [n_states, A], N [n_states, A]).
+
+    N(s, a, s') counts the rows; P̂(s'|s, a) = N(s, a, s') / N(s, a) and R̂(s, a) = the mean reward of the
+    pair's rows. An unvisited pair (N(s, a) = 0) takes its state's pooled row: P̂(·|s, a) = Σ_b N(s, b, ·) / N(s)
+    and R̂(s, a) = the mean reward of all the state's rows (what the ICU-Sepsis package itself does for the
+    actions it never saw in a state: its "mean" rule). A state with no row at all keeps P̂ = 0, R̂ = 0
+    (Q̂ = 0 there: no logged row leaves it, so nothing is known of it). float64.
+    """
+    state, action, next_state = (np.asarray(x, dtype=np.int64) for x in (state, action, next_state))
+    reward = np.asarray(reward, dtype=np.float64)
+    counts = np.zeros((n_states, n_actions, n_states))
+    np.add.at(counts, (state, action, next_state), 1.0)
+    reward_sum = np.zeros((n_states, n_actions))
+    np.add.at(reward_sum, (state, action), reward)
+    n_sa = counts.sum(axis=2)
+    n_s = n_sa.sum(axis=1)
+    pooled_p = np.divide(counts.sum(axis=1), n_s[:, None], out=np.zeros((n_states, n_states)), where=n_s[:, None] > 0)
+    pooled_r = np.divide(reward_sum.sum(axis=1), n_s, out=np.zeros(n_states), where=n_s > 0)
+    visited = n_sa > 0
+    P = counts  # normalised in place: one [n_states, A, n_states] array (≈ 100 MB for ICU-Sepsis)
+    P /= np.maximum(n_sa, 1.0)[:, :, None]
+    s_un, a_un = np.nonzero(~visited)
+    P[s_un, a_un] = pooled_p[s_un]
+    R = np.where(visited, reward_sum / np.maximum(n_sa, 1.0), pooled_r[:, None])
+    return P, R, n_sa
+
+
+def policy_q_values(P: np.ndarray, R: np.ndarray, policy: np.ndarray, discount: float) -> np.ndarray:
+    """Q^π of a policy π [n_live, A] in the MDP (P [n_states, A, n_states], R [n_states, A]): [n_states, A], float64.
+
+    States n_live.. are terminal (absorbing, value 0: a stay's reward is the one of its last transition):
+        Q^π(s, a) = R(s, a) + γ Σ_{s' live} P(s'|s, a) V^π(s'),   V^π(s) = Σ_a π(a|s) Q^π(s, a) on live s,
+    solved exactly: V^π = (I − γ P_π)⁻¹ R_π on the live states, P_π[s, s'] = Σ_a π(a|s) P(s'|s, a),
+    R_π(s) = Σ_a π(a|s) R(s, a); then Q^π = R + γ P[:, :, live] V^π. γ < 1 (or a policy under which every
+    live state reaches a terminal one) makes I − γ P_π non-singular. This is the fixed point fitted-Q
+    evaluation converges to on the empirical MDP (tabular FQE: exact regression onto each pair's mean target).
+    """
+    n_live = policy.shape[0]
+    P, R, policy = (np.asarray(x, dtype=np.float64) for x in (P, R, policy))
+    P_pi = np.einsum("sa,sat->st", policy, P[:n_live, :, :n_live])
+    R_pi = (policy * R[:n_live]).sum(axis=1)
+    v = np.linalg.solve(np.eye(n_live) - discount * P_pi, R_pi)
+    return R + discount * P[:, :, :n_live] @ v
+
+
+def common_q_values(P: np.ndarray, R: np.ndarray, policy_actions: np.ndarray, discount: float) -> np.ndarray:
+    """The common critic of each seed's greedy state policy s ↦ π̂(c_s): actions [S, n_live] → Q̂^π [S, n_states, A]."""
+    n_actions = P.shape[1]
+    return np.stack([policy_q_values(P, R, greedy_policy(a, n_actions), discount) for a in policy_actions])
+
+
+def delta_q_common(q_table: np.ndarray, states: np.ndarray, policy_actions: np.ndarray, clin_actions: np.ndarray) -> np.ndarray:
+    """ΔQ under one common critic: (1/M) Σ_i [Q̂(s_i, π̂(x_i)) − Q̂(s_i, a_i)], q_table [S, n_states, A] → [S].
+
+    The paper's ΔQ (`delta_q`) with the algorithm's own critic Q(x, ·) replaced by Q̂(s, ·), the tabular
+    Q^π of the scored policy in the training patients' empirical MDP on the unpenalised reward.
+    """
+    return delta_q(q_table[:, np.asarray(states, dtype=np.int64)], policy_actions, clin_actions)
 
 
 def entropy(probs: np.ndarray) -> np.ndarray:
@@ -201,23 +268,34 @@ def reference_survival() -> dict[str, float]:
 # --- the evaluator the trainer calls ------------------------------------------------------------
 
 class SepsisEvaluator:
-    """Every sepsis metric of one algorithm on the held-out split, per seed.
+    """Every sepsis metric of one algorithm on one split's patients, per seed.
+
+    `split`: the patients whose rows the metrics are computed on, 2 (the held-out test patients, what the
+    trainer reports) unless told; 1 (validation) is what model selection may look at
+    (bench/sweep_sepsis_lambda.py). Only rows of that split are kept; the common critic is fitted on
+    split 0 (the training patients) whatever `split` is. `discount`: the common critic's γ (the trainer's;
+    None, for an algorithm without one (BC): DEFAULT_DISCOUNT, the task file's [common] 0.99).
 
     ICU-Sepsis datasets (metadata["mdp"] == "icu-sepsis", with extras["state_id"]) get all metrics;
     other discrete sepsis datasets (e.g. a real MIMIC cohort CSV) the offline ones only (no MDP: no
-    kl_divergence, no survival).
+    kl_divergence, no survival, no delta_q_common).
     """
 
     maximise = ("true_survival",)
 
-    def __init__(self, transitions, obs_mean: np.ndarray, obs_std: np.ndarray, seeds, device):
+    def __init__(self, transitions, obs_mean: np.ndarray, obs_std: np.ndarray, seeds, device, split: int = TEST,
+                 discount: float | None = None):
         extras = transitions.extras
         for key in ("split", "patient", "step"):
             if key not in extras:
                 raise UserError(f"{transitions.where}: sepsis evaluation needs extras[{key!r}]")
-        held = np.flatnonzero(np.asarray(extras["split"]) == 2)
+        if split not in (VALIDATION, TEST):
+            raise UserError(f"sepsis evaluation is on split 1 (validation) or 2 (test), not {split!r}")
+        self.split = split
+        self.discount = DEFAULT_DISCOUNT if discount is None else float(discount)
+        held = np.flatnonzero(np.asarray(extras["split"]) == split)
         if len(held) == 0:
-            raise UserError(f"{transitions.where}: no held-out rows (split == 2) to evaluate on")
+            raise UserError(f"{transitions.where}: no rows with split == {split} to evaluate on")
         self.n_seeds, self.device = len(seeds), torch.device(device)
         self.n_actions = transitions.n_actions
         self._mean, self._std = np.asarray(obs_mean, np.float32), np.asarray(obs_std, np.float32)
@@ -238,6 +316,12 @@ class SepsisEvaluator:
             self.survived = outcome[last_of_row]
             self.centres = self._tensor(self.mdp.centres[:N_LIVE])
             self._reference = reference_survival()
+            self.state = state
+            # The common critic's model: the training patients' (split 0) empirical MDP, unpenalised reward.
+            fit = np.flatnonzero(np.asarray(extras["split"]) == TRAIN)
+            self.P_hat, self.R_hat, _ = empirical_mdp(
+                np.asarray(extras["state_id"])[fit], transitions.actions[fit], np.asarray(extras["next_state_id"])[fit],
+                transitions.rewards[fit], self.mdp.tx.shape[0], self.n_actions)
 
     def _tensor(self, obs: np.ndarray) -> torch.Tensor:
         """Normalised as in training, one copy per seed: [S, M, ds]."""
@@ -273,6 +357,8 @@ class SepsisEvaluator:
         tx, d0 = self.mdp.tx, self.mdp.d0
         out["true_survival"] = np.array([survival_probability(tx, d0, greedy_policy(a, self.n_actions)) for a in state_actions])
         out["true_survival_softmax"] = np.array([survival_probability(tx, d0, p) for p in state_probs])
+        q_common = common_q_values(self.P_hat, self.R_hat, state_actions, self.discount)  # [S, 716, A]
+        out["delta_q_common"] = delta_q_common(q_common, self.state, pi, a_clin)
         target = np.take_along_axis(probs, a_clin[None, :, None], axis=-1)[..., 0]
         out["wis_survival"], out["wis_ess"] = wis_survival(target, self.behaviour, self.patient, self.survived)
         for key, value in self._reference.items():

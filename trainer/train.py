@@ -330,7 +330,7 @@ def make_evaluator(setup: Setup, obs_mean: np.ndarray, obs_std: np.ndarray):
         if is_sepsis(t) and (cfg.env is None or cfg.env.startswith("Sepsis/")):
             from trainer.sepsis_eval import SepsisEvaluator
 
-            return SepsisEvaluator(t, obs_mean, obs_std, list(cfg.seeds), setup.device)
+            return SepsisEvaluator(t, obs_mean, obs_std, list(cfg.seeds), setup.device, discount=getattr(setup.algo_cfg, "discount", None))
         raise UserError(f"{t.where}: no evaluator for this discrete dataset; pass --env none")
     recorded = t.metadata.get("env_id")
     recorded = recorded if isinstance(recorded, str) and recorded else None
