@@ -9,7 +9,7 @@ seeds (all seeds batched, one geo-build table: the trainer rescales P to each λ
 IQL (λ = 0, the configured β) is the baseline row; when that β is among --betas it is the same run.
 
 Selection rule (`choose`): for each algorithm, the candidate with the highest mean over seeds of
-`--select-by` (default true_survival) on split 1, the validation patients; a tie (means within 1e-9)
+`--select-by` (default wis_survival) on split 1, the validation patients; a tie (means within 1e-9)
 goes to the higher mean split-1 agreement, then to the smaller hyperparameter value (the one closer to
 the clinicians: less penalty, weaker advantage weighting). Only then is split 2 read: the chosen Geo-IQL,
 the chosen IQL and the baseline are evaluated on the test patients (with --report-seeds, retrained on
@@ -21,12 +21,11 @@ computed while training); the selection step (`selection_step`) evaluates only t
 evaluators are built in `report_step`, which main calls once `choose` has fixed the choice and
 selection.json records it (tests/test_sepsis_selection.py records every split an evaluator is built for).
 
-Note on the default metric: true_survival is the exact survival in the ICU-Sepsis MDP of the policy at
-each state's cluster centre. It reads no patient rows at all, so its value is the same on split 1 and 2:
-selecting by it uses the MDP (an oracle an offline study does not have), never the test patients, and
-the reported true_survival of the choice is the maximum over its candidates (equally for both
-algorithms; --report-seeds removes that bias). `--select-by wis_survival` (split-1 stays only) is the
-purely offline rule.
+Why wis_survival, estimated from the validation patients' stays: true_survival is the exact survival in
+the ICU-Sepsis MDP of the policy at each state's cluster centre and reads no patient rows, so it is the
+same number on split 1 and split 2 — the reported metric itself, an oracle an offline study does not
+have. Selecting by it (`--select-by true_survival`) would report the best of each algorithm's
+candidates on the metric that chose it.
 
 Resumable: each candidate's run (artifacts: OUT/runs/<name>/) checkpoints as it trains and its split-1
 metrics are written to OUT/validation/<name>.json as it finishes; a rerun skips finished candidates and
@@ -57,6 +56,7 @@ DATASET = "icu-sepsis-v2"
 TIE = 1e-9  # means closer than this are a tie
 COLUMNS = ("true_survival", "true_survival_softmax", "wis_survival", "delta_q", "delta_q_common", "agreement",
            "terminal_agreement", "entropy", "vaso_deviation", "fluid_deviation", "extreme_agreement")
+SELECT_BY = "wis_survival"  # the default selection metric: see the docstring
 SELECTABLE = ("true_survival", "true_survival_softmax", "wis_survival", "agreement", "terminal_agreement",
               "delta_q_common")
 
@@ -223,7 +223,7 @@ def _progress(row: dict) -> str:
             f"agreement {np.mean(m['agreement']):.4f} ({row.get('seconds', 0):.0f} s)")
 
 
-def choose(candidates: list[Candidate], rows: dict[str, dict], metric: str = "true_survival") -> Candidate:
+def choose(candidates: list[Candidate], rows: dict[str, dict], metric: str = SELECT_BY) -> Candidate:
     """The selection rule: highest mean `metric` over seeds in the rows (split 1); ties (within 1e-9) to the
     higher mean agreement, then to the smaller hyperparameter value."""
     if not candidates:
@@ -274,7 +274,7 @@ def _table(rows: list[tuple[str, dict]]) -> str:
     return "\n".join(lines)
 
 
-def run_sweep(lambdas, betas, budget: Budget, jobs: int = 1, metric: str = "true_survival",
+def run_sweep(lambdas, betas, budget: Budget, jobs: int = 1, metric: str = SELECT_BY,
               report_seeds: tuple[int, ...] | None = None, base_beta: float | None = None) -> dict:
     """Selection on split 1, then the report on split 2; returns what results.json holds."""
     if metric not in SELECTABLE:
@@ -322,7 +322,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--steps", type=int, default=3000)
     p.add_argument("--seeds", default="0,1,2")
     p.add_argument("--report-seeds", default=None, help="retrain the choices on these seeds for the split-2 report")
-    p.add_argument("--select-by", default="true_survival", choices=SELECTABLE)
+    p.add_argument("--select-by", default=SELECT_BY, choices=SELECTABLE)
     p.add_argument("--jobs", type=int, default=1, help="candidates at once, one single-thread process each")
     p.add_argument("--threads", type=int, default=1, help="torch threads per process (1 is fastest on a shared box)")
     p.add_argument("--table", default=None, help="geo-build table (default: artifacts/icu-sepsis-v2-k10-a0.3.parquet, built if missing)")

@@ -41,7 +41,7 @@ def events(monkeypatch):
         log.append(("evaluate", Path(run_dir).name, split))
         return evaluate(run_dir, split)
 
-    def recording_choose(candidates, rows, metric="true_survival"):
+    def recording_choose(candidates, rows, metric=sweep.SELECT_BY):
         chosen = choose(candidates, rows, metric)
         log.append(("choose", chosen.name))
         return chosen
@@ -85,7 +85,7 @@ def test_split_2_is_read_only_after_the_choice_and_only_for_the_chosen(table, tm
     assert selection["chosen"] == results["chosen"]
     for algo, name in results["chosen"].items():  # the choice is the split-1 argmax of the rule's metric
         names = [n for n in selection["validation"] if n.startswith(algo + "-")]
-        means = {n: sum(selection["validation"][n]["metrics"]["true_survival"]) / 2 for n in names}
+        means = {n: sum(selection["validation"][n]["metrics"][sweep.SELECT_BY]) / 2 for n in names}
         assert means[name] == max(means.values())
     assert {r["split"] for r in results["test"].values()} == {2}
     assert (tmp_path / "sweep" / "results.md").read_text().count("| Geo-IQL (λ_base = ") == 1
@@ -120,17 +120,17 @@ def rows(values, agreement=None, split=1):
 
 def test_choose_is_the_argmax_of_the_split_1_metric_with_the_stated_tie_breaks():
     assert [c.value for c in CANDS] == [0.5, 1.0, 2.0, 4.0]
-    assert sweep.choose(CANDS, rows([0.70, 0.75, 0.72, 0.74])).beta == 1.0
-    assert sweep.choose(CANDS, rows([0.70, 0.75, 0.72, 0.78])).beta == 4.0
+    assert sweep.choose(CANDS, rows([0.70, 0.75, 0.72, 0.74]), metric="true_survival").beta == 1.0
+    assert sweep.choose(CANDS, rows([0.70, 0.75, 0.72, 0.78]), metric="true_survival").beta == 4.0
     # A tie in the metric goes to the higher agreement, then to the smaller value.
-    assert sweep.choose(CANDS, rows([0.8, 0.8, 0.8, 0.7], agreement=[0.40, 0.45, 0.45, 0.5])).beta == 1.0
-    assert sweep.choose(CANDS, rows([0.8, 0.8, 0.8, 0.7], agreement=[0.46, 0.45, 0.45, 0.5])).beta == 0.5
+    assert sweep.choose(CANDS, rows([0.8, 0.8, 0.8, 0.7], agreement=[0.40, 0.45, 0.45, 0.5]), metric="true_survival").beta == 1.0
+    assert sweep.choose(CANDS, rows([0.8, 0.8, 0.8, 0.7], agreement=[0.46, 0.45, 0.45, 0.5]), metric="true_survival").beta == 0.5
     r = rows([0.70, 0.75, 0.72, 0.74])
     for c, w in zip(CANDS, (0.1, 0.1, 0.1, 0.9)):
         r[c.name]["metrics"]["wis_survival"] = [w, w]
-    assert sweep.choose(CANDS, r, metric="wis_survival").beta == 4.0  # the rule's metric, whichever it is
+    assert sweep.choose(CANDS, r).beta == 4.0  # the default rule: WIS on split 1
     with pytest.raises(ValueError, match="split-1"):
-        sweep.choose(CANDS, rows([0.7, 0.8, 0.6, 0.5], split=2))
+        sweep.choose(CANDS, rows([0.7, 0.8, 0.6, 0.5], split=2), metric="true_survival")
 
 
 def test_the_budgets_must_be_equal_and_the_baseline_is_the_configured_iql():
