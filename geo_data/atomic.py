@@ -58,6 +58,16 @@ def write_error(path: str | os.PathLike, exc: BaseException, what: str = "") -> 
     return UserError(f"cannot write {path} ({reason(path, exc)}){'; ' + what if what else ''}")
 
 
+def refuse_input(target: str | os.PathLike, inputs, flag: str) -> None:
+    """A UserError now if `target` is (resolves to, symlinks followed) one of `inputs`, the files the command
+    reads: an output never replaces an input."""
+    resolved = Path(target).expanduser().resolve()
+    for path in inputs:
+        if path and Path(path).expanduser().resolve() == resolved:
+            raise UserError(f"cannot write {target}: it is {path}, an input of this command (nothing was written); "
+                            f"choose another {flag}")
+
+
 def pid_alive(pid: int) -> bool:
     """Whether a process with this pid runs on this machine (one we may not signal counts as alive)."""
     if pid == os.getpid():

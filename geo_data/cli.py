@@ -134,6 +134,10 @@ def info(dataset: str, plot: str | None) -> None:
 
         check_writable(plot, "no figure written")  # before loading the dataset
     data = load_dataset(dataset)
+    if plot:
+        from geo_data.atomic import refuse_input
+
+        refuse_input(plot, [data.source], "--plot")  # the figure never replaces the dataset
     scores = None
     returns = data.episode_returns()
     lengths = np.array([s.stop - s.start for s in data.episode_slices()])

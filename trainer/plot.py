@@ -15,7 +15,9 @@ from pathlib import Path
 import click
 import numpy as np
 
+from geo_data.atomic import refuse_input
 from geo_data.errors import UserError, cli_errors, console_script
+from trainer.runlock import run_files
 
 BANDS = ("std", "minmax", "none")
 
@@ -73,6 +75,8 @@ def plot_runs(runs: list[str | Path], metric: str = "score", out: str | Path | N
     if kind not in BANDS:
         raise UserError(f"--band {kind!r}: expected one of {', '.join(BANDS)}")
     curves = [(Path(run), *curve(run, metric, phase)) for run in runs]  # every run checked before drawing
+    target = Path(out) if out else Path(runs[0]) / f"{metric}.png"
+    refuse_input(target, [f for run in runs for f in run_files(run)], "--out")  # e.g. --out RUN/metrics.csv
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for run, steps, values, seeds in curves:
@@ -85,7 +89,6 @@ def plot_runs(runs: list[str | Path], metric: str = "score", out: str | Path | N
     ax.set(xlabel="step", ylabel=metric, title=f"{metric} ({phase}): {what}")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    target = Path(out) if out else Path(runs[0]) / f"{metric}.png"
     return save_figure(fig, target)
 
 

@@ -20,11 +20,13 @@ import numpy as np
 import torch
 from torch import nn
 
+from geo_data.atomic import refuse_input
 from geo_data.errors import UserError
 from trainer.algos import algorithm_class
 from trainer.config import from_dict
 from trainer.nets import set_precision
 from trainer.run import RunDir
+from trainer.runlock import run_files
 
 FORMATS = ("torchscript",)
 
@@ -169,4 +171,5 @@ def export_policy(run_dir: str | Path, seed: int | None, out: str | Path, format
     """load_policy(run_dir, seed).export(out, format): what `geo-export` does."""
     if format not in FORMATS:
         raise UserError(f"--format {format!r}: expected one of {', '.join(FORMATS)}")
+    refuse_input(out, run_files(run_dir), "--out")  # e.g. --out RUN/checkpoints/latest.pt
     return load_policy(run_dir, seed).export(out, format)

@@ -18,6 +18,14 @@ from geo_data.atomic import pid_alive, write_error
 from geo_data.errors import UserError
 
 
+def run_files(directory: str | os.PathLike) -> list[Path]:
+    """The files a run directory is made of (what --resume, geo-export and geo-plot read): never an output."""
+    directory = Path(directory)
+    checkpoints = directory / "checkpoints"
+    return [directory / name for name in ("config.json", "metrics.csv", "summary.json", RunLock.NAME)] + [
+        checkpoints / "latest.pt", *(checkpoints.glob("*") if checkpoints.is_dir() else [])]
+
+
 class RunLock:
     """An exclusive lock on a run directory while one process writes it: DIR/.lock, flock(2)-ed, holding
     "<pid> <hostname>". The kernel drops the flock when its process dies however it dies, so a lock file
