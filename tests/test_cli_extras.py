@@ -84,12 +84,24 @@ def test_set_is_layered_last_recorded_and_kept_on_resume(data, tmp_path):
     ("iql.deterministic=1", "deterministic must be bool"),
     ("iql.hidden=64", "hidden must be a list"),
     ("iql.beta=high", "beta must be float"),
+    ("iql.beta=nan", "beta must be a finite number, got nan"),  # TOML's nan: it trained until the loss was NaN
+    ("iql.tau=inf", "tau must be a finite number, got inf"),
     ("beta=5", "expected SECTION.KEY=VALUE"),
     ("iql.beta=", "expected SECTION.KEY=VALUE"),
 ])  # fmt: skip
 def test_set_mistakes_are_the_task_files_errors(override, expect):
     with pytest.raises(UserError, match=expect.replace("[", r"\[").replace("]", r"\]")):
         resolve("iql", IQL, "hopper-medium-replay-v2", overrides=(override,))
+
+
+def test_an_infinite_default_may_stay_infinite():
+    from trainer.algos import algorithm_class
+
+    CQL = algorithm_class("continuous", "cql").Config
+    r = resolve("cql", CQL, "hopper-medium-replay-v2", overrides=("cql.cql_clip_diff_max=inf",))
+    assert r.algo_cfg.cql_clip_diff_max == float("inf")
+    with pytest.raises(UserError, match="cql_clip_diff_max must be a finite number, got nan"):
+        resolve("cql", CQL, "hopper-medium-replay-v2", overrides=("cql.cql_clip_diff_max=nan",))
 
 
 def test_set_values_are_toml_and_a_flag_conflict_is_an_error():

@@ -18,6 +18,7 @@ A dedicated flag (`--batch-size`, `--steps`, ...) and `--set` of the same key is
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 import tomllib
 from importlib.resources.abc import Traversable
@@ -80,6 +81,9 @@ def _coerce(path: Path | str, key: str, value: Any, default: Any) -> Any:
         return float(value)
     if default is not None and not isinstance(value, type(default)):
         raise UserError(f"{path}: {key} must be {type(default).__name__}, got {value!r}")
+    # TOML has nan and inf: a NaN hyperparameter trains until the loss is NaN. Infinite only where the default is.
+    if isinstance(value, float) and not math.isfinite(value) and not (isinstance(default, float) and math.isinf(default) and math.isinf(value)):
+        raise UserError(f"{path}: {key} must be a finite number, got {value!r}")
     return value
 
 
