@@ -29,7 +29,7 @@ bench: setup
 	$(PY) bench/bench_train.py
 
 reproduce: setup
-	$(PY) -m trainer.reproduce --profile $(PROFILE)
+	$(PY) -m reproduce --profile $(PROFILE)
 
 clean:
 	rm -rf $(VENV) artifacts/*

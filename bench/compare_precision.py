@@ -17,8 +17,9 @@ from pathlib import Path
 import numpy as np
 
 from geo_data.figures import pyplot, save_figure
-from trainer import stats
-from trainer.report import csv_text, load_run
+from reproduce import stats
+from reproduce.report.runs import load_run
+from reproduce.report.tables import csv_text
 
 
 def at_step(run, metric: str, step: int, phase: str) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""geo-train --precision and the one-thread default; trainer.reproduce --jobs gives each run the results it has alone."""
+"""geo-train --precision and the one-thread default; python -m reproduce --jobs gives each run the results it has alone."""
 from __future__ import annotations
 
 import json
@@ -8,8 +8,9 @@ import pytest
 import torch
 from click.testing import CliRunner
 
+from geo_data.errors import UserError
+from reproduce import cli, estimates, execution, plan as plans, stages
 from test_geo_train import TINY, collect_hopper, read_rows
-from trainer import reproduce as rp
 from trainer.cli import main
 from trainer.train import TrainConfig, train
 
@@ -52,35 +53,46 @@ def test_precision_is_recorded_and_kept_on_resume(data, tmp_path, monkeypatch):
 def test_parallel_runs_match_serial_runs(data, tmp_path):
     configs = lambda root: [config(data, root / f"seed{s}", seeds=(s,), precision=p) for s, p in ((0, "fp32"), (1, "bf16"))]  # noqa: E731
     serial = [train(c) for c in configs(tmp_path / "serial")]
-    with rp.make_executor("local", 2) as pool:
-        parallel = [f.result() for f in [pool.submit(rp._train, c) for c in configs(tmp_path / "parallel")]]
+    with execution.make_executor("local", 2) as pool:
+        parallel = [f.result() for f in [pool.submit(stages.train_run, c) for c in configs(tmp_path / "parallel")]]
     for a, b in zip(serial, parallel):
         assert read_rows(a) == read_rows(b)  # bit for bit, in another process beside another run
 
 
 
 
+class FakeStage:
+    """A training stage as the parallel runner sees it: estimate, prepare (what to train, or None), complete."""
+
+    def __init__(self, name: str, seconds: float, todo):
+        self.name, self.seconds, self.todo = name, seconds, todo
+
+    def estimate(self) -> float:
+        return self.seconds
+
+    def prepare(self, progress: bool):
+        return self.todo
+
+    def complete(self) -> str:
+        return "trained" if self.todo else "skipped (finished)"
+
+
 def test_execute_parallel_runs_longest_first_and_skips_finished(tmp_path, monkeypatch):
     trained, log = [], []
-    monkeypatch.setattr(rp, "_train", lambda c: trained.append(c) or c)
-
-    def stage(name, seconds, todo):
-        return rp.Stage(name, lambda: seconds, lambda: "unused", "cmd", prepare=lambda progress: todo,
-                        complete=lambda: "trained" if todo else "skipped (finished)")
-
-    stages = [stage("short", 1.0, "a"), stage("done", 0.0, None), stage("long", 9.0, "b")]
-    plan = rp.Plan(rp.PROFILES["smoke"], [], [], tmp_path)
+    monkeypatch.setattr(execution, "train_run", lambda c: trained.append(c) or c)
+    training = [FakeStage("short", 1.0, "a"), FakeStage("done", 0.0, None), FakeStage("long", 9.0, "b")]
+    plan = plans.Plan(plans.PROFILES["smoke"], [], [], tmp_path)
     with ThreadPoolExecutor(max_workers=1) as pool:
-        timings = rp.execute_parallel(plan, stages, rp.Rates(), 1, 3, 0.0, pool, log=log.append)
+        timings = execution.execute_parallel(plan, training, estimates.Rates(), 1, 3, 0.0, pool, log=log.append)
     assert trained == ["b", "a"]
     assert timings["done"] == "skipped (finished)" and timings["long"].startswith("trained")
 
 
 def test_jobs_values():
-    assert rp.parse_jobs("2") == 2 and rp.parse_jobs("auto") >= 1
+    assert cli.parse_jobs("2") == 2 and cli.parse_jobs("auto") >= 1
     for bad in ("0", "x", "-1"):
-        with pytest.raises(rp.UserError):
-            rp.parse_jobs(bad)
+        with pytest.raises(UserError):
+            cli.parse_jobs(bad)
 
 
 @pytest.mark.slow
@@ -91,12 +103,12 @@ def test_ray_executor_matches_a_serial_run(data, tmp_path):
     serial = train(config(data, tmp_path / "serial", seeds=(2,)))
     try:
         try:
-            pool = rp.make_executor("ray", 2)  # a local ray.init(num_cpus=2)
+            pool = execution.make_executor("ray", 2)  # a local ray.init(num_cpus=2)
         except Exception as exc:  # Ray's own node start-up (it times out on an overloaded machine), not ours
             if "timed out during startup" not in str(exc):
                 raise
             pytest.skip(f"Ray could not start a local node here: {exc}")
-        remote = pool.submit(rp._train, config(data, tmp_path / "ray", seeds=(2,))).result(timeout=300)
+        remote = pool.submit(stages.train_run, config(data, tmp_path / "ray", seeds=(2,))).result(timeout=300)
     finally:
         ray.shutdown()
     assert read_rows(remote) == read_rows(serial)

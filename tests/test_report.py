@@ -7,7 +7,12 @@ import numpy as np
 import pytest
 
 from geo_data.table import write_table
-from trainer import report
+from reproduce import provenance
+from reproduce.report.paper import WIS_METRIC
+from reproduce.report.render import build_report
+from reproduce.report.runs import (dataset_short, dataset_source, describe_dataset, display_name, find_runs, labelled,
+                                   load_run, task_of)
+from reproduce.report.verdicts import verdict_hopper_gain, verdict_speed
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
@@ -54,7 +59,7 @@ def sepsis(root, algo, delta_q, agreement=0.6, terminal=0.8, entropy=0.7, vaso=0
     metrics = {"agreement": [agreement] * 3, "p_clinician_action": [0.55] * 3, "kl_divergence": [0.005] * 3,
                "delta_q": seeds_around(delta_q, 0.001), "entropy": [entropy] * 3, "terminal_agreement": [terminal] * 3,
                "vaso_deviation": [vaso] * 3, "fluid_deviation": [0.03] * 3, "extreme_agreement": [0.98] * 3,
-               "true_survival": list(survival), report.WIS_METRIC: [0.79, 0.8, 0.81]}
+               "true_survival": list(survival), WIS_METRIC: [0.79, 0.8, 0.81]}
     curve = {"delta_q": {s: [v] * 3 for s, v in zip((100, 200, 300), dq_curve or [delta_q] * 3)}}
     return write_run(root, "icu-sepsis-v2", algo, metrics, curve,
                      reference={"clinician_survival": 0.78, "optimal_survival": 0.9}, **kw)
@@ -96,7 +101,7 @@ def built(tmp_path):
     table = tiny_table(tmp_path / "hopper.parquet")
     phi = np.random.default_rng(1).normal(size=(200, 5)).astype(np.float32)
     out = tmp_path / "report"
-    md = report.build_report(report.find_runs([runs]), [table], out, context={"profile": "quick", "commands": ["make reproduce"]},
+    md = build_report(find_runs([runs]), [table], out, context={"profile": "quick", "commands": ["make reproduce"]},
                              embeddings=lambda t: (phi, phi[:20] + 3))
     return out, md.read_text()
 
@@ -165,8 +170,8 @@ def test_verdicts_on_crafted_numbers(built):
 def test_hopper_claim_is_inconclusive_when_the_ci_spans_zero(tmp_path):
     mujoco(tmp_path, "hopper-medium-replay", "geo-iql", 90.0, 5.0)
     mujoco(tmp_path, "hopper-medium-replay", "iql", 80.0, 21.0)
-    runs = {(r.task, r.algo): r for r in report.find_runs([tmp_path])}
-    v = report.verdict_hopper_gain(runs)
+    runs = {(r.task, r.algo): r for r in find_runs([tmp_path])}
+    v = verdict_hopper_gain(runs)
     assert v.status == "inconclusive at this budget" and "= +10.00 [-" in v.evidence  # a mean gain of 10, CI below 0
 
 
@@ -192,8 +197,8 @@ def test_statistics_comparisons_and_convergence_tables(built):
 def test_speed_claim_not_held_when_geo_iql_is_slower(tmp_path):
     mujoco(tmp_path, "hopper-medium-replay", "geo-iql", 90.0, 5.0, steps_per_s=90.0)
     mujoco(tmp_path, "hopper-medium-replay", "iql", 80.0, 21.0, steps_per_s=100.0)
-    runs = {(r.task, r.algo): r for r in report.find_runs([tmp_path])}
-    geo, cql = report.verdict_speed(runs)
+    runs = {(r.task, r.algo): r for r in find_runs([tmp_path])}
+    geo, cql = verdict_speed(runs)
     assert geo.status == "not held" and "0.90×" in geo.evidence
     assert cql.status == "not tested"
 
@@ -224,7 +229,7 @@ def test_penalty_statistics_from_the_table(built, tmp_path):
 
 
 def test_learning_curves_use_eval_rows_only(built, tmp_path):
-    run = report.load_run(tmp_path / "runs" / "hopper-medium-replay-gen-geo-iql")
+    run = load_run(tmp_path / "runs" / "hopper-medium-replay-gen-geo-iql")
     steps, values = run.curve("score")
     assert steps.tolist() == [500, 1000] and values.shape == (2, 3)
     np.testing.assert_allclose(values[1], seeds_around(100.0, 5.0))
@@ -235,26 +240,38 @@ def test_learning_curves_use_eval_rows_only(built, tmp_path):
                                         ("datasets/halfcheetah-medium-replay-gen-cap20000.hdf5", "halfcheetah-medium-replay"),
                                         ("icu-sepsis-v2", "icu-sepsis")])
 def test_task_names(name, task):
-    assert report.task_of(name) == task
+    assert task_of(name) == task
 
 
 def test_dataset_descriptions_never_pass_a_regeneration_off_as_d4rl():
-    assert report.describe_dataset("hopper-medium-replay-v2") == "hopper-medium-replay-v2: D4RL's dataset file"
-    capped = report.describe_dataset("hopper-medium-replay-gen", capped_steps=20000)
+    assert describe_dataset("hopper-medium-replay-v2") == "hopper-medium-replay-v2: D4RL's dataset file"
+    capped = describe_dataset("hopper-medium-replay-gen", capped_steps=20000)
     assert "capped local regeneration (20,000 env steps)" in capped and "not D4RL" in capped
 
 
 def test_speeds_from_different_machines_are_not_compared(tmp_path):
     mujoco(tmp_path, "hopper-medium-replay", "geo-iql", 90.0, 5.0, steps_per_s=50.0, stamp={"machine": "a (1 torch threads)"})
     mujoco(tmp_path, "hopper-medium-replay", "iql", 80.0, 21.0, steps_per_s=100.0, stamp={"machine": "a (2 torch threads)"})
-    runs = {(r.task, r.algo): r for r in report.find_runs([tmp_path])}
-    geo, _ = report.verdict_speed(runs)
+    runs = {(r.task, r.algo): r for r in find_runs([tmp_path])}
+    geo, _ = verdict_speed(runs)
     assert geo.status == "not tested" and "not comparable" in geo.evidence and "0.50×" not in geo.evidence
 
 
 def test_a_file_dataset_is_shown_by_folder_and_name():
-    assert report.display_name("/work/x/datasets/capped-12000/hopper-medium-replay-gen.hdf5") == \
+    assert display_name("/work/x/datasets/capped-12000/hopper-medium-replay-gen.hdf5") == \
         "capped-12000/hopper-medium-replay-gen.hdf5"
-    assert report.display_name("icu-sepsis-v2") == "icu-sepsis-v2"
-    assert report.labelled("datasets/capped-12000/hopper-medium-replay-gen.hdf5").endswith("(local regeneration, not D4RL)")
-    assert report.labelled("hopper-medium-replay-v2") == "hopper-medium-replay-v2"
+    assert display_name("icu-sepsis-v2") == "icu-sepsis-v2"
+    assert labelled("datasets/capped-12000/hopper-medium-replay-gen.hdf5").endswith("(local regeneration, not D4RL)")
+    assert labelled("hopper-medium-replay-v2") == "hopper-medium-replay-v2"
+
+
+def test_provenance_is_read_from_the_record_and_from_older_stamps_words(tmp_path):
+    record = provenance.record("capped-regeneration", "hopper-medium-replay-gen", cap=12_000)
+    new = mujoco(tmp_path / "new", "hopper-medium-replay", "iql", 80.0, 5.0, stamp={"provenance": record})
+    old = mujoco(tmp_path / "old", "hopper-medium-replay", "iql", 80.0, 5.0,
+                 stamp={"dataset_source": "hopper-medium-replay-gen: capped local regeneration (12,000 env steps) by "
+                                          "geo-data generate (SAC replay buffer), not D4RL's dataset"})
+    for path in (new, old):
+        run = load_run(path)
+        assert dataset_short(run) == "hopper-medium-replay-gen (not D4RL: capped local regeneration)"
+        assert dataset_source(run) == provenance.describe(record)

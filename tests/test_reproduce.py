@@ -6,11 +6,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from geo_data.errors import UserError
 from geo_data.table import write_table
 from geo_data.transitions import Transitions
-from trainer import reproduce as rp
+from reproduce import cli, estimates, identity, plan as plans, results, stages
+from trainer.run import run_state
 
-QUICK = rp.PROFILES["quick"]
+QUICK = plans.PROFILES["quick"]
 
 
 @pytest.fixture(autouse=True)
@@ -43,7 +45,7 @@ def d4rl_plan(tmp_path, monkeypatch):
     """A hopper-only plan whose D4RL file 'is present', a tiny stand-in dataset and its table."""
     data = {"hopper-medium-replay-v2": tiny_transitions()}
     monkeypatch.setattr("geo_data.registry.load_dataset", lambda name: data[name])
-    plan = rp.make_plan(QUICK, tmp_path / "artifacts", ("hopper",), ("iql", "geo-iql"),
+    plan = plans.make_plan(QUICK, tmp_path / "artifacts", ("hopper",), ("iql", "geo-iql"),
                         locate=lambda name: Path("/d4rl") / name if name.endswith("-v2") else None)
     write_tiny_table(plan.train[0].table, data["hopper-medium-replay-v2"])
     return plan, data
@@ -54,7 +56,7 @@ def never_train(config):
 
 
 def test_plan_without_d4rl_uses_stamped_capped_regenerations(tmp_path):
-    plan = rp.make_plan(QUICK, tmp_path, locate=lambda name: None)
+    plan = plans.make_plan(QUICK, tmp_path, locate=lambda name: None)
     assert [d.kind for d in plan.data] == ["capped-regeneration"] * 3 + ["sepsis"]
     hopper = plan.data[0]
     assert hopper.dataset.endswith(f"capped-{QUICK.generation_cap}/hopper-medium-replay-gen.hdf5")
@@ -68,7 +70,7 @@ def test_plan_without_d4rl_uses_stamped_capped_regenerations(tmp_path):
 
 def test_plan_prefers_d4rl_then_full_regeneration(tmp_path):
     present = {"hopper-medium-replay-v2", "walker2d-medium-replay-gen"}
-    plan = rp.make_plan(rp.PROFILES["paper"], tmp_path, (*rp.MUJOCO,), locate=lambda n: Path(n) if n in present else None)
+    plan = plans.make_plan(plans.PROFILES["paper"], tmp_path, (*plans.MUJOCO,), locate=lambda n: Path(n) if n in present else None)
     kinds = {d.task: (d.kind, d.dataset) for d in plan.data}
     assert kinds["hopper-medium-replay"] == ("d4rl", "hopper-medium-replay-v2")
     assert kinds["walker2d-medium-replay"] == ("full-regeneration", "walker2d-medium-replay-gen")
@@ -77,10 +79,10 @@ def test_plan_prefers_d4rl_then_full_regeneration(tmp_path):
 
 
 def test_dry_run_prints_plan_and_estimate_and_runs_nothing(tmp_path, monkeypatch, capsys):
-    monkeypatch.setattr(rp, "_located", lambda name: None)
-    monkeypatch.setattr(rp, "_train", never_train)
+    monkeypatch.setattr(plans, "located", lambda name: None)
+    monkeypatch.setattr(stages, "train_run", never_train)
     with pytest.raises(SystemExit) as done:
-        rp.main(["--profile", "quick", "--dry-run", "--tasks", "hopper", "--artifacts", str(tmp_path)])
+        cli.main(["--profile", "quick", "--dry-run", "--tasks", "hopper", "--artifacts", str(tmp_path)])
     assert done.value.code == 0
     out = capsys.readouterr().out
     assert "profile quick" in out and "capped local regeneration" in out
@@ -92,27 +94,27 @@ def test_dry_run_prints_plan_and_estimate_and_runs_nothing(tmp_path, monkeypatch
 def test_run_key_changes_with_the_configuration(d4rl_plan):
     plan, data = d4rl_plan
     iql, geo = plan.train
-    fps = rp.Fingerprints()
+    fps = identity.Fingerprints()
     key = fps.key(iql)
-    assert key == rp.Fingerprints().key(iql)  # deterministic
+    assert key == identity.Fingerprints().key(iql)  # deterministic
     assert fps.key(geo) != key  # another algorithm
     longer = dataclasses.replace(iql, budget={**iql.budget, "steps": iql.budget["steps"] + 1})
     assert fps.key(longer) != key
     data["hopper-medium-replay-v2"] = tiny_transitions(seed=1)  # other data, same name and path
     write_tiny_table(iql.table, data["hopper-medium-replay-v2"])
-    assert rp.Fingerprints().key(iql) != key
+    assert identity.Fingerprints().key(iql) != key
     write_tiny_table(iql.table, data["hopper-medium-replay-v2"], penalty_scale=2.0)  # same data, other penalties
-    assert rp.Fingerprints().key(iql) not in (key, fps.key(iql))
+    assert identity.Fingerprints().key(iql) not in (key, fps.key(iql))
 
 
 def test_finished_run_is_skipped(d4rl_plan):
     plan, _ = d4rl_plan
     job = plan.train[0]
-    fps, rates = rp.Fingerprints(), rp.Rates()
+    fps, rates = identity.Fingerprints(), estimates.Rates()
     run_dir = plan.runs_root / fps.key(job)
     run_dir.mkdir(parents=True)
     (run_dir / "summary.json").write_text(json.dumps({"finished": True}))
-    stage = rp.train_stage(job, plan, fps, rates, train_fn=never_train)
+    stage = stages.TrainStage(job, plan, fps, rates, train_fn=never_train)
     assert stage.estimate() == 0.0
     assert stage.run() == "skipped (finished)"
 
@@ -131,8 +133,8 @@ def fake_train(calls):
 def test_new_run_is_trained_into_its_keyed_directory_with_a_stamp(d4rl_plan):
     plan, _ = d4rl_plan
     job = plan.train[1]  # geo-iql
-    fps, rates, calls = rp.Fingerprints(), rp.Rates(), []
-    assert rp.train_stage(job, plan, fps, rates, train_fn=fake_train(calls)).run() == "trained"
+    fps, rates, calls = identity.Fingerprints(), estimates.Rates(), []
+    assert stages.TrainStage(job, plan, fps, rates, train_fn=fake_train(calls)).run() == "trained"
     (config,) = calls
     run_dir = plan.runs_root / fps.key(job)
     assert Path(config.out) == run_dir and config.resume is None
@@ -142,19 +144,19 @@ def test_new_run_is_trained_into_its_keyed_directory_with_a_stamp(d4rl_plan):
     assert stamp["budget"]["profile"] == "quick" and stamp["dataset_source"].endswith("D4RL's dataset file")
     assert f"--out {run_dir}" in stamp["command"]
     assert rates.train_steps_per_s[("mujoco", "geo-iql")] == 50.0  # learnt from the run's own summary
-    assert rates.eval_s_per_episode["mujoco"] == pytest.approx((130.0 - 100.0) / (rp.n_evals(job) * QUICK.eval_episodes))
+    assert rates.eval_s_per_episode["mujoco"] == pytest.approx((130.0 - 100.0) / (estimates.n_evals(job) * QUICK.eval_episodes))
 
 
 def test_interrupted_run_is_resumed(d4rl_plan):
     plan, _ = d4rl_plan
     job = plan.train[0]
-    fps, calls = rp.Fingerprints(), []
+    fps, calls = identity.Fingerprints(), []
     run_dir = plan.runs_root / fps.key(job)
     (run_dir / "checkpoints").mkdir(parents=True)
     (run_dir / "checkpoints" / "latest.pt").write_bytes(b"")
     (run_dir / "summary.json").write_text(json.dumps({"finished": False}))
-    assert rp.run_state(run_dir) == "resume"
-    assert rp.train_stage(job, plan, fps, rp.Rates(), train_fn=fake_train(calls)).run() == "resumed and finished"
+    assert run_state(run_dir) == "resume"
+    assert stages.TrainStage(job, plan, fps, estimates.Rates(), train_fn=fake_train(calls)).run() == "resumed and finished"
     (config,) = calls
     assert Path(config.resume) == run_dir
 
@@ -162,12 +164,12 @@ def test_interrupted_run_is_resumed(d4rl_plan):
 def test_run_killed_before_its_first_checkpoint_restarts(d4rl_plan):
     plan, _ = d4rl_plan
     job = plan.train[0]
-    fps, calls = rp.Fingerprints(), []
+    fps, calls = identity.Fingerprints(), []
     run_dir = plan.runs_root / fps.key(job)
     run_dir.mkdir(parents=True)
     (run_dir / "config.json").write_text("{}")
-    assert rp.run_state(run_dir) == "restart"
-    rp.train_stage(job, plan, fps, rp.Rates(), train_fn=fake_train(calls)).run()
+    assert run_state(run_dir) == "restart"
+    stages.TrainStage(job, plan, fps, estimates.Rates(), train_fn=fake_train(calls)).run()
     assert Path(calls[0].out) == run_dir and not (run_dir / "config.json").exists()
 
 
@@ -175,32 +177,42 @@ def test_penalty_stage_skips_a_matching_table(d4rl_plan, monkeypatch):
     plan, _ = d4rl_plan
     data = plan.data[0]
     monkeypatch.setattr("penalty_builder.build.build_table", lambda *a, **k: pytest.fail("rebuilt a matching table"))
-    stage = rp.penalty_stage(data, plan, rp.Fingerprints(), rp.Rates())
+    stage = stages.PenaltyStage(data, plan, identity.Fingerprints(), estimates.Rates())
     assert stage.estimate() == 0.0 and stage.run().startswith("skipped")
 
 
 def test_estimates_add_up(tmp_path):
-    plan = rp.make_plan(QUICK, tmp_path, ("hopper",), ("iql",), locate=lambda name: None)
-    job, rates = plan.train[0], rp.Rates()
+    plan = plans.make_plan(QUICK, tmp_path, ("hopper",), ("iql",), locate=lambda name: None)
+    job, rates = plan.train[0], estimates.Rates()
     evals = QUICK.mujoco_steps // QUICK.mujoco_eval_every
     expected = QUICK.mujoco_steps / rates.train_steps_per_s[("mujoco", "iql")] + evals * QUICK.eval_episodes * rates.eval_s_per_episode["mujoco"]
-    assert rp.train_seconds(job, rates) == pytest.approx(expected)
-    assert rp.generation_seconds(plan.data[0], rates) == pytest.approx(QUICK.generation_cap / rates.sac_steps_per_s)
-    assert rp.hms(3725) == "1h02m" and rp.hms(65) == "1m05s"
+    assert estimates.train_seconds(job, rates) == pytest.approx(expected)
+    assert estimates.generation_seconds(plan.data[0], rates) == pytest.approx(QUICK.generation_cap / rates.sac_steps_per_s)
+    assert estimates.hms(3725) == "1h02m" and estimates.hms(65) == "1m05s"
+
+
+class FakeStage:
+    """All wall_estimate asks of a stage: its estimate."""
+
+    def __init__(self, seconds: float):
+        self.seconds = seconds
+
+    def estimate(self) -> float:
+        return self.seconds
 
 
 def test_wall_estimate_spreads_training_over_jobs_but_not_below_the_longest_run():
-    stage = lambda seconds, training: rp.Stage("s", lambda: seconds, lambda: "", "", prepare=(lambda p: None) if training else None)  # noqa: E731
+    stage = lambda seconds, training: FakeStage(seconds)  # noqa: E731
     prep, training = [stage(10.0, False)], [stage(100.0, True), stage(40.0, True), stage(20.0, True)]
-    assert rp.wall_estimate(prep, training, 1) == 170.0
-    assert rp.wall_estimate(prep, training, 2) == 110.0  # 160 / 2 = 80 < the longest run's 100
-    assert rp.wall_estimate(prep, [stage(50.0, True)] * 4, 2) == 110.0
+    assert estimates.wall_estimate(prep, training, 1) == 170.0
+    assert estimates.wall_estimate(prep, training, 2) == 110.0  # 160 / 2 = 80 < the longest run's 100
+    assert estimates.wall_estimate(prep, [stage(50.0, True)] * 4, 2) == 110.0
 
 
 def test_published_runs_are_found_and_not_redone(d4rl_plan, tmp_path):
     plan, _ = d4rl_plan
     plan = dataclasses.replace(plan, published=tmp_path / "results")
-    job, fps = plan.train[0], rp.Fingerprints()
+    job, fps = plan.train[0], identity.Fingerprints()
     key = fps.key(job)
     assert plan.run_path(key) == plan.runs_root / key  # nothing anywhere: the local directory
     committed = tmp_path / "results" / "cpu-2026-12-14" / "runs" / key
@@ -209,29 +221,29 @@ def test_published_runs_are_found_and_not_redone(d4rl_plan, tmp_path):
     assert plan.run_path(key) == plan.runs_root / key  # an unfinished copy is not a result
     (committed / "summary.json").write_text(json.dumps({"finished": True}))
     assert plan.run_path(key) == committed
-    assert rp.train_stage(job, plan, fps, rp.Rates(), train_fn=never_train).run() == "skipped (finished)"
+    assert stages.TrainStage(job, plan, fps, estimates.Rates(), train_fn=never_train).run() == "skipped (finished)"
 
 
 def test_publish_copies_finished_runs_and_reports_from_the_copies(d4rl_plan, tmp_path, monkeypatch):
     plan, _ = d4rl_plan
-    fps = rp.Fingerprints()
+    fps = identity.Fingerprints()
     for job in plan.train:
-        rp.train_stage(job, plan, fps, rp.Rates(), train_fn=fake_train([])).run()
+        stages.TrainStage(job, plan, fps, estimates.Rates(), train_fn=fake_train([])).run()
         (plan.runs_root / fps.key(job) / "checkpoints").mkdir()  # big files stay behind
     seen = {}
-    monkeypatch.setattr(rp, "report", lambda plan, fps, timings, commands, out, run_dirs: seen.update(out=out, runs=run_dirs) or out / "REPORT.md")
+    monkeypatch.setattr(results, "report", lambda plan, fps, timings, commands, out, run_dirs: seen.update(out=out, runs=run_dirs) or out / "REPORT.md")
     out = tmp_path / "docs" / "results" / "cpu-test"
-    rp.publish(plan, fps, out, ["cmd"])
+    results.publish(plan, fps, out, ["cmd"])
     assert seen["out"] == out and seen["runs"] == [out / "runs" / fps.key(job) for job in plan.train]
     for run in seen["runs"]:
         assert sorted(p.name for p in run.iterdir()) == ["reproduce.json", "summary.json"]  # what the fake run wrote
-    with pytest.raises(rp.UserError, match="no finished run"):
+    with pytest.raises(UserError, match="no finished run"):
         (plan.runs_root / fps.key(plan.train[0]) / "summary.json").write_text(json.dumps({"finished": False}))
-        rp.publish(plan, fps, tmp_path / "again", ["cmd"])
+        results.publish(plan, fps, tmp_path / "again", ["cmd"])
 
 
 def test_run_identity_leaves_out_what_does_not_change_the_numbers(d4rl_plan):
     plan, _ = d4rl_plan
-    identity = rp.job_identity(plan.train[0], "f" * 64, "a" * 64)["train"]
-    assert not {"logger", "run_name", "out", "progress", "overrides"} & set(identity)  # no --set: hashes stay as before it
-    assert identity["precision"] == "fp32" and list(identity["seeds"]) == [0, 1, 2, 3, 4]
+    train = identity.job_identity(plan.train[0], "f" * 64, "a" * 64)["train"]
+    assert not {"logger", "run_name", "out", "progress", "overrides"} & set(train)  # no --set: hashes stay as before it
+    assert train["precision"] == "fp32" and list(train["seeds"]) == [0, 1, 2, 3, 4]

@@ -1,8 +1,8 @@
-"""trainer.stats against direct computations: rliable's CIs, the difference bootstrap, P(improvement), verdicts."""
+"""reproduce.stats against direct computations: rliable's CIs, the difference bootstrap, P(improvement), verdicts."""
 import numpy as np
 import pytest
 
-from trainer import stats
+from reproduce import stats
 
 
 def direct_percentile_ci(x, aggregate, reps=20_000, seed=1):

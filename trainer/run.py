@@ -61,6 +61,16 @@ def default_run_dir(root: Path, dataset: str, algo: str) -> Path:
             raise write_error(path, exc, "no run directory could be made; pick another --out") from None
 
 
+def run_state(path: Path) -> str:
+    """finished | resume (a checkpoint to continue from) | restart (begun, nothing to continue) | new."""
+    run = RunDir(path)
+    if run.summary_path.is_file() and json.loads(run.summary_path.read_text()).get("finished"):
+        return "finished"
+    if run.has_checkpoint:
+        return "resume"
+    return "restart" if run.path.exists() else "new"
+
+
 class DamagedCheckpoint(Exception):
     """A checkpoint file that cannot be read back (truncated, junk, empty, not a geo-train checkpoint)."""
 
@@ -104,6 +114,11 @@ class RunDir:
         self.metrics_path = self.path / "metrics.csv"
         self.summary_path = self.path / "summary.json"
         self.checkpoints = self.path / "checkpoints"
+
+    @property
+    def has_checkpoint(self) -> bool:
+        """checkpoints/latest.pt is there (a run published without its checkpoints has none)."""
+        return (self.checkpoints / "latest.pt").is_file()
 
     # -- creation and config ------------------------------------------------------------------
     def create(self, config: dict) -> None:
@@ -180,6 +195,20 @@ class RunDir:
     def read_metrics(self) -> list[dict]:
         with self.metrics_path.open(newline="") as f:
             return list(csv.DictReader(f))
+
+    def curve(self, metric: str, phase: str | None = "eval", seeds: list[int] | None = None) -> tuple[np.ndarray, np.ndarray] | None:
+        """(steps [T], values [T, seeds]) of one metric from metrics.csv (NaN where a seed has no value); None if never logged."""
+        if not self.metrics_path.is_file():
+            return None
+        by_step: dict[int, dict[int, float]] = {}
+        for row in self.read_metrics():
+            if row["metric"] == metric and (phase is None or row["phase"] == phase):
+                by_step.setdefault(int(float(row["step"])), {})[int(row["seed"])] = float(row["value"])
+        if not by_step:
+            return None
+        seeds = seeds or sorted({s for values in by_step.values() for s in values})
+        steps = np.array(sorted(by_step))
+        return steps, np.array([[by_step[t].get(s, np.nan) for s in seeds] for t in steps])
 
     def truncate_metrics(self, last_step: int) -> None:
         """Drop rows logged after the checkpoint a resume starts from (a hard kill can leave some)."""

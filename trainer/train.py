@@ -449,7 +449,7 @@ def train(config: TrainConfig) -> Path:
     gets a UserError, not a shared metrics.csv."""
     config, stored = _with_stored(config)
     # One thread unless asked: torch's default (every core) collapses when another process holds a core,
-    # and parallel runs (trainer.reproduce --jobs) are how a CPU's cores are used.
+    # and parallel runs (python -m reproduce --jobs) are how a CPU's cores are used.
     cpu = resolve_device(config.device).type == "cpu"
     with torch_threads(config.threads or (1 if cpu else None)) as threads, contextlib.ExitStack() as held:
         if (warning := oversubscription(threads)) and cpu:

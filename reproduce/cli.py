@@ -1,0 +1,132 @@
+"""`python -m reproduce` (`make reproduce`): the plan, its estimate, the stages, the report."""
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+
+import click
+
+from geo_data.errors import UserError, cli_errors
+from geo_data.threads import threads_option
+from reproduce.estimates import Rates, hms, machine, wall_estimate
+from reproduce.execution import execute, execute_parallel, make_executor, measure_when_ready, set_threads
+from reproduce.identity import Fingerprints
+from reproduce.plan import ALGOS, MUJOCO, PROFILES, Plan, make_plan
+from reproduce.results import publish, report
+from reproduce.stages import Stage, TrainStage, stages
+from trainer.run import run_state
+
+
+def describe_plan(plan: Plan, prep: list[Stage], training: list[TrainStage], rates: Rates, fps: Fingerprints,
+                  jobs: int = 1) -> str:
+    lines = [f"reproduce: profile {plan.profile.name} on {machine()}", f"estimates: {rates.source}", "datasets:"]
+    lines += [f"  - {d.describe()}" for d in plan.data]
+    lines.append("stages:")
+    for i, stage in enumerate([*prep, *training], 1):
+        lines.append(f"  {i:2d}. {stage.name:<72s} ~{hms(stage.estimate())}")
+    lines.append("runs:")
+    for job in plan.train:
+        key = fps.key(job)
+        where = f"{plan.run_path(key)} [{run_state(plan.run_path(key))}]" if key else "(hash pending: data or table not built yet)"
+        lines.append(f"  - {job.data.label} {job.algo}: {where}")
+    one_at_a_time = sum(s.estimate() for s in [*prep, *training])
+    lines.append(f"estimated total: {hms(wall_estimate(prep, training, jobs))} with --jobs {jobs} "
+                 f"({hms(one_at_a_time)} one stage at a time; + the report, under a minute)")
+    return "\n".join(lines)
+
+
+def commands(plan: Plan, prep: list[Stage], fps: Fingerprints) -> list[str]:
+    """The equivalent command lines, each run with its real directory."""
+    name = plan.profile.name
+    found = [f"make reproduce PROFILE={name}   # = python -m reproduce --profile {name}"]
+    found += [s.command for s in prep]
+    return found + [job.command(plan.runs_root / (fps.key(job) or "<hash>")) for job in plan.train]
+
+
+def parse_jobs(value: str) -> int:
+    """--jobs: a count ≥ 1, or 'auto' (the cores no other process is using now)."""
+    from geo_data.threads import AUTO, free_cores
+
+    if value.strip().lower() == AUTO:
+        return free_cores()
+    try:
+        jobs = int(value)
+    except ValueError:
+        jobs = 0
+    if jobs < 1:
+        raise UserError(f"--jobs {value!r}: expected a positive integer or 'auto'")
+    return jobs
+
+
+def _split(value: str, allowed: tuple[str, ...]) -> list[str]:
+    chosen = [v.strip() for v in value.split(",") if v.strip()]
+    unknown = sorted(set(chosen) - set(allowed))
+    if unknown or not chosen:
+        raise UserError(f"{value!r}: choose from {', '.join(allowed)}")
+    return chosen
+
+
+@click.command(context_settings={"show_default": True})
+@click.option("--profile", type=click.Choice(sorted(PROFILES)), default="paper",
+              help="paper: the paper's protocol (1M steps); quick: the same pipeline on reduced budgets.")
+@click.option("--dry-run", is_flag=True, help="Print the plan, the run hashes and the estimated time; run nothing.")
+@click.option("--report-only", is_flag=True, help="Build the report from the plan's runs as they stand; train nothing.")
+@click.option("--publish", "publish_to", type=click.Path(file_okay=False, path_type=Path),
+              help="Copy every finished run's small files (config, summary, metrics) to DIR/runs/<hash>/ and build the "
+                   "report there, e.g. docs/results/cpu-2026-12-14; train nothing. Committed runs are not redone.")
+@click.option("--measure/--no-measure", default=None,
+              help="Time short probe runs before estimating (default: on for paper, off for quick and --dry-run).")
+@click.option("--tasks", help="Comma-separated subset of hopper, walker2d, halfcheetah, sepsis (default: the profile's).")
+@click.option("--algos", help="Comma-separated subset of bc, cql, iql, geo-iql (default: the profile's).")
+@click.option("--precision", type=click.Choice(("fp32", "bf16")), help="geo-train --precision of every run (default: the profile's). Part of each run's hash.")
+@click.option("--jobs", default="1", help="Training runs side by side: a count, or 'auto' for the cores no other process is using now. Each run trains with one torch thread and gives the same results as alone.")
+@click.option("--executor", "executor_kind", type=click.Choice(("local", "ray")), default="local",
+              help="Where parallel runs go: local processes, or Ray (pip install '.[ray]').")
+@click.option("--artifacts", default="artifacts", type=click.Path(file_okay=False, path_type=Path),
+              help="Where tables, runs (reproduce/<hash>/) and the report go.")
+@click.option("--threads", callback=threads_option, help="torch CPU threads: a count, or 'auto' for the cores no "
+              "other process is using now (default: torch's own). Oversubscribed cores train tens of times slower.")
+@cli_errors
+def cli(profile: str, dry_run: bool, report_only: bool, publish_to: Path | None, measure: bool | None, tasks: str | None,
+        algos: str | None, precision: str | None, jobs: str, executor_kind: str, artifacts: Path, threads: int | None) -> None:
+    set_threads(threads)
+    chosen_profile = PROFILES[profile]
+    if precision:
+        chosen_profile = dataclasses.replace(chosen_profile, precision=precision)
+    families = tuple(_split(tasks, (*MUJOCO, "sepsis"))) if tasks else chosen_profile.families
+    chosen = tuple(_split(algos, ALGOS)) if algos else chosen_profile.algos
+    n_jobs = parse_jobs(jobs)
+    plan = make_plan(chosen_profile, artifacts, families, chosen)
+    rates, fps = Rates.load(plan.speeds), Fingerprints()
+    measure = (profile == "paper" and not dry_run) if measure is None else measure
+    prep, training = stages(plan, fps, rates)
+    if measure and dry_run:
+        measure_when_ready(plan, fps, rates)
+    print(describe_plan(plan, prep, training, rates, fps, n_jobs), flush=True)
+    if dry_run:
+        return
+    if report_only:
+        print(f"report: {report(plan, fps, {}, commands(plan, prep, fps))}")
+        return
+    if publish_to:
+        print(f"published: {publish(plan, fps, publish_to, commands(plan, prep, fps))}")
+        return
+    started = time.perf_counter()
+    total = len(prep) + len(training)
+    timings = execute(plan, prep, rates, 1, total, started, threads)
+    if measure:  # now that the data and tables exist, time the training before committing to it
+        set_threads(threads)
+        measure_when_ready(plan, fps, rates)
+        print(f"estimated training time: {hms(sum(s.estimate() for s in training))} ({rates.source})", flush=True)
+    if n_jobs > 1:
+        with make_executor(executor_kind, n_jobs) as pool:
+            timings.update(execute_parallel(plan, training, rates, len(prep) + 1, total, started, pool))
+    else:
+        timings.update(execute(plan, training, rates, len(prep) + 1, total, started, threads))
+    timings["total"] = hms(time.perf_counter() - started)
+    print(f"report: {report(plan, fps, timings, commands(plan, prep, fps))}")
+
+
+def main(argv: list[str] | None = None) -> None:
+    cli.main(args=argv, standalone_mode=True)

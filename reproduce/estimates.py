@@ -1,0 +1,108 @@
+"""How long the plan takes: seconds per unit of work, measured on this machine where known.
+
+Until this machine has measured itself (artifacts/reproduce/speed.json, refreshed by every finished
+stage), the nominal speeds of reproduce/speeds.json stand.
+"""
+from __future__ import annotations
+
+import json
+import os
+import platform
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from geo_data.atomic import write_text_atomic
+from reproduce.plan import D4RL_SIZES, DataJob, TrainJob
+
+NOMINAL = json.loads(resources.files("reproduce").joinpath("speeds.json").read_text())
+SEPSIS_ROWS = 17_083 * 13  # icu-sepsis-v2: patients × steps each
+
+
+def machine() -> str:
+    import torch
+
+    device = f"CUDA {torch.cuda.get_device_name(0)}" if torch.cuda.is_available() else f"CPU × {os.cpu_count()} cores"
+    return f"{platform.node()} ({device}, {torch.get_num_threads()} torch threads, torch {torch.__version__})"
+
+
+def _train_speeds(by_name: dict[str, float]) -> dict[tuple[str, str], float]:
+    """{"mujoco/iql": x} → {("mujoco", "iql"): x}."""
+    return {tuple(k.split("/")): v for k, v in by_name.items()}
+
+
+@dataclass
+class Rates:
+    """Seconds per unit of work: measured on this machine where known, else NOMINAL."""
+
+    train_steps_per_s: dict[tuple[str, str], float] = field(default_factory=lambda: _train_speeds(NOMINAL["train_steps_per_s"]))
+    eval_s_per_episode: dict[str, float] = field(default_factory=lambda: dict(NOMINAL["eval_s_per_episode"]))
+    sac_steps_per_s: float = NOMINAL["sac_steps_per_s"]
+    build_s_per_row: float = NOMINAL["build_s_per_row"]
+    source: str = NOMINAL["source"]
+
+    def save(self, path: Path) -> None:
+        data = {"machine": machine(), "source": self.source, "sac_steps_per_s": self.sac_steps_per_s,
+                "build_s_per_row": self.build_s_per_row, "eval_s_per_episode": self.eval_s_per_episode,
+                "train_steps_per_s": {f"{d}/{a}": v for (d, a), v in self.train_steps_per_s.items()}}
+        write_text_atomic(path, json.dumps(data, indent=2) + "\n")
+
+    @classmethod
+    def load(cls, path: Path) -> Rates:
+        """This machine's speeds from `path`; the nominal ones where it has none (or they are another machine's)."""
+        if not path.is_file():
+            return cls()
+        data = json.loads(path.read_text())
+        if data.get("machine") != machine():
+            return cls()
+        rates = cls(source=data["source"], sac_steps_per_s=data["sac_steps_per_s"], build_s_per_row=data["build_s_per_row"],
+                    eval_s_per_episode=data["eval_s_per_episode"])
+        rates.train_steps_per_s.update(_train_speeds(data["train_steps_per_s"]))
+        return rates
+
+    def learn_from_run(self, job: TrainJob, summary: dict[str, Any]) -> None:
+        """A finished run's own speed replaces the estimate for its (domain, algorithm)."""
+        sps, wall, steps = summary.get("steps_per_s"), summary.get("wall_time_s"), summary.get("steps_done", 0)
+        if not sps or not wall or not steps:
+            return
+        self.train_steps_per_s[(job.data.domain, job.algo)] = sps
+        episodes = n_evals(job) * (job.budget["eval_episodes"] or 1)
+        self.eval_s_per_episode[job.data.domain] = max(0.0, wall - steps / sps) / episodes
+        self.source = "measured on this machine"
+
+
+def n_evals(job: TrainJob) -> int:
+    steps, every = job.budget["steps"], job.budget["eval_every"]
+    return steps // every + (steps % every != 0)
+
+
+def train_seconds(job: TrainJob, rates: Rates) -> float:
+    train = job.budget["steps"] / rates.train_steps_per_s[(job.data.domain, job.algo)]
+    return train + n_evals(job) * (job.budget["eval_episodes"] or 1) * rates.eval_s_per_episode[job.data.domain]
+
+
+def generation_steps(data: DataJob) -> int:
+    """Env steps of the regeneration: its cap, else what a full one records before reaching "medium"."""
+    return data.cap or D4RL_SIZES[data.family]
+
+
+def generation_seconds(data: DataJob, rates: Rates) -> float:
+    return generation_steps(data) / rates.sac_steps_per_s if data.needs_generation else 0.0
+
+
+def build_seconds(data: DataJob, rates: Rates) -> float:
+    rows = data.cap or (SEPSIS_ROWS if data.kind == "sepsis" else D4RL_SIZES[data.family])
+    return rows * rates.build_s_per_row
+
+
+def wall_estimate(prep: list, training: list, jobs: int) -> float:
+    """Seconds for the plan: preparation in order, then training on `jobs` slots (no better than its longest run)."""
+    runs = [s.estimate() for s in training]
+    return sum(s.estimate() for s in prep) + max(max(runs, default=0.0), sum(runs) / jobs)
+
+
+def hms(seconds: float) -> str:
+    seconds = int(round(seconds))
+    h, rest = divmod(seconds, 3600)
+    return f"{h}h{rest // 60:02d}m" if h else f"{rest // 60}m{rest % 60:02d}s"

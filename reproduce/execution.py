@@ -1,0 +1,123 @@
+"""Running the stages: one after another with a progress line each, or training runs side by side."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+import time
+from typing import Callable
+
+from geo_data.errors import UserError
+from reproduce.estimates import Rates, hms
+from reproduce.identity import Fingerprints
+from reproduce.plan import Plan
+from reproduce.stages import Stage, TrainStage, train_run
+
+
+def set_threads(threads: int | None) -> None:
+    if threads:
+        import torch
+
+        torch.set_num_threads(threads)
+
+
+def execute(plan: Plan, all_stages: list[Stage], rates: Rates, first: int, total: int, started: float,
+            threads: int | None = None, log: Callable[[str], None] = print) -> dict[str, str]:
+    """Run stages in order (numbered `first`.. of `total`) with a progress line each; {stage: what happened, timing}."""
+    timings = {}
+    for i, stage in enumerate(all_stages):
+        set_threads(threads)  # FAISS (geo-build) resets OpenMP's thread count, which torch shares
+        n = first + i
+        remaining = sum(s.estimate() for s in all_stages[i:])
+        log(f"[{n}/{total}] {stage.name} … | elapsed {hms(time.perf_counter() - started)} | ETA {hms(remaining)}")
+        t0 = time.perf_counter()
+        outcome = stage.run()
+        took = time.perf_counter() - t0
+        timings[stage.name] = f"{outcome} in {hms(took)}"
+        rates.save(plan.speeds)
+        log(f"[{n}/{total}] {stage.name}: {outcome} in {hms(took)} | elapsed {hms(time.perf_counter() - started)}")
+    return timings
+
+
+class RayExecutor:
+    """The `concurrent.futures` face of Ray (`pip install '.[ray]'`): one CPU per run, on a local or joined cluster."""
+
+    def __init__(self, jobs: int):
+        try:
+            import ray
+        except ImportError:
+            raise UserError("--executor ray needs Ray: pip install '.[ray]'") from None
+        if not ray.is_initialized():
+            ray.init(num_cpus=jobs, include_dashboard=False, log_to_driver=False)
+        self._remote = ray.remote(num_cpus=1)(train_run)
+
+    def submit(self, fn, *args):
+        assert fn is train_run, "the Ray executor runs training jobs only"
+        return self._remote.remote(*args).future()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return None
+
+
+def make_executor(kind: str, jobs: int):
+    """Where parallel training runs go: a local pool of spawned processes (each trains with one torch thread), or Ray."""
+    if kind == "ray":
+        return RayExecutor(jobs)
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    return ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"))
+
+
+def execute_parallel(plan: Plan, training: list[TrainStage], rates: Rates, first: int, total: int, started: float,
+                     executor, log: Callable[[str], None] = print) -> dict[str, str]:
+    """Training stages side by side on `executor`, longest first; each run is the same as it would be alone."""
+    from concurrent.futures import as_completed
+
+    timings, pending = {}, {}
+    order = sorted(range(len(training)), key=lambda i: -training[i].estimate())
+    for i in order:
+        stage, n = training[i], first + i
+        config = stage.prepare(False)
+        if config is None:
+            timings[stage.name] = stage.complete()
+            log(f"[{n}/{total}] {stage.name}: {timings[stage.name]}")
+            continue
+        log(f"[{n}/{total}] {stage.name} … queued | elapsed {hms(time.perf_counter() - started)}")
+        pending[executor.submit(train_run, config)] = (n, stage, time.perf_counter())
+    for future in as_completed(pending):
+        n, stage, queued = pending[future]
+        future.result()  # a failed run stops the profile with its own error
+        timings[stage.name] = f"{stage.complete()} in {hms(time.perf_counter() - queued)} (queued + trained)"
+        rates.save(plan.speeds)
+        log(f"[{n}/{total}] {stage.name}: {timings[stage.name]} | elapsed {hms(time.perf_counter() - started)}")
+    return timings
+
+
+def measure(plan: Plan, fps: Fingerprints, rates: Rates, steps: int = 200) -> None:
+    """A short run of each algorithm per domain (the first dataset of each), to time the estimate."""
+    seen = set()
+    # halfcheetah first: it never terminates early, so its evaluation time is not underestimated
+    for job in sorted(plan.train, key=lambda j: j.data.task != "halfcheetah-medium-replay"):
+        if (job.data.domain, job.algo) in seen or fps.key(job) is None:
+            continue
+        seen.add((job.data.domain, job.algo))
+        out = plan.runs_root / "speed-probe" / f"{job.data.label}-{job.algo}"
+        shutil.rmtree(out, ignore_errors=True)
+        probe = dataclasses.replace(job, budget={**job.budget, "steps": steps, "eval_every": steps, "eval_episodes": 1})
+        train_run(probe.train_config(out=out))
+        rates.learn_from_run(probe, json.loads((out / "summary.json").read_text()))
+        shutil.rmtree(out, ignore_errors=True)
+    rates.source = f"measured on this machine ({steps}-step probes)"
+
+
+def measure_when_ready(plan: Plan, fps: Fingerprints, rates: Rates) -> None:
+    """Probe where data and tables exist; where they do not yet, the nominal rates stand (said so)."""
+    if all(fps.key(job) is None for job in plan.train):
+        print("estimate: no dataset or table built yet, so nothing to time; using nominal rates", flush=True)
+        return
+    measure(plan, fps, rates)
+    rates.save(plan.speeds)

@@ -1,0 +1,81 @@
+"""A run's identity: its full configuration, location-independent, hashed into its directory's name.
+
+The identity dict and its hashing are frozen: committed runs (docs/results/*/runs/<hash>/) are found by
+the hash, so any change here would make them strangers.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from pathlib import Path
+from typing import Any
+
+from reproduce.plan import DataJob, TrainJob
+
+
+def _sha(obj: Any) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def job_identity(job: TrainJob, dataset_fingerprint: str | None, penalty_sha: str | None) -> dict[str, Any]:
+    """The full configuration of a run, location-independent: the data by fingerprint, not by path."""
+    cfg = dataclasses.asdict(job.train_config())
+    # Where, how it is watched and what it is called do not change a run's numbers.
+    for key in ("out", "resume", "progress", "device", "dataset", "penalties", "logger", "run_name"):
+        cfg.pop(key)
+    if not cfg["overrides"]:  # hashes from before --set existed stay valid
+        cfg.pop("overrides")
+    identity = {"train": cfg, "dataset_fingerprint": dataset_fingerprint, "penalty_sha256": penalty_sha}
+    identity["hyperparameters"], identity["settings"] = resolved_hyperparameters(job)
+    return identity
+
+
+def resolved_hyperparameters(job: TrainJob) -> tuple[dict, dict]:
+    """The algorithm's Config after configs/<task>.toml, as the trainer will layer it."""
+    from trainer.algos import algorithm_class
+    from trainer.config import layered
+
+    kind = "discrete" if job.data.domain == "sepsis" else "continuous"
+    cfg = job.train_config()  # the flags the trainer layers over the files, exactly as it does
+    flags = {"batch_size": cfg.batch_size, "lambda_base": cfg.lambda_base, "steps": cfg.steps, "eval_every": cfg.eval_every}
+    algo_cfg, settings, _ = layered(job.algo, algorithm_class(kind, job.algo).Config, job.data.dataset, None, flags)
+    return dataclasses.asdict(algo_cfg), settings
+
+
+def job_key(identity: dict[str, Any]) -> str:
+    return _sha(identity)[:16]
+
+
+class Fingerprints:
+    """Dataset fingerprints and penalty-column hashes, each computed once per process."""
+
+    def __init__(self):
+        self._data: dict[str, str] = {}
+        self._tables: dict[Path, str] = {}
+
+    def dataset(self, data: DataJob) -> str | None:
+        if data.needs_generation:
+            return None
+        if data.dataset not in self._data:
+            from geo_data.registry import load_dataset
+
+            self._data[data.dataset] = load_dataset(data.dataset).fingerprint
+        return self._data[data.dataset]
+
+    def table(self, path: Path) -> str | None:
+        if not path.is_file():
+            return None
+        if path not in self._tables:
+            from geo_data.table import read_table
+
+            self._tables[path] = hashlib.sha256(read_table(path).penalty.tobytes()).hexdigest()
+        return self._tables[path]
+
+    def forget(self, path: Path) -> None:
+        self._tables.pop(path, None)
+
+    def key(self, job: TrainJob) -> str | None:
+        """The run's hash, or None while its data or table does not exist yet."""
+        fp, table = self.dataset(job.data), self.table(job.table)
+        return None if fp is None or table is None else job_key(job_identity(job, fp, table))

@@ -1,0 +1,223 @@
+"""The plan: profiles (budgets), where each dataset comes from, and the training runs over them."""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+from reproduce import provenance
+
+MUJOCO = ("hopper", "walker2d", "halfcheetah")
+SEPSIS = "icu-sepsis-v2"
+ALGOS = ("bc", "cql", "iql", "geo-iql")
+K, ALPHA = 10, 0.3  # the paper's geo-build settings
+# D4RL's medium-replay sizes: what a full regeneration is expected to record before reaching "medium".
+D4RL_SIZES = {"hopper": 402_000, "walker2d": 302_000, "halfcheetah": 202_000}
+PUBLISHED = Path("docs/results")  # committed results: <name>/runs/<hash>/ holds a finished run's small files
+RUN_FILES = ("config.json", "summary.json", "metrics.csv", "reproduce.json")  # what publishing keeps of a run
+
+
+@dataclass(frozen=True)
+class Profile:
+    name: str
+    mujoco_steps: int
+    sepsis_steps: int
+    mujoco_eval_every: int
+    sepsis_eval_every: int
+    eval_episodes: int
+    seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
+    # Env steps of a capped regeneration when no full one is present; None: generate in full.
+    generation_cap: int | None = None
+    checkpoint_every: int = 50_000
+    # Continuous CQL's own step budget where it differs (it is ~20× slower per step than IQL on a CPU).
+    mujoco_cql_steps: int | None = None
+    precision: str = "fp32"  # geo-train --precision of every run
+    # What `--tasks` and `--algos` default to.
+    families: tuple[str, ...] = ("hopper", "walker2d", "halfcheetah", "sepsis")
+    algos: tuple[str, ...] = ("bc", "cql", "iql", "geo-iql")
+    note: str = ""  # what the report says this profile cannot tell
+
+    def budget(self, domain: str, algo: str) -> dict[str, Any]:
+        steps, every = (self.mujoco_steps, self.mujoco_eval_every) if domain == "mujoco" else (self.sepsis_steps, self.sepsis_eval_every)
+        if domain == "mujoco" and algo == "cql" and self.mujoco_cql_steps:
+            steps, every = self.mujoco_cql_steps, min(every, self.mujoco_cql_steps)
+        return {"profile": self.name, "steps": steps, "eval_every": every, "checkpoint_every": self.checkpoint_every,
+                "eval_episodes": self.eval_episodes if domain == "mujoco" else None, "seeds": list(self.seeds),
+                "precision": self.precision}
+
+
+PROFILES = {
+    # The paper's protocol: 1M steps × 5 seeds (CORL: evaluate every 5,000 steps, 10 episodes).
+    # The paper gives no step count for sepsis; it gets the same 1M.
+    "paper": Profile("paper", 1_000_000, 1_000_000, 5_000, 5_000, 10),
+    # Reduced budgets sized from the nominal speeds (reproduce/speeds.json): about 40 minutes on an
+    # unshared 2-core machine, of which 15 are the three capped regenerations.
+    "quick": Profile("quick", 2_000, 2_000, 500, 500, 5, generation_cap=12_000, checkpoint_every=500,
+                     mujoco_cql_steps=100),
+    # The largest hopper test one 2-core CPU machine finishes in under 2 hours (docs/results/):
+    # BC, IQL and Geo-IQL × 5 seeds on the full regeneration (or D4RL's file), bf16, two runs at once
+    # (--jobs 2). Sized from the speeds measured by bench/bench_train.py, recorded in speed.json.
+    "cpu": Profile("cpu", 150_000, 150_000, 10_000, 10_000, 10, checkpoint_every=10_000, precision="bf16",
+                   families=("hopper",), algos=("bc", "iql", "geo-iql"),
+                   note="What a GPU run of the paper profile (`--profile paper`: 1M steps × 5 seeds, four algorithms, "
+                        "three MuJoCo tasks and sepsis) would add: the paper's budget (this profile trains 15% of it), "
+                        "CQL, walker2d and halfcheetah, and D4RL's own files wherever they can be downloaded."),
+    # A pipeline check in minutes: the quick profile's data, token training.
+    "smoke": Profile("smoke", 200, 200, 100, 100, 2, generation_cap=12_000, checkpoint_every=100, mujoco_cql_steps=20),
+}
+
+
+@dataclass(frozen=True)
+class DataJob:
+    """Where one dataset comes from. `dataset` is what geo-build and geo-train are given."""
+
+    task: str  # hopper-medium-replay | icu-sepsis-v2
+    kind: str  # d4rl | full-regeneration | capped-regeneration | generate-full | sepsis
+    dataset: str
+    cap: int | None = None
+
+    @property
+    def domain(self) -> str:
+        return "sepsis" if self.kind == "sepsis" else "mujoco"
+
+    @property
+    def family(self) -> str:
+        return self.task.split("-")[0]
+
+    def local_file(self) -> Path | None:
+        if self.kind == "capped-regeneration":
+            return Path(self.dataset) if Path(self.dataset).is_file() else None
+        return None if self.kind == "sepsis" else located(self.dataset)
+
+    @property
+    def needs_generation(self) -> bool:
+        return self.kind in ("capped-regeneration", "generate-full") and self.local_file() is None
+
+    @property
+    def name(self) -> str:
+        return Path(self.dataset).stem if self.dataset.endswith(".hdf5") else self.dataset
+
+    @property
+    def label(self) -> str:
+        """A file-name-safe name that tells a capped regeneration from a full one."""
+        return f"{self.name}-cap{self.cap}" if self.kind == "capped-regeneration" else self.name
+
+    def table_path(self, artifacts: Path) -> Path:
+        return artifacts / f"{self.label}-k{K}-a{ALPHA}.parquet"
+
+    def provenance(self) -> dict[str, Any]:
+        """Where the data came from, as data (reproduce.json's `provenance`)."""
+        kind = {"d4rl": "d4rl", "sepsis": "sepsis", "capped-regeneration": "capped-regeneration"}.get(self.kind, "regeneration")
+        name = self.dataset if kind in ("d4rl", "sepsis") else self.name
+        stop = provenance.sac_stop(self.local_file()) if kind.endswith("regeneration") else None
+        return provenance.record(kind, name, cap=self.cap, sac_stop=stop)
+
+    def describe(self) -> str:
+        """Provenance in words, as every output shows it."""
+        return provenance.describe(self.provenance())
+
+
+@dataclass(frozen=True)
+class TrainJob:
+    data: DataJob
+    algo: str
+    budget: dict[str, Any]
+    table: Path
+
+    def train_config(self, out: Path | None = None, resume: Path | None = None, progress: bool = False):
+        from trainer.train import TrainConfig
+
+        if resume is not None:
+            return TrainConfig(resume=str(resume), progress=progress)
+        return TrainConfig(
+            penalties=str(self.table),  # every algorithm: the table's index gives all of them the OOD signal
+            dataset=self.data.dataset, algo=self.algo, steps=self.budget["steps"], seeds=tuple(self.budget["seeds"]),
+            eval_every=self.budget["eval_every"], eval_episodes=self.budget["eval_episodes"] or 10,
+            checkpoint_every=self.budget["checkpoint_every"], out=None if out is None else str(out), progress=progress,
+            precision=self.budget.get("precision", "fp32"),
+        )  # fmt: skip
+
+    def command(self, out: Path) -> str:
+        b = self.budget
+        cmd = (f"geo-train --penalties {self.table} --dataset {self.data.dataset} --algo {self.algo} --steps {b['steps']} "
+               f"--seeds {','.join(map(str, b['seeds']))} --eval-every {b['eval_every']} ")
+        if b["eval_episodes"]:
+            cmd += f"--eval-episodes {b['eval_episodes']} "
+        return cmd + f"--checkpoint-every {b['checkpoint_every']} --precision {b.get('precision', 'fp32')} --out {out}"
+
+
+@dataclass
+class Plan:
+    profile: Profile
+    data: list[DataJob]
+    train: list[TrainJob]
+    artifacts: Path
+    published: Path | None = PUBLISHED
+
+    @property
+    def runs_root(self) -> Path:
+        return self.artifacts / "reproduce"
+
+    @property
+    def speeds(self) -> Path:
+        """This machine's measured speeds, refreshed by every finished stage."""
+        return self.runs_root / "speed.json"
+
+    def run_path(self, key: str) -> Path:
+        """The run's directory: the local one, else a finished copy committed under docs/results/*/runs/<key>/.
+
+        So a fresh machine redoes only what is not committed (a run's hash covers its data's fingerprint:
+        other data, such as another machine's regeneration, is another run).
+        """
+        local = self.runs_root / key
+        if local.exists() or self.published is None:
+            return local
+        for summary in sorted(self.published.glob(f"*/runs/{key}/summary.json")):
+            if json.loads(summary.read_text()).get("finished"):
+                return summary.parent
+        return local
+
+
+def located(name: str) -> Path | None:
+    """The local file of a registered dataset name, if the registry knows it and it is present."""
+    from geo_data.registry import known
+
+    info = known().get(name)
+    return info.locate() if info is not None else None
+
+
+def capped_path(task: str, cap: int) -> Path:
+    """A capped regeneration keeps the full one's file name (so configs/<task>.toml applies) in its own folder."""
+    from geo_data.registry import store_dir
+
+    return store_dir() / f"capped-{cap}" / f"{task}-gen.hdf5"
+
+
+def resolve_data(family: str, profile: Profile, locate: Callable[[str], Path | None] | None = None) -> DataJob:
+    locate = locate or located
+    task = f"{family}-medium-replay"
+    if locate(f"{task}-v2"):
+        return DataJob(task, "d4rl", f"{task}-v2")
+    if locate(f"{task}-gen"):
+        return DataJob(task, "full-regeneration", f"{task}-gen")
+    if profile.generation_cap is None:
+        return DataJob(task, "generate-full", f"{task}-gen")
+    return DataJob(task, "capped-regeneration", _relative(capped_path(task, profile.generation_cap)), cap=profile.generation_cap)
+
+
+def _relative(path: Path) -> str:
+    """Paths inside the working directory are written relative to it: hashes and commands stay portable."""
+    try:
+        return str(path.resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)
+
+
+def make_plan(profile: Profile, artifacts: Path, families: tuple[str, ...] = (*MUJOCO, "sepsis"),
+              algos: tuple[str, ...] = ALGOS, locate: Callable[[str], Path | None] | None = None) -> Plan:
+    data = [resolve_data(f, profile, locate) for f in MUJOCO if f in families]
+    if "sepsis" in families:
+        data.append(DataJob(SEPSIS, "sepsis", SEPSIS))
+    jobs = [TrainJob(d, algo, profile.budget(d.domain, algo), d.table_path(artifacts)) for d in data for algo in ALGOS if algo in algos]
+    return Plan(profile, data, jobs, artifacts)

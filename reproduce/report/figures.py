@@ -1,0 +1,141 @@
+"""The report's figures: learning curves (Fig. 6), ΔQ (Fig. 7), performance profiles, φ embeddings (Figs. 1–2), penalties."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from geo_data.figures import pyplot, save_figure
+from geo_data.table import PenaltyTable
+from reproduce import stats
+from reproduce.report.paper import ALGO_NAMES, ALGOS
+from reproduce.report.runs import MUJOCO_TASKS, SEPSIS_TASK, Run, budget_of, dataset_short, final_scores, labelled
+from reproduce.report.tables import penalty_stats
+
+
+ALGO_COLORS = {"bc": "tab:gray", "cql": "tab:blue", "iql": "tab:orange", "geo-iql": "tab:green"}
+
+
+def _band(ax, steps: np.ndarray, values: np.ndarray, algo: str) -> None:
+    """IQM over seeds with its 95% stratified-bootstrap band."""
+    iqm, low, high = stats.curve_bands(values)
+    ax.plot(steps, iqm, label=ALGO_NAMES[algo], color=ALGO_COLORS[algo])
+    ax.fill_between(steps, low, high, alpha=0.2, color=ALGO_COLORS[algo])
+
+
+def _task_panels(tasks: list[str]):
+    """(figure, axes): one panel per task, side by side."""
+    fig, axes = pyplot().subplots(1, len(tasks), figsize=(5 * len(tasks), 4), squeeze=False)
+    return fig, axes[0]
+
+
+def _label(ax, title: str, xlabel: str, ylabel: str) -> None:
+    ax.set_title(title, fontsize=9)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.legend(fontsize=8)
+
+
+def fig_learning_curves(runs: dict[tuple[str, str], Run], path: Path) -> Path | None:
+    """Fig. 6: normalised score over training, IQM over seeds with a 95% bootstrap band, one panel per task."""
+    tasks = [t for t in MUJOCO_TASKS if any((t, a) in runs for a in ALGOS)]
+    if not tasks:
+        return None
+    fig, axes = _task_panels(tasks)
+    for ax, task in zip(axes, tasks):
+        stamp = ""
+        for algo in ALGOS:
+            run = runs.get((task, algo))
+            curve = run.curve("score") if run else None
+            if curve is not None:
+                _band(ax, *curve, algo)
+                stamp = f"{dataset_short(run)}\n{budget_of(run)}"
+        _label(ax, f"{task}\n{stamp}", "gradient steps", "D4RL normalised score (IQM, 95% CI band)")
+    return save_figure(fig, path)
+
+
+def fig_performance_profiles(runs: dict[tuple[str, str], Run], path: Path) -> Path | None:
+    """rliable's performance profile per task: the share of runs whose final score exceeds τ, with 95% CIs."""
+    tasks = [t for t in MUJOCO_TASKS if any(final_scores(runs.get((t, a))) is not None for a in ALGOS)]
+    if not tasks:
+        return None
+    from rliable import library as rly
+
+    fig, axes = _task_panels(tasks)
+    for ax, task in zip(axes, tasks):
+        scores = {ALGO_NAMES[a]: v[:, None] for a in ALGOS if (v := final_scores(runs.get((task, a)))) is not None}
+        top = max(float(v.max()) for v in scores.values())
+        taus = np.linspace(0.0, max(top * 1.05, 1.0), 101)
+        with stats._quiet():
+            profiles, cis = rly.create_performance_profile(scores, taus, reps=2000)
+        for name, profile in profiles.items():
+            algo = next(a for a, n in ALGO_NAMES.items() if n == name)
+            ax.plot(taus, profile, label=name, color=ALGO_COLORS[algo])
+            ax.fill_between(taus, cis[name][0], cis[name][1], alpha=0.2, color=ALGO_COLORS[algo])
+        run = next(runs[(task, a)] for a in ALGOS if (task, a) in runs)
+        _label(ax, f"{task}\n{dataset_short(run)}, {budget_of(run)}", "final D4RL normalised score τ",
+               "fraction of runs with score > τ")
+    return save_figure(fig, path)
+
+
+def fig_delta_q(runs: dict[tuple[str, str], Run], path: Path) -> Path | None:
+    """Fig. 7: ΔQ = E[Q(s, π(s)) − Q(s, a_clin)] over training, IQL vs Geo-IQL."""
+    pairs = [(a, runs[(SEPSIS_TASK, a)]) for a in ("iql", "geo-iql") if (SEPSIS_TASK, a) in runs]
+    curves = [(a, r, r.curve("delta_q")) for a, r in pairs]
+    curves = [c for c in curves if c[2] is not None]
+    if not curves:
+        return None
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for algo, run, curve in curves:
+        _band(ax, *curve, algo)
+    ax.axhline(0.0, color="grey", lw=0.8)
+    _label(ax, f"Q-improvement ΔQ on {dataset_short(curves[0][1])}\n{budget_of(curves[0][1])}", "gradient steps",
+           "ΔQ (held-out patients)")
+    return save_figure(fig, path)
+
+
+def pca_3d(points: np.ndarray, *others: np.ndarray) -> list[np.ndarray]:
+    """Project points (and others, in the same basis) onto the points' first three principal axes."""
+    mean = points.mean(axis=0)
+    _, _, vt = np.linalg.svd(points - mean, full_matrices=False)
+    basis = vt[:3].T
+    if basis.shape[1] < 3:  # fewer than 3 dimensions: pad with zeros so the plot stays 3-D
+        basis = np.pad(basis, ((0, 0), (0, 3 - basis.shape[1])))
+    return [(x - mean) @ basis for x in (points, *others)]
+
+
+def fig_embedding(table: PenaltyTable, embedding: np.ndarray, path: Path, policy_embedding: np.ndarray | None = None,
+                  max_points: int = 20_000, seed: int = 0) -> Path:
+    """Figs. 1–2: the dataset's φ(s, a) in 3-D (PCA) coloured by penalty, the policy's (s, π(s)) on top."""
+    rng = np.random.default_rng(seed)
+    keep = rng.choice(len(embedding), size=min(max_points, len(embedding)), replace=False)
+    others = [] if policy_embedding is None else [policy_embedding[rng.permutation(len(policy_embedding))[:max_points // 10]]]
+    projected = pca_3d(embedding[keep], *others)
+    plt = pyplot()
+    fig = plt.figure(figsize=(7, 6))
+    ax = fig.add_subplot(projection="3d")
+    dots = ax.scatter(*projected[0].T, c=table.penalty[keep], cmap="viridis", s=2, alpha=0.5)
+    fig.colorbar(dots, ax=ax, shrink=0.6, label="penalty P")
+    if others:
+        ax.scatter(*projected[1].T, c="red", s=6, marker="^", label="Geo-IQL's (s, π(s)) on dataset states")
+        ax.legend(fontsize=8)
+    ax.set_title(f"{labelled(table.meta.get('dataset'))}: φ(s, a), first 3 principal axes\n"
+                 f"{len(keep):,} of {len(embedding):,} points", fontsize=9)
+    return save_figure(fig, path)
+
+
+def fig_penalty_histogram(table: PenaltyTable, path: Path) -> Path:
+    """Ũ with the safe threshold τ marked (left) and the penalty P of the penalised rows (right)."""
+    stats = penalty_stats(table)
+    plt = pyplot()
+    fig, (left, right) = plt.subplots(1, 2, figsize=(10, 3.5))
+    left.hist(table.columns["knn_distance"], bins=100, color="tab:blue")
+    left.axvline(stats["tau"], color="red", label=f"τ = {stats['tau']:.3g} (α = {stats['alpha']})")
+    left.set_xlabel("mean kNN distance Ũ")
+    left.legend(fontsize=8)
+    penalised = table.penalty[table.penalty > 0]
+    right.hist(penalised if len(penalised) else [0.0], bins=100, color="tab:orange", log=True)
+    right.set_xlabel(f"penalty P > 0 ({100 * stats['share_penalised']:.1f} % of {stats['N']:,} rows)")
+    fig.suptitle(labelled(table.meta.get("dataset")), fontsize=10)
+    return save_figure(fig, path)

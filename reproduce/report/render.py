@@ -1,0 +1,121 @@
+"""REPORT.md: the tables (with their CSVs) and figures of a set of runs, under one folder."""
+from __future__ import annotations
+
+import platform
+import re
+from datetime import datetime, timezone
+from importlib import metadata
+from pathlib import Path
+from typing import Any, Callable, Iterable
+
+import numpy as np
+
+from geo_data.atomic import write_text_atomic
+from geo_data.table import PenaltyTable, read_table
+from reproduce.report.figures import (fig_delta_q, fig_embedding, fig_learning_curves, fig_penalty_histogram,
+                                      fig_performance_profiles)
+from reproduce.report.paper import PAPER_RESULTS, TABLE2_METRICS, TABLE3_METRICS, load_paper, paper_sepsis, paper_table1
+from reproduce.report.runs import Run, budget_of, dataset_source, display_name
+from reproduce.report.tables import (CONVERGENCE_SHARE, TableSet, comparisons_table, compute_table, convergence_table,
+                                     penalties_table, sepsis_table, statistics_table, survival_table, table1)
+from reproduce.report.verdicts import verdicts, verdicts_table
+
+
+PACKAGES = ("numpy", "torch", "faiss-cpu", "pyarrow", "gymnasium", "mujoco", "stable-baselines3", "icu-sepsis", "matplotlib")
+
+
+def versions() -> dict[str, str]:
+    found = {"python": platform.python_version()}
+    for name in PACKAGES:
+        try:
+            found[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            found[name] = "not installed"
+    return found
+
+
+EmbeddingFn = Callable[[PenaltyTable], tuple[np.ndarray, np.ndarray | None] | None]
+
+
+def slug(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", display_name(text))
+
+
+def build_report(runs: Iterable[Run], tables: Iterable[Path], out: Path, *, paper_path: Path = PAPER_RESULTS,
+                 context: dict[str, Any] | None = None, embeddings: EmbeddingFn | None = None) -> Path:
+    """Write REPORT.md, the tables as CSV and the figures under `out`; return REPORT.md's path.
+
+    context: what reproduce knows (profile, commands, machine, timings) for the report's header.
+    embeddings: table → (dataset φ [N, d], policy φ [M, d] or None), for Figs. 1–2; skipped if None.
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    context = context or {}
+    by_key = {(r.task, r.algo): r for r in runs}
+    paper = load_paper(paper_path)
+    penalty_tables = [read_table(p) for p in tables]
+    t2_paper, t2_units = paper_sepsis(paper, "table2")
+    t3_paper, t3_units = paper_sepsis(paper, "table3")
+    sections = {
+        "table1": ("Table 1: D4RL normalised score (mean ± sample std over seeds)", table1(by_key, paper_table1(paper))),
+        "statistics": ("Table 1 as the field reports it now: IQM and mean with 95% stratified-bootstrap CIs over seeds "
+                       "(rliable); the paper prints mean ± std (its ddof is not stated)", statistics_table(by_key, paper_table1(paper))),
+        "comparisons": ("Geo-IQL against each baseline: the CI of the IQM difference decides (held / not held / "
+                        "inconclusive at this budget)", comparisons_table(by_key)),
+        "convergence": (f"Convergence: steps until the score first reaches {CONVERGENCE_SHARE:.0%} of the task's best final IQM",
+                        convergence_table(by_key)),
+        "table2": ("Table 2: clinician agreement and policy quality (sepsis)",
+                   sepsis_table("Table 2", TABLE2_METRICS, by_key, t2_paper, t2_units)),
+        "table3": ("Table 3: safety (sepsis)", sepsis_table("Table 3", TABLE3_METRICS, by_key, t3_paper, t3_units)),
+        "survival": ("True survival in the ICU-Sepsis MDP (beyond the paper)", survival_table(by_key)),
+        "compute": ("Compute: wall time and steps/s on this machine", compute_table(by_key)),
+        "penalties": ("Penalty statistics per dataset (geo-build)", penalties_table(penalty_tables)),
+        "verdicts": ("Verdicts on the paper's claims", verdicts_table(verdicts(by_key))),
+    }
+    for name, (_, table) in sections.items():
+        table.write_csv(out / f"{name}.csv")
+    figures = write_figures(by_key, penalty_tables, out / "figures", embeddings)
+    text = render(sections, figures, by_key, context, out)
+    write_text_atomic(out / "REPORT.md", text)
+    return out / "REPORT.md"
+
+
+def write_figures(runs: dict[tuple[str, str], Run], tables: list[PenaltyTable], folder: Path,
+                  embeddings: EmbeddingFn | None) -> list[Path]:
+    written = [fig_learning_curves(runs, folder / "fig6_learning_curves.png"), fig_delta_q(runs, folder / "fig7_delta_q.png"),
+               fig_performance_profiles(runs, folder / "performance_profiles.png")]
+    for table in tables:
+        name = slug(table.meta.get("dataset"))
+        written.append(fig_penalty_histogram(table, folder / f"penalty_hist_{name}.png"))
+        found = embeddings(table) if embeddings else None
+        if found is not None:
+            written.append(fig_embedding(table, found[0], folder / f"fig1_embedding_{name}.png", found[1]))
+    return [p for p in written if p is not None]
+
+
+def render(sections: dict[str, tuple[str, TableSet]], figures: list[Path], runs: dict[tuple[str, str], Run],
+           context: dict[str, Any], out: Path) -> str:
+    profile = context.get("profile", "unknown")
+    lines = [
+        f"# Reproduction report: Geometric Pessimism (profile `{profile}`)",
+        "",
+        f"**Budget:** {'; '.join(sorted({budget_of(r) for r in runs.values()})) or 'no runs'}. "
+        f"**Data:** {'; '.join(sorted({dataset_source(r) for r in runs.values()})) or 'none'}.",
+        "",
+        f"Written {datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}. Every number below carries the budget it "
+        "ran on; the paper's numbers are from 5 seeds × 1M steps on D4RL's files and the MIMIC-III cohort.",
+        "",
+        *([context["note"], ""] if context.get("note") else []),
+        "## Datasets used",
+        "",
+        *sorted({f"- {dataset_source(r)}" for r in runs.values()}),
+        "",
+    ]
+    for name, (title, table) in sections.items():
+        lines += [f"## {title}", "", table.md.markdown(), "", f"CSV: `{name}.csv`", ""]
+    lines += ["## Figures", ""] + [f"- `{p.relative_to(out)}`" for p in figures] + [""]
+    lines += ["## Commands", ""] + [f"    {c}" for c in context.get("commands", [])] + [""]
+    if context.get("timings"):
+        lines += ["## Stage timings", ""] + [f"- {k}: {v}" for k, v in context["timings"].items()] + [""]
+    lines += ["## Versions", ""] + [f"- {k}: {v}" for k, v in {**versions(), **context.get("versions", {})}.items()]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,178 @@
+"""Reading run directories for the report: a run's summary, config, reproduce's stamp, and how to name it.
+
+Reads only what the run-directory contract of ARCHITECTURE.md promises (config.json, metrics.csv,
+summary.json, plus reproduce's stamp `reproduce.json` when present), so any runs that keep the
+contract can be reported.
+"""
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+
+from reproduce import provenance
+from trainer.run import RunDir
+
+MUJOCO_TASKS = ("halfcheetah-medium-replay", "hopper-medium-replay", "walker2d-medium-replay")
+SEPSIS_TASK = "icu-sepsis"
+
+
+@dataclass
+class Run:
+    """One run directory: a (dataset, algorithm) trained over several batched seeds."""
+
+    path: Path
+    summary: dict[str, Any]
+    config: dict[str, Any]
+    stamp: dict[str, Any]  # reproduce.json: profile, budget, dataset provenance, command
+
+    @property
+    def algo(self) -> str:
+        return str(self.summary.get("algo") or self.config.get("train", {}).get("algo"))
+
+    @property
+    def dataset(self) -> str:
+        return str(self.summary.get("dataset") or self.config.get("train", {}).get("dataset"))
+
+    @property
+    def task(self) -> str:
+        return task_of(self.dataset)
+
+    @property
+    def seeds(self) -> list[int]:
+        return list(self.summary.get("seeds") or [])
+
+    def stat(self, name: str) -> Stat | None:
+        entry = self.summary.get("metrics", {}).get(name)
+        if entry is None:
+            return None
+        return Stat(_float(entry["mean"]), _float(entry["std"]), [_float(v) for v in entry["per_seed"]])
+
+    def curve(self, metric: str, phase: str | None = "eval") -> tuple[np.ndarray, np.ndarray] | None:
+        """(steps [T], values [T, seeds]) of one metric from metrics.csv; None if never logged."""
+        return RunDir(self.path).curve(metric, phase, self.seeds)
+
+
+@dataclass
+class Stat:
+    mean: float
+    std: float
+    per_seed: list[float] = field(default_factory=list)
+
+    def scaled(self, factor: float) -> Stat:
+        return Stat(self.mean * factor, self.std * factor, [v * factor for v in self.per_seed])
+
+
+def _float(value: float | None) -> float:
+    """summary.json writes a non-finite value as null."""
+    return float("nan") if value is None else float(value)
+
+
+def task_of(dataset: str) -> str:
+    """'hopper-medium-replay' for 'hopper-medium-replay-v2', '...-gen', '...-gen-cap20000', a file path."""
+    name = Path(dataset).name
+    name = re.sub(r"\.(hdf5|h5|npz)$", "", name)
+    return re.sub(r"-(v\d+|gen)(-.*)?$", "", name)
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def load_run(path: Path) -> Run:
+    return Run(path, _read_json(path / "summary.json"), _read_json(path / "config.json"), _read_json(path / "reproduce.json"))
+
+
+def find_runs(roots: Iterable[Path]) -> list[Run]:
+    """Every run under the roots (a run directory or a folder of them); the newest per (task, algo) wins."""
+    runs: dict[tuple[str, str], Run] = {}
+    found = []
+    for root in roots:
+        root = Path(root)
+        found += [root] if (root / "summary.json").is_file() else sorted(p.parent for p in root.rglob("summary.json"))
+    for path in sorted(found, key=lambda p: (p / "summary.json").stat().st_mtime):
+        run = load_run(path)
+        runs[(run.task, run.algo)] = run
+    return list(runs.values())
+
+
+def final_scores(run: Run | None, metric: str = "score") -> np.ndarray | None:
+    """The run's final `metric` per seed, or None where it has none."""
+    stat = run.stat(metric) if run else None
+    return None if stat is None or not stat.per_seed else np.asarray(stat.per_seed, dtype=np.float64)
+
+
+def provenance_of(run: Run) -> dict[str, Any]:
+    """The run's provenance record: reproduce's stamp, else (older stamps) its words, else guessed from the dataset's name."""
+    if run.stamp.get("provenance"):
+        return run.stamp["provenance"]
+    if run.stamp.get("dataset_source"):
+        return provenance.from_words(run.stamp["dataset_source"], Path(run.dataset).name)
+    return guessed_provenance(run.dataset)
+
+
+def guessed_provenance(name: str, capped_steps: int | None = None) -> dict[str, Any]:
+    """A provenance record from a dataset's name alone, for runs that reproduce did not stamp."""
+    base = Path(name).name
+    if "-gen" in base:
+        return provenance.record("capped-regeneration" if capped_steps else "regeneration", base, cap=capped_steps)
+    if task_of(base) == SEPSIS_TASK:
+        return provenance.record("sepsis", base)
+    if re.search(r"-v\d+$", base) and task_of(base) in MUJOCO_TASKS:
+        return provenance.record("d4rl", base)
+    return provenance.record("other", base)
+
+
+def dataset_source(run: Run) -> str:
+    """Where the data came from, in words; a local regeneration is never passed off as D4RL's file."""
+    if not run.stamp.get("provenance") and run.stamp.get("dataset_source"):  # stamped before records: its own words
+        return str(run.stamp["dataset_source"])
+    return provenance.describe(provenance_of(run))
+
+
+def describe_dataset(name: str, capped_steps: int | None = None) -> str:
+    return provenance.describe(guessed_provenance(name, capped_steps))
+
+
+def display_name(dataset: str) -> str:
+    """A registry name as it is; a file by its folder and name (a capped regeneration's folder says so)."""
+    path = Path(str(dataset))
+    return str(dataset) if len(path.parts) == 1 else f"{path.parent.name}/{path.name}"
+
+
+def labelled(dataset: str) -> str:
+    """display_name, plus the warning every output gives a local regeneration."""
+    return display_name(dataset) + (" (local regeneration, not D4RL)" if "-gen" in Path(str(dataset)).name else "")
+
+
+def dataset_short(run: Run) -> str:
+    """The dataset's name with its kind, for table cells and figure titles."""
+    return provenance.short(provenance_of(run), Path(run.dataset).name)
+
+
+def budget_of(run: Run) -> str:
+    """The budget a run trained on, in one short phrase (stamped beside every number)."""
+    budget = run.stamp.get("budget", {})
+    steps = budget.get("steps", run.summary.get("steps"))
+    done = run.summary.get("steps_done", steps)
+    seeds = len(run.seeds) or len(budget.get("seeds", []))
+    text = f"{int(done):,}" + (f"/{int(steps):,}" if steps is not None and done != steps else "") + f" steps × {seeds} seeds"
+    if budget.get("eval_episodes"):
+        text += f", {budget['eval_episodes']} eval ep"
+    precision = run.config.get("train", {}).get("precision")
+    if precision and precision != "fp32":
+        text += f", {precision}"
+    if budget.get("profile"):
+        text = f"{budget['profile']}: {text}"
+    if not run.summary.get("finished", False):
+        text += " (unfinished)"
+    return text
+
+
+def machine_of(run: Run) -> str:
+    """Machine, device and thread count a run's speed was measured on."""
+    return str(run.stamp.get("machine") or run.summary.get("device", ""))

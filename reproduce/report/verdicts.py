@@ -1,0 +1,244 @@
+"""Verdicts on the paper's claims: held, not held, or inconclusive at this budget (the CI of a difference decides)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Iterable
+
+import numpy as np
+
+from reproduce import stats
+from reproduce.report.paper import ALGO_NAMES
+from reproduce.report.runs import MUJOCO_TASKS, SEPSIS_TASK, Run, budget_of, dataset_short, final_scores, machine_of
+from reproduce.report.tables import CONVERGENCE_SHARE, Table, TableSet, steps_to_threshold
+
+
+@dataclass
+class Verdict:
+    claim: str
+    status: str  # "held" | "not held" | "inconclusive at this budget" (CI of the difference spans 0) | "not tested"
+    evidence: str
+    ran_on: str = ""  # the datasets and budgets behind the numbers
+
+
+def _missing(claim: str, what: str) -> Verdict:
+    return Verdict(claim, "not tested", f"no finished run for {what}")
+
+
+def _status(ok: bool) -> str:
+    return "held" if ok else "not held"
+
+
+def _greater(x: np.ndarray, y: np.ndarray, x_name: str, y_name: str, digits: int = 2) -> tuple[str, str]:
+    """(verdict, evidence) for "x > y": the bootstrap CI of Δ IQM decides; P(x > y) and the means stand beside it."""
+    delta, poi = stats.difference(x, y), stats.probability_of_improvement(x, y)
+    f = lambda e: f"{e.point:+.{digits}f} [{e.low:+.{digits}f}, {e.high:+.{digits}f}]"  # noqa: E731
+    return stats.verdict(delta), (f"IQM {x_name} − {y_name} = {f(delta)} (95% CI); P({x_name} > {y_name}) = "
+                                  f"{poi.point:.2f} [{poi.low:.2f}, {poi.high:.2f}]; means {x.mean():.{digits}f} vs {y.mean():.{digits}f}")
+
+
+def verdict_hopper_gain(runs: dict[tuple[str, str], Run]) -> Verdict:
+    claim = "Geo-IQL beats IQL on hopper-medium-replay (paper: +18.85 points, IQL's std ≈ 4× Geo-IQL's) (Table 1)"
+    g, i = (final_scores(runs.get(("hopper-medium-replay", a))) for a in ("geo-iql", "iql"))
+    if g is None or i is None:
+        return _missing(claim, "hopper-medium-replay IQL and Geo-IQL")
+    status, evidence = _greater(g, i, "Geo-IQL", "IQL")
+    sg, si = stats.sample_std(g), stats.sample_std(i)
+    ratio = si / sg if sg > 0 else float("inf")
+    return Verdict(claim, status, f"{evidence}; sample std (ddof 1) Geo-IQL {sg:.2f}, IQL {si:.2f}: "
+                                  f"IQL's / Geo-IQL's = {ratio:.2f}")
+
+
+def verdict_hopper_spread(runs: dict[tuple[str, str], Run]) -> Verdict:
+    claim = "Geo-IQL's spread across seeds is lower than IQL's on hopper-medium-replay (paper: ≈ 4× lower std) (Table 1)"
+    g, i = (final_scores(runs.get(("hopper-medium-replay", a))) for a in ("geo-iql", "iql"))
+    if g is None or i is None or len(g) < 3 or len(i) < 3:
+        return _missing(claim, "hopper-medium-replay IQL and Geo-IQL with 3 or more seeds")
+    delta = stats.difference(i, g, statistic="std")
+    ratio = stats.sample_std(i) / stats.sample_std(g) if stats.sample_std(g) > 0 else float("inf")
+    return Verdict(claim, stats.verdict(delta), f"sample std IQL − Geo-IQL = {delta.point:+.2f} [{delta.low:+.2f}, "
+                                                f"{delta.high:+.2f}] (95% CI); ratio {ratio:.2f}")
+
+
+def verdict_convergence(runs: dict[tuple[str, str], Run], task: str = "hopper-medium-replay") -> Verdict:
+    claim = (f"Geo-IQL reaches {CONVERGENCE_SHARE:.0%} of the best final IQM in fewer gradient steps than IQL "
+             f"on {task} (Fig. 6)")
+    threshold, steps, _ = steps_to_threshold(runs, task)
+    if "geo-iql" not in steps or "iql" not in steps:
+        return _missing(claim, f"{task} IQL and Geo-IQL learning curves")
+    delta = stats.difference(steps["iql"], steps["geo-iql"])
+    return Verdict(claim, stats.verdict(delta), f"threshold {threshold:.1f}; IQM steps IQL − Geo-IQL = {delta.point:+,.0f} "
+                                                f"[{delta.low:+,.0f}, {delta.high:+,.0f}] (95% CI; a seed that never "
+                                                "reaches it counts at its last evaluation)")
+
+
+EQUIVALENCE_MARGIN = 5.0  # points of normalised score: "≈" in the paper's sense; stated, not tuned
+
+
+def verdict_equivalent(runs: dict[tuple[str, str], Run], task: str) -> Verdict:
+    claim = f"Geo-IQL ≈ IQL on {task}: the 95% CI of Δ IQM inside ±{EQUIVALENCE_MARGIN:g} points (Table 1)"
+    g, i = (final_scores(runs.get((task, a))) for a in ("geo-iql", "iql"))
+    if g is None or i is None:
+        return _missing(claim, f"{task} IQL and Geo-IQL")
+    delta = stats.difference(g, i)
+    if -EQUIVALENCE_MARGIN <= delta.low and delta.high <= EQUIVALENCE_MARGIN:
+        status = "held"
+    elif delta.low > 0 or delta.high < 0:
+        status = "not held"
+    else:
+        status = "inconclusive at this budget"
+    return Verdict(claim, status, f"IQM Geo-IQL − IQL = {delta.point:+.2f} [{delta.low:+.2f}, {delta.high:+.2f}] (95% CI)")
+
+
+def verdict_beats(runs: dict[tuple[str, str], Run], task: str, winner: str, loser: str, claim: str) -> Verdict:
+    a, b = final_scores(runs.get((task, winner))), final_scores(runs.get((task, loser)))
+    if a is None or b is None:
+        return _missing(claim, f"{task} {ALGO_NAMES[winner]} and {ALGO_NAMES[loser]}")
+    return Verdict(claim, *_greater(a, b, ALGO_NAMES[winner], ALGO_NAMES[loser]))
+
+
+def verdict_bc_floor(runs: dict[tuple[str, str], Run]) -> Verdict:
+    claim = "BC is the floor: CQL, IQL and Geo-IQL each score above BC on every task (Table 1)"
+    found = []
+    for task in MUJOCO_TASKS:
+        bc = final_scores(runs.get((task, "bc")))
+        for algo in ("cql", "iql", "geo-iql"):
+            other = final_scores(runs.get((task, algo)))
+            if bc is not None and other is not None:
+                delta = stats.difference(other, bc)
+                found.append((stats.verdict(delta), f"{ALGO_NAMES[algo]} − BC on {task}: {delta}"))
+    if not found:
+        return _missing(claim, "BC and an offline RL algorithm on one task")
+    statuses = {v for v, _ in found}
+    status = "not held" if "not held" in statuses else "held" if statuses == {"held"} else "inconclusive at this budget"
+    return Verdict(claim, status, "; ".join(text for _, text in found) + " (IQM differences, 95% CIs)")
+
+
+def verdict_delta_q_signs(runs: dict[tuple[str, str], Run]) -> Verdict:
+    claim = "On sepsis IQL's ΔQ < 0 and Geo-IQL's ΔQ > 0 (Table 2)"
+    g, i = (final_scores(runs.get((SEPSIS_TASK, a)), "delta_q") for a in ("geo-iql", "iql"))
+    if g is None or i is None:
+        return _missing(claim, "sepsis IQL and Geo-IQL")
+    est = stats.interval_estimates({"geo": g, "iql": i})
+    ge, ie = est["geo"]["iqm"], est["iql"]["iqm"]
+    if ie.high < 0 < ge.low:
+        status = "held"
+    elif ie.low > 0 or ge.high < 0:
+        status = "not held"
+    else:
+        status = "inconclusive at this budget"
+    return Verdict(claim, status, f"IQM ΔQ (95% CI): IQL {ie.point:.4f} [{ie.low:.4f}, {ie.high:.4f}], "
+                                  f"Geo-IQL {ge.point:.4f} [{ge.low:.4f}, {ge.high:.4f}]")
+
+
+def verdict_sepsis_order(runs: dict[tuple[str, str], Run], metric: str, higher: str, claim: str, digits: int = 4) -> Verdict:
+    """`higher` ('geo-iql' or 'iql') has the larger `metric`, by the CI of the IQM difference."""
+    g, i = (final_scores(runs.get((SEPSIS_TASK, a)), metric) for a in ("geo-iql", "iql"))
+    if g is None or i is None:
+        return _missing(claim, "sepsis IQL and Geo-IQL")
+    pair = (g, i, "Geo-IQL", "IQL") if higher == "geo-iql" else (i, g, "IQL", "Geo-IQL")
+    return Verdict(claim, *_greater(*pair, digits=digits))
+
+
+def verdict_delta_q_curves(runs: dict[tuple[str, str], Run]) -> Verdict:
+    claim = "Over training (Fig. 7) IQL's ΔQ is negative at every evaluation and Geo-IQL's ends positive"
+    geo, iql = (runs.get((SEPSIS_TASK, a)) for a in ("geo-iql", "iql"))
+    curves = [r.curve("delta_q") if r else None for r in (geo, iql)]
+    if any(c is None for c in curves):
+        return _missing(claim, "sepsis IQL and Geo-IQL ΔQ curves")
+    (_, g), (_, i) = curves
+    i_mean, g_mean = np.nanmean(i, axis=1), np.nanmean(g, axis=1)
+    negative = int(np.sum(i_mean < 0))
+    return Verdict(claim, _status(negative == len(i_mean) and g_mean[-1] > 0),
+                   f"IQL's seed-mean ΔQ < 0 at {negative}/{len(i_mean)} evaluations; Geo-IQL's final {g_mean[-1]:.4f}")
+
+
+def verdict_survival(runs: dict[tuple[str, str], Run]) -> Verdict:
+    claim = ("Geo-IQL improves on the clinicians ('active policy improvement'), tested beyond the paper by exact "
+             "survival in the ICU-Sepsis MDP: Geo-IQL's true survival > clinicians' and ≥ IQL's")
+    g, i = (final_scores(runs.get((SEPSIS_TASK, a)), "true_survival") for a in ("geo-iql", "iql"))
+    geo = runs.get((SEPSIS_TASK, "geo-iql"))
+    clin = geo.summary.get("reference", {}).get("clinician_survival") if geo else None
+    if g is None or i is None or clin is None:
+        return _missing(claim, "sepsis IQL and Geo-IQL with true survival")
+    above = stats.difference(g, np.array([clin]))  # the clinicians' survival is exact: one value, no spread
+    vs_iql = stats.difference(g, i)
+    if above.low > 0 and vs_iql.low >= 0:
+        status = "held"
+    elif above.high < 0 or vs_iql.high < 0:
+        status = "not held"
+    else:
+        status = "inconclusive at this budget"
+    return Verdict(claim, status, f"IQM Geo-IQL − clinicians = {above.point:+.4f} [{above.low:+.4f}, {above.high:+.4f}], "
+                                  f"Geo-IQL − IQL = {vs_iql.point:+.4f} [{vs_iql.low:+.4f}, {vs_iql.high:+.4f}] (95% CIs)")
+
+
+def verdict_speed(runs: dict[tuple[str, str], Run], min_ratio: float = 0.97) -> list[Verdict]:
+    """Geo-IQL at IQL's speed (≥ 0.97×, issue 3's bar) and CQL slower than IQL, per dataset, same machine."""
+    geo_claim = f"Geo-IQL trains at IQL's speed (steps/s ≥ {min_ratio}× IQL's on every dataset)"
+    cql_claim = "CQL trains slower than IQL (steps/s below IQL's on every dataset)"
+    geo_lines, cql_lines, geo_ok, cql_ok = [], [], [], []
+    for task in (*MUJOCO_TASKS, SEPSIS_TASK):
+        iql = runs.get((task, "iql"))
+        base = iql.summary.get("steps_per_s") if iql else None
+        if not base:
+            continue
+        for algo, lines, oks, ok_fn in (("geo-iql", geo_lines, geo_ok, lambda r: r >= min_ratio),
+                                        ("cql", cql_lines, cql_ok, lambda r: r < 1)):
+            run = runs.get((task, algo))
+            if run and run.summary.get("steps_per_s") and machine_of(run) != machine_of(iql):
+                lines.append(f"{task} not comparable (ran on {machine_of(run)}, IQL on {machine_of(iql)})")
+            elif run and run.summary.get("steps_per_s"):
+                ratio = run.summary["steps_per_s"] / base
+                oks.append(ok_fn(ratio))
+                lines.append(f"{task} {ratio:.2f}×")
+    verdicts = []
+    for claim, lines, oks in ((geo_claim, geo_lines, geo_ok), (cql_claim, cql_lines, cql_ok)):
+        if not oks:
+            verdicts.append(Verdict(claim, "not tested", "; ".join(lines)) if lines else
+                            _missing(claim, "IQL and the compared algorithm on one dataset"))
+        else:
+            verdicts.append(Verdict(claim, _status(all(oks)), "ratio to IQL: " + ", ".join(lines)))
+    return verdicts
+
+
+def ran_on(runs: dict[tuple[str, str], Run], tasks: Iterable[str]) -> str:
+    """The distinct datasets and budgets of a domain's runs: what a verdict's numbers stand on."""
+    chosen = [r for (task, _), r in runs.items() if task in tasks]
+    datasets, budgets = sorted({dataset_short(r) for r in chosen}), sorted({budget_of(r) for r in chosen})
+    return "; ".join(datasets) + (" — " + "; ".join(budgets) if budgets else "")
+
+
+def verdicts(runs: dict[tuple[str, str], Run]) -> list[Verdict]:
+    hopper = "hopper-medium-replay"
+    groups = [
+        (MUJOCO_TASKS, [
+            verdict_hopper_gain(runs),
+            verdict_hopper_spread(runs),
+            verdict_convergence(runs),
+            verdict_beats(runs, hopper, "geo-iql", "cql", "Geo-IQL surpasses CQL on hopper-medium-replay (Table 1)"),
+            verdict_equivalent(runs, "halfcheetah-medium-replay"),
+            verdict_equivalent(runs, "walker2d-medium-replay"),
+            verdict_bc_floor(runs),
+        ]),
+        ([SEPSIS_TASK], [
+            verdict_delta_q_signs(runs),
+            verdict_delta_q_curves(runs),
+            verdict_sepsis_order(runs, "terminal_agreement", "geo-iql", "Geo-IQL's terminal agreement > IQL's (Table 2)"),
+            verdict_sepsis_order(runs, "agreement", "iql", "IQL agrees with clinicians more often than Geo-IQL (Table 2)"),
+            verdict_sepsis_order(runs, "entropy", "iql", "Geo-IQL's policy entropy < IQL's (Table 2)"),
+            verdict_sepsis_order(runs, "vaso_deviation", "geo-iql",
+                                 "IQL deviates less from clinicians' vasopressor doses than Geo-IQL (Table 3)"),
+            verdict_survival(runs),
+        ]),
+        ((*MUJOCO_TASKS, SEPSIS_TASK), verdict_speed(runs)),
+    ]
+    for tasks, group in groups:
+        for verdict in group:
+            verdict.ran_on = ran_on(runs, tasks)
+    return [v for _, group in groups for v in group]
+
+
+def verdicts_table(found: list[Verdict]) -> TableSet:
+    md = Table("Verdicts", ["Claim", "Verdict", "Numbers", "Ran on"],
+               [[v.claim, f"**{v.status}**", v.evidence, v.ran_on] for v in found])
+    return TableSet(md, ["claim", "status", "evidence", "ran_on"], [[v.claim, v.status, v.evidence, v.ran_on] for v in found])

@@ -1,0 +1,76 @@
+"""What `make reproduce` leaves behind: the report of the plan's runs, and commit-sized copies of them."""
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from geo_data.errors import UserError
+from reproduce.estimates import machine
+from reproduce.identity import Fingerprints
+from reproduce.plan import RUN_FILES, Plan
+from trainer.run import RunDir, run_state
+
+
+def report(plan: Plan, fps: Fingerprints, timings: dict[str, str], commands: list[str], out: Path | None = None,
+           run_dirs: list[Path] | None = None) -> Path:
+    """REPORT.md and its tables and figures under `out` (default artifacts/report/) from the plan's runs."""
+    from reproduce.report.render import build_report
+    from reproduce.report.runs import load_run
+
+    if run_dirs is None:
+        run_dirs = [plan.run_path(key) for job in plan.train if (key := fps.key(job))]
+    runs = [load_run(path) for path in run_dirs if (path / "summary.json").is_file()]
+    tables = [d.table_path(plan.artifacts) for d in plan.data if d.table_path(plan.artifacts).is_file()]
+    context = {"profile": plan.profile.name, "commands": commands, "timings": timings, "machine": machine(),
+               "note": plan.profile.note}
+    return build_report(runs, tables, out or plan.artifacts / "report", context=context, embeddings=embedding_loader(runs))
+
+
+def publish(plan: Plan, fps: Fingerprints, out: Path, commands: list[str]) -> Path:
+    """Commit-sized results under `out`: each finished run's small files (runs/<hash>/) and the report built from them."""
+    targets = []
+    for job in plan.train:
+        key = fps.key(job)
+        source = plan.run_path(key) if key else None
+        if source is None or run_state(source) != "finished":
+            raise UserError(f"{job.data.label} {job.algo}: no finished run to publish ({source or 'data or table missing'})")
+        target = out / "runs" / key
+        target.mkdir(parents=True, exist_ok=True)
+        for name in RUN_FILES:
+            if (source / name).is_file() and source.resolve() != target.resolve():
+                shutil.copy2(source / name, target / name)
+        targets.append(target)
+    return report(plan, fps, {}, commands, out, run_dirs=targets)
+
+
+def embedding_loader(runs: list) -> Callable:
+    """table → (dataset φ, φ of the Geo-IQL policy's (s, π(s)) on dataset states, or None)."""
+
+    def load(table) -> tuple[np.ndarray, np.ndarray | None]:
+        from geo_data.registry import load_dataset
+        from penalty_builder.penalty import embed
+
+        t = load_dataset(table.meta["dataset"])
+        mean, std = (np.asarray(table.meta["embedding"][k], dtype=np.float64) for k in ("state_mean", "state_std"))
+        phi = embed(t.observations, t.action_features(), mean, std)
+        geo = [r for r in runs if r.algo == "geo-iql" and r.config.get("dataset", {}).get("fingerprint") == t.fingerprint]
+        return phi, (policy_embedding(geo[0].path, t, mean, std) if geo else None)
+
+    return load
+
+
+def policy_embedding(run_dir: Path, t, mean: np.ndarray, std: np.ndarray, n: int = 2_000) -> np.ndarray | None:
+    """φ(s, π(s)) of seed 0's deterministic policy on n dataset states, from the run's latest checkpoint."""
+    from geo_data.transitions import encode_actions
+    from penalty_builder.penalty import embed
+    from trainer.policy import load_policy
+
+    if not RunDir(run_dir).has_checkpoint:  # a published run keeps no checkpoints
+        return None
+    policy = load_policy(run_dir, seed=RunDir(run_dir).read_config()["train"]["seeds"][0])
+    rows = np.random.default_rng(0).choice(len(t), size=min(n, len(t)), replace=False)
+    obs = t.observations[rows]
+    return embed(obs, encode_actions(policy(obs), t.action_kind, t.action_encoding), mean, std)

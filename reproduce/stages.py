@@ -1,0 +1,171 @@
+"""The stages of `make reproduce`: regenerate a dataset, build its penalty table, train a run.
+
+Each stage says what it would do (`command`), how long it would take (`estimate`) and does it
+(`run`, which returns what happened: "built", "skipped (finished)", ...). A stage whose work is
+already done is skipped, so the plan can be run again and again.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+from typing import Callable
+
+from geo_data.atomic import write_text_atomic
+from geo_data.errors import UserError
+from reproduce.estimates import Rates, build_seconds, generation_seconds, generation_steps, machine, train_seconds
+from reproduce.identity import Fingerprints, job_identity
+from reproduce.plan import ALPHA, K, DataJob, Plan, TrainJob
+from trainer.run import run_state
+
+
+class Stage:
+    name: str
+    command: str
+
+    def estimate(self) -> float:
+        raise NotImplementedError
+
+    def run(self) -> str:
+        raise NotImplementedError
+
+
+class GenerationStage(Stage):
+    """A dataset regenerated with SAC by geo-data generate, where the plan needs one and none is present."""
+
+    def __init__(self, data: DataJob, rates: Rates):
+        self.data, self.rates = data, rates
+        self.name = f"data {data.label}"
+        self.out = None if data.kind == "generate-full" else data.dataset
+        self.command = f"geo-data generate {data.family}" + (
+            f" --max-steps {data.cap} --buffer-size {data.cap} --out {self.out}" if data.cap else "")
+
+    def estimate(self) -> float:
+        return generation_seconds(self.data, self.rates)
+
+    def run(self) -> str:
+        if not self.data.needs_generation:
+            return "skipped (present)"
+        import torch
+
+        from geo_data.generate import generate
+
+        started = time.perf_counter()
+        cap = self.data.cap
+        kwargs = {"max_steps": cap, "buffer_size": cap, "out": self.out} if cap else {}
+        generate(self.data.family, seed=0, progress=sys.stderr.isatty(), threads=torch.get_num_threads(), **kwargs)
+        self.rates.sac_steps_per_s = generation_steps(self.data) / (time.perf_counter() - started)
+        return "generated"
+
+
+class PenaltyStage(Stage):
+    """geo-build with the paper's k and α, unless a table for exactly this data exists."""
+
+    def __init__(self, data: DataJob, plan: Plan, fps: Fingerprints, rates: Rates):
+        self.data, self.fps, self.rates = data, fps, rates
+        self.table = data.table_path(plan.artifacts)
+        self.name = f"penalties {data.label}"
+        self.command = f"geo-build --dataset {data.dataset} --k {K} --alpha {ALPHA} --index flat --out {self.table}"
+        self._meta: dict | None = None
+
+    def _table_meta(self) -> dict | None:
+        """The table's metadata, read once (estimates are asked for again and again) and again after a rebuild."""
+        if self._meta is None and self.table.is_file():
+            from geo_data.table import read_meta
+
+            self._meta = read_meta(self.table)
+        return self._meta
+
+    def _table_matches(self) -> bool:
+        """A table built with the paper's k and α for exactly this data (by fingerprint)."""
+        fingerprint = self.fps.dataset(self.data)
+        meta = self._table_meta() if fingerprint is not None else None
+        return meta is not None and meta["dataset_fingerprint"] == fingerprint and \
+            meta["params"].get("k") == K and meta["params"].get("alpha") == ALPHA
+
+    def estimate(self) -> float:
+        return 0.0 if self._table_matches() else build_seconds(self.data, self.rates)
+
+    def run(self) -> str:
+        if self._table_matches():
+            return "skipped (table for this data exists)"
+        from penalty_builder.build import build_table
+
+        started = time.perf_counter()
+        # Exact neighbours: every penalty as the paper defines it (IVF's approximation would need its error reported).
+        build_table(self.data.dataset, out=self.table, k=K, alpha=ALPHA, index="flat", progress=sys.stderr.isatty())
+        self.fps.forget(self.table)
+        self._meta = None
+        self.rates.build_s_per_row = (time.perf_counter() - started) / int(self._table_meta()["stats"]["n"])
+        return "built"
+
+
+def train_run(config) -> Path:
+    """geo-train's Python API; a module-level function, so that spawned processes and Ray can call it."""
+    from trainer.train import train
+
+    return train(config)
+
+
+class TrainStage(Stage):
+    """One run (a dataset and an algorithm, every seed batched) in its keyed directory: trained, resumed or skipped.
+
+    `run` is `prepare` (the TrainConfig to train, None when there is nothing to do), the training, and
+    `complete` (what happened); the parallel runner calls the three apart.
+    """
+
+    def __init__(self, job: TrainJob, plan: Plan, fps: Fingerprints, rates: Rates, train_fn: Callable | None = None):
+        self.job, self.plan, self.fps, self.rates = job, plan, fps, rates
+        self.train_fn = train_fn or train_run
+        self.name = f"train {job.data.label} {job.algo} ({len(job.budget['seeds'])} seeds × {job.budget['steps']:,} steps)"
+        self.command = job.command(plan.runs_root / "<hash>")
+        self.state: str | None = None  # what `prepare` found
+
+    def run_dir(self) -> Path | None:
+        key = self.fps.key(self.job)
+        return None if key is None else self.plan.run_path(key)
+
+    def estimate(self) -> float:
+        path = self.run_dir()
+        return 0.0 if path is not None and run_state(path) == "finished" else train_seconds(self.job, self.rates)
+
+    def prepare(self, progress: bool):
+        path, job = self.run_dir(), self.job
+        if path is None:
+            raise UserError(f"{job.data.dataset}: its data or penalty table is missing; the stages before this one failed")
+        self.state = run_state(path)
+        if self.state == "finished":
+            return None
+        if self.state == "restart":  # begun but killed before its first checkpoint: nothing to continue
+            shutil.rmtree(path)
+        if self.state == "resume":
+            return job.train_config(resume=path, progress=progress)
+        path.mkdir(parents=True)
+        prov = job.data.provenance()
+        stamp = {"budget": job.budget, "dataset_source": job.data.describe(), "provenance": prov, "machine": machine(),
+                 "load_average_at_start": round(os.getloadavg()[0], 2),
+                 "identity": job_identity(job, self.fps.dataset(job.data), self.fps.table(job.table)),
+                 "command": job.command(path)}
+        write_text_atomic(path / "reproduce.json", json.dumps(stamp, indent=2, default=str) + "\n")
+        return job.train_config(out=path, progress=progress)
+
+    def complete(self) -> str:
+        if self.state != "finished":
+            self.rates.learn_from_run(self.job, json.loads((self.run_dir() / "summary.json").read_text()))
+        return {"finished": "skipped (finished)", "resume": "resumed and finished"}.get(self.state, "trained")
+
+    def run(self) -> str:
+        config = self.prepare(sys.stderr.isatty())
+        if config is not None:
+            self.train_fn(config)
+        return self.complete()
+
+
+def stages(plan: Plan, fps: Fingerprints, rates: Rates, train_fn: Callable | None = None) -> tuple[list[Stage], list[TrainStage]]:
+    """(data and penalty stages, training stages): the training estimate can be timed in between."""
+    prep: list[Stage] = [GenerationStage(d, rates) for d in plan.data if d.kind != "sepsis"]
+    prep += [PenaltyStage(d, plan, fps, rates) for d in plan.data]
+    return prep, [TrainStage(job, plan, fps, rates, train_fn) for job in plan.train]
