@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from geo_data.figures import pyplot, save_figure
+from geo_common.figures import pyplot, save_figure
 from reproduce import stats
 from reproduce.report.runs import load_run
 from reproduce.report.tables import csv_text

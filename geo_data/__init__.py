@@ -4,8 +4,8 @@
 import this package, and pyarrow and the loaders are not needed to list datasets (docs/api.md)."""
 from __future__ import annotations
 
-from geo_data.errors import UserError
-from geo_data.lazy import lazy_attributes
+from geo_common.errors import UserError
+from geo_common.lazy import lazy_attributes
 from geo_data.transitions import Transitions
 
 _LAZY = {"load_dataset": "geo_data.registry", "read_table": "geo_data.table"}

@@ -6,8 +6,8 @@ import sys
 import click
 import numpy as np
 
+from geo_common.errors import UserError, cli_errors, console_script
 from geo_data import generate as gen
-from geo_data.errors import UserError, cli_errors, console_script
 
 CONTEXT = {"help_option_names": ["-h", "--help"], "show_default": True}
 
@@ -130,7 +130,7 @@ def info(dataset: str, plot: str | None) -> None:
     from geo_data.scores import normalized_score, task_family
 
     if plot:
-        from geo_data.atomic import check_writable
+        from geo_common.atomic import check_writable
 
         check_writable(plot, "no figure written")  # before loading the dataset
     data = load_dataset(dataset)

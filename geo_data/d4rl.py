@@ -28,8 +28,8 @@ import h5py
 import numpy as np
 from tqdm.auto import tqdm
 
-from geo_data.atomic import atomic_path, write_error
-from geo_data.errors import UserError
+from geo_common.atomic import atomic_path, write_error
+from geo_common.errors import UserError
 from geo_data.registry import DatasetInfo, store_dir
 from geo_data.scores import evaluation_env
 from geo_data.transitions import Transitions

@@ -1,32 +1,12 @@
-"""Figures: matplotlib without a display, written atomically; and a dataset's own figure for `geo-data info`."""
+"""A dataset's own figure for `geo-data info --plot`."""
 from __future__ import annotations
 
 from pathlib import Path
 
 import numpy as np
 
-from geo_data.atomic import atomic_path
+from geo_common.figures import pyplot, save_figure
 from geo_data.transitions import Transitions
-
-
-def pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def save_figure(fig, path: str | Path) -> Path:
-    """Write `fig` as PNG through a temp file and close it."""
-    path = Path(path)
-    try:
-        with atomic_path(path) as tmp:  # a filesystem error: a UserError naming `path`
-            fig.savefig(tmp, format="png", dpi=120, bbox_inches="tight")
-    finally:
-        pyplot().close(fig)
-    return path
 
 
 def dataset_figure(data: Transitions, path: str | Path, scores: np.ndarray | None = None) -> Path:

@@ -27,8 +27,10 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from geo_data.atomic import atomic_path
-from geo_data.errors import UserError
+from geo_common.atomic import atomic_path
+from geo_common.errors import UserError
+from geo_common.threads import torch_threads
+from geo_common.versions import versions
 from geo_data.registry import DatasetInfo, store_dir
 from geo_data.scores import GYMNASIUM_ENV, normalized_score
 
@@ -332,21 +334,6 @@ def _evaluate(model, env, episodes: int, seed: int) -> np.ndarray:
     return returns
 
 
-def _versions() -> dict[str, str]:
-    import gymnasium
-    import mujoco
-    import stable_baselines3
-    import torch
-
-    return {
-        "gymnasium_version": gymnasium.__version__,
-        "mujoco_version": mujoco.__version__,
-        "sb3_version": stable_baselines3.__version__,
-        "torch_version": torch.__version__,
-        "numpy_version": np.__version__,
-    }
-
-
 def generate(
     task: str,
     seed: int = 0,
@@ -398,14 +385,8 @@ def generate(
         shutil.rmtree(ckpt, ignore_errors=True)
         shutil.rmtree(ckpt.with_name(ckpt.name + ".new"), ignore_errors=True)
 
-    import torch
-
-    previous_threads = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
+    with torch_threads(threads):
         return _run(settings, out, found, max_steps, progress, threads, checkpoint_every_s)
-    finally:
-        torch.set_num_threads(previous_threads)
 
 
 def _run(settings: Settings, out: Path, found: Path | None, max_steps: int, progress: bool, threads: int,
@@ -521,7 +502,8 @@ def _write_hdf5(out: Path, arrays: dict[str, np.ndarray], settings: Settings, cu
     metadata = {
         "algorithm": "SAC (stable-baselines3)",
         "env_id": settings.env_id,
-        **_versions(),
+        **versions({"gymnasium_version": "gymnasium", "mujoco_version": "mujoco", "sb3_version": "stable-baselines3",
+                    "torch_version": "torch", "numpy_version": "numpy"}, python=False),
         "seed": settings.seed,
         "target_score": settings.target_score,
         "reached_target": reached,

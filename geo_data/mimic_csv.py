@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from geo_data.errors import UserError
+from geo_common.errors import UserError
 from geo_data.sepsis import SPLIT_FRACTIONS, split_patients
 from geo_data.transitions import DISCRETE, Transitions
 

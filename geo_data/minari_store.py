@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from geo_data.errors import UserError
+from geo_common.errors import UserError
 from geo_data.registry import DatasetInfo
 from geo_data.transitions import CONTINUOUS, DISCRETE, Transitions
 

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from geo_data.errors import UserError
+from geo_common.errors import UserError
 from geo_data.transitions import Transitions
 
 # Modules that each define `datasets() -> list[DatasetInfo]`.

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from geo_data.errors import UserError
+from geo_common.errors import UserError
 from geo_data.registry import DatasetInfo
 from geo_data.transitions import DISCRETE, Transitions
 

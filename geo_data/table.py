@@ -14,8 +14,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from geo_data.atomic import atomic_path
-from geo_data.errors import UserError
+from geo_common.atomic import atomic_path
+from geo_common.errors import UserError
 
 SCHEMA_VERSION = 1
 COLUMNS: dict[str, pa.DataType] = {

@@ -8,8 +8,9 @@ from typing import Any
 
 import numpy as np
 
-from geo_data.errors import UserError
+from geo_common.errors import UserError
 
+STATE_STD_EPS = 1e-3  # state normalisation's σ + 1e-3 (CORL's), for the trainer's inputs and the embedding φ alike
 CONTINUOUS = "continuous"
 DISCRETE = "discrete"
 

@@ -5,7 +5,7 @@ as a pandas DataFrame, its metadata in df.attrs) are imported on first use (PEP 
 importing a submodule does not load FAISS (docs/api.md)."""
 from __future__ import annotations
 
-from geo_data.lazy import lazy_attributes
+from geo_common.lazy import lazy_attributes
 
 _LAZY = {"build_penalties": "penalty_builder.build", "build_table": "penalty_builder.build",
          "read_dataframe": "geo_data.table"}

@@ -23,10 +23,8 @@ transition; `stats["fit_rows"]` and `stats["n_fit"]` record the fit.
 """
 from __future__ import annotations
 
-import importlib.metadata
 import os
 import shutil
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,13 +32,13 @@ from typing import Any
 
 import faiss
 import numpy as np
-import pyarrow
 
-from geo_data.atomic import atomic_path, check_writable
-from geo_data.errors import UserError
+from geo_common.atomic import atomic_path, check_writable
+from geo_common.errors import UserError
+from geo_common.versions import versions
 from geo_data.registry import known, load_dataset
 from geo_data.table import write_table
-from geo_data.transitions import Transitions
+from geo_data.transitions import STATE_STD_EPS, Transitions
 from penalty_builder import knn
 from penalty_builder import penalty as pm
 from penalty_builder.scoring import file_sha256
@@ -88,16 +86,6 @@ def validate_params(n: int | None, k: int, alpha: float, lambda_base: float, eps
 
 def _quantiles(x: np.ndarray) -> dict[str, float]:
     return {f"{q:g}": float(v) for q, v in zip(PENALTY_QUANTILES, np.quantile(x, PENALTY_QUANTILES))}
-
-
-def versions() -> dict[str, str]:
-    return {
-        "python": sys.version.split()[0],
-        "numpy": np.__version__,
-        "faiss": faiss.__version__,
-        "pyarrow": pyarrow.__version__,
-        "geo-pessimism": importlib.metadata.version("geo-pessimism"),
-    }
 
 
 def build_penalties(
@@ -186,7 +174,7 @@ def build_penalties(
         "embedding": {
             "state_mean": mean.tolist(),
             "state_std": std.tolist(),
-            "state_std_eps": pm.STATE_STD_EPS,
+            "state_std_eps": STATE_STD_EPS,
             "obs_dim": transitions.obs_dim,
             "action_kind": transitions.action_kind,
             "n_actions": transitions.n_actions,
@@ -194,7 +182,7 @@ def build_penalties(
             "action_features": z.shape[1] - transitions.obs_dim,
             "dim": z.shape[1],
         },
-        "versions": versions(),
+        "versions": versions({"numpy": "numpy", "faiss": "faiss-cpu", "pyarrow": "pyarrow", "geo-pessimism": "geo-pessimism"}),
     }
     return BuildResult(columns, meta, found.index, timings, found)
 

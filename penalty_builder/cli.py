@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from geo_data.errors import cli_errors, console_script
+from geo_common.errors import cli_errors, console_script
 from penalty_builder import build as B
 from penalty_builder import knn
 from penalty_builder.penalty import DegenerateSpreadWarning

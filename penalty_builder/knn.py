@@ -19,7 +19,7 @@ import faiss
 import numpy as np
 from tqdm.auto import tqdm
 
-from geo_data.threads import usable_cores
+from geo_common.threads import usable_cores
 
 INDEX_KINDS = ("auto", "flat", "ivf")
 # Below this many points `auto` uses the exact flat index: a flat self-search of 100k points

@@ -6,7 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-STATE_STD_EPS = 1e-3  # φ's (σ + 1e-3), as in CORL's state normalisation
+from geo_data.transitions import STATE_STD_EPS
+
 DEFAULT_EPSILON = 1e-6  # σ_MAD's ε
 # σ_MAD below this share of the typical distance counts as degenerate (see robust_standardise).
 DEGENERATE_REL_TOL = 1e-6

@@ -20,7 +20,7 @@ from pathlib import Path
 import faiss
 import numpy as np
 
-from geo_data.errors import UserError
+from geo_common.errors import UserError
 from geo_data.table import read_meta
 from geo_data.transitions import encode_actions
 from penalty_builder import knn

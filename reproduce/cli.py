@@ -7,8 +7,8 @@ from pathlib import Path
 
 import click
 
-from geo_data.errors import UserError, cli_errors
-from geo_data.threads import threads_option
+from geo_common.errors import UserError, cli_errors
+from geo_common.threads import threads_option
 from reproduce.estimates import Rates, hms, machine, wall_estimate
 from reproduce.execution import execute, execute_parallel, make_executor, measure_when_ready, set_threads
 from reproduce.identity import Fingerprints
@@ -46,7 +46,7 @@ def commands(plan: Plan, prep: list[Stage], fps: Fingerprints) -> list[str]:
 
 def parse_jobs(value: str) -> int:
     """--jobs: a count ≥ 1, or 'auto' (the cores no other process is using now)."""
-    from geo_data.threads import AUTO, free_cores
+    from geo_common.threads import AUTO, free_cores
 
     if value.strip().lower() == AUTO:
         return free_cores()

@@ -13,7 +13,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from geo_data.atomic import write_text_atomic
+from geo_common.atomic import write_text_atomic
 from reproduce.plan import D4RL_SIZES, DataJob, TrainJob
 
 NOMINAL = json.loads(resources.files("reproduce").joinpath("speeds.json").read_text())

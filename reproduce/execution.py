@@ -7,7 +7,7 @@ import shutil
 import time
 from typing import Callable
 
-from geo_data.errors import UserError
+from geo_common.errors import UserError
 from reproduce.estimates import Rates, hms
 from reproduce.identity import Fingerprints
 from reproduce.plan import Plan

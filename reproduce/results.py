@@ -7,7 +7,7 @@ from typing import Callable
 
 import numpy as np
 
-from geo_data.errors import UserError
+from geo_common.errors import UserError
 from reproduce.estimates import machine
 from reproduce.identity import Fingerprints
 from reproduce.plan import RUN_FILES, Plan

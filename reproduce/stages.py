@@ -14,8 +14,8 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from geo_data.atomic import write_text_atomic
-from geo_data.errors import UserError
+from geo_common.atomic import write_text_atomic
+from geo_common.errors import UserError
 from reproduce.estimates import Rates, build_seconds, generation_seconds, generation_steps, machine, train_seconds
 from reproduce.identity import Fingerprints, job_identity
 from reproduce.plan import ALPHA, K, DataJob, Plan, TrainJob

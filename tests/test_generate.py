@@ -12,8 +12,8 @@ import h5py
 import numpy as np
 import pytest
 
+from geo_common.errors import UserError
 from geo_data import generate as gen
-from geo_data.errors import UserError
 
 # The same settings for every run here, so checkpoints are interchangeable between them.
 SMALL = dict(seed=3, eval_every=200, eval_episodes=1, learning_starts=300, buffer_size=2000, max_episode_steps=25, progress=False)

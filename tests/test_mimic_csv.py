@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from geo_data.errors import UserError
+from geo_common.errors import UserError
 from geo_data.mimic_csv import load_csv
 from geo_data.registry import load_dataset
 

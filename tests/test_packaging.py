@@ -14,8 +14,8 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
+from geo_common.errors import UserError
 from geo_data import registry
-from geo_data.errors import UserError
 from trainer import task_files
 from trainer.config import layered
 
@@ -67,9 +67,9 @@ def test_an_installed_copy_reads_its_own_task_files_from_anywhere(wheel, tmp_pat
     elsewhere.mkdir()
     script = """
 import dataclasses, json
+from geo_data.registry import store_dir
 from trainer import task_files
 from trainer.config import layered
-from geo_data.registry import store_dir
 
 @dataclasses.dataclass
 class Cfg:

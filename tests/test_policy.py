@@ -13,7 +13,7 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from geo_data.errors import UserError
+from geo_common.errors import UserError
 from geo_data.registry import load_dataset
 from test_geo_train import TINY, collect_hopper
 from trainer.cli import export_main

@@ -8,7 +8,7 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from geo_data.errors import UserError
+from geo_common.errors import UserError
 from reproduce import cli, estimates, execution, plan as plans, stages
 from test_geo_train import TINY, collect_hopper, read_rows
 from trainer.cli import main

@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from geo_data.errors import UserError
+from geo_common.errors import UserError
 from geo_data.table import write_table
 from geo_data.transitions import Transitions
 from reproduce import cli, estimates, identity, plan as plans, results, stages

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from geo_data.errors import UserError
+from geo_common.errors import UserError
 from geo_data.sepsis import DEATH, N_LIVE, SURVIVAL, datasets, load_mdp, sample_icu_sepsis
 
 

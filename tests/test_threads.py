@@ -9,7 +9,7 @@ import click
 import pytest
 import torch
 
-from geo_data import threads
+from geo_common import threads
 
 
 def fake_loadavg(monkeypatch, tmp_path: Path, runnable: int, cores: int = 2) -> None:

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from geo_data.errors import UserError
+from geo_common.errors import UserError
 from geo_data.transitions import Transitions
 from trainer.algos import algorithm_class
 from trainer.config import layered, task_name

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import importlib
 
-from geo_data.lazy import lazy_attributes
+from geo_common.lazy import lazy_attributes
 
 _LAZY = {"TrainConfig": "trainer.train", "RunInterrupted": "trainer.train",
          "load_policy": "trainer.policy", "Policy": "trainer.policy"}

@@ -8,10 +8,10 @@ from pathlib import Path
 
 import click
 
-from geo_data.errors import UserError, cli_errors, console_script
+from geo_common.errors import UserError, cli_errors, console_script
+from geo_common.threads import threads_option
 from trainer.algos import NAMES
 from trainer.nets import PRECISIONS
-from geo_data.threads import threads_option
 from trainer.train import LOGGERS, RunInterrupted, TrainConfig, describe_config, train
 
 FROM_TASK = "(default: configs/<task>.toml, else CORL's)"

@@ -24,7 +24,7 @@ from importlib.resources.abc import Traversable
 from pathlib import Path
 from typing import Any
 
-from geo_data.errors import UserError
+from geo_common.errors import UserError
 from trainer.algos import CONFIG_SECTIONS
 from trainer.task_files import configs_dir as _configs_dir
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from geo_data.errors import UserError, cli_errors, console_script
+from geo_common.errors import UserError, cli_errors, console_script
 
 BANDS = ("std", "minmax", "none")
 
@@ -68,7 +68,7 @@ def _label(run: Path) -> str:
 def plot_runs(runs: list[str | Path], metric: str = "score", out: str | Path | None = None, phase: str = "eval",
               kind: str = "std") -> Path:
     """Draw every run's mean ± band over seeds per step into one PNG; return its path."""
-    from geo_data.figures import pyplot, save_figure
+    from geo_common.figures import pyplot, save_figure
 
     if kind not in BANDS:
         raise UserError(f"--band {kind!r}: expected one of {', '.join(BANDS)}")

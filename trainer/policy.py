@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from geo_data.errors import UserError
+from geo_common.errors import UserError
 from trainer.algos import algorithm_class
 from trainer.config import from_dict
 from trainer.nets import set_precision

@@ -17,9 +17,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from geo_data.transitions import DISCRETE, Transitions
-
-STATE_STD_EPS = 1e-3  # CORL's σ + 1e-3, the same as the embedding φ uses
+from geo_data.transitions import DISCRETE, STATE_STD_EPS, Transitions
 
 
 @dataclass

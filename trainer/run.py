@@ -28,8 +28,8 @@ from typing import Any, Iterable
 import numpy as np
 import torch
 
-from geo_data.atomic import atomic_path, write_error, write_text_atomic
-from geo_data.errors import UserError
+from geo_common.atomic import atomic_path, write_error, write_text_atomic
+from geo_common.errors import UserError
 from trainer.runlock import RunLock
 
 METRICS_HEADER = ("step", "seed", "phase", "metric", "value")

@@ -14,8 +14,8 @@ import sys
 import threading
 from pathlib import Path
 
-from geo_data.atomic import pid_alive, write_error
-from geo_data.errors import UserError
+from geo_common.atomic import pid_alive, write_error
+from geo_common.errors import UserError
 
 
 class RunLock:

@@ -12,7 +12,7 @@ import functools
 import numpy as np
 import torch
 
-from geo_data.errors import UserError
+from geo_common.errors import UserError
 from geo_data.sepsis import N_LIVE, SURVIVAL, load_mdp
 
 TERMINAL_STEPS = 3  # terminal_agreement: each stay's last 3 steps (12 hours of 4-hour steps)

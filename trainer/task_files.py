@@ -20,7 +20,7 @@ from importlib import resources
 from importlib.resources.abc import Traversable
 from pathlib import Path
 
-from geo_data.errors import UserError
+from geo_common.errors import UserError
 
 ENV = "GEO_CONFIGS_DIR"
 PACKAGE = "configs"

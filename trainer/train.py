@@ -20,8 +20,6 @@ import contextlib
 import dataclasses
 import hashlib
 import importlib
-import importlib.metadata
-import platform
 import signal
 import sys
 import threading
@@ -36,17 +34,18 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from geo_data.errors import UserError
+from geo_common.errors import UserError
+from geo_common.threads import oversubscription, torch_threads
+from geo_common.versions import versions
 from geo_data.registry import load_dataset
 from geo_data.scores import dataset_reference_scores, evaluation_env
 from geo_data.table import PenaltyTable, read_meta, read_table
-from geo_data.transitions import DISCRETE, Transitions
+from geo_data.transitions import DISCRETE, STATE_STD_EPS, Transitions
 from trainer.algos import NAMES, algorithm_class
 from trainer.config import DEFAULT_SOURCE, from_dict, resolve
 from trainer.nets import PRECISIONS, fast_bf16, set_precision
-from trainer.replay import STATE_STD_EPS, DeviceReplay, rescaled_penalty, sample_generators
+from trainer.replay import DeviceReplay, rescaled_penalty, sample_generators
 from trainer.run import RunDir, default_run_dir
-from geo_data.threads import oversubscription, torch_threads
 
 RUNS_ROOT = Path("artifacts/runs")
 
@@ -299,14 +298,12 @@ def _manifold_scorer(table_path: str | None):
         scoring = importlib.import_module("penalty_builder.scoring")
     except ImportError:
         return None
-    threads = torch.get_num_threads()
-    try:
-        return scoring.ManifoldScorer.from_table(table_path)
-    except (UserError, FileNotFoundError, OSError) as exc:
-        warnings.warn(f"no OOD signal: {exc}", stacklevel=2)
-        return None
-    finally:  # FAISS sets OpenMP's thread count, which torch shares: keep the trainer's own
-        torch.set_num_threads(threads)
+    with torch_threads(None):  # FAISS sets OpenMP's thread count, which torch shares: keep the trainer's own
+        try:
+            return scoring.ManifoldScorer.from_table(table_path)
+        except (UserError, FileNotFoundError, OSError) as exc:
+            warnings.warn(f"no OOD signal: {exc}", stacklevel=2)
+            return None
 
 
 def is_sepsis(transitions: Transitions) -> bool:
@@ -355,16 +352,6 @@ def make_evaluator(setup: Setup, obs_mean: np.ndarray, obs_std: np.ndarray):
         raise UserError(f"{where}: cannot make it ({type(exc).__name__}: {exc})") from None
 
 
-def _versions() -> dict:
-    versions = {"python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__}
-    for dist in ("geo-pessimism", "gymnasium", "mujoco", "faiss-cpu", "pyarrow"):
-        try:
-            versions[dist] = importlib.metadata.version(dist)
-        except importlib.metadata.PackageNotFoundError:
-            pass
-    return versions
-
-
 def _file_sha256(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
@@ -403,7 +390,7 @@ def run_config(setup: Setup, obs_mean: np.ndarray, obs_std: np.ndarray) -> dict:
             "lambda_base_used": setup.settings["lambda_base"] if setup.settings["lambda_base"] is not None else table.lambda_base,
             "penalty_used": setup.penalty is not None, "params": table.meta["params"], "stats": table.meta["stats"],
         },  # fmt: skip
-        "versions": _versions(),
+        "versions": versions(("torch", "numpy", "geo-pessimism", "gymnasium", "mujoco", "faiss-cpu", "pyarrow")),
         "device": str(setup.device) + (f" ({torch.cuda.get_device_name(setup.device)})" if setup.device.type == "cuda" else ""),
         "torch_threads": torch.get_num_threads(),
         "command": sys.argv,

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import numpy as np
 
-from geo_data.figures import pyplot, save_figure
+from geo_common.figures import pyplot, save_figure
 from geo_data.table import PenaltyTable
 from reproduce import stats
 from reproduce.report.paper import ALGO_NAMES, ALGOS

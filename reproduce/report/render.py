@@ -1,16 +1,15 @@
 """REPORT.md: the tables (with their CSVs) and figures of a set of runs, under one folder."""
 from __future__ import annotations
 
-import platform
 import re
 from datetime import datetime, timezone
-from importlib import metadata
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
 import numpy as np
 
-from geo_data.atomic import write_text_atomic
+from geo_common.atomic import write_text_atomic
+from geo_common.versions import versions
 from geo_data.table import PenaltyTable, read_table
 from reproduce.report.figures import (fig_delta_q, fig_embedding, fig_learning_curves, fig_penalty_histogram,
                                       fig_performance_profiles)
@@ -22,16 +21,6 @@ from reproduce.report.verdicts import verdicts, verdicts_table
 
 
 PACKAGES = ("numpy", "torch", "faiss-cpu", "pyarrow", "gymnasium", "mujoco", "stable-baselines3", "icu-sepsis", "matplotlib")
-
-
-def versions() -> dict[str, str]:
-    found = {"python": platform.python_version()}
-    for name in PACKAGES:
-        try:
-            found[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            found[name] = "not installed"
-    return found
 
 
 EmbeddingFn = Callable[[PenaltyTable], tuple[np.ndarray, np.ndarray | None] | None]
@@ -117,5 +106,5 @@ def render(sections: dict[str, tuple[str, TableSet]], figures: list[Path], runs:
     lines += ["## Commands", ""] + [f"    {c}" for c in context.get("commands", [])] + [""]
     if context.get("timings"):
         lines += ["## Stage timings", ""] + [f"- {k}: {v}" for k, v in context["timings"].items()] + [""]
-    lines += ["## Versions", ""] + [f"- {k}: {v}" for k, v in {**versions(), **context.get("versions", {})}.items()]
+    lines += ["## Versions", ""] + [f"- {k}: {v}" for k, v in {**versions(PACKAGES, missing="not installed"), **context.get("versions", {})}.items()]
     return "\n".join(lines) + "\n"

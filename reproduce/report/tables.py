@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from geo_data.atomic import write_text_atomic
+from geo_common.atomic import write_text_atomic
 from geo_data.table import PenaltyTable
 from reproduce import stats
 from reproduce.report.paper import ALGO_NAMES, ALGOS, METRIC_NAMES, WIS_METRIC

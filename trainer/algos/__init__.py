@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import importlib
 
-from geo_data.errors import UserError
+from geo_common.errors import UserError
 
 ALGORITHMS: dict[tuple[str, str], str] = {
     ("continuous", "iql"): "trainer.algos.iql:IQL",

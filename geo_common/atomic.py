@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 from typing import Iterator
 
-from geo_data.errors import UserError
+from geo_common.errors import UserError
 
 STALE_TMP_AGE_S = 60.0
 
