@@ -139,11 +139,12 @@ def _read_data(path: Path) -> pa.Table:
 
 
 def read_table(path: str | Path, fingerprint: str | None = None, dataset_where: str = "the dataset",
-               n: int | None = None) -> PenaltyTable:
+               n: int | None = None, meta: dict[str, Any] | None = None) -> PenaltyTable:
     """Read (memory-mapped) and check a table: schema version, columns, keys 0..N-1, penalties finite and >= 0,
-    one row per transition (n: the dataset's count, else the footer's), fingerprint if given."""
+    one row per transition (n: the dataset's count, else the footer's), fingerprint if given.
+    meta: the footer as read_meta returned it, where the caller has read it already."""
     path = Path(path)
-    meta = read_meta(path)
+    meta = read_meta(path) if meta is None else meta
     table = _read_data(path)
     for name, dtype in COLUMNS.items():
         if name not in table.column_names:

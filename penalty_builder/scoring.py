@@ -75,10 +75,11 @@ class ManifoldScorer:
     action_encoding: str = "raw"
 
     @classmethod
-    def from_table(cls, table_path: str | Path) -> "ManifoldScorer":
-        """Load the table's FAISS index (find_index: checked against its recorded sha256) and its statistics."""
+    def from_table(cls, table_path: str | Path, meta: dict | None = None) -> "ManifoldScorer":
+        """Load the table's FAISS index (find_index: checked against its recorded sha256) and its statistics.
+        meta: the table's footer (read_meta), where the caller has read it already."""
         table_path = Path(table_path)
-        meta = read_meta(table_path)
+        meta = read_meta(table_path) if meta is None else meta
         params, stats, emb = meta["params"], meta["stats"], meta["embedding"]
         index_path = find_index(table_path, params)
         try:

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 import shutil
 import time
 from typing import Callable
@@ -12,6 +11,7 @@ from reproduce.estimates import Rates, hms
 from reproduce.identity import Fingerprints
 from reproduce.plan import Plan
 from reproduce.stages import Stage, TrainStage, train_run
+from trainer.run import RunDir
 
 
 def set_threads(threads: int | None) -> None:
@@ -109,7 +109,7 @@ def measure(plan: Plan, fps: Fingerprints, rates: Rates, steps: int = 200) -> No
         shutil.rmtree(out, ignore_errors=True)
         probe = dataclasses.replace(job, budget={**job.budget, "steps": steps, "eval_every": steps, "eval_episodes": 1})
         train_run(probe.train_config(out=out))
-        rates.learn_from_run(probe, json.loads((out / "summary.json").read_text()))
+        rates.learn_from_run(probe, RunDir(out).read_summary())
         shutil.rmtree(out, ignore_errors=True)
     rates.source = f"measured on this machine ({steps}-step probes)"
 

@@ -1,12 +1,12 @@
 """The plan: profiles (budgets), where each dataset comes from, and the training runs over them."""
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
 from reproduce import provenance
+from trainer.run import run_state
 
 MUJOCO = ("hopper", "walker2d", "halfcheetah")
 SEPSIS = "icu-sepsis-v2"
@@ -173,9 +173,9 @@ class Plan:
         local = self.runs_root / key
         if local.exists() or self.published is None:
             return local
-        for summary in sorted(self.published.glob(f"*/runs/{key}/summary.json")):
-            if json.loads(summary.read_text()).get("finished"):
-                return summary.parent
+        for committed in sorted(self.published.glob(f"*/runs/{key}")):
+            if run_state(committed) == "finished":
+                return committed
         return local
 
 

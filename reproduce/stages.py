@@ -19,7 +19,7 @@ from geo_common.errors import UserError
 from reproduce.estimates import Rates, build_seconds, generation_seconds, generation_steps, machine, train_seconds
 from reproduce.identity import Fingerprints, job_identity
 from reproduce.plan import ALPHA, K, DataJob, Plan, TrainJob
-from trainer.run import run_state
+from trainer.run import RunDir, run_state
 
 
 class Stage:
@@ -154,7 +154,7 @@ class TrainStage(Stage):
 
     def complete(self) -> str:
         if self.state != "finished":
-            self.rates.learn_from_run(self.job, json.loads((self.run_dir() / "summary.json").read_text()))
+            self.rates.learn_from_run(self.job, RunDir(self.run_dir()).read_summary())
         return {"finished": "skipped (finished)", "resume": "resumed and finished"}.get(self.state, "trained")
 
     def run(self) -> str:

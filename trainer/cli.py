@@ -2,9 +2,7 @@
 `geo-export`: one seed's trained policy as a TorchScript file (trainer/policy.py)."""
 from __future__ import annotations
 
-import json
 import sys
-from pathlib import Path
 
 import click
 
@@ -12,6 +10,7 @@ from geo_common.errors import UserError, cli_errors, console_script
 from geo_common.threads import threads_option
 from trainer.algos import NAMES
 from trainer.nets import PRECISIONS
+from trainer.run import RunDir
 from trainer.train import LOGGERS, RunInterrupted, TrainConfig, describe_config, train
 
 FROM_TASK = "(default: configs/<task>.toml, else CORL's)"
@@ -95,7 +94,7 @@ def main(ctx: click.Context, config_file, print_config, **options) -> None:
 
 def summary_lines(run_dir) -> str:
     """The run's headline numbers (mean ± std over seeds) and where its files are."""
-    summary = json.loads((Path(run_dir) / "summary.json").read_text())
+    summary = RunDir(run_dir).read_summary()
     head = f"{summary['algo']} on {summary['dataset']}: {summary['steps_done']:,} steps × {len(summary['seeds'])} seeds"
     rows = [f"  {name:<24} {m['mean']:.4f}" + (f" ± {m['std']:.4f}" if m["std"] is not None else "")
             for name, m in summary["metrics"].items()]

@@ -8,39 +8,27 @@ Rows come from metrics.csv's eval phase (`--phase train` for losses). A run's la
 """
 from __future__ import annotations
 
-import csv
-import json
 from pathlib import Path
 
 import click
 import numpy as np
 
 from geo_common.errors import UserError, cli_errors, console_script
+from trainer.run import RunDir
 
 BANDS = ("std", "minmax", "none")
 
 
 def curve(run: str | Path, metric: str, phase: str = "eval") -> tuple[np.ndarray, np.ndarray, list[int]]:
     """(steps [T], values [T, S] (NaN where a seed has no row), seeds) of one run's metric."""
-    path = Path(run) / "metrics.csv"
-    if not path.is_file():
+    run_dir = RunDir(run)
+    if not run_dir.metrics_path.is_file():
         raise UserError(f"{run}: not a geo-train run directory (no metrics.csv)")
-    by: dict[int, dict[int, float]] = {}
-    names: set[str] = set()
-    with path.open(newline="") as f:
-        for row in csv.DictReader(f):
-            if row.get("phase") != phase:
-                continue
-            names.add(row["metric"])
-            if row["metric"] == metric:
-                by.setdefault(int(row["step"]), {})[int(row["seed"])] = float(row["value"])
-    if not by:
-        known = ", ".join(sorted(names)) or "none yet"
+    found = run_dir.curve(metric, phase)
+    if found is None:
+        known = ", ".join(sorted(run_dir.metric_names(phase))) or "none yet"
         raise UserError(f"{run}: no {phase} rows of {metric!r} in metrics.csv ({phase} metrics: {known})")
-    steps = np.array(sorted(by))
-    seeds = sorted({s for values in by.values() for s in values})
-    values = np.array([[by[t].get(s, np.nan) for s in seeds] for t in steps], dtype=np.float64)
-    return steps, values, seeds
+    return found
 
 
 def band(values: np.ndarray, kind: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -59,7 +47,7 @@ def band(values: np.ndarray, kind: str) -> tuple[np.ndarray, np.ndarray, np.ndar
 
 def _label(run: Path) -> str:
     try:
-        algo = json.loads((run / "config.json").read_text())["train"]["algo"]
+        algo = RunDir(run).recorded_config()["train"]["algo"]
     except (OSError, ValueError, KeyError, TypeError):
         return run.name
     return f"{algo} {run.name}"

@@ -21,8 +21,6 @@ import torch
 from torch import nn
 
 from geo_common.errors import UserError
-from trainer.algos import algorithm_class
-from trainer.config import from_dict
 from trainer.nets import set_precision
 from trainer.run import RunDir
 
@@ -116,33 +114,13 @@ def _modules(algo) -> list[nn.Module]:
     return [m for m in vars(algo).values() if isinstance(m, nn.Module)]
 
 
-def _normalisation(config: dict, run: RunDir) -> tuple[np.ndarray, np.ndarray]:
-    """μ, σ + 1e-3 from config.json; a run from before they were saved refits them on its dataset."""
-    saved = config.get("state_normalisation")
-    if saved:
-        return np.asarray(saved["mean"], dtype=np.float32), np.asarray(saved["std"], dtype=np.float32)
-    from geo_data.registry import load_dataset
-    from trainer.replay import state_normalisation
-
-    dataset = config.get("dataset") or {}
-    if dataset.get("in_memory") or not dataset.get("where"):
-        raise UserError(f"{run.config_path} records no state normalisation and no dataset to refit it on")
-    t = load_dataset(dataset["where"])
-    if t.fingerprint != dataset.get("fingerprint"):
-        raise UserError(f"{run.config_path} records no state normalisation, and {t.where} is no longer the dataset "
-                        f"it trained on (fingerprint {t.fingerprint}, the run's {dataset.get('fingerprint')})")
-    return state_normalisation(t.observations, t.training_rows())
-
-
 def load_policy(run_dir: str | Path, seed: int | None = None, device: str = "cpu") -> Policy:
     """Seed `seed`'s deterministic policy from a run directory (config.json + checkpoints/latest.pt).
 
     `seed` may be left out when the run has one seed. The policy is the checkpoint's: the final one for a
     finished run, the last written for an interrupted one (`policy.step`)."""
     run = RunDir(run_dir)
-    config = run.read_config()
-    train, dataset = config["train"], config.get("dataset") or {}
-    seeds = [int(s) for s in train["seeds"]]
+    seeds = [int(s) for s in run.read_config()["train"]["seeds"]]
     if seed is None:
         if len(seeds) != 1:
             raise UserError(f"{run.path} trained seeds {','.join(map(str, seeds))}: pick one with seed=")
@@ -153,16 +131,9 @@ def load_policy(run_dir: str | Path, seed: int | None = None, device: str = "cpu
         torch_device = torch.device(device)
     except RuntimeError:
         raise UserError(f"--device {device!r}: expected cpu or cuda[:i]") from None
-    cls = algorithm_class(dataset["action_kind"], train["algo"])
-    algo = cls(from_dict(cls.Config, config["hyperparameters"]), int(dataset["obs_dim"]), int(dataset["action_dim"]),
-               seeds, torch_device, int(train["steps"]))
-    state = run.load_latest(torch_device)
-    algo.load_state_dict(state["algo"])
-    precision = train.get("precision", "fp32")
-    set_precision(_modules(algo), precision)  # the run's evaluation acted in its own precision
-    mean, std = _normalisation(config, run)
-    return Policy(algo, seeds, int(seed), mean, std, dataset["action_kind"], precision, int(state["step"]), run.path,
-                  torch_device)
+    trained = run.load_algorithm(torch_device)
+    return Policy(trained.algo, trained.seeds, int(seed), trained.obs_mean, trained.obs_std, trained.action_kind,
+                  trained.precision, trained.step, run.path, torch_device)
 
 
 def export_policy(run_dir: str | Path, seed: int | None, out: str | Path, format: str = "torchscript") -> Path:

@@ -21,15 +21,19 @@ import math
 import re
 import shutil
 import sys
+from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Iterable, NamedTuple
 
 import numpy as np
 import torch
 
 from geo_common.atomic import atomic_path, write_error, write_text_atomic
 from geo_common.errors import UserError
+from trainer.algos import algorithm_class
+from trainer.config import from_dict
+from trainer.nets import set_precision
 from trainer.runlock import RunLock
 
 METRICS_HEADER = ("step", "seed", "phase", "metric", "value")
@@ -64,11 +68,30 @@ def default_run_dir(root: Path, dataset: str, algo: str) -> Path:
 def run_state(path: Path) -> str:
     """finished | resume (a checkpoint to continue from) | restart (begun, nothing to continue) | new."""
     run = RunDir(path)
-    if run.summary_path.is_file() and json.loads(run.summary_path.read_text()).get("finished"):
+    if run.read_summary().get("finished"):
         return "finished"
     if run.has_checkpoint:
         return "resume"
     return "restart" if run.path.exists() else "new"
+
+
+class Curve(NamedTuple):
+    steps: np.ndarray  # [T]
+    values: np.ndarray  # [T, seeds], NaN where a seed has no value
+    seeds: list[int]
+
+
+@dataclass
+class Trained:
+    """A run's algorithm as its latest checkpoint left it, with what acting on raw observations needs."""
+
+    algo: Any
+    seeds: list[int]
+    action_kind: str
+    precision: str
+    step: int  # the checkpoint's
+    obs_mean: np.ndarray  # the run's state normalisation: (s − μ)/σ, σ + 1e-3 included
+    obs_std: np.ndarray
 
 
 class DamagedCheckpoint(Exception):
@@ -152,6 +175,14 @@ class RunDir:
                             "the run cannot be resumed, start a new one")
         return config
 
+    def recorded_config(self) -> dict:
+        """config.json as written, {} where there is none: for readers that only report (a resume uses read_config)."""
+        return json.loads(self.config_path.read_text()) if self.config_path.is_file() else {}
+
+    def read_summary(self) -> dict:
+        """summary.json, {} before the run has written one."""
+        return json.loads(self.summary_path.read_text()) if self.summary_path.is_file() else {}
+
     def lock(self, remove_if_unused: bool = False) -> RunLock:
         """The run's exclusive lock (a context manager), taken now; the folder is created if need be."""
         if self.path.exists() and not self.path.is_dir():
@@ -196,8 +227,8 @@ class RunDir:
         with self.metrics_path.open(newline="") as f:
             return list(csv.DictReader(f))
 
-    def curve(self, metric: str, phase: str | None = "eval", seeds: list[int] | None = None) -> tuple[np.ndarray, np.ndarray] | None:
-        """(steps [T], values [T, seeds]) of one metric from metrics.csv (NaN where a seed has no value); None if never logged."""
+    def curve(self, metric: str, phase: str | None = "eval", seeds: list[int] | None = None) -> Curve | None:
+        """One metric from metrics.csv, for `seeds` (default: those logged); None if never logged (or no metrics.csv)."""
         if not self.metrics_path.is_file():
             return None
         by_step: dict[int, dict[int, float]] = {}
@@ -208,7 +239,11 @@ class RunDir:
             return None
         seeds = seeds or sorted({s for values in by_step.values() for s in values})
         steps = np.array(sorted(by_step))
-        return steps, np.array([[by_step[t].get(s, np.nan) for s in seeds] for t in steps])
+        return Curve(steps, np.array([[by_step[t].get(s, np.nan) for s in seeds] for t in steps], dtype=np.float64), seeds)
+
+    def metric_names(self, phase: str) -> set[str]:
+        """The metrics logged in `phase` (train | eval)."""
+        return {row["metric"] for row in self.read_metrics() if row["phase"] == phase}
 
     def truncate_metrics(self, last_step: int) -> None:
         """Drop rows logged after the checkpoint a resume starts from (a hard kill can leave some)."""
@@ -264,6 +299,40 @@ class RunDir:
             return state
         raise UserError(f"{latest} {problem}, and no checkpoints/step_<N>.pt is intact to resume from; "
                         "the run cannot be resumed, start a new one")
+
+    # -- the trained algorithm -----------------------------------------------------------------------
+    def load_algorithm(self, device: torch.device) -> Trained:
+        """The algorithm rebuilt from config.json (algo, hyperparameters, seeds, dims) and the latest checkpoint,
+        in the run's own precision (its evaluation acted in it), with the run's state normalisation."""
+        config = self.read_config()
+        train, dataset = config["train"], config.get("dataset") or {}
+        seeds = [int(s) for s in train["seeds"]]
+        cls = algorithm_class(dataset["action_kind"], train["algo"])
+        algo = cls(from_dict(cls.Config, config["hyperparameters"]), int(dataset["obs_dim"]), int(dataset["action_dim"]),
+                   seeds, device, int(train["steps"]))
+        state = self.load_latest(device)
+        algo.load_state_dict(state["algo"])
+        precision = train.get("precision", "fp32")
+        set_precision([m for m in vars(algo).values() if isinstance(m, torch.nn.Module)], precision)
+        mean, std = self._state_normalisation(config)
+        return Trained(algo, seeds, dataset["action_kind"], precision, int(state["step"]), mean, std)
+
+    def _state_normalisation(self, config: dict) -> tuple[np.ndarray, np.ndarray]:
+        """μ, σ + 1e-3 from config.json; a run from before they were saved refits them on its dataset."""
+        saved = config.get("state_normalisation")
+        if saved:
+            return np.asarray(saved["mean"], dtype=np.float32), np.asarray(saved["std"], dtype=np.float32)
+        from geo_data.registry import load_dataset
+        from trainer.replay import state_normalisation
+
+        dataset = config.get("dataset") or {}
+        if dataset.get("in_memory") or not dataset.get("where"):
+            raise UserError(f"{self.config_path} records no state normalisation and no dataset to refit it on")
+        t = load_dataset(dataset["where"])
+        if t.fingerprint != dataset.get("fingerprint"):
+            raise UserError(f"{self.config_path} records no state normalisation, and {t.where} is no longer the dataset "
+                            f"it trained on (fingerprint {t.fingerprint}, the run's {dataset.get('fingerprint')})")
+        return state_normalisation(t.observations, t.training_rows())
 
     # -- summary ----------------------------------------------------------------------------------
     def write_summary(self, base: dict, seeds: list[int], maximise: Iterable[str], reference: dict | None) -> dict:

@@ -210,7 +210,8 @@ def prepare(cfg: TrainConfig, stored: dict | None = None) -> Setup:
         raise UserError("--algo geo-iql needs a penalty table: --penalties TABLE (build one with geo-build)")
     transitions = dataset if isinstance(dataset, Transitions) else load_dataset(dataset)
     if cfg.penalties:
-        table = read_table(cfg.penalties, fingerprint=transitions.fingerprint, dataset_where=transitions.where, n=len(transitions))
+        table = read_table(cfg.penalties, fingerprint=transitions.fingerprint, dataset_where=transitions.where,
+                           n=len(transitions), meta=meta)  # the footer read once per run
     cls = algorithm_class(transitions.action_kind, algo)
     if stored is None:
         flags = {"batch_size": cfg.batch_size, "lambda_base": cfg.lambda_base, "steps": cfg.steps, "eval_every": cfg.eval_every}
@@ -290,7 +291,7 @@ def describe_config(config: TrainConfig) -> str:
                       "settings:", *rows(settings), f"hyperparameters ({type(setup.algo_cfg).__module__}):", *rows(hyper)])
 
 
-def _manifold_scorer(table_path: str | None):
+def _manifold_scorer(table_path: str | None, meta: dict | None = None):
     """penalty_builder's ManifoldScorer for the OOD signal, when the builder and the saved index exist."""
     if table_path is None:
         return None
@@ -300,7 +301,7 @@ def _manifold_scorer(table_path: str | None):
         return None
     with torch_threads(None):  # FAISS sets OpenMP's thread count, which torch shares: keep the trainer's own
         try:
-            return scoring.ManifoldScorer.from_table(table_path)
+            return scoring.ManifoldScorer.from_table(table_path, meta)
         except (UserError, FileNotFoundError, OSError) as exc:
             warnings.warn(f"no OOD signal: {exc}", stacklevel=2)
             return None
@@ -342,7 +343,7 @@ def make_evaluator(setup: Setup, obs_mean: np.ndarray, obs_std: np.ndarray):
             warnings.filterwarnings("ignore", message=r".*is out of date", category=DeprecationWarning)
             return MujocoEvaluator(
                 env_id, obs_mean, obs_std, list(cfg.seeds), cfg.eval_episodes, setup.device,
-                scorer=_manifold_scorer(cfg.penalties), max_episode_steps=cfg.eval_max_steps,
+                scorer=_manifold_scorer(cfg.penalties, setup.table.meta if setup.table else None), max_episode_steps=cfg.eval_max_steps,
                 reference_scores=dataset_reference_scores(t.metadata),
             )  # fmt: skip
     except Exception as exc:  # gymnasium's errors for unknown ids / missing extras have no common base

@@ -54,7 +54,8 @@ class Run:
 
     def curve(self, metric: str, phase: str | None = "eval") -> tuple[np.ndarray, np.ndarray] | None:
         """(steps [T], values [T, seeds]) of one metric from metrics.csv; None if never logged."""
-        return RunDir(self.path).curve(metric, phase, self.seeds)
+        found = RunDir(self.path).curve(metric, phase, self.seeds)
+        return None if found is None else (found.steps, found.values)
 
 
 @dataclass
@@ -79,12 +80,9 @@ def task_of(dataset: str) -> str:
     return re.sub(r"-(v\d+|gen)(-.*)?$", "", name)
 
 
-def _read_json(path: Path) -> dict[str, Any]:
-    return json.loads(path.read_text()) if path.is_file() else {}
-
-
 def load_run(path: Path) -> Run:
-    return Run(path, _read_json(path / "summary.json"), _read_json(path / "config.json"), _read_json(path / "reproduce.json"))
+    run, stamp = RunDir(path), Path(path) / "reproduce.json"  # reproduce's own file beside the trainer's
+    return Run(path, run.read_summary(), run.recorded_config(), json.loads(stamp.read_text()) if stamp.is_file() else {})
 
 
 def find_runs(roots: Iterable[Path]) -> list[Run]:
