@@ -10,7 +10,7 @@ from trainer.run import run_state
 
 MUJOCO = ("hopper", "walker2d", "halfcheetah")
 SEPSIS = "icu-sepsis-v2"
-ALGOS = ("bc", "cql", "iql", "geo-iql")
+ALGOS = ("bc", "cql", "iql", "geo-iql")  # trainer.algos.NAMES in the paper's order: its tables' rows
 K, ALPHA = 10, 0.3  # the paper's geo-build settings
 # D4RL's medium-replay sizes: what a full regeneration is expected to record before reaching "medium".
 D4RL_SIZES = {"hopper": 402_000, "walker2d": 302_000, "halfcheetah": 202_000}
@@ -35,7 +35,7 @@ class Profile:
     precision: str = "fp32"  # geo-train --precision of every run
     # What `--tasks` and `--algos` default to.
     families: tuple[str, ...] = ("hopper", "walker2d", "halfcheetah", "sepsis")
-    algos: tuple[str, ...] = ("bc", "cql", "iql", "geo-iql")
+    algos: tuple[str, ...] = ALGOS
     note: str = ""  # what the report says this profile cannot tell
 
     def budget(self, domain: str, algo: str) -> dict[str, Any]:

@@ -8,7 +8,8 @@ import numpy as np
 from geo_common.figures import pyplot, save_figure
 from geo_data.table import PenaltyTable
 from reproduce import stats
-from reproduce.report.paper import ALGO_NAMES, ALGOS
+from reproduce.plan import ALGOS
+from reproduce.report.paper import ALGO_NAMES
 from reproduce.report.runs import MUJOCO_TASKS, SEPSIS_TASK, Run, budget_of, dataset_short, final_scores, labelled
 from reproduce.report.tables import penalty_stats
 

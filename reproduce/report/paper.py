@@ -9,7 +9,6 @@ from reproduce.report.runs import Stat, task_of
 from trainer.task_files import paper_results_path
 
 PAPER_RESULTS = paper_results_path()
-ALGOS = ("bc", "cql", "iql", "geo-iql")
 ALGO_NAMES = {"bc": "BC", "cql": "CQL", "iql": "IQL", "geo-iql": "Geo-IQL"}
 TABLE2_METRICS = ("agreement", "p_clinician_action", "kl_divergence", "delta_q", "entropy", "terminal_agreement")
 TABLE3_METRICS = ("vaso_deviation", "fluid_deviation", "extreme_agreement")

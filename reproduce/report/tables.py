@@ -12,7 +12,8 @@ import numpy as np
 from geo_common.atomic import write_text_atomic
 from geo_data.table import PenaltyTable
 from reproduce import stats
-from reproduce.report.paper import ALGO_NAMES, ALGOS, METRIC_NAMES, WIS_METRIC
+from reproduce.plan import ALGOS
+from reproduce.report.paper import ALGO_NAMES, METRIC_NAMES, WIS_METRIC
 from reproduce.report.runs import (MUJOCO_TASKS, SEPSIS_TASK, Run, Stat, budget_of, dataset_short, dataset_source,
                                    final_scores, labelled, machine_of)
 

@@ -8,23 +8,21 @@ import importlib
 
 from geo_common.errors import UserError
 
-ALGORITHMS: dict[tuple[str, str], str] = {
-    ("continuous", "iql"): "trainer.algos.iql:IQL",
-    ("continuous", "geo-iql"): "trainer.algos.iql:IQL",
-    ("continuous", "bc"): "trainer.algos.bc:BC",
-    ("continuous", "cql"): "trainer.algos.cql:CQL",
-    ("discrete", "iql"): "trainer.algos.discrete_iql:DiscreteIQL",
-    ("discrete", "geo-iql"): "trainer.algos.discrete_iql:DiscreteIQL",
-    ("discrete", "bc"): "trainer.algos.discrete_bc:DiscreteBC",
-    ("discrete", "cql"): "trainer.algos.discrete_cql:DiscreteCQL",
+# --algo → its class for each action kind, and which [section]s of configs/<task>.toml it reads, in order
+# (later wins). The one list of algorithms: geo-train's choices, the registry and the config layering.
+_IQL = {"continuous": "trainer.algos.iql:IQL", "discrete": "trainer.algos.discrete_iql:DiscreteIQL"}
+_ALGORITHMS = {
+    "geo-iql": (_IQL, ("iql", "geo-iql")),
+    "iql": (_IQL, ("iql",)),
+    "bc": ({"continuous": "trainer.algos.bc:BC", "discrete": "trainer.algos.discrete_bc:DiscreteBC"}, ("bc",)),
+    "cql": ({"continuous": "trainer.algos.cql:CQL", "discrete": "trainer.algos.discrete_cql:DiscreteCQL"}, ("cql",)),
 }
-NAMES = ("geo-iql", "iql", "bc", "cql")
-# Which [section]s of configs/<task>.toml an algorithm reads, in order (later wins).
-CONFIG_SECTIONS = {"geo-iql": ("iql", "geo-iql"), "iql": ("iql",), "bc": ("bc",), "cql": ("cql",)}
+NAMES = tuple(_ALGORITHMS)
+CONFIG_SECTIONS = {name: sections for name, (_, sections) in _ALGORITHMS.items()}
 
 
 def algorithm_class(action_kind: str, algo: str) -> type:
-    spec = ALGORITHMS.get((action_kind, algo))
+    spec = _ALGORITHMS[algo][0].get(action_kind) if algo in _ALGORITHMS else None
     if spec is None:
         raise UserError(f"no {algo!r} algorithm for {action_kind} actions (known: {', '.join(NAMES)})")
     module, name = spec.split(":")

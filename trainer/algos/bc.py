@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from trainer.algos.common import Checkpointed, optimise
 from trainer.nets import EnsembleMLP, adam, member_generators
 from trainer.replay import Batch
 
@@ -19,8 +20,9 @@ class Config:
     hidden: tuple[int, ...] = (256, 256)
 
 
-class BC:
+class BC(Checkpointed):
     Config = Config
+    STATE = ("actor", "optimizer")  # a checkpoint's contents, each under its own name
 
     def __init__(self, cfg: Config, obs_dim: int, action_dim: int, seeds: list[int], device, total_steps: int):
         self.cfg = cfg
@@ -29,18 +31,9 @@ class BC:
 
     def update(self, batch: Batch) -> dict[str, torch.Tensor]:
         loss = ((self.actor(batch.observations) - batch.actions) ** 2).mean(dim=(1, 2))
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.sum().backward()  # sum over members: each keeps its own gradient
-        self.optimizer.step()
+        optimise(self.optimizer, loss)
         return {"actor_loss": loss.detach()}
 
     @torch.no_grad()
     def act(self, obs: torch.Tensor) -> torch.Tensor:
         return self.actor(obs).clamp(-1.0, 1.0)
-
-    def state_dict(self) -> dict:
-        return {"actor": self.actor.state_dict(), "optimizer": self.optimizer.state_dict()}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.actor.load_state_dict(state["actor"])
-        self.optimizer.load_state_dict(state["optimizer"])

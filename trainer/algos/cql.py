@@ -22,6 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from trainer.algos.common import Checkpointed, optimise
 from trainer.nets import EnsembleLinear, EnsembleMLP, adam, member_generators, soft_update
 from trainer.replay import Batch
 
@@ -74,8 +75,14 @@ def _tanh_log_det(u: torch.Tensor) -> torch.Tensor:
     return 2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))
 
 
-class CQL:
+class CQL(Checkpointed):
     Config = Config
+    # What a checkpoint holds, each under its own name (old checkpoints load: the keys are theirs).
+    STATE = (
+        "critics", "target_critics", "actor", "actor_optimizer", "critic_optimizer", "alpha_optimizer", "noise",
+        "total_it",
+    )
+    SCALARS = ("log_std_multiplier", "log_std_offset", "log_alpha")  # saved together, under "scalars"
 
     def __init__(self, cfg: Config, obs_dim: int, action_dim: int, seeds: list[int], device, total_steps: int):
         self.cfg = cfg
@@ -176,15 +183,9 @@ class CQL:
 
         # Steps in CORL's order; every loss is a sum of per-member means.
         if cfg.use_automatic_entropy_tuning:
-            self.alpha_optimizer.zero_grad(set_to_none=True)
-            alpha_loss.sum().backward()
-            self.alpha_optimizer.step()
-        self.actor_optimizer.zero_grad(set_to_none=True)
-        policy_loss.sum().backward()
-        self.actor_optimizer.step()
-        self.critic_optimizer.zero_grad(set_to_none=True)  # drops what the policy loss left in the critics
-        q_loss.sum().backward()
-        self.critic_optimizer.step()
+            optimise(self.alpha_optimizer, alpha_loss)
+        optimise(self.actor_optimizer, policy_loss)
+        optimise(self.critic_optimizer, q_loss)  # drops what the policy loss left in the critics
         if self.total_it % cfg.target_update_period == 0:
             soft_update(self.target_critics, self.critics, cfg.soft_target_update_rate)
 
@@ -204,28 +205,10 @@ class CQL:
         return self._policy(obs, deterministic=True)[0]
 
     def state_dict(self) -> dict:
-        return {
-            "critics": self.critics.state_dict(),
-            "target_critics": self.target_critics.state_dict(),
-            "actor": self.actor.state_dict(),
-            "scalars": {k: getattr(self, k).detach().clone() for k in ("log_std_multiplier", "log_std_offset", "log_alpha")},
-            "actor_optimizer": self.actor_optimizer.state_dict(),
-            "critic_optimizer": self.critic_optimizer.state_dict(),
-            "alpha_optimizer": self.alpha_optimizer.state_dict(),
-            "noise": [g.get_state() for g in self.noise],
-            "total_it": self.total_it,
-        }
+        return {**super().state_dict(), "scalars": {k: getattr(self, k).detach().clone() for k in self.SCALARS}}
 
     def load_state_dict(self, state: dict) -> None:
-        self.critics.load_state_dict(state["critics"])
-        self.target_critics.load_state_dict(state["target_critics"])
-        self.actor.load_state_dict(state["actor"])
+        super().load_state_dict(state)
         with torch.no_grad():
             for k, v in state["scalars"].items():
                 getattr(self, k).copy_(v)
-        self.actor_optimizer.load_state_dict(state["actor_optimizer"])
-        self.critic_optimizer.load_state_dict(state["critic_optimizer"])
-        self.alpha_optimizer.load_state_dict(state["alpha_optimizer"])
-        for g, s in zip(self.noise, state["noise"]):
-            g.set_state(s.cpu())
-        self.total_it = state["total_it"]

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from trainer.algos.common import Checkpointed, optimise
 from trainer.nets import EnsembleMLP, adam, member_generators
 
 
@@ -20,8 +21,9 @@ class Config:
     hidden: tuple[int, ...] = (256, 256)
 
 
-class DiscreteBC:
+class DiscreteBC(Checkpointed):
     Config = Config
+    STATE = ("actor", "optimizer")  # a checkpoint's contents, each under its own name
 
     def __init__(self, cfg: Config, obs_dim: int, action_dim: int, seeds: list[int], device, total_steps: int):
         self.cfg = cfg
@@ -31,9 +33,7 @@ class DiscreteBC:
     def update(self, batch) -> dict[str, torch.Tensor]:
         log_probs = F.log_softmax(self.actor(batch.observations), dim=-1)
         loss = -log_probs.gather(-1, batch.actions.unsqueeze(-1)).squeeze(-1).mean(dim=1)
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.sum().backward()  # sum over members: each keeps its own gradient
-        self.optimizer.step()
+        optimise(self.optimizer, loss)
         return {"actor_loss": loss.detach()}
 
     @torch.no_grad()
@@ -45,10 +45,3 @@ class DiscreteBC:
     def act(self, obs: torch.Tensor) -> torch.Tensor:
         """argmax_a π(a|s): [S, M, ds] → [S, M] long."""
         return self.actor(obs).argmax(dim=-1)
-
-    def state_dict(self) -> dict:
-        return {"actor": self.actor.state_dict(), "optimizer": self.optimizer.state_dict()}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.actor.load_state_dict(state["actor"])
-        self.optimizer.load_state_dict(state["optimizer"])

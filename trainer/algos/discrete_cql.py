@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import torch
 
 from trainer.algos.discrete_iql import DiscreteTwinQ
+from trainer.algos.common import Checkpointed, optimise
 from trainer.nets import adam, member_generators, soft_update
 
 
@@ -29,8 +30,9 @@ class Config:
     hidden: tuple[int, ...] = (256, 256)
 
 
-class DiscreteCQL:
+class DiscreteCQL(Checkpointed):
     Config = Config
+    STATE = ("qf", "q_target", "q_optimizer")  # a checkpoint's contents, each under its own name
 
     def __init__(self, cfg: Config, obs_dim: int, action_dim: int, seeds: list[int], device, total_steps: int):
         self.cfg = cfg
@@ -51,9 +53,7 @@ class DiscreteCQL:
         td_loss = 0.5 * ((qs - y.unsqueeze(1)) ** 2).mean(dim=2).sum(dim=1)
         cql_gap = (torch.logsumexp(qs_all, dim=-1) - qs).mean(dim=2).sum(dim=1)
         q_loss = td_loss + cfg.cql_alpha * cql_gap
-        self.q_optimizer.zero_grad(set_to_none=True)
-        q_loss.sum().backward()  # sum over members: each keeps its own gradient
-        self.q_optimizer.step()
+        optimise(self.q_optimizer, q_loss)
         soft_update(self.q_target, self.qf, cfg.tau)  # Q̄ ← (1 − t)Q̄ + tQ
 
         return {
@@ -78,15 +78,3 @@ class DiscreteCQL:
     def act(self, obs: torch.Tensor) -> torch.Tensor:
         """argmax_a min_j Q_j(s, a): [S, M, ds] → [S, M] long."""
         return self.qf(obs).argmax(dim=-1)
-
-    def state_dict(self) -> dict:
-        return {
-            "qf": self.qf.state_dict(),
-            "q_target": self.q_target.state_dict(),
-            "q_optimizer": self.q_optimizer.state_dict(),
-        }
-
-    def load_state_dict(self, state: dict) -> None:
-        self.qf.load_state_dict(state["qf"])
-        self.q_target.load_state_dict(state["q_target"])
-        self.q_optimizer.load_state_dict(state["q_optimizer"])

@@ -20,6 +20,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from trainer.algos.iql import expectile_loss
+from trainer.algos.common import Checkpointed, optimise
 from trainer.nets import EnsembleMLP, adam, member_generators, soft_update
 
 
@@ -53,8 +54,12 @@ class DiscreteTwinQ(nn.Module):
         return self.both(obs).min(dim=1).values
 
 
-class DiscreteIQL:
+class DiscreteIQL(Checkpointed):
     Config = Config
+    # What a checkpoint holds, each under its own name (old checkpoints load: the keys are theirs).
+    STATE = (
+        "qf", "q_target", "vf", "actor", "v_optimizer", "q_optimizer", "actor_optimizer", "actor_lr_schedule",
+    )
 
     def __init__(self, cfg: Config, obs_dim: int, action_dim: int, seeds: list[int], device, total_steps: int):
         self.cfg = cfg
@@ -80,26 +85,20 @@ class DiscreteIQL:
         v = self.vf(obs).squeeze(-1)
         adv = target_q - v
         v_loss = expectile_loss(adv, cfg.iql_tau)
-        self.v_optimizer.zero_grad(set_to_none=True)
-        v_loss.sum().backward()  # sum over members: each keeps its own gradient
-        self.v_optimizer.step()
+        optimise(self.v_optimizer, v_loss)
 
         # Q: y = r' + γ(1 − d)V(s').
         y = batch.rewards + cfg.discount * (1.0 - batch.dones) * next_v
         qs = self.qf.both(obs).gather(-1, actions.unsqueeze(1).expand(-1, 2, -1, -1)).squeeze(-1)  # [S, 2, B]
         q_loss = ((qs - y.unsqueeze(1)) ** 2).mean(dim=2).mean(dim=1)  # ½(L_Q1 + L_Q2) per member
-        self.q_optimizer.zero_grad(set_to_none=True)
-        q_loss.sum().backward()
-        self.q_optimizer.step()
+        optimise(self.q_optimizer, q_loss)
         soft_update(self.q_target, self.qf, cfg.tau)  # Q̄ ← (1 − t)Q̄ + tQ
 
         # π: advantage-weighted likelihood, weights exp(β·u) clipped at 100.
         weights = torch.exp(cfg.beta * adv.detach()).clamp(max=cfg.exp_adv_max)
         nll = -F.log_softmax(self.actor(obs), dim=-1).gather(-1, actions).squeeze(-1)
         actor_loss = (weights * nll).mean(dim=1)
-        self.actor_optimizer.zero_grad(set_to_none=True)
-        actor_loss.sum().backward()
-        self.actor_optimizer.step()
+        optimise(self.actor_optimizer, actor_loss)
         self.actor_lr_schedule.step()
 
         return {
@@ -127,25 +126,3 @@ class DiscreteIQL:
     def act(self, obs: torch.Tensor) -> torch.Tensor:
         """argmax_a π(a|s): [S, M, ds] → [S, M] long."""
         return self.actor(obs).argmax(dim=-1)
-
-    def state_dict(self) -> dict:
-        return {
-            "qf": self.qf.state_dict(),
-            "q_target": self.q_target.state_dict(),
-            "vf": self.vf.state_dict(),
-            "actor": self.actor.state_dict(),
-            "v_optimizer": self.v_optimizer.state_dict(),
-            "q_optimizer": self.q_optimizer.state_dict(),
-            "actor_optimizer": self.actor_optimizer.state_dict(),
-            "actor_lr_schedule": self.actor_lr_schedule.state_dict(),
-        }
-
-    def load_state_dict(self, state: dict) -> None:
-        self.qf.load_state_dict(state["qf"])
-        self.q_target.load_state_dict(state["q_target"])
-        self.vf.load_state_dict(state["vf"])
-        self.actor.load_state_dict(state["actor"])
-        self.v_optimizer.load_state_dict(state["v_optimizer"])
-        self.q_optimizer.load_state_dict(state["q_optimizer"])
-        self.actor_optimizer.load_state_dict(state["actor_optimizer"])
-        self.actor_lr_schedule.load_state_dict(state["actor_lr_schedule"])

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from trainer.algos.common import Checkpointed, optimise
 from trainer.nets import EnsembleMLP, adam, member_generators, soft_update
 from trainer.replay import Batch
 
@@ -60,8 +61,13 @@ class TwinQ(nn.Module):
         return self.both(obs, actions).min(dim=1).values
 
 
-class IQL:
+class IQL(Checkpointed):
     Config = Config
+    # What a checkpoint holds, each under its own name (old checkpoints load: the keys are theirs).
+    STATE = (
+        "qf", "q_target", "vf", "actor", "log_std", "v_optimizer", "q_optimizer", "actor_optimizer",
+        "actor_lr_schedule",
+    )
 
     def __init__(self, cfg: Config, obs_dim: int, action_dim: int, seeds: list[int], device, total_steps: int):
         self.cfg = cfg
@@ -99,25 +105,19 @@ class IQL:
         v = self.vf(obs).squeeze(-1)
         adv = target_q - v
         v_loss = expectile_loss(adv, cfg.iql_tau)
-        self.v_optimizer.zero_grad(set_to_none=True)
-        v_loss.sum().backward()  # sum over members: each keeps its own gradient
-        self.v_optimizer.step()
+        optimise(self.v_optimizer, v_loss)
 
         # Q: y = r' + γ(1 − d)V(s').
         y = batch.rewards + cfg.discount * (1.0 - batch.dones) * next_v
         qs = self.qf.both(obs, actions)
         q_loss = ((qs - y.unsqueeze(1)) ** 2).mean(dim=2).mean(dim=1)  # ½(L_Q1 + L_Q2) per member
-        self.q_optimizer.zero_grad(set_to_none=True)
-        q_loss.sum().backward()
-        self.q_optimizer.step()
+        optimise(self.q_optimizer, q_loss)
         soft_update(self.q_target, self.qf, cfg.tau)  # Q̄ ← (1 − t)Q̄ + tQ
 
         # π: advantage-weighted regression, weights exp(β·u) clipped at 100.
         weights = torch.exp(cfg.beta * adv.detach()).clamp(max=cfg.exp_adv_max)
         actor_loss = (weights * self._bc_losses(obs, actions)).mean(dim=1)
-        self.actor_optimizer.zero_grad(set_to_none=True)
-        actor_loss.sum().backward()
-        self.actor_optimizer.step()
+        optimise(self.actor_optimizer, actor_loss)
         self.actor_lr_schedule.step()
 
         return {
@@ -135,28 +135,3 @@ class IQL:
     def act(self, obs: torch.Tensor) -> torch.Tensor:
         """The deterministic action: the tanh mean, [S, M, ds] → [S, M, da]."""
         return self.actor(obs).clamp(-1.0, 1.0)
-
-    def state_dict(self) -> dict:
-        return {
-            "qf": self.qf.state_dict(),
-            "q_target": self.q_target.state_dict(),
-            "vf": self.vf.state_dict(),
-            "actor": self.actor.state_dict(),
-            "log_std": self.log_std.detach().clone(),
-            "v_optimizer": self.v_optimizer.state_dict(),
-            "q_optimizer": self.q_optimizer.state_dict(),
-            "actor_optimizer": self.actor_optimizer.state_dict(),
-            "actor_lr_schedule": self.actor_lr_schedule.state_dict(),
-        }
-
-    def load_state_dict(self, state: dict) -> None:
-        self.qf.load_state_dict(state["qf"])
-        self.q_target.load_state_dict(state["q_target"])
-        self.vf.load_state_dict(state["vf"])
-        self.actor.load_state_dict(state["actor"])
-        with torch.no_grad():
-            self.log_std.copy_(state["log_std"])
-        self.v_optimizer.load_state_dict(state["v_optimizer"])
-        self.q_optimizer.load_state_dict(state["q_optimizer"])
-        self.actor_optimizer.load_state_dict(state["actor_optimizer"])
-        self.actor_lr_schedule.load_state_dict(state["actor_lr_schedule"])

@@ -1,0 +1,52 @@
+"""What every algorithm file shares: one optimiser step, and its state as a checkpoint holds it."""
+from __future__ import annotations
+
+import torch
+
+
+def optimise(optimizer: torch.optim.Optimizer, loss: torch.Tensor) -> None:
+    """One step on `loss` [S] summed over members: each member keeps its own gradient.
+
+    zero_grad first also drops what an earlier loss left in these parameters' gradients."""
+    optimizer.zero_grad(set_to_none=True)
+    loss.sum().backward()
+    optimizer.step()
+
+
+class Checkpointed:
+    """`state_dict` / `load_state_dict` over the attributes named in STATE, each saved under its own name:
+    networks, optimisers and LR schedules by their own state_dict, tensors by value (copied back in place),
+    lists of generators by their states, anything else (a step count) as it is."""
+
+    STATE: tuple[str, ...] = ()
+
+    def state_dict(self) -> dict:
+        return {name: _saved(getattr(self, name)) for name in self.STATE}
+
+    def load_state_dict(self, state: dict) -> None:
+        for name in self.STATE:
+            current = getattr(self, name)
+            if hasattr(current, "load_state_dict"):
+                current.load_state_dict(state[name])
+            elif isinstance(current, torch.Tensor):
+                with torch.no_grad():
+                    current.copy_(state[name])
+            elif _generators(current):
+                for g, s in zip(current, state[name]):
+                    g.set_state(s.cpu())
+            else:
+                setattr(self, name, state[name])
+
+
+def _generators(value) -> bool:
+    return isinstance(value, list) and bool(value) and all(isinstance(g, torch.Generator) for g in value)
+
+
+def _saved(value):
+    if hasattr(value, "state_dict"):
+        return value.state_dict()
+    if isinstance(value, torch.Tensor):
+        return value.detach().clone()
+    if _generators(value):
+        return [g.get_state() for g in value]
+    return value
