@@ -70,6 +70,20 @@ class Transitions:
         return 1 if self.action_kind == DISCRETE else self.actions.shape[1]
 
     @property
+    def algorithm_action_dim(self) -> int:
+        """The `action_dim` an algorithm is built with: the number of actions (discrete), else the action's width."""
+        return self.n_actions if self.action_kind == DISCRETE else self.action_dim
+
+    @property
+    def domain(self) -> str:
+        """"sepsis" (evaluated by the sepsis metrics) or "mujoco": the metadata's "domain" (real MIMIC cohorts,
+        geo_data/mimic_csv.py, record it); else the ICU-Sepsis MDP's own mark or env id."""
+        if "domain" in self.metadata:
+            return str(self.metadata["domain"])
+        sepsis = self.metadata.get("mdp") == "icu-sepsis" or (self.env_id or "").startswith("Sepsis/")
+        return "sepsis" if sepsis else "mujoco"
+
+    @property
     def where(self) -> str:
         return self.source or self.name
 

@@ -32,15 +32,12 @@ def job_identity(job: TrainJob, dataset_fingerprint: str | None, penalty_sha: st
 
 
 def resolved_hyperparameters(job: TrainJob) -> tuple[dict, dict]:
-    """The algorithm's Config after configs/<task>.toml, as the trainer will layer it."""
-    from trainer.algos import algorithm_class
-    from trainer.config import layered
+    """The algorithm's Config after configs/<task>.toml, by the trainer's own flags → hyperparameters step."""
+    from trainer.train import resolve_hyperparameters
 
     kind = "discrete" if job.data.domain == "sepsis" else "continuous"
-    cfg = job.train_config()  # the flags the trainer layers over the files, exactly as it does
-    flags = {"batch_size": cfg.batch_size, "lambda_base": cfg.lambda_base, "steps": cfg.steps, "eval_every": cfg.eval_every}
-    algo_cfg, settings, _ = layered(job.algo, algorithm_class(kind, job.algo).Config, job.data.dataset, None, flags)
-    return dataclasses.asdict(algo_cfg), settings
+    r = resolve_hyperparameters(job.train_config(), job.algo, kind, job.data.dataset)
+    return dataclasses.asdict(r.algo_cfg), r.settings
 
 
 def job_key(identity: dict[str, Any]) -> str:

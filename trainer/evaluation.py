@@ -1,9 +1,6 @@
 """MuJoCo evaluation: every seed's deterministic policy in one vector env of S·E Gymnasium envs.
 
-Evaluator protocol (trainer/sepsis_eval.py follows it too):
-    evaluate(algo, step) -> {metric: np.ndarray [S]}
-    maximise: metric names that also get `<name>_best` in summary.json
-    reference() -> dict for summary.json's "reference" (optional)
+`Evaluator` is what the training loop asks of an evaluator (trainer/sepsis_eval.py follows it too).
 
 Each evaluation resets env (seed s, episode e) with the same seed 1000·s + e, as CORL re-seeds its env
 before every evaluation, so scores are comparable across steps and a resumed run evaluates alike.
@@ -11,11 +8,24 @@ One batched forward [S, E, ds] per env step serves every seed and episode.
 """
 from __future__ import annotations
 
+from typing import Protocol
+
 import gymnasium as gym
 import numpy as np
 import torch
 
 from geo_data.scores import REFERENCE_SCORES, normalized_score, task_family
+
+
+class Evaluator(Protocol):
+    maximise: tuple[str, ...]  # metric names that also get `<name>_best` in summary.json
+
+    def evaluate(self, algo, step: int) -> dict[str, np.ndarray]:
+        """{metric: per-seed values [S]} of the algorithm's deterministic policies."""
+
+    def reference(self) -> dict:
+        """summary.json's "reference": what the scores are measured against."""
+
 
 MINARI_SCORE = "Minari normalised: 100·(R − ref_min_score)/(ref_max_score − ref_min_score), the dataset's own reference"
 

@@ -28,7 +28,7 @@ import types
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -42,10 +42,13 @@ from geo_data.scores import dataset_reference_scores, evaluation_env
 from geo_data.table import PenaltyTable, read_meta, read_table
 from geo_data.transitions import DISCRETE, STATE_STD_EPS, Transitions
 from trainer.algos import NAMES, algorithm_class
-from trainer.config import DEFAULT_SOURCE, from_dict, resolve
+from trainer.config import DEFAULT_SOURCE, Resolved, from_dict, resolve
 from trainer.nets import PRECISIONS, fast_bf16, set_precision
 from trainer.replay import DeviceReplay, rescaled_penalty, sample_generators
 from trainer.run import RunDir, default_run_dir
+
+if TYPE_CHECKING:  # gymnasium loads only when a run evaluates
+    from trainer.evaluation import Evaluator
 
 RUNS_ROOT = Path("artifacts/runs")
 
@@ -195,6 +198,14 @@ def new_run_dir(dataset: str, algo: str, name: str | None) -> Path:
     return path
 
 
+def resolve_hyperparameters(cfg: TrainConfig, algo: str, action_kind: str, dataset_name: str) -> Resolved:
+    """The flags → hyperparameters step, for geo-train and for reproduce's run hashes alike: the algorithm's
+    Config ← configs/<task>.toml ← --config ← --set ← the flags (batch size, λ_base, steps, eval_every)."""
+    flags = {"batch_size": cfg.batch_size, "lambda_base": cfg.lambda_base, "steps": cfg.steps, "eval_every": cfg.eval_every}
+    config_cls = algorithm_class(action_kind, algo).Config
+    return resolve(algo, config_cls, dataset_name, cfg.config, flags, tuple(cfg.overrides))
+
+
 def prepare(cfg: TrainConfig, stored: dict | None = None) -> Setup:
     table = None
     dataset = cfg.dataset
@@ -214,8 +225,7 @@ def prepare(cfg: TrainConfig, stored: dict | None = None) -> Setup:
                            n=len(transitions), meta=meta)  # the footer read once per run
     cls = algorithm_class(transitions.action_kind, algo)
     if stored is None:
-        flags = {"batch_size": cfg.batch_size, "lambda_base": cfg.lambda_base, "steps": cfg.steps, "eval_every": cfg.eval_every}
-        r = resolve(algo, cls.Config, transitions.name, cfg.config, flags, tuple(cfg.overrides))
+        r = resolve_hyperparameters(cfg, algo, transitions.action_kind, transitions.name)
         algo_cfg, settings, files, sources = r.algo_cfg, r.settings, r.files, r.sources
     else:  # a resumed run keeps the hyperparameters it started with, whatever the files say now
         algo_cfg, settings, files = from_dict(cls.Config, stored["hyperparameters"]), stored["settings"], stored["config_files"]
@@ -307,13 +317,7 @@ def _manifold_scorer(table_path: str | None, meta: dict | None = None):
             return None
 
 
-def is_sepsis(transitions: Transitions) -> bool:
-    # "domain": real MIMIC cohort CSVs (geo_data/mimic_csv.py) get the offline sepsis metrics.
-    return (transitions.metadata.get("mdp") == "icu-sepsis" or transitions.metadata.get("domain") == "sepsis"
-            or (transitions.env_id or "").startswith("Sepsis/"))
-
-
-def make_evaluator(setup: Setup, obs_mean: np.ndarray, obs_std: np.ndarray):
+def make_evaluator(setup: Setup, obs_mean: np.ndarray, obs_std: np.ndarray) -> Evaluator | None:
     """The run's evaluator. A MuJoCo policy is scored in the env whose physics its data came from:
     `--env` when given; else the env the dataset file records (metadata/env_id: the local `*-gen`
     regenerations, collected on v5); else the dataset's own env id (for D4RL's `*-v2` files the v4 env
@@ -325,7 +329,7 @@ def make_evaluator(setup: Setup, obs_mean: np.ndarray, obs_std: np.ndarray):
     if cfg.env == "none":
         return None
     if t.action_kind == DISCRETE:
-        if is_sepsis(t) and (cfg.env is None or cfg.env.startswith("Sepsis/")):
+        if t.domain == "sepsis" and (cfg.env is None or cfg.env.startswith("Sepsis/")):
             from trainer.sepsis_eval import SepsisEvaluator
 
             return SepsisEvaluator(t, obs_mean, obs_std, list(cfg.seeds), setup.device)
@@ -377,7 +381,7 @@ def run_config(setup: Setup, obs_mean: np.ndarray, obs_std: np.ndarray) -> dict:
         "dataset": {
             "name": t.name, "where": t.where, "fingerprint": t.fingerprint, "transitions": len(t),
             "obs_dim": t.obs_dim, "action_kind": t.action_kind,
-            "action_dim": t.n_actions if t.action_kind == DISCRETE else t.action_dim, "env_id": t.env_id,
+            "action_dim": t.algorithm_action_dim, "env_id": t.env_id,
             "in_memory": in_memory,
         },  # fmt: skip
         # What a policy needs besides its weights (trainer/policy.py): x = (s − mean) / std, std already σ + 1e-3.
@@ -482,9 +486,8 @@ def _train(config: TrainConfig, stored: dict | None, held: contextlib.ExitStack)
     held.enter_context(run.lock(remove_if_unused=made))
     replay = DeviceReplay(t, setup.device, penalty=setup.penalty, reward_scale=setup.reward_scale)
     seeds = list(cfg.seeds)
-    action_dim = t.n_actions if t.action_kind == DISCRETE else t.action_dim
     cls = algorithm_class(t.action_kind, cfg.algo)
-    algo = cls(setup.algo_cfg, t.obs_dim, action_dim, seeds, setup.device, cfg.steps)
+    algo = cls(setup.algo_cfg, t.obs_dim, t.algorithm_action_dim, seeds, setup.device, cfg.steps)
     set_precision([m for m in vars(algo).values() if isinstance(m, torch.nn.Module)], cfg.precision)
     generators = sample_generators(seeds, setup.device)
     evaluator = make_evaluator(setup, replay.obs_mean, replay.obs_std)
@@ -520,9 +523,10 @@ def _train(config: TrainConfig, stored: dict | None, held: contextlib.ExitStack)
             "steps_per_s": step / train_time if train_time > 0 else None, "device": str(setup.device),
             **({"stopped": stopped} if stopped else {}),
         }  # fmt: skip
-        run.write_summary(
-            base, seeds, getattr(evaluator, "maximise", ()), evaluator.reference() if hasattr(evaluator, "reference") else None
-        )
+        if evaluator is None:
+            run.write_summary(base, seeds, (), None)
+        else:
+            run.write_summary(base, seeds, evaluator.maximise, evaluator.reference())
 
     def checkpoint() -> None:
         run.save_checkpoint(
@@ -586,7 +590,7 @@ def _train(config: TrainConfig, stored: dict | None, held: contextlib.ExitStack)
                 raise SystemExit(128 + signals.received)
     finally:
         bar.close()
-        if evaluator is not None and hasattr(evaluator, "close"):
+        if evaluator is not None and hasattr(evaluator, "close"):  # MuJoCo's envs; the sepsis evaluator holds none
             evaluator.close()
     return run.path
 
