@@ -126,7 +126,7 @@ class TrainJob:
     table: Path
 
     def train_config(self, out: Path | None = None, resume: Path | None = None, progress: bool = False):
-        from trainer.train import TrainConfig
+        from trainer.setup import TrainConfig
 
         if resume is not None:
             return TrainConfig(resume=str(resume), progress=progress)

@@ -405,7 +405,7 @@ def test_the_index_checksum_is_recorded_and_a_wrong_index_refused(tmp_path):
 
 
 def test_the_trainer_turns_a_wrong_index_into_a_warning(tmp_path):
-    from trainer.train import _manifold_scorer
+    from trainer.setup import _manifold_scorer
 
     a, b = _two_tables(tmp_path)
     (tmp_path / "a.faiss").write_bytes((tmp_path / "other" / "b.faiss").read_bytes())

@@ -141,7 +141,7 @@ def test_tensorboard_without_the_package_is_one_error_line(data, tmp_path, monke
 
 
 def test_tensorboard_gets_what_metrics_csv_gets(data, tmp_path, monkeypatch):
-    import trainer.train as train_module
+    import trainer.loggers as loggers_module
 
     events = []
 
@@ -159,7 +159,7 @@ def test_tensorboard_gets_what_metrics_csv_gets(data, tmp_path, monkeypatch):
         def close(self):
             events.append(("close", self.log_dir.name, None))
 
-    monkeypatch.setattr(train_module, "tensorboard_writer", lambda: Writer)
+    monkeypatch.setattr(loggers_module, "tensorboard_writer", lambda: Writer)
     run = tmp_path / "run"
     assert invoke(*base(data, "--logger", "tensorboard", "--seeds", "0,3", "--out", run)).exit_code == 0
     assert json.loads((run / "config.json").read_text())["train"]["logger"] == ["csv", "tensorboard"]

@@ -179,7 +179,7 @@ def test_lambda_base_flag_rescales_the_table(hopper, tmp_path):
     assert result.exit_code == 0, result.output
     config = json.loads((run / "config.json").read_text())
     assert (config["table"]["lambda_base_table"], config["table"]["lambda_base_used"]) == (0.1, 0.4)
-    from trainer.train import prepare
+    from trainer.setup import prepare
 
     setup = prepare(TrainConfig(penalties=str(table), lambda_base=0.4, env="none"))
     P = read_table(table).penalty
@@ -281,7 +281,7 @@ def test_hopper_medium_replay_normalises_reward_and_penalty_alike(hopper, tmp_pa
     from geo_data.registry import load_dataset
     from geo_data.table import read_table
     from trainer.replay import sample_generators
-    from trainer.train import prepare
+    from trainer.setup import prepare
 
     data, table, _ = hopper
     named = tmp_path / "hopper-medium-replay-v2.hdf5"  # same data, so the table's fingerprint still matches
@@ -299,7 +299,7 @@ def test_hopper_medium_replay_normalises_reward_and_penalty_alike(hopper, tmp_pa
 
 
 def test_steps_and_eval_every_come_from_the_task_file_unless_flagged(hopper, tmp_path):
-    from trainer.train import prepare
+    from trainer.setup import prepare
 
     data, table, _ = hopper
     extra = tmp_path / "short.toml"

@@ -9,9 +9,11 @@ import click
 from geo_common.errors import UserError, cli_errors, console_script
 from geo_common.threads import threads_option
 from trainer.algos import NAMES
+from trainer.loggers import LOGGERS
 from trainer.nets import PRECISIONS
 from trainer.run import RunDir
-from trainer.train import LOGGERS, RunInterrupted, TrainConfig, describe_config, train
+from trainer.setup import TrainConfig, describe_config
+from trainer.train import RunInterrupted, train
 
 FROM_TASK = "(default: configs/<task>.toml, else CORL's)"
 
