@@ -20,9 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
-from geo_data.figures import pyplot, save_figure
-from trainer import stats
-from trainer.report import csv_text, load_run
+from geo_common.figures import pyplot, save_figure
+from reproduce import stats
+from reproduce.report.runs import load_run
+from reproduce.report.tables import csv_text
 
 SHARED = ("dataset", "steps", "seeds")  # a schedule: runs that differ here are not comparable step by step
 DIFFERING = ("algo", "precision", "lambda_base")
@@ -106,7 +107,8 @@ def main() -> None:
         iqm, low, high = stats.curve_bands(values)
         ax.plot(steps, iqm, color=color, label=label, marker="o", markersize=3)
         ax.fill_between(steps, low, high, color=color, alpha=0.2)
-    ax.set_title(f"{s['dataset']}, {len(s['seeds'])} seeds: score IQM, 95% bootstrap band", fontsize=9)
+    algos = "/".join(dict.fromkeys(setting(r, "algo") for r in runs.values()))
+    ax.set_title(f"{algos} on {s['dataset']}, {len(s['seeds'])} seeds, {s['steps']:,} steps: score IQM, 95% bootstrap band", fontsize=8)
     ax.set_xlabel("gradient steps")
     ax.set_ylabel("D4RL normalised score")
     ax.legend(fontsize=8)

@@ -48,7 +48,7 @@ from pathlib import Path
 
 import numpy as np
 
-from geo_data.errors import UserError
+from geo_common.errors import UserError
 from geo_data.transitions import DISCRETE
 from trainer.sepsis_eval import TEST, VALIDATION, SepsisEvaluator
 

@@ -8,8 +8,9 @@ from typing import Any
 
 import numpy as np
 
-from geo_data.errors import UserError
+from geo_common.errors import UserError
 
+STATE_STD_EPS = 1e-3  # state normalisation's σ + 1e-3 (CORL's), for the trainer's inputs and the embedding φ alike
 CONTINUOUS = "continuous"
 DISCRETE = "discrete"
 
@@ -67,6 +68,20 @@ class Transitions:
     def action_dim(self) -> int:
         """Width of the action as the networks see it (1 index for discrete actions)."""
         return 1 if self.action_kind == DISCRETE else self.actions.shape[1]
+
+    @property
+    def algorithm_action_dim(self) -> int:
+        """The `action_dim` an algorithm is built with: the number of actions (discrete), else the action's width."""
+        return self.n_actions if self.action_kind == DISCRETE else self.action_dim
+
+    @property
+    def domain(self) -> str:
+        """"sepsis" (evaluated by the sepsis metrics) or "mujoco": the metadata's "domain" (real MIMIC cohorts,
+        geo_data/mimic_csv.py, record it); else the ICU-Sepsis MDP's own mark or env id."""
+        if "domain" in self.metadata:
+            return str(self.metadata["domain"])
+        sepsis = self.metadata.get("mdp") == "icu-sepsis" or (self.env_id or "").startswith("Sepsis/")
+        return "sepsis" if sepsis else "mujoco"
 
     @property
     def where(self) -> str:

@@ -14,8 +14,8 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
+from geo_common.errors import UserError
 from geo_data import registry
-from geo_data.errors import UserError
 from trainer import task_files
 from trainer.config import layered
 
@@ -67,9 +67,9 @@ def test_an_installed_copy_reads_its_own_task_files_from_anywhere(wheel, tmp_pat
     elsewhere.mkdir()
     script = """
 import dataclasses, json
+from geo_data.registry import store_dir
 from trainer import task_files
 from trainer.config import layered
-from geo_data.registry import store_dir
 
 @dataclasses.dataclass
 class Cfg:
@@ -155,7 +155,7 @@ def test_paper_results_path_falls_back_to_the_installed_copy(tmp_path, monkeypat
     assert "table1" in tomllib.loads(installed.read_text())
     (mine / "paper_results.toml").write_text("[table1]\n")
     assert task_files.paper_results_path() == mine.resolve() / "paper_results.toml"
-    monkeypatch.setenv(task_files.ENV, str(tmp_path / "missing"))  # never raises: report.py calls it at import
+    monkeypatch.setenv(task_files.ENV, str(tmp_path / "missing"))  # never raises: reproduce.report.paper calls it at import
     assert task_files.paper_results_path() == installed
 
 

@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 
 import geo_data.sepsis as sepsis
-from geo_data.errors import UserError
+from geo_common.errors import UserError
 from penalty_builder.build import build_table
 from trainer import sepsis_eval
 
