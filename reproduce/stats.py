@@ -13,6 +13,7 @@ A claim "x beats y" is **held** when the CI of Δ lies above 0, **not held** whe
 from __future__ import annotations
 
 import warnings
+from collections.abc import Iterable
 from contextlib import contextmanager
 from dataclasses import dataclass
 
@@ -104,6 +105,16 @@ def verdict(delta: Estimate) -> str:
     if delta.high < 0:
         return "not held"
     return "inconclusive at this budget"
+
+
+def convergence_threshold(first: Iterable[float], final: Iterable[float], share: float) -> float:
+    """start + share · (end − start): start the lowest IQM at the first evaluation, end the best final IQM.
+
+    A share of the way from where learning starts to where it ends, so the threshold is not reached at the
+    first evaluation merely because scores start high (a share of the final score alone can be).
+    """
+    start, end = min(first), max(final)
+    return float(start + share * (end - start))
 
 
 def steps_to_reach(steps: np.ndarray, values: np.ndarray, threshold: float) -> np.ndarray:

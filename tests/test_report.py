@@ -153,7 +153,8 @@ def test_verdicts_on_crafted_numbers(built):
     spread = find("spread across seeds")
     assert "ratio 4.20" in spread["evidence"] and spread["status"] in ("held", "inconclusive at this budget")
     converge = find("fewer gradient steps")
-    assert "threshold 50.0" in converge["evidence"] and converge["status"] == "inconclusive at this budget"
+    # Threshold 62.5 (see the convergence table's test): every IQL and Geo-IQL seed that reaches it does so at 1000.
+    assert "threshold 62.5" in converge["evidence"] and converge["status"] == "inconclusive at this budget"
     assert find("IQL on walker2d")["status"] == "not held"
     assert find("IQL on halfcheetah")["status"] == "not tested"
     assert find("BC is the floor")["status"] == "held"
@@ -186,11 +187,13 @@ def test_statistics_comparisons_and_convergence_tables(built):
     assert float(pairs[("hopper-medium-replay", "bc")]["p_improvement"]) == 1.0
     assert pairs[("walker2d-medium-replay", "iql")]["verdict"] == "not held"
     conv = {(r["task"], r["algo"]): r for r in read_csv(out / "convergence.csv")}
-    # Threshold: half of the best final IQM on hopper (Geo-IQL's 100); every curve is (score/2 at 500, score at 1000).
-    assert float(conv[("hopper-medium-replay", "geo-iql")]["threshold"]) == pytest.approx(50.0)
-    # Geo-IQL's seeds are at 47.5, 50, 52.5 by step 500: two reach 50 there, one at step 1000.
-    assert float(conv[("hopper-medium-replay", "geo-iql")]["steps_iqm"]) == pytest.approx(2000 / 3)
-    assert int(conv[("hopper-medium-replay", "bc")]["reached"]) == 2  # BC ends at 40, 50, 60: two of three seeds reach 50
+    # Every curve is (score/2 at 500, score at 1000). Threshold: half-way from the lowest IQM at the first
+    # evaluation (BC's 40, 50, 60 halved: 25) to the best final IQM (Geo-IQL's 100): 62.5.
+    assert float(conv[("hopper-medium-replay", "geo-iql")]["threshold"]) == pytest.approx(62.5)
+    # Geo-IQL's seeds are at 47.5, 50, 52.5 by step 500 and 95, 100, 105 at 1000: all three reach it at 1000.
+    assert float(conv[("hopper-medium-replay", "geo-iql")]["steps_iqm"]) == pytest.approx(1000.0)
+    assert int(conv[("hopper-medium-replay", "bc")]["reached"]) == 0  # BC ends at 40, 50, 60: below 62.5
+    assert int(conv[("hopper-medium-replay", "iql")]["reached"]) == 2  # IQL ends at 80 ∓ 21: two of three seeds
     assert (out / "figures" / "performance_profiles.png").read_bytes().startswith(PNG)
 
 

@@ -74,3 +74,10 @@ def test_steps_to_reach_and_curve_bands():
     np.testing.assert_allclose(iqm, [0, 1, 2])
     np.testing.assert_allclose(low, iqm)
     np.testing.assert_allclose(high, iqm)
+
+
+def test_convergence_threshold_is_a_share_of_the_way_from_the_lowest_start_to_the_best_end():
+    # Starts 10, 12 and 8; ends 20, 30 and 25: half-way from 8 to 30 is 19, a quarter of the way 13.5.
+    assert stats.convergence_threshold([10.0, 12.0, 8.0], [20.0, 30.0, 25.0], 0.5) == pytest.approx(19.0)
+    assert stats.convergence_threshold([10.0, 12.0, 8.0], [20.0, 30.0, 25.0], 0.25) == pytest.approx(13.5)
+    assert stats.convergence_threshold([0.0], [40.0], 0.5) == pytest.approx(0.5 * 40.0)  # from 0: a share of the end

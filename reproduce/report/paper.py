@@ -10,11 +10,13 @@ from trainer.task_files import paper_results_path
 
 PAPER_RESULTS = paper_results_path()
 ALGO_NAMES = {"bc": "BC", "cql": "CQL", "iql": "IQL", "geo-iql": "Geo-IQL"}
-TABLE2_METRICS = ("agreement", "p_clinician_action", "kl_divergence", "delta_q", "entropy", "terminal_agreement")
+# delta_q_common is not the paper's: ΔQ under one critic for every algorithm (docs/sepsis.md), beside its delta_q.
+TABLE2_METRICS = ("agreement", "p_clinician_action", "kl_divergence", "delta_q", "delta_q_common", "entropy",
+                  "terminal_agreement")
 TABLE3_METRICS = ("vaso_deviation", "fluid_deviation", "extreme_agreement")
 METRIC_NAMES = {
     "agreement": "P-C Agr.", "p_clinician_action": "P(Clin. Act.)", "kl_divergence": "KL-Div.",
-    "delta_q": "ΔQ", "entropy": "Entropy", "terminal_agreement": "Term. Agr.",
+    "delta_q": "ΔQ", "delta_q_common": "ΔQ, common critic", "entropy": "Entropy", "terminal_agreement": "Term. Agr.",
     "vaso_deviation": "Vaso. Dev.", "fluid_deviation": "Fluids Dev.", "extreme_agreement": "Ext. Agr.",
 }
 WIS_METRIC = "wis_survival"

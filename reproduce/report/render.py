@@ -15,7 +15,7 @@ from reproduce.report.figures import (fig_delta_q, fig_embedding, fig_learning_c
                                       fig_performance_profiles)
 from reproduce.report.paper import PAPER_RESULTS, TABLE2_METRICS, TABLE3_METRICS, load_paper, paper_sepsis, paper_table1
 from reproduce.report.runs import Run, budget_of, dataset_source, display_name
-from reproduce.report.tables import (CONVERGENCE_SHARE, TableSet, comparisons_table, compute_table, convergence_table,
+from reproduce.report.tables import (CONVERGENCE_RULE, TableSet, comparisons_table, compute_table, convergence_table,
                                      penalties_table, sepsis_table, statistics_table, survival_table, table1)
 from reproduce.report.verdicts import verdicts, verdicts_table
 
@@ -51,7 +51,7 @@ def build_report(runs: Iterable[Run], tables: Iterable[Path], out: Path, *, pape
                        "(rliable); the paper prints mean ± std (its ddof is not stated)", statistics_table(by_key, paper_table1(paper))),
         "comparisons": ("Geo-IQL against each baseline: the CI of the IQM difference decides (held / not held / "
                         "inconclusive at this budget)", comparisons_table(by_key)),
-        "convergence": (f"Convergence: steps until the score first reaches {CONVERGENCE_SHARE:.0%} of the task's best final IQM",
+        "convergence": (f"Convergence: steps until the score first reaches {CONVERGENCE_RULE}",
                         convergence_table(by_key)),
         "table2": ("Table 2: clinician agreement and policy quality (sepsis)",
                    sepsis_table("Table 2", TABLE2_METRICS, by_key, t2_paper, t2_units)),

@@ -233,26 +233,29 @@ def comparisons_table(runs: dict[tuple[str, str], Run]) -> TableSet:
     return TableSet(md, columns, csv_rows)
 
 
-CONVERGENCE_SHARE = 0.5  # the threshold: this share of the best final IQM among a task's algorithms
+CONVERGENCE_SHARE = 0.5  # the threshold: this share of the way from the task's first-evaluation IQM to its best final one
+CONVERGENCE_RULE = f"{CONVERGENCE_SHARE:.0%} of the way from the lowest first-evaluation IQM to the best final IQM"
 
 
 def steps_to_threshold(runs: dict[tuple[str, str], Run], task: str) -> tuple[float, dict[str, np.ndarray], dict[str, int]]:
     """(threshold, {algo: steps per seed}, {algo: seeds that reached it}) for a task's algorithms with curves.
 
-    The threshold is common to the task: CONVERGENCE_SHARE of the best final IQM among its algorithms. A seed
-    that never reaches it counts at its last evaluation step, so an estimate over such seeds is a lower bound.
+    The threshold is common to the task (CONVERGENCE_RULE over its algorithms; from 0 when none has a
+    curve). A seed that never reaches it counts at its last evaluation step, so an estimate over such seeds
+    is a lower bound.
     """
     finals = {a: v for a in ALGOS if (v := final_scores(runs.get((task, a)))) is not None}
     if not finals:
         return float("nan"), {}, {}
-    threshold = CONVERGENCE_SHARE * max(stats.AGGREGATES["iqm"](v) for v in finals.values())
+    iqm = stats.AGGREGATES["iqm"]
+    curves = {a: c for a in finals if (c := runs[(task, a)].curve("score")) is not None}
+    firsts = [iqm(values[0]) for _, values in curves.values()] or [0.0]
+    threshold = stats.convergence_threshold(firsts, [iqm(v) for v in finals.values()], CONVERGENCE_SHARE)
     steps, reached = {}, {}
-    for algo in finals:
-        curve = runs[(task, algo)].curve("score")
-        if curve is not None:
-            first = stats.steps_to_reach(*curve, threshold)
-            reached[algo] = int(np.isfinite(first).sum())
-            steps[algo] = np.where(np.isfinite(first), first, curve[0][-1])
+    for algo, curve in curves.items():
+        first = stats.steps_to_reach(*curve, threshold)
+        reached[algo] = int(np.isfinite(first).sum())
+        steps[algo] = np.where(np.isfinite(first), first, curve[0][-1])
     return threshold, steps, reached
 
 

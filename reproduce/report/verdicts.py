@@ -9,7 +9,7 @@ import numpy as np
 from reproduce import stats
 from reproduce.report.paper import ALGO_NAMES
 from reproduce.report.runs import MUJOCO_TASKS, SEPSIS_TASK, Run, budget_of, dataset_short, final_scores, machine_of
-from reproduce.report.tables import CONVERGENCE_SHARE, Table, TableSet, steps_to_threshold
+from reproduce.report.tables import CONVERGENCE_RULE, Table, TableSet, steps_to_threshold
 
 
 @dataclass
@@ -60,7 +60,7 @@ def verdict_hopper_spread(runs: dict[tuple[str, str], Run]) -> Verdict:
 
 
 def verdict_convergence(runs: dict[tuple[str, str], Run], task: str = "hopper-medium-replay") -> Verdict:
-    claim = (f"Geo-IQL reaches {CONVERGENCE_SHARE:.0%} of the best final IQM in fewer gradient steps than IQL "
+    claim = (f"Geo-IQL reaches {CONVERGENCE_RULE} in fewer gradient steps than IQL "
              f"on {task} (Fig. 6)")
     threshold, steps, _ = steps_to_threshold(runs, task)
     if "geo-iql" not in steps or "iql" not in steps:
