@@ -19,7 +19,7 @@ A case is "clean" when all of these hold:
     metrics.csv and the final checkpoint's tensors equal an uninterrupted run's, bit for bit.
 
 Results: a table on stdout, a summary "N cases, K clean, D defects", and results.csv / results.md under --out
-(default artifacts/bad-inputs/). Cases run one at a time (a process pool of one worker: CPU is scarce).
+(default artifacts/bad-inputs/). Cases run one at a time unless --jobs N (each case in its own temp dir).
 
 Faults are injected in the child process (`--child TOOL ... ` with GEO_SWEEP_FAULT=kind:arg): root cannot make
 a folder read-only with chmod, so a read-only folder is tests/fs_faults.read_only's os.open/os.mkdir refusal.
@@ -1166,6 +1166,7 @@ def main() -> int:
     parser.add_argument("--only", help="glob over 'tool/case name' (e.g. 'train/*checkpoint*')")
     parser.add_argument("--quick", action="store_true", help="one case per root cause")
     parser.add_argument("--keep", action="store_true", help="keep the fixtures folder")
+    parser.add_argument("--jobs", type=int, default=1, help="cases at once, each in its own process (default 1: CPU is scarce)")
     opts = parser.parse_args()
 
     selected = cases()
@@ -1185,7 +1186,7 @@ def main() -> int:
     import multiprocessing
 
     # spawn: a forked worker of a parent that ran FAISS (OpenMP) can deadlock
-    with concurrent.futures.ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn")) as pool:  # one worker: the CPU is scarce
+    with concurrent.futures.ProcessPoolExecutor(max_workers=opts.jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
         for result in pool.map(_worker, [(c.name, str(fixtures)) for c in selected]):
             results.append(result)
             mark = "clean" if result["clean"] else "DEFECT"
