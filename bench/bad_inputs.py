@@ -32,7 +32,6 @@ import csv
 import errno
 import fnmatch
 import hashlib
-import http.server
 import json
 import os
 import shutil
@@ -40,7 +39,6 @@ import signal
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -759,47 +757,19 @@ def tmp_gone(ctx):
 
 # the local HTTP server of the fetch cases --------------------------------------------------------------------
 
-class _Server:
-    def __init__(self):
-        stop = self.stop = threading.Event()
-
-        class Handler(http.server.BaseHTTPRequestHandler):
-            def do_GET(self):
-                self.send_response(200)
-                self.send_header("Content-Length", "10000")
-                self.end_headers()
-                try:
-                    if self.path.startswith("/stall"):
-                        self.wfile.write(b"x" * 100)
-                        self.wfile.flush()
-                        stop.wait(10)
-                    else:
-                        while not stop.is_set():
-                            self.wfile.write(b"x")
-                            self.wfile.flush()
-                            stop.wait(0.02)
-                except OSError:
-                    pass
-
-            def log_message(self, *args):
-                pass
-
-        self.server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
-        self.server.daemon_threads = True
-        threading.Thread(target=self.server.serve_forever, daemon=True).start()
-
-    def url(self, mode: str) -> str:
-        return f"http://127.0.0.1:{self.server.server_address[1]}/{mode}/hopper_medium-v2.hdf5"
-
-
-SERVER: _Server | None = None
+SERVER = None  # tests/trickle_server.TrickleServer, started by the first fetch case
 
 
 def fetch(mode, *args):
     def body(ctx):
         global SERVER
-        SERVER = SERVER or _Server()
-        return ctx.cli("data", "fetch", "hopper-medium-v2", "--no-progress", *args, fault=f"url:hopper-medium-v2={SERVER.url(mode)}")
+        if SERVER is None:
+            sys.path.insert(0, str(TESTS))
+            from trickle_server import TrickleServer
+
+            SERVER = TrickleServer()
+        url = SERVER.url(mode, "hopper_medium-v2.hdf5")
+        return ctx.cli("data", "fetch", "hopper-medium-v2", "--no-progress", *args, fault=f"url:hopper-medium-v2={url}")
     return body
 
 

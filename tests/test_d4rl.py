@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from geo_data import UserError, d4rl, minari_store
+from trickle_server import TrickleServer
 from geo_data.registry import load_dataset
 
 N = 12
@@ -240,57 +241,19 @@ def test_minari_episodes_become_transitions(monkeypatch):
 
 @pytest.fixture
 def trickle_server():
-    """An HTTP server on 127.0.0.1 whose one file announces 10 kB and then sends `mode`'s bytes:
-    "trickle": one byte every 20 ms (never stalls, never finishes in time); "stall": 100 bytes, then silence."""
-    import http.server
-    import threading
-
-    stop = threading.Event()
-    state = {"mode": "trickle"}
-
-    class Handler(http.server.BaseHTTPRequestHandler):
-        def do_GET(self):
-            self.send_response(200)
-            self.send_header("Content-Length", "10000")
-            self.end_headers()
-            try:
-                if state["mode"] == "stall":
-                    self.wfile.write(b"x" * 100)
-                    self.wfile.flush()
-                    stop.wait(10)
-                else:
-                    while not stop.is_set():
-                        self.wfile.write(b"x")
-                        self.wfile.flush()
-                        stop.wait(0.02)
-            except OSError:  # the client gave up
-                pass
-
-        def log_message(self, *args):
-            pass
-
-    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
-    server.daemon_threads = True
-    thread = threading.Thread(target=server.serve_forever, daemon=True)
-    thread.start()
-    yield server, state
-    stop.set()
-    server.shutdown()
-    server.server_close()
-    thread.join(5)
+    server = TrickleServer()
+    yield server
+    server.close()
 
 
-def _served(monkeypatch, server, name="hopper-medium-v2"):
-    host, port = server.server_address[:2]
-    assert host == "127.0.0.1"
-    monkeypatch.setitem(d4rl.DATASET_URLS, name, f"http://127.0.0.1:{port}/{d4rl.d4rl_filename(name)}")
+def _served(monkeypatch, server, mode="trickle", name="hopper-medium-v2"):
+    monkeypatch.setitem(d4rl.DATASET_URLS, name, server.url(mode, d4rl.d4rl_filename(name)))
 
 
 def test_a_trickling_server_hits_the_total_timeout(trickle_server, tmp_path, monkeypatch):
     import time
 
-    server, state = trickle_server
-    _served(monkeypatch, server)
+    _served(monkeypatch, trickle_server)
     t0 = time.monotonic()
     with pytest.raises(UserError, match=r"not complete within the 0.6 s timeout \(--timeout\), \d+ B of 9.8 KiB received"):
         d4rl.download("hopper-medium-v2", dest_dir=tmp_path / "dest", timeout=0.6, stall_timeout=5, progress=False)
@@ -301,9 +264,7 @@ def test_a_trickling_server_hits_the_total_timeout(trickle_server, tmp_path, mon
 def test_a_silent_server_hits_the_stall_timeout(trickle_server, tmp_path, monkeypatch):
     import time
 
-    server, state = trickle_server
-    state["mode"] = "stall"
-    _served(monkeypatch, server)
+    _served(monkeypatch, trickle_server, "stall")
     t0 = time.monotonic()
     with pytest.raises(UserError, match=r"no data for 0.4 s \(--stall-timeout\) after 100 B of 9.8 KiB"):
         d4rl.download("hopper-medium-v2", dest_dir=tmp_path / "dest", timeout=30, stall_timeout=0.4, progress=False)
@@ -316,8 +277,7 @@ def test_geo_data_fetch_takes_both_timeouts(trickle_server, tmp_path, monkeypatc
 
     from geo_data.cli import main
 
-    server, state = trickle_server
-    _served(monkeypatch, server)
+    _served(monkeypatch, trickle_server)
     monkeypatch.setenv("D4RL_DATASET_DIR", str(tmp_path / "d4rl"))
     result = CliRunner().invoke(main, ["fetch", "hopper-medium-v2", "--timeout", "0.5", "--stall-timeout", "5", "--no-progress"])
     assert result.exit_code == 2, result.output

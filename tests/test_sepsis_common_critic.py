@@ -9,6 +9,7 @@ import torch
 from geo_data.sepsis import N_LIVE, SURVIVAL, load_mdp, sample_icu_sepsis
 from trainer import sepsis_eval as se
 from trainer.replay import state_normalisation
+from test_sepsis_eval import ConstantPolicy
 
 
 def toy_mdp():
@@ -143,17 +144,6 @@ def test_delta_q_common_by_hand():
 
 
 # --- the evaluator -------------------------------------------------------------------------------
-
-class ConstantPolicy:
-    """Uniform π (greedy action 0 everywhere), optionally with an own critic Q(x, a) = a / 10."""
-
-    def __init__(self, with_q: bool):
-        if with_q:
-            self.q_values = lambda obs: torch.arange(25.0).expand(*obs.shape[:2], 25) / 10
-
-    def action_probs(self, obs):
-        return torch.full((*obs.shape[:2], 25), 1 / 25)
-
 
 @pytest.fixture(scope="module")
 def data():

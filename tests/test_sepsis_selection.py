@@ -5,24 +5,12 @@ from pathlib import Path
 
 import pytest
 
-import geo_data.sepsis as sepsis
 from geo_common.errors import UserError
-from penalty_builder.build import build_table
 from trainer import sepsis_eval
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 import sweep_sepsis_lambda as sweep  # noqa: E402
-
-
-@pytest.fixture(scope="module")
-def table(tmp_path_factory):
-    """The registered name, served by a 300-patient sample so the test stays small."""
-    mp = pytest.MonkeyPatch()
-    small = [sepsis.DatasetInfo(**{**vars(sepsis.datasets()[0]), "load": lambda: sepsis.sample_icu_sepsis(n_patients=300)})]
-    mp.setattr(sepsis, "datasets", lambda: small)
-    path = build_table("icu-sepsis-v2", out=tmp_path_factory.mktemp("tables") / "sepsis.parquet", index="flat")
-    yield path
-    mp.undo()
+from test_sepsis_e2e import table  # noqa: F401  (the fixture: a 300-patient sample's table)
 
 
 @pytest.fixture
