@@ -280,7 +280,7 @@ def error_problems(case: Case, r: Result, where: Path) -> list[str]:
             problems.append(f"{len(errors)} error: lines")
         elif not lines[-1].startswith("error:"):
             problems.append("error: line is not the last")
-        if says and not any(says in e for e in errors):
+        if says and not any(says.lower() in e.lower() for e in errors):  # wording, not capitals: "No space left" names it too
             problems.append(f"error line lacks {says!r}")
     elif case.expect == OK:
         if r.code != 0:

@@ -17,6 +17,7 @@ and the row before becomes the episode's end. A terminal row's s' is never boots
 from __future__ import annotations
 
 import http.client
+import math
 import os
 import time
 import urllib.error
@@ -99,8 +100,8 @@ def download(name: str, dest_dir: str | Path | None = None, timeout: float = DOW
     if name not in DATASET_URLS:
         raise _unknown(name)
     for flag, value in (("timeout", timeout), ("stall timeout", stall_timeout)):
-        if not value > 0 or value != value:
-            raise UserError(f"the download {flag} must be a number of seconds > 0, got {value}")
+        if not (value > 0 and math.isfinite(value)):  # inf would wait on a trickling server for ever
+            raise UserError(f"the download {flag} must be a finite number of seconds > 0, got {value}")
     url = DATASET_URLS[name]
     target = Path(dest_dir).expanduser() if dest_dir is not None else download_dir()
     target = target / d4rl_filename(name)

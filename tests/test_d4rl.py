@@ -284,7 +284,9 @@ def test_geo_data_fetch_takes_both_timeouts(trickle_server, tmp_path, monkeypatc
     lines = result.output.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error:") and "0.5 s timeout" in lines[0], result.output
     result = CliRunner().invoke(main, ["fetch", "hopper-medium-v2", "--timeout", "0"])
-    assert result.exit_code == 2 and "timeout must be a number of seconds > 0" in result.output
+    assert result.exit_code == 2 and "timeout must be a finite number of seconds > 0" in result.output
+    result = CliRunner().invoke(main, ["fetch", "hopper-medium-v2", "--timeout", "inf"])  # would never end
+    assert result.exit_code == 2 and "got inf" in result.output
     assert not list((tmp_path / "d4rl").glob("*"))
 
 

@@ -487,6 +487,22 @@ def test_resume_with_a_damaged_config_json_ends_in_one_error_line(short_run, tmp
     assert read_rows(run) == short_run[1]
 
 
+@pytest.mark.parametrize("damage", ["missing", "junk header", "junk step"])
+def test_resume_with_a_damaged_metrics_csv_ends_in_one_error_line(short_run, tmp_path, damage):
+    run = _copy_run(short_run, tmp_path)
+    metrics = run / "metrics.csv"
+    if damage == "missing":
+        metrics.unlink()
+    elif damage == "junk header":
+        metrics.write_text("not,a,metrics,file\n1,2,3,4\n")
+    else:
+        metrics.write_text("step,seed,phase,metric,value\nfour,0,train,q_loss,1.0\n")
+    before = {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
+    line = one_error_line(invoke("--resume", run, "--no-progress"))
+    assert str(metrics) in line
+    assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file()} == before and not (run / ".lock").exists()
+
+
 # -- run directories are exclusive -------------------------------------------------------------------------
 
 

@@ -54,3 +54,26 @@ def test_export_onto_a_runs_own_file_is_refused(tmp_path):
     for target in (run / "checkpoints" / "latest.pt", run / "checkpoints" / "step_1.pt", run / "config.json", run / "metrics.csv"):
         one_error_line(CliRunner().invoke(export_main, [str(run), "--out", str(target)]), "an input of this command")
     assert {p: p.read_bytes() for p in files} == before
+
+
+def test_export_under_a_file_or_into_a_read_only_folder_is_one_error_line(tmp_path, monkeypatch):
+    from fs_faults import read_only
+
+    data = d4rl_file(tmp_path / "toy.hdf5")
+    tiny = tmp_path / "tiny.toml"
+    tiny.write_text("[common]\nbatch_size = 16\n[bc]\nhidden = [8, 8]\n")
+    run = train(TrainConfig(dataset=str(data), algo="bc", steps=2, env="none", config=str(tiny), out=str(tmp_path / "run"),
+                            checkpoint_every=1, log_every=1, progress=False))
+    (tmp_path / "notes.txt").write_text("mine")
+    one_error_line(CliRunner().invoke(export_main, [str(run), "--out", str(tmp_path / "notes.txt" / "p.pt")]), "is a file")
+    (tmp_path / "ro").mkdir()
+    read_only(monkeypatch, tmp_path / "ro")
+    one_error_line(CliRunner().invoke(export_main, [str(run), "--out", str(tmp_path / "ro" / "p.pt")]), "read-only")
+    assert list((tmp_path / "ro").iterdir()) == [] and (tmp_path / "notes.txt").read_text() == "mine"
+
+
+def test_plot_of_a_junk_metrics_csv_is_one_error_line(tmp_path):
+    run = _fake_run(tmp_path / "a", {0: [1.0, 2.0], 1: [2.0, 3.0]})
+    (run / "metrics.csv").write_text("garbage\n\x00\x01\n")
+    one_error_line(CliRunner().invoke(plot.main, [str(run), "--out", str(tmp_path / "fig.png")]), "metrics.csv")
+    assert not (tmp_path / "fig.png").exists()

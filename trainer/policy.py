@@ -13,6 +13,7 @@ run's evaluation took for that observation, to the bit (a policy costs S× one m
 """
 from __future__ import annotations
 
+import io
 import warnings
 from pathlib import Path
 
@@ -20,7 +21,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from geo_common.atomic import refuse_input
+from geo_common.atomic import atomic_path, refuse_input
 from geo_common.errors import UserError
 from trainer.nets import set_precision
 from trainer.run import RunDir
@@ -77,9 +78,12 @@ class Policy:
             # TorchScript on purpose (geo-export's format): torch.jit.load runs the traced graph with no code of ours.
             warnings.filterwarnings("ignore", message=r".*torch\.jit\.trace.* is deprecated", category=DeprecationWarning)
             traced = torch.jit.trace(module, example, check_trace=False)
+            warnings.filterwarnings("ignore", message=r".*torch\.jit\.save.* is deprecated", category=DeprecationWarning)
+            buffer = io.BytesIO()
+            torch.jit.save(traced, buffer)  # into memory, so the file is written (atomically) by Python: errors in words
         path = Path(path).expanduser()
-        path.parent.mkdir(parents=True, exist_ok=True)
-        traced.save(str(path))
+        with atomic_path(path) as tmp:
+            tmp.write_bytes(buffer.getvalue())
         return path
 
 

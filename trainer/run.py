@@ -224,8 +224,20 @@ class RunDir:
             raise write_error(self.metrics_path, exc, self._stopped(step)) from None
 
     def read_metrics(self) -> list[dict]:
-        with self.metrics_path.open(newline="") as f:
-            return list(csv.DictReader(f))
+        """metrics.csv's rows; a missing or foreign file is a UserError naming it."""
+        try:
+            with self.metrics_path.open(newline="") as f:
+                reader = csv.DictReader(f)
+                if tuple(reader.fieldnames or ()) != METRICS_HEADER:
+                    raise UserError(f"{self.metrics_path}: not a metrics.csv (its header is not {','.join(METRICS_HEADER)})")
+                rows = list(reader)
+        except FileNotFoundError:
+            raise UserError(f"{self.metrics_path} is missing: this run's metrics are gone") from None
+        except (OSError, UnicodeDecodeError, csv.Error) as exc:
+            raise UserError(f"{self.metrics_path}: unreadable ({exc})") from None
+        if any(None in row or None in row.values() for row in rows):
+            raise UserError(f"{self.metrics_path}: a row has more or fewer than {len(METRICS_HEADER)} fields")
+        return rows
 
     def curve(self, metric: str, phase: str | None = "eval", seeds: list[int] | None = None) -> Curve | None:
         """One metric from metrics.csv, for `seeds` (default: those logged); None if never logged (or no metrics.csv)."""
@@ -234,7 +246,10 @@ class RunDir:
         by_step: dict[int, dict[int, float]] = {}
         for row in self.read_metrics():
             if row["metric"] == metric and (phase is None or row["phase"] == phase):
-                by_step.setdefault(int(float(row["step"])), {})[int(row["seed"])] = float(row["value"])
+                try:
+                    by_step.setdefault(int(float(row["step"])), {})[int(row["seed"])] = float(row["value"])
+                except ValueError:
+                    raise UserError(f"{self.metrics_path}: a {metric} row is not numbers: {row}") from None
         if not by_step:
             return None
         seeds = seeds or sorted({s for values in by_step.values() for s in values})
@@ -247,7 +262,10 @@ class RunDir:
 
     def truncate_metrics(self, last_step: int) -> None:
         """Drop rows logged after the checkpoint a resume starts from (a hard kill can leave some)."""
-        rows = [r for r in self.read_metrics() if int(r["step"]) <= last_step]
+        try:
+            rows = [r for r in self.read_metrics() if int(r["step"]) <= last_step]
+        except ValueError:
+            raise UserError(f"{self.metrics_path}: a step is not a whole number") from None
         with atomic_path(self.metrics_path) as tmp:
             with tmp.open("w", newline="") as f:
                 writer = csv.DictWriter(f, fieldnames=METRICS_HEADER)

@@ -63,6 +63,8 @@ class TrainConfig:
 
 
 
+MAX_COUNT = 2**63 - 1  # step counts live in int64 (checkpoints, torch's schedulers); more is a typo, not a budget
+
 
 def resolve_device(device: str) -> torch.device:
     if device == "auto":
@@ -169,8 +171,8 @@ def prepare(cfg: TrainConfig, stored: dict | None = None) -> Setup:
         eval_every=int(cfg.eval_every if cfg.eval_every is not None else settings["eval_every"]),
     )
     for name in ("steps", "eval_every", "eval_episodes", "checkpoint_every", "log_every"):
-        if getattr(resolved, name) < 1:
-            raise UserError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(resolved, name)}")
+        if not 1 <= getattr(resolved, name) <= MAX_COUNT:
+            raise UserError(f"--{name.replace('_', '-')} must be >= 1 and < 2**63, got {getattr(resolved, name)}")
     if not resolved.seeds or len(set(resolved.seeds)) != len(resolved.seeds):
         raise UserError(f"--seeds must be distinct integers, got {','.join(map(str, resolved.seeds))}")
     resolved = dataclasses.replace(resolved, logger=check_loggers(resolved.logger),
