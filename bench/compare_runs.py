@@ -6,7 +6,8 @@
 The runs must share dataset, seeds and step budget (so their schedules, e.g. IQL's cosine actor lr,
 agree); the script prints what else differs between them (algorithm, precision, λ_base). At
 evaluation step N (default: the last one every run has reached, so unfinished runs compare too) it
-reports per run the score, the best score up to N and the mean Q logged at N, each as an IQM with a
+reports per run the evaluation metric (--metric: score for MuJoCo, e.g. true_survival for sepsis), its
+best up to N and the mean Q logged at N, each as an IQM with a
 95% stratified-bootstrap CI over seeds, and for every other run the CI of its difference from the
 baseline (the first run unless --baseline) with P(run > baseline). "Within seed noise": the CI of the
 difference contains 0. Writes comparison.csv, curves.png (IQM learning curves with bootstrap bands)
@@ -35,8 +36,8 @@ def at_step(run, metric: str, step: int, phase: str) -> np.ndarray:
     return values[np.flatnonzero(steps <= step)[-1]]
 
 
-def best_until(run, step: int) -> np.ndarray:
-    steps, values = run.curve("score")
+def best_until(run, metric: str, step: int) -> np.ndarray:
+    steps, values = run.curve(metric)
     return values[steps <= step].max(axis=0)
 
 
@@ -56,6 +57,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", nargs="+", type=labelled, metavar="LABEL=RUN", help="a label and a run directory")
     parser.add_argument("--baseline", help="the label every other run is compared with (default: the first)")
+    parser.add_argument("--metric", default="score", help="the evaluation metric compared (default: score)")
     parser.add_argument("--step", type=int, help="the evaluation step to compare at (default: the last all reached)")
     parser.add_argument("--out", type=Path, default=Path("artifacts/comparison"), help="where the CSV, figure and runs.json go")
     args = parser.parse_args()
@@ -67,14 +69,15 @@ def main() -> None:
         if len({json.dumps(setting(r, key)) for r in runs.values()}) > 1:
             raise SystemExit(f"the runs differ in {key}: {({label: setting(r, key) for label, r in runs.items()})}")
 
-    step = args.step or min(int(r.curve("score")[0][-1]) for r in runs.values())
+    metric = args.metric
+    step = args.step or min(int(r.curve(metric)[0][-1]) for r in runs.values())
     s = runs[baseline].config["train"]
     print(f"{s['dataset']}, {len(s['seeds'])} seeds, at step {step:,} of a {s['steps']:,}-step schedule; baseline {baseline}")
     for label, run in runs.items():
         print(f"  {label}: {run.path} ({', '.join(f'{k} {setting(run, k)}' for k in DIFFERING)})")
     quantities = {
-        "score": {label: at_step(r, "score", step, "eval") for label, r in runs.items()},
-        "best score": {label: best_until(r, step) for label, r in runs.items()},
+        metric: {label: at_step(r, metric, step, "eval") for label, r in runs.items()},
+        f"best {metric}": {label: best_until(r, metric, step) for label, r in runs.items()},
         "mean Q": {label: at_step(r, "q_mean", step, "train") for label, r in runs.items()},
     }
     rows = []
@@ -103,14 +106,14 @@ def main() -> None:
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(6, 4))
     for (label, run), color in zip(runs.items(), plt.rcParams["axes.prop_cycle"].by_key()["color"]):
-        steps, values = run.curve("score")
+        steps, values = run.curve(metric)
         iqm, low, high = stats.curve_bands(values)
         ax.plot(steps, iqm, color=color, label=label, marker="o", markersize=3)
         ax.fill_between(steps, low, high, color=color, alpha=0.2)
     algos = "/".join(dict.fromkeys(setting(r, "algo") for r in runs.values()))
-    ax.set_title(f"{algos} on {s['dataset']}, {len(s['seeds'])} seeds, {s['steps']:,} steps: score IQM, 95% bootstrap band", fontsize=8)
+    ax.set_title(f"{algos} on {s['dataset']}, {len(s['seeds'])} seeds, {s['steps']:,} steps: {metric} IQM, 95% bootstrap band", fontsize=8)
     ax.set_xlabel("gradient steps")
-    ax.set_ylabel("D4RL normalised score")
+    ax.set_ylabel("D4RL normalised score" if metric == "score" else metric)
     ax.legend(fontsize=8)
     save_figure(fig, args.out / "curves.png")
     (args.out / "runs.json").write_text(json.dumps({label: str(r.path) for label, r in runs.items()}, indent=2) + "\n")
