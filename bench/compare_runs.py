@@ -30,14 +30,14 @@ SHARED = ("dataset", "steps", "seeds")  # a schedule: runs that differ here are 
 DIFFERING = ("algo", "precision", "lambda_base")
 
 
-def at_step(run, metric: str, step: int, phase: str) -> np.ndarray:
-    """Per-seed value of `metric` logged at `step` (train metrics: the last log at or before it)."""
-    steps, values = run.curve(metric, phase=phase)
+def at_step(curve, step: int) -> np.ndarray:
+    """Per-seed value of a curve at `step` (train metrics: the last log at or before it)."""
+    steps, values = curve
     return values[np.flatnonzero(steps <= step)[-1]]
 
 
-def best_until(run, metric: str, step: int) -> np.ndarray:
-    steps, values = run.curve(metric)
+def best_until(curve, step: int) -> np.ndarray:
+    steps, values = curve
     return values[steps <= step].max(axis=0)
 
 
@@ -70,15 +70,17 @@ def main() -> None:
             raise SystemExit(f"the runs differ in {key}: {({label: setting(r, key) for label, r in runs.items()})}")
 
     metric = args.metric
-    step = args.step or min(int(r.curve(metric)[0][-1]) for r in runs.values())
+    evals = {label: r.curve(metric) for label, r in runs.items()}  # each metrics.csv read twice: eval, train
+    q_means = {label: r.curve("q_mean", phase="train") for label, r in runs.items()}
+    step = args.step or min(int(steps[-1]) for steps, _ in evals.values())
     s = runs[baseline].config["train"]
     print(f"{s['dataset']}, {len(s['seeds'])} seeds, at step {step:,} of a {s['steps']:,}-step schedule; baseline {baseline}")
     for label, run in runs.items():
         print(f"  {label}: {run.path} ({', '.join(f'{k} {setting(run, k)}' for k in DIFFERING)})")
     quantities = {
-        metric: {label: at_step(r, metric, step, "eval") for label, r in runs.items()},
-        f"best {metric}": {label: best_until(r, metric, step) for label, r in runs.items()},
-        "mean Q": {label: at_step(r, "q_mean", step, "train") for label, r in runs.items()},
+        metric: {label: at_step(curve, step) for label, curve in evals.items()},
+        f"best {metric}": {label: best_until(curve, step) for label, curve in evals.items()},
+        "mean Q": {label: at_step(curve, step) for label, curve in q_means.items()},
     }
     rows = []
     for name, values in quantities.items():
@@ -105,8 +107,7 @@ def main() -> None:
 
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(6, 4))
-    for (label, run), color in zip(runs.items(), plt.rcParams["axes.prop_cycle"].by_key()["color"]):
-        steps, values = run.curve(metric)
+    for (label, (steps, values)), color in zip(evals.items(), plt.rcParams["axes.prop_cycle"].by_key()["color"]):
         iqm, low, high = stats.curve_bands(values)
         ax.plot(steps, iqm, color=color, label=label, marker="o", markersize=3)
         ax.fill_between(steps, low, high, color=color, alpha=0.2)
