@@ -21,7 +21,7 @@ from trainer.cli import main
 from trainer.config import resolve
 from trainer.train import TrainConfig, train
 
-from test_geo_train import TINY, collect_hopper
+from test_geo_train import collected_hopper
 
 torch.set_num_threads(1)
 IQL = algorithm_class("continuous", "iql").Config
@@ -29,11 +29,7 @@ IQL = algorithm_class("continuous", "iql").Config
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
-    root = tmp_path_factory.mktemp("extras")
-    path = collect_hopper(root / "hopper-collected.hdf5", 600)
-    tiny = root / "tiny.toml"
-    tiny.write_text(TINY)
-    return path, tiny
+    return collected_hopper(tmp_path_factory.mktemp("extras"), 600)
 
 
 def invoke(*args):

@@ -54,17 +54,22 @@ def collect_hopper(path: Path, steps: int, seed: int = 0) -> Path:
     return path
 
 
+def collected_hopper(root: Path, steps: int) -> tuple[Path, Path]:
+    """(a collected hopper dataset of `steps` rows, the tiny-network config beside it) under `root`."""
+    tiny = root / "tiny.toml"
+    tiny.write_text(TINY)
+    return collect_hopper(root / "hopper-collected.hdf5", steps), tiny
+
+
 @pytest.fixture(scope="module")
 def hopper(tmp_path_factory):
     """(dataset file, its table built by geo-build, a tiny-network config)."""
     from penalty_builder.build import build_table
 
     root = tmp_path_factory.mktemp("hopper")
-    data = collect_hopper(root / "hopper-collected.hdf5", 3000)
+    data, tiny = collected_hopper(root, 3000)
     table = build_table(str(data), out=root / "hopper.parquet", index="flat")
     torch.set_num_threads(1)  # FAISS set OpenMP's (shared) thread count to every core
-    tiny = root / "tiny.toml"
-    tiny.write_text(TINY)
     return data, table, tiny
 
 

@@ -15,7 +15,7 @@ from click.testing import CliRunner
 
 from geo_common.errors import UserError
 from geo_data.registry import load_dataset
-from test_geo_train import TINY, collect_hopper
+from test_geo_train import collected_hopper
 from trainer.cli import export_main
 from trainer.policy import load_policy
 from trainer.replay import DeviceReplay
@@ -29,9 +29,7 @@ EPISODES, MAX_STEPS, SEEDS = 2, 120, (0, 1)
 @pytest.fixture(scope="module")
 def hopper_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("policy")
-    data = collect_hopper(root / "hopper-collected.hdf5", 2000)
-    tiny = root / "tiny.toml"
-    tiny.write_text(TINY)
+    data, tiny = collected_hopper(root, 2000)
     run = train(TrainConfig(
         dataset=str(data), algo="iql", env="Hopper-v5", steps=150, seeds=SEEDS, eval_every=150, eval_episodes=EPISODES,
         eval_max_steps=MAX_STEPS, log_every=50, config=str(tiny), out=str(root / "run"), progress=False,

@@ -10,17 +10,14 @@ from click.testing import CliRunner
 
 from geo_common.errors import UserError
 from reproduce import cli, estimates, execution, plan as plans, stages
-from test_geo_train import TINY, collect_hopper, read_rows
+from test_geo_train import collected_hopper, read_rows
 from trainer.cli import main
 from trainer.train import TrainConfig, train
 
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
-    root = tmp_path_factory.mktemp("jobs")
-    tiny = root / "tiny.toml"
-    tiny.write_text(TINY)
-    return collect_hopper(root / "hopper-collected.hdf5", 1500), tiny
+    return collected_hopper(tmp_path_factory.mktemp("jobs"), 1500)
 
 
 def config(data, out, **extra) -> TrainConfig:
