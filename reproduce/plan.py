@@ -55,13 +55,13 @@ PROFILES = {
     # unshared 2-core machine, of which 15 are the three capped regenerations.
     "quick": Profile("quick", 2_000, 2_000, 500, 500, 5, generation_cap=12_000, checkpoint_every=500,
                      mujoco_cql_steps=100),
-    # The largest hopper test one 2-core CPU machine finishes in under 2 hours (docs/results/):
+    # The largest hopper test one 2-core CPU machine finishes in a 2.5-hour window (docs/results/):
     # BC, IQL and Geo-IQL × 5 seeds on the full regeneration (or D4RL's file), bf16, two runs at once
-    # (--jobs 2). Sized from the speeds measured by bench/bench_train.py, recorded in speed.json.
-    "cpu": Profile("cpu", 150_000, 150_000, 10_000, 10_000, 10, checkpoint_every=10_000, precision="bf16",
+    # (--jobs 2). Sized from the 50k runs' own speeds (docs/results/hopper-50k-2026-12-15): ≈ 2 h 15 min.
+    "cpu": Profile("cpu", 200_000, 200_000, 10_000, 10_000, 10, checkpoint_every=10_000, precision="bf16",
                    families=("hopper",), algos=("bc", "iql", "geo-iql"),
                    note="What a GPU run of the paper profile (`--profile paper`: 1M steps × 5 seeds, four algorithms, "
-                        "three MuJoCo tasks and sepsis) would add: the paper's budget (this profile trains 15% of it), "
+                        "three MuJoCo tasks and sepsis) would add: the paper's budget (this profile trains 20% of it), "
                         "CQL, walker2d and halfcheetah, and D4RL's own files wherever they can be downloaded."),
     # A pipeline check in minutes: the quick profile's data, token training.
     "smoke": Profile("smoke", 200, 200, 100, 100, 2, generation_cap=12_000, checkpoint_every=100, mujoco_cql_steps=20),
