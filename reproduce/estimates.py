@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import re
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -25,6 +26,13 @@ def machine() -> str:
 
     device = f"CUDA {torch.cuda.get_device_name(0)}" if torch.cuda.is_available() else f"CPU × {os.cpu_count()} cores"
     return f"{platform.node()} ({device}, {torch.get_num_threads()} torch threads, torch {torch.__version__})"
+
+
+def same_machine(a: str, b: str) -> bool:
+    """Whether two `machine()` strings name one machine. The thread count is left out: it is the reproduce
+    process's, which differs with --threads, while each training run sets its own (one under --jobs)."""
+    without_threads = lambda m: re.sub(r", \d+ torch threads", "", m)  # noqa: E731
+    return without_threads(a) == without_threads(b)
 
 
 def _train_speeds(by_name: dict[str, float]) -> dict[tuple[str, str], float]:
@@ -54,7 +62,7 @@ class Rates:
         if not path.is_file():
             return cls()
         data = json.loads(path.read_text())
-        if data.get("machine") != machine():
+        if not same_machine(data.get("machine", ""), machine()):
             return cls()
         rates = cls(source=data["source"], sac_steps_per_s=data["sac_steps_per_s"], build_s_per_row=data["build_s_per_row"],
                     eval_s_per_episode=data["eval_s_per_episode"])

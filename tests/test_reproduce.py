@@ -191,6 +191,18 @@ def test_estimates_add_up(tmp_path):
     assert estimates.hms(3725) == "1h02m" and estimates.hms(65) == "1m05s"
 
 
+def test_measured_speeds_apply_whatever_the_thread_count_but_not_on_another_machine(tmp_path, monkeypatch):
+    path = tmp_path / "speed.json"
+    measured = estimates.Rates(source="measured on this machine")
+    measured.train_steps_per_s[("mujoco", "iql")] = 33.0
+    monkeypatch.setattr(estimates, "machine", lambda: "vm (CPU × 2 cores, 2 torch threads, torch 2.13.0+cpu)")
+    measured.save(path)
+    monkeypatch.setattr(estimates, "machine", lambda: "vm (CPU × 2 cores, 1 torch threads, torch 2.13.0+cpu)")
+    assert estimates.Rates.load(path).train_steps_per_s[("mujoco", "iql")] == 33.0
+    monkeypatch.setattr(estimates, "machine", lambda: "other (CPU × 2 cores, 1 torch threads, torch 2.13.0+cpu)")
+    assert estimates.Rates.load(path).train_steps_per_s == estimates.Rates().train_steps_per_s
+
+
 class FakeStage:
     """All wall_estimate asks of a stage: its estimate."""
 
