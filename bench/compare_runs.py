@@ -49,8 +49,11 @@ def labelled(spec: str) -> tuple[str, Path]:
 
 
 def setting(run, key: str):
-    """From config.json, which a run writes first: the dataset by its fingerprint, the rest as flagged."""
-    return run.config["dataset"]["fingerprint"] if key == "dataset" else run.config["train"].get(key)
+    """From config.json, which a run writes first: the dataset by its fingerprint, the rest as resolved (a
+    value from a task file is in "settings"; what no setting covers, e.g. the algorithm, as flagged)."""
+    if key == "dataset":
+        return run.config["dataset"]["fingerprint"]
+    return run.config["settings"].get(key, run.config["train"].get(key))
 
 
 def main() -> None:
