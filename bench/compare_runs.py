@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from geo_common.figures import pyplot, save_figure
+from geo_common.figures import pyplot, save_figure, steps_axis
 from reproduce import stats
 from reproduce.report.runs import load_run
 from reproduce.report.tables import csv_text
@@ -117,6 +117,7 @@ def main() -> None:
     algos = "/".join(dict.fromkeys(setting(r, "algo") for r in runs.values()))
     ax.set_title(f"{algos} on {s['dataset']}, {len(s['seeds'])} seeds, {s['steps']:,} steps: {metric} IQM, 95% bootstrap band", fontsize=8)
     ax.set_xlabel("gradient steps")
+    steps_axis(ax)
     ax.set_ylabel("D4RL normalised score" if metric == "score" else metric)
     ax.legend(fontsize=8)
     save_figure(fig, args.out / "curves.png")

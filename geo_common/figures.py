@@ -15,6 +15,14 @@ def pyplot():
     return plt
 
 
+def steps_axis(ax) -> None:
+    """Gradient steps on the x axis as 50k, 1.5M: full numbers (200000) run into each other under the ticks."""
+    from matplotlib.ticker import FuncFormatter
+
+    short = lambda x, _: f"{x / 1e6:g}M" if abs(x) >= 1e6 else f"{x / 1e3:g}k" if abs(x) >= 1e3 else f"{x:g}"  # noqa: E731
+    ax.xaxis.set_major_formatter(FuncFormatter(short))
+
+
 def save_figure(fig, path: str | Path) -> Path:
     """Write `fig` as PNG through a temp file and close it."""
     path = Path(path)

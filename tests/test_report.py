@@ -278,3 +278,13 @@ def test_provenance_is_read_from_the_record_and_from_older_stamps_words(tmp_path
         run = load_run(path)
         assert dataset_short(run) == "hopper-medium-replay-gen (not D4RL: capped local regeneration)"
         assert dataset_source(run) == provenance.describe(record)
+
+
+def test_step_ticks_are_short():
+    from geo_common.figures import pyplot, steps_axis
+
+    fig, ax = pyplot().subplots()
+    steps_axis(ax)
+    short = ax.xaxis.get_major_formatter()
+    assert [short(x, 0) for x in (0, 500, 25_000, 200_000, 1_500_000)] == ["0", "500", "25k", "200k", "1.5M"]
+    pyplot().close(fig)

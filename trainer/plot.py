@@ -58,7 +58,7 @@ def _label(run: Path) -> str:
 def plot_runs(runs: list[str | Path], metric: str = "score", out: str | Path | None = None, phase: str = "eval",
               kind: str = "std") -> Path:
     """Draw every run's mean ± band over seeds per step into one PNG; return its path."""
-    from geo_common.figures import pyplot, save_figure
+    from geo_common.figures import pyplot, save_figure, steps_axis
 
     if kind not in BANDS:
         raise UserError(f"--band {kind!r}: expected one of {', '.join(BANDS)}")
@@ -75,6 +75,7 @@ def plot_runs(runs: list[str | Path], metric: str = "score", out: str | Path | N
             ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.2, linewidth=0)
     what = {"std": "mean ± std over seeds", "minmax": "mean, min–max over seeds", "none": "mean over seeds"}[kind]
     ax.set(xlabel="step", ylabel=metric, title=f"{metric} ({phase}): {what}")
+    steps_axis(ax)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     return save_figure(fig, target)

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import numpy as np
 
-from geo_common.figures import pyplot, save_figure
+from geo_common.figures import pyplot, save_figure, steps_axis
 from geo_data.table import PenaltyTable
 from reproduce import stats
 from reproduce.plan import ALGOS
@@ -52,6 +52,7 @@ def fig_learning_curves(runs: dict[tuple[str, str], Run], path: Path) -> Path | 
                 _band(ax, *curve, algo)
                 stamp = f"{dataset_short(run)}\n{budget_of(run)}"
         _label(ax, f"{task}\n{stamp}", "gradient steps", "D4RL normalised score (IQM, 95% CI band)")
+        steps_axis(ax)
     return save_figure(fig, path)
 
 
@@ -93,6 +94,7 @@ def fig_delta_q(runs: dict[tuple[str, str], Run], path: Path) -> Path | None:
     ax.axhline(0.0, color="grey", lw=0.8)
     _label(ax, f"Q-improvement ΔQ on {dataset_short(curves[0][1])}\n{budget_of(curves[0][1])}", "gradient steps",
            "ΔQ (held-out patients)")
+    steps_axis(ax)
     return save_figure(fig, path)
 
 
