@@ -58,7 +58,8 @@ def build_report(runs: Iterable[Run], tables: Iterable[Path], out: Path, *, pape
         "table3": ("Table 3: safety (sepsis)", sepsis_table("Table 3", TABLE3_METRICS, by_key, t3_paper, t3_units)),
         "survival": ("True survival in the ICU-Sepsis MDP (beyond the paper)", survival_table(by_key)),
         "compute": ("Compute: wall time and steps/s on this machine", compute_table(by_key)),
-        "penalties": ("Penalty statistics per dataset (geo-build)", penalties_table(penalty_tables)),
+        "penalties": ("Penalty statistics per dataset (geo-build: P at the table's own λ_base; Geo-IQL trains on "
+                      "P · λ/λ_table, λ as its config.json's table.lambda_base_used)", penalties_table(penalty_tables)),
         "verdicts": ("Verdicts on the paper's claims", verdicts_table(verdicts(by_key))),
     }
     for name, (_, table) in sections.items():
