@@ -57,7 +57,7 @@ PROFILES = {
                      mujoco_cql_steps=100),
     # The largest hopper test one 2-core CPU machine finishes in a 2.5-hour window (docs/results/):
     # BC, IQL and Geo-IQL × 5 seeds on the full regeneration (or D4RL's file), bf16, two runs at once
-    # (--jobs 2). Sized from the 50k runs' own speeds (docs/results/hopper-50k-2026-12-15): ≈ 2 h 15 min.
+    # (--jobs 2). Sized from the 50k runs' speeds to ≈ 2 h 15 min; it ran in 1 h 57 min (docs/results/cpu-2026-12-15).
     "cpu": Profile("cpu", 200_000, 200_000, 10_000, 10_000, 10, checkpoint_every=10_000, precision="bf16",
                    families=("hopper",), algos=("bc", "iql", "geo-iql"),
                    note="What a GPU run of the paper profile (`--profile paper`: 1M steps × 5 seeds, four algorithms, "
