@@ -10,17 +10,13 @@ from geo_data.sepsis import N_LIVE, SURVIVAL, load_mdp, sample_icu_sepsis
 from trainer import sepsis_eval as se
 from trainer.replay import state_normalisation
 from test_sepsis_eval import ConstantPolicy
+from test_sepsis_eval import toy_mdp as toy_mdp_with_s_inf
 
 
 def toy_mdp():
-    """Live states 0, 1; death 2, survival 3 (terminal). Actions 0, 1, 2. Reward 1 on entering survival."""
-    tx = np.zeros((4, 3, 4))
-    tx[0, 0, [1, 3]] = 0.5  # s0, a0: to s1 or survive
-    tx[0, 1, 2] = 1.0  # s0, a1: die
-    tx[0, 2, 0] = 1.0  # s0, a2: stay in s0
-    tx[1, 0, [2, 0]] = 0.5  # s1, a0: die or back to s0
-    tx[1, 1, [3, 2]] = [0.4, 0.6]  # s1, a1: survive w.p. 0.4
-    tx[1, 2, 1] = 1.0  # s1, a2: stay in s1
+    """test_sepsis_eval's chain without its absorbing s_inf: live states 0, 1; death 2, survival 3 (terminal,
+    no successor). Actions 0, 1, 2. Reward 1 on entering survival."""
+    tx = toy_mdp_with_s_inf()[0][:4, :, :4]
     reward = tx[:, :, 3].copy()  # expected reward of (s, a): the probability of entering survival
     return tx, reward
 
