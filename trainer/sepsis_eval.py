@@ -90,14 +90,14 @@ def policy_q_values(P: np.ndarray, R: np.ndarray, policy: np.ndarray, discount: 
 
     States n_live.. are terminal (absorbing, value 0: a stay's reward is the one of its last transition):
         Q^π(s, a) = R(s, a) + γ Σ_{s' live} P(s'|s, a) V^π(s'),   V^π(s) = Σ_a π(a|s) Q^π(s, a) on live s,
-    solved exactly: V^π = (I − γ P_π)⁻¹ R_π on the live states, P_π[s, s'] = Σ_a π(a|s) P(s'|s, a),
+    solved exactly: V^π = (I − γ P_π)⁻¹ R_π on the live states, P_π = transition_matrix(P, π) there,
     R_π(s) = Σ_a π(a|s) R(s, a); then Q^π = R + γ P[:, :, live] V^π. γ < 1 (or a policy under which every
     live state reaches a terminal one) makes I − γ P_π non-singular. This is the fixed point fitted-Q
     evaluation converges to on the empirical MDP (tabular FQE: exact regression onto each pair's mean target).
     """
     n_live = policy.shape[0]
     P, R, policy = (np.asarray(x, dtype=np.float64) for x in (P, R, policy))
-    P_pi = np.einsum("sa,sat->st", policy, P[:n_live, :, :n_live])
+    P_pi = transition_matrix(P, policy)[:, :n_live]
     R_pi = (policy * R[:n_live]).sum(axis=1)
     v = np.linalg.solve(np.eye(n_live) - discount * P_pi, R_pi)
     return R + discount * P[:, :, :n_live] @ v
