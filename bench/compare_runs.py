@@ -76,8 +76,8 @@ def main() -> None:
     evals = {label: r.curve(metric) for label, r in runs.items()}  # each metrics.csv read twice: eval, train
     q_means = {label: r.curve("q_mean", phase="train") for label, r in runs.items()}
     step = args.step or min(int(steps[-1]) for steps, _ in evals.values())
-    s = runs[baseline].config["train"]
-    print(f"{s['dataset']}, {len(s['seeds'])} seeds, at step {step:,} of a {s['steps']:,}-step schedule; baseline {baseline}")
+    dataset, seeds, budget = runs[baseline].config["train"]["dataset"], setting(runs[baseline], "seeds"), setting(runs[baseline], "steps")
+    print(f"{dataset}, {len(seeds)} seeds, at step {step:,} of a {budget:,}-step schedule; baseline {baseline}")
     for label, run in runs.items():
         print(f"  {label}: {run.path} ({', '.join(f'{k} {setting(run, k)}' for k in DIFFERING)})")
     quantities = {
@@ -115,7 +115,7 @@ def main() -> None:
         ax.plot(steps, iqm, color=color, label=label, marker="o", markersize=3)
         ax.fill_between(steps, low, high, color=color, alpha=0.2)
     algos = "/".join(dict.fromkeys(setting(r, "algo") for r in runs.values()))
-    ax.set_title(f"{algos} on {s['dataset']}, {len(s['seeds'])} seeds, {s['steps']:,} steps: {metric} IQM, 95% bootstrap band", fontsize=8)
+    ax.set_title(f"{algos} on {dataset}, {len(seeds)} seeds, {budget:,} steps: {metric} IQM, 95% bootstrap band", fontsize=8)
     ax.set_xlabel("gradient steps")
     steps_axis(ax)
     ax.set_ylabel("D4RL normalised score" if metric == "score" else metric)
