@@ -34,6 +34,7 @@ import faiss
 import numpy as np
 
 from geo_common.atomic import atomic_path, check_writable
+from geo_common.digest import file_sha256
 from geo_common.errors import UserError
 from geo_common.versions import versions
 from geo_data.registry import known, load_dataset
@@ -41,7 +42,6 @@ from geo_data.table import write_table
 from geo_data.transitions import STATE_STD_EPS, Transitions
 from penalty_builder import knn
 from penalty_builder import penalty as pm
-from penalty_builder.scoring import file_sha256
 
 DEFAULT_K = 10
 DEFAULT_ALPHA = 0.3

@@ -13,26 +13,18 @@ then scores a huge U, which is what it is relative to data with no spread at all
 """
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 
 import faiss
 import numpy as np
 
+from geo_common.digest import file_sha256
 from geo_common.errors import UserError
 from geo_data.table import read_meta
 from geo_data.transitions import encode_actions
 from penalty_builder import knn
 from penalty_builder import penalty as pm
-
-
-def file_sha256(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def find_index(table_path: Path, params: dict) -> Path:

@@ -391,7 +391,7 @@ def _two_tables(tmp_path):
 
 
 def test_the_index_checksum_is_recorded_and_a_wrong_index_refused(tmp_path):
-    from penalty_builder.scoring import file_sha256
+    from geo_common.digest import file_sha256
 
     a, b = _two_tables(tmp_path)
     params = read_table(a).meta["params"]

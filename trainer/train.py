@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import hashlib
 import signal
 import sys
 import threading
@@ -32,6 +31,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from geo_common.digest import file_sha256
 from geo_common.errors import UserError
 from geo_common.threads import oversubscription, torch_threads
 from geo_common.versions import versions
@@ -60,14 +60,6 @@ def new_run_dir(dataset: str, algo: str, name: str | None) -> Path:
     return path
 
 
-def _file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def run_config(setup: Setup, obs_mean: np.ndarray, obs_std: np.ndarray) -> dict:
     t, table = setup.transitions, setup.table
     in_memory = isinstance(setup.cfg.dataset, Transitions)
@@ -93,7 +85,7 @@ def run_config(setup: Setup, obs_mean: np.ndarray, obs_std: np.ndarray) -> dict:
             "std_eps": STATE_STD_EPS, "fitted_on": "all rows" if t.training_rows() is None else "split 0",
         },  # fmt: skip
         "table": None if table is None else {
-            "path": str(table.path), "sha256": _file_sha256(table.path), "dataset_fingerprint": table.meta["dataset_fingerprint"],
+            "path": str(table.path), "sha256": file_sha256(table.path), "dataset_fingerprint": table.meta["dataset_fingerprint"],
             "lambda_base_table": table.lambda_base,
             "lambda_base_used": setup.settings["lambda_base"] if setup.settings["lambda_base"] is not None else table.lambda_base,
             "penalty_used": setup.penalty is not None, "params": table.meta["params"], "stats": table.meta["stats"],
