@@ -78,8 +78,13 @@ def fetch(name: str, timeout: float, stall_timeout: float, progress: bool) -> No
 @main.command("generate")
 @click.argument("task")
 @click.option("--seed", type=int, default=0, help="Seed of SAC, the env and the replay sampling.")
-@click.option("--max-steps", type=int, default=gen.DEFAULT_MAX_STEPS, help="Stop after this many env steps even if the target is not reached.")
-@click.option("--target-score", type=float, help="Stop at the first evaluation whose mean D4RL-normalised score reaches this "
+@click.option("--rule", type=click.Choice(tuple(gen.RULES)), default="medium", help="Where SAC stops: medium, at the first "
+              "evaluation reaching --target-score (D4RL's stated protocol; registers as TASK-gen); d4rl-size, after D4RL's "
+              f"number of transitions ({', '.join(f'{k} {v:,}' for k, v in gen.D4RL_SIZES.items())}) whatever the score "
+              "(registers as TASK-d4rlsize-gen).")
+@click.option("--max-steps", type=int, help=f"Stop after this many env steps even if the rule's stop is not reached (default: "
+              f"{gen.DEFAULT_MAX_STEPS:,}; d4rl-size: D4RL's size). A rerun with a larger cap continues.")
+@click.option("--target-score", type=float, help="medium: stop at the first evaluation whose mean D4RL-normalised score reaches this "
               f"(default: the medium level, {', '.join(f'{k} {v}' for k, v in gen.MEDIUM_SCORE.items())}).")
 @click.option("--eval-every", type=int, default=5000, help="Evaluate the deterministic policy every N env steps.")
 @click.option("--eval-episodes", type=int, default=5, help="Episodes per evaluation.")
@@ -95,8 +100,8 @@ def generate_(task: str, checkpoint_every: float, **options) -> None:
     """Regenerate D4RL's TASK (hopper-medium-replay, walker2d-medium-replay, halfcheetah-medium-replay) locally:
     SAC from scratch on the Gymnasium MuJoCo v5 env, every step recorded, D4RL's HDF5 layout.
 
-    The file registers as TASK-gen: a faithful regeneration, not D4RL's own file.
-    Rerunning the same command continues a killed run.
+    The file registers as TASK-gen (--rule d4rl-size: TASK-d4rlsize-gen): a faithful regeneration, not D4RL's own
+    file. Rerunning the same command continues a killed run.
     """
     try:
         path = gen.generate(task, checkpoint_every_s=checkpoint_every, **options)
@@ -106,17 +111,65 @@ def generate_(task: str, checkpoint_every: float, **options) -> None:
     _print_summary(path)
 
 
+@main.command()
+@click.argument("datasets", nargs=-1, required=True)
+@click.option("--steps", help="Comma-separated prefix lengths: also the shape of each dataset's first N steps "
+              "(the buffer a generator stopped at N would have recorded).")
+@click.option("--no-d4rl", is_flag=True, help="Leave out the rows of D4RL's known facts.")
+@cli_errors
+def shape(datasets: tuple[str, ...], steps: str | None, no_d4rl: bool) -> None:
+    """A markdown table of each DATASET's shape (transitions, episodes, time-limit ends, episode return mean /
+    median / p90 / max, best normalised episode) beside D4RL's medium-replay facts for its task."""
+    from geo_data.registry import load_dataset
+    from geo_data.scores import task_family
+    from geo_data.shape import D4RL, markdown, shape as shape_of
+
+    try:
+        prefixes = [int(n) for n in steps.split(",")] if steps else []
+    except ValueError:
+        raise UserError(f"--steps {steps!r}: expected comma-separated step counts, e.g. 150000,250000") from None
+    if any(n < 1 for n in prefixes):
+        raise UserError(f"--steps {steps!r}: step counts must be positive")
+    rows, families = [], []
+    for name in datasets:
+        data = load_dataset(name)
+        rows += [shape_of(data)] + [shape_of(data, n) for n in prefixes if n < len(data)]
+        family = task_family(data.name) or task_family(data.env_id)
+        if family in D4RL and family not in families:
+            families.append(family)
+    click.echo(markdown(rows + ([] if no_d4rl else [D4RL[f] for f in families])))
+
+
+@main.command()
+@click.argument("dataset")
+@click.option("--made-by", required=True, help="The command that made the file, for its manifest entry "
+              "(e.g. 'geo-data generate hopper-medium-replay --rule d4rl-size').")
+@cli_errors
+def publish(dataset: str, made_by: str) -> None:
+    """Put a regenerated DATASET (a name or a path) in the committed form: compressed, without the simulator
+    states infos/qpos and infos/qvel, its sha256 in the store's manifest.json, checked on every load."""
+    from geo_data.manifest import publish as publish_file
+    from geo_data.registry import known
+
+    info = known().get(dataset)
+    path = info.locate() if info is not None else None
+    record = publish_file(path or dataset, made_by)
+    click.echo(f"{record['name']}: {record['transitions']:,} transitions, {_size(record['bytes'])}, sha256 {record['sha256']}")
+
+
 def _print_summary(path) -> None:
     import h5py
 
     with h5py.File(path, "r") as f:
         meta = {key: f["metadata"][key][()] for key in ("steps", "stop_score", "reached_target", "target_score", "wall_time_s")}
+        complete = bool(f["metadata"]["complete"][()]) if "complete" in f["metadata"] else bool(meta["reached_target"])
         episodes = int(np.sum(f["terminals"][:] | f["timeouts"][:]))
-    click.echo(
-        f"{path}: {meta['steps']} transitions, {episodes} episodes, stopping score {meta['stop_score']:.1f} "
-        f"(target {meta['target_score']:g}, {'reached' if meta['reached_target'] else 'NOT reached'}), "
-        f"wall time {meta['wall_time_s'] / 60:.1f} min"
-    )
+    if np.isinf(meta["target_score"]):  # the d4rl-size rule
+        stop = f"D4RL's size {'reached' if complete else 'NOT reached (capped by --max-steps)'}"
+    else:
+        stop = f"target {meta['target_score']:g}, {'reached' if meta['reached_target'] else 'NOT reached'}"
+    click.echo(f"{path}: {meta['steps']} transitions, {episodes} episodes, stopping score {meta['stop_score']:.1f} "
+               f"({stop}), wall time {meta['wall_time_s'] / 60:.1f} min")
 
 
 @main.command()
@@ -153,7 +206,8 @@ def info(dataset: str, plot: str | None) -> None:
         scores = normalized_score(family, returns)
         click.echo("normalised      min/25/50/75/max: " + " / ".join(f"{v:.1f}" for v in np.percentile(scores, qs))
                    + f"  mean {scores.mean():.1f}")
-    for key in ("generated_locally", "algorithm", "env_id", "seed", "stop_score", "reached_target", "steps", "wall_time_s", "note"):
+    for key in ("generated_locally", "algorithm", "env_id", "seed", "rule", "stop_score", "reached_target", "complete", "steps",
+                "wall_time_s", "generated_on", "note"):
         if key in data.metadata:
             click.echo(f"{key}: {_text(data.metadata[key])}")
     if plot:

@@ -282,8 +282,12 @@ def _read_arrays(f: h5py.File, path: Path) -> dict[str, np.ndarray]:
 
 
 def load_hdf5(path: str | Path, name: str | None = None) -> Transitions:
-    """A D4RL-layout HDF5 file (D4RL's own, or one written by the local regenerator) as Transitions."""
+    """A D4RL-layout HDF5 file (D4RL's own, or one written by the local regenerator) as Transitions; a file the
+    store's manifest lists must be the one it records (geo_data.manifest.verify)."""
+    from geo_data.manifest import verify
+
     path = Path(path).expanduser()
+    verify(path)
     with _open(path) as f:
         arrays = _read_arrays(f, path)
         metadata = _read_metadata(f)

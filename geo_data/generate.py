@@ -14,6 +14,7 @@ step sequence an uninterrupted one would.
 from __future__ import annotations
 
 import json
+import math
 import os
 import pickle
 import random
@@ -27,27 +28,37 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from geo_common import cpu
 from geo_common.atomic import atomic_path
 from geo_common.errors import UserError
 from geo_common.threads import torch_threads
 from geo_common.versions import versions
 from geo_data.registry import DatasetInfo, store_dir
 from geo_data.scores import GYMNASIUM_ENV, normalized_score
+from geo_data.shape import D4RL
 
 # Task → the D4RL-normalised score that counts as "medium": the mean normalised return of D4RL's
 # medium-v2 dataset for that task.
 MEDIUM_SCORE = {"hopper": 44.3, "walker2d": 62.1, "halfcheetah": 40.7}
+D4RL_SIZES = {family: known.transitions for family, known in D4RL.items()}  # D4RL's medium-replay-v2 files
 TASKS = tuple(f"{family}-medium-replay" for family in MEDIUM_SCORE)
-SUFFIX = "-gen"
+# Where SAC stops, and the name each rule's file registers under (never D4RL's):
+#   medium     at the first evaluation reaching the medium score (D4RL's stated protocol) → <task>-gen
+#   d4rl-size  after D4RL's number of environment steps, whatever the score (its buffer's size) → <task>-d4rlsize-gen
+RULES = {"medium": "-gen", "d4rl-size": "-d4rlsize-gen"}
+SUFFIX = RULES["medium"]
 DEFAULT_MAX_STEPS = 1_000_000
 # Evaluation episodes start from fixed seeds (the same start states at every evaluation), drawn
 # from the env's own RNG so that evaluating never disturbs the training run's random streams.
 EVAL_SEED_OFFSET = 1_000_000
-NOTE = (
-    "Generated locally by geo-data (SAC from scratch on Gymnasium MuJoCo v5, every environment step recorded, "
-    "stopped at the first evaluation reaching D4RL's medium level). It follows D4RL's medium-replay protocol "
-    "but is NOT D4RL's released file."
-)
+NOTES = {
+    "medium": "Generated locally by geo-data (SAC from scratch on Gymnasium MuJoCo v5, every environment step recorded, "
+              "stopped at the first evaluation reaching D4RL's medium level). It follows D4RL's medium-replay protocol "
+              "but is NOT D4RL's released file.",
+    "d4rl-size": "Generated locally by geo-data (SAC from scratch on Gymnasium MuJoCo v5, every environment step recorded, "
+                 "for D4RL's number of transitions, whatever the score). It has the size of D4RL's medium-replay file "
+                 "but is NOT D4RL's released file.",
+}
 
 
 @dataclass(frozen=True)
@@ -75,12 +86,17 @@ class Settings:
     max_episode_steps: int = 1000  # D4RL's; tests shorten it to see time-limit ends
 
 
-def dataset_name(task: str) -> str:
-    return resolve_task(task) + SUFFIX
+def dataset_name(task: str, rule: str = "medium") -> str:
+    return resolve_task(task) + RULES[rule]
 
 
-def default_path(task: str) -> Path:
-    return store_dir() / f"{dataset_name(task)}.hdf5"
+def default_path(task: str, rule: str = "medium") -> Path:
+    return store_dir() / f"{dataset_name(task, rule)}.hdf5"
+
+
+def rule_of(settings: dict) -> str:
+    """A file's or checkpoint's rule, from its settings: d4rl-size runs with no target score."""
+    return "d4rl-size" if math.isinf(settings["target_score"]) else "medium"
 
 
 def checkpoint_dir(out: Path) -> Path:
@@ -88,8 +104,10 @@ def checkpoint_dir(out: Path) -> Path:
 
 
 def resolve_task(task: str) -> str:
-    """'hopper', 'hopper-medium-replay' or 'hopper-medium-replay-gen' → 'hopper-medium-replay'."""
-    name = task.lower().removesuffix(SUFFIX)
+    """'hopper', 'hopper-medium-replay' or 'hopper-medium-replay-gen' (any rule's name) → 'hopper-medium-replay'."""
+    name = task.lower()
+    for suffix in sorted(RULES.values(), key=len, reverse=True):
+        name = name.removesuffix(suffix)
     if name in MEDIUM_SCORE:
         name += "-medium-replay"
     if name not in TASKS:
@@ -100,34 +118,37 @@ def resolve_task(task: str) -> str:
 def datasets() -> list[DatasetInfo]:
     infos = []
     for task in TASKS:
-        family = task.split("-")[0]
+        for rule in RULES:
+            family = task.split("-")[0]
 
-        def locate(task=task) -> Path | None:
-            path = default_path(task)
-            return path if path.is_file() else None
+            def locate(task=task, rule=rule) -> Path | None:
+                path = default_path(task, rule)
+                return path if path.is_file() else None
 
-        def load(task=task):
-            path = locate(task)
-            if path is None:
-                raise UserError(
-                    f"{dataset_name(task)} is not in the local store ({default_path(task)}); "
-                    f"create it with `geo-data generate {task}`"
+            def load(task=task, rule=rule):
+                path = locate(task, rule)
+                if path is None:
+                    flag = "" if rule == "medium" else f" --rule {rule}"
+                    raise UserError(
+                        f"{dataset_name(task, rule)} is not in the local store ({default_path(task, rule)}); "
+                        f"create it with `geo-data generate {task}{flag}`"
+                    )
+                from geo_data.d4rl import load_hdf5
+
+                return load_hdf5(path)
+
+            size = "stopped at the medium score" if rule == "medium" else f"D4RL's size, {D4RL_SIZES[family]:,} steps"
+            infos.append(
+                DatasetInfo(
+                    name=dataset_name(task, rule),
+                    source="generated",
+                    load=load,
+                    env_id=GYMNASIUM_ENV[family],
+                    description=f"local regeneration of D4RL {task} (SAC on {GYMNASIUM_ENV[family]}, {size}; not D4RL's file)",
+                    locate=locate,
+                    generatable=True,
                 )
-            from geo_data.d4rl import load_hdf5
-
-            return load_hdf5(path)
-
-        infos.append(
-            DatasetInfo(
-                name=task + SUFFIX,
-                source="generated",
-                load=load,
-                env_id=GYMNASIUM_ENV[family],
-                description=f"local regeneration of D4RL {task} (SAC on {GYMNASIUM_ENV[family]}; not D4RL's file)",
-                locate=locate,
-                generatable=True,
             )
-        )
     return infos
 
 
@@ -301,6 +322,79 @@ def _save_checkpoint(ckpt: Path, model, env, recorder: _Recorder, progress_state
     os.replace(new, ckpt)
 
 
+REPLAY_FIELDS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
+
+
+def _rebuilt_replay(arrays: dict[str, np.ndarray], env_id: str) -> dict[str, np.ndarray]:
+    """SB3's replay arrays (one env, every step kept) as far as the record gives them back: observations in the
+    env's own float64, from the recorded MuJoCo states; next observations the next row's inside an episode;
+    actions in SB3's [-1, 1] scale; dones = terminals or time limits. What differs (an episode's true last next
+    observation, float rounding) is the checkpoint's patch."""
+    import gymnasium as gym
+
+    env = gym.make(env_id)
+    raw = env.unwrapped
+    n = len(arrays["rewards"])
+    obs = np.empty((n, *env.observation_space.shape), env.observation_space.dtype)
+    for i in range(n):
+        raw.set_state(arrays["infos/qpos"][i], arrays["infos/qvel"][i])
+        obs[i] = raw._get_obs()
+    next_obs = np.concatenate([obs[1:], obs[-1:]])
+    actions = (2.0 * ((arrays["actions"] - env.action_space.low) / (env.action_space.high - env.action_space.low)) - 1.0)
+    env.close()
+    return {"observations": obs, "next_observations": next_obs, "actions": actions.astype(np.float32),  # SB3's scale_action
+            "rewards": arrays["rewards"], "dones": arrays["terminals"] | arrays["timeouts"], "timeouts": arrays["timeouts"]}
+
+
+def _fill_replay(buffer, arrays: dict[str, np.ndarray], env_id: str, patch: Path) -> None:
+    """Refill SB3's buffer from a compact checkpoint: the rebuilt arrays with the patch's rows put back."""
+    n = len(arrays["rewards"])
+    if n > buffer.buffer_size:
+        raise UserError(f"a compact checkpoint of {n:,} steps needs a replay buffer of at least that size")
+    rebuilt = _rebuilt_replay(arrays, env_id)
+    with np.load(patch) as fixes:
+        for key in REPLAY_FIELDS:
+            target = getattr(buffer, key)[:n, 0]
+            target[:] = rebuilt[key].reshape(target.shape)
+            target[fixes[f"{key}_rows"]] = fixes[f"{key}_values"]
+    buffer.pos, buffer.full = n % buffer.buffer_size, n == buffer.buffer_size
+
+
+def compact_checkpoint(ckpt: Path) -> Path:
+    """Rewrite a generation checkpoint without SB3's pickled replay buffer (its 1M preallocated rows), which is
+    the recorded steps over again: the record compressed, plus a patch of the buffer rows the record does not
+    give back bit for bit. Small enough to commit, so a generation can continue on another machine. Checked:
+    the buffer rebuilt from the compact files equals the pickled one exactly, else nothing is changed."""
+    from stable_baselines3.common.save_util import load_from_pkl
+
+    found = _find_checkpoint(ckpt)
+    if found is None or not (found / "replay.pkl").is_file():
+        raise UserError(f"{ckpt}: no generation checkpoint with a replay buffer to compact")
+    buffer = load_from_pkl(found / "replay.pkl")
+    with np.load(found / "record.npz") as record:
+        arrays = {key: record[key] for key in record.files}
+    with open(found / "state.pkl", "rb") as fh:
+        env_id = pickle.load(fh)["settings"]["env_id"]
+    n = len(arrays["rewards"])
+    if buffer.full or buffer.pos != n or buffer.n_envs != 1:
+        raise UserError(f"{found}: its replay buffer does not hold exactly the {n:,} recorded steps; not compacted")
+    rebuilt, patch = _rebuilt_replay(arrays, env_id), {}
+    for key in REPLAY_FIELDS:
+        stored = getattr(buffer, key)[:n, 0]
+        candidate = rebuilt[key].astype(stored.dtype).reshape(stored.shape)
+        rows = np.flatnonzero((candidate != stored).reshape(n, -1).any(axis=1))
+        patch[f"{key}_rows"], patch[f"{key}_values"] = rows, stored[rows]
+    limit = {"rewards": 0, "dones": 0, "timeouts": 0}  # these are the record itself: any difference is another run
+    if any(len(patch[f"{key}_rows"]) > most for key, most in limit.items()):
+        bad = next(key for key, most in limit.items() if len(patch[f"{key}_rows"]) > most)
+        raise UserError(f"{found}: the replay buffer's {bad} are not the recorded steps; not compacted")
+    np.savez_compressed(found / "replay_patch.npz", **patch)
+    np.savez_compressed(found / "record.new.npz", **arrays)
+    os.replace(found / "record.new.npz", found / "record.npz")
+    (found / "replay.pkl").unlink()
+    return found
+
+
 def _find_checkpoint(ckpt: Path) -> Path | None:
     """The complete checkpoint, if any (a crash during the swap leaves only the `.new` one)."""
     for candidate in (ckpt, ckpt.with_name(ckpt.name + ".new")):
@@ -349,10 +443,12 @@ def generate(
     threads: int = 1,
     checkpoint_every_s: float = 300.0,
     max_episode_steps: int = 1000,
+    rule: str = "medium",
 ) -> Path:
-    """Run SAC on the task's env, recording every step, until the first evaluation whose mean normalised
-    score reaches `target_score` (default: the task's medium level) or `max_steps`; write the D4RL-layout
-    file atomically and return its path.
+    """Run SAC on the task's env, recording every step, until the rule's stop or `max_steps`; write the
+    D4RL-layout file atomically and return its path. Rule "medium": the first evaluation whose mean normalised
+    score reaches `target_score` (default: the task's medium level); "d4rl-size": D4RL's number of transitions
+    (no target: `target_score` is infinite, and `max_steps` at most that size).
 
     With `resume`, a checkpoint beside `out` (from a killed run, or a run stopped by `max_steps`)
     is continued; a finished file is returned as it is. A run stopped by `max_steps` keeps its
@@ -360,6 +456,15 @@ def generate(
     """
     task = resolve_task(task)
     family = task.split("-")[0]
+    if rule not in RULES:
+        raise UserError(f"--rule {rule!r}: expected one of {', '.join(RULES)}")
+    if rule == "d4rl-size":
+        if target_score is not None and not math.isinf(target_score):
+            raise UserError("--rule d4rl-size records D4RL's number of steps whatever the score: it takes no --target-score")
+        target_score = math.inf
+        if max_steps is not None and max_steps > D4RL_SIZES[family]:
+            raise UserError(f"--rule d4rl-size stops at D4RL's {D4RL_SIZES[family]:,} steps; --max-steps {max_steps:,} is more")
+        max_steps = D4RL_SIZES[family] if max_steps is None else max_steps
     max_steps = DEFAULT_MAX_STEPS if max_steps is None else int(max_steps)
     if max_steps < 1 or eval_every < 1 or eval_episodes < 1 or threads < 1:
         raise UserError("--max-steps, --eval-every, --eval-episodes and --threads must be positive")
@@ -374,7 +479,7 @@ def generate(
         buffer_size=int(buffer_size),
         max_episode_steps=int(max_episode_steps),
     )
-    out = Path(out).expanduser() if out is not None else default_path(task)
+    out = Path(out).expanduser() if out is not None else default_path(task, rule_of(asdict(settings)))
     ckpt = checkpoint_dir(out)
     found = _find_checkpoint(ckpt) if resume else None
     if resume and found is None and out.is_file():
@@ -408,6 +513,7 @@ def _run(settings: Settings, out: Path, found: Path | None, max_steps: int, prog
 
     curve: list[dict] = []  # one row per evaluation
     wall_before = 0.0  # wall time of earlier sessions of this run
+    machines: list[str] = []  # the CPU of each session (SAC's floats differ across CPU kinds)
     if found is not None:
         with open(found / "state.pkl", "rb") as fh:
             state = pickle.load(fh)
@@ -421,12 +527,16 @@ def _run(settings: Settings, out: Path, found: Path | None, max_steps: int, prog
             raise UserError(f"the checkpoint in {found} is already at step {state['steps']} > --max-steps {max_steps}")
         env.reset(seed=settings.seed)  # gymnasium requires a reset before the restored state replaces it
         model = RecordingSAC.load(found / "model.zip", env=vec_env, device="cpu", force_reset=False)
-        model.load_replay_buffer(found / "replay.pkl")
+        if (found / "replay.pkl").is_file():
+            model.load_replay_buffer(found / "replay.pkl")
         _set_env_state(env, state["env"])
         _set_rng_states(model, state["rng"])
         with np.load(found / "record.npz") as record:
             recorder.restore({key: record[key] for key in record.files}, state["recorder"])
+        if not (found / "replay.pkl").is_file():  # a compact checkpoint (compact_checkpoint): the buffer is the record
+            _fill_replay(model.replay_buffer, recorder.filled(), settings.env_id, found / "replay_patch.npz")
         curve, wall_before = state["curve"], state["wall_time_s"]
+        machines = state.get("machines", [])
     else:
         model = RecordingSAC(
             "MlpPolicy",
@@ -446,6 +556,8 @@ def _run(settings: Settings, out: Path, found: Path | None, max_steps: int, prog
             verbose=0,
         )
     model.recorder = recorder
+    if cpu.describe() not in machines[-1:]:
+        machines.append(cpu.describe())
 
     bar = None
     if progress:
@@ -458,9 +570,10 @@ def _run(settings: Settings, out: Path, found: Path | None, max_steps: int, prog
 
     started = time.monotonic()
     last_checkpoint = started
-    reached = False  # a checkpoint is never taken once the target is reached
+    sized = rule_of(asdict(settings)) == "d4rl-size"
+    finished = False  # the rule's stop: a checkpoint is never taken once it is reached
     try:
-        while model.num_timesteps < max_steps and not reached:
+        while model.num_timesteps < max_steps and not finished:
             steps = model.num_timesteps
             chunk = min(settings.eval_every - steps % settings.eval_every, max_steps - steps)
             # learn() in chunks continues the same step/update sequence as one long call would.
@@ -470,27 +583,28 @@ def _run(settings: Settings, out: Path, found: Path | None, max_steps: int, prog
                 returns = _evaluate(model, eval_env, settings.eval_episodes, settings.seed)
                 score = float(normalized_score(family, returns.mean()))
                 curve.append({"steps": steps, "return": float(returns.mean()), "score": score, "episodes": recorder.episodes})
-                reached = score >= settings.target_score
+                finished = score >= settings.target_score or (sized and steps >= D4RL_SIZES[family])
             if bar is not None:
                 recent = np.mean(recorder.recent_returns) if recorder.recent_returns else float("nan")
                 bar.set_postfix(ret=f"{recent:.0f}", score=f"{curve[-1]['score']:.1f}" if curve else "-", target=settings.target_score)
             now = time.monotonic()
-            if not reached and (now - last_checkpoint >= checkpoint_every_s or steps == max_steps):
+            if not finished and (now - last_checkpoint >= checkpoint_every_s or steps == max_steps):
                 wall = wall_before + now - started
-                _save_checkpoint(ckpt, model, env, recorder, {"curve": curve, "wall_time_s": wall}, settings)
+                _save_checkpoint(ckpt, model, env, recorder, {"curve": curve, "wall_time_s": wall, "machines": machines}, settings)
                 last_checkpoint = now
     finally:
         if bar is not None:
             bar.close()
 
     wall = wall_before + time.monotonic() - started
-    _write_hdf5(out, recorder.filled(), settings, curve, reached, wall, threads)
-    if reached:  # finished for good: the checkpoint (model + replay buffer) is no longer needed
+    _write_hdf5(out, recorder.filled(), settings, curve, finished, wall, threads, machines)
+    if finished:  # for good: the checkpoint (model + replay buffer) is no longer needed
         shutil.rmtree(ckpt, ignore_errors=True)
     return out
 
 
-def _write_hdf5(out: Path, arrays: dict[str, np.ndarray], settings: Settings, curve: list[dict], reached: bool, wall: float, threads: int) -> None:
+def _write_hdf5(out: Path, arrays: dict[str, np.ndarray], settings: Settings, curve: list[dict], finished: bool, wall: float, threads: int,
+                machines: list[str]) -> None:
     arrays = dict(arrays)
     n = len(arrays["rewards"])
     # The run stops mid-episode; mark its last step a time-limit end so every episode is delimited.
@@ -506,12 +620,15 @@ def _write_hdf5(out: Path, arrays: dict[str, np.ndarray], settings: Settings, cu
                     "torch_version": "torch", "numpy_version": "numpy"}, python=False),
         "seed": settings.seed,
         "target_score": settings.target_score,
-        "reached_target": reached,
+        "rule": rule_of(asdict(settings)),
+        "complete": finished,  # the rule's stop reached (not cut short by --max-steps)
+        "reached_target": final["score"] >= settings.target_score,
         "stop_score": final["score"],
         "stop_return": final["return"],
         "steps": n,
         "wall_time_s": wall,
         "torch_threads": threads,
+        "generated_on": "; then ".join(machines),  # one CPU, or the CPUs of each resumed session in turn
         "generator_settings": json.dumps(asdict(settings)),
         "learning_curve_steps": np.array([row["steps"] for row in curve], np.int64),
         "learning_curve_scores": np.array([row["score"] for row in curve], np.float64),
@@ -519,7 +636,7 @@ def _write_hdf5(out: Path, arrays: dict[str, np.ndarray], settings: Settings, cu
         "last_episode_cut": last_cut,
         "warmup_action_log_probs": "uniform density of SB3's random warm-up actions over the action box",
         "generated_locally": True,
-        "note": NOTE,
+        "note": NOTES[rule_of(asdict(settings))],
     }
     with atomic_path(out) as tmp:
         with h5py.File(tmp, "w") as f:

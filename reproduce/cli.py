@@ -20,7 +20,10 @@ from trainer.run import run_state
 
 def describe_plan(plan: Plan, prep: list[Stage], training: list[TrainStage], rates: Rates, fps: Fingerprints,
                   jobs: int = 1) -> str:
-    lines = [f"reproduce: profile {plan.profile.name} on {machine()}", f"estimates: {rates.source}", "datasets:"]
+    precision = plan.profile.precision
+    computed = plan.profile.computed_precision()
+    lines = [f"reproduce: profile {plan.profile.name} on {machine()}", f"estimates: {rates.source}",
+             f"precision: {computed}" + (f" (--precision {precision} on this CPU)" if computed != precision else ""), "datasets:"]
     lines += [f"  - {d.describe()}" for d in plan.data]
     lines.append("stages:")
     for i, stage in enumerate([*prep, *training], 1):
@@ -29,7 +32,7 @@ def describe_plan(plan: Plan, prep: list[Stage], training: list[TrainStage], rat
     for job in plan.train:
         key = fps.key(job)
         where = f"{plan.run_path(key)} [{run_state(plan.run_path(key))}]" if key else "(hash pending: data or table not built yet)"
-        lines.append(f"  - {job.data.label} {job.algo}: {where}")
+        lines.append(f"  - {job.data.label} {job.algo} ({job.budget['precision']}): {where}")
     one_at_a_time = sum(s.estimate() for s in [*prep, *training])
     lines.append(f"estimated total: {hms(wall_estimate(prep, training, jobs))} with --jobs {jobs} "
                  f"({hms(one_at_a_time)} one stage at a time; + the report, under a minute)")
@@ -79,7 +82,7 @@ def _split(value: str, allowed: tuple[str, ...]) -> list[str]:
               help="Time short probe runs before estimating (default: on for paper, off for quick and --dry-run).")
 @click.option("--tasks", help="Comma-separated subset of hopper, walker2d, halfcheetah, sepsis (default: the profile's).")
 @click.option("--algos", help="Comma-separated subset of bc, cql, iql, geo-iql (default: the profile's).")
-@click.option("--precision", type=click.Choice(("fp32", "bf16")), help="geo-train --precision of every run (default: the profile's). Part of each run's hash.")
+@click.option("--precision", type=click.Choice(("auto", "fp32", "bf16")), help="geo-train --precision of every run (default: the profile's); auto is bf16 on a CPU with bf16 units, else fp32. The precision computed is part of each run's hash.")
 @click.option("--jobs", default="1", help="Training runs side by side: a count, or 'auto' for the cores no other process is using now. Each run trains with one torch thread and gives the same results as alone.")
 @click.option("--executor", "executor_kind", type=click.Choice(("local", "ray")), default="local",
               help="Where parallel runs go: local processes, or Ray (pip install '.[ray]').")

@@ -14,8 +14,10 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from geo_common import cpu
 from geo_common.atomic import write_text_atomic
-from reproduce.plan import D4RL_SIZES, DataJob, TrainJob
+from geo_data.generate import D4RL_SIZES
+from reproduce.plan import DataJob, TrainJob
 
 NOMINAL = json.loads(resources.files("reproduce").joinpath("speeds.json").read_text())
 SEPSIS_ROWS = 17_083 * 13  # icu-sepsis-v2: patients × steps each
@@ -24,7 +26,8 @@ SEPSIS_ROWS = 17_083 * 13  # icu-sepsis-v2: patients × steps each
 def machine() -> str:
     import torch
 
-    device = f"CUDA {torch.cuda.get_device_name(0)}" if torch.cuda.is_available() else f"CPU × {os.cpu_count()} cores"
+    # The CPU's model and units, not just the host name: machines named alike here are of different CPU kinds.
+    device = f"CUDA {torch.cuda.get_device_name(0)}" if torch.cuda.is_available() else f"{cpu.describe()} × {os.cpu_count()} cores"
     return f"{platform.node()} ({device}, {torch.get_num_threads()} torch threads, torch {torch.__version__})"
 
 

@@ -12,8 +12,6 @@ MUJOCO = ("hopper", "walker2d", "halfcheetah")
 SEPSIS = "icu-sepsis-v2"
 ALGOS = ("bc", "cql", "iql", "geo-iql")  # trainer.algos.NAMES in the paper's order: its tables' rows
 K, ALPHA = 10, 0.3  # the paper's geo-build settings
-# D4RL's medium-replay sizes: what a full regeneration is expected to record before reaching "medium".
-D4RL_SIZES = {"hopper": 402_000, "walker2d": 302_000, "halfcheetah": 202_000}
 PUBLISHED = Path("docs/results")  # committed results: <name>/runs/<hash>/ holds a finished run's small files
 RUN_FILES = ("config.json", "summary.json", "metrics.csv", "reproduce.json")  # what publishing keeps of a run
 
@@ -32,7 +30,7 @@ class Profile:
     checkpoint_every: int = 50_000
     # Continuous CQL's own step budget where it differs (it is ~20× slower per step than IQL on a CPU).
     mujoco_cql_steps: int | None = None
-    precision: str = "fp32"  # geo-train --precision of every run
+    precision: str = "fp32"  # geo-train --precision of every run; auto resolves on this machine (see budget)
     # What `--tasks` and `--algos` default to.
     families: tuple[str, ...] = ("hopper", "walker2d", "halfcheetah", "sepsis")
     algos: tuple[str, ...] = ALGOS
@@ -44,7 +42,14 @@ class Profile:
             steps, every = self.mujoco_cql_steps, min(every, self.mujoco_cql_steps)
         return {"profile": self.name, "steps": steps, "eval_every": every, "checkpoint_every": self.checkpoint_every,
                 "eval_episodes": self.eval_episodes if domain == "mujoco" else None, "seeds": list(self.seeds),
-                "precision": self.precision}
+                "precision": self.computed_precision()}
+
+    def computed_precision(self) -> str:
+        """The precision every run computes in on this machine (reproduce trains on the CPU): `auto` and `bf16`
+        resolved here, so a run's hash says what it computed and a bf16 run is never found as an fp32 one."""
+        from trainer.nets import effective_precision
+
+        return effective_precision(self.precision, "cpu")[0]
 
 
 PROFILES = {
@@ -56,9 +61,10 @@ PROFILES = {
     "quick": Profile("quick", 2_000, 2_000, 500, 500, 5, generation_cap=12_000, checkpoint_every=500,
                      mujoco_cql_steps=100),
     # The largest hopper test one 2-core CPU machine finishes in a 2.5-hour window (docs/results/):
-    # BC, IQL and Geo-IQL × 5 seeds on the full regeneration (or D4RL's file), bf16, two runs at once
+    # BC, IQL and Geo-IQL × 5 seeds on the full regeneration (or D4RL's file), bf16 where the CPU has bf16
+    # units (else fp32: oneDNN's bf16 mode computes fp32 without them, slower), two runs at once
     # (--jobs 2). Sized from the 50k runs' speeds to ≈ 2 h 15 min; it ran in 1 h 57 min (docs/results/cpu-2026-12-15).
-    "cpu": Profile("cpu", 200_000, 200_000, 10_000, 10_000, 10, checkpoint_every=10_000, precision="bf16",
+    "cpu": Profile("cpu", 200_000, 200_000, 10_000, 10_000, 10, checkpoint_every=10_000, precision="auto",
                    families=("hopper",), algos=("bc", "iql", "geo-iql"),
                    note="What a GPU run of the paper profile (`--profile paper`: 1M steps × 5 seeds, four algorithms, "
                         "three MuJoCo tasks and sepsis) would add: the paper's budget (this profile trains 20% of it), "
@@ -199,6 +205,8 @@ def resolve_data(family: str, profile: Profile, locate: Callable[[str], Path | N
     task = f"{family}-medium-replay"
     if locate(f"{task}-v2"):
         return DataJob(task, "d4rl", f"{task}-v2")
+    if locate(f"{task}-d4rlsize-gen"):  # D4RL's size and shape (docs/datasets.md): the committed Table 1 data
+        return DataJob(task, "full-regeneration", f"{task}-d4rlsize-gen")
     if locate(f"{task}-gen"):
         return DataJob(task, "full-regeneration", f"{task}-gen")
     if profile.generation_cap is None:

@@ -51,6 +51,8 @@ def _stop_words(prov: dict[str, Any]) -> str:
     stop = prov.get("sac_stop")
     if not stop:
         return ""
+    if stop["target"] == float("inf"):  # geo-data generate --rule d4rl-size
+        return f"; SAC recorded for {stop.get('steps', 0):,} env steps (D4RL's size), final score {stop['score']:.1f}"
     return (f"; SAC stopped at score {stop['score']:.1f} (medium: {stop['target']:.1f}, "
             f"{'reached' if stop['reached'] else 'not reached'})")
 
@@ -66,4 +68,4 @@ def sac_stop(path: Path | None) -> dict[str, Any] | None:
         if meta is None or "stop_score" not in meta:
             return None
         return {"score": float(meta["stop_score"][()]), "target": float(meta["target_score"][()]),
-                "reached": bool(meta["reached_target"][()])}
+                "reached": bool(meta["reached_target"][()]), "steps": int(meta["steps"][()])}

@@ -113,6 +113,38 @@ def test_resume_is_bit_identical(reference, tmp_path, monkeypatch):
     np.testing.assert_array_equal(meta["learning_curve_scores"], expected_meta["learning_curve_scores"])
 
 
+def test_a_compact_checkpoint_resumes_bit_identically(reference, tmp_path):
+    """compact_checkpoint drops SB3's pickled replay buffer; the run rebuilt from the record goes on exactly."""
+    out = tmp_path / "compact.hdf5"
+    gen.generate("hopper-medium-replay", max_steps=400, out=out, **SMALL)
+    ckpt = gen.checkpoint_dir(out)
+    gen.compact_checkpoint(ckpt)
+    assert not (ckpt / "replay.pkl").exists()
+    with np.load(ckpt / "replay_patch.npz") as patch:  # only the episodes' true last next observations differ
+        assert len(patch["next_observations_rows"]) > 0 and len(patch["observations_rows"]) == len(patch["rewards_rows"]) == 0
+    with pytest.raises(UserError, match="no generation checkpoint with a replay buffer"):
+        gen.compact_checkpoint(ckpt)  # already compact
+    gen.generate("hopper-medium-replay", max_steps=CAP, out=out, **SMALL)
+    resumed, expected = read(out)[0], read(reference)[0]
+    for key in KEYS:
+        np.testing.assert_array_equal(resumed[key], expected[key], err_msg=key)
+
+
+def test_a_replay_buffer_that_is_not_the_record_is_not_compacted(tmp_path):
+    from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
+
+    out = tmp_path / "edited.hdf5"
+    gen.generate("hopper-medium-replay", max_steps=300, out=out, **SMALL)
+    ckpt = gen.checkpoint_dir(out)
+    buffer = load_from_pkl(ckpt / "replay.pkl")
+    buffer.rewards[5] += 1.0
+    save_to_pkl(ckpt / "replay.pkl", buffer)
+    files = {f.name: f.read_bytes() for f in ckpt.iterdir()}
+    with pytest.raises(UserError, match="rewards are not the recorded steps"):
+        gen.compact_checkpoint(ckpt)
+    assert {f.name: f.read_bytes() for f in ckpt.iterdir()} == files
+
+
 def test_stops_at_target_and_keeps_finished_file(tmp_path):
     import torch
 

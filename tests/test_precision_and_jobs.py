@@ -27,10 +27,13 @@ def config(data, out, **extra) -> TrainConfig:
 
 
 def test_precision_is_recorded_and_kept_on_resume(data, tmp_path, monkeypatch):
+    from trainer.nets import bf16_support
+
+    computed = "fp32" if bf16_support() == "none" else "bf16"  # what --precision bf16 computes on this CPU
     torch.set_num_threads(2)
     run = train(config(data, tmp_path / "bf16", precision="bf16", checkpoint_every=10))
     stored = json.loads((run / "config.json").read_text())
-    assert stored["train"]["precision"] == "bf16"
+    assert stored["train"]["precision"] == "bf16" and stored["precision"] == computed
     assert stored["torch_threads"] == 1  # the CPU default: one thread, whatever torch had
     assert torch.get_num_threads() == 2
     seen = []
@@ -40,11 +43,56 @@ def test_precision_is_recorded_and_kept_on_resume(data, tmp_path, monkeypatch):
     monkeypatch.setattr(train_module, "set_precision", lambda modules, p: seen.append(p) or original(modules, p))
     (run / "checkpoints" / "latest.pt").write_bytes((run / "checkpoints" / "step_20.pt").read_bytes())  # back to step 20
     train(TrainConfig(resume=str(run), progress=False))
-    assert seen == ["bf16"]
+    assert seen == [computed]
     fp32 = train(config(data, tmp_path / "fp32"))
-    assert read_rows(fp32) != read_rows(run)  # bf16 really ran
+    assert (read_rows(fp32) != read_rows(run)) == (computed == "bf16")  # bf16 really ran where it can
     bad = CliRunner().invoke(main, ["--dataset", str(data[0]), "--precision", "fp16", "--env", "none"])
     assert bad.exit_code == 2 and "--precision" in bad.output
+
+
+@pytest.fixture
+def no_bf16_units(monkeypatch):
+    """This CPU as one without bf16 units, where oneDNN's bf16 mode computes fp32 (on any machine)."""
+    from trainer import nets
+
+    monkeypatch.setattr(nets, "bf16_support", lambda: "none")
+
+
+def test_bf16_without_bf16_units_warns_computes_fp32_and_records_it(data, tmp_path, no_bf16_units):
+    with pytest.warns(UserWarning, match="computes fp32"):
+        run = train(config(data, tmp_path / "bf16", precision="bf16"))
+    fp32 = train(config(data, tmp_path / "fp32"))
+    stored = json.loads((run / "config.json").read_text())
+    assert stored["train"]["precision"] == "bf16" and stored["precision"] == "fp32"
+    assert read_rows(run) == read_rows(fp32)  # the plain fp32 path: the same numbers
+
+
+@pytest.mark.parametrize("support, expected", [("none", "fp32"), ("emulated", "fp32"), ("native", "bf16")])
+def test_auto_is_bf16_only_on_bf16_units_and_never_on_cuda(monkeypatch, support, expected):
+    from trainer import nets
+
+    monkeypatch.setattr(nets, "bf16_support", lambda: support)
+    assert nets.effective_precision("auto", "cpu") == (expected, None)
+    assert nets.effective_precision("auto", "cuda") == ("fp32", None)
+    assert nets.effective_precision("fp32", "cpu") == ("fp32", None)
+    bf16, warning = nets.effective_precision("bf16", "cpu")
+    assert bf16 == ("fp32" if support == "none" else "bf16") and (warning is None) == (support == "native")
+    with pytest.raises(ValueError, match="CUDA"):
+        nets.effective_precision("bf16", "cuda")
+    assert plans.PROFILES["cpu"].budget("mujoco", "iql")["precision"] == expected  # the cpu profile: auto
+
+
+def test_a_bf16_run_resumed_where_bf16_computes_fp32_says_so_and_records_the_step(data, tmp_path, monkeypatch):
+    from trainer import nets
+
+    monkeypatch.setattr(nets, "bf16_support", lambda: "native")
+    run = train(config(data, tmp_path / "run", precision="bf16", checkpoint_every=10))
+    (run / "checkpoints" / "latest.pt").write_bytes((run / "checkpoints" / "step_20.pt").read_bytes())  # back to step 20
+    monkeypatch.setattr(nets, "bf16_support", lambda: "none")
+    with pytest.warns(UserWarning, match="continues in fp32"):
+        train(TrainConfig(resume=str(run), progress=False))
+    after = json.loads((run / "config.json").read_text())
+    assert after["precision"] == "bf16" and after["precision_from_step"] == {"0": "bf16", "20": "fp32"}
 
 
 def test_parallel_runs_match_serial_runs(data, tmp_path):

@@ -85,8 +85,10 @@ def read_csv(path):
         return list(csv.DictReader(f))
 
 
-@pytest.fixture
-def built(tmp_path):
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    """One report over crafted runs, built once (about 20 s on the slower CPU) and read by every test here."""
+    tmp_path = tmp_path_factory.mktemp("report")
     runs = tmp_path / "runs"
     mujoco(runs, "hopper-medium-replay", "geo-iql", 100.0, 5.0, steps_per_s=99.0,
            stamp={"budget": {"profile": "quick", "steps": 1000}})
@@ -223,7 +225,7 @@ def test_csvs_figures_and_labels(built):
     assert "    make reproduce" in text and "- torch:" in text
 
 
-def test_penalty_statistics_from_the_table(built, tmp_path):
+def test_penalty_statistics_from_the_table(built):
     out, _ = built
     (row,) = read_csv(out / "penalties.csv")
     assert row["dataset"] == "hopper-medium-replay-gen" and int(row["N"]) == 200
@@ -231,8 +233,8 @@ def test_penalty_statistics_from_the_table(built, tmp_path):
     assert float(row["k"]) == 10 and float(row["alpha"]) == 0.3
 
 
-def test_learning_curves_use_eval_rows_only(built, tmp_path):
-    run = load_run(tmp_path / "runs" / "hopper-medium-replay-gen-geo-iql")
+def test_learning_curves_use_eval_rows_only(built):
+    run = load_run(built[0].parent / "runs" / "hopper-medium-replay-gen-geo-iql")
     steps, values = run.curve("score")
     assert steps.tolist() == [500, 1000] and values.shape == (2, 3)
     np.testing.assert_allclose(values[1], seeds_around(100.0, 5.0))

@@ -170,6 +170,28 @@ def test_task_names_and_hopper_overrides(tmp_path):
         layered("iql", iql.Config, "hopper-medium-replay-v2", extra)
 
 
+def _bf16_rounds() -> bool:
+    from trainer.nets import bf16_support
+
+    return bf16_support() != "none"
+
+
+# Where oneDNN's bf16 mode computes fp32 (no bf16 units), test_precision_and_jobs checks that bf16 is not claimed.
+needs_bf16 = pytest.mark.skipif(not _bf16_rounds(), reason="this CPU has no bf16 matmul units: oneDNN's bf16 mode computes fp32")
+
+
+def test_the_bf16_probe_matches_what_the_bf16_mode_computes():
+    """bf16_support() says "none" exactly where the mode leaves a random 256-wide batched matmul bit-identical."""
+    from trainer.nets import _matmul_precision
+
+    g = torch.Generator().manual_seed(0)
+    x, w, b = torch.randn(3, 256, 256, generator=g), torch.randn(3, 256, 256, generator=g), torch.randn(3, 1, 256, generator=g)
+    with _matmul_precision("bf16"):
+        reduced = torch.baddbmm(b, x, w)
+    assert torch.equal(reduced, torch.baddbmm(b, x, w)) == (not _bf16_rounds())
+
+
+@needs_bf16
 @pytest.mark.parametrize("algo", ["iql", "bc", "cql"])
 def test_bf16_gives_the_fp32_losses_on_a_fixed_batch(algo):
     """--precision bf16 (bf16 inputs, float32 accumulation in the hidden matmuls) stays within 1% of fp32."""
@@ -200,7 +222,7 @@ def test_bf16_keeps_every_tensor_float32_and_the_output_layer_exact():
     y = net(x)
     y.sum().backward()
     assert y.dtype == torch.float32 and all(p.grad.dtype == torch.float32 for p in net.parameters())
-    assert not torch.equal(y, exact)
+    assert torch.equal(y, exact) == (not _bf16_rounds())  # rounded where the CPU rounds, fp32 where it cannot
     torch.testing.assert_close(y, exact, rtol=2e-2, atol=2e-2)
     with pytest.raises(ValueError):
         set_precision([net], "fp16")

@@ -10,7 +10,7 @@ from geo_common.errors import UserError, cli_errors, console_script
 from geo_common.threads import threads_option
 from trainer.algos import NAMES
 from trainer.loggers import LOGGERS
-from trainer.nets import PRECISIONS
+from trainer.nets import REQUESTS
 from trainer.run import RunDir
 from trainer.setup import TrainConfig, describe_config
 from trainer.train import RunInterrupted, train
@@ -60,7 +60,7 @@ def _loggers(ctx, param, value: str) -> tuple[str, ...]:
 @click.option("--run-name", help="The default run directory's last component: artifacts/runs/<dataset>/<algo>/NAME/ instead of a timestamp.")
 @click.option("--progress/--no-progress", default=True, help="Show a progress bar (steps/s, ETA).")
 @click.option("--threads", callback=threads_option, help="torch CPU threads: a count, or 'auto' for the cores no other process is using now (default: 1 on a CPU: it cannot be slowed by other processes, and parallel runs use the other cores). Results are exact per thread count; a resumed run keeps its own unless given.")
-@click.option("--precision", type=click.Choice(PRECISIONS), default=TrainConfig.precision, help="fp32, or bf16: the matmuls between hidden layers on bfloat16 inputs with float32 accumulation (oneDNN; AMX CPUs), every tensor and the input and output layers float32. A resumed run keeps its own.")
+@click.option("--precision", type=click.Choice(REQUESTS), default=TrainConfig.precision, help="fp32; bf16: the matmuls between hidden layers on bfloat16 inputs with float32 accumulation (oneDNN; AMX or AVX512-BF16 CPUs), every tensor and the input and output layers float32 (a CPU without bf16 units computes fp32, with a warning); auto: bf16 where the CPU has bf16 units, else fp32. config.json records what was computed; a resumed run keeps its own.")
 @click.pass_context
 @cli_errors
 def main(ctx: click.Context, config_file, print_config, **options) -> None:

@@ -43,9 +43,9 @@ TRAINER_DEFAULTS: dict[str, Any] = {
 
 
 def task_name(dataset: str) -> str:
-    """'hopper-medium-replay-v2' and 'hopper-medium-replay-gen' → 'hopper-medium-replay'."""
+    """'hopper-medium-replay-v2', '-gen' and '-d4rlsize-gen' → 'hopper-medium-replay'."""
     name = Path(dataset).stem if Path(dataset).suffix else dataset
-    return re.sub(r"-(v\d+|gen)$", "", name)
+    return re.sub(r"-(v\d+|(d4rlsize-)?gen)$", "", name)
 
 
 def task_file(dataset: str, configs_dir: Path | Traversable | None = None) -> Path | Traversable | None:

@@ -14,6 +14,7 @@ float32 outputs (a bf16 *stored* Q of ~300 would resolve only steps of ~2, too c
 """
 from __future__ import annotations
 
+import functools
 import math
 from contextlib import contextmanager
 from typing import Iterable, Sequence
@@ -21,7 +22,10 @@ from typing import Iterable, Sequence
 import torch
 from torch import nn
 
-PRECISIONS = ("fp32", "bf16")
+from geo_common import cpu
+
+PRECISIONS = ("fp32", "bf16")  # what a network computes in
+REQUESTS = ("auto", *PRECISIONS)  # what --precision accepts: auto is bf16 where bf16 units exist, else fp32
 
 
 def member_generators(seeds: Sequence[int]) -> list[torch.Generator]:
@@ -118,14 +122,50 @@ class EnsembleMLP(nn.Module):
         return x if self.output_activation is None else self.output_activation(x)
 
 
-def fast_bf16() -> bool:
-    """Whether this CPU has bf16 matmul units (AMX-BF16 or AVX512-BF16), from /proc/cpuinfo's flags."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            flags = next((line.split(":", 1)[1].split() for line in f if line.startswith("flags")), [])
-    except OSError:
-        return False
-    return "amx_bf16" in flags or "avx512_bf16" in flags
+def _bf16_mode_rounds() -> bool:
+    """Whether oneDNN's bf16 matmul mode really rounds its inputs to bfloat16 here, probed on the nets' own call
+    (a batched 256-wide baddbmm): 1 + 2⁻¹⁰ is 1 in bfloat16, so 256 such products sum to 256, not 256.25.
+    Without bf16 units oneDNN ignores the mode and computes plain fp32."""
+    x = torch.full((2, 64, 256), 1 + 2**-10)
+    weight, bias = torch.ones(2, 256, 256), torch.zeros(2, 1, 256)
+    with _matmul_precision("bf16"):
+        reduced = torch.baddbmm(bias, x, weight)
+    return not torch.equal(reduced, torch.baddbmm(bias, x, weight))
+
+
+@functools.cache
+def bf16_support() -> str:
+    """What `--precision bf16` computes on this CPU: "native" (bf16 units, faster than fp32), "emulated" (the
+    mode rounds without the units: bf16 numbers, slower than fp32) or "none" (the mode computes fp32)."""
+    if not _bf16_mode_rounds():
+        return "none"
+    return "native" if {"amx_bf16", "avx512_bf16"} & cpu.flags() else "emulated"
+
+
+def effective_precision(requested: str, device_type: str) -> tuple[str, str | None]:
+    """The precision a run computes in for `--precision requested` on this device, and a warning to give, if any.
+
+    auto: bf16 on a CPU with bf16 units, else fp32. bf16 on a CPU without them: fp32 where oneDNN's mode computes
+    fp32 anyway (the plain fp32 path, faster than the mode's), bf16 where it emulates it. CUDA has no bf16 mode
+    here (ValueError).
+    """
+    if requested not in REQUESTS:
+        raise ValueError(f"precision {requested!r}: expected one of {', '.join(REQUESTS)}")
+    if requested == "fp32":
+        return "fp32", None
+    if device_type != "cpu":
+        if requested == "auto":
+            return "fp32", None
+        raise ValueError("--precision bf16 is oneDNN's CPU mode; on CUDA train with --precision fp32 (or auto)")
+    support = bf16_support()
+    if requested == "auto":
+        return ("bf16" if support == "native" else "fp32"), None
+    if support == "none":
+        return "fp32", ("this CPU has no bf16 matmul units and oneDNN's bf16 mode computes plain fp32 here: "
+                        "--precision bf16 computes fp32 (recorded as the run's precision)")
+    if support == "emulated":
+        return "bf16", "this CPU has neither AMX-BF16 nor AVX512-BF16: --precision bf16 is emulated, slower than fp32"
+    return "bf16", None
 
 
 def set_precision(modules: Iterable[nn.Module], precision: str) -> None:

@@ -21,6 +21,7 @@ import math
 import re
 import shutil
 import sys
+import warnings
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -179,6 +180,26 @@ class RunDir:
         """config.json as written, {} where there is none: for readers that only report (a resume uses read_config)."""
         return json.loads(self.config_path.read_text()) if self.config_path.is_file() else {}
 
+    @staticmethod
+    def precision(config: dict) -> str:
+        """What the run computes in now: its last precision change, else config.json's "precision", else (a run from
+        before both were recorded) what it was asked."""
+        history = config.get("precision_from_step") or {}
+        return list(history.values())[-1] if history else config.get("precision", config["train"].get("precision", "fp32"))
+
+    def record_precision(self, step: int, precision: str) -> None:
+        """A resume that computes in another precision than the run did (bf16 asked, a CPU without bf16 units):
+        said, and kept in config.json's "precision_from_step" ({step: precision}, the first entry the run's own)."""
+        config = self.read_config()
+        before = self.precision(config)
+        if before == precision:
+            return
+        history = config.get("precision_from_step") or {"0": before}
+        warnings.warn(f"{self.path} computed in {before} up to step {step}; it continues in {precision} "
+                      "on this machine (recorded in config.json)", stacklevel=2)
+        history[str(step)] = precision
+        write_text_atomic(self.config_path, json.dumps({**config, "precision_from_step": history}, indent=2, default=_json_default) + "\n")
+
     def read_summary(self) -> dict:
         """summary.json, {} before the run has written one."""
         return json.loads(self.summary_path.read_text()) if self.summary_path.is_file() else {}
@@ -330,7 +351,7 @@ class RunDir:
                    seeds, device, int(train["steps"]))
         state = self.load_latest(device)
         algo.load_state_dict(state["algo"])
-        precision = train.get("precision", "fp32")
+        precision = self.precision(config)
         set_precision([m for m in vars(algo).values() if isinstance(m, torch.nn.Module)], precision)
         mean, std = self._state_normalisation(config)
         return Trained(algo, seeds, dataset["action_kind"], precision, int(state["step"]), mean, std)

@@ -24,7 +24,7 @@ from geo_data.transitions import DISCRETE, Transitions
 from trainer.algos import NAMES, algorithm_class
 from trainer.config import DEFAULT_SOURCE, Resolved, from_dict, resolve
 from trainer.loggers import check_loggers
-from trainer.nets import PRECISIONS, fast_bf16
+from trainer.nets import effective_precision
 from trainer.replay import rescaled_penalty
 from trainer.run import RunDir
 
@@ -56,7 +56,8 @@ class TrainConfig:
     config: str | None = None  # a TOML file layered over configs/<task>.toml
     progress: bool = True
     threads: int | None = None  # torch CPU threads; None: one on a CPU (never oversubscribed). Results are exact per count.
-    precision: str = "fp32"  # fp32 | bf16: the hidden layers' matmuls in oneDNN's bf16 mode (trainer/nets.py)
+    precision: str = "fp32"  # fp32 | bf16 | auto: the hidden layers' matmuls in oneDNN's bf16 mode (trainer/nets.py);
+    # config.json's "precision" is what the run computed in on its machine
     overrides: tuple[str, ...] = ()  # --set SECTION.KEY=VALUE, layered over configs/<task>.toml and `config`
     logger: tuple[str, ...] = ("csv",)  # csv (metrics.csv, always) and optionally tensorboard (DIR/tensorboard/seed_<s>/)
     run_name: str | None = None  # the default run directory's last component instead of a timestamp
@@ -77,13 +78,15 @@ def resolve_device(device: str) -> torch.device:
         raise UserError(f"--device {device!r}: expected auto, cpu or cuda[:i]") from None
 
 
-def check_precision(precision: str, device: torch.device) -> None:
-    if precision not in PRECISIONS:
-        raise UserError(f"--precision {precision!r}: expected one of {', '.join(PRECISIONS)}")
-    if precision == "bf16" and device.type != "cpu":
-        raise UserError("--precision bf16 is oneDNN's CPU mode; on CUDA train with --precision fp32")
-    if precision == "bf16" and not fast_bf16():
-        warnings.warn("this CPU has neither AMX-BF16 nor AVX512-BF16: --precision bf16 will be slower than fp32", stacklevel=2)
+def resolve_precision(requested: str, device: torch.device) -> str:
+    """What the run computes in (trainer.nets.effective_precision), its warning given here."""
+    try:
+        precision, warning = effective_precision(requested, device.type)
+    except ValueError as exc:
+        raise UserError(f"--{exc}" if str(exc).startswith("precision") else str(exc)) from None
+    if warning:
+        warnings.warn(warning, stacklevel=3)
+    return precision
 
 
 def reward_scale(transitions: Transitions, settings: dict) -> float:
@@ -110,6 +113,7 @@ class Setup:
     device: torch.device
     reward_scale: float
     penalty: np.ndarray | None
+    precision: str  # what the networks compute in: --precision resolved on this machine (auto, bf16 without units)
     sources: dict = dataclasses.field(default_factory=dict)  # setting/hyperparameter → the file or flag it came from
 
 
@@ -180,7 +184,7 @@ def prepare(cfg: TrainConfig, stored: dict | None = None) -> Setup:
     if stored is None:
         _check_run_name(resolved.run_name, resolved.out)
     device = resolve_device(cfg.device)
-    check_precision(resolved.precision, device)
+    precision = resolve_precision(resolved.precision, device)
     return Setup(
         cfg=resolved,
         transitions=transitions,
@@ -191,6 +195,7 @@ def prepare(cfg: TrainConfig, stored: dict | None = None) -> Setup:
         device=device,
         reward_scale=reward_scale(transitions, settings),
         penalty=penalty,
+        precision=precision,
         sources=sources,
     )
 

@@ -93,6 +93,7 @@ def run_config(setup: Setup, obs_mean: np.ndarray, obs_std: np.ndarray) -> dict:
         "versions": versions(("torch", "numpy", "geo-pessimism", "gymnasium", "mujoco", "faiss-cpu", "pyarrow")),
         "device": str(setup.device) + (f" ({torch.cuda.get_device_name(setup.device)})" if setup.device.type == "cuda" else ""),
         "torch_threads": torch.get_num_threads(),
+        "precision": setup.precision,  # what the networks computed in (train.precision is what was asked)
         "command": sys.argv,
     }
 
@@ -157,7 +158,7 @@ def _train(config: TrainConfig, stored: dict | None, held: contextlib.ExitStack)
     seeds = list(cfg.seeds)
     cls = algorithm_class(t.action_kind, cfg.algo)
     algo = cls(setup.algo_cfg, t.obs_dim, t.algorithm_action_dim, seeds, setup.device, cfg.steps)
-    set_precision([m for m in vars(algo).values() if isinstance(m, torch.nn.Module)], cfg.precision)
+    set_precision([m for m in vars(algo).values() if isinstance(m, torch.nn.Module)], setup.precision)
     generators = sample_generators(seeds, setup.device)
     evaluator = make_evaluator(setup, replay.obs_mean, replay.obs_std)
     batch_size = int(setup.settings["batch_size"])
@@ -172,6 +173,7 @@ def _train(config: TrainConfig, stored: dict | None, held: contextlib.ExitStack)
             g.set_state(s.cpu())
         step, train_time, wall_time = state["step"], state["train_time_s"], state["wall_time_s"]
         run.truncate_metrics(step)
+        run.record_precision(step, setup.precision)
     else:
         run.create(run_config(setup, replay.obs_mean, replay.obs_std))
     tensorboard = TensorBoard(run.path / "tensorboard", seeds, step + 1 if config.resume else None) if "tensorboard" in cfg.logger else None

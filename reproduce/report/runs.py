@@ -74,10 +74,10 @@ def _float(value: float | None) -> float:
 
 
 def task_of(dataset: str) -> str:
-    """'hopper-medium-replay' for 'hopper-medium-replay-v2', '...-gen', '...-gen-cap20000', a file path."""
+    """'hopper-medium-replay' for 'hopper-medium-replay-v2', '...-gen', '...-d4rlsize-gen', '...-gen-cap20000', a file path."""
     name = Path(dataset).name
     name = re.sub(r"\.(hdf5|h5|npz)$", "", name)
-    return re.sub(r"-(v\d+|gen)(-.*)?$", "", name)
+    return re.sub(r"-(v\d+|(d4rlsize-)?gen)(-.*)?$", "", name)
 
 
 def load_run(path: Path) -> Run:
@@ -161,7 +161,7 @@ def budget_of(run: Run) -> str:
     text = f"{int(done):,}" + (f"/{int(steps):,}" if steps is not None and done != steps else "") + f" steps × {seeds} seeds"
     if budget.get("eval_episodes"):
         text += f", {budget['eval_episodes']} eval ep"
-    precision = run.config.get("train", {}).get("precision")
+    precision = run.config.get("precision", run.config.get("train", {}).get("precision"))  # computed, else asked
     if precision and precision != "fp32":
         text += f", {precision}"
     if budget.get("profile"):
