@@ -17,9 +17,12 @@ $(VENV)/.installed: pyproject.toml
 
 setup: $(VENV)/.installed
 
+# The demo's budget: about two minutes on the slower CPU here. DEMO_STEPS=10000 is the task file's own budget (≈ 8 min).
+DEMO_STEPS ?= 2000
+
 demo: setup  ## penalties and a short Geo-IQL run on the embedded ICU-Sepsis dataset
 	$(VENV)/bin/geo-build --dataset icu-sepsis-v2
-	$(VENV)/bin/geo-train --penalties artifacts/icu-sepsis-v2-k10-a0.3.parquet --seeds 0,1,2
+	$(VENV)/bin/geo-train --penalties artifacts/icu-sepsis-v2-k10-a0.3.parquet --seeds 0,1,2 --steps $(DEMO_STEPS) --eval-every 1000
 
 test: setup
 	$(PY) -m pytest -q

@@ -26,8 +26,12 @@ def job_identity(job: TrainJob, dataset_fingerprint: str | None, penalty_sha: st
         cfg.pop(key)
     if not cfg["overrides"]:  # hashes from before --set existed stay valid
         cfg.pop("overrides")
+    if cfg["scale_penalty"] is None:  # likewise for hashes from before scale_penalty existed
+        cfg.pop("scale_penalty")
     identity = {"train": cfg, "dataset_fingerprint": dataset_fingerprint, "penalty_sha256": penalty_sha}
     identity["hyperparameters"], identity["settings"] = resolved_hyperparameters(job)
+    if identity["settings"].get("scale_penalty") is True:  # the default, c·(r − P): what every earlier run did
+        identity["settings"].pop("scale_penalty")
     return identity
 
 

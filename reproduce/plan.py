@@ -56,9 +56,10 @@ PROFILES = {
     # The paper's protocol: 1M steps × 5 seeds (CORL: evaluate every 5,000 steps, 10 episodes).
     # The paper gives no step count for sepsis; it gets the same 1M.
     "paper": Profile("paper", 1_000_000, 1_000_000, 5_000, 5_000, 10),
-    # Reduced budgets sized from the nominal speeds (reproduce/speeds.json): about 40 minutes on an
-    # unshared 2-core machine, of which 15 are the three capped regenerations.
-    "quick": Profile("quick", 2_000, 2_000, 500, 500, 5, generation_cap=12_000, checkpoint_every=500,
+    # The whole pipeline on token budgets, sized for the slower CPU here (AVX-512 without AMX: SAC ≈ 38 steps/s,
+    # 5-seed IQL ≈ 11 steps/s on one core): the three 5k-step regenerations ≈ 7 min, the 16 runs ≈ 15 min,
+    # about 20-25 minutes with --jobs 2. It checks the pipeline; its numbers test nothing.
+    "quick": Profile("quick", 1_000, 1_000, 500, 500, 3, generation_cap=5_000, checkpoint_every=500,
                      mujoco_cql_steps=100),
     # The largest hopper test one 2-core CPU machine finishes in a 2.5-hour window (docs/results/):
     # BC, IQL and Geo-IQL × 5 seeds on the full regeneration (or D4RL's file), bf16 where the CPU has bf16

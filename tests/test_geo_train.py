@@ -20,7 +20,7 @@ import torch
 from click.testing import CliRunner
 
 from trainer.cli import main
-from trainer.replay import DeviceReplay
+from trainer.replay import DeviceReplay, sample_generators
 from trainer.train import TrainConfig, train
 from fs_faults import read_only
 
@@ -191,6 +191,29 @@ def test_lambda_base_flag_rescales_the_table(hopper, tmp_path):
     np.testing.assert_allclose(setup.penalty, P * 4.0, rtol=1e-6)
     replay = DeviceReplay(load_dataset(str(data)), "cpu", penalty=setup.penalty)
     np.testing.assert_allclose(replay.penalty.numpy(), P * 4.0, rtol=1e-6)
+
+
+def test_no_scale_penalty_subtracts_p_after_the_reward_scale_and_is_recorded(hopper, tmp_path):
+    """--no-scale-penalty: r' = c·r − P (the paper's Algorithm 1 on CORL's normalised batches), in config.json."""
+    from trainer.setup import prepare
+
+    data, table, tiny = hopper
+    runs = {}
+    for flag in ("--scale-penalty", "--no-scale-penalty"):
+        runs[flag] = tmp_path / flag
+        result = invoke("--penalties", table, flag, "--steps", 1, "--env", "none", "--config", tiny, "--out", runs[flag], "--no-progress",
+                        "--set", "common.normalize_reward=true")
+        assert result.exit_code == 0, result.output
+    settings = {flag: json.loads((run / "config.json").read_text())["settings"] for flag, run in runs.items()}
+    assert settings["--scale-penalty"]["scale_penalty"] is True and settings["--no-scale-penalty"]["scale_penalty"] is False
+    setup = prepare(TrainConfig(penalties=str(table), env="none", config=str(tiny), scale_penalty=False,
+                                overrides=("common.normalize_reward=true",)))
+    c = setup.reward_scale
+    assert c != 1.0  # a normalised reward: the two forms differ
+    replay = DeviceReplay(setup.transitions, "cpu", penalty=setup.penalty, reward_scale=c, scale_penalty=False)
+    batch = replay.sample(64, sample_generators([0], "cpu"))
+    idx = batch.indices.numpy()
+    np.testing.assert_allclose(batch.rewards.numpy(), c * setup.transitions.rewards[idx] - setup.penalty[idx], rtol=1e-5, atol=1e-6)
 
 
 def test_threads_flag_sets_torch_threads_and_a_resume_keeps_them(hopper, tmp_path, monkeypatch):

@@ -43,6 +43,9 @@ def write_tiny_table(path: Path, transitions: Transitions, penalty_scale=1.0) ->
 @pytest.fixture
 def d4rl_plan(tmp_path, monkeypatch):
     """A hopper-only plan whose D4RL file 'is present', a tiny stand-in dataset and its table."""
+    import penalty_builder.build  # noqa: F401  imported before the patch, so they keep the real load_dataset
+    import trainer.setup  # noqa: F401  (a first import under it would bind the stand-in for later test files)
+
     data = {"hopper-medium-replay-v2": tiny_transitions()}
     monkeypatch.setattr("geo_data.registry.load_dataset", lambda name: data[name])
     plan = plans.make_plan(QUICK, tmp_path / "artifacts", ("hopper",), ("iql", "geo-iql"),
@@ -76,6 +79,9 @@ def test_plan_prefers_d4rl_then_full_regeneration(tmp_path):
     assert kinds["walker2d-medium-replay"] == ("full-regeneration", "walker2d-medium-replay-gen")
     assert kinds["halfcheetah-medium-replay"] == ("generate-full", "halfcheetah-medium-replay-gen")  # paper: no cap
     assert plan.train[0].budget["steps"] == 1_000_000 and plan.train[0].budget["eval_episodes"] == 10
+    sized = {"walker2d-medium-replay-gen", "walker2d-medium-replay-d4rlsize-gen"}  # D4RL's size before the medium stop
+    plan = plans.make_plan(plans.PROFILES["paper"], tmp_path, ("walker2d",), locate=lambda n: Path(n) if n in sized else None)
+    assert (plan.data[0].kind, plan.data[0].dataset) == ("full-regeneration", "walker2d-medium-replay-d4rlsize-gen")
 
 
 def test_dry_run_prints_plan_and_estimate_and_runs_nothing(tmp_path, monkeypatch, capsys):
@@ -257,5 +263,6 @@ def test_publish_copies_finished_runs_and_reports_from_the_copies(d4rl_plan, tmp
 def test_run_identity_leaves_out_what_does_not_change_the_numbers(d4rl_plan):
     plan, _ = d4rl_plan
     train = identity.job_identity(plan.train[0], "f" * 64, "a" * 64)["train"]
-    assert not {"logger", "run_name", "out", "progress", "overrides"} & set(train)  # no --set: hashes stay as before it
+    assert not {"logger", "run_name", "out", "progress", "overrides", "scale_penalty"} & set(train)  # hashes stay as before
+    assert "scale_penalty" not in identity.job_identity(plan.train[0], "f" * 64, "a" * 64)["settings"]
     assert train["precision"] == "fp32" and list(train["seeds"]) == [0, 1, 2, 3, 4]

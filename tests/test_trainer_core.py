@@ -45,6 +45,8 @@ def test_gather_is_c_times_r_minus_p_at_the_sampled_indices():
     np.testing.assert_allclose(batch.next_observations.numpy(), (t.next_observations[idx] - mean) / std, rtol=1e-4, atol=1e-4)
     # The penalty lives on the device as one contiguous tensor, moved once.
     assert replay.penalty.is_contiguous() and replay.penalty.shape == (len(t),)
+    paper = DeviceReplay(t, "cpu", penalty=penalty, reward_scale=0.37, scale_penalty=False).gather(batch.indices)
+    np.testing.assert_allclose(paper.rewards.numpy(), 0.37 * t.rewards[idx] - penalty[idx], rtol=1e-6, atol=1e-6)
 
 
 def test_each_seed_samples_from_its_own_stream():

@@ -49,6 +49,7 @@ def _loggers(ctx, param, value: str) -> tuple[str, ...]:
 @click.option("--device", default=TrainConfig.device, help="auto (CUDA when present) | cpu | cuda[:i].")
 @click.option("--out", type=click.Path(file_okay=False), help="Run directory (default: artifacts/runs/<dataset>/<algo>/<timestamp>/).")
 @click.option("--resume", type=click.Path(file_okay=False), help="Continue this run directory where it stopped (its own config.json).")
+@click.option("--scale-penalty/--no-scale-penalty", default=None, help="Where the reward scale c (normalize_reward) sits: r' = c·(r − P), the default, or r' = c·r − P, the paper's Algorithm 1 on CORL's normalised batches (1/c times stronger). Default: the task file's scale_penalty, else true; recorded in config.json's settings.")
 @click.option("--lambda-base", type=float, help="Rescale the table's penalty to this λ_base, P·λ/λ_table (default: [geo-iql] lambda_base of configs/<task>.toml, else the table's own).")
 @click.option("--batch-size", type=int, help=f"Batch size per seed {FROM_TASK}.")
 @click.option("--checkpoint-every", type=int, default=TrainConfig.checkpoint_every, help="Write checkpoints/step_<N>.pt every N steps (and at the end).")

@@ -39,6 +39,9 @@ TRAINER_DEFAULTS: dict[str, Any] = {
     "max_episode_steps": 1000,
     # Geo-IQL's λ_base; None keeps the table's own (no rescale).
     "lambda_base": None,
+    # Where the reward scale c sits: true, r' = c·(r − P) (the table means the same whatever c); false,
+    # r' = c·r − P, the paper's Algorithm 1 run on CORL's already-normalised batches (1/c times stronger).
+    "scale_penalty": True,
 }
 
 

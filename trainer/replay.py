@@ -64,6 +64,7 @@ class DeviceReplay:
         device: torch.device | str,
         penalty: np.ndarray | None = None,
         reward_scale: float = 1.0,
+        scale_penalty: bool = True,
     ):
         self.device = torch.device(device)
         n = len(transitions)
@@ -82,6 +83,7 @@ class DeviceReplay:
         self.rewards = put(transitions.rewards, torch.float32)
         self.dones = put(transitions.terminals, torch.float32)
         self.reward_scale = float(reward_scale)
+        self.scale_penalty = bool(scale_penalty)
         self.penalty: torch.Tensor | None = None
         if penalty is not None:
             if len(penalty) != n:
@@ -98,13 +100,15 @@ class DeviceReplay:
         return positions if self.rows is None else self.rows[positions]
 
     def gather(self, indices: torch.Tensor) -> Batch:
-        """Rows I of every array; r' = c · (r − P[I]) with P[I] a single gather of the penalty tensor."""
+        """Rows I of every array; r' = c · (r − P[I]), or c · r − P[I] without scale_penalty, with P[I] a single
+        gather of the penalty tensor."""
         rewards = self.rewards[indices]
         penalties = self.penalty[indices] if self.penalty is not None else torch.zeros_like(rewards)
+        shaped = self.reward_scale * (rewards - penalties) if self.scale_penalty else self.reward_scale * rewards - penalties
         return Batch(
             observations=self.observations[indices],
             actions=self.actions[indices],
-            rewards=self.reward_scale * (rewards - penalties),
+            rewards=shaped,
             next_observations=self.next_observations[indices],
             dones=self.dones[indices],
             indices=indices,

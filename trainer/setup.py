@@ -50,6 +50,7 @@ class TrainConfig:
     out: str | None = None  # run directory; default artifacts/runs/<dataset>/<algo>/<timestamp>/
     resume: str | None = None  # continue this run directory (its own config.json)
     lambda_base: float | None = None  # rescale the table's P to this λ_base (P is linear in it)
+    scale_penalty: bool | None = None  # r' = c·(r − P) (true) or c·r − P (false, the paper's Algorithm 1); default: task file
     batch_size: int | None = None
     checkpoint_every: int = 50_000
     log_every: int = 1_000
@@ -129,7 +130,8 @@ def _check_run_name(name: str | None, out: str | None) -> None:
 def resolve_hyperparameters(cfg: TrainConfig, algo: str, action_kind: str, dataset_name: str) -> Resolved:
     """The flags → hyperparameters step, for geo-train and for reproduce's run hashes alike: the algorithm's
     Config ← configs/<task>.toml ← --config ← --set ← the flags (batch size, λ_base, steps, eval_every)."""
-    flags = {"batch_size": cfg.batch_size, "lambda_base": cfg.lambda_base, "steps": cfg.steps, "eval_every": cfg.eval_every}
+    flags = {"batch_size": cfg.batch_size, "lambda_base": cfg.lambda_base, "steps": cfg.steps, "eval_every": cfg.eval_every,
+             "scale_penalty": cfg.scale_penalty}
     config_cls = algorithm_class(action_kind, algo).Config
     return resolve(algo, config_cls, dataset_name, cfg.config, flags, tuple(cfg.overrides))
 
