@@ -565,7 +565,7 @@ def _run(settings: Settings, out: Path, found: Path | None, max_steps: int, prog
 
         # Redraw rarely when the bar goes to a log file rather than a terminal.
         interval = 0.5 if sys.stderr.isatty() else 30.0
-        bar = tqdm(total=max_steps, initial=model.num_timesteps, unit="step", desc=dataset_name(settings.task), mininterval=interval)
+        bar = tqdm(total=max_steps, initial=model.num_timesteps, unit="step", desc=dataset_name(settings.task, rule_of(asdict(settings))), mininterval=interval)
         model.progress = bar
 
     started = time.monotonic()

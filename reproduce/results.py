@@ -26,7 +26,18 @@ def report(plan: Plan, fps: Fingerprints, timings: dict[str, str], commands: lis
     tables = [d.table_path(plan.artifacts) for d in plan.data if d.table_path(plan.artifacts).is_file()]
     context = {"profile": plan.profile.name, "commands": commands, "timings": timings, "machine": machine(),
                "note": plan.profile.note}
-    return build_report(runs, tables, out or plan.artifacts / "report", context=context, embeddings=embedding_loader(runs))
+    return build_report(runs, tables, out or plan.artifacts / "report", context=context, embeddings=embedding_loader(runs),
+                        datasets=dataset_loader)
+
+
+def dataset_loader(table):
+    """table → the dataset it names, if it loads here (a committed report may name data this machine lacks)."""
+    from geo_data.registry import load_dataset
+
+    try:
+        return load_dataset(table.meta["dataset"])
+    except UserError:
+        return None
 
 
 def publish(plan: Plan, fps: Fingerprints, out: Path, commands: list[str]) -> Path:

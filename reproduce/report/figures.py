@@ -11,6 +11,7 @@ from reproduce import stats
 from reproduce.plan import ALGOS
 from reproduce.report.paper import ALGO_NAMES
 from reproduce.report.runs import MUJOCO_TASKS, SEPSIS_TASK, Run, budget_of, dataset_short, final_scores, labelled
+from reproduce.report.quality import Quality
 from reproduce.report.tables import penalty_stats
 
 
@@ -125,6 +126,20 @@ def fig_embedding(table: PenaltyTable, embedding: np.ndarray, path: Path, policy
         ax.legend(fontsize=8)
     ax.set_title(f"{labelled(table.meta.get('dataset'))}: φ(s, a), first 3 principal axes\n"
                  f"{len(keep):,} of {len(embedding):,} points", fontsize=9)
+    return save_figure(fig, path)
+
+
+def fig_penalty_by_quality(name: str, quality: Quality, path: Path) -> Path:
+    """Mean P of the transitions in each band of episode return (worst quarter … best 10 %)."""
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    x = np.arange(len(quality.band_labels))
+    ax.bar(x, quality.band_mean_penalty, color="tab:purple")
+    ax.set_xticks(x, [f"{b}\n({n:,} ep.)" for b, n in zip(quality.band_labels, quality.band_episodes)], fontsize=8)
+    ax.set_xlabel("episodes by return (percentile band)")
+    ax.set_ylabel("mean penalty P of their transitions")
+    ax.set_title(f"{labelled(name)}\nρ(P, return-to-go) {quality.rho_return_to_go:+.3f}, "
+                 f"ρ(P, episode return) {quality.rho_episode_return:+.3f}", fontsize=9)
     return save_figure(fig, path)
 
 

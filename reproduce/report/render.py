@@ -11,12 +11,13 @@ import numpy as np
 from geo_common.atomic import write_text_atomic
 from geo_common.versions import versions
 from geo_data.table import PenaltyTable, read_table
-from reproduce.report.figures import (fig_delta_q, fig_embedding, fig_learning_curves, fig_penalty_histogram,
-                                      fig_performance_profiles)
+from reproduce.report.figures import (fig_delta_q, fig_embedding, fig_learning_curves, fig_penalty_by_quality,
+                                      fig_penalty_histogram, fig_performance_profiles)
 from reproduce.report.paper import PAPER_RESULTS, TABLE2_METRICS, TABLE3_METRICS, load_paper, paper_sepsis, paper_table1
 from reproduce.report.runs import Run, budget_of, dataset_source, display_name
 from reproduce.report.tables import (CONVERGENCE_RULE, TableSet, comparisons_table, compute_table, convergence_table,
-                                     penalties_table, sepsis_table, statistics_table, survival_table, table1)
+                                     penalties_table, quality_table, sepsis_table, statistics_table, survival_table, table1)
+from reproduce.report.quality import Quality, penalty_vs_quality
 from reproduce.report.verdicts import verdicts, verdicts_table
 
 
@@ -24,6 +25,7 @@ PACKAGES = ("numpy", "torch", "faiss-cpu", "pyarrow", "gymnasium", "mujoco", "st
 
 
 EmbeddingFn = Callable[[PenaltyTable], tuple[np.ndarray, np.ndarray | None] | None]
+DatasetFn = Callable[[PenaltyTable], Any]  # table → its dataset (Transitions), or None where it is not at hand
 
 
 def slug(text: str) -> str:
@@ -31,11 +33,13 @@ def slug(text: str) -> str:
 
 
 def build_report(runs: Iterable[Run], tables: Iterable[Path], out: Path, *, paper_path: Path = PAPER_RESULTS,
-                 context: dict[str, Any] | None = None, embeddings: EmbeddingFn | None = None) -> Path:
+                 context: dict[str, Any] | None = None, embeddings: EmbeddingFn | None = None,
+                 datasets: DatasetFn | None = None) -> Path:
     """Write REPORT.md, the tables as CSV and the figures under `out`; return REPORT.md's path.
 
     context: what reproduce knows (profile, commands, machine, timings) for the report's header.
     embeddings: table → (dataset φ [N, d], policy φ [M, d] or None), for Figs. 1–2; skipped if None.
+    datasets: table → its Transitions (or None), for penalty vs data quality; skipped if None.
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -43,6 +47,7 @@ def build_report(runs: Iterable[Run], tables: Iterable[Path], out: Path, *, pape
     by_key = {(r.task, r.algo): r for r in runs}
     paper = load_paper(paper_path)
     penalty_tables = [read_table(p) for p in tables]
+    quality = [(t.meta.get("dataset"), q) for t in penalty_tables if (q := _quality(t, datasets)) is not None]
     t2_paper, t2_units = paper_sepsis(paper, "table2")
     t3_paper, t3_units = paper_sepsis(paper, "table3")
     sections = {
@@ -60,14 +65,26 @@ def build_report(runs: Iterable[Run], tables: Iterable[Path], out: Path, *, pape
         "compute": ("Compute: wall time and steps/s on this machine", compute_table(by_key)),
         "penalties": ("Penalty statistics per dataset (geo-build: P at the table's own λ_base; Geo-IQL trains on "
                       "P · λ/λ_table, λ as its config.json's table.lambda_base_used)", penalties_table(penalty_tables)),
+        "quality": ("Penalty vs data quality (no training involved): Spearman's ρ of P with the return-to-go and the episode "
+                    "return, and mean P by band of episode return. The penalty keeps a policy on good trajectories only "
+                    "where these are dense: ρ < 0 and the best band's P lowest", quality_table(quality)),
         "verdicts": ("Verdicts on the paper's claims", verdicts_table(verdicts(by_key))),
     }
     for name, (_, table) in sections.items():
         table.write_csv(out / f"{name}.csv")
     figures = write_figures(by_key, penalty_tables, out / "figures", embeddings)
+    figures += [fig_penalty_by_quality(name, q, out / "figures" / f"penalty_by_return_{slug(name)}.png") for name, q in quality]
     text = render(sections, figures, by_key, context, out)
     write_text_atomic(out / "REPORT.md", text)
     return out / "REPORT.md"
+
+
+def _quality(table: PenaltyTable, datasets: DatasetFn | None) -> Quality | None:
+    """Penalty vs quality for a table whose dataset is at hand (the same rows: its fingerprint is the table's)."""
+    t = datasets(table) if datasets is not None else None
+    if t is None or t.fingerprint != table.meta.get("dataset_fingerprint"):
+        return None
+    return penalty_vs_quality(table.penalty, t.rewards, t.episode_ends)
 
 
 def write_figures(runs: dict[tuple[str, str], Run], tables: list[PenaltyTable], folder: Path,

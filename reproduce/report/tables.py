@@ -14,6 +14,7 @@ from geo_data.table import PenaltyTable
 from reproduce import stats
 from reproduce.plan import ALGOS
 from reproduce.report.paper import ALGO_NAMES, METRIC_NAMES, WIS_METRIC
+from reproduce.report.quality import BANDS, Quality
 from reproduce.report.runs import (MUJOCO_TASKS, SEPSIS_TASK, Run, Stat, budget_of, dataset_short, dataset_source,
                                    final_scores, labelled, machine_of)
 
@@ -185,6 +186,20 @@ def penalties_table(tables: list[PenaltyTable]) -> TableSet:
     md = Table("Penalties", ["Dataset", "N", "k", "α", "λ_base", "τ", "σ_MAD", "Penalised", "P median", "P 90 %",
                              "P 99 %", "P max"], md_rows)
     return TableSet(md, keys, [[s[k] if s[k] is not None else "" for k in keys] for s in stats])
+
+
+def quality_table(found: list[tuple[str, Quality]]) -> TableSet:
+    """Penalty vs data quality per dataset (reproduce.report.quality): ρ with return-to-go and episode return,
+    mean P by episode-return band."""
+    labels = found[0][1].band_labels if found else tuple(f"p{lo}–{hi}" for lo, hi in zip(BANDS[:-1], BANDS[1:]))
+    md_rows = [[labelled(name), f"{q.rho_return_to_go:+.3f}", f"{q.rho_episode_return:+.3f}",
+                *(fmt(m, 4) for m in q.band_mean_penalty)] for name, q in found]
+    md = Table("Penalty vs data quality", ["Dataset", "ρ(P, return-to-go)", "ρ(P, episode return)",
+                                           *(f"mean P, episodes {b}" for b in labels)], md_rows)
+    keys = ["dataset", "rho_return_to_go", "rho_episode_return", *(f"mean_penalty_{b}" for b in labels),
+            *(f"rows_{b}" for b in labels)]
+    csv_rows = [[name, q.rho_return_to_go, q.rho_episode_return, *q.band_mean_penalty, *q.band_rows] for name, q in found]
+    return TableSet(md, keys, csv_rows)
 
 
 def _ci(e: stats.Estimate, digits: int = 2) -> str:
