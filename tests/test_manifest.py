@@ -1,0 +1,117 @@
+"""The committed-dataset manifest (geo_data.manifest), the d4rl-size rule and a buffer's shape."""
+from __future__ import annotations
+
+import json
+import math
+
+import h5py
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from geo_common.errors import UserError
+from geo_data import generate as gen
+from geo_data import manifest
+from geo_data.cli import main
+from geo_data.d4rl import load_hdf5
+from geo_data.shape import D4RL, markdown, shape
+
+# Warm-up only (no SAC update): seconds, every path of the recording still taken.
+TINY = dict(seed=1, eval_every=100, eval_episodes=1, learning_starts=1000, buffer_size=1000, max_episode_steps=25, progress=False)
+
+
+@pytest.fixture(scope="module")
+def generated(tmp_path_factory):
+    return gen.generate("hopper-medium-replay", max_steps=300, out=tmp_path_factory.mktemp("m") / "hopper-medium-replay-d4rlsize-gen.hdf5",
+                        rule="d4rl-size", **TINY)
+
+
+def test_publish_keeps_the_dataset_and_records_its_sha256(generated, tmp_path):
+    path = tmp_path / generated.name
+    path.write_bytes(generated.read_bytes())
+    before = load_hdf5(path)
+    record = manifest.publish(path, made_by="geo-data generate hopper-medium-replay --rule d4rl-size")
+    after = load_hdf5(path)
+    assert after.fingerprint == before.fingerprint and after.metadata["rule"] == before.metadata["rule"]
+    with h5py.File(path) as f:
+        assert "infos/qpos" not in f and "infos/action_log_probs" in f and f["observations"].compression == "gzip"
+    written = json.loads((tmp_path / "manifest.json").read_text())["files"][path.name]
+    assert written == record and record["transitions"] == 300 and record["bytes"] == path.stat().st_size
+    assert record["generator_settings"]["target_score"] == math.inf and record["generated_on"]
+    manifest.verify(path)  # unchanged: loads
+
+
+def test_a_changed_committed_file_is_refused_with_both_hashes(generated, tmp_path):
+    path = tmp_path / generated.name
+    path.write_bytes(generated.read_bytes())
+    record = manifest.publish(path, made_by="test")
+    data = bytearray(path.read_bytes())
+    data[-100] ^= 0xFF  # same size, other bytes
+    path.write_bytes(bytes(data))
+    with pytest.raises(UserError, match=f"sha256 .* but .*records {record['sha256']}"):
+        load_hdf5(path)
+    path.write_bytes(bytes(data) + b"x")
+    with pytest.raises(UserError, match="bytes, but"):
+        load_hdf5(path)
+    result = CliRunner().invoke(main, ["info", str(path)])
+    assert result.exit_code != 0 and result.output.startswith("error:") and len(result.output.strip().splitlines()) == 1
+    (tmp_path / "manifest.json").write_text("{not json")
+    with pytest.raises(UserError, match="not a readable dataset manifest"):
+        load_hdf5(path)
+
+
+def test_publish_refuses_what_is_not_a_regeneration(tmp_path):
+    with pytest.raises(UserError, match="no such file"):
+        manifest.publish(tmp_path / "missing.hdf5", made_by="test")
+    with h5py.File(tmp_path / "plain.hdf5", "w") as f:
+        f.create_dataset("x", data=np.zeros(3))
+    with pytest.raises(UserError, match="not a geo-data regeneration"):
+        manifest.publish(tmp_path / "plain.hdf5", made_by="test")
+
+
+def test_the_d4rl_size_rule_names_stops_and_refuses_a_target(generated, tmp_path):
+    with h5py.File(generated) as f:
+        meta = {k: f["metadata"][k][()] for k in f["metadata"]}
+    assert meta["rule"] == b"d4rl-size" and math.isinf(meta["target_score"]) and not meta["complete"]  # capped at 300
+    assert b"size of D4RL" in meta["note"] and b"NOT D4RL" in meta["note"]
+    assert gen.dataset_name("hopper", "d4rl-size") == "hopper-medium-replay-d4rlsize-gen"
+    assert gen.resolve_task("hopper-medium-replay-d4rlsize-gen") == "hopper-medium-replay"
+    with pytest.raises(UserError, match="takes no --target-score"):
+        gen.generate("hopper", rule="d4rl-size", target_score=50.0, out=tmp_path / "x.hdf5", **TINY)
+    with pytest.raises(UserError, match="402,000 steps"):
+        gen.generate("hopper", rule="d4rl-size", max_steps=500_000, out=tmp_path / "x.hdf5", **TINY)
+    with pytest.raises(UserError, match="--rule"):
+        gen.generate("hopper", rule="best", out=tmp_path / "x.hdf5", **TINY)
+    from trainer.config import task_name
+
+    assert task_name("hopper-medium-replay-d4rlsize-gen") == "hopper-medium-replay"  # configs/hopper-medium-replay.toml
+
+
+def test_reaching_the_rules_size_finishes_for_good(tmp_path, monkeypatch):
+    monkeypatch.setitem(gen.D4RL_SIZES, "hopper", 200)  # D4RL's 402,000 steps are not for a test
+    out = tmp_path / "sized.hdf5"
+    gen.generate("hopper", rule="d4rl-size", out=out, **TINY)
+    with h5py.File(out) as f:
+        assert f["metadata"]["complete"][()] and f["metadata"]["steps"][()] == 200
+    assert not gen.checkpoint_dir(out).exists()  # the run is done: nothing to resume
+
+
+def test_shape_counts_episodes_time_limits_and_prefixes(generated):
+    data = load_hdf5(generated)
+    full = shape(data)
+    ends = np.flatnonzero(data.episode_ends)
+    assert full.transitions == 300 and full.episodes == len(ends)
+    timeouts = data.episode_ends & ~data.terminals
+    assert full.time_limit_share == pytest.approx(timeouts.sum() / len(ends))
+    returns = np.array([data.rewards[a + 1:b + 1].sum() for a, b in zip(np.r_[-1, ends[:-1]], ends)])
+    assert full.return_max == pytest.approx(returns.max(), rel=1e-5) and full.return_mean == pytest.approx(returns.mean(), rel=1e-5)
+    first = shape(data, 100)
+    assert first.transitions == 100 and first.name.endswith("[:100]")
+    assert first.episodes == (ends < 99).sum() + 1  # the episode running at the cut counts as ended
+    text = markdown([full, D4RL["hopper"]])
+    assert "hopper-medium-replay-v2 | 402,000 | 2,041 | n/a" in text
+    result = CliRunner().invoke(main, ["shape", str(generated), "--steps", "100"])
+    assert result.exit_code == 0, result.output
+    assert "[:100]" in result.output and "hopper-medium-replay-v2" in result.output
+    bad = CliRunner().invoke(main, ["shape", str(generated), "--steps", "ten"])
+    assert bad.exit_code != 0 and "--steps" in bad.output
