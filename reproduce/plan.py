@@ -45,11 +45,17 @@ class Profile:
                 "precision": self.computed_precision()}
 
     def computed_precision(self) -> str:
-        """The precision every run computes in on this machine (reproduce trains on the CPU): `auto` and `bf16`
-        resolved here, so a run's hash says what it computed and a bf16 run is never found as an fp32 one."""
+        """The precision every run computes in on this machine's training device (geo-train's --device auto):
+        `auto` and `bf16` resolved here, before any stage runs, so a run's hash says what it computed, a bf16
+        run is never found as an fp32 one, and bf16 on CUDA stops the plan, not its first training stage."""
+        from geo_common.errors import UserError
         from trainer.nets import effective_precision
+        from trainer.setup import resolve_device
 
-        return effective_precision(self.precision, "cpu")[0]
+        try:
+            return effective_precision(self.precision, resolve_device("auto").type)[0]
+        except ValueError as exc:
+            raise UserError(f"profile {self.name}: {exc}") from None
 
 
 PROFILES = {

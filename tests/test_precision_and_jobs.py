@@ -157,3 +157,16 @@ def test_ray_executor_matches_a_serial_run(data, tmp_path):
     finally:
         ray.shutdown()
     assert read_rows(remote) == read_rows(serial)
+
+
+def test_a_plan_resolves_precision_for_its_training_device_before_any_stage(monkeypatch):
+    import dataclasses
+
+    from trainer import setup
+
+    monkeypatch.setattr(setup, "resolve_device", lambda device: torch.device("cuda"))  # a CUDA box, without one
+    cpu_profile = plans.PROFILES["cpu"]
+    assert cpu_profile.budget("mujoco", "iql")["precision"] == "fp32"  # auto: fp32 on CUDA
+    with pytest.raises(UserError, match="profile cpu: --precision bf16 is oneDNN's CPU mode"):
+        plans.make_plan(dataclasses.replace(cpu_profile, precision="bf16"), plans.PUBLISHED, ("hopper",),
+                        locate=lambda name: None)
