@@ -67,15 +67,16 @@ PROFILES = {
     # about 20-25 minutes with --jobs 2. It checks the pipeline; its numbers test nothing.
     "quick": Profile("quick", 1_000, 1_000, 500, 500, 3, generation_cap=5_000, checkpoint_every=500,
                      mujoco_cql_steps=100),
-    # The largest hopper test one 2-core CPU machine finishes in a 2.5-hour window (docs/results/):
-    # BC, IQL and Geo-IQL × 5 seeds on the full regeneration (or D4RL's file), bf16 where the CPU has bf16
-    # units (else fp32: oneDNN's bf16 mode computes fp32 without them, slower), two runs at once
-    # (--jobs 2). Sized from the 50k runs' speeds to ≈ 2 h 15 min; it ran in 1 h 57 min (docs/results/cpu-2026-12-15).
+    # Table 1 at 20% of the paper's budget on a 2-core CPU machine: BC, IQL and Geo-IQL × 5 seeds on the
+    # three D4RL-sized regenerations (or D4RL's files), bf16 where the CPU has bf16 units (else fp32:
+    # oneDNN's bf16 mode computes fp32 without them, slower), two runs at once (--jobs 2). One task's
+    # three runs took 1 h 57 min on an AMX machine (docs/results/cpu-2026-12-15); the whole profile spans
+    # sessions, each run resuming from its checkpoints and finished runs found by hash.
     "cpu": Profile("cpu", 200_000, 200_000, 10_000, 10_000, 10, checkpoint_every=10_000, precision="auto",
-                   families=("hopper",), algos=("bc", "iql", "geo-iql"),
+                   families=("hopper", "walker2d", "halfcheetah"), algos=("bc", "iql", "geo-iql"),
                    note="What a GPU run of the paper profile (`--profile paper`: 1M steps × 5 seeds, four algorithms, "
                         "three MuJoCo tasks and sepsis) would add: the paper's budget (this profile trains 20% of it), "
-                        "CQL, walker2d and halfcheetah, and D4RL's own files wherever they can be downloaded."),
+                        "CQL, sepsis, and D4RL's own files wherever they can be downloaded."),
     # A pipeline check in minutes: the quick profile's data, token training.
     "smoke": Profile("smoke", 200, 200, 100, 100, 2, generation_cap=12_000, checkpoint_every=100, mujoco_cql_steps=20),
 }
@@ -216,8 +217,8 @@ def resolve_data(family: str, profile: Profile, locate: Callable[[str], Path | N
         return DataJob(task, "full-regeneration", f"{task}-d4rlsize-gen")
     if locate(f"{task}-gen"):
         return DataJob(task, "full-regeneration", f"{task}-gen")
-    if profile.generation_cap is None:
-        return DataJob(task, "generate-full", f"{task}-gen")
+    if profile.generation_cap is None:  # generated in full by the rule Table 1's data follows (docs/datasets.md)
+        return DataJob(task, "generate-full", f"{task}-d4rlsize-gen")
     return DataJob(task, "capped-regeneration", _relative(capped_path(task, profile.generation_cap)), cap=profile.generation_cap)
 
 

@@ -77,7 +77,7 @@ def test_plan_prefers_d4rl_then_full_regeneration(tmp_path):
     kinds = {d.task: (d.kind, d.dataset) for d in plan.data}
     assert kinds["hopper-medium-replay"] == ("d4rl", "hopper-medium-replay-v2")
     assert kinds["walker2d-medium-replay"] == ("full-regeneration", "walker2d-medium-replay-gen")
-    assert kinds["halfcheetah-medium-replay"] == ("generate-full", "halfcheetah-medium-replay-gen")  # paper: no cap
+    assert kinds["halfcheetah-medium-replay"] == ("generate-full", "halfcheetah-medium-replay-d4rlsize-gen")  # paper: no cap
     assert plan.train[0].budget["steps"] == 1_000_000 and plan.train[0].budget["eval_episodes"] == 10
     sized = {"walker2d-medium-replay-gen", "walker2d-medium-replay-d4rlsize-gen"}  # D4RL's size before the medium stop
     plan = plans.make_plan(plans.PROFILES["paper"], tmp_path, ("walker2d",), locate=lambda n: Path(n) if n in sized else None)
