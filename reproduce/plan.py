@@ -77,6 +77,12 @@ PROFILES = {
                    note="What a GPU run of the paper profile (`--profile paper`: 1M steps × 5 seeds, four algorithms, "
                         "three MuJoCo tasks and sepsis) would add: the paper's budget (this profile trains 20% of it), "
                         "CQL, sepsis, and D4RL's own files wherever they can be downloaded."),
+    # Tables 2-3 and Fig. 7: BC, CQL, IQL and Geo-IQL × 5 seeds on icu-sepsis-v2 at the task file's budget
+    # (10,000 steps, where docs/sepsis.md saw its metrics settle; the curves every 500 steps show whether
+    # they have), with the λ_base and β chosen on the validation patients. About 45 min on one core.
+    "sepsis": Profile("sepsis", 10_000, 10_000, 500, 500, 10, checkpoint_every=1_000, families=("sepsis",),
+                      note="What the paper's budget would add: 1M steps (it gives no step count for sepsis), and "
+                           "the MIMIC-III cohort itself, which this machine does not have."),
     # A pipeline check in minutes: the quick profile's data, token training.
     "smoke": Profile("smoke", 200, 200, 100, 100, 2, generation_cap=12_000, checkpoint_every=100, mujoco_cql_steps=20),
 }
