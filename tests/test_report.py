@@ -160,7 +160,10 @@ def test_verdicts_on_crafted_numbers(built):
     assert find("IQL on walker2d")["status"] == "not held"
     assert find("IQL on halfcheetah")["status"] == "not tested"
     assert find("BC is the floor")["status"] == "held"
-    assert find("IQL's ΔQ < 0 and Geo-IQL's ΔQ > 0")["status"] == "held"
+    assert find("the paper's ΔQ")["status"] == "held"
+    assert find("one common critic")["status"] == "not tested"  # the crafted runs hold no delta_q_common
+    # IQL agrees more (0.7 vs 0.6) but survives more than the clinicians (0.81 vs 0.78): not over-regularised.
+    assert find("over-regularises")["status"] == "not held"
     assert find("every evaluation")["status"] == "held"
     assert find("terminal agreement")["status"] == "held"
     assert find("entropy")["status"] == "held"
@@ -290,3 +293,13 @@ def test_step_ticks_are_short():
     short = ax.xaxis.get_major_formatter()
     assert [short(x, 0) for x in (0, 500, 25_000, 200_000, 1_500_000)] == ["0", "500", "25k", "200k", "1.5M"]
     pyplot().close(fig)
+
+
+def test_sepsis_statistics_give_iqm_cis_and_the_difference(built):
+    out, text = built
+    rows = {r["metric"]: r for r in read_csv(out / "sepsis_statistics.csv")}
+    agreement = rows["agreement"]
+    assert float(agreement["iqm_iql"]) == pytest.approx(0.7) and float(agreement["iqm_geo-iql"]) == pytest.approx(0.6)
+    assert float(agreement["diff_geo_iql"]) == pytest.approx(-0.1)
+    assert float(rows["true_survival"]["diff_low"]) > 0  # Geo-IQL 0.84-0.86 against IQL's 0.80-0.82
+    assert "Geo-IQL lower" in text and "Geo-IQL higher" in text

@@ -83,8 +83,14 @@ def fig_performance_profiles(runs: dict[tuple[str, str], Run], path: Path) -> Pa
 
 def fig_delta_q(runs: dict[tuple[str, str], Run], path: Path) -> Path | None:
     """Fig. 7: ΔQ = E[Q(s, π(s)) − Q(s, a_clin)] over training, IQL vs Geo-IQL."""
-    pairs = [(a, runs[(SEPSIS_TASK, a)]) for a in ("iql", "geo-iql") if (SEPSIS_TASK, a) in runs]
-    curves = [(a, r, r.curve("delta_q")) for a, r in pairs]
+    return fig_sepsis_curves(runs, "delta_q", "Q-improvement ΔQ", "ΔQ (held-out patients)", path, ("iql", "geo-iql"), 0.0)
+
+
+def fig_sepsis_curves(runs: dict[tuple[str, str], Run], metric: str, title: str, ylabel: str, path: Path,
+                      algos: tuple[str, ...] = ALGOS, reference: float | None = None) -> Path | None:
+    """A sepsis metric over training, mean and bootstrap band over seeds per algorithm: whether it has flattened."""
+    pairs = [(a, runs[(SEPSIS_TASK, a)]) for a in algos if (SEPSIS_TASK, a) in runs]
+    curves = [(a, r, r.curve(metric)) for a, r in pairs]
     curves = [c for c in curves if c[2] is not None]
     if not curves:
         return None
@@ -92,9 +98,9 @@ def fig_delta_q(runs: dict[tuple[str, str], Run], path: Path) -> Path | None:
     fig, ax = plt.subplots(figsize=(6, 4))
     for algo, run, curve in curves:
         _band(ax, *curve, algo)
-    ax.axhline(0.0, color="grey", lw=0.8)
-    _label(ax, f"Q-improvement ΔQ on {dataset_short(curves[0][1])}\n{budget_of(curves[0][1])}", "gradient steps",
-           "ΔQ (held-out patients)")
+    if reference is not None:
+        ax.axhline(reference, color="grey", lw=0.8)
+    _label(ax, f"{title} on {dataset_short(curves[0][1])}\n{budget_of(curves[0][1])}", "gradient steps", ylabel)
     steps_axis(ax)
     return save_figure(fig, path)
 

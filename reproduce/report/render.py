@@ -12,11 +12,12 @@ from geo_common.atomic import write_text_atomic
 from geo_common.versions import versions
 from geo_data.table import PenaltyTable, read_table
 from reproduce.report.figures import (fig_delta_q, fig_embedding, fig_learning_curves, fig_penalty_by_quality,
-                                      fig_penalty_histogram, fig_performance_profiles)
+                                      fig_penalty_histogram, fig_performance_profiles, fig_sepsis_curves)
 from reproduce.report.paper import PAPER_RESULTS, TABLE2_METRICS, TABLE3_METRICS, load_paper, paper_sepsis, paper_table1
 from reproduce.report.runs import Run, budget_of, dataset_source, display_name
 from reproduce.report.tables import (CONVERGENCE_RULE, TableSet, comparisons_table, compute_table, convergence_table,
-                                     penalties_table, quality_table, sepsis_table, statistics_table, survival_table, table1)
+                                     penalties_table, quality_table, sepsis_statistics_table, sepsis_table,
+                                     statistics_table, survival_table, table1)
 from reproduce.report.quality import Quality, penalty_vs_quality
 from reproduce.report.verdicts import verdicts, verdicts_table
 
@@ -61,6 +62,9 @@ def build_report(runs: Iterable[Run], tables: Iterable[Path], out: Path, *, pape
         "table2": ("Table 2: clinician agreement and policy quality (sepsis)",
                    sepsis_table("Table 2", TABLE2_METRICS, by_key, t2_paper, t2_units)),
         "table3": ("Table 3: safety (sepsis)", sepsis_table("Table 3", TABLE3_METRICS, by_key, t3_paper, t3_units)),
+        "sepsis_statistics": ("Tables 2-3 as the field reports them now: IQM over seeds with 95% stratified-bootstrap CIs "
+                              "(rliable), and Geo-IQL − IQL with the CI of the IQM difference",
+                              sepsis_statistics_table(by_key, (*TABLE2_METRICS, *TABLE3_METRICS, "true_survival", "wis_survival"))),
         "survival": ("True survival in the ICU-Sepsis MDP (beyond the paper)", survival_table(by_key)),
         "compute": ("Compute: wall time and steps/s on this machine", compute_table(by_key)),
         "penalties": ("Penalty statistics per dataset (geo-build: P at the table's own λ_base; Geo-IQL trains on "
@@ -90,6 +94,10 @@ def _quality(table: PenaltyTable, datasets: DatasetFn | None) -> Quality | None:
 def write_figures(runs: dict[tuple[str, str], Run], tables: list[PenaltyTable], folder: Path,
                   embeddings: EmbeddingFn | None) -> list[Path]:
     written = [fig_learning_curves(runs, folder / "fig6_learning_curves.png"), fig_delta_q(runs, folder / "fig7_delta_q.png"),
+               fig_sepsis_curves(runs, "true_survival", "True survival in the ICU-Sepsis MDP", "survival probability",
+                                 folder / "sepsis_true_survival.png"),
+               fig_sepsis_curves(runs, "delta_q_common", "ΔQ under one common critic", "ΔQ, common critic",
+                                 folder / "sepsis_delta_q_common.png", reference=0.0),
                fig_performance_profiles(runs, folder / "performance_profiles.png")]
     for table in tables:
         name = slug(table.meta.get("dataset"))

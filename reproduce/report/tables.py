@@ -120,6 +120,34 @@ def sepsis_table(name: str, metrics: tuple[str, ...], runs: dict[tuple[str, str]
     return TableSet(md, ["algo", "metric", "unit", "mean", "std", "paper", "diff", "dataset_source", "budget"], csv_rows)
 
 
+def _direction(delta: stats.Estimate) -> str:
+    """What the CI of Geo-IQL − IQL excludes: 'Geo-IQL higher', 'Geo-IQL lower', else inconclusive."""
+    return "Geo-IQL higher" if delta.low > 0 else "Geo-IQL lower" if delta.high < 0 else "inconclusive at this budget"
+
+
+def sepsis_statistics_table(runs: dict[tuple[str, str], Run], metrics: tuple[str, ...]) -> TableSet:
+    """Tables 2-3 as the field reports them now: per metric, each algorithm's IQM over seeds with its 95%
+    stratified-bootstrap CI, and Geo-IQL − IQL (IQM difference, its CI, and what the CI says)."""
+    md_rows, csv_rows = [], []
+    for metric in metrics:
+        finals = {a: final_scores(runs.get((SEPSIS_TASK, a)), metric) for a in ALGOS}
+        present = {a: v for a, v in finals.items() if v is not None}
+        if not present:
+            continue
+        est = stats.interval_estimates(present)
+        cells = [_ci(est[a]["iqm"], 4) if a in est else "—" for a in ALGOS]
+        pair = finals["geo-iql"] is not None and finals["iql"] is not None
+        delta = stats.difference(finals["geo-iql"], finals["iql"]) if pair else None
+        md_rows.append([METRIC_NAMES.get(metric, metric), *cells,
+                        f"{delta.point:+.4f} [{delta.low:+.4f}, {delta.high:+.4f}]" if delta else "—",
+                        _direction(delta) if delta else "—"])
+        csv_rows.append([metric, *(_num(est[a]["iqm"].point) if a in est else "" for a in ALGOS),
+                         *((_num(delta.point), _num(delta.low), _num(delta.high)) if delta else ("", "", ""))])
+    md = Table("Sepsis statistics", ["Metric", *(f"{ALGO_NAMES[a]} IQM [95% CI]" for a in ALGOS),
+                                     "Geo-IQL − IQL [95% CI]", "The CI says"], md_rows)
+    return TableSet(md, ["metric", *(f"iqm_{a}" for a in ALGOS), "diff_geo_iql", "diff_low", "diff_high"], csv_rows)
+
+
 def survival_table(runs: dict[tuple[str, str], Run]) -> TableSet:
     """Exact survival in the ICU-Sepsis MDP: what no offline MIMIC-III study (the paper included) can measure."""
     md_rows, csv_rows = [], []

@@ -113,9 +113,13 @@ def verdict_bc_floor(runs: dict[tuple[str, str], Run]) -> Verdict:
     return Verdict(claim, status, "; ".join(text for _, text in found) + " (IQM differences, 95% CIs)")
 
 
-def verdict_delta_q_signs(runs: dict[tuple[str, str], Run]) -> Verdict:
-    claim = "On sepsis IQL's ΔQ < 0 and Geo-IQL's ΔQ > 0 (Table 2)"
-    g, i = (final_scores(runs.get((SEPSIS_TASK, a)), "delta_q") for a in ("geo-iql", "iql"))
+def verdict_delta_q_signs(runs: dict[tuple[str, str], Run], metric: str = "delta_q") -> Verdict:
+    """ΔQ's signs by the CIs of the IQMs. `delta_q` is each algorithm's own critic (the paper's definition:
+    Q of the policy's action minus Q of the clinician's, under the Q the algorithm learnt); `delta_q_common`
+    scores both policies under one critic fitted to the clinicians' behaviour, comparable across algorithms."""
+    which = "own critic, the paper's ΔQ" if metric == "delta_q" else "one common critic"
+    claim = f"On sepsis IQL's ΔQ < 0 and Geo-IQL's ΔQ > 0 (Table 2; {which})"
+    g, i = (final_scores(runs.get((SEPSIS_TASK, a)), metric) for a in ("geo-iql", "iql"))
     if g is None or i is None:
         return _missing(claim, "sepsis IQL and Geo-IQL")
     est = stats.interval_estimates({"geo": g, "iql": i})
@@ -128,6 +132,28 @@ def verdict_delta_q_signs(runs: dict[tuple[str, str], Run]) -> Verdict:
         status = "inconclusive at this budget"
     return Verdict(claim, status, f"IQM ΔQ (95% CI): IQL {ie.point:.4f} [{ie.low:.4f}, {ie.high:.4f}], "
                                   f"Geo-IQL {ge.point:.4f} [{ge.low:.4f}, {ge.high:.4f}]")
+
+
+def verdict_iql_over_regularises(runs: dict[tuple[str, str], Run]) -> Verdict:
+    """The paper: IQL 'collapses to behaviour cloning' — high agreement with the clinicians, no outcome gain.
+    Tested on the outcome itself: IQL's exact survival is not above the clinicians' (CI of the IQM difference)."""
+    claim = "IQL over-regularises: it agrees with the clinicians more than Geo-IQL does and does not survive more than they do"
+    g, i = (final_scores(runs.get((SEPSIS_TASK, a)), "agreement") for a in ("geo-iql", "iql"))
+    surv = final_scores(runs.get((SEPSIS_TASK, "iql")), "true_survival")
+    iql = runs.get((SEPSIS_TASK, "iql"))
+    clin = iql.summary.get("reference", {}).get("clinician_survival") if iql else None
+    if g is None or i is None or surv is None or clin is None:
+        return _missing(claim, "sepsis IQL and Geo-IQL with true survival")
+    agrees = stats.difference(i, g)
+    gain = stats.difference(surv, np.array([clin]))
+    if agrees.low > 0 and gain.high <= 0:
+        status = "held"
+    elif agrees.high < 0 or gain.low > 0:
+        status = "not held"
+    else:
+        status = "inconclusive at this budget"
+    return Verdict(claim, status, f"IQM agreement IQL − Geo-IQL = {agrees.point:+.4f} [{agrees.low:+.4f}, {agrees.high:+.4f}]; "
+                                  f"IQL's true survival − clinicians' = {gain.point:+.4f} [{gain.low:+.4f}, {gain.high:+.4f}] (95% CIs)")
 
 
 def verdict_sepsis_order(runs: dict[tuple[str, str], Run], metric: str, higher: str, claim: str, digits: int = 4) -> Verdict:
@@ -222,7 +248,9 @@ def verdicts(runs: dict[tuple[str, str], Run]) -> list[Verdict]:
         ]),
         ([SEPSIS_TASK], [
             verdict_delta_q_signs(runs),
+            verdict_delta_q_signs(runs, "delta_q_common"),
             verdict_delta_q_curves(runs),
+            verdict_iql_over_regularises(runs),
             verdict_sepsis_order(runs, "terminal_agreement", "geo-iql", "Geo-IQL's terminal agreement > IQL's (Table 2)"),
             verdict_sepsis_order(runs, "agreement", "iql", "IQL agrees with clinicians more often than Geo-IQL (Table 2)"),
             verdict_sepsis_order(runs, "entropy", "iql", "Geo-IQL's policy entropy < IQL's (Table 2)"),
