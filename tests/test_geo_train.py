@@ -136,13 +136,20 @@ def test_geo_iql_end_to_end_on_hopper_with_evaluation(hopper, tmp_path):
     assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["latest.pt", "step_200.pt"]
 
 
+def _reward_changed(data: Path, out: Path) -> Path:
+    """The dataset file written again to `out` with its first reward one higher: another fingerprint."""
+    with h5py.File(data) as src:
+        columns = {key: src[key][()] for key in src}
+    columns["rewards"][0] += 1.0
+    with h5py.File(out, "w") as dst:
+        for key, value in columns.items():
+            dst[key] = value
+    return out
+
+
 def test_fingerprint_guard_names_both_fingerprints(hopper, tmp_path):
     data, table, tiny = hopper
-    changed = tmp_path / "hopper-changed.hdf5"
-    with h5py.File(data) as src, h5py.File(changed, "w") as dst:
-        for key in src:
-            dst[key] = src[key][()]
-        dst["rewards"][0] += 1.0
+    changed = _reward_changed(data, tmp_path / "hopper-changed.hdf5")
     from geo_data.registry import load_dataset
 
     good, bad = load_dataset(str(data)).fingerprint, load_dataset(str(changed)).fingerprint
@@ -272,6 +279,42 @@ def test_resume_continues_exactly(hopper, tmp_path, monkeypatch, algo):
     assert read_rows(cut) == read_rows(straight)  # identical losses and evaluations, bit for bit
     summary = json.loads((cut / "summary.json").read_text())
     assert summary["finished"] and summary["steps_done"] == 40
+
+
+@pytest.mark.parametrize("change", ["dataset", "penalty", "alpha"])
+def test_a_resume_over_changed_inputs_is_refused_and_writes_nothing(hopper, tmp_path, monkeypatch, change):
+    """A run interrupted at step 2 of 4; then its dataset or its table is changed in place: the resume names the
+    changed file and both values, and leaves the run directory as it was."""
+    import shutil
+
+    from geo_common.digest import file_sha256
+    from geo_data.registry import load_dataset
+
+    data, table, tiny = hopper
+    mine, penalties, run = tmp_path / "data.hdf5", tmp_path / "table.parquet", tmp_path / "run"
+    shutil.copyfile(data, mine)
+    shutil.copyfile(table, penalties)
+    _interrupt_at(monkeypatch, 2)
+    result = invoke("--penalties", penalties, "--dataset", mine, "--steps", 4, "--checkpoint-every", 1, "--env", "none",
+                    "--config", tiny, "--out", run, "--no-progress")  # fmt: skip
+    assert result.exit_code == 128 + signal.SIGINT, result.output
+    monkeypatch.undo()
+    recorded = json.loads((run / "config.json").read_text())
+    if change == "dataset":
+        changed, before, now = _reward_changed(data, mine), recorded["dataset"]["fingerprint"], load_dataset(str(mine)).fingerprint
+    elif change == "penalty":  # the same footer, one P edited
+        P = pq.read_table(table).column("penalty").to_numpy().copy()
+        P[0] += 1.0
+        changed = _with_penalty(table, penalties, P)
+        before, now = recorded["table"]["sha256"], file_sha256(penalties)
+    else:  # the footer of a table built with another --alpha
+        params = {**recorded["table"]["params"], "alpha": recorded["table"]["params"]["alpha"] + 1.0}
+        changed = _footer_changed(table, penalties, b"geo.params", json.dumps(params).encode())
+        before, now = str(recorded["table"]["params"]), str(params)
+    files = {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
+    line = one_error_line(invoke("--resume", run, "--no-progress"))
+    assert str(changed) in line and f" {before} " in line and f" {now} " in line, line
+    assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file()} == files
 
 
 @pytest.mark.slow

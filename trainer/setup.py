@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
+from geo_common.digest import file_sha256
 from geo_common.errors import UserError
 from geo_common.threads import torch_threads
 from geo_data.registry import load_dataset
@@ -136,11 +137,24 @@ def resolve_hyperparameters(cfg: TrainConfig, algo: str, action_kind: str, datas
     return resolve(algo, config_cls, dataset_name, cfg.config, flags, tuple(cfg.overrides))
 
 
+def check_unchanged(run: str, where: str, recorded: dict | None, now: dict) -> None:
+    """A resume trains on the inputs its config.json records (`recorded`: its "dataset" or "table"), or not at all:
+    the first value of `now` that differs is one error naming both. A value a run never recorded is not checked."""
+    for key, value in now.items():
+        before = (recorded or {}).get(key)
+        if before is not None and before != value:
+            raise UserError(f"{where} has {key} {value} now, but {run} trained on {key} {before} (its config.json); "
+                            "a run resumes only on the inputs it started with: restore them, or start a new run")
+
+
 def prepare(cfg: TrainConfig, stored: dict | None = None) -> Setup:
     table = None
     dataset = cfg.dataset
     if cfg.penalties:
         meta = read_meta(cfg.penalties)  # schema version first: an unknown one stops here
+        if stored is not None:
+            check_unchanged(cfg.resume, cfg.penalties, stored.get("table"), {
+                "dataset_fingerprint": meta["dataset_fingerprint"], "params": meta["params"], "sha256": file_sha256(cfg.penalties)})
         dataset = meta["dataset"] if dataset is None or dataset == "" else dataset
     if dataset is None or dataset == "":
         raise UserError("no dataset: give --dataset NAME|PATH, or --penalties TABLE (its metadata names the dataset)")
@@ -150,6 +164,8 @@ def prepare(cfg: TrainConfig, stored: dict | None = None) -> Setup:
     if algo == "geo-iql" and not cfg.penalties:
         raise UserError("--algo geo-iql needs a penalty table: --penalties TABLE (build one with geo-build)")
     transitions = dataset if isinstance(dataset, Transitions) else load_dataset(dataset)
+    if stored is not None:
+        check_unchanged(cfg.resume, transitions.where, stored.get("dataset"), {"fingerprint": transitions.fingerprint})
     if cfg.penalties:
         table = read_table(cfg.penalties, fingerprint=transitions.fingerprint, dataset_where=transitions.where,
                            n=len(transitions), meta=meta)  # the footer read once per run
@@ -301,14 +317,11 @@ def with_stored(config: TrainConfig) -> tuple[TrainConfig, dict | None]:
 
 def _resumed_dataset(config: TrainConfig, stored: dict, saved: str | None):
     """The dataset a resume trains on: the run's own, or, for a run trained on a Transitions in memory,
-    the same Transitions given again (checked by fingerprint)."""
+    the same Transitions given again (its fingerprint checked by prepare, as a file's is)."""
     recorded = stored.get("dataset") or {}
     if not isinstance(config.dataset, Transitions):
         if recorded.get("in_memory"):
             raise UserError(f"{config.resume} trained on a dataset in memory ({recorded.get('where')}); resume it from "
                             "Python with TrainConfig(resume=DIR, dataset=<the same Transitions>)")
         return saved
-    if config.dataset.fingerprint != recorded.get("fingerprint"):
-        raise UserError(f"{config.resume} trained on {recorded.get('where')} (fingerprint {recorded.get('fingerprint')}); "
-                        f"the dataset given, {config.dataset.where}, has fingerprint {config.dataset.fingerprint}")
     return config.dataset
