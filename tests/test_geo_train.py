@@ -415,7 +415,7 @@ def test_a_non_finite_loss_stops_the_run_unfinished(hopper, tmp_path, monkeypatc
     calls = {"n": 0}
     original = DeviceReplay.sample
 
-    def sample(self, *args, **kwargs):  # NaN rewards from step 3: the loss logged at step 4 is NaN
+    def sample(self, *args, **kwargs):  # NaN rewards from step 3: the losses of step 3 are NaN, seen at step 4
         calls["n"] += 1
         batch = original(self, *args, **kwargs)
         if calls["n"] >= 3:
@@ -427,11 +427,86 @@ def test_a_non_finite_loss_stops_the_run_unfinished(hopper, tmp_path, monkeypatc
     result = invoke("--penalties", table, "--steps", 10, "--log-every", 2, "--checkpoint-every", 2, "--env", "none",
                     "--config", tiny, "--out", run, "--no-progress")  # fmt: skip
     line = one_error_line(result)
-    assert result.exit_code == 2 and "non-finite loss" in line and "at step 4" in line
+    assert result.exit_code == 2 and "non-finite loss" in line and "at step 3" in line
     summary = json.loads((run / "summary.json").read_text())
     assert not summary["finished"] and summary["steps_done"] == 4
-    assert summary["stopped"].startswith("non-finite loss ") and summary["stopped"].endswith(" at step 4")
+    assert summary["stopped"].startswith("non-finite loss ") and summary["stopped"].endswith(" at step 3")
     assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["latest.pt", "step_2.pt"]  # no NaN state saved
+
+
+def _nan_q_loss_at_step_3(monkeypatch) -> None:
+    """IQL's update reports a NaN q_loss for seed 1 at step 3 only, finite losses before and after."""
+    from trainer.algos.iql import IQL
+
+    calls = {"n": 0}
+    original = IQL.update
+
+    def update(self, batch):
+        calls["n"] += 1
+        losses = original(self, batch)
+        if calls["n"] == 3:
+            losses["q_loss"] = losses["q_loss"].clone()
+            losses["q_loss"][1] = float("nan")
+        return losses
+
+    monkeypatch.setattr(IQL, "update", update)
+
+
+def _huge_rewards(data: Path, out: Path) -> list[str]:
+    """Rewards of 1e20, finite in float32: the squared TD error of the first update is not."""
+    with h5py.File(data) as src, h5py.File(out, "w") as dst:
+        for key in src:
+            dst[key] = src[key][()] * np.float32(1e20) if key == "rewards" else src[key][()]
+    return ["--dataset", str(out), "--algo", "iql"]
+
+
+@pytest.mark.parametrize("cause, first, seeds", [("nan at step 3", 3, "1"), ("huge rewards", 1, "0,1")])
+def test_a_non_finite_loss_between_log_steps_stops_the_run_before_its_checkpoint(hopper, tmp_path, monkeypatch, cause, first, seeds):
+    """20 steps, --log-every left at 1000: the host looks at step 2 (a checkpoint) and names the first bad step."""
+    from trainer.run import non_finite
+
+    data, table, tiny = hopper
+    if cause == "huge rewards":
+        inputs = _huge_rewards(data, tmp_path / "huge.hdf5")
+    else:
+        _nan_q_loss_at_step_3(monkeypatch)
+        inputs = ["--penalties", str(table)]
+    run = tmp_path / "run"
+    result = invoke(*inputs, "--steps", 20, "--seeds", "0,1", "--checkpoint-every", 2, "--env", "none",
+                    "--config", tiny, "--out", run, "--no-progress")  # fmt: skip
+    line = one_error_line(result)
+    assert result.exit_code == 2 and f"non-finite loss q_loss at step {first} (seeds {seeds})" in line and str(run) in line, line
+    summary = json.loads((run / "summary.json").read_text())
+    assert not summary["finished"] and summary["stopped"] == f"non-finite loss q_loss at step {first}"
+    saved = sorted((run / "checkpoints").iterdir())
+    assert [p.name for p in saved] == (["latest.pt", "step_2.pt"] if first == 3 else [])
+    assert not any(non_finite(torch.load(p, weights_only=True)) for p in saved)
+
+
+def test_finite_losses_then_a_non_finite_weight_write_no_checkpoint(hopper, tmp_path, monkeypatch):
+    """The last update leaves a NaN weight behind finite losses: the final checkpoint is refused, the one before kept."""
+    from trainer.algos.iql import IQL
+
+    _, table, tiny = hopper
+    calls = {"n": 0}
+    original = IQL.update
+
+    def update(self, batch):
+        calls["n"] += 1
+        losses = original(self, batch)
+        if calls["n"] == 4:
+            with torch.no_grad():
+                next(self.actor.parameters()).view(-1)[0] = float("nan")
+        return losses
+
+    monkeypatch.setattr(IQL, "update", update)
+    run = tmp_path / "run"
+    result = invoke("--penalties", table, "--steps", 4, "--checkpoint-every", 2, "--env", "none", "--config", tiny,
+                    "--out", run, "--no-progress")  # fmt: skip
+    line = one_error_line(result)
+    assert result.exit_code == 2 and "non-finite weights at step 4 (actor." in line, line
+    assert not json.loads((run / "summary.json").read_text())["finished"]
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["latest.pt", "step_2.pt"]
 
 
 def test_geo_iql_at_lambda_zero_is_iql_exactly(hopper, tmp_path):

@@ -121,3 +121,21 @@ def test_bad_seeds_and_runs_are_one_error_line(hopper_run, tmp_path):
         lines = [line for line in result.output.splitlines() if line.strip()]
         assert result.exit_code == 2 and len(lines) == 1 and lines[0].startswith("error: "), result.output
     assert not (tmp_path / "p.pt").exists()
+
+
+def test_a_checkpoint_holding_a_nan_weight_is_neither_loaded_nor_exported(hopper_run, tmp_path):
+    import shutil
+
+    _, run = hopper_run
+    edited = shutil.copytree(run, tmp_path / "run")
+    latest = edited / "checkpoints" / "latest.pt"
+    state = torch.load(latest, weights_only=True)
+    next(iter(state["algo"]["actor"].values())).view(-1)[0] = float("nan")
+    torch.save(state, latest)
+    with pytest.raises(UserError, match=r"the step 150 checkpoint holds non-finite values \(actor\."):
+        load_policy(edited, 0)
+    out = tmp_path / "policy.pt"
+    result = CliRunner().invoke(export_main, [str(edited), "--seed", "0", "--out", str(out)])
+    lines = [line for line in result.output.splitlines() if line.strip()]
+    assert result.exit_code == 2 and len(lines) == 1 and lines[0].startswith("error: ") and "non-finite" in lines[0], result.output
+    assert not out.exists()

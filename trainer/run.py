@@ -131,6 +131,22 @@ def _finite(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
 
 
+def non_finite(state: Any) -> str:
+    """The first dotted names of the floating tensors in a (nested) state dict that hold NaN or ±inf; "" if none."""
+    bad = _non_finite(state, "")
+    return ", ".join(bad[:3]) + (", ..." if len(bad) > 3 else "")
+
+
+def _non_finite(state: Any, name: str) -> list[str]:
+    if isinstance(state, dict):
+        return [bad for key, value in state.items() for bad in _non_finite(value, f"{name}{key}.")]
+    if isinstance(state, (list, tuple)):
+        return [bad for i, value in enumerate(state) for bad in _non_finite(value, f"{name}{i}.")]
+    if isinstance(state, torch.Tensor) and state.is_floating_point() and not bool(torch.isfinite(state).all()):
+        return [name.rstrip(".")]
+    return []
+
+
 class RunDir:
     def __init__(self, path: str | Path):
         self.path = Path(path)
@@ -350,6 +366,9 @@ class RunDir:
         algo = cls(from_dict(cls.Config, config["hyperparameters"]), int(dataset["obs_dim"]), int(dataset["action_dim"]),
                    seeds, device, int(train["steps"]))
         state = self.load_latest(device)
+        if bad := non_finite(state["algo"]):  # its actions would be NaN
+            raise UserError(f"{self.checkpoints}: the step {state['step']} checkpoint holds non-finite values ({bad}); "
+                            "this run has no usable policy")
         algo.load_state_dict(state["algo"])
         precision = self.precision(config)
         set_precision([m for m in vars(algo).values() if isinstance(m, torch.nn.Module)], precision)

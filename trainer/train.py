@@ -13,7 +13,9 @@ Step t (1-based) does one update of every seed; metrics are logged when t % log_
 evaluation runs when t % eval_every == 0 and at the end, checkpoints when t % checkpoint_every == 0,
 at the end, and on SIGINT/SIGTERM. Then SIGINT raises RunInterrupted (a KeyboardInterrupt, which
 geo-train turns into exit status 130) and SIGTERM SystemExit(143); `resume=DIR` continues the run
-with the same losses an uninterrupted run would have had.
+with the same losses an uninterrupted run would have had. A loss that is non-finite at any step stops
+the run unfinished at the next log step, evaluation or checkpoint, naming that step; no checkpoint of
+a non-finite state is written.
 """
 from __future__ import annotations
 
@@ -25,7 +27,7 @@ import threading
 import time
 import types
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 import torch
@@ -40,7 +42,7 @@ from trainer.algos import algorithm_class
 from trainer.loggers import TensorBoard
 from trainer.nets import set_precision
 from trainer.replay import DeviceReplay, sample_generators
-from trainer.run import RunDir, default_run_dir
+from trainer.run import RunDir, default_run_dir, non_finite
 from trainer.setup import Setup, TrainConfig, with_stored, make_evaluator, prepare, resolve_device
 
 RUNS_ROOT = Path("artifacts/runs")
@@ -96,6 +98,13 @@ def run_config(setup: Setup, obs_mean: np.ndarray, obs_std: np.ndarray) -> dict:
         "precision": setup.precision,  # what the networks computed in (train.precision is what was asked)
         "command": sys.argv,
     }
+
+
+def first_non_finite(first: torch.Tensor | None, losses: dict[str, torch.Tensor], step: int) -> torch.Tensor:
+    """[losses, seeds]: the step at which each loss of each seed was first non-finite, 0 while it is finite. It stays
+    on the device, so every step is checked without a host sync; the host reads it where it syncs anyway."""
+    bad = ~torch.isfinite(torch.stack(list(losses.values())))
+    return bad.long() * step if first is None else torch.where(bad & (first == 0), step, first)
 
 
 class RunInterrupted(KeyboardInterrupt):
@@ -200,10 +209,27 @@ def _train(config: TrainConfig, stored: dict | None, held: contextlib.ExitStack)
         else:
             run.write_summary(base, seeds, evaluator.maximise, evaluator.reference())
 
+    def stop(stopped: str, which: str) -> NoReturn:
+        summary(finished=False, stopped=stopped)
+        raise UserError(f"{stopped} ({which}); the run stopped unfinished: {run.path}")
+
+    def stop_if_non_finite() -> None:
+        """No checkpoint after a non-finite loss: it would save that state; latest.pt stays the last finite one."""
+        found = first_bad.cpu().numpy() if first_bad is not None else None  # syncs the device
+        if found is not None and found.any():
+            at = int(found[found > 0].min())
+            rows, columns = np.nonzero(found == at)
+            stop(f"non-finite loss {list(losses)[rows[0]]} at step {at}",
+                 "seeds " + ",".join(str(seeds[c]) for r, c in zip(rows, columns) if r == rows[0]))
+
     def checkpoint() -> None:
+        stop_if_non_finite()
+        state = algo.state_dict()
+        if bad := non_finite(state):  # finite losses, then an update that overflowed
+            stop(f"non-finite weights at step {step}", bad)
         run.save_checkpoint(
             {
-                "algo": algo.state_dict(),
+                "algo": state,
                 "sample_generators": [g.get_state() for g in generators],
                 "device_type": setup.device.type,
                 "train_time_s": train_time,
@@ -215,12 +241,14 @@ def _train(config: TrainConfig, stored: dict | None, held: contextlib.ExitStack)
     session_start = time.perf_counter()
     bar = tqdm(total=cfg.steps, initial=step, unit="step", dynamic_ncols=True, mininterval=0.5, disable=not cfg.progress, desc=f"{cfg.algo} S={len(seeds)}")
     window_start, window_steps = time.perf_counter(), 0
+    first_bad = None  # first_non_finite's
     try:
         with _Signals() as signals:
             while step < cfg.steps and signals.received is None:
                 tick = time.perf_counter()
                 losses = algo.update(replay.sample(batch_size, generators))
                 step += 1
+                first_bad = first_non_finite(first_bad, losses, step)
                 window_steps += 1
                 if step % cfg.log_every == 0:
                     values = {k: v.detach().float().cpu().numpy() for k, v in losses.items()}  # syncs the device
@@ -228,19 +256,14 @@ def _train(config: TrainConfig, stored: dict | None, held: contextlib.ExitStack)
                     rate = window_steps / (time.perf_counter() - window_start)
                     values["steps_per_s"] = np.full(len(seeds), rate)
                     log_metrics(step, "train", values)
-                    # Checked only here, where the losses are on the CPU anyway. No checkpoint: it would save the NaN
-                    # state; latest.pt stays the last periodic one.
-                    if bad := next((k for k in losses if not np.isfinite(values[k]).all()), None):
-                        stopped = f"non-finite loss {bad} at step {step}"
-                        summary(finished=False, stopped=stopped)
-                        which = ",".join(str(s) for s, v in zip(seeds, values[bad]) if not np.isfinite(v))
-                        raise UserError(f"{stopped} (seeds {which}); the run stopped unfinished: {run.path}")
+                    stop_if_non_finite()
                     bar.set_postfix(**{k: f"{float(np.mean(v)):.3g}" for k, v in values.items() if k in ("q_loss", "actor_loss")})
                     window_start, window_steps = time.perf_counter(), 0
                 else:
                     train_time += time.perf_counter() - tick
                 bar.update(1)
                 if evaluator is not None and (step % cfg.eval_every == 0 or step == cfg.steps):
+                    stop_if_non_finite()  # a NaN policy's actions would reach the env
                     results = evaluator.evaluate(algo, step)
                     log_metrics(step, "eval", results)
                     if "score" in results:
