@@ -114,6 +114,34 @@ def test_a_bad_set_is_one_error_line(data, tmp_path):
     assert not (tmp_path / "run").exists()
 
 
+@pytest.mark.parametrize("text, expect", [
+    ("[common]\nbatch_sise = 64\n", "[common] 'batch_sise' is neither a trainer setting nor any algorithm's hyperparameter"),
+    ("[iql]\nbetta = 5.0\n", "[iql] 'betta' is neither a trainer setting nor a iql hyperparameter"),
+    ("[commn]\nbatch_size = 64\n", "no section [commn] (known: common, iql, geo-iql, bc, cql)"),
+])  # fmt: skip
+def test_a_typo_in_a_config_file_is_one_error_line_naming_file_section_and_key(data, tmp_path, text, expect):
+    typo = tmp_path / "typo.toml"
+    typo.write_text(text)
+    line = one_error_line(invoke("--dataset", data[0], "--algo", "iql", "--env", "none", "--steps", 4, "--config", typo,
+                                 "--out", tmp_path / "run", "--no-progress"))  # fmt: skip
+    assert line.startswith(f"error: {typo.resolve()}: {expect}"), line
+    assert "section" in expect or ("batch_size" in line and "iql_tau" in line)  # the valid keys listed
+    assert not (tmp_path / "run").exists()
+    typo.write_text("[common]\ndiscount = 0.9\n")  # a key of other algorithms (IQL's, CQL's): a BC run skips it
+    assert resolve("bc", algorithm_class("continuous", "bc").Config, "hopper-collected", typo).files[-1] == str(typo.resolve())
+
+
+def test_a_configs_folder_without_the_task_files_is_one_error_line(data, tmp_path, monkeypatch):
+    folder = tmp_path / "configs"
+    folder.mkdir()
+    monkeypatch.setenv("GEO_CONFIGS_DIR", str(folder))
+    line = one_error_line(invoke(*base(data, "--out", tmp_path / "run")))
+    assert f"{folder.resolve()} holds neither hopper-collected.toml nor default.toml" in line and "$GEO_CONFIGS_DIR" in line
+    assert not (tmp_path / "run").exists()
+    (folder / "default.toml").write_text("[common]\nbatch_size = 16\n")
+    assert resolve("iql", IQL, "hopper-collected").files == [str(folder.resolve() / "default.toml")]
+
+
 def test_print_config_names_each_source_and_trains_nothing(data, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     result = invoke(*base(data, "--set", "iql.beta=5", "--print-config"))

@@ -137,8 +137,9 @@ def test_layered_records_the_resolved_files_it_read(tmp_path, monkeypatch):
     cfg, settings, files = layered("iql", _Cfg, "icu-sepsis-v2", "extra.toml")  # a relative --config
     assert files == [str(mine.resolve() / "icu-sepsis.toml"), str(extra.resolve())]
     assert (settings["steps"], settings["eval_every"], cfg.beta, cfg.discount) == (123, 11, 7.0, 0.5)
-    # No task file and no default.toml in the folder: nothing read, and the list says so.
-    assert layered("iql", _Cfg, "hopper-medium-replay-v2")[2] == []
+    # No task file and no default.toml in the folder: an error, not the built-in defaults.
+    with pytest.raises(UserError, match="holds neither hopper-medium-replay.toml nor default.toml"):
+        layered("iql", _Cfg, "hopper-medium-replay-v2")
     # The checkout's own files, as absolute paths, from its root.
     monkeypatch.delenv(task_files.ENV)
     monkeypatch.chdir(REPO)

@@ -6,8 +6,10 @@ installed copy's under site-packages), which the run's config.json records as `c
 
 Within a file: `[common]`, then the algorithm's own sections (geo-iql reads `[iql]` then `[geo-iql]`).
 A key is either a trainer setting (TRAINER_DEFAULTS) or a field of the algorithm's Config.
-`[common]` may hold keys meant for other algorithms (skipped); an algorithm's own section may not
-hold a key nobody knows (a typo must not pass silently).
+`[common]` may hold keys meant for other algorithms (skipped), but not a key no algorithm knows, and
+an algorithm's own section not one it does not know; a section no algorithm reads is an error too (a
+typo must not pass silently). A configs folder with neither `<task>.toml` nor `default.toml` is an
+error, not the built-in defaults.
 
 `--set SECTION.KEY=VALUE` (`overrides`) is layered last, over the files: VALUE is a TOML value
 (`5`, `true`, `[64, 64]`, `"text"`; a bare word is a string), checked by the same rules, and stricter
@@ -26,7 +28,8 @@ from pathlib import Path
 from typing import Any
 
 from geo_common.errors import UserError
-from trainer.algos import CONFIG_SECTIONS
+from trainer.algos import CONFIG_SECTIONS, all_hyperparameters
+from trainer.task_files import DEFAULT, ENV
 from trainer.task_files import configs_dir as _configs_dir
 
 # Settings of the trainer itself that a task file may set, with their defaults.
@@ -51,13 +54,15 @@ def task_name(dataset: str) -> str:
     return re.sub(r"-(v\d+|(d4rlsize-)?gen)$", "", name)
 
 
-def task_file(dataset: str, configs_dir: Path | Traversable | None = None) -> Path | Traversable | None:
+def task_file(dataset: str, configs_dir: Path | Traversable | None = None) -> Path | Traversable:
     """configs/<task>.toml, else configs/default.toml, in `configs_dir` (default: the lookup's folder)."""
     folder = _configs_dir() if configs_dir is None else configs_dir
-    for candidate in (folder / f"{task_name(dataset)}.toml", folder / "default.toml"):
+    task = f"{task_name(dataset)}.toml"
+    for candidate in (folder / task, folder / DEFAULT):
         if candidate.is_file():
             return candidate
-    return None
+    raise UserError(f"{folder} holds neither {task} nor {DEFAULT}, the task files a run reads; point ${ENV} "
+                    "at a folder that has them (a copy of the package's configs/), or unset it")
 
 
 def _read(path: Path | Traversable) -> dict[str, dict[str, Any]]:
@@ -91,6 +96,17 @@ def _coerce(path: Path | str, key: str, value: Any, default: Any) -> Any:
 
 
 DEFAULT_SOURCE = "default"
+SECTIONS = ("common", *dict.fromkeys(s for sections in CONFIG_SECTIONS.values() for s in sections))  # any run's
+
+
+def _check_section(where: Path | str, section: str) -> None:
+    if section not in SECTIONS:
+        raise UserError(f"{where}: no section [{section}] (known: {', '.join(SECTIONS)})")
+
+
+def _unknown_key(where: Path | str, section: str, key: str, whose: str, known: set[str]) -> UserError:
+    return UserError(f"{where}: [{section}] {key!r} is neither a trainer setting nor {whose} hyperparameter "
+                     f"(known: {', '.join(sorted(known))})")
 
 
 def parse_override(text: str) -> tuple[str, str, Any]:
@@ -132,28 +148,31 @@ def resolve(algo: str, algo_config: type, dataset: str, extra: str | Path | None
         else:
             algo_values[key] = _coerce(where, key, value, algo_values[key])
 
-    files = [p for p in (task_file(dataset), Path(extra).expanduser().resolve() if extra else None) if p is not None]
+    files = [task_file(dataset), *([Path(extra).expanduser().resolve()] if extra else [])]
+    mine = {*settings, *fields}
     for path in files:
         data = _read(path)
+        for section in data:
+            _check_section(path, section)
         for section in ("common", *CONFIG_SECTIONS[algo]):
             for key, value in data.get(section, {}).items():
-                if key in settings or key in fields:
+                if key in mine:
                     put(path, key, value)
                     sources[key] = f"{path} [{section}]"
                 elif section != "common":
-                    raise UserError(f"{path}: [{section}] {key!r} is neither a trainer setting nor a {algo} hyperparameter")
-    known = ("common", *dict.fromkeys(s for sections in CONFIG_SECTIONS.values() for s in sections))
+                    raise _unknown_key(path, section, key, f"a {algo}", mine)
+                elif key not in (anyones := {*settings, *all_hyperparameters()}):
+                    raise _unknown_key(path, section, key, "any algorithm's", anyones)
     overridden: dict[str, str] = {}
     for text in overrides:
         section, key, value = parse_override(text)
         where = f"--set {text}"
-        if section not in known:
-            raise UserError(f"{where}: no section [{section}] (known: {', '.join(known)})")
+        _check_section(where, section)
         if section != "common" and section not in CONFIG_SECTIONS[algo]:
             reads = ", ".join(f"[{s}]" for s in ("common", *CONFIG_SECTIONS[algo]))
             raise UserError(f"{where}: a {algo} run does not read [{section}] (it reads {reads})")
-        if key not in settings and key not in fields:
-            raise UserError(f"{where}: [{section}] {key!r} is neither a trainer setting nor a {algo} hyperparameter")
+        if key not in mine:
+            raise _unknown_key(where, section, key, f"a {algo}", mine)
         put(where, key, value)
         sources[key] = overridden[key] = where
     for key, value in (flags or {}).items():

@@ -4,6 +4,7 @@ Geo-IQL is not a class of its own: it is IQL trained on the penalised reward r' 
 """
 from __future__ import annotations
 
+import dataclasses
 import importlib
 
 from geo_common.errors import UserError
@@ -27,3 +28,9 @@ def algorithm_class(action_kind: str, algo: str) -> type:
         raise UserError(f"no {algo!r} algorithm for {action_kind} actions (known: {', '.join(NAMES)})")
     module, name = spec.split(":")
     return getattr(importlib.import_module(module), name)
+
+
+def all_hyperparameters() -> set[str]:
+    """Every field of every algorithm's Config, for either action kind: the keys a task file's [common] may hold."""
+    return {f.name for algo, (kinds, _) in _ALGORITHMS.items() for kind in kinds
+            for f in dataclasses.fields(algorithm_class(kind, algo).Config)}
