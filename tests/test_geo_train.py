@@ -136,13 +136,20 @@ def test_geo_iql_end_to_end_on_hopper_with_evaluation(hopper, tmp_path):
     assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["latest.pt", "step_200.pt"]
 
 
+def _reward_changed(data: Path, out: Path) -> Path:
+    """The dataset file written again to `out` with its first reward one higher: another fingerprint."""
+    with h5py.File(data) as src:
+        columns = {key: src[key][()] for key in src}
+    columns["rewards"][0] += 1.0
+    with h5py.File(out, "w") as dst:
+        for key, value in columns.items():
+            dst[key] = value
+    return out
+
+
 def test_fingerprint_guard_names_both_fingerprints(hopper, tmp_path):
     data, table, tiny = hopper
-    changed = tmp_path / "hopper-changed.hdf5"
-    with h5py.File(data) as src, h5py.File(changed, "w") as dst:
-        for key in src:
-            dst[key] = src[key][()]
-        dst["rewards"][0] += 1.0
+    changed = _reward_changed(data, tmp_path / "hopper-changed.hdf5")
     from geo_data.registry import load_dataset
 
     good, bad = load_dataset(str(data)).fingerprint, load_dataset(str(changed)).fingerprint
@@ -274,6 +281,42 @@ def test_resume_continues_exactly(hopper, tmp_path, monkeypatch, algo):
     assert summary["finished"] and summary["steps_done"] == 40
 
 
+@pytest.mark.parametrize("change", ["dataset", "penalty", "alpha"])
+def test_a_resume_over_changed_inputs_is_refused_and_writes_nothing(hopper, tmp_path, monkeypatch, change):
+    """A run interrupted at step 2 of 4; then its dataset or its table is changed in place: the resume names the
+    changed file and both values, and leaves the run directory as it was."""
+    import shutil
+
+    from geo_common.digest import file_sha256
+    from geo_data.registry import load_dataset
+
+    data, table, tiny = hopper
+    mine, penalties, run = tmp_path / "data.hdf5", tmp_path / "table.parquet", tmp_path / "run"
+    shutil.copyfile(data, mine)
+    shutil.copyfile(table, penalties)
+    _interrupt_at(monkeypatch, 2)
+    result = invoke("--penalties", penalties, "--dataset", mine, "--steps", 4, "--checkpoint-every", 1, "--env", "none",
+                    "--config", tiny, "--out", run, "--no-progress")  # fmt: skip
+    assert result.exit_code == 128 + signal.SIGINT, result.output
+    monkeypatch.undo()
+    recorded = json.loads((run / "config.json").read_text())
+    if change == "dataset":
+        changed, before, now = _reward_changed(data, mine), recorded["dataset"]["fingerprint"], load_dataset(str(mine)).fingerprint
+    elif change == "penalty":  # the same footer, one P edited
+        P = pq.read_table(table).column("penalty").to_numpy().copy()
+        P[0] += 1.0
+        changed = _with_penalty(table, penalties, P)
+        before, now = recorded["table"]["sha256"], file_sha256(penalties)
+    else:  # the footer of a table built with another --alpha
+        params = {**recorded["table"]["params"], "alpha": recorded["table"]["params"]["alpha"] + 1.0}
+        changed = _footer_changed(table, penalties, b"geo.params", json.dumps(params).encode())
+        before, now = str(recorded["table"]["params"]), str(params)
+    files = {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
+    line = one_error_line(invoke("--resume", run, "--no-progress"))
+    assert str(changed) in line and f" {before} " in line and f" {now} " in line, line
+    assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file()} == files
+
+
 @pytest.mark.slow
 def test_sigint_writes_a_checkpoint_and_the_run_resumes(hopper, tmp_path):
     data, table, tiny = hopper
@@ -372,7 +415,7 @@ def test_a_non_finite_loss_stops_the_run_unfinished(hopper, tmp_path, monkeypatc
     calls = {"n": 0}
     original = DeviceReplay.sample
 
-    def sample(self, *args, **kwargs):  # NaN rewards from step 3: the loss logged at step 4 is NaN
+    def sample(self, *args, **kwargs):  # NaN rewards from step 3: the losses of step 3 are NaN, seen at step 4
         calls["n"] += 1
         batch = original(self, *args, **kwargs)
         if calls["n"] >= 3:
@@ -384,11 +427,86 @@ def test_a_non_finite_loss_stops_the_run_unfinished(hopper, tmp_path, monkeypatc
     result = invoke("--penalties", table, "--steps", 10, "--log-every", 2, "--checkpoint-every", 2, "--env", "none",
                     "--config", tiny, "--out", run, "--no-progress")  # fmt: skip
     line = one_error_line(result)
-    assert result.exit_code == 2 and "non-finite loss" in line and "at step 4" in line
+    assert result.exit_code == 2 and "non-finite loss" in line and "at step 3" in line
     summary = json.loads((run / "summary.json").read_text())
     assert not summary["finished"] and summary["steps_done"] == 4
-    assert summary["stopped"].startswith("non-finite loss ") and summary["stopped"].endswith(" at step 4")
+    assert summary["stopped"].startswith("non-finite loss ") and summary["stopped"].endswith(" at step 3")
     assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["latest.pt", "step_2.pt"]  # no NaN state saved
+
+
+def _nan_q_loss_at_step_3(monkeypatch) -> None:
+    """IQL's update reports a NaN q_loss for seed 1 at step 3 only, finite losses before and after."""
+    from trainer.algos.iql import IQL
+
+    calls = {"n": 0}
+    original = IQL.update
+
+    def update(self, batch):
+        calls["n"] += 1
+        losses = original(self, batch)
+        if calls["n"] == 3:
+            losses["q_loss"] = losses["q_loss"].clone()
+            losses["q_loss"][1] = float("nan")
+        return losses
+
+    monkeypatch.setattr(IQL, "update", update)
+
+
+def _huge_rewards(data: Path, out: Path) -> list[str]:
+    """Rewards of 1e20, finite in float32: the squared TD error of the first update is not."""
+    with h5py.File(data) as src, h5py.File(out, "w") as dst:
+        for key in src:
+            dst[key] = src[key][()] * np.float32(1e20) if key == "rewards" else src[key][()]
+    return ["--dataset", str(out), "--algo", "iql"]
+
+
+@pytest.mark.parametrize("cause, first, seeds", [("nan at step 3", 3, "1"), ("huge rewards", 1, "0,1")])
+def test_a_non_finite_loss_between_log_steps_stops_the_run_before_its_checkpoint(hopper, tmp_path, monkeypatch, cause, first, seeds):
+    """20 steps, --log-every left at 1000: the host looks at step 2 (a checkpoint) and names the first bad step."""
+    from trainer.run import non_finite
+
+    data, table, tiny = hopper
+    if cause == "huge rewards":
+        inputs = _huge_rewards(data, tmp_path / "huge.hdf5")
+    else:
+        _nan_q_loss_at_step_3(monkeypatch)
+        inputs = ["--penalties", str(table)]
+    run = tmp_path / "run"
+    result = invoke(*inputs, "--steps", 20, "--seeds", "0,1", "--checkpoint-every", 2, "--env", "none",
+                    "--config", tiny, "--out", run, "--no-progress")  # fmt: skip
+    line = one_error_line(result)
+    assert result.exit_code == 2 and f"non-finite loss q_loss at step {first} (seeds {seeds})" in line and str(run) in line, line
+    summary = json.loads((run / "summary.json").read_text())
+    assert not summary["finished"] and summary["stopped"] == f"non-finite loss q_loss at step {first}"
+    saved = sorted((run / "checkpoints").iterdir())
+    assert [p.name for p in saved] == (["latest.pt", "step_2.pt"] if first == 3 else [])
+    assert not any(non_finite(torch.load(p, weights_only=True)) for p in saved)
+
+
+def test_finite_losses_then_a_non_finite_weight_write_no_checkpoint(hopper, tmp_path, monkeypatch):
+    """The last update leaves a NaN weight behind finite losses: the final checkpoint is refused, the one before kept."""
+    from trainer.algos.iql import IQL
+
+    _, table, tiny = hopper
+    calls = {"n": 0}
+    original = IQL.update
+
+    def update(self, batch):
+        calls["n"] += 1
+        losses = original(self, batch)
+        if calls["n"] == 4:
+            with torch.no_grad():
+                next(self.actor.parameters()).view(-1)[0] = float("nan")
+        return losses
+
+    monkeypatch.setattr(IQL, "update", update)
+    run = tmp_path / "run"
+    result = invoke("--penalties", table, "--steps", 4, "--checkpoint-every", 2, "--env", "none", "--config", tiny,
+                    "--out", run, "--no-progress")  # fmt: skip
+    line = one_error_line(result)
+    assert result.exit_code == 2 and "non-finite weights at step 4 (actor." in line, line
+    assert not json.loads((run / "summary.json").read_text())["finished"]
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["latest.pt", "step_2.pt"]
 
 
 def test_geo_iql_at_lambda_zero_is_iql_exactly(hopper, tmp_path):
