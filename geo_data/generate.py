@@ -316,6 +316,9 @@ def _save_checkpoint(ckpt: Path, model, env, recorder: _Recorder, progress_state
         "recorder": recorder.bookkeeping(),
         **progress_state,
     }
+    curve = progress_state.get("curve") or []
+    # What listing a store shows, as JSON: reading it must not unpickle a checkpoint someone else left there.
+    (new / "progress.json").write_text(json.dumps({"steps": model.num_timesteps, "last_score": curve[-1]["score"] if curve else None}))
     with open(new / "state.pkl", "wb") as fh:
         pickle.dump(state, fh)
     shutil.rmtree(ckpt, ignore_errors=True)
@@ -373,8 +376,9 @@ def compact_checkpoint(ckpt: Path) -> Path:
     buffer = load_from_pkl(found / "replay.pkl")
     with np.load(found / "record.npz") as record:
         arrays = {key: record[key] for key in record.files}
-    with open(found / "state.pkl", "rb") as fh:
-        env_id = pickle.load(fh)["settings"]["env_id"]
+    with open(found / "state.pkl", "rb") as fh:  # this generation's own checkpoint, being compacted on purpose
+        state = pickle.load(fh)
+    env_id, curve = state["settings"]["env_id"], state.get("curve") or []
     n = len(arrays["rewards"])
     if buffer.full or buffer.pos != n or buffer.n_envs != 1:
         raise UserError(f"{found}: its replay buffer does not hold exactly the {n:,} recorded steps; not compacted")
@@ -389,6 +393,7 @@ def compact_checkpoint(ckpt: Path) -> Path:
         bad = next(key for key, most in limit.items() if len(patch[f"{key}_rows"]) > most)
         raise UserError(f"{found}: the replay buffer's {bad} are not the recorded steps; not compacted")
     np.savez_compressed(found / "replay_patch.npz", **patch)
+    (found / "progress.json").write_text(json.dumps({"steps": state["steps"], "last_score": curve[-1]["score"] if curve else None}))
     np.savez_compressed(found / "record.new.npz", **arrays)
     os.replace(found / "record.new.npz", found / "record.npz")
     (found / "replay.pkl").unlink()
@@ -403,15 +408,19 @@ def _find_checkpoint(ckpt: Path) -> Path | None:
     return None
 
 
-def unfinished(task: str, out: Path | None = None) -> str | None:
-    """'checkpoint at 45,000 steps, last score 7.3' for a run of `task` that can be continued, else None."""
-    found = _find_checkpoint(checkpoint_dir(Path(out) if out else default_path(task)))
+def unfinished(name: str, out: Path | None = None) -> str | None:
+    """'checkpoint at 45,000 steps, last score 7.3' for a generation of dataset `name` (any rule's name, or a task)
+    that can be continued, else None. Reads the checkpoint's progress.json only, never its pickles."""
+    rule = "d4rl-size" if name.endswith(RULES["d4rl-size"]) else "medium"
+    found = _find_checkpoint(checkpoint_dir(Path(out) if out else default_path(name, rule)))
     if found is None:
         return None
-    with open(found / "state.pkl", "rb") as fh:
-        state = pickle.load(fh)
-    curve = state.get("curve") or []
-    return f"checkpoint at {state['steps']:,} steps" + (f", last score {curve[-1]['score']:.1f}" if curve else "")
+    try:
+        progress = json.loads((found / "progress.json").read_text())
+        steps, score = int(progress["steps"]), progress.get("last_score")
+    except (OSError, ValueError, KeyError, TypeError):  # a checkpoint from before progress.json, or a damaged one
+        return "checkpoint present"
+    return f"checkpoint at {steps:,} steps" + (f", last score {score:.1f}" if isinstance(score, (int, float)) else "")
 
 
 def _evaluate(model, env, episodes: int, seed: int) -> np.ndarray:

@@ -115,3 +115,22 @@ def test_shape_counts_episodes_time_limits_and_prefixes(generated):
     assert "[:100]" in result.output and "hopper-medium-replay-v2" in result.output
     bad = CliRunner().invoke(main, ["shape", str(generated), "--steps", "ten"])
     assert bad.exit_code != 0 and "--steps" in bad.output
+
+
+def test_listing_a_store_never_unpickles_a_checkpoint_left_there(tmp_path, monkeypatch):
+    """A shared store may hold someone else's checkpoint: `geo-data list` reads its progress.json only."""
+    import pickle
+
+    class Hostile:
+        def __reduce__(self):
+            return (open, (str(tmp_path / "ran"), "w"))  # unpickling would create this file
+
+    monkeypatch.setenv("GEO_DATASETS_DIR", str(tmp_path))
+    ckpt = gen.checkpoint_dir(gen.default_path("hopper", "d4rl-size"))
+    ckpt.mkdir(parents=True)
+    (ckpt / "state.pkl").write_bytes(pickle.dumps(Hostile()))
+    result = CliRunner().invoke(main, ["list"])
+    assert result.exit_code == 0 and not (tmp_path / "ran").exists()
+    assert "hopper-medium-replay-d4rlsize-gen" in result.output and "unfinished: checkpoint present" in result.output
+    (ckpt / "progress.json").write_text(json.dumps({"steps": 1234, "last_score": 5.0}))
+    assert "checkpoint at 1,234 steps, last score 5.0" in CliRunner().invoke(main, ["list"]).output
