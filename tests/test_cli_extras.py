@@ -206,14 +206,14 @@ def test_tensorboard_gets_what_metrics_csv_gets(data, tmp_path, monkeypatch):
     assert ("open", "seed_3", None) in events and ("close", "seed_3", None) in events
 
 
-def _fake_run(path: Path, curves: dict[int, list[float]], algo="iql") -> Path:
+def _fake_run(path: Path, curves: dict[int, list[float]], algo="iql", metric="score") -> Path:
     path.mkdir(parents=True)
     (path / "config.json").write_text(json.dumps({"train": {"algo": algo}}))
     with (path / "metrics.csv").open("w") as f:
         f.write("step,seed,phase,metric,value\n")
         for seed, values in curves.items():
             for i, v in enumerate(values):
-                f.write(f"{100 * (i + 1)},{seed},eval,score,{v}\n{100 * (i + 1)},{seed},train,q_loss,1.0\n")
+                f.write(f"{100 * (i + 1)},{seed},eval,{metric},{v}\n{100 * (i + 1)},{seed},train,q_loss,1.0\n")
     return path
 
 
@@ -234,6 +234,14 @@ def test_geo_plot_draws_mean_and_band_over_seeds(tmp_path):
     result = CliRunner().invoke(plot.main, [str(a), "--metric", "scor"])
     assert result.exit_code == 2 and "error: " in result.output and "score" in result.output
     assert "not a geo-train run" in CliRunner().invoke(plot.main, [str(tmp_path / "nope")]).output
+
+
+def test_geo_plot_defaults_to_a_sepsis_runs_own_metric(tmp_path):
+    run = _fake_run(tmp_path / "sepsis", {0: [0.78, 0.79], 1: [0.785, 0.795]}, metric="true_survival")
+    result = CliRunner().invoke(plot.main, [str(run)])
+    assert result.exit_code == 0, result.output
+    assert (run / "true_survival.png").is_file()
+    assert plot.default_metric(run, "train") == "q_loss"
 
 
 # -- item 7: Minari's own env and reference scores --------------------------------------------------------------

@@ -55,13 +55,26 @@ def _label(run: Path) -> str:
     return f"{algo} {run.name}"
 
 
-def plot_runs(runs: list[str | Path], metric: str = "score", out: str | Path | None = None, phase: str = "eval",
+# A run's own headline metric where none is asked for: MuJoCo's normalised score, sepsis's exact survival.
+DOMAIN_METRICS = ("score", "true_survival")
+
+
+def default_metric(run: str | Path, phase: str = "eval") -> str:
+    """The first of DOMAIN_METRICS the run logged in `phase` (losses for train), else "score" (whose error lists what is there)."""
+    names = RunDir(run).metric_names(phase) if RunDir(run).metrics_path.is_file() else set()
+    candidates = DOMAIN_METRICS if phase == "eval" else ("q_loss", "actor_loss")
+    return next((m for m in candidates if m in names), candidates[0])
+
+
+def plot_runs(runs: list[str | Path], metric: str | None = None, out: str | Path | None = None, phase: str = "eval",
               kind: str = "std") -> Path:
-    """Draw every run's mean ± band over seeds per step into one PNG; return its path."""
+    """Draw every run's mean ± band over seeds per step into one PNG; return its path. `metric` defaults to the
+    first run's domain metric (score, or true_survival on sepsis)."""
     from geo_common.figures import pyplot, save_figure, steps_axis
 
     if kind not in BANDS:
         raise UserError(f"--band {kind!r}: expected one of {', '.join(BANDS)}")
+    metric = metric or default_metric(runs[0], phase)
     curves = [(Path(run), *curve(run, metric, phase)) for run in runs]  # every run checked before drawing
     target = Path(out) if out else Path(runs[0]) / f"{metric}.png"
     refuse_input(target, [f for run in runs for f in run_files(run)], "--out")  # e.g. --out RUN/metrics.csv
@@ -84,7 +97,7 @@ def plot_runs(runs: list[str | Path], metric: str = "score", out: str | Path | N
 @click.command(context_settings={"help_option_names": ["-h", "--help"], "show_default": True})
 @click.version_option(package_name="geo-pessimism", prog_name="geo-plot")
 @click.argument("runs", nargs=-1, required=True, type=click.Path(file_okay=False))
-@click.option("--metric", default="score", help="Which metric of metrics.csv (eval: score, return, length, ood_distance; sepsis: agreement, ...).")
+@click.option("--metric", help="Which metric of metrics.csv (eval: score, return, length, ood_distance; sepsis: true_survival, agreement, ...). Default: the run's own, score on MuJoCo, true_survival on sepsis (train: q_loss).")
 @click.option("--phase", type=click.Choice(("eval", "train")), default="eval", help="metrics.csv rows to read (train: losses).")
 @click.option("--band", "kind", type=click.Choice(BANDS), default="std", help="The shaded band: ± sample std over seeds, the seeds' min–max, or none.")
 @click.option("--out", type=click.Path(dir_okay=False), help="PNG to write (default: <first RUN>/<metric>.png).")
