@@ -1,5 +1,5 @@
 """Minari datasets already on disk (`MINARI_DATASETS_PATH`, else `~/.minari/datasets`), via the
-optional `minari` package (`pip install 'geo-pessimism[minari]'`). Without the package, or with
+optional `minari` package (`pip install minari`, or `pip install '.[minari]'` from a checkout). Without the package, or with
 no local datasets, this provider lists nothing and never fails: Minari is an extra, not a need.
 
 Each episode's T+1 observations give T transitions (s_t, s_{t+1}); terminations are the
@@ -91,7 +91,7 @@ def load(dataset_id: str) -> Transitions:
     """A local Minari dataset as Transitions, episodes concatenated in Minari's order."""
     minari = _minari()
     if minari is None:
-        raise UserError(f"{dataset_id}: Minari datasets need the optional package: pip install 'geo-pessimism[minari]'")
+        raise UserError(f"{dataset_id}: Minari datasets need the optional package: pip install minari, or the extra from a checkout or wheel: pip install '.[minari]' (geo-pessimism is not on PyPI)")
     try:
         dataset = minari.load_dataset(dataset_id)
     except Exception as exc:  # minari raises its own error types for missing or unreadable datasets

@@ -172,7 +172,7 @@ def test_tensorboard_without_the_package_is_one_error_line(data, tmp_path, monke
     monkeypatch.setitem(sys.modules, "tensorboard", None)  # import tensorboard → ImportError
     monkeypatch.delitem(sys.modules, "torch.utils.tensorboard", raising=False)
     error = one_error_line(invoke(*base(data, "--logger", "csv,tensorboard", "--out", tmp_path / "run")))
-    assert "geo-pessimism[tensorboard]" in error and not (tmp_path / "run").exists()
+    assert "pip install '.[tensorboard]'" in error and "not on PyPI" in error and not (tmp_path / "run").exists()
     assert "unknown wandb" in CliRunner().invoke(main, ["--logger", "wandb"]).output
 
 

@@ -57,7 +57,7 @@ def _loggers(ctx, param, value: str) -> tuple[str, ...]:
 @click.option("--config", "config_file", type=click.Path(dir_okay=False), help="A TOML file layered over configs/<task>.toml ([common], [iql], [geo-iql], [bc], [cql]).")
 @click.option("--set", "overrides", multiple=True, metavar="SECTION.KEY=VALUE", help="Override one setting or hyperparameter, layered last over configs/<task>.toml and --config; repeatable, VALUE a TOML value: --set iql.beta=5 --set common.batch_size=128 --set iql.hidden=[64,64].")
 @click.option("--print-config", is_flag=True, help="Print the resolved settings and hyperparameters with the file or flag each came from, then exit without training.")
-@click.option("--logger", default="csv", callback=_loggers, help="Comma-separated: csv (metrics.csv, always written) and tensorboard (DIR/tensorboard/seed_<s>/; pip install 'geo-pessimism[tensorboard]').")
+@click.option("--logger", default="csv", callback=_loggers, help="Comma-separated: csv (metrics.csv, always written) and tensorboard (DIR/tensorboard/seed_<s>/; pip install tensorboard, or '.[tensorboard]' from a checkout).")
 @click.option("--run-name", help="The default run directory's last component: artifacts/runs/<dataset>/<algo>/NAME/ instead of a timestamp.")
 @click.option("--progress/--no-progress", default=True, help="Show a progress bar (steps/s, ETA).")
 @click.option("--threads", callback=threads_option, help="torch CPU threads: a count, or 'auto' for the cores no other process is using now (default: 1 on a CPU: it cannot be slowed by other processes, and parallel runs use the other cores). Results are exact per thread count; a resumed run keeps its own unless given.")

@@ -27,7 +27,7 @@ def tensorboard_writer():
     try:
         from torch.utils.tensorboard import SummaryWriter
     except ImportError:
-        raise UserError("--logger tensorboard needs the tensorboard package: pip install 'geo-pessimism[tensorboard]'") from None
+        raise UserError("--logger tensorboard needs the tensorboard package: pip install tensorboard, or the extra from a checkout or wheel: pip install '.[tensorboard]' (geo-pessimism is not on PyPI)") from None
     return SummaryWriter
 
 
