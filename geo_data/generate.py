@@ -85,6 +85,11 @@ class Settings:
     ent_coef: str = "auto"
     max_episode_steps: int = 1000  # D4RL's; tests shorten it to see time-limit ends
 
+    @property
+    def rule(self) -> str:
+        """d4rl-size runs with no target score (geo-data generate --rule)."""
+        return "d4rl-size" if math.isinf(self.target_score) else "medium"
+
 
 def dataset_name(task: str, rule: str = "medium") -> str:
     return resolve_task(task) + RULES[rule]
@@ -92,11 +97,6 @@ def dataset_name(task: str, rule: str = "medium") -> str:
 
 def default_path(task: str, rule: str = "medium") -> Path:
     return store_dir() / f"{dataset_name(task, rule)}.hdf5"
-
-
-def rule_of(settings: dict) -> str:
-    """A file's or checkpoint's rule, from its settings: d4rl-size runs with no target score."""
-    return "d4rl-size" if math.isinf(settings["target_score"]) else "medium"
 
 
 def checkpoint_dir(out: Path) -> Path:
@@ -300,6 +300,11 @@ def _set_rng_states(model, saved: dict) -> None:
     model.action_space.np_random.bit_generator.state = saved["action_space"]
 
 
+def _write_progress(ckpt: Path, steps: int, curve: list[dict]) -> None:
+    """progress.json: what listing a store shows, as JSON, so reading it never unpickles someone else's checkpoint."""
+    (ckpt / "progress.json").write_text(json.dumps({"steps": steps, "last_score": curve[-1]["score"] if curve else None}))
+
+
 def _save_checkpoint(ckpt: Path, model, env, recorder: _Recorder, progress_state: dict, settings: Settings) -> None:
     """Write a complete checkpoint beside the old one, then swap; `state.pkl` is written last."""
     new = ckpt.with_name(ckpt.name + ".new")
@@ -316,9 +321,7 @@ def _save_checkpoint(ckpt: Path, model, env, recorder: _Recorder, progress_state
         "recorder": recorder.bookkeeping(),
         **progress_state,
     }
-    curve = progress_state.get("curve") or []
-    # What listing a store shows, as JSON: reading it must not unpickle a checkpoint someone else left there.
-    (new / "progress.json").write_text(json.dumps({"steps": model.num_timesteps, "last_score": curve[-1]["score"] if curve else None}))
+    _write_progress(new, model.num_timesteps, progress_state.get("curve") or [])
     with open(new / "state.pkl", "wb") as fh:
         pickle.dump(state, fh)
     shutil.rmtree(ckpt, ignore_errors=True)
@@ -393,7 +396,7 @@ def compact_checkpoint(ckpt: Path) -> Path:
         bad = next(key for key, most in limit.items() if len(patch[f"{key}_rows"]) > most)
         raise UserError(f"{found}: the replay buffer's {bad} are not the recorded steps; not compacted")
     np.savez_compressed(found / "replay_patch.npz", **patch)
-    (found / "progress.json").write_text(json.dumps({"steps": state["steps"], "last_score": curve[-1]["score"] if curve else None}))
+    _write_progress(found, state["steps"], curve)
     np.savez_compressed(found / "record.new.npz", **arrays)
     os.replace(found / "record.new.npz", found / "record.npz")
     (found / "replay.pkl").unlink()
@@ -488,7 +491,7 @@ def generate(
         buffer_size=int(buffer_size),
         max_episode_steps=int(max_episode_steps),
     )
-    out = Path(out).expanduser() if out is not None else default_path(task, rule_of(asdict(settings)))
+    out = Path(out).expanduser() if out is not None else default_path(task, settings.rule)
     ckpt = checkpoint_dir(out)
     found = _find_checkpoint(ckpt) if resume else None
     if resume and found is None and out.is_file():
@@ -574,12 +577,12 @@ def _run(settings: Settings, out: Path, found: Path | None, max_steps: int, prog
 
         # Redraw rarely when the bar goes to a log file rather than a terminal.
         interval = 0.5 if sys.stderr.isatty() else 30.0
-        bar = tqdm(total=max_steps, initial=model.num_timesteps, unit="step", desc=dataset_name(settings.task, rule_of(asdict(settings))), mininterval=interval)
+        bar = tqdm(total=max_steps, initial=model.num_timesteps, unit="step", desc=dataset_name(settings.task, settings.rule), mininterval=interval)
         model.progress = bar
 
     started = time.monotonic()
     last_checkpoint = started
-    sized = rule_of(asdict(settings)) == "d4rl-size"
+    sized = settings.rule == "d4rl-size"
     finished = False  # the rule's stop: a checkpoint is never taken once it is reached
     try:
         while model.num_timesteps < max_steps and not finished:
@@ -629,7 +632,7 @@ def _write_hdf5(out: Path, arrays: dict[str, np.ndarray], settings: Settings, cu
                     "torch_version": "torch", "numpy_version": "numpy"}, python=False),
         "seed": settings.seed,
         "target_score": settings.target_score,
-        "rule": rule_of(asdict(settings)),
+        "rule": settings.rule,
         "complete": finished,  # the rule's stop reached (not cut short by --max-steps)
         "reached_target": final["score"] >= settings.target_score,
         "stop_score": final["score"],
@@ -645,7 +648,7 @@ def _write_hdf5(out: Path, arrays: dict[str, np.ndarray], settings: Settings, cu
         "last_episode_cut": last_cut,
         "warmup_action_log_probs": "uniform density of SB3's random warm-up actions over the action box",
         "generated_locally": True,
-        "note": NOTES[rule_of(asdict(settings))],
+        "note": NOTES[settings.rule],
     }
     with atomic_path(out) as tmp:
         with h5py.File(tmp, "w") as f:

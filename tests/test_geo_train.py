@@ -434,8 +434,8 @@ def test_a_non_finite_loss_stops_the_run_unfinished(hopper, tmp_path, monkeypatc
     assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["latest.pt", "step_2.pt"]  # no NaN state saved
 
 
-def _nan_q_loss_at_step_3(monkeypatch) -> None:
-    """IQL's update reports a NaN q_loss for seed 1 at step 3 only, finite losses before and after."""
+def _at_iql_update(monkeypatch, n: int, effect) -> None:
+    """IQL's update as it is, but `effect(algo, losses)` after its n-th call (steps count from 1)."""
     from trainer.algos.iql import IQL
 
     calls = {"n": 0}
@@ -444,12 +444,21 @@ def _nan_q_loss_at_step_3(monkeypatch) -> None:
     def update(self, batch):
         calls["n"] += 1
         losses = original(self, batch)
-        if calls["n"] == 3:
-            losses["q_loss"] = losses["q_loss"].clone()
-            losses["q_loss"][1] = float("nan")
+        if calls["n"] == n:
+            effect(self, losses)
         return losses
 
     monkeypatch.setattr(IQL, "update", update)
+
+
+def _nan_q_loss_at_step_3(monkeypatch) -> None:
+    """IQL's update reports a NaN q_loss for seed 1 at step 3 only, finite losses before and after."""
+
+    def nan_q_loss(algo, losses):
+        losses["q_loss"] = losses["q_loss"].clone()
+        losses["q_loss"][1] = float("nan")
+
+    _at_iql_update(monkeypatch, 3, nan_q_loss)
 
 
 def _huge_rewards(data: Path, out: Path) -> list[str]:
@@ -485,21 +494,13 @@ def test_a_non_finite_loss_between_log_steps_stops_the_run_before_its_checkpoint
 
 def test_finite_losses_then_a_non_finite_weight_write_no_checkpoint(hopper, tmp_path, monkeypatch):
     """The last update leaves a NaN weight behind finite losses: the final checkpoint is refused, the one before kept."""
-    from trainer.algos.iql import IQL
-
     _, table, tiny = hopper
-    calls = {"n": 0}
-    original = IQL.update
 
-    def update(self, batch):
-        calls["n"] += 1
-        losses = original(self, batch)
-        if calls["n"] == 4:
-            with torch.no_grad():
-                next(self.actor.parameters()).view(-1)[0] = float("nan")
-        return losses
+    def nan_weight(algo, losses):
+        with torch.no_grad():
+            next(algo.actor.parameters()).view(-1)[0] = float("nan")
 
-    monkeypatch.setattr(IQL, "update", update)
+    _at_iql_update(monkeypatch, 4, nan_weight)
     run = tmp_path / "run"
     result = invoke("--penalties", table, "--steps", 4, "--checkpoint-every", 2, "--env", "none", "--config", tiny,
                     "--out", run, "--no-progress")  # fmt: skip
