@@ -13,7 +13,7 @@ from reproduce.estimates import Rates, hms, machine, wall_estimate
 from reproduce.execution import execute, execute_parallel, make_executor, measure_when_ready, set_threads
 from reproduce.identity import Fingerprints
 from reproduce.plan import ALGOS, MUJOCO, PROFILES, Plan, make_plan
-from reproduce.results import publish, report
+from reproduce.results import park, publish, report
 from reproduce.stages import Stage, TrainStage, stages
 from trainer.run import run_state
 
@@ -78,6 +78,10 @@ def _split(value: str, allowed: tuple[str, ...]) -> list[str]:
 @click.option("--publish", "publish_to", type=click.Path(file_okay=False, path_type=Path),
               help="Copy every finished run's small files (config, summary, metrics) to DIR/runs/<hash>/ and build the "
                    "report there, e.g. docs/results/cpu-2026-12-14; train nothing. Committed runs are not redone.")
+@click.option("--park", "park_runs", is_flag=True,
+              help="Commit-sized copies of what another machine needs to continue the plan: each unfinished run's "
+                   "small files and latest checkpoint (docs/results/in-progress/runs/<hash>/, continued from there "
+                   "wherever no local run exists) and the runs' penalty tables (docs/results/tables/); train nothing.")
 @click.option("--measure/--no-measure", default=None,
               help="Time short probe runs before estimating (default: on for paper, off for quick and --dry-run).")
 @click.option("--tasks", help="Comma-separated subset of hopper, walker2d, halfcheetah, sepsis (default: the profile's).")
@@ -91,7 +95,7 @@ def _split(value: str, allowed: tuple[str, ...]) -> list[str]:
 @click.option("--threads", callback=threads_option, help="torch CPU threads: a count, or 'auto' for the cores no "
               "other process is using now (default: torch's own). Oversubscribed cores train tens of times slower.")
 @cli_errors
-def cli(profile: str, dry_run: bool, report_only: bool, publish_to: Path | None, measure: bool | None, tasks: str | None,
+def cli(profile: str, dry_run: bool, report_only: bool, publish_to: Path | None, park_runs: bool, measure: bool | None, tasks: str | None,
         algos: str | None, precision: str | None, jobs: str, executor_kind: str, artifacts: Path, threads: int | None) -> None:
     set_threads(threads)
     chosen_profile = PROFILES[profile]
@@ -114,6 +118,9 @@ def cli(profile: str, dry_run: bool, report_only: bool, publish_to: Path | None,
         return
     if publish_to:
         print(f"published: {publish(plan, fps, publish_to, commands(plan, prep, fps))}")
+        return
+    if park_runs:
+        print("\n".join(park(plan, fps)) or "park: nothing to park (no unfinished run with a checkpoint, no new table)")
         return
     started = time.perf_counter()
     total = len(prep) + len(training)

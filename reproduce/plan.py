@@ -14,6 +14,10 @@ ALGOS = ("bc", "cql", "iql", "geo-iql")  # trainer.algos.NAMES in the paper's or
 K, ALPHA = 10, 0.3  # the paper's geo-build settings
 PUBLISHED = Path("docs/results")  # committed results: <name>/runs/<hash>/ holds a finished run's small files
 RUN_FILES = ("config.json", "summary.json", "metrics.csv", "reproduce.json")  # what publishing keeps of a run
+# Under PUBLISHED, what another machine needs to go on (`python -m reproduce --park`): in-progress/runs/<hash>/ holds an
+# unfinished run's small files and latest checkpoint, tables/ the penalty tables committed runs trained on (a run's hash
+# covers its table's penalties, and FAISS on another CPU need not give the same bits).
+PARKED, TABLES = "in-progress", "tables"
 
 
 @dataclass(frozen=True)
@@ -68,11 +72,12 @@ PROFILES = {
     "quick": Profile("quick", 1_000, 1_000, 500, 500, 3, generation_cap=5_000, checkpoint_every=500,
                      mujoco_cql_steps=100),
     # Table 1 at 20% of the paper's budget on a 2-core CPU machine: BC, IQL and Geo-IQL × 5 seeds on the
-    # three D4RL-sized regenerations (or D4RL's files), bf16 where the CPU has bf16 units (else fp32:
-    # oneDNN's bf16 mode computes fp32 without them, slower), two runs at once (--jobs 2). One task's
-    # three runs took 1 h 57 min on an AMX machine (docs/results/cpu-2026-12-15); the whole profile spans
-    # sessions, each run resuming from its checkpoints and finished runs found by hash.
-    "cpu": Profile("cpu", 200_000, 200_000, 10_000, 10_000, 10, checkpoint_every=10_000, precision="auto",
+    # three D4RL-sized regenerations (or D4RL's files), two runs at once (--jobs 2). The profile spans
+    # sessions on machines of both kinds (AMX-BF16 or not), each run resuming from its parked checkpoint
+    # and finished runs found by hash, so it computes in fp32, the one precision every machine has: with
+    # `auto` a run begun on one kind would be another run (another hash) on the other, and a task's
+    # comparisons would mix precisions.
+    "cpu": Profile("cpu", 200_000, 200_000, 10_000, 10_000, 10, checkpoint_every=10_000,
                    families=("hopper", "walker2d", "halfcheetah"), algos=("bc", "iql", "geo-iql"),
                    note="What a GPU run of the paper profile (`--profile paper`: 1M steps × 5 seeds, four algorithms, "
                         "three MuJoCo tasks and sepsis) would add: the paper's budget (this profile trains 20% of it), "
@@ -197,6 +202,18 @@ class Plan:
             if run_state(committed) == "finished":
                 return committed
         return local
+
+    def parked(self, key: str) -> Path | None:
+        """The committed unfinished copy of the run (`--park`), if there is one to continue from."""
+        if self.published is None:
+            return None
+        path = self.published / PARKED / "runs" / key
+        return path if run_state(path) == "resume" else None
+
+    def committed_table(self, table: Path) -> Path | None:
+        """The committed copy of a plan's penalty table (same file name), if there is one."""
+        path = None if self.published is None else self.published / TABLES / table.name
+        return path if path is not None and path.is_file() else None
 
 
 def located(name: str) -> Path | None:

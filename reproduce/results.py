@@ -10,7 +10,7 @@ import numpy as np
 from geo_common.errors import UserError
 from reproduce.estimates import machine
 from reproduce.identity import Fingerprints
-from reproduce.plan import RUN_FILES, Plan
+from reproduce.plan import PARKED, RUN_FILES, TABLES, Plan
 from trainer.run import RunDir, run_state
 
 
@@ -54,7 +54,59 @@ def publish(plan: Plan, fps: Fingerprints, out: Path, commands: list[str]) -> Pa
             if (source / name).is_file() and source.resolve() != target.resolve():
                 shutil.copy2(source / name, target / name)
         targets.append(target)
+    for line in commit_tables(plan):
+        print(line)
     return report(plan, fps, {}, commands, out, run_dirs=targets)
+
+
+def commit_tables(plan: Plan) -> list[str]:
+    """Copy the plan's penalty tables to the published tables/ folder, where absent; never replace one that differs
+    (committed runs' hashes name its penalties). Returns what it did or refused, one line each."""
+    from geo_common.digest import file_sha256
+
+    done = []
+    for table in dict.fromkeys(job.table for job in plan.train):
+        target = plan.published / TABLES / table.name
+        if not table.is_file():
+            continue
+        if not target.is_file():
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(table, target)
+            done.append(f"table {table} -> {target}")
+        elif file_sha256(target) != file_sha256(table):
+            done.append(f"warning: {table} differs from the committed {target}; not replaced (runs on it are other runs)")
+    return done
+
+
+def park(plan: Plan, fps: Fingerprints) -> list[str]:
+    """What another machine needs to continue the plan, commit-sized, under the published folder: each unfinished run's
+    small files and latest checkpoint (in-progress/runs/<hash>/) and the runs' penalty tables (tables/). The parked
+    copy of a run that has finished since is removed. Returns what it did, one line each."""
+    done = commit_tables(plan)
+    for job in plan.train:
+        key = fps.key(job)
+        if key is None:
+            continue
+        parked, source = plan.published / PARKED / "runs" / key, plan.run_path(key)
+        state = run_state(source)
+        if state == "finished" and parked.exists():
+            shutil.rmtree(parked)
+            done.append(f"{job.data.label} {job.algo}: finished, {parked} removed")
+        elif state == "resume" and source.resolve() != parked.resolve():
+            staging = parked.with_name(f"{key}.partial")
+            shutil.rmtree(staging, ignore_errors=True)
+            (staging / "checkpoints").mkdir(parents=True)
+            for name in RUN_FILES:
+                if (source / name).is_file():
+                    shutil.copy2(source / name, staging / name)
+            shutil.copy2(source / "checkpoints" / "latest.pt", staging / "checkpoints" / "latest.pt")
+            if parked.exists():
+                shutil.rmtree(parked)
+            staging.rename(parked)
+            newest = RunDir(source).step_checkpoints()[:1]
+            at = f" ({newest[0].stem.replace('_', ' ')})" if newest else ""
+            done.append(f"{job.data.label} {job.algo}: parked{at} in {parked}")
+    return done
 
 
 def embedding_loader(runs: list) -> Callable:

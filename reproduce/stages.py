@@ -65,7 +65,7 @@ class PenaltyStage(Stage):
     """geo-build with the paper's k and α, unless a table for exactly this data exists."""
 
     def __init__(self, data: DataJob, plan: Plan, fps: Fingerprints, rates: Rates):
-        self.data, self.fps, self.rates = data, fps, rates
+        self.data, self.plan, self.fps, self.rates = data, plan, fps, rates
         self.table = data.table_path(plan.artifacts)
         self.name = f"penalties {data.label}"
         self.command = f"geo-build --dataset {data.dataset} --k {K} --alpha {ALPHA} --index flat --out {self.table}"
@@ -79,19 +79,35 @@ class PenaltyStage(Stage):
             self._meta = read_meta(self.table)
         return self._meta
 
-    def _table_matches(self) -> bool:
+    def _matches(self, meta: dict | None) -> bool:
         """A table built with the paper's k and α for exactly this data (by fingerprint)."""
         fingerprint = self.fps.dataset(self.data)
-        meta = self._table_meta() if fingerprint is not None else None
-        return meta is not None and meta["dataset_fingerprint"] == fingerprint and \
+        return fingerprint is not None and meta is not None and meta["dataset_fingerprint"] == fingerprint and \
             meta["params"].get("k") == K and meta["params"].get("alpha") == ALPHA
 
+    def _table_matches(self) -> bool:
+        return self._matches(self._table_meta())
+
+    def _committed(self) -> Path | None:
+        """The committed table for this data: the one the committed runs' hashes name (a rebuild on another CPU may
+        differ in the last bits, and so in every hash)."""
+        from geo_data.table import read_meta
+
+        path = self.plan.committed_table(self.table)
+        return path if path is not None and self._matches(read_meta(path)) else None
+
     def estimate(self) -> float:
-        return 0.0 if self._table_matches() else build_seconds(self.data, self.rates)
+        return 0.0 if self._table_matches() or self._committed() else build_seconds(self.data, self.rates)
 
     def run(self) -> str:
         if self._table_matches():
             return "skipped (table for this data exists)"
+        if (committed := self._committed()) is not None:
+            self.table.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(committed, self.table)
+            self.fps.forget(self.table)
+            self._meta = None
+            return f"copied (committed table {committed})"
         from penalty_builder.build import build_table
 
         started = time.perf_counter()
@@ -137,6 +153,9 @@ class TrainStage(Stage):
         if path is None:
             raise UserError(f"{job.data.dataset}: its data or penalty table is missing; the stages before this one failed")
         self.state = run_state(path)
+        if self.state == "new" and (parked := self.plan.parked(path.name)) is not None:
+            shutil.copytree(parked, path)  # begun on another machine: continue from its committed checkpoint
+            self.state = run_state(path)
         if self.state == "finished":
             return None
         if self.state == "restart":  # begun but killed before its first checkpoint: nothing to continue

@@ -79,7 +79,7 @@ def test_auto_is_bf16_only_on_bf16_units_and_never_on_cuda(monkeypatch, support,
     assert bf16 == ("fp32" if support == "none" else "bf16") and (warning is None) == (support == "native")
     with pytest.raises(ValueError, match="CUDA"):
         nets.effective_precision("bf16", "cuda")
-    assert plans.PROFILES["cpu"].budget("mujoco", "iql")["precision"] == expected  # the cpu profile: auto
+    assert plans.PROFILES["cpu"].budget("mujoco", "iql")["precision"] == "fp32"  # Table 1: one precision on every machine
 
 
 def test_a_bf16_run_resumed_where_bf16_computes_fp32_says_so_and_records_the_step(data, tmp_path, monkeypatch):

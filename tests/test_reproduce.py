@@ -266,3 +266,66 @@ def test_run_identity_leaves_out_what_does_not_change_the_numbers(d4rl_plan):
     assert not {"logger", "run_name", "out", "progress", "overrides", "scale_penalty"} & set(train)  # hashes stay as before
     assert "scale_penalty" not in identity.job_identity(plan.train[0], "f" * 64, "a" * 64)["settings"]
     assert train["precision"] == "fp32" and list(train["seeds"]) == [0, 1, 2, 3, 4]
+
+
+def unfinished_run(run_dir: Path, step: int = 10) -> Path:
+    (run_dir / "checkpoints").mkdir(parents=True)
+    for name in ("latest.pt", f"step_{step}.pt", "step_5.pt"):
+        (run_dir / "checkpoints" / name).write_bytes(name.encode())
+    (run_dir / "config.json").write_text("{}")
+    (run_dir / "metrics.csv").write_text("step,seed,phase,metric,value\n")
+    (run_dir / "events.tfevents").write_text("not for git")
+    return run_dir
+
+
+def test_a_parked_run_continues_on_a_machine_without_it(d4rl_plan, tmp_path):
+    plan, _ = d4rl_plan
+    plan = dataclasses.replace(plan, published=tmp_path / "results")
+    job, fps = plan.train[0], identity.Fingerprints()
+    key = fps.key(job)
+    unfinished_run(plan.runs_root / key)
+    lines = results.park(plan, fps)
+    parked = plan.published / "in-progress" / "runs" / key
+    assert any("parked (step 10)" in line for line in lines)
+    assert sorted(str(p.relative_to(parked)) for p in parked.rglob("*")) == \
+        ["checkpoints", "checkpoints/latest.pt", "config.json", "metrics.csv"]  # the latest checkpoint only
+    assert (plan.published / "tables" / job.table.name).read_bytes() == job.table.read_bytes()
+    assert plan.parked(key) == parked
+
+    import shutil
+    shutil.rmtree(plan.runs_root)  # another machine: only what is committed
+    calls = []
+    assert stages.TrainStage(job, plan, fps, estimates.Rates(), train_fn=fake_train(calls)).run() == "resumed and finished"
+    assert Path(calls[0].resume) == plan.runs_root / key
+    assert (plan.runs_root / key / "checkpoints" / "latest.pt").read_bytes() == b"latest.pt"
+    assert any("finished" in line for line in results.park(plan, fps)) and not parked.exists()  # done: not kept
+
+
+def test_a_committed_table_is_used_instead_of_a_rebuild(d4rl_plan, tmp_path, monkeypatch):
+    plan, data = d4rl_plan
+    plan = dataclasses.replace(plan, published=tmp_path / "results")
+    stage_data, table = plan.data[0], plan.train[0].table
+    committed = plan.published / "tables" / table.name
+    committed.parent.mkdir(parents=True)
+    table.rename(committed)
+    monkeypatch.setattr("penalty_builder.build.build_table", lambda *a, **k: pytest.fail("rebuilt a committed table"))
+    stage = stages.PenaltyStage(stage_data, plan, identity.Fingerprints(), estimates.Rates())
+    assert stage.estimate() == 0.0 and stage.run().startswith("copied")
+    assert table.read_bytes() == committed.read_bytes()
+
+    write_tiny_table(committed, tiny_transitions(seed=1))  # a table of other data is not this data's
+    table.unlink()
+    built = []
+    monkeypatch.setattr("penalty_builder.build.build_table", lambda *a, **k: built.append(k) or write_tiny_table(table, data["hopper-medium-replay-v2"]))
+    assert stages.PenaltyStage(stage_data, plan, identity.Fingerprints(), estimates.Rates()).run() == "built" and built
+
+
+def test_a_committed_table_is_never_replaced_by_another(d4rl_plan, tmp_path):
+    plan, data = d4rl_plan
+    plan = dataclasses.replace(plan, published=tmp_path / "results")
+    committed = plan.published / "tables" / plan.train[0].table.name
+    assert results.commit_tables(plan) == [f"table {plan.train[0].table} -> {committed}"]
+    before = committed.read_bytes()
+    write_tiny_table(plan.train[0].table, data["hopper-medium-replay-v2"], penalty_scale=2.0)
+    (line,) = results.commit_tables(plan)
+    assert line.startswith("warning:") and committed.read_bytes() == before
