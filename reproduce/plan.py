@@ -39,6 +39,7 @@ class Profile:
     families: tuple[str, ...] = ("hopper", "walker2d", "halfcheetah", "sepsis")
     algos: tuple[str, ...] = ALGOS
     note: str = ""  # what the report says this profile cannot tell
+    overrides: tuple[str, ...] = ()  # geo-train --set SECTION.KEY=VALUE of every run (part of its hash)
 
     def budget(self, domain: str, algo: str) -> dict[str, Any]:
         steps, every = (self.mujoco_steps, self.mujoco_eval_every) if domain == "mujoco" else (self.sepsis_steps, self.sepsis_eval_every)
@@ -82,6 +83,12 @@ PROFILES = {
                    note="What a GPU run of the paper profile (`--profile paper`: 1M steps × 5 seeds, four algorithms, "
                         "three MuJoCo tasks and sepsis) would add: the paper's budget (this profile trains 20% of it), "
                         "CQL, sepsis, and D4RL's own files wherever they can be downloaded."),
+    # Issue 24.4b, λ_base sensitivity: the cpu profile's hopper Geo-IQL run at λ_base 0.1 instead of its task
+    # file's 0.3, fixed before either ran; a sensitivity run beside the cpu profile's, nothing is chosen from it.
+    "cpu-lambda": Profile("cpu-lambda", 200_000, 200_000, 10_000, 10_000, 10, checkpoint_every=10_000,
+                          families=("hopper",), algos=("geo-iql",), overrides=("geo-iql.lambda_base=0.1",),
+                          note="A λ_base sensitivity run (0.1 beside the cpu profile's 0.3 on hopper), not a tuned "
+                               "value: nothing is chosen from it."),
     # Tables 2-3 and Fig. 7: BC, CQL, IQL and Geo-IQL × 5 seeds on icu-sepsis-v2 at the task file's budget
     # (10,000 steps, where docs/sepsis.md saw its metrics settle; the curves every 500 steps show whether
     # they have), with the λ_base and β chosen on the validation patients. About 45 min on one core.
@@ -149,6 +156,7 @@ class TrainJob:
     algo: str
     budget: dict[str, Any]
     table: Path
+    overrides: tuple[str, ...] = ()  # --set SECTION.KEY=VALUE
 
     def train_config(self, out: Path | None = None, resume: Path | None = None, progress: bool = False):
         from trainer.setup import TrainConfig
@@ -160,7 +168,7 @@ class TrainJob:
             dataset=self.data.dataset, algo=self.algo, steps=self.budget["steps"], seeds=tuple(self.budget["seeds"]),
             eval_every=self.budget["eval_every"], eval_episodes=self.budget["eval_episodes"] or 10,
             checkpoint_every=self.budget["checkpoint_every"], out=None if out is None else str(out), progress=progress,
-            precision=self.budget.get("precision", "fp32"),
+            precision=self.budget.get("precision", "fp32"), overrides=self.overrides,
         )  # fmt: skip
 
     def command(self, out: Path) -> str:
@@ -169,6 +177,7 @@ class TrainJob:
                f"--seeds {','.join(map(str, b['seeds']))} --eval-every {b['eval_every']} ")
         if b["eval_episodes"]:
             cmd += f"--eval-episodes {b['eval_episodes']} "
+        cmd += "".join(f"--set {o} " for o in self.overrides)
         return cmd + f"--checkpoint-every {b['checkpoint_every']} --precision {b.get('precision', 'fp32')} --out {out}"
 
 
@@ -258,5 +267,6 @@ def make_plan(profile: Profile, artifacts: Path, families: tuple[str, ...] = (*M
     data = [resolve_data(f, profile, locate) for f in MUJOCO if f in families]
     if "sepsis" in families:
         data.append(DataJob(SEPSIS, "sepsis", SEPSIS))
-    jobs = [TrainJob(d, algo, profile.budget(d.domain, algo), d.table_path(artifacts)) for d in data for algo in ALGOS if algo in algos]
+    jobs = [TrainJob(d, algo, profile.budget(d.domain, algo), d.table_path(artifacts), profile.overrides)
+            for d in data for algo in ALGOS if algo in algos]
     return Plan(profile, data, jobs, artifacts)

@@ -106,6 +106,10 @@ def test_run_key_changes_with_the_configuration(d4rl_plan):
     assert fps.key(geo) != key  # another algorithm
     longer = dataclasses.replace(iql, budget={**iql.budget, "steps": iql.budget["steps"] + 1})
     assert fps.key(longer) != key
+    lam = dataclasses.replace(geo, overrides=("geo-iql.lambda_base=0.1",))  # the cpu-lambda profile's run
+    assert fps.key(lam) != fps.key(geo) and "--set geo-iql.lambda_base=0.1 " in lam.command(Path("out"))
+    assert lam.train_config().overrides == ("geo-iql.lambda_base=0.1",)
+    assert identity.resolved_hyperparameters(lam)[1]["lambda_base"] == 0.1
     data["hopper-medium-replay-v2"] = tiny_transitions(seed=1)  # other data, same name and path
     write_tiny_table(iql.table, data["hopper-medium-replay-v2"])
     assert identity.Fingerprints().key(iql) != key
