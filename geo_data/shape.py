@@ -54,14 +54,32 @@ def shape(data: Transitions, steps: int | None = None) -> Shape:
     )
 
 
+MATCHED = ("transitions", "episodes", "return_mean", "return_max")  # the facts D4RL publishes for every task
+
+
+def mismatch(ours: Shape, d4rl: Shape) -> float:
+    """Σ |ln(ours / D4RL's)| over MATCHED: 0 for D4RL's shape, each fact's relative miss weighted alike whichever
+    side it falls (ln 2 for twice or half). The rule that picks the Table 1 buffer among a regeneration and its
+    prefixes (docs/datasets.md), fixed before any training on them."""
+    pairs = [(getattr(ours, f), getattr(d4rl, f)) for f in MATCHED]
+    return sum(abs(np.log(a / b)) for a, b in pairs) if all(a > 0 and b > 0 for a, b in pairs) else float("inf")
+
+
+def reference(s: Shape) -> Shape | None:
+    """D4RL's shape for the task `s` is of, if known."""
+    family = task_family(s.name.split("[")[0])
+    return D4RL.get(family) if family else None
+
+
 def markdown(shapes: list[Shape]) -> str:
-    """The shapes as one markdown table."""
+    """The shapes as one markdown table, each with its mismatch to D4RL's."""
     cell = lambda v, fmt: "n/a" if v is None else format(v, fmt)  # noqa: E731
-    rows = ["| buffer | transitions | episodes | time-limit ends | return mean / median / p90 / max | max, normalised |",
-            "| --- | ---: | ---: | ---: | --- | ---: |"]
+    rows = ["| buffer | transitions | episodes | time-limit ends | return mean / median / p90 / max | max, normalised "
+            "| mismatch to D4RL |", "| --- | ---: | ---: | ---: | --- | ---: | ---: |"]
     for s in shapes:
         share = cell(None if s.time_limit_share is None else 100 * s.time_limit_share, ".1f")
+        ref = reference(s)
         rows.append(f"| {s.name} | {s.transitions:,} | {s.episodes:,} | {share}{'' if share == 'n/a' else ' %'} | "
                     f"{s.return_mean:,.1f} / {cell(s.return_median, ',.1f')} / {cell(s.return_p90, ',.1f')} / {s.return_max:,.1f} | "
-                    f"{cell(s.max_normalised, '.1f')} |")
+                    f"{cell(s.max_normalised, '.1f')} | {cell(None if ref is None else mismatch(s, ref), '.3f')} |")
     return "\n".join(rows)

@@ -1,6 +1,7 @@
 """The committed-dataset manifest (geo_data.manifest), the d4rl-size rule and a buffer's shape."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -14,7 +15,7 @@ from geo_data import generate as gen
 from geo_data import manifest
 from geo_data.cli import main
 from geo_data.d4rl import load_hdf5
-from geo_data.shape import D4RL, markdown, shape
+from geo_data.shape import D4RL, markdown, mismatch, shape
 
 # Warm-up only (no SAC update): seconds, every path of the recording still taken.
 TINY = dict(seed=1, eval_every=100, eval_episodes=1, learning_starts=1000, buffer_size=1000, max_episode_steps=25, progress=False)
@@ -109,12 +110,24 @@ def test_shape_counts_episodes_time_limits_and_prefixes(generated):
     assert first.transitions == 100 and first.name.endswith("[:100]")
     assert first.episodes == (ends < 99).sum() + 1  # the episode running at the cut counts as ended
     text = markdown([full, D4RL["hopper"]])
-    assert "hopper-medium-replay-v2 | 402,000 | 2,041 | n/a" in text
+    assert "hopper-medium-replay-v2 | 402,000 | 2,041 | n/a" in text and text.splitlines()[-1].endswith("| 0.000 |")
     result = CliRunner().invoke(main, ["shape", str(generated), "--steps", "100"])
     assert result.exit_code == 0, result.output
     assert "[:100]" in result.output and "hopper-medium-replay-v2" in result.output
     bad = CliRunner().invoke(main, ["shape", str(generated), "--steps", "ten"])
     assert bad.exit_code != 0 and "--steps" in bad.output
+
+
+def test_mismatch_to_d4rl_is_the_sum_of_absolute_log_ratios():
+    d4rl = D4RL["halfcheetah"]
+    assert mismatch(d4rl, d4rl) == 0.0
+    twice = dataclasses.replace(d4rl, transitions=2 * d4rl.transitions)
+    half = dataclasses.replace(d4rl, return_max=d4rl.return_max / 2)
+    assert mismatch(twice, d4rl) == pytest.approx(np.log(2)) and mismatch(half, d4rl) == pytest.approx(np.log(2))
+    both = dataclasses.replace(twice, episodes=d4rl.episodes * 3, return_mean=d4rl.return_mean / 1.5)
+    assert mismatch(both, d4rl) == pytest.approx(np.log(2) + np.log(3) + np.log(1.5))
+    assert mismatch(dataclasses.replace(d4rl, return_mean=-5.0), d4rl) == float("inf")  # no ratio for a negative mean
+    assert mismatch(d4rl, dataclasses.replace(d4rl, time_limit_share=0.0, return_median=1.0)) == 0.0  # facts D4RL lacks elsewhere
 
 
 def test_listing_a_store_never_unpickles_a_checkpoint_left_there(tmp_path, monkeypatch):
