@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+import numbers
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -30,6 +31,23 @@ META_KEYS = ("schema_version", "dataset", "dataset_fingerprint", "params", "stat
 SCHEMA = pa.schema([pa.field(name, dtype, nullable=False) for name, dtype in COLUMNS.items()])
 
 
+def valid_lambda_base(value: Any) -> bool:
+    """λ_base is a finite number >= 0 (NaN passes `< 0`; a bool is no number): geo-build's flag, a table's footer
+    and geo-train's setting are checked by this one rule."""
+    return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value) and value >= 0
+
+
+def rescaled_penalty(penalty: np.ndarray, lambda_table: float, lambda_base: float | None) -> np.ndarray:
+    """P·λ_new/λ_table in float32, the P (or λ_adapt) a table built with λ_new would hold: both are linear in λ_base
+    (P = λ_base·(2 − 1.5ρ)·max(0, U)). None or λ_table itself: P as it is."""
+    penalty = np.asarray(penalty, dtype=np.float32)
+    if lambda_base is None or lambda_base == lambda_table:
+        return penalty
+    if lambda_table == 0:
+        raise ValueError("a table built with lambda_base = 0 holds no penalty to rescale; rebuild it")
+    return (penalty * np.float32(lambda_base / lambda_table)).astype(np.float32)
+
+
 @dataclass
 class PenaltyTable:
     columns: dict[str, np.ndarray]
@@ -46,6 +64,19 @@ class PenaltyTable:
     @property
     def lambda_base(self) -> float:
         return float(self.meta["params"]["lambda_base"])
+
+    def rescaled(self, lambda_base: float | None) -> PenaltyTable:
+        """The table `lambda_base` would have given (this one for None or its own λ_base): P and λ_adapt rescaled,
+        the other columns do not depend on λ_base."""
+        if lambda_base is None or lambda_base == self.lambda_base:
+            return self
+        try:
+            columns = {**self.columns, **{name: rescaled_penalty(self.columns[name], self.lambda_base, lambda_base)
+                                          for name in ("penalty", "lambda_adapt") if name in self.columns}}
+        except ValueError as exc:
+            raise UserError(f"{self.path}: {exc}") from None
+        meta = {**self.meta, "params": {**self.meta["params"], "lambda_base": lambda_base}}
+        return PenaltyTable(columns, meta, self.path)
 
     def check_fingerprint(self, fingerprint: str, dataset_where: str) -> None:
         if fingerprint != self.meta["dataset_fingerprint"]:
@@ -111,7 +142,7 @@ def read_meta(path: str | Path) -> dict[str, Any]:
     if "lambda_base" not in meta["params"]:
         raise UserError(f"{path}: the footer's geo.params has no lambda_base; the table is damaged, rebuild it with geo-build")
     lam = meta["params"]["lambda_base"]
-    if isinstance(lam, bool) or not isinstance(lam, (int, float)) or not math.isfinite(lam) or lam < 0:
+    if not valid_lambda_base(lam):
         raise UserError(f"{path}: the footer's geo.params.lambda_base is {lam!r}, not a finite number >= 0; "
                         "the table is damaged, rebuild it with geo-build")
     return meta

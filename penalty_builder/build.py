@@ -38,7 +38,7 @@ from geo_common.digest import file_sha256
 from geo_common.errors import UserError
 from geo_common.versions import versions
 from geo_data.registry import known, load_dataset
-from geo_data.table import write_table
+from geo_data.table import valid_lambda_base, write_table
 from geo_data.transitions import STATE_STD_EPS, Transitions
 from penalty_builder import knn
 from penalty_builder import penalty as pm
@@ -72,7 +72,7 @@ def validate_params(n: int | None, k: int, alpha: float, lambda_base: float, eps
         raise UserError(f"k must satisfy 1 <= k < N (the number of transitions{f', {n}' if n is not None else ''}), got k = {k}")
     if not 0.0 < alpha < 1.0:
         raise UserError(f"alpha must lie strictly between 0 and 1, got {alpha}")
-    if not lambda_base >= 0.0 or not np.isfinite(lambda_base):
+    if not valid_lambda_base(lambda_base):
         raise UserError(f"lambda_base must be a finite number >= 0, got {lambda_base}")
     if not epsilon >= 0.0 or not np.isfinite(epsilon):
         raise UserError(f"epsilon must be a finite number >= 0, got {epsilon}")

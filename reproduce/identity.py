@@ -41,7 +41,7 @@ def resolved_hyperparameters(job: TrainJob) -> tuple[dict, dict]:
 
     kind = "discrete" if job.data.domain == "sepsis" else "continuous"
     r = resolve_hyperparameters(job.train_config(), job.algo, kind, job.data.dataset)
-    return dataclasses.asdict(r.algo_cfg), r.settings
+    return dataclasses.asdict(r.algo_cfg), r.settings.to_dict()
 
 
 def job_key(identity: dict[str, Any]) -> str:

@@ -103,7 +103,7 @@ def test_an_infinite_default_may_stay_infinite():
 def test_set_values_are_toml_and_a_flag_conflict_is_an_error():
     r = resolve("geo-iql", IQL, "hopper-medium-replay-v2", overrides=("iql.deterministic=false", "geo-iql.lambda_base=1",
                                                                       "iql.tau=1e-2"))  # fmt: skip
-    assert (r.algo_cfg.deterministic, r.settings["lambda_base"], r.algo_cfg.tau) == (False, 1.0, 0.01)
+    assert (r.algo_cfg.deterministic, r.settings.lambda_base, r.algo_cfg.tau) == (False, 1.0, 0.01)
     assert r.sources["tau"] == "--set iql.tau=1e-2" and r.sources["normalize_reward"].endswith("hopper-medium-replay.toml [iql]")
     with pytest.raises(UserError, match="--batch-size and --set common.batch_size=8 both set batch_size"):
         resolve("iql", IQL, "hopper-medium-replay-v2", flags={"batch_size": 32}, overrides=("common.batch_size=8",))

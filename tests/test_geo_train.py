@@ -377,7 +377,7 @@ def test_steps_and_eval_every_come_from_the_task_file_unless_flagged(hopper, tmp
     extra.write_text("[common]\nsteps = 1234\neval_every = 321\n")
     setup = prepare(TrainConfig(penalties=str(table), env="none", config=str(extra)))
     assert (setup.cfg.steps, setup.cfg.eval_every) == (1234, 321)
-    assert setup.settings["steps"] == 1234
+    assert setup.settings.steps == 1234
     flagged = prepare(TrainConfig(penalties=str(table), env="none", config=str(extra), steps=50))
     assert (flagged.cfg.steps, flagged.cfg.eval_every) == (50, 321)
     plain = prepare(TrainConfig(penalties=str(table), env="none"))  # no task file: the paper's protocol

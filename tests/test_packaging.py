@@ -80,7 +80,7 @@ class Cfg:
 
 cfg, settings, files = layered("iql", Cfg, "icu-sepsis-v2")
 print(json.dumps({"trainer": task_files.__file__, "dir": str(task_files.configs_dir()),
-                  "paper": str(task_files.paper_results_path()), "files": files, "steps": settings["steps"],
+                  "paper": str(task_files.paper_results_path()), "files": files, "steps": settings.steps,
                   "beta": cfg.beta, "store": str(store_dir())}))
 """
     env = {k: v for k, v in os.environ.items() if k not in ("GEO_CONFIGS_DIR", "GEO_DATASETS_DIR")}
@@ -136,7 +136,7 @@ def test_layered_records_the_resolved_files_it_read(tmp_path, monkeypatch):
     extra.write_text("[common]\neval_every = 11\n")
     cfg, settings, files = layered("iql", _Cfg, "icu-sepsis-v2", "extra.toml")  # a relative --config
     assert files == [str(mine.resolve() / "icu-sepsis.toml"), str(extra.resolve())]
-    assert (settings["steps"], settings["eval_every"], cfg.beta, cfg.discount) == (123, 11, 7.0, 0.5)
+    assert (settings.steps, settings.eval_every, cfg.beta, cfg.discount) == (123, 11, 7.0, 0.5)
     # No task file and no default.toml in the folder: an error, not the built-in defaults.
     with pytest.raises(UserError, match="holds neither hopper-medium-replay.toml nor default.toml"):
         layered("iql", _Cfg, "hopper-medium-replay-v2")

@@ -37,10 +37,10 @@ def test_precision_is_recorded_and_kept_on_resume(data, tmp_path, monkeypatch):
     assert stored["torch_threads"] == 1  # the CPU default: one thread, whatever torch had
     assert torch.get_num_threads() == 2
     seen = []
-    import trainer.train as train_module
+    import trainer.algos as algos_module
 
-    original = train_module.set_precision
-    monkeypatch.setattr(train_module, "set_precision", lambda modules, p: seen.append(p) or original(modules, p))
+    original = algos_module.set_precision
+    monkeypatch.setattr(algos_module, "set_precision", lambda modules, p: seen.append(p) or original(modules, p))
     (run / "checkpoints" / "latest.pt").write_bytes((run / "checkpoints" / "step_20.pt").read_bytes())  # back to step 20
     train(TrainConfig(resume=str(run), progress=False))
     assert seen == [computed]

@@ -6,10 +6,11 @@ import pytest
 import torch
 
 from geo_common.errors import UserError
+from geo_data.table import rescaled_penalty
 from geo_data.transitions import Transitions
 from trainer.algos import algorithm_class
 from trainer.config import layered, task_name
-from trainer.replay import DeviceReplay, rescaled_penalty, sample_generators, state_normalisation
+from trainer.replay import DeviceReplay, sample_generators, state_normalisation
 
 torch.set_num_threads(1)
 
@@ -153,15 +154,15 @@ def test_task_names_and_hopper_overrides(tmp_path):
     assert task_name("hopper-medium-replay-v2") == task_name("hopper-medium-replay-gen") == "hopper-medium-replay"
     iql = algorithm_class("continuous", "iql")
     cfg, settings, files = layered("geo-iql", iql.Config, "hopper-medium-replay-v2")
-    assert cfg.deterministic and cfg.tau == 0.001 and settings["normalize_reward"]
-    assert settings["lambda_base"] == 0.3 and files[0].endswith("hopper-medium-replay.toml")
+    assert cfg.deterministic and cfg.tau == 0.001 and settings.normalize_reward
+    assert settings.lambda_base == 0.3 and files[0].endswith("hopper-medium-replay.toml")
     cfg, settings, _ = layered("iql", iql.Config, "walker2d-medium-replay-v2")
-    assert not cfg.deterministic and cfg.tau == 0.005 and settings["lambda_base"] is None
+    assert not cfg.deterministic and cfg.tau == 0.005 and settings.lambda_base is None
     # --config FILE over the task file, flags over both; default.toml for unknown tasks.
     extra = tmp_path / "x.toml"
     extra.write_text("[common]\nbatch_size = 64\n[iql]\nbeta = 10\nhidden = [64, 64]\n[geo-iql]\nlambda_base = 0.7\n")
     cfg, settings, files = layered("geo-iql", iql.Config, "hopper-medium-replay-v2", extra, {"lambda_base": 2.0})
-    assert (cfg.beta, cfg.hidden, cfg.tau, settings["batch_size"], settings["lambda_base"]) == (10.0, (64, 64), 0.001, 64, 2.0)
+    assert (cfg.beta, cfg.hidden, cfg.tau, settings.batch_size, settings.lambda_base) == (10.0, (64, 64), 0.001, 64, 2.0)
     cfg, settings, files = layered("iql", iql.Config, "my-robot-v0")
     assert cfg == iql.Config() and files[0].endswith("default.toml")
     extra.write_text("[iql]\nbetta = 3\n")

@@ -5,7 +5,7 @@ the copy installed with the package. `layered` returns the files it read as abso
 installed copy's under site-packages), which the run's config.json records as `config_files`.
 
 Within a file: `[common]`, then the algorithm's own sections (geo-iql reads `[iql]` then `[geo-iql]`).
-A key is either a trainer setting (TRAINER_DEFAULTS) or a field of the algorithm's Config.
+A key is either a trainer setting (trainer.settings.Settings) or a field of the algorithm's Config.
 `[common]` may hold keys meant for other algorithms (skipped), but not a key no algorithm knows, and
 an algorithm's own section not one it does not know; a section no algorithm reads is an error too (a
 typo must not pass silently). A configs folder with neither `<task>.toml` nor `default.toml` is an
@@ -15,38 +15,25 @@ error, not the built-in defaults.
 (`5`, `true`, `[64, 64]`, `"text"`; a bare word is a string), checked by the same rules, and stricter
 for a flag: the section must be one this run reads and the key one it knows, even in `[common]`.
 A dedicated flag (`--batch-size`, `--steps`, ...) and `--set` of the same key is an error.
+Every value, a flag's too, is coerced by the same rule (trainer.settings.coerce) and range-checked
+(check_settings, check_hyperparameters) here, before a run directory exists.
 `resolve` also says where each value came from (`sources`), for `--print-config` and config.json.
 """
 from __future__ import annotations
 
 import dataclasses
-import math
 import re
 import tomllib
+import typing
 from importlib.resources.abc import Traversable
 from pathlib import Path
 from typing import Any
 
 from geo_common.errors import UserError
 from trainer.algos import CONFIG_SECTIONS, all_hyperparameters
+from trainer.settings import NAMES as SETTINGS, Settings, check_hyperparameters, check_settings, coerce, example, matches
 from trainer.task_files import DEFAULT, ENV
 from trainer.task_files import configs_dir as _configs_dir
-
-# Settings of the trainer itself that a task file may set, with their defaults.
-TRAINER_DEFAULTS: dict[str, Any] = {
-    "steps": 1_000_000,  # the paper's protocol; short tasks (sepsis) set their own
-    "eval_every": 5_000,
-    "batch_size": 256,
-    # CORL's normalize_reward: r × max_episode_steps / (max episode return − min episode return).
-    "normalize_reward": False,
-    "max_episode_steps": 1000,
-    # Geo-IQL's λ_base; None keeps the table's own (no rescale).
-    "lambda_base": None,
-    # Where the reward scale c sits: true, r' = c·(r − P) (the table means the same whatever c); false,
-    # r' = c·r − P, the paper's Algorithm 1 run on CORL's already-normalised batches (1/c times stronger).
-    "scale_penalty": True,
-}
-
 
 def task_name(dataset: str) -> str:
     """'hopper-medium-replay-v2', '-gen' and '-d4rlsize-gen' → 'hopper-medium-replay'."""
@@ -76,23 +63,6 @@ def _read(path: Path | Traversable) -> dict[str, dict[str, Any]]:
         if not isinstance(table, dict):
             raise UserError(f"{path}: top-level key {section!r} must be inside a [section]")
     return data
-
-
-def _coerce(path: Path | str, key: str, value: Any, default: Any) -> Any:
-    if isinstance(default, tuple):
-        if not isinstance(value, (list, tuple)):
-            raise UserError(f"{path}: {key} must be a list, e.g. {list(default)}, got {value!r}")
-        return tuple(value)
-    if isinstance(default, bool) != isinstance(value, bool):
-        raise UserError(f"{path}: {key} must be {type(default).__name__}, got {value!r}")
-    if isinstance(default, float) and isinstance(value, int):
-        return float(value)
-    if default is not None and not isinstance(value, type(default)):
-        raise UserError(f"{path}: {key} must be {type(default).__name__}, got {value!r}")
-    # TOML has nan and inf: a NaN hyperparameter trains until the loss is NaN. Infinite only where the default is.
-    if isinstance(value, float) and not math.isfinite(value) and not (isinstance(default, float) and math.isinf(default) and math.isinf(value)):
-        raise UserError(f"{path}: {key} must be a finite number, got {value!r}")
-    return value
 
 
 DEFAULT_SOURCE = "default"
@@ -125,11 +95,11 @@ def parse_override(text: str) -> tuple[str, str, Any]:
 
 @dataclasses.dataclass
 class Resolved:
-    """Every layer applied: the algorithm's Config, the trainer settings, the files read (absolute paths),
-    and where each setting and hyperparameter came from ("default", "<file> [section]", "--set ...", "--flag")."""
+    """Every layer applied and checked: the algorithm's Config, the trainer settings, the files read (absolute
+    paths), and where each setting and hyperparameter came from ("default", "<file> [section]", "--set ...", "--flag")."""
 
     algo_cfg: Any
-    settings: dict[str, Any]
+    settings: Settings
     files: list[str]
     sources: dict[str, str]
 
@@ -139,14 +109,14 @@ def resolve(algo: str, algo_config: type, dataset: str, extra: str | Path | None
     """Config defaults ← configs/<task>.toml ← `extra` (--config) ← `overrides` (--set) ← `flags` (never both)."""
     fields = {f.name: f for f in dataclasses.fields(algo_config)}
     algo_values = {name: getattr(algo_config(), name) for name in fields}
-    settings = dict(TRAINER_DEFAULTS)
+    settings = Settings().to_dict()
     sources = {name: DEFAULT_SOURCE for name in (*settings, *algo_values)}
 
     def put(where: str, key: str, value: Any) -> None:
         if key in settings:
-            settings[key] = _coerce(where, key, value, TRAINER_DEFAULTS[key] if TRAINER_DEFAULTS[key] is not None else 0.0)
+            settings[key] = coerce(where, key, value, example(key))
         else:
-            algo_values[key] = _coerce(where, key, value, algo_values[key])
+            algo_values[key] = coerce(where, key, value, algo_values[key])
 
     files = [task_file(dataset), *([Path(extra).expanduser().resolve()] if extra else [])]
     mine = {*settings, *fields}
@@ -161,7 +131,7 @@ def resolve(algo: str, algo_config: type, dataset: str, extra: str | Path | None
                     sources[key] = f"{path} [{section}]"
                 elif section != "common":
                     raise _unknown_key(path, section, key, f"a {algo}", mine)
-                elif key not in (anyones := {*settings, *all_hyperparameters()}):
+                elif key not in (anyones := {*SETTINGS, *all_hyperparameters()}):
                     raise _unknown_key(path, section, key, "any algorithm's", anyones)
     overridden: dict[str, str] = {}
     for text in overrides:
@@ -180,22 +150,32 @@ def resolve(algo: str, algo_config: type, dataset: str, extra: str | Path | None
             flag = "--" + key.replace("_", "-")
             if key in overridden:
                 raise UserError(f"{flag} and {overridden[key]} both set {key}; give one of them")
-            settings[key] = value
+            put(flag, key, value)
             sources[key] = flag
-    return Resolved(algo_config(**algo_values), settings, [str(p) for p in files], sources)
+    resolved = Resolved(algo_config(**algo_values), Settings(**settings), [str(p) for p in files], sources)
+    check_settings(resolved.settings, sources)
+    check_hyperparameters(resolved.algo_cfg, sources)
+    return resolved
 
 
 def layered(algo: str, algo_config: type, dataset: str, extra: str | Path | None = None, flags: dict | None = None,
             overrides: tuple[str, ...] | list[str] = ()):
-    """(algorithm Config instance, trainer settings dict, [files read, as absolute paths]) after every layer."""
+    """(algorithm Config instance, trainer Settings, [files read, as absolute paths]) after every layer."""
     r = resolve(algo, algo_config, dataset, extra, flags, overrides)
     return r.algo_cfg, r.settings, r.files
 
 
-def from_dict(config_cls: type, values: dict) -> Any:
-    """Rebuild a dataclass from its JSON form (config.json): lists back to tuples, unknown keys rejected."""
+def from_dict(config_cls: type, values: dict, where: str = "config.json") -> Any:
+    """Rebuild a dataclass from its JSON form (config.json): lists back to tuples; unknown keys and values
+    not of their field's type (a hand edit) rejected."""
     fields = {f.name: f for f in dataclasses.fields(config_cls)}
     unknown = set(values) - set(fields)
     if unknown:
-        raise UserError(f"config.json holds {sorted(unknown)}, which {config_cls.__name__} does not know")
+        raise UserError(f"{where} holds {sorted(unknown)}, which {config_cls.__name__} does not know")
+    hints = typing.get_type_hints(config_cls)
+    for key, value in values.items():
+        if not matches(value, hints[key]):
+            kind = hints[key].__name__ if isinstance(hints[key], type) else str(hints[key])
+            raise UserError(f"{where}: {key} is {value!r}, not {kind}; the run cannot be resumed as it is, "
+                            "restore its config.json or start a new run")
     return config_cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})

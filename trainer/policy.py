@@ -26,6 +26,7 @@ from geo_common.errors import UserError
 from trainer.nets import set_precision
 from trainer.run import RunDir
 from trainer.runlock import run_files
+from trainer.trained import load_trained
 
 FORMATS = ("torchscript",)
 
@@ -110,14 +111,10 @@ class _precision:
         self.policy, self.precision = policy, precision
 
     def __enter__(self):
-        set_precision(_modules(self.policy.algo), self.precision)
+        set_precision(self.policy.algo.networks().values(), self.precision)
 
     def __exit__(self, *exc):
-        set_precision(_modules(self.policy.algo), self.policy.precision)
-
-
-def _modules(algo) -> list[nn.Module]:
-    return [m for m in vars(algo).values() if isinstance(m, nn.Module)]
+        set_precision(self.policy.algo.networks().values(), self.policy.precision)
 
 
 def load_policy(run_dir: str | Path, seed: int | None = None, device: str = "cpu") -> Policy:
@@ -137,7 +134,7 @@ def load_policy(run_dir: str | Path, seed: int | None = None, device: str = "cpu
         torch_device = torch.device(device)
     except RuntimeError:
         raise UserError(f"--device {device!r}: expected cpu or cuda[:i]") from None
-    trained = run.load_algorithm(torch_device)
+    trained = load_trained(run, torch_device)
     return Policy(trained.algo, trained.seeds, int(seed), trained.obs_mean, trained.obs_std, trained.action_kind,
                   trained.precision, trained.step, run.path, torch_device)
 

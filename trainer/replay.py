@@ -40,16 +40,6 @@ def state_normalisation(observations: np.ndarray, rows: np.ndarray | None = None
     return obs.mean(axis=0).astype(np.float32), (obs.std(axis=0) + STATE_STD_EPS).astype(np.float32)
 
 
-def rescaled_penalty(penalty: np.ndarray, lambda_table: float, lambda_base: float | None) -> np.ndarray:
-    """P is linear in λ_base (P = λ_base·(2 − 1.5ρ)·max(0, U)), so P·λ_new/λ_table is the table λ_new would give."""
-    penalty = np.asarray(penalty, dtype=np.float32)
-    if lambda_base is None or lambda_base == lambda_table:
-        return penalty
-    if lambda_table == 0:
-        raise ValueError("a table built with lambda_base = 0 holds no penalty to rescale; rebuild it")
-    return (penalty * np.float32(lambda_base / lambda_table)).astype(np.float32)
-
-
 def sample_generators(seeds: Sequence[int], device: torch.device) -> list[torch.Generator]:
     """One sampling stream per seed, on the device that draws the indices."""
     return [torch.Generator(device=device).manual_seed(int(s)) for s in seeds]

@@ -22,7 +22,6 @@ import re
 import shutil
 import sys
 import warnings
-from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Iterable, NamedTuple
@@ -32,9 +31,6 @@ import torch
 
 from geo_common.atomic import atomic_path, write_error, write_text_atomic
 from geo_common.errors import UserError
-from trainer.algos import algorithm_class
-from trainer.config import from_dict
-from trainer.nets import set_precision
 from trainer.runlock import RunLock
 
 METRICS_HEADER = ("step", "seed", "phase", "metric", "value")
@@ -80,19 +76,6 @@ class Curve(NamedTuple):
     steps: np.ndarray  # [T]
     values: np.ndarray  # [T, seeds], NaN where a seed has no value
     seeds: list[int]
-
-
-@dataclass
-class Trained:
-    """A run's algorithm as its latest checkpoint left it, with what acting on raw observations needs."""
-
-    algo: Any
-    seeds: list[int]
-    action_kind: str
-    precision: str
-    step: int  # the checkpoint's
-    obs_mean: np.ndarray  # the run's state normalisation: (s − μ)/σ, σ + 1e-3 included
-    obs_std: np.ndarray
 
 
 class DamagedCheckpoint(Exception):
@@ -354,43 +337,6 @@ class RunDir:
             return state
         raise UserError(f"{latest} {problem}, and no checkpoints/step_<N>.pt is intact to resume from; "
                         "the run cannot be resumed, start a new one")
-
-    # -- the trained algorithm -----------------------------------------------------------------------
-    def load_algorithm(self, device: torch.device) -> Trained:
-        """The algorithm rebuilt from config.json (algo, hyperparameters, seeds, dims) and the latest checkpoint,
-        in the run's own precision (its evaluation acted in it), with the run's state normalisation."""
-        config = self.read_config()
-        train, dataset = config["train"], config.get("dataset") or {}
-        seeds = [int(s) for s in train["seeds"]]
-        cls = algorithm_class(dataset["action_kind"], train["algo"])
-        algo = cls(from_dict(cls.Config, config["hyperparameters"]), int(dataset["obs_dim"]), int(dataset["action_dim"]),
-                   seeds, device, int(train["steps"]))
-        state = self.load_latest(device)
-        if bad := non_finite(state["algo"]):  # its actions would be NaN
-            raise UserError(f"{self.checkpoints}: the step {state['step']} checkpoint holds non-finite values ({bad}); "
-                            "this run has no usable policy")
-        algo.load_state_dict(state["algo"])
-        precision = self.precision(config)
-        set_precision([m for m in vars(algo).values() if isinstance(m, torch.nn.Module)], precision)
-        mean, std = self._state_normalisation(config)
-        return Trained(algo, seeds, dataset["action_kind"], precision, int(state["step"]), mean, std)
-
-    def _state_normalisation(self, config: dict) -> tuple[np.ndarray, np.ndarray]:
-        """μ, σ + 1e-3 from config.json; a run from before they were saved refits them on its dataset."""
-        saved = config.get("state_normalisation")
-        if saved:
-            return np.asarray(saved["mean"], dtype=np.float32), np.asarray(saved["std"], dtype=np.float32)
-        from geo_data.registry import load_dataset
-        from trainer.replay import state_normalisation
-
-        dataset = config.get("dataset") or {}
-        if dataset.get("in_memory") or not dataset.get("where"):
-            raise UserError(f"{self.config_path} records no state normalisation and no dataset to refit it on")
-        t = load_dataset(dataset["where"])
-        if t.fingerprint != dataset.get("fingerprint"):
-            raise UserError(f"{self.config_path} records no state normalisation, and {t.where} is no longer the dataset "
-                            f"it trained on (fingerprint {t.fingerprint}, the run's {dataset.get('fingerprint')})")
-        return state_normalisation(t.observations, t.training_rows())
 
     # -- summary ----------------------------------------------------------------------------------
     def write_summary(self, base: dict, seeds: list[int], maximise: Iterable[str], reference: dict | None) -> dict:

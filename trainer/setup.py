@@ -26,8 +26,8 @@ from trainer.algos import NAMES, algorithm_class
 from trainer.config import DEFAULT_SOURCE, Resolved, from_dict, resolve
 from trainer.loggers import check_loggers
 from trainer.nets import effective_precision
-from trainer.replay import rescaled_penalty
 from trainer.run import RunDir
+from trainer.settings import CONFIG_JSON, Settings, check_hyperparameters, check_run_options, check_settings
 
 if TYPE_CHECKING:  # gymnasium loads only when a run evaluates
     from trainer.evaluation import Evaluator
@@ -66,9 +66,6 @@ class TrainConfig:
 
 
 
-MAX_COUNT = 2**63 - 1  # step counts live in int64 (checkpoints, torch's schedulers); more is a typo, not a budget
-
-
 def resolve_device(device: str) -> torch.device:
     if device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -91,15 +88,15 @@ def resolve_precision(requested: str, device: torch.device) -> str:
     return precision
 
 
-def reward_scale(transitions: Transitions, settings: dict) -> float:
+def reward_scale(transitions: Transitions, settings: Settings) -> float:
     """CORL's normalize_reward: c = max_episode_steps / (max episode return − min episode return)."""
-    if not settings["normalize_reward"]:
+    if not settings.normalize_reward:
         return 1.0
     returns = transitions.episode_returns()
     spread = float(returns.max() - returns.min())
     if spread <= 0:
         raise UserError(f"{transitions.where}: normalize_reward needs episodes of different returns")
-    return float(settings["max_episode_steps"]) / spread
+    return float(settings.max_episode_steps) / spread
 
 
 @dataclass
@@ -110,11 +107,11 @@ class Setup:
     transitions: Transitions
     table: PenaltyTable | None
     algo_cfg: Any
-    settings: dict
+    settings: Settings  # steps and eval_every as cfg's
     config_files: list[str]
     device: torch.device
     reward_scale: float
-    penalty: np.ndarray | None
+    penalty: np.ndarray | None  # the table's P at settings.lambda_base (geo-iql; None for the others)
     precision: str  # what the networks compute in: --precision resolved on this machine (auto, bf16 without units)
     sources: dict = dataclasses.field(default_factory=dict)  # setting/hyperparameter → the file or flag it came from
 
@@ -173,31 +170,19 @@ def prepare(cfg: TrainConfig, stored: dict | None = None) -> Setup:
     if stored is None:
         r = resolve_hyperparameters(cfg, algo, transitions.action_kind, transitions.name)
         algo_cfg, settings, files, sources = r.algo_cfg, r.settings, r.files, r.sources
-    else:  # a resumed run keeps the hyperparameters it started with, whatever the files say now
-        algo_cfg, settings, files = from_dict(cls.Config, stored["hyperparameters"]), stored["settings"], stored["config_files"]
-        sources = stored.get("config_sources") or {k: "config.json" for k in (*settings, *stored["hyperparameters"])}
-    if settings["batch_size"] < 1:
-        raise UserError(f"batch_size must be >= 1, got {settings['batch_size']}")
-    penalty = None
-    if algo == "geo-iql":
-        if settings["lambda_base"] is not None and not (np.isfinite(settings["lambda_base"]) and settings["lambda_base"] >= 0):
-            raise UserError(f"--lambda-base must be a finite number >= 0, got {settings['lambda_base']}")  # NaN passes `< 0`
-        try:
-            penalty = rescaled_penalty(table.penalty, table.lambda_base, settings["lambda_base"])
-        except ValueError as exc:
-            raise UserError(f"{cfg.penalties}: {exc}") from None
-    resolved = dataclasses.replace(
-        cfg, dataset=dataset, algo=algo, seeds=tuple(int(s) for s in cfg.seeds),
-        # A run resumed from before these were settings keeps its own (stored in its TrainConfig).
-        steps=int(cfg.steps if cfg.steps is not None else settings["steps"]),
-        eval_every=int(cfg.eval_every if cfg.eval_every is not None else settings["eval_every"]),
-    )
-    for name in ("steps", "eval_every", "eval_episodes", "checkpoint_every", "log_every"):
-        if not 1 <= getattr(resolved, name) <= MAX_COUNT:
-            raise UserError(f"--{name.replace('_', '-')} must be >= 1 and < 2**63, got {getattr(resolved, name)}")
-    if not resolved.seeds or len(set(resolved.seeds)) != len(resolved.seeds):
-        raise UserError(f"--seeds must be distinct integers, got {','.join(map(str, resolved.seeds))}")
-    resolved = dataclasses.replace(resolved, logger=check_loggers(resolved.logger),
+    else:  # a resumed run keeps the hyperparameters it started with, whatever the files say now; checked as a flag's
+        where = f"{cfg.resume}/{CONFIG_JSON}"
+        algo_cfg = from_dict(cls.Config, stored["hyperparameters"], f"{where} hyperparameters")
+        # A run from before steps and eval_every were settings keeps its own (its TrainConfig's).
+        settings = Settings.from_record({"steps": cfg.steps, "eval_every": cfg.eval_every, **stored["settings"]}, f"{where} settings")
+        check_settings(settings, {}, where)
+        check_hyperparameters(algo_cfg, {}, where)
+        files = stored["config_files"]
+        sources = stored.get("config_sources") or {k: CONFIG_JSON for k in (*stored["settings"], *stored["hyperparameters"])}
+    penalty = table.rescaled(settings.lambda_base).penalty if algo == "geo-iql" else None
+    resolved = dataclasses.replace(cfg, dataset=dataset, algo=algo, steps=settings.steps, eval_every=settings.eval_every)
+    check_run_options(resolved, lambda name: f"--{name.replace('_', '-')}")
+    resolved = dataclasses.replace(resolved, seeds=tuple(int(s) for s in resolved.seeds), logger=check_loggers(resolved.logger),
                                    overrides=tuple(resolved.overrides))  # fmt: skip
     if stored is None:
         _check_run_name(resolved.run_name, resolved.out)
@@ -234,7 +219,7 @@ def describe_config(config: TrainConfig) -> str:
     config, stored = with_stored(config)
     setup = prepare(config, stored)
     cfg, t = setup.cfg, setup.transitions
-    settings = {**setup.settings, "steps": cfg.steps, "eval_every": cfg.eval_every}
+    settings = setup.settings.to_dict()
     hyper = dataclasses.asdict(setup.algo_cfg)
     width = max(len(k) for k in (*settings, *hyper))
     vwidth = max(len(_value(v)) for v in (*settings.values(), *hyper.values()))

@@ -38,9 +38,8 @@ from geo_common.errors import UserError
 from geo_common.threads import oversubscription, torch_threads
 from geo_common.versions import versions
 from geo_data.transitions import STATE_STD_EPS, Transitions
-from trainer.algos import algorithm_class
+from trainer.algos import Dims, build_algorithm
 from trainer.loggers import TensorBoard
-from trainer.nets import set_precision
 from trainer.replay import DeviceReplay, sample_generators
 from trainer.run import RunDir, default_run_dir, non_finite
 from trainer.setup import Setup, TrainConfig, with_stored, make_evaluator, prepare, resolve_device
@@ -70,7 +69,7 @@ def run_config(setup: Setup, obs_mean: np.ndarray, obs_std: np.ndarray) -> dict:
     return {
         "train": train_options,
         "hyperparameters": dataclasses.asdict(setup.algo_cfg),
-        "settings": setup.settings,
+        "settings": setup.settings.to_dict(),
         "config_files": setup.config_files,
         "overrides": list(setup.cfg.overrides),  # --set, in order, layered over config_files
         "config_sources": setup.sources,  # each setting and hyperparameter → the file or flag it came from
@@ -89,7 +88,7 @@ def run_config(setup: Setup, obs_mean: np.ndarray, obs_std: np.ndarray) -> dict:
         "table": None if table is None else {
             "path": str(table.path), "sha256": file_sha256(table.path), "dataset_fingerprint": table.meta["dataset_fingerprint"],
             "lambda_base_table": table.lambda_base,
-            "lambda_base_used": setup.settings["lambda_base"] if setup.settings["lambda_base"] is not None else table.lambda_base,
+            "lambda_base_used": setup.settings.lambda_base if setup.settings.lambda_base is not None else table.lambda_base,
             "penalty_used": setup.penalty is not None, "params": table.meta["params"], "stats": table.meta["stats"],
         },  # fmt: skip
         "versions": versions(("torch", "numpy", "geo-pessimism", "gymnasium", "mujoco", "faiss-cpu", "pyarrow")),
@@ -164,14 +163,13 @@ def _train(config: TrainConfig, stored: dict | None, held: contextlib.ExitStack)
     run = RunDir(config.resume or cfg.out or new_run_dir(t.name, cfg.algo, cfg.run_name))
     held.enter_context(run.lock(remove_if_unused=made))
     replay = DeviceReplay(t, setup.device, penalty=setup.penalty, reward_scale=setup.reward_scale,
-                          scale_penalty=bool(setup.settings.get("scale_penalty", True)))  # older runs: c·(r − P)
+                          scale_penalty=setup.settings.scale_penalty)
     seeds = list(cfg.seeds)
-    cls = algorithm_class(t.action_kind, cfg.algo)
-    algo = cls(setup.algo_cfg, t.obs_dim, t.algorithm_action_dim, seeds, setup.device, cfg.steps)
-    set_precision([m for m in vars(algo).values() if isinstance(m, torch.nn.Module)], setup.precision)
+    algo = build_algorithm(cfg.algo, setup.algo_cfg, Dims(t.action_kind, t.obs_dim, t.algorithm_action_dim), seeds,
+                           setup.device, setup.precision, setup.settings.steps)
     generators = sample_generators(seeds, setup.device)
     evaluator = make_evaluator(setup, replay.obs_mean, replay.obs_std)
-    batch_size = int(setup.settings["batch_size"])
+    batch_size = setup.settings.batch_size
 
     step, train_time, wall_time = 0, 0.0, 0.0
     if config.resume:

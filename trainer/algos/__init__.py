@@ -6,8 +6,12 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+from typing import Any, NamedTuple, Sequence
+
+import torch
 
 from geo_common.errors import UserError
+from trainer.nets import set_precision
 
 # --algo → its class for each action kind, and which [section]s of configs/<task>.toml it reads, in order
 # (later wins). The one list of algorithms: geo-train's choices, the registry and the config layering.
@@ -34,3 +38,22 @@ def all_hyperparameters() -> set[str]:
     """Every field of every algorithm's Config, for either action kind: the keys a task file's [common] may hold."""
     return {f.name for algo, (kinds, _) in _ALGORITHMS.items() for kind in kinds
             for f in dataclasses.fields(algorithm_class(kind, algo).Config)}
+
+
+class Dims(NamedTuple):
+    """What an algorithm's networks are built for (config.json's dataset: action_kind, obs_dim, action_dim)."""
+
+    action_kind: str  # continuous | discrete
+    obs_dim: int
+    action_dim: int  # the action's dimension; for discrete actions, their number
+
+
+def build_algorithm(algo: str, config: Any, dims: Dims, seeds: Sequence[int], device: torch.device | str,
+                    precision: str, total_steps: int):
+    """The one place an algorithm is made: --algo's class for the action kind, `config` its hyperparameters
+    (its Config), one ensemble member per seed, its networks computing in `precision` (trainer/nets.py);
+    `total_steps` sets the learning-rate schedules. A new run, a resume and a loaded policy all come from here."""
+    algorithm = algorithm_class(dims.action_kind, algo)(config, int(dims.obs_dim), int(dims.action_dim), [int(s) for s in seeds],
+                                                        device, int(total_steps))
+    set_precision(algorithm.networks().values(), precision)
+    return algorithm

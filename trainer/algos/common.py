@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import torch
+from torch import nn
 
 
 def optimise(optimizer: torch.optim.Optimizer, loss: torch.Tensor) -> None:
@@ -19,6 +20,10 @@ class Checkpointed:
     lists of generators by their states, anything else (a step count) as it is."""
 
     STATE: tuple[str, ...] = ()
+
+    def networks(self) -> dict[str, nn.Module]:
+        """The networks among STATE, by name (targets included): what a precision applies to."""
+        return {name: value for name in self.STATE if isinstance(value := getattr(self, name), nn.Module)}
 
     def state_dict(self) -> dict:
         return {name: _saved(getattr(self, name)) for name in self.STATE}

@@ -1,0 +1,67 @@
+"""A run's trained algorithm: rebuilt by trainer.algos.build_algorithm from config.json, its weights from the
+latest checkpoint, with the run's state normalisation; what trainer/policy.py acts with."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from geo_common.errors import UserError
+from trainer.algos import Dims, algorithm_class, build_algorithm
+from trainer.config import from_dict
+from trainer.run import RunDir, non_finite
+from trainer.settings import check_hyperparameters
+
+
+@dataclass
+class Trained:
+    """A run's algorithm as its latest checkpoint left it, with what acting on raw observations needs."""
+
+    algo: Any
+    seeds: list[int]
+    action_kind: str
+    precision: str
+    step: int  # the checkpoint's
+    obs_mean: np.ndarray  # the run's state normalisation: (s − μ)/σ, σ + 1e-3 included
+    obs_std: np.ndarray
+
+
+def load_trained(run: RunDir, device: torch.device) -> Trained:
+    """The algorithm rebuilt from config.json (algo, hyperparameters, seeds, dims) and the latest checkpoint,
+    in the run's own precision (its evaluation acted in it), with the run's state normalisation."""
+    config = run.read_config()
+    train, dataset = config["train"], config.get("dataset") or {}
+    seeds = [int(s) for s in train["seeds"]]
+    dims = Dims(dataset["action_kind"], int(dataset["obs_dim"]), int(dataset["action_dim"]))
+    hyperparameters = from_dict(algorithm_class(dims.action_kind, train["algo"]).Config, config["hyperparameters"],
+                                f"{run.config_path} hyperparameters")
+    check_hyperparameters(hyperparameters, {}, str(run.config_path))
+    precision = run.precision(config)
+    algo = build_algorithm(train["algo"], hyperparameters, dims, seeds, device, precision, int(train["steps"]))
+    state = run.load_latest(device)
+    if bad := non_finite(state["algo"]):  # its actions would be NaN
+        raise UserError(f"{run.checkpoints}: the step {state['step']} checkpoint holds non-finite values ({bad}); "
+                        "this run has no usable policy")
+    algo.load_state_dict(state["algo"])
+    mean, std = _state_normalisation(run, config)
+    return Trained(algo, seeds, dims.action_kind, precision, int(state["step"]), mean, std)
+
+
+def _state_normalisation(run: RunDir, config: dict) -> tuple[np.ndarray, np.ndarray]:
+    """μ, σ + 1e-3 from config.json; a run from before they were saved refits them on its dataset."""
+    saved = config.get("state_normalisation")
+    if saved:
+        return np.asarray(saved["mean"], dtype=np.float32), np.asarray(saved["std"], dtype=np.float32)
+    from geo_data.registry import load_dataset
+    from trainer.replay import state_normalisation
+
+    dataset = config.get("dataset") or {}
+    if dataset.get("in_memory") or not dataset.get("where"):
+        raise UserError(f"{run.config_path} records no state normalisation and no dataset to refit it on")
+    t = load_dataset(dataset["where"])
+    if t.fingerprint != dataset.get("fingerprint"):
+        raise UserError(f"{run.config_path} records no state normalisation, and {t.where} is no longer the dataset "
+                        f"it trained on (fingerprint {t.fingerprint}, the run's {dataset.get('fingerprint')})")
+    return state_normalisation(t.observations, t.training_rows())
