@@ -1,34 +1,20 @@
 """The dataset and its penalty table, resident on the training device; per-seed sampling; the O(1) gather.
 
 Everything is moved to the device once at load. A step samples indices I [S, B] (seed s from its
-own generator) and gathers rows; the penalty is one more gather, P[I], of a contiguous tensor:
-
-    r' = c · (r − P[I])
-
-c is the task's reward-normalisation scale (1 when off). P is in the dataset's raw reward units,
-as geo-build computed it, so c scales reward and penalty alike and a table means the same thing
-whatever the trainer's normalisation (ARCHITECTURE.md, "Where the penalty sits").
+own generator) and gathers rows; the penalty is one more gather, P[I], of a contiguous tensor, and
+the batch's reward is Geo-IQL's r' = c · (r − P[I]) (trainer/algos/geo_iql.py, `penalised_reward`;
+P is zero without a table, so the other algorithms train on c · r).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
 import torch
 
 from geo_data.transitions import DISCRETE, STATE_STD_EPS, Transitions
-
-
-@dataclass
-class Batch:
-    observations: torch.Tensor  # [S, B, ds], normalised
-    actions: torch.Tensor  # [S, B, da] float, or [S, B] long (discrete)
-    rewards: torch.Tensor  # [S, B]: already r' = c · (r − P[I])
-    next_observations: torch.Tensor  # [S, B, ds], normalised
-    dones: torch.Tensor  # [S, B] float: true terminals (no bootstrap)
-    indices: torch.Tensor  # [S, B] long: rows of the full table
-    penalties: torch.Tensor  # [S, B]: P[I] in raw reward units (zeros without a table)
+from trainer.algos.common import Batch
+from trainer.algos.geo_iql import penalised_reward
 
 
 def state_normalisation(observations: np.ndarray, rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -90,15 +76,13 @@ class DeviceReplay:
         return positions if self.rows is None else self.rows[positions]
 
     def gather(self, indices: torch.Tensor) -> Batch:
-        """Rows I of every array; r' = c · (r − P[I]), or c · r − P[I] without scale_penalty, with P[I] a single
-        gather of the penalty tensor."""
+        """Rows I of every array, P[I] a single gather of the penalty tensor; the reward penalised by it."""
         rewards = self.rewards[indices]
         penalties = self.penalty[indices] if self.penalty is not None else torch.zeros_like(rewards)
-        shaped = self.reward_scale * (rewards - penalties) if self.scale_penalty else self.reward_scale * rewards - penalties
         return Batch(
             observations=self.observations[indices],
             actions=self.actions[indices],
-            rewards=shaped,
+            rewards=penalised_reward(rewards, penalties, self.reward_scale, self.scale_penalty),
             next_observations=self.next_observations[indices],
             dones=self.dones[indices],
             indices=indices,

@@ -1,6 +1,6 @@
-"""Algorithm registry: (action kind, --algo) → "module:Class", imported only when asked for.
+"""Algorithm registry: (action kind, --algo) → "module:Class", imported only when asked for; `build_algorithm`.
 
-Geo-IQL is not a class of its own: it is IQL trained on the penalised reward r' = c·(r − P[I]).
+Geo-IQL is IQL's classes trained on the penalised reward r' = c·(r − P[I]): trainer/algos/geo_iql.py.
 """
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ from trainer.nets import set_precision
 # (later wins). The one list of algorithms: geo-train's choices, the registry and the config layering.
 _IQL = {"continuous": "trainer.algos.iql:IQL", "discrete": "trainer.algos.discrete_iql:DiscreteIQL"}
 _ALGORITHMS = {
-    "geo-iql": (_IQL, ("iql", "geo-iql")),
+    "geo-iql": (_IQL, ("iql", "geo-iql")),  # IQL on geo_iql.penalised_reward's r' (the replay applies it)
     "iql": (_IQL, ("iql",)),
     "bc": ({"continuous": "trainer.algos.bc:BC", "discrete": "trainer.algos.discrete_bc:DiscreteBC"}, ("bc",)),
     "cql": ({"continuous": "trainer.algos.cql:CQL", "discrete": "trainer.algos.discrete_cql:DiscreteCQL"}, ("cql",)),

@@ -9,9 +9,8 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from trainer.algos.common import Checkpointed, optimise
+from trainer.algos.common import Batch, Checkpointed, optimise
 from trainer.nets import EnsembleMLP, adam, member_generators
-from trainer.replay import Batch
 
 
 @dataclass

@@ -1,8 +1,24 @@
-"""What every algorithm file shares: one optimiser step, and its state as a checkpoint holds it."""
+"""What every algorithm file shares: the batch it learns from, one optimiser step, and its state as a
+checkpoint holds it."""
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import torch
 from torch import nn
+
+
+@dataclass
+class Batch:
+    """One step's rows of every seed (trainer/replay.py gathers it)."""
+
+    observations: torch.Tensor  # [S, B, ds], normalised
+    actions: torch.Tensor  # [S, B, da] float, or [S, B] long (discrete)
+    rewards: torch.Tensor  # [S, B]: already r', geo_iql.penalised_reward (c · (r − P[I]) by default)
+    next_observations: torch.Tensor  # [S, B, ds], normalised
+    dones: torch.Tensor  # [S, B] float: true terminals (no bootstrap)
+    indices: torch.Tensor  # [S, B] long: rows of the full table
+    penalties: torch.Tensor  # [S, B]: P[I] in raw reward units (zeros without a table)
 
 
 def optimise(optimizer: torch.optim.Optimizer, loss: torch.Tensor) -> None:

@@ -22,9 +22,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from trainer.algos.common import Checkpointed, optimise
+from trainer.algos.common import Batch, Checkpointed, optimise
 from trainer.nets import EnsembleLinear, EnsembleMLP, adam, member_generators, soft_update
-from trainer.replay import Batch
 
 
 @dataclass

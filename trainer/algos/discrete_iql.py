@@ -1,40 +1,28 @@
 """Discrete Implicit Q-Learning (Kostrikov et al., 2021) over n actions, one ensemble member per seed.
 
-Geo-IQL is this same class trained on r' = c·(r − P[I]) (the replay computes r'): the paper changes
+Geo-IQL is this same class trained on r' = c·(r − P[I]) (trainer/algos/geo_iql.py): the paper changes
 the reward only; the V and actor updates are IQL's, unchanged.
 
-The continuous IQL of trainer/algos/iql.py with the action as an index: Q(s) outputs all n actions'
-values and Q(s, a) is a gather; the actor is a softmax over the n actions. Per step:
-    V:  L_V = E[ |τ − 1(u < 0)| u² ],  u = min_j Q̄_j(s, a) − V(s)            (expectile τ = 0.7)
-    Q:  L_Q = ½ Σ_j E[(Q_j(s, a) − y)²],  y = r' + γ(1 − d) V(s')
-    π:  L_π = E[ min(exp(β u), 100) · (−log π(a|s)) ]                          (advantage-weighted likelihood)
-    Q̄ ← (1 − t) Q̄ + t Q;  actor lr on a cosine schedule over the run.
+The continuous IQL of trainer/algos/iql.py with the action as an index, its step (`IQLSteps.update`)
+and hyperparameters (`SharedConfig`) the same: Q(s) outputs all n actions' values and Q(s, a) is a
+gather; the actor is a softmax over the n actions, L_π = E[ min(exp(β u), 100) · (−log π(a|s)) ].
 """
 from __future__ import annotations
 
-import copy
 from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from trainer.algos.iql import expectile_loss
-from trainer.algos.common import Checkpointed, optimise
-from trainer.nets import EnsembleMLP, adam, member_generators, soft_update
+from trainer.algos.common import Batch
+from trainer.algos.iql import IQLSteps, SharedConfig
+from trainer.nets import EnsembleMLP, member_generators
 
 
 @dataclass
-class Config:
-    discount: float = 0.99  # γ
-    tau: float = 0.005  # target network update rate t
-    beta: float = 3.0  # inverse temperature: small → BC, large → maximise Q
-    iql_tau: float = 0.7  # expectile
-    vf_lr: float = 3e-4
-    qf_lr: float = 3e-4
-    actor_lr: float = 3e-4
-    hidden: tuple[int, ...] = (256, 256)
-    exp_adv_max: float = 100.0
+class Config(SharedConfig):
+    """IQL's shared hyperparameters; a softmax actor needs no more."""
 
 
 class DiscreteTwinQ(nn.Module):
@@ -54,7 +42,7 @@ class DiscreteTwinQ(nn.Module):
         return self.both(obs).min(dim=1).values
 
 
-class DiscreteIQL(Checkpointed):
+class DiscreteIQL(IQLSteps):
     Config = Config
     # What a checkpoint holds, each under its own name (old checkpoints load: the keys are theirs).
     STATE = (
@@ -68,49 +56,20 @@ class DiscreteIQL(Checkpointed):
         self.qf = DiscreteTwinQ(obs_dim, action_dim, gens, cfg.hidden).to(self.device)
         self.vf = EnsembleMLP(obs_dim, 1, gens, cfg.hidden).to(self.device)
         self.actor = EnsembleMLP(obs_dim, action_dim, gens, cfg.hidden).to(self.device)  # logits
-        self.q_target = copy.deepcopy(self.qf).requires_grad_(False)
-        self.v_optimizer = adam(self.vf.parameters(), cfg.vf_lr)
-        self.q_optimizer = adam(self.qf.parameters(), cfg.qf_lr)
-        self.actor_optimizer = adam(self.actor.parameters(), cfg.actor_lr)
-        self.actor_lr_schedule = torch.optim.lr_scheduler.CosineAnnealingLR(self.actor_optimizer, total_steps)
+        self._optimisers(list(self.actor.parameters()), total_steps)
 
-    def update(self, batch) -> dict[str, torch.Tensor]:
-        cfg = self.cfg
-        obs, actions = batch.observations, batch.actions.unsqueeze(-1)  # actions [S, B, 1] for gathers
-        with torch.no_grad():
-            next_v = self.vf(batch.next_observations).squeeze(-1)
-            target_q = self.q_target(obs).gather(-1, actions).squeeze(-1)
+    def _data_actions(self, batch: Batch) -> torch.Tensor:
+        return batch.actions.unsqueeze(-1)  # [S, B, 1] for gathers
 
-        # V: expectile regression towards the target twin Q's minimum at the data action.
-        v = self.vf(obs).squeeze(-1)
-        adv = target_q - v
-        v_loss = expectile_loss(adv, cfg.iql_tau)
-        optimise(self.v_optimizer, v_loss)
+    def _target_q(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        return self.q_target(obs).gather(-1, actions).squeeze(-1)
 
-        # Q: y = r' + γ(1 − d)V(s').
-        y = batch.rewards + cfg.discount * (1.0 - batch.dones) * next_v
-        qs = self.qf.both(obs).gather(-1, actions.unsqueeze(1).expand(-1, 2, -1, -1)).squeeze(-1)  # [S, 2, B]
-        q_loss = ((qs - y.unsqueeze(1)) ** 2).mean(dim=2).mean(dim=1)  # ½(L_Q1 + L_Q2) per member
-        optimise(self.q_optimizer, q_loss)
-        soft_update(self.q_target, self.qf, cfg.tau)  # Q̄ ← (1 − t)Q̄ + tQ
+    def _both_q(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        return self.qf.both(obs).gather(-1, actions.unsqueeze(1).expand(-1, 2, -1, -1)).squeeze(-1)  # [S, 2, B]
 
-        # π: advantage-weighted likelihood, weights exp(β·u) clipped at 100.
-        weights = torch.exp(cfg.beta * adv.detach()).clamp(max=cfg.exp_adv_max)
-        nll = -F.log_softmax(self.actor(obs), dim=-1).gather(-1, actions).squeeze(-1)
-        actor_loss = (weights * nll).mean(dim=1)
-        optimise(self.actor_optimizer, actor_loss)
-        self.actor_lr_schedule.step()
-
-        return {
-            "v_loss": v_loss.detach(),
-            "q_loss": q_loss.detach(),
-            "actor_loss": actor_loss.detach(),
-            "q_mean": qs.detach().mean(dim=(1, 2)),
-            "v_mean": v.detach().mean(dim=1),
-            "adv_mean": adv.detach().mean(dim=1),
-            "reward_mean": batch.rewards.mean(dim=1),
-            "penalty_mean": batch.penalties.mean(dim=1),
-        }
+    def _actor_losses(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """−log π(a|s) of the softmax actor: [S, B]."""
+        return -F.log_softmax(self.actor(obs), dim=-1).gather(-1, actions).squeeze(-1)
 
     @torch.no_grad()
     def action_probs(self, obs: torch.Tensor) -> torch.Tensor:

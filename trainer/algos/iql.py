@@ -1,9 +1,9 @@
 """Implicit Q-Learning (Kostrikov et al., 2021), CORL's single-file defaults, one ensemble member per seed.
 
-Geo-IQL is this same class trained on r' = c·(r − P[I]) (the replay computes r'): the paper changes
+Geo-IQL is this same class trained on r' = c·(r − P[I]) (trainer/algos/geo_iql.py): the paper changes
 the reward only; the V and actor updates are IQL's, unchanged.
 
-Per step, in CORL's order:
+Per step, in CORL's order (`IQLSteps.update`, shared with discrete_iql.py):
     V:  L_V = E[ |τ − 1(u < 0)| u² ],  u = min_j Q̄_j(s, a) − V(s)            (expectile τ = 0.7)
     Q:  L_Q = ½ Σ_j E[(Q_j(s, a) − y)²],  y = r' + γ(1 − d) V(s')                (V(s') before V's step)
     π:  L_π = E[ min(exp(β u), 100) · (−log π(a|s)) ]   (or ‖π(s) − a‖² when deterministic)
@@ -18,23 +18,28 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from trainer.algos.common import Checkpointed, optimise
+from trainer.algos.common import Batch, Checkpointed, optimise
 from trainer.nets import EnsembleMLP, adam, member_generators, soft_update
-from trainer.replay import Batch
 
 
 @dataclass
-class Config:
+class SharedConfig:
+    """The hyperparameters of both IQLs (this file's and discrete_iql.py's)."""
+
     discount: float = 0.99  # γ
     tau: float = 0.005  # target network update rate t
     beta: float = 3.0  # inverse temperature: small → BC, large → maximise Q
     iql_tau: float = 0.7  # expectile
-    deterministic: bool = False  # deterministic actor (CORL: iql_deterministic)
     vf_lr: float = 3e-4
     qf_lr: float = 3e-4
     actor_lr: float = 3e-4
     hidden: tuple[int, ...] = (256, 256)
     exp_adv_max: float = 100.0
+
+
+@dataclass
+class Config(SharedConfig):
+    deterministic: bool = False  # deterministic actor (CORL: iql_deterministic)
     log_std_min: float = -20.0
     log_std_max: float = 2.0
 
@@ -61,7 +66,59 @@ class TwinQ(nn.Module):
         return self.both(obs, actions).min(dim=1).values
 
 
-class IQL(Checkpointed):
+class IQLSteps(Checkpointed):
+    """IQL's step, for either action kind: V, then Q, then π, as the module docstring writes them. A subclass
+    makes qf, q_target, vf and the actor, and says how the data action enters: `_data_actions`, `_target_q`
+    (min_j Q̄_j(s, a)), `_both_q` (Q_1, Q_2 at (s, a): [S, 2, B]) and `_actor_losses` (−log π(a|s): [S, B])."""
+
+    def _optimisers(self, actor_params: list[torch.Tensor], total_steps: int) -> None:
+        """Q̄ a frozen copy of Q; an Adam per network; the actor's lr on a cosine schedule over the run."""
+        cfg = self.cfg
+        self.q_target = copy.deepcopy(self.qf).requires_grad_(False)
+        self.v_optimizer = adam(self.vf.parameters(), cfg.vf_lr)
+        self.q_optimizer = adam(self.qf.parameters(), cfg.qf_lr)
+        self.actor_optimizer = adam(actor_params, cfg.actor_lr)
+        self.actor_lr_schedule = torch.optim.lr_scheduler.CosineAnnealingLR(self.actor_optimizer, total_steps)
+
+    def update(self, batch: Batch) -> dict[str, torch.Tensor]:
+        cfg = self.cfg
+        obs, actions = batch.observations, self._data_actions(batch)
+        with torch.no_grad():
+            next_v = self.vf(batch.next_observations).squeeze(-1)
+            target_q = self._target_q(obs, actions)
+
+        # V: expectile regression towards the target twin Q's minimum at the data action.
+        v = self.vf(obs).squeeze(-1)
+        adv = target_q - v
+        v_loss = expectile_loss(adv, cfg.iql_tau)
+        optimise(self.v_optimizer, v_loss)
+
+        # Q: y = r' + γ(1 − d)V(s'), r' the batch's (Geo-IQL's penalised reward: trainer/algos/geo_iql.py).
+        y = batch.rewards + cfg.discount * (1.0 - batch.dones) * next_v
+        qs = self._both_q(obs, actions)
+        q_loss = ((qs - y.unsqueeze(1)) ** 2).mean(dim=2).mean(dim=1)  # ½(L_Q1 + L_Q2) per member
+        optimise(self.q_optimizer, q_loss)
+        soft_update(self.q_target, self.qf, cfg.tau)  # Q̄ ← (1 − t)Q̄ + tQ
+
+        # π: advantage-weighted regression (likelihood), weights exp(β·u) clipped at 100.
+        weights = torch.exp(cfg.beta * adv.detach()).clamp(max=cfg.exp_adv_max)
+        actor_loss = (weights * self._actor_losses(obs, actions)).mean(dim=1)
+        optimise(self.actor_optimizer, actor_loss)
+        self.actor_lr_schedule.step()
+
+        return {
+            "v_loss": v_loss.detach(),
+            "q_loss": q_loss.detach(),
+            "actor_loss": actor_loss.detach(),
+            "q_mean": qs.detach().mean(dim=(1, 2)),
+            "v_mean": v.detach().mean(dim=1),
+            "adv_mean": adv.detach().mean(dim=1),
+            "reward_mean": batch.rewards.mean(dim=1),
+            "penalty_mean": batch.penalties.mean(dim=1),
+        }
+
+
+class IQL(IQLSteps):
     Config = Config
     # What a checkpoint holds, each under its own name (old checkpoints load: the keys are theirs).
     STATE = (
@@ -78,14 +135,18 @@ class IQL(Checkpointed):
         self.actor = EnsembleMLP(obs_dim, action_dim, gens, cfg.hidden, output_activation=nn.Tanh()).to(self.device)
         # Gaussian actor: tanh mean, state-independent log-std (one per member and action dimension).
         self.log_std = nn.Parameter(torch.zeros(len(seeds), 1, action_dim, device=self.device))
-        self.q_target = copy.deepcopy(self.qf).requires_grad_(False)
-        self.v_optimizer = adam(self.vf.parameters(), cfg.vf_lr)
-        self.q_optimizer = adam(self.qf.parameters(), cfg.qf_lr)
-        actor_params = list(self.actor.parameters()) + ([] if cfg.deterministic else [self.log_std])
-        self.actor_optimizer = adam(actor_params, cfg.actor_lr)
-        self.actor_lr_schedule = torch.optim.lr_scheduler.CosineAnnealingLR(self.actor_optimizer, total_steps)
+        self._optimisers(list(self.actor.parameters()) + ([] if cfg.deterministic else [self.log_std]), total_steps)
 
-    def _bc_losses(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    def _data_actions(self, batch: Batch) -> torch.Tensor:
+        return batch.actions
+
+    def _target_q(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        return self.q_target(obs, actions)
+
+    def _both_q(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        return self.qf.both(obs, actions)
+
+    def _actor_losses(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """−log π(a|s) summed over action dims (Gaussian), or ‖π(s) − a‖² (deterministic): [S, B]."""
         mean = self.actor(obs)
         if self.cfg.deterministic:
@@ -93,43 +154,6 @@ class IQL(Checkpointed):
         log_std = self.log_std.clamp(self.cfg.log_std_min, self.cfg.log_std_max)
         log_prob = -0.5 * ((actions - mean) / log_std.exp()) ** 2 - log_std - 0.5 * math.log(2 * math.pi)
         return -log_prob.sum(-1)
-
-    def update(self, batch: Batch) -> dict[str, torch.Tensor]:
-        cfg = self.cfg
-        obs, actions = batch.observations, batch.actions
-        with torch.no_grad():
-            next_v = self.vf(batch.next_observations).squeeze(-1)
-            target_q = self.q_target(obs, actions)
-
-        # V: expectile regression towards the target twin Q's minimum.
-        v = self.vf(obs).squeeze(-1)
-        adv = target_q - v
-        v_loss = expectile_loss(adv, cfg.iql_tau)
-        optimise(self.v_optimizer, v_loss)
-
-        # Q: y = r' + γ(1 − d)V(s').
-        y = batch.rewards + cfg.discount * (1.0 - batch.dones) * next_v
-        qs = self.qf.both(obs, actions)
-        q_loss = ((qs - y.unsqueeze(1)) ** 2).mean(dim=2).mean(dim=1)  # ½(L_Q1 + L_Q2) per member
-        optimise(self.q_optimizer, q_loss)
-        soft_update(self.q_target, self.qf, cfg.tau)  # Q̄ ← (1 − t)Q̄ + tQ
-
-        # π: advantage-weighted regression, weights exp(β·u) clipped at 100.
-        weights = torch.exp(cfg.beta * adv.detach()).clamp(max=cfg.exp_adv_max)
-        actor_loss = (weights * self._bc_losses(obs, actions)).mean(dim=1)
-        optimise(self.actor_optimizer, actor_loss)
-        self.actor_lr_schedule.step()
-
-        return {
-            "v_loss": v_loss.detach(),
-            "q_loss": q_loss.detach(),
-            "actor_loss": actor_loss.detach(),
-            "q_mean": qs.detach().mean(dim=(1, 2)),
-            "v_mean": v.detach().mean(dim=1),
-            "adv_mean": adv.detach().mean(dim=1),
-            "reward_mean": batch.rewards.mean(dim=1),
-            "penalty_mean": batch.penalties.mean(dim=1),
-        }
 
     @torch.no_grad()
     def act(self, obs: torch.Tensor) -> torch.Tensor:
