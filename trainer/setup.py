@@ -181,7 +181,8 @@ def prepare(cfg: TrainConfig, stored: dict | None = None) -> Setup:
         sources = stored.get("config_sources") or {k: CONFIG_JSON for k in (*stored["settings"], *stored["hyperparameters"])}
     penalty = table.rescaled(settings.lambda_base).penalty if algo == "geo-iql" else None
     resolved = dataclasses.replace(cfg, dataset=dataset, algo=algo, steps=settings.steps, eval_every=settings.eval_every)
-    check_run_options(resolved, lambda name: f"--{name.replace('_', '-')}")
+    check_run_options(resolved, (lambda name: f"{cfg.resume}/{CONFIG_JSON} train.{name}") if stored is not None
+                      else (lambda name: f"--{name.replace('_', '-')}"))
     resolved = dataclasses.replace(resolved, seeds=tuple(int(s) for s in resolved.seeds), logger=check_loggers(resolved.logger),
                                    overrides=tuple(resolved.overrides))  # fmt: skip
     if stored is None:
