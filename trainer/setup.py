@@ -27,7 +27,7 @@ from trainer.config import DEFAULT_SOURCE, Resolved, from_dict, resolve
 from trainer.loggers import check_loggers
 from trainer.nets import effective_precision
 from trainer.run import RunDir
-from trainer.settings import CONFIG_JSON, Settings, check_hyperparameters, check_run_options, check_settings
+from trainer.settings import CONFIG_JSON, NAMES as SETTING_NAMES, Settings, check_hyperparameters, check_run_options, check_settings
 
 if TYPE_CHECKING:  # gymnasium loads only when a run evaluates
     from trainer.evaluation import Evaluator
@@ -64,6 +64,9 @@ class TrainConfig:
     logger: tuple[str, ...] = ("csv",)  # csv (metrics.csv, always) and optionally tensorboard (DIR/tensorboard/seed_<s>/)
     run_name: str | None = None  # the default run directory's last component instead of a timestamp
 
+
+
+SETTING_FLAGS = tuple(f.name for f in dataclasses.fields(TrainConfig) if f.name in SETTING_NAMES)  # --steps, --lambda-base, ...
 
 
 def resolve_device(device: str) -> torch.device:
@@ -127,9 +130,8 @@ def _check_run_name(name: str | None, out: str | None) -> None:
 
 def resolve_hyperparameters(cfg: TrainConfig, algo: str, action_kind: str, dataset_name: str) -> Resolved:
     """The flags → hyperparameters step, for geo-train and for reproduce's run hashes alike: the algorithm's
-    Config ← configs/<task>.toml ← --config ← --set ← the flags (batch size, λ_base, steps, eval_every)."""
-    flags = {"batch_size": cfg.batch_size, "lambda_base": cfg.lambda_base, "steps": cfg.steps, "eval_every": cfg.eval_every,
-             "scale_penalty": cfg.scale_penalty}
+    Config ← configs/<task>.toml ← --config ← --set ← the flags: the options named like a setting (SETTING_FLAGS)."""
+    flags = {name: getattr(cfg, name) for name in SETTING_FLAGS}
     config_cls = algorithm_class(action_kind, algo).Config
     return resolve(algo, config_cls, dataset_name, cfg.config, flags, tuple(cfg.overrides))
 
