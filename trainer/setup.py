@@ -175,8 +175,9 @@ def prepare(cfg: TrainConfig, stored: dict | None = None) -> Setup:
     else:  # a resumed run keeps the hyperparameters it started with, whatever the files say now; checked as a flag's
         where = f"{cfg.resume}/{CONFIG_JSON}"
         algo_cfg = from_dict(cls.Config, stored["hyperparameters"], f"{where} hyperparameters")
-        # A run from before steps and eval_every were settings keeps its own (its TrainConfig's).
-        settings = Settings.from_record({"steps": cfg.steps, "eval_every": cfg.eval_every, **stored["settings"]}, f"{where} settings")
+        # Its TrainConfig's steps and eval_every, as before they were settings too (a run from before keeps its own).
+        own = {name: value for name in ("steps", "eval_every") if (value := getattr(cfg, name)) is not None}
+        settings = Settings.from_record({**stored["settings"], **own}, f"{where} settings")
         check_settings(settings, {}, where)
         check_hyperparameters(algo_cfg, {}, where)
         files = stored["config_files"]
