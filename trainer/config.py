@@ -176,6 +176,5 @@ def from_dict(config_cls: type, values: dict, where: str = "config.json") -> Any
     for key, value in values.items():
         if not matches(value, hints[key]):
             kind = hints[key].__name__ if isinstance(hints[key], type) else str(hints[key])
-            raise UserError(f"{where}: {key} is {value!r}, not {kind}; the run cannot be resumed as it is, "
-                            "restore its config.json or start a new run")
+            raise UserError(f"{where}: {key} is {value!r}, not {kind}; restore the run's config.json (or start a new run)")
     return config_cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
