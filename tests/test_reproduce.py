@@ -50,6 +50,7 @@ def d4rl_plan(tmp_path, monkeypatch):
     monkeypatch.setattr("geo_data.registry.load_dataset", lambda name: data[name])
     plan = plans.make_plan(QUICK, tmp_path / "artifacts", ("hopper",), ("iql", "geo-iql"),
                         locate=lambda name: Path("/d4rl") / name if name.endswith("-v2") else None)
+    plan = dataclasses.replace(plan, published=tmp_path / "results")  # never the checkout's docs/results
     write_tiny_table(plan.train[0].table, data["hopper-medium-replay-v2"])
     return plan, data
 
