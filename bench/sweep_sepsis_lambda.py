@@ -116,7 +116,7 @@ def train_candidate(c: Candidate, budget: Budget, seeds: tuple[int, ...] | None 
     """The candidate's finished run directory: trained now, resumed from its last checkpoint, or as found."""
     from trainer.run import RunDir
     from trainer.runlock import RunLock
-    from trainer.train import TrainConfig, train
+    from trainer.loop import TrainConfig, train
 
     seeds = tuple(seeds or budget.seeds)
     tag = "" if seeds == tuple(budget.seeds) else "-seeds-" + "_".join(map(str, seeds))

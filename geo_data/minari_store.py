@@ -110,7 +110,7 @@ def load(dataset_id: str) -> Transitions:
     eval_env_id = _env_id(dataset, "eval_env_spec") or env_id
     metadata = {"minari_total_episodes": len(episodes), **_reference_scores(dataset)}
     if eval_env_id is not None:
-        metadata["env_id"] = eval_env_id  # the evaluation env geo-train defaults to (trainer/train.py make_evaluator)
+        metadata["env_id"] = eval_env_id  # the evaluation env geo-train defaults to (trainer/setup.py make_evaluator)
     return Transitions(
         observations=obs.reshape(len(obs), -1),
         actions=np.concatenate([ep.actions for ep in episodes]),

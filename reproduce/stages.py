@@ -121,7 +121,7 @@ class PenaltyStage(Stage):
 
 def train_run(config) -> Path:
     """geo-train's Python API; a module-level function, so that spawned processes and Ray can call it."""
-    from trainer.train import train
+    from trainer.loop import train
 
     return train(config)
 

@@ -51,12 +51,12 @@ def test_the_package_names_are_lazy_and_the_clis_do_not_import_torch():
     from geo_data.table import read_table
     from penalty_builder.build import build_penalties, build_table
     from trainer.policy import load_policy
-    import trainer.train as train_module
+    import trainer.loop as train_module
 
     assert (geo_data.load_dataset, geo_data.read_table) == (load_dataset, read_table)
     assert (penalty_builder.build_penalties, penalty_builder.build_table) == (build_penalties, build_table)
     assert trainer.load_policy is load_policy and trainer.TrainConfig is train_module.TrainConfig
-    assert trainer.train is train_module and callable(trainer.train)  # the module, callable: train(config)
+    assert trainer.train is train_module.train and trainer.RunInterrupted is train_module.RunInterrupted
     assert {"load_dataset", "read_table"} <= set(dir(geo_data)) and "load_policy" in dir(trainer)
     code = ("import sys, geo_data, geo_data.cli, penalty_builder, trainer\n"
             "print(sorted(m for m in ('torch', 'faiss') if m in sys.modules))")

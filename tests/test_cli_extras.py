@@ -19,7 +19,7 @@ from trainer import plot
 from trainer.algos import algorithm_class
 from trainer.cli import main
 from trainer.config import resolve
-from trainer.train import TrainConfig, train
+from trainer.loop import TrainConfig, train
 
 from test_geo_train import collected_hopper
 

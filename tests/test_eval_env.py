@@ -14,7 +14,7 @@ import torch
 from geo_data import d4rl
 from geo_data.scores import D4RL_ENV, GYMNASIUM_ENV, evaluation_env
 from trainer.setup import TrainConfig, make_evaluator, prepare
-from trainer.train import train
+from trainer.loop import train
 
 torch.set_num_threads(1)
 WALKER_OBS, WALKER_ACT = 17, 6

@@ -274,7 +274,7 @@ def test_stage1_and_stage2_read_the_generated_file(reference, tmp_path, monkeypa
 
     from geo_data.registry import load_dataset
     from penalty_builder.build import build_penalties, build_table
-    from trainer.train import TrainConfig, train
+    from trainer.loop import TrainConfig, train
 
     monkeypatch.setenv("GEO_DATASETS_DIR", str(tmp_path))
     (tmp_path / "hopper-medium-replay-gen.hdf5").write_bytes(reference.read_bytes())

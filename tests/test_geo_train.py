@@ -21,7 +21,7 @@ from click.testing import CliRunner
 
 from trainer.cli import main
 from trainer.replay import DeviceReplay, sample_generators
-from trainer.train import TrainConfig, train
+from trainer.loop import TrainConfig, train
 from fs_faults import read_only
 
 torch.set_num_threads(1)
@@ -721,7 +721,7 @@ def test_the_lock_goes_when_a_signal_stops_the_run(hopper, tmp_path, monkeypatch
 
 
 def test_a_failed_new_run_leaves_no_folder_and_no_lock(hopper, tmp_path, monkeypatch):
-    import trainer.train as train_mod
+    import trainer.loop as train_mod
 
     _, table, tiny = hopper
     monkeypatch.setattr(train_mod, "RUNS_ROOT", tmp_path / "runs")
@@ -783,7 +783,7 @@ def test_a_read_only_run_directory_is_one_error_line(hopper, tmp_path, monkeypat
 
 
 def test_a_run_directory_under_a_file_is_one_error_line(hopper, tmp_path, monkeypatch):
-    import trainer.train as train_mod
+    import trainer.loop as train_mod
 
     blocker = tmp_path / "notes.txt"
     blocker.write_text("a file\n")

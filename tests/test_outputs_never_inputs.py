@@ -8,7 +8,7 @@ from click.testing import CliRunner
 from geo_data.cli import main as geo_data
 from trainer import plot
 from trainer.cli import export_main
-from trainer.train import TrainConfig, train
+from trainer.loop import TrainConfig, train
 
 from test_cli_extras import _fake_run
 from test_geo_build_cli import d4rl_file

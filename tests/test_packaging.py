@@ -52,6 +52,9 @@ def test_the_wheel_ships_the_task_files_and_its_metadata(wheel):
     assert TASK_FILES and {f"configs/{name}" for name in TASK_FILES} <= names
     assert {"configs/__init__.py", "trainer/task_files.py", "trainer/config.py", "geo_data/registry.py"} <= names
     assert not any(n.startswith(("datasets/", "artifacts/", "tests/")) for n in names)
+    packages = {n.split("/")[0] for n in names if n.count("/") == 1 and n.endswith("/__init__.py")}
+    assert {"trainer", "geo_data", "penalty_builder"} <= packages
+    assert {f"{p}/py.typed" for p in packages} <= names  # PEP 561: a type checker reads every package's annotations
     (meta,) = [n for n in names if n.endswith(".dist-info/METADATA")]
     lines = zipfile.ZipFile(wheel).read(meta).decode().splitlines()
     assert "License-Expression: MIT" in lines

@@ -19,7 +19,7 @@ from test_geo_train import collected_hopper
 from trainer.cli import export_main
 from trainer.policy import load_policy
 from trainer.replay import DeviceReplay
-from trainer.train import TrainConfig, train
+from trainer.loop import TrainConfig, train
 
 torch.set_num_threads(1)
 pytestmark = pytest.mark.filterwarnings("ignore:`torch.jit.load` is deprecated:DeprecationWarning")

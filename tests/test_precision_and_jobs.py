@@ -12,7 +12,7 @@ from geo_common.errors import UserError
 from reproduce import cli, estimates, execution, plan as plans, stages
 from test_geo_train import collected_hopper, read_rows
 from trainer.cli import main
-from trainer.train import TrainConfig, train
+from trainer.loop import TrainConfig, train
 
 
 @pytest.fixture(scope="module")

@@ -6,7 +6,7 @@ import pytest
 
 import geo_data.sepsis as sepsis
 from penalty_builder.build import build_table
-from trainer.train import TrainConfig, train
+from trainer.loop import TrainConfig, train
 
 METRICS = ("agreement", "p_clinician_action", "kl_divergence", "entropy", "terminal_agreement", "vaso_deviation",
            "fluid_deviation", "extreme_agreement", "true_survival", "true_survival_softmax", "wis_survival",

@@ -87,7 +87,7 @@ def test_a_rerun_skips_every_finished_candidate(table, tmp_path, events, monkeyp
     def no_training(config):
         raise AssertionError(f"trained again: {config}")
 
-    monkeypatch.setattr("trainer.train.train", no_training)
+    monkeypatch.setattr("trainer.loop.train", no_training)
     events.clear()
     again = sweep.run_sweep([0.01], [3.0], b, base_beta=3.0)
     assert again["test"] == first["test"] and again["chosen"] == first["chosen"]

@@ -1,23 +1,20 @@
 """Stage 2: device-resident replay, O(1) penalty gather, IQL / Geo-IQL / BC / CQL with batched seeds.
 
-`train` (trainer/train.py), `TrainConfig` (trainer/setup.py) and `load_policy` (trainer/policy.py) are imported on first use
-(PEP 562): torch is not loaded by `import trainer` itself (docs/api.md). `trainer.train` is the submodule
-(Python binds a package's submodule to its name); the module is callable, `train(config)` is train.train(config)."""
+`train` and `RunInterrupted` (trainer/loop.py), `TrainConfig` (trainer/setup.py), `load_policy` and `Policy`
+(trainer/policy.py) are imported on first use (PEP 562): torch is not loaded by `import trainer` itself
+(docs/api.md). Type checkers read the real names from the TYPE_CHECKING block."""
 from __future__ import annotations
 
-import importlib
+from typing import TYPE_CHECKING
 
 from geo_common.lazy import lazy_attributes
 
-_LAZY = {"TrainConfig": "trainer.setup", "RunInterrupted": "trainer.train",
+if TYPE_CHECKING:
+    from trainer.loop import RunInterrupted, train
+    from trainer.policy import Policy, load_policy
+    from trainer.setup import TrainConfig
+
+_LAZY = {"train": "trainer.loop", "RunInterrupted": "trainer.loop", "TrainConfig": "trainer.setup",
          "load_policy": "trainer.policy", "Policy": "trainer.policy"}
-__all__ = ["train", *_LAZY]
-
-
-_lazy_getattr, __dir__ = lazy_attributes(globals(), _LAZY)
-
-
-def __getattr__(name: str):
-    if name == "train":  # the submodule, callable (trainer/train.py, _CallableModule)
-        return importlib.import_module("trainer.train")
-    return _lazy_getattr(name)
+__all__ = list(_LAZY)
+__getattr__, __dir__ = lazy_attributes(globals(), _LAZY)

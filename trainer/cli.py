@@ -13,7 +13,7 @@ from trainer.loggers import LOGGERS
 from trainer.nets import REQUESTS
 from trainer.run import RunDir
 from trainer.setup import TrainConfig, describe_config
-from trainer.train import RunInterrupted, train
+from trainer.loop import RunInterrupted, train
 
 FROM_TASK = "(default: configs/<task>.toml, else CORL's)"
 

@@ -17,6 +17,7 @@ import torch
 
 from geo_common.digest import file_sha256
 from geo_common.errors import UserError
+from geo_common.fields import checked_fields
 from geo_common.threads import torch_threads
 from geo_data.registry import load_dataset
 from geo_data.scores import dataset_reference_scores, evaluation_env
@@ -64,6 +65,11 @@ class TrainConfig:
     logger: tuple[str, ...] = ("csv",)  # csv (metrics.csv, always) and optionally tensorboard (DIR/tensorboard/seed_<s>/)
     run_name: str | None = None  # the default run directory's last component instead of a timestamp
 
+    def __post_init__(self) -> None:
+        """Each option checked against its annotation (a UserError naming it); a list, or one seed or logger
+        name, for a tuple option becomes the tuple."""
+        for name, value in checked_fields(self).items():
+            setattr(self, name, value)
 
 
 SETTING_FLAGS = tuple(f.name for f in dataclasses.fields(TrainConfig) if f.name in SETTING_NAMES)  # --steps, --lambda-base, ...

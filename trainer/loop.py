@@ -2,7 +2,7 @@
 
 Python API (what `geo-train` and `make reproduce` call):
 
-    from trainer.train import TrainConfig, train
+    from trainer import TrainConfig, train
     run_dir = train(TrainConfig(penalties="artifacts/hopper.parquet", steps=100_000, seeds=(0, 1, 2)))
 
 `TrainConfig` and the checks before training (`prepare`: TrainConfig → Setup) are trainer/setup.py's.
@@ -25,7 +25,6 @@ import signal
 import sys
 import threading
 import time
-import types
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -287,14 +286,3 @@ def _train(config: TrainConfig, stored: dict | None, held: contextlib.ExitStack)
             evaluator.close()
     return run.path
 
-
-class _CallableModule(types.ModuleType):
-    """`from trainer import train` is this module (a package's attribute named like a submodule is the
-    submodule once it is imported), so calling the module calls train(): the package re-exports the function
-    without shadowing `import trainer.train as m`, mock.patch("trainer.train.X") or pickled TrainConfigs."""
-
-    def __call__(self, config: TrainConfig) -> Path:
-        return train(config)
-
-
-sys.modules[__name__].__class__ = _CallableModule
