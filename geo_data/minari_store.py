@@ -2,6 +2,10 @@
 optional `minari` package (`pip install minari`, or `pip install '.[minari]'` from a checkout). Without the package, or with
 no local datasets, this provider lists nothing and never fails: Minari is an extra, not a need.
 
+A dataset loads by its id (under the datasets path) or by where it is: its folder (`<id>/`, holding
+`data/`), its `data/` folder, or `data/main_data.hdf5` (`dataset_folder` recognises the layout without the
+package). Nothing is downloaded: an id that is not on disk is an error naming Minari and MINARI_DATASETS_PATH.
+
 Each episode's T+1 observations give T transitions (s_t, s_{t+1}); terminations are the
 non-bootstrapping terminals and every episode's last step is an episode end (truncated or not).
 
@@ -15,6 +19,8 @@ from __future__ import annotations
 import importlib
 import json
 import math
+import os
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -87,15 +93,68 @@ def _reference_scores(dataset: Any) -> dict:
     return found if len(found) == 2 else {}
 
 
-def load(dataset_id: str) -> Transitions:
-    """A local Minari dataset as Transitions, episodes concatenated in Minari's order."""
+MAIN_DATA, METADATA = "main_data.hdf5", "metadata.json"  # a Minari dataset's data/ folder holds both
+
+
+def datasets_path() -> Path:
+    """Where Minari keeps datasets: $MINARI_DATASETS_PATH, else ~/.minari/datasets (minari's own rule)."""
+    return Path(os.environ.get("MINARI_DATASETS_PATH") or Path.home() / ".minari" / "datasets").expanduser()
+
+
+def dataset_folder(path: str | os.PathLike) -> Path | None:
+    """The data/ folder of the Minari dataset at `path` (the dataset's folder, its data/ folder or its
+    main_data.hdf5), or None when `path` is not laid out as one."""
+    path = Path(path).expanduser()
+    for folder in ((path.parent,) if path.name == MAIN_DATA else (path / "data", path)):
+        if (folder / MAIN_DATA).is_file() and (folder / METADATA).is_file():
+            return folder
+    return None
+
+
+def not_found(name: str) -> UserError:
+    """The error for a name that is neither a file nor a known dataset, when it could be a Minari id."""
+    root = datasets_path()
+    where = "MINARI_DATASETS_PATH" if os.environ.get("MINARI_DATASETS_PATH") else "MINARI_DATASETS_PATH unset: ~/.minari/datasets"
+    return UserError(f"{name}: no such file or folder, and no Minari dataset of that id in {root} ({where}); nothing is "
+                     f"downloaded here: fetch it with Minari (minari download {name}), then give its id, or give its folder")
+
+
+def _package() -> Any:
     minari = _minari()
     if minari is None:
-        raise UserError(f"{dataset_id}: Minari datasets need the optional package: pip install minari, or the extra from a checkout or wheel: pip install '.[minari]' (geo-pessimism is not on PyPI)")
+        raise UserError("Minari datasets need the optional package: pip install minari, or the extra from a checkout or "
+                        "wheel: pip install '.[minari]' (geo-pessimism is not on PyPI)")
+    return minari
+
+
+def load_folder(path: str | os.PathLike) -> Transitions:
+    """The Minari dataset at `path` (dataset_folder's forms) as Transitions, named by its own dataset_id."""
+    folder = dataset_folder(path)
+    if folder is None:
+        raise UserError(f"{path}: not a Minari dataset (no data/{MAIN_DATA} with {METADATA} beside it)")
+    minari = _package()
+    try:
+        dataset = minari.MinariDataset(folder)
+    except Exception as exc:  # minari raises its own error types for unreadable datasets
+        raise UserError(f"{path}: cannot load the Minari dataset ({exc})") from None
+    dataset_id = getattr(getattr(dataset, "spec", None), "dataset_id", None) or folder.parent.name
+    return transitions(dataset, dataset_id, source=str(Path(path).expanduser()))  # `where`: the path, loadable again
+
+
+def load(dataset_id: str) -> Transitions:
+    """A local Minari dataset by id, as Transitions."""
+    minari = _package()
     try:
         dataset = minari.load_dataset(dataset_id)
+    except FileNotFoundError:
+        raise not_found(dataset_id) from None
     except Exception as exc:  # minari raises its own error types for missing or unreadable datasets
         raise UserError(f"{dataset_id}: cannot load the Minari dataset ({exc})") from None
+    return transitions(dataset, dataset_id, source=f"minari:{dataset_id}")
+
+
+def transitions(dataset: Any, dataset_id: str, source: str) -> Transitions:
+    """A Minari dataset's episodes as Transitions, concatenated in Minari's order."""
     episodes = list(dataset.iterate_episodes())
     if not episodes:
         raise UserError(f"{dataset_id}: the Minari dataset has no episodes")
@@ -124,5 +183,5 @@ def load(dataset_id: str) -> Transitions:
         n_actions=int(space.n) if discrete else None,
         action_encoding="index" if discrete else "raw",
         metadata=metadata,
-        source=f"minari:{dataset_id}",
+        source=source,
     )

@@ -90,8 +90,11 @@ def _call(spec: str, *args):
 
 
 def load_dataset(name_or_path: str | Path) -> Transitions:
-    """Load a registered dataset by name, or a file by path (its layout chosen by suffix)."""
+    """Load a registered dataset by name, a file by path (its layout chosen by suffix), or a Minari dataset
+    by its folder or main_data.hdf5."""
     path = Path(name_or_path).expanduser()
+    if path.exists() and _call("geo_data.minari_store:dataset_folder", path) is not None:
+        return _call("geo_data.minari_store:load_folder", path)
     if path.exists() and path.is_file():
         loader = PATH_LOADERS.get(path.suffix.lower())
         if loader is None:
@@ -100,6 +103,10 @@ def load_dataset(name_or_path: str | Path) -> Transitions:
     infos = known()
     if str(name_or_path) in infos:
         return infos[str(name_or_path)].load()
+    if path.is_dir():
+        raise UserError(f"{path}: a folder that is not a Minari dataset (no data/main_data.hdf5 with metadata.json)")
+    if "/" in str(name_or_path) and not path.suffix:  # Minari's ids: namespace/name-vN
+        raise _call("geo_data.minari_store:not_found", str(name_or_path))
     if path.suffix or "/" in str(name_or_path):
         raise UserError(f"{path}: no such file")
     raise UserError(f"unknown dataset {str(name_or_path)!r}; `geo-data list` shows the known names")
