@@ -168,6 +168,15 @@ def test_run_name_names_the_default_run_directory(data, tmp_path, monkeypatch):
     assert "--out" in one_error_line(invoke(*base(data, "--run-name", "x", "--out", tmp_path / "o")))
 
 
+def test_seed_is_the_singular_of_seeds(data, tmp_path):
+    """geo-export takes --seed; geo-train takes it too for one seed (issue 21.7)."""
+    assert invoke(*base(data, "--seed", 3, "--out", tmp_path / "run")).exit_code == 0
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["train"]["seeds"] == [3]
+    assert "not both" in one_error_line(invoke(*base(data, "--seed", 3, "--seeds", "1,2", "--out", tmp_path / "other")))
+    assert "drop --seed" in one_error_line(invoke("--resume", tmp_path / "run", "--seed", 4))
+    assert "--seed INTEGER" in invoke("--help").output
+
+
 def test_tensorboard_without_the_package_is_one_error_line(data, tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "tensorboard", None)  # import tensorboard → ImportError
     monkeypatch.delitem(sys.modules, "torch.utils.tensorboard", raising=False)

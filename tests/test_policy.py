@@ -139,3 +139,127 @@ def test_a_checkpoint_holding_a_nan_weight_is_neither_loaded_nor_exported(hopper
     lines = [line for line in result.output.splitlines() if line.strip()]
     assert result.exit_code == 2 and len(lines) == 1 and lines[0].startswith("error: ") and "non-finite" in lines[0], result.output
     assert not out.exists()
+
+
+# -- issue 21.3: SB3's predict and spaces; 21.4: the export holds the seed's actor only, TorchScript and ONNX ----------
+
+
+def test_sb3_evaluate_policy_runs_a_loaded_continuous_policy_as_the_runs_evaluation(hopper_run):
+    from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    _, run = hopper_run
+    expected = final_returns(run)
+    for seed in SEEDS:
+        policy = load_policy(run, seed)
+        envs = DummyVecEnv([lambda: gym.make("Hopper-v5", max_episode_steps=MAX_STEPS) for _ in range(EPISODES)])
+        envs.seed(1000 * seed)  # env e: 1000·seed + e, the evaluator's seeds
+        assert policy.action_space == envs.action_space and policy.observation_space.shape == envs.observation_space.shape
+        with pytest.warns(UserWarning, match="Monitor"):  # SB3: episode returns are read without a Monitor wrapper
+            returns, _ = evaluate_policy(policy, envs, n_eval_episodes=EPISODES, return_episode_rewards=True)
+        assert np.mean(returns) == pytest.approx(expected[seed], rel=1e-5)  # SB3 sums float32 rewards
+    obs = np.random.default_rng(0).normal(size=(4, 11))
+    actions, state = policy.predict(obs)  # a vectorised batch
+    assert state is None and actions.shape == (4, 3)
+    np.testing.assert_array_equal(actions, policy(obs))
+    np.testing.assert_array_equal(policy.predict(obs[0], episode_start=np.ones(1, bool))[0], policy(obs[0]))
+    with pytest.raises(UserError, match="deterministic"):
+        policy.predict(obs, deterministic=False)
+
+
+def test_the_export_holds_the_seeds_actor_and_the_normalisation_only(hopper_run, tmp_path):
+    _, run = hopper_run
+    policy = load_policy(run, 1)
+    actor_per_seed = sum(p.numel() for p in policy.algo.actor.parameters()) // len(SEEDS)
+    every_network = sum(p.numel() for m in vars(policy.algo).values() if isinstance(m, torch.nn.Module) for p in m.parameters())
+    scripted = torch.jit.load(str(policy.export(tmp_path / "p.pt")))
+    assert sum(p.numel() for p in scripted.parameters()) == actor_per_seed < every_network / (2 * len(SEEDS))
+    assert {k.split(".")[0] for k in scripted.state_dict()} == {"actor", "obs_mean", "obs_std"}
+    np.testing.assert_array_equal(scripted.state_dict()["actor.actor.net.0.weight"][0],
+                                  policy.algo.actor.net[0].weight[policy.member].detach())
+    assert torch.equal(policy.algo.actor.net[0].weight[0], load_policy(run, 0).algo.actor.net[0].weight[0])  # run unchanged
+
+
+def test_the_onnx_export_gives_load_policys_actions(hopper_run, tmp_path):
+    ort = pytest.importorskip("onnxruntime", reason="the onnx extra: pip install onnx onnxruntime")
+    pytest.importorskip("onnx", reason="the onnx extra: pip install onnx onnxruntime")
+    _, run = hopper_run
+    out = tmp_path / "policy.onnx"
+    result = CliRunner().invoke(export_main, [str(run), "--seed", "1", "--format", "onnx", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    session = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    assert [i.name for i in session.get_inputs()] == ["observations"]
+    policy = load_policy(run, 1)
+    for m in (1, 7):
+        obs = np.random.default_rng(m).normal(size=(m, 11)).astype(np.float32)
+        (actions,) = session.run(None, {"observations": obs})
+        np.testing.assert_allclose(actions, policy(obs), atol=1e-5)
+
+
+def test_onnx_without_the_package_is_one_error_line(hopper_run, tmp_path, monkeypatch):
+    _, run = hopper_run
+    monkeypatch.setitem(sys.modules, "onnx", None)  # import onnx → ImportError
+    out = tmp_path / "p.onnx"
+    result = CliRunner().invoke(export_main, [str(run), "--seed", "0", "--format", "onnx", "--out", str(out)])
+    lines = [line for line in result.output.splitlines() if line.strip()]
+    assert result.exit_code == 2 and len(lines) == 1 and "pip install '.[onnx]'" in lines[0], result.output
+    assert not out.exists()
+
+
+class SepsisFeatures(gym.Env):
+    """The ICU-Sepsis MDP with each state's 47 cluster-centre features as the observation (icu-sepsis-v2's rows
+    without their noise); reward 1 on survival."""
+
+    def __init__(self):
+        from geo_data.sepsis import load_mdp
+
+        self.mdp = load_mdp()
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (self.mdp.centres.shape[1],), np.float64)
+        self.action_space = gym.spaces.Discrete(self.mdp.tx.shape[1])
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.state = int(self.np_random.choice(len(self.mdp.d0), p=self.mdp.d0 / self.mdp.d0.sum()))
+        return self.mdp.centres[self.state], {}
+
+    def step(self, action):
+        p = self.mdp.tx[self.state, int(action)]
+        self.state = int(self.np_random.choice(len(p), p=p / p.sum()))
+        survived, died = self.state == 714, self.state == 713
+        return self.mdp.centres[self.state], float(survived), survived or died, False, {}
+
+
+def test_sb3_evaluate_policy_runs_a_discrete_sepsis_policy(tmp_path):
+    from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from geo_data.sepsis import sample_icu_sepsis
+
+    run = train(TrainConfig(dataset=sample_icu_sepsis(n_patients=200, seed=0), algo="iql", env="none", steps=20,
+                            seeds=(0, 1), out=str(tmp_path / "run"), progress=False))  # fmt: skip
+    policy = load_policy(run, 1)
+    assert policy.action_space == gym.spaces.Discrete(25) and policy.observation_space.shape == (47,)
+    envs = DummyVecEnv([lambda: gym.wrappers.TimeLimit(SepsisFeatures(), 20) for _ in range(2)])
+    envs.seed(7)
+    with pytest.warns(UserWarning, match="Monitor"):
+        returns, lengths = evaluate_policy(policy, envs, n_eval_episodes=4, return_episode_rewards=True)
+    # The same episodes by hand: policy(obs) on each env's observation, env i seeded 7 + i, reset when done.
+    manual = []
+    for i, count in enumerate((2, 2)):
+        env = gym.wrappers.TimeLimit(SepsisFeatures(), 20)
+        obs, _ = env.reset(seed=7 + i)
+        for _ in range(count):
+            total, done = 0.0, False
+            while not done:
+                obs, reward, terminated, truncated, _ = env.step(policy(obs))
+                total, done = total + reward, terminated or truncated
+            manual.append(total)
+            obs, _ = env.reset()
+    assert sorted(returns) == sorted(manual) and len(lengths) == 4
+    batch = np.stack([SepsisFeatures().mdp.centres[s] for s in (0, 5, 9)])
+    actions, _ = policy.predict(batch)
+    assert actions.dtype == np.int64 and actions.shape == (3,) and all(policy.action_space.contains(a) for a in actions)
+    onnxruntime = pytest.importorskip("onnxruntime", reason="the onnx extra")
+    pytest.importorskip("onnx", reason="the onnx extra")
+    session = onnxruntime.InferenceSession(str(policy.export(tmp_path / "p.onnx", format="onnx")))
+    np.testing.assert_array_equal(session.run(None, {"observations": batch.astype(np.float32)})[0], actions)

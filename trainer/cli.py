@@ -1,5 +1,5 @@
 """`geo-train`: train Geo-IQL (or IQL, BC, CQL) on a dataset and its penalty table, every seed at once.
-`geo-export`: one seed's trained policy as a TorchScript file (trainer/policy.py)."""
+`geo-export`: one seed's trained policy as a TorchScript or ONNX file (trainer/policy.py)."""
 from __future__ import annotations
 
 import sys
@@ -11,6 +11,7 @@ from geo_common.threads import threads_option
 from trainer.algos import NAMES
 from trainer.loggers import LOGGERS
 from trainer.nets import REQUESTS
+from trainer.policy import FORMATS
 from trainer.run import RunDir
 from trainer.setup import TrainConfig, describe_config
 from trainer.loop import RunInterrupted, train
@@ -43,6 +44,7 @@ def _loggers(ctx, param, value: str) -> tuple[str, ...]:
 @click.option("--algo", type=click.Choice(NAMES), help="Algorithm (default: geo-iql with --penalties, else iql).")
 @click.option("--steps", type=int, help="Gradient steps, every seed takes each (default: configs/<task>.toml's, else 1000000).")
 @click.option("--seeds", default="0", callback=_seeds, help="Comma-separated seeds, trained at once as a batched ensemble.")
+@click.option("--seed", type=int, help="One seed: the same as --seeds N (the singular geo-export takes).")
 @click.option("--eval-every", type=int, help="Evaluate every N steps and at the end (default: configs/<task>.toml's, else 5000).")
 @click.option("--eval-episodes", type=int, default=TrainConfig.eval_episodes, help="Evaluation episodes per seed.")
 @click.option("--eval-max-steps", type=int, help="Cap on evaluation episode length (default: the env's own limit).")
@@ -64,7 +66,7 @@ def _loggers(ctx, param, value: str) -> tuple[str, ...]:
 @click.option("--precision", type=click.Choice(REQUESTS), default=TrainConfig.precision, help="fp32; bf16: the matmuls between hidden layers on bfloat16 inputs with float32 accumulation (oneDNN; AMX or AVX512-BF16 CPUs), every tensor and the input and output layers float32 (a CPU without bf16 units computes fp32, with a warning); auto: bf16 where the CPU has bf16 units, else fp32. config.json records what was computed; a resumed run keeps its own.")
 @click.pass_context
 @cli_errors
-def main(ctx: click.Context, config_file, print_config, **options) -> None:
+def main(ctx: click.Context, config_file, print_config, seed, **options) -> None:
     """Train Geo-IQL (IQL on r' = c·(r − P[I]) from a geo-build table), or IQL, BC or CQL, every seed at once.
 
     \b
@@ -74,12 +76,16 @@ def main(ctx: click.Context, config_file, print_config, **options) -> None:
       geo-train --resume artifacts/runs/hopper-medium-replay-v2/geo-iql/20260101-120000
       geo-train --dataset hopper-medium-replay-v2 --set iql.beta=5 --run-name beta5 --print-config
     """
+    if seed is not None:
+        if ctx.get_parameter_source("seeds") == click.core.ParameterSource.COMMANDLINE:
+            raise UserError("give --seed N (one seed) or --seeds A,B,... (one or more), not both")
+        options["seeds"] = (seed,)
     if options["resume"]:
         given = [
             name for name in options
             if name not in ("resume", "device", "progress", "threads")
             and ctx.get_parameter_source(name) == click.core.ParameterSource.COMMANDLINE
-        ]  # fmt: skip
+        ] + (["seed"] if seed is not None else [])  # fmt: skip
         if given or config_file:
             opts = {p.name: p.opts[0] for p in ctx.command.params}
             flags = ", ".join(dict.fromkeys(opts[n] for n in given + (["config_file"] if config_file else [])))
@@ -108,17 +114,19 @@ def summary_lines(run_dir) -> str:
 @click.version_option(package_name="geo-pessimism", prog_name="geo-export")
 @click.argument("run", type=click.Path(file_okay=False))
 @click.option("--seed", type=int, help="Which seed's policy (default: the run's only seed).")
-@click.option("--format", "fmt", type=click.Choice(("torchscript",)), default="torchscript", help="Output format.")
+@click.option("--format", "fmt", type=click.Choice(FORMATS), default="torchscript", help="Output format: torchscript (torch.jit.load), or onnx (onnxruntime; the onnx extra: pip install onnx onnxruntime). Either holds the seed's actor and the state normalisation only.")
 @click.option("--out", required=True, type=click.Path(dir_okay=False), help="File to write, e.g. policy.pt.")
 @cli_errors
 def export_main(run, seed, fmt, out) -> None:
     """Export one seed's policy of a geo-train run directory as a file that runs without this package.
 
     \b
-    The TorchScript module maps raw observations [M, ds] (float32 or float64) to deterministic actions,
-    [M, da] float32 (continuous) or [M] int64 indices (discrete), the run's state normalisation inside:
+    It holds that seed's actor and the run's state normalisation only, and maps raw observations [M, ds]
+    (TorchScript: float32 or float64; ONNX: float32, input "observations") to deterministic actions,
+    [M, da] float32 (continuous) or [M] int64 indices (discrete):
       geo-export artifacts/runs/hopper-medium-replay-v2/geo-iql/20260101-120000 --seed 0 --out policy.pt
       python -c "import torch; print(torch.jit.load('policy.pt')(torch.zeros(1, 11)))"
+      geo-export RUN --seed 0 --format onnx --out policy.onnx
     """
     from trainer.policy import export_policy
 

@@ -1,34 +1,44 @@
-"""A trained run's policy outside the trainer: `load_policy(run_dir, seed)` and its TorchScript export.
+"""A trained run's policy outside the trainer: `load_policy(run_dir, seed)` and its export.
 
     act = load_policy("artifacts/runs/.../<timestamp>", seed=0)
     act(obs)            # raw observation [ds] → action [da] (continuous) or an index (discrete)
     act(batch)          # [M, ds] → [M, da] or [M]
+    act.predict(obs)    # SB3's (action, None): stable_baselines3's evaluate_policy(act, env) runs it
     act.export("policy.pt")   # TorchScript: torch.jit.load("policy.pt")(obs [M, ds]) without this package
+    act.export("policy.onnx", format="onnx")   # ONNX (the `onnx` extra): onnxruntime runs it
 
 The algorithm is rebuilt from config.json (algo, hyperparameters, seeds, dims) and checkpoints/latest.pt;
 observations are normalised with the run's own μ, σ + 1e-3 (config.json "state_normalisation"), in the
 evaluator's arithmetic: (s − μ)/σ in the input's dtype (float64 env observations stay float64), then
 float32. The whole ensemble runs and member `seeds.index(seed)` is kept, so the action is the one the
 run's evaluation took for that observation, to the bit (a policy costs S× one member's forward; small).
+An export holds that seed's actor only (`seed_actor`: the networks `act` calls, cut to the seed's members)
+and the normalisation: no critic, no value network, no other seed.
 """
 from __future__ import annotations
 
+import copy
+import functools
 import io
 import warnings
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
+from numpy.typing import ArrayLike
 from torch import nn
 
 from geo_common.atomic import atomic_path, refuse_input
 from geo_common.errors import UserError
-from trainer.nets import set_precision
+from geo_data.transitions import DISCRETE
+from trainer.nets import EnsembleLinear, set_precision
 from trainer.run import RunDir
 from trainer.runlock import run_files
 from trainer.trained import load_trained
 
-FORMATS = ("torchscript",)
+FORMATS = ("torchscript", "onnx")
+ONNX_OPSET = 17  # what onnxruntime ≥ 1.14 runs; the actor needs MatMul, Add, Relu, Tanh, Clip, ArgMax only
 
 
 class Policy:
@@ -53,8 +63,8 @@ class Policy:
         return ((obs - self.obs_mean) / self.obs_std).astype(np.float32)
 
     @torch.no_grad()
-    def __call__(self, obs: np.ndarray) -> np.ndarray:
-        x = self.normalise(obs)
+    def __call__(self, obs: ArrayLike) -> np.ndarray:
+        x = self.normalise(np.asarray(obs))
         single = x.ndim == 1
         x = torch.as_tensor(x.reshape(-1, self.obs_dim), device=self.device)
         # Every member sees the batch, [S, M, ds] contiguous like the evaluator's: the same kernels, the same bits.
@@ -62,48 +72,143 @@ class Policy:
         actions = actions.cpu().numpy()
         return actions[0] if single else actions
 
+    def predict(self, observation: ArrayLike, state: Any = None, episode_start: ArrayLike | None = None,
+                deterministic: bool = True) -> tuple[np.ndarray, None]:
+        """Stable-Baselines3's policy interface: (actions, None) for an observation [ds] or a vectorised batch
+        [n_envs, ds]. The policy has no recurrent state (`state`, `episode_start` are ignored) and acts
+        deterministically only, as the run's evaluation did."""
+        if not deterministic:
+            raise UserError("this policy is the run's deterministic one (its evaluation's action); "
+                            "predict(..., deterministic=False) has no stochastic policy to sample")
+        return self(observation), None
+
+    @functools.cached_property
+    def action_dim(self) -> int:
+        """Action dimensions (continuous) or the number of actions (discrete): config.json's."""
+        return int(RunDir(self.run_dir).read_config()["dataset"]["action_dim"])
+
+    @property
+    def observation_space(self) -> Any:
+        """gymnasium's Box of raw observations [ds] (unbounded: the normalisation is inside)."""
+        from gymnasium import spaces
+
+        return spaces.Box(-np.inf, np.inf, shape=(self.obs_dim,), dtype=np.float32)
+
+    @property
+    def action_space(self) -> Any:
+        """gymnasium's Box(−1, 1, [da]) of tanh actions, or Discrete(n) for a discrete dataset."""
+        from gymnasium import spaces
+
+        if self.action_kind == DISCRETE:
+            return spaces.Discrete(self.action_dim)
+        return spaces.Box(-1.0, 1.0, shape=(self.action_dim,), dtype=np.float32)
+
     def module(self) -> nn.Module:
-        """A torch module: raw observations [M, ds] (float32 or float64) → actions, the normalisation inside."""
+        """A torch module of this seed's actor and the normalisation: raw observations [M, ds] (float32 or
+        float64) → actions."""
         return _Exported(self)
 
     def export(self, path: str | Path, format: str = "torchscript") -> Path:
-        """Write the policy as a TorchScript file that torch.jit.load runs without this package."""
+        """Write the policy (this seed's actor and the normalisation) as a file that runs without this package:
+        TorchScript (torch.jit.load) or ONNX (onnxruntime; the `onnx` extra)."""
         if format not in FORMATS:
             raise UserError(f"--format {format!r}: expected one of {', '.join(FORMATS)}")
+        if format == "onnx":
+            _require_onnx()
         if self.precision != "fp32":  # oneDNN's bf16 mode is a Python-side autograd Function: not scriptable
             warnings.warn(f"{self.run_dir} trained with --precision {self.precision}; the export computes in fp32, "
                           "so its actions may differ from the run's evaluation in the last bits", stacklevel=2)
-        module = self.module()
         example = torch.as_tensor(np.tile(self.obs_mean, (2, 1)), device=self.device)  # M is not baked in: [M, ds] any M
+        buffer = io.BytesIO()  # into memory, so the file is written (atomically) by Python: errors in words
         with torch.no_grad(), _precision(self, "fp32"), warnings.catch_warnings():
-            # TorchScript on purpose (geo-export's format): torch.jit.load runs the traced graph with no code of ours.
-            warnings.filterwarnings("ignore", message=r".*torch\.jit\.trace.* is deprecated", category=DeprecationWarning)
-            traced = torch.jit.trace(module, example, check_trace=False)
-            warnings.filterwarnings("ignore", message=r".*torch\.jit\.save.* is deprecated", category=DeprecationWarning)
-            buffer = io.BytesIO()
-            torch.jit.save(traced, buffer)  # into memory, so the file is written (atomically) by Python: errors in words
+            module = self.module()
+            if format == "onnx":
+                _write_onnx(module, example, buffer)
+            else:
+                # TorchScript on purpose (geo-export's format): torch.jit.load runs the traced graph with no code of ours.
+                warnings.filterwarnings("ignore", message=r".*torch\.jit\.trace.* is deprecated", category=DeprecationWarning)
+                traced = torch.jit.trace(module, example, check_trace=False)
+                warnings.filterwarnings("ignore", message=r".*torch\.jit\.save.* is deprecated", category=DeprecationWarning)
+                torch.jit.save(traced, buffer)
         path = Path(path).expanduser()
         with atomic_path(path) as tmp:
             tmp.write_bytes(buffer.getvalue())
         return path
 
 
+def member_slice(module: nn.Module, members: int, member: int) -> nn.Module:
+    """A copy of an ensemble network holding member `member` of `members` seeds only. A network of k·S
+    ensemble members (twin critics: k = 2) gives seed m its members k·m … k·m + k − 1, as trainer/nets.py
+    draws them."""
+    module = copy.deepcopy(module)
+    for layer in module.modules():
+        if isinstance(layer, EnsembleLinear):
+            k = layer.weight.shape[0] // members
+            keep = slice(k * member, k * (member + 1))
+            layer.weight = nn.Parameter(layer.weight[keep].clone(), requires_grad=False)
+            layer.bias = nn.Parameter(layer.bias[keep].clone(), requires_grad=False)
+    return module
+
+
+def seed_actor(algo: Any, members: int, member: int, obs_dim: int) -> tuple[Any, dict[str, nn.Module]]:
+    """(a one-seed view of `algo`, the networks its `act` calls): the networks cut to the seed's members and its
+    per-seed tensors (a CQL actor's log-std scale) to the seed's row, found by running `act` once. The view is
+    a shallow copy: the run's algorithm is not changed."""
+    networks = {name: m for name, m in vars(algo).items() if isinstance(m, nn.Module)}
+    called: set[str] = set()
+    hooks = [m.register_forward_pre_hook(lambda *_, name=name: called.add(name)) for name, m in networks.items()]
+    try:
+        with torch.no_grad():
+            algo.act(torch.zeros(members, 1, obs_dim, device=_device(networks)))
+    finally:
+        for hook in hooks:
+            hook.remove()
+    one = copy.copy(algo)
+    actor = {name: member_slice(networks[name], members, member) for name in sorted(called)}
+    for name, value in vars(algo).items():
+        if name in actor:
+            setattr(one, name, actor[name])
+        elif isinstance(value, torch.Tensor) and value.ndim and value.shape[0] == members:
+            setattr(one, name, value.detach()[member : member + 1].clone())
+    return one, actor
+
+
+def _device(networks: dict[str, nn.Module]) -> torch.device:
+    return next(p.device for m in networks.values() for p in m.parameters())
+
+
 class _Exported(nn.Module):
+    """Raw observations [M, ds] → seed `member`'s deterministic actions; its parameters are that seed's actor only."""
+
     def __init__(self, policy: Policy):
         super().__init__()
-        algo = policy.algo
-        # The algorithm's networks as submodules (their weights become the module's parameters).
-        self.nets = nn.ModuleDict({k: m for k, m in vars(algo).items() if isinstance(m, nn.Module)})
-        for value in [*self.nets.parameters(), *(v for v in vars(algo).values() if isinstance(v, nn.Parameter))]:
-            value.requires_grad_(False)  # a traced graph may hold tensors as constants only if they need no grad
+        one, actor = seed_actor(policy.algo, len(policy.seeds), policy.member, policy.obs_dim)
+        self.actor = nn.ModuleDict(actor)  # registered, so the export holds exactly these weights
         self.register_buffer("obs_mean", torch.as_tensor(policy.obs_mean, device=policy.device))
         self.register_buffer("obs_std", torch.as_tensor(policy.obs_std, device=policy.device))
-        self.members, self.member = len(policy.seeds), policy.member
-        self._act = algo.act
+        self._act = one.act
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         x = ((obs - self.obs_mean) / self.obs_std).to(torch.float32)  # float64 input: float64 arithmetic, as numpy
-        return self._act(x.unsqueeze(0).expand(self.members, -1, -1).contiguous())[self.member]
+        return self._act(x.unsqueeze(0))[0]
+
+
+def _require_onnx() -> None:
+    try:
+        import onnx  # noqa: F401  torch.onnx writes the model with it
+    except ImportError:
+        raise UserError("--format onnx needs the onnx package: pip install onnx onnxruntime, or the extra from a checkout "
+                        "or wheel: pip install '.[onnx]' (geo-pessimism is not on PyPI)") from None
+
+
+def _write_onnx(module: nn.Module, example: torch.Tensor, buffer: io.BytesIO) -> None:
+    """The traced module as ONNX: input `observations` [M, ds] float32, output `actions`, M dynamic."""
+    # The TorchScript-based exporter: the traced graph above, no onnxscript needed (torch ≥ 2.9 calls it legacy).
+    warnings.filterwarnings("ignore", category=DeprecationWarning, module=r"torch\.onnx.*")
+    warnings.filterwarnings("ignore", message=r".*legacy TorchScript-based ONNX export", category=DeprecationWarning)
+    torch.onnx.export(module, (example.to(torch.float32),), buffer, dynamo=False, opset_version=ONNX_OPSET,
+                      input_names=["observations"], output_names=["actions"],
+                      dynamic_axes={"observations": {0: "batch"}, "actions": {0: "batch"}})
 
 
 class _precision:
