@@ -182,7 +182,10 @@ def test_tensorboard_without_the_package_is_one_error_line(data, tmp_path, monke
     monkeypatch.delitem(sys.modules, "torch.utils.tensorboard", raising=False)
     error = one_error_line(invoke(*base(data, "--logger", "csv,tensorboard", "--out", tmp_path / "run")))
     assert "pip install '.[tensorboard]'" in error and "not on PyPI" in error and not (tmp_path / "run").exists()
-    assert "unknown wandb" in CliRunner().invoke(main, ["--logger", "wandb"]).output
+    assert "unknown mlflow" in CliRunner().invoke(main, ["--logger", "mlflow"]).output
+    monkeypatch.setitem(sys.modules, "wandb", None)
+    error = one_error_line(invoke(*base(data, "--logger", "wandb", "--out", tmp_path / "run")))
+    assert "pip install wandb" in error and "'.[wandb]'" in error and not (tmp_path / "run").exists()
 
 
 def test_tensorboard_gets_what_metrics_csv_gets(data, tmp_path, monkeypatch):
@@ -193,6 +196,7 @@ def test_tensorboard_gets_what_metrics_csv_gets(data, tmp_path, monkeypatch):
     class Writer:  # torch.utils.tensorboard.SummaryWriter's calls, recorded
         def __init__(self, log_dir, purge_step=None, flush_secs=120):
             self.log_dir = Path(log_dir)
+            self.file_writer = types.SimpleNamespace(add_summary=lambda summary: None)  # the hyperparameters
             events.append(("open", self.log_dir.name, purge_step))
 
         def add_scalar(self, tag, value, step):
@@ -213,6 +217,60 @@ def test_tensorboard_gets_what_metrics_csv_gets(data, tmp_path, monkeypatch):
     scalars = {e for e in events if e[0].startswith("seed_")}
     assert scalars == rows and len(rows) > 0
     assert ("open", "seed_3", None) in events and ("close", "seed_3", None) in events
+
+
+def test_tensorboard_records_the_runs_hyperparameters_per_seed(data, tmp_path):
+    pytest.importorskip("tensorboard", reason="the tensorboard extra: pip install tensorboard")
+    from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
+    from tensorboard.plugins.hparams import plugin_data_pb2
+
+    run = tmp_path / "run"
+    assert invoke(*base(data, "--logger", "tensorboard", "--seeds", "0,3", "--set", "iql.beta=5", "--out", run)).exit_code == 0
+    config = json.loads((run / "config.json").read_text())
+    for seed in (0, 3):
+        found = {}
+        for path in sorted((run / "tensorboard" / f"seed_{seed}").glob("events.out.tfevents.*")):
+            for event in EventFileLoader(str(path)).Load():
+                for value in event.summary.value:
+                    if value.metadata.plugin_data.plugin_name == "hparams":
+                        info = plugin_data_pb2.HParamsPluginData.FromString(value.metadata.plugin_data.content)
+                        if info.HasField("session_start_info"):
+                            found = {k: v.WhichOneof("kind") and getattr(v, v.WhichOneof("kind"))
+                                     for k, v in info.session_start_info.hparams.items()}
+        assert found["hyperparameters.beta"] == 5.0 and found["seed"] == seed
+        assert found["train.algo"] == "iql" and found["settings.batch_size"] == config["settings"]["batch_size"]
+        assert found["hyperparameters.hidden"] == str(config["hyperparameters"]["hidden"])  # a list: text
+
+
+def test_wandb_offline_gets_the_metrics_and_hyperparameters_of_each_seed(data, tmp_path, monkeypatch):
+    """A real W&B run per seed, offline (no network, no account); what each was given is recorded on the way in, and
+    its own transaction log (run-*.wandb, which W&B would sync later) holds it."""
+    wandb = pytest.importorskip("wandb", reason="the wandb extra: pip install wandb")
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    monkeypatch.setenv("WANDB_PROJECT", "tests")
+    given, logged = {}, set()
+    real_init = wandb.init
+
+    def init(**kwargs):
+        run = real_init(**kwargs)
+        given[kwargs["config"]["seed"]] = kwargs
+        real_log, seed = run.log, kwargs["config"]["seed"]
+        run.log = lambda values, step: logged.update((seed, k, step, v) for k, v in values.items()) or real_log(values, step=step)
+        return run
+
+    monkeypatch.setattr(wandb, "init", init)
+    run = tmp_path / "run"
+    assert invoke(*base(data, "--logger", "wandb", "--seeds", "0,3", "--set", "iql.beta=5", "--out", run)).exit_code == 0
+    with (run / "metrics.csv").open() as f:
+        rows = {(int(r["seed"]), f"{r['phase']}/{r['metric']}", int(r["step"]), float(r["value"])) for r in csv.DictReader(f)}
+    assert logged == rows and len(rows) > 0
+    assert {given[s]["group"] for s in (0, 3)} == {"run"} and given[3]["name"] == "seed_3" and given[3]["project"] == "tests"
+    assert given[3]["config"]["hyperparameters.beta"] == 5.0 and given[3]["config"]["train.algo"] == "iql"
+    for seed in (0, 3):
+        (log,) = (run / "wandb").glob(f"offline-run-*-seed{seed}/run-*-seed{seed}.wandb")
+        content = log.read_bytes()
+        assert b"hyperparameters.beta" in content and b"train/q_loss" in content
 
 
 def _fake_run(path: Path, curves: dict[int, list[float]], algo="iql", metric="score") -> Path:

@@ -38,7 +38,7 @@ from geo_common.threads import oversubscription, torch_threads
 from geo_common.versions import versions
 from geo_data.transitions import STATE_STD_EPS, Transitions
 from trainer.algos import Dims, build_algorithm
-from trainer.loggers import TensorBoard
+from trainer.loggers import open_loggers
 from trainer.replay import DeviceReplay, sample_generators
 from trainer.run import RunDir, default_run_dir, non_finite
 from trainer.setup import Setup, TrainConfig, with_stored, make_evaluator, prepare, resolve_device
@@ -183,14 +183,15 @@ def _train(config: TrainConfig, stored: dict | None, held: contextlib.ExitStack)
         run.record_precision(step, setup.precision)
     else:
         run.create(run_config(setup, replay.obs_mean, replay.obs_std))
-    tensorboard = TensorBoard(run.path / "tensorboard", seeds, step + 1 if config.resume else None) if "tensorboard" in cfg.logger else None
-    if tensorboard is not None:
-        held.callback(tensorboard.close)
+    loggers = open_loggers(cfg.logger, run.path, seeds, step if config.resume else None, run.read_config(),
+                           evaluator.maximise if evaluator is not None else ())
+    for logger in loggers:
+        held.callback(logger.close)
 
     def log_metrics(at: int, phase: str, values: dict) -> None:
         run.append_metrics(at, seeds, phase, values)  # metrics.csv: always
-        if tensorboard is not None:
-            tensorboard.log(at, phase, values)
+        for logger in loggers:
+            logger.log(at, phase, values)
 
     in_memory = isinstance(cfg.dataset, Transitions)
 

@@ -62,7 +62,7 @@ class TrainConfig:
     precision: str = "fp32"  # fp32 | bf16 | auto: the hidden layers' matmuls in oneDNN's bf16 mode (trainer/nets.py);
     # config.json's "precision" is what the run computed in on its machine
     overrides: tuple[str, ...] = ()  # --set SECTION.KEY=VALUE, layered over configs/<task>.toml and `config`
-    logger: tuple[str, ...] = ("csv",)  # csv (metrics.csv, always) and optionally tensorboard (DIR/tensorboard/seed_<s>/)
+    logger: tuple[str, ...] = ("csv",)  # csv (metrics.csv, always), optionally tensorboard (DIR/tensorboard/seed_<s>/), wandb
     run_name: str | None = None  # the default run directory's last component instead of a timestamp
 
     def __post_init__(self) -> None:
