@@ -9,7 +9,7 @@ import torch
 from click.testing import CliRunner
 
 from geo_common.errors import UserError
-from reproduce import cli, estimates, execution, plan as plans, stages
+from reproduce import cli, estimates, execution, identity, plan as plans, stages
 from test_geo_train import collected_hopper, read_rows
 from trainer.cli import main
 from trainer.loop import TrainConfig, train
@@ -140,23 +140,43 @@ def test_jobs_values():
             cli.parse_jobs(bad)
 
 
-@pytest.mark.slow
-def test_ray_executor_matches_a_serial_run(data, tmp_path):
-    pytest.importorskip("ray")
-    import ray
+def tiny_plan(data, artifacts) -> tuple[plans.Plan, list]:
+    """A reproduce plan of two training runs (BC, IQL; two seeds, 30 steps, one evaluation episode) on a small hopper
+    file, its table built here: what `python -m reproduce --jobs 2` runs, at a size a test can afford."""
+    from penalty_builder.build import build_table
 
-    serial = train(config(data, tmp_path / "serial", seeds=(2,)))
-    try:
+    job = plans.DataJob("hopper-medium-replay", "capped-regeneration", str(data[0]), cap=1500)
+    budget = {"profile": "test", "steps": 30, "eval_every": 30, "checkpoint_every": 30, "eval_episodes": 1,
+              "seeds": [0, 1], "precision": "fp32"}
+    plan = plans.Plan(plans.PROFILES["smoke"], [job], [plans.TrainJob(job, a, budget, job.table_path(artifacts))
+                                                       for a in ("bc", "iql")], artifacts)
+    build_table(job.dataset, out=job.table_path(artifacts), index="flat", progress=False)
+    torch.set_num_threads(1)  # FAISS set OpenMP's (shared) thread count to every core
+    return plan, stages.stages(plan, identity.Fingerprints(), estimates.Rates())[1]
+
+
+def test_a_plan_on_a_local_ray_cluster_gives_the_local_pools_results(data, tmp_path):
+    """--executor ray (issue 21.8): the same plan on a local Ray cluster and on the local process pool, run for run.
+    One worker each (one torch import): what is tested is the way there and back, not the speed-up."""
+    ray = pytest.importorskip("ray", reason="the ray extra: pip install ray (.ci/run installs it)")
+    results = {}
+    for kind in ("local", "ray"):
+        plan, training = tiny_plan(data, tmp_path / kind)
         try:
-            pool = execution.make_executor("ray", 2)  # a local ray.init(num_cpus=2)
-        except Exception as exc:  # Ray's own node start-up (it times out on an overloaded machine), not ours
-            if "timed out during startup" not in str(exc):
-                raise
-            pytest.skip(f"Ray could not start a local node here: {exc}")
-        remote = pool.submit(stages.train_run, config(data, tmp_path / "ray", seeds=(2,))).result(timeout=300)
-    finally:
-        ray.shutdown()
-    assert read_rows(remote) == read_rows(serial)
+            try:
+                pool = execution.make_executor(kind, 1)  # Ray: a local ray.init(num_cpus=1, include_dashboard=False)
+            except Exception as exc:  # Ray's own node start-up (it times out on an overloaded machine), not ours
+                if "timed out during startup" not in str(exc):
+                    raise
+                pytest.skip(f"Ray could not start a local node here: {exc}")
+            with pool:
+                timings = execution.execute_parallel(plan, training, estimates.Rates(), 1, 2, 0.0, pool, log=lambda line: None)
+        finally:
+            ray.shutdown()
+        assert [t.split(" ")[0] for t in timings.values()] == ["trained", "trained"]
+        results[kind] = {stage.job.algo: read_rows(stage.run_dir()) for stage in training}
+        assert all(any(r[2] == "eval" for r in rows) for rows in results[kind].values())
+    assert results["ray"] == results["local"]  # bit for bit, run for run
 
 
 def test_a_plan_resolves_precision_for_its_training_device_before_any_stage(monkeypatch):
