@@ -267,6 +267,7 @@ def test_wandb_offline_gets_the_metrics_and_hyperparameters_of_each_seed(data, t
     assert logged == rows and len(rows) > 0
     assert {given[s]["group"] for s in (0, 3)} == {"run"} and given[3]["name"] == "seed_3" and given[3]["project"] == "tests"
     assert given[3]["config"]["hyperparameters.beta"] == 5.0 and given[3]["config"]["train.algo"] == "iql"
+    wandb.teardown()  # the W&B service writes the logs apart from this process: it has flushed them once it stops
     for seed in (0, 3):
         (log,) = (run / "wandb").glob(f"offline-run-*-seed{seed}/run-*-seed{seed}.wandb")
         content = log.read_bytes()
