@@ -154,7 +154,7 @@ def seed_actor(algo: Any, members: int, member: int, obs_dim: int) -> tuple[Any,
     """(a one-seed view of `algo`, the networks its `act` calls): the networks cut to the seed's members and its
     per-seed tensors (a CQL actor's log-std scale) to the seed's row, found by running `act` once. The view is
     a shallow copy: the run's algorithm is not changed."""
-    networks = {name: m for name, m in vars(algo).items() if isinstance(m, nn.Module)}
+    networks = algo.networks()  # every network a checkpoint holds; act calls some of them
     called: set[str] = set()
     hooks = [m.register_forward_pre_hook(lambda *_, name=name: called.add(name)) for name, m in networks.items()]
     try:
