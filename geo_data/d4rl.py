@@ -25,25 +25,22 @@ import urllib.request
 from pathlib import Path
 from typing import Any
 
-import h5py
 import numpy as np
 from tqdm.auto import tqdm
 
 from geo_common.atomic import atomic_path, write_error
 from geo_common.errors import UserError
-from geo_data.registry import DatasetInfo, store_dir
+from geo_data.hdf5 import check_file, read_file
+from geo_data.manifest import verify
+from geo_data.registry import TASKS, DatasetInfo, store_dir
 from geo_data.scores import evaluation_env
 from geo_data.transitions import Transitions
 
 AGENTS = ("hopper", "walker2d", "halfcheetah", "ant")
 KINDS = ("random", "medium", "expert", "medium-replay", "medium-expert", "full-replay")
 BASE_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco_v2/"
-REQUIRED_KEYS = ("observations", "actions", "rewards", "terminals")
 DOWNLOAD_TIMEOUT_S = 3600.0  # the whole download: D4RL's largest files are ~1-2 GB
 STALL_TIMEOUT_S = 60.0  # no byte for this long: the server has gone silent
-# metadata/* matrices (the behaviour policy's weights) and vectors longer than this are summarised, not
-# copied; a regeneration's learning curves (one value per evaluation) are kept.
-METADATA_MAX_ELEMENTS = 10_000
 
 
 def d4rl_filename(name: str) -> str:
@@ -167,8 +164,6 @@ def _size(n: int) -> str:
 def _missing_message(name: str, reason: str) -> str:
     family = name.rsplit("-", 1)[0]
     places = ", ".join(str(d) for d in search_dirs())
-    from geo_data.generate import TASKS  # only these can be regenerated locally
-
     where = (f"{name}: D4RL file {d4rl_filename(name)} not found (looked in {places}) and {reason}. "
              f"Put the file in one of those folders (D4RL_DATASET_DIR chooses one)")
     if family in TASKS:
@@ -199,98 +194,12 @@ def datasets() -> list[DatasetInfo]:
     ]
 
 
-# ---------------------------------------------------------------- the HDF5 file
-
-
-def _open(path: Path, where: str | Path | None = None) -> h5py.File:
-    where = where or path
-    if not path.is_file():
-        raise UserError(f"{where}: no such file")
-    if not h5py.is_hdf5(path):
-        raise UserError(f"{where}: not an HDF5 file")
-    try:
-        return h5py.File(path, "r")
-    except OSError as exc:
-        raise UserError(f"{where}: cannot open the HDF5 file, it may be truncated or corrupt ({exc})") from None
-
-
-def _missing_keys(f: h5py.File) -> list[str]:
-    return [key for key in REQUIRED_KEYS if not isinstance(f.get(key), h5py.Dataset)]
-
-
-def check_file(path: str | Path, where: str | None = None) -> None:
-    """Cheap check that a file opens as HDF5 and has D4RL's required arrays (no data read)."""
-    path = Path(path)
-    with _open(path, where) as f:
-        missing = _missing_keys(f)
-    if missing:
-        raise UserError(f"{where or path}: not a D4RL dataset, missing {', '.join(missing)}")
-
-
-def _to_plain(value: Any) -> Any:
-    """A metadata value as JSON-friendly Python: bytes → str, numpy scalars → numbers, small arrays → lists."""
-    if isinstance(value, bytes):
-        return value.decode("utf-8", "replace")
-    if isinstance(value, np.ndarray):
-        if value.ndim > 1 or value.size > METADATA_MAX_ELEMENTS:
-            return f"<array {value.dtype} {list(value.shape)}>"
-        return [_to_plain(v) for v in value.tolist()] if value.ndim else _to_plain(value.item())
-    if isinstance(value, np.generic):
-        return value.item()
-    return value
-
-
-def _read_metadata(f: h5py.File) -> dict[str, Any]:
-    group = f.get("metadata")
-    if not isinstance(group, h5py.Group):
-        return {}
-    out: dict[str, Any] = {}
-    group.visititems(lambda key, obj: out.__setitem__(key, _to_plain(obj[()])) if isinstance(obj, h5py.Dataset) else None)
-    return out
-
-
-def _read_arrays(f: h5py.File, path: Path) -> dict[str, np.ndarray]:
-    """Every array the loader uses, read whole, with the file-level checks (shapes, lengths, types)."""
-    missing = _missing_keys(f)
-    if missing:
-        raise UserError(f"{path}: not a D4RL dataset, missing {', '.join(missing)}")
-    keys = [*REQUIRED_KEYS, *(key for key in ("timeouts", "next_observations") if key in f)]
-    infos = f.get("infos")
-    if isinstance(infos, h5py.Group):
-        keys += [f"infos/{key}" for key, obj in infos.items() if isinstance(obj, h5py.Dataset)]
-    arrays = {}
-    for key in keys:
-        obj = f[key]
-        if not isinstance(obj, h5py.Dataset) or obj.dtype.kind not in "biuf":
-            raise UserError(f"{path}: {key} must be a numeric array, got {getattr(obj, 'dtype', type(obj).__name__)}")
-        try:
-            arrays[key] = obj[()]
-        except OSError as exc:
-            raise UserError(f"{path}: cannot read {key}, the file may be truncated or corrupt ({exc})") from None
-    for key in ("observations", "actions", "next_observations"):
-        if key in arrays and arrays[key].ndim != 2:
-            raise UserError(f"{path}: {key} must be 2-D [N, dim], got shape {arrays[key].shape}")
-    for key in ("rewards", "terminals", "timeouts"):
-        a = arrays.get(key)
-        if a is not None and not (a.ndim == 1 or (a.ndim == 2 and a.shape[1] == 1)):
-            raise UserError(f"{path}: {key} must be 1-D [N], got shape {a.shape}")
-    n = len(arrays["observations"])
-    for key, a in arrays.items():
-        if len(a) != n:
-            raise UserError(f"{path}: ragged lengths: {key} has {len(a)} rows, observations {n}")
-    return arrays
-
-
 def load_hdf5(path: str | Path, name: str | None = None) -> Transitions:
     """A D4RL-layout HDF5 file (D4RL's own, or one written by the local regenerator) as Transitions; a file the
     store's manifest lists must be the one it records (geo_data.manifest.verify)."""
-    from geo_data.manifest import verify
-
     path = Path(path).expanduser()
     verify(path)
-    with _open(path) as f:
-        arrays = _read_arrays(f, path)
-        metadata = _read_metadata(f)
+    arrays, metadata = read_file(path)
     name = name or _BY_FILENAME.get(path.name) or path.stem
     obs = arrays["observations"]
     terminals = arrays["terminals"].reshape(-1).astype(bool)

@@ -25,15 +25,15 @@ from collections import deque
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import h5py
 import numpy as np
 
 from geo_common import cpu
-from geo_common.atomic import atomic_path
 from geo_common.errors import UserError
 from geo_common.threads import torch_threads
 from geo_common.versions import versions
-from geo_data.registry import DatasetInfo, store_dir
+from geo_data.d4rl import load_hdf5
+from geo_data.hdf5 import write_file
+from geo_data.registry import TASKS, DatasetInfo, store_dir
 from geo_data.scores import GYMNASIUM_ENV, normalized_score
 from geo_data.shape import D4RL
 
@@ -41,7 +41,6 @@ from geo_data.shape import D4RL
 # medium-v2 dataset for that task.
 MEDIUM_SCORE = {"hopper": 44.3, "walker2d": 62.1, "halfcheetah": 40.7}
 D4RL_SIZES = {family: known.transitions for family, known in D4RL.items()}  # D4RL's medium-replay-v2 files
-TASKS = tuple(f"{family}-medium-replay" for family in MEDIUM_SCORE)
 # Where SAC stops, and the name each rule's file registers under (never D4RL's):
 #   medium     at the first evaluation reaching the medium score (D4RL's stated protocol) → <task>-gen
 #   d4rl-size  after D4RL's number of environment steps, whatever the score (its buffer's size) → <task>-d4rlsize-gen
@@ -133,8 +132,6 @@ def datasets() -> list[DatasetInfo]:
                         f"{dataset_name(task, rule)} is not in the local store ({default_path(task, rule)}); "
                         f"create it with `geo-data generate {task}{flag}`"
                     )
-                from geo_data.d4rl import load_hdf5
-
                 return load_hdf5(path)
 
             size = "stopped at the medium score" if rule == "medium" else f"D4RL's size, {D4RL_SIZES[family]:,} steps"
@@ -650,10 +647,4 @@ def _write_hdf5(out: Path, arrays: dict[str, np.ndarray], settings: Settings, cu
         "generated_locally": True,
         "note": NOTES[settings.rule],
     }
-    with atomic_path(out) as tmp:
-        with h5py.File(tmp, "w") as f:
-            for key, arr in arrays.items():
-                f.create_dataset(key, data=arr)
-            for key, value in metadata.items():
-                # str() turns str subclasses (torch's TorchVersion) into what h5py stores as a string.
-                f.create_dataset(f"metadata/{key}", data=str(value) if isinstance(value, str) else value)
+    write_file(out, arrays, metadata)

@@ -13,6 +13,8 @@ from geo_data.transitions import Transitions
 
 # Modules that each define `datasets() -> list[DatasetInfo]`.
 PROVIDERS = ("geo_data.d4rl", "geo_data.sepsis", "geo_data.generate", "geo_data.minari_store")
+# The tasks `geo-data generate` regenerates (medium-replay by SAC, geo_data/generate.py: its protocol, keyed by family).
+TASKS = ("hopper-medium-replay", "walker2d-medium-replay", "halfcheetah-medium-replay")
 # File suffix → "module:function" that loads a file of that layout into Transitions.
 PATH_LOADERS = {
     ".hdf5": "geo_data.d4rl:load_hdf5",

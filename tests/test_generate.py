@@ -316,3 +316,10 @@ def test_recording_sac_is_sb3_sac_bit_for_bit():
     recorded = recording.recorder.filled()
     np.testing.assert_array_equal(recorded["observations"], plain.replay_buffer.observations[:250, 0].astype(np.float32))
     np.testing.assert_array_equal(recorded["actions"], plain.replay_buffer.actions[:250, 0])
+
+
+def test_the_registry_names_the_tasks_generate_has_a_protocol_for():
+    from geo_data.generate import MEDIUM_SCORE
+    from geo_data.registry import TASKS
+
+    assert sorted(TASKS) == sorted(f"{family}-medium-replay" for family in MEDIUM_SCORE)

@@ -1,0 +1,117 @@
+"""HDF5 I/O in D4RL's layout: open and check a file, read its arrays and metadata, write one atomically.
+
+What the arrays mean (terminals, timeouts, the successor rule) is `geo_data.d4rl.load_hdf5`'s; this module
+only reads and writes them, so the loader and the generator (`geo_data.generate`) share it without
+importing each other.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from geo_common.atomic import atomic_path
+from geo_common.errors import UserError
+
+REQUIRED_KEYS = ("observations", "actions", "rewards", "terminals")
+# metadata/* matrices (the behaviour policy's weights) and vectors longer than this are summarised, not
+# copied; a regeneration's learning curves (one value per evaluation) are kept.
+METADATA_MAX_ELEMENTS = 10_000
+
+
+def _open(path: Path, where: str | Path | None = None) -> h5py.File:
+    where = where or path
+    if not path.is_file():
+        raise UserError(f"{where}: no such file")
+    if not h5py.is_hdf5(path):
+        raise UserError(f"{where}: not an HDF5 file")
+    try:
+        return h5py.File(path, "r")
+    except OSError as exc:
+        raise UserError(f"{where}: cannot open the HDF5 file, it may be truncated or corrupt ({exc})") from None
+
+
+def _missing_keys(f: h5py.File) -> list[str]:
+    return [key for key in REQUIRED_KEYS if not isinstance(f.get(key), h5py.Dataset)]
+
+
+def check_file(path: str | Path, where: str | None = None) -> None:
+    """Cheap check that a file opens as HDF5 and has D4RL's required arrays (no data read)."""
+    path = Path(path)
+    with _open(path, where) as f:
+        missing = _missing_keys(f)
+    if missing:
+        raise UserError(f"{where or path}: not a D4RL dataset, missing {', '.join(missing)}")
+
+
+def _to_plain(value: Any) -> Any:
+    """A metadata value as JSON-friendly Python: bytes → str, numpy scalars → numbers, small arrays → lists."""
+    if isinstance(value, bytes):
+        return value.decode("utf-8", "replace")
+    if isinstance(value, np.ndarray):
+        if value.ndim > 1 or value.size > METADATA_MAX_ELEMENTS:
+            return f"<array {value.dtype} {list(value.shape)}>"
+        return [_to_plain(v) for v in value.tolist()] if value.ndim else _to_plain(value.item())
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def _read_metadata(f: h5py.File) -> dict[str, Any]:
+    group = f.get("metadata")
+    if not isinstance(group, h5py.Group):
+        return {}
+    out: dict[str, Any] = {}
+    group.visititems(lambda key, obj: out.__setitem__(key, _to_plain(obj[()])) if isinstance(obj, h5py.Dataset) else None)
+    return out
+
+
+def _read_arrays(f: h5py.File, path: Path) -> dict[str, np.ndarray]:
+    """Every array the loader uses, read whole, with the file-level checks (shapes, lengths, types)."""
+    missing = _missing_keys(f)
+    if missing:
+        raise UserError(f"{path}: not a D4RL dataset, missing {', '.join(missing)}")
+    keys = [*REQUIRED_KEYS, *(key for key in ("timeouts", "next_observations") if key in f)]
+    infos = f.get("infos")
+    if isinstance(infos, h5py.Group):
+        keys += [f"infos/{key}" for key, obj in infos.items() if isinstance(obj, h5py.Dataset)]
+    arrays = {}
+    for key in keys:
+        obj = f[key]
+        if not isinstance(obj, h5py.Dataset) or obj.dtype.kind not in "biuf":
+            raise UserError(f"{path}: {key} must be a numeric array, got {getattr(obj, 'dtype', type(obj).__name__)}")
+        try:
+            arrays[key] = obj[()]
+        except OSError as exc:
+            raise UserError(f"{path}: cannot read {key}, the file may be truncated or corrupt ({exc})") from None
+    for key in ("observations", "actions", "next_observations"):
+        if key in arrays and arrays[key].ndim != 2:
+            raise UserError(f"{path}: {key} must be 2-D [N, dim], got shape {arrays[key].shape}")
+    for key in ("rewards", "terminals", "timeouts"):
+        a = arrays.get(key)
+        if a is not None and not (a.ndim == 1 or (a.ndim == 2 and a.shape[1] == 1)):
+            raise UserError(f"{path}: {key} must be 1-D [N], got shape {a.shape}")
+    n = len(arrays["observations"])
+    for key, a in arrays.items():
+        if len(a) != n:
+            raise UserError(f"{path}: ragged lengths: {key} has {len(a)} rows, observations {n}")
+    return arrays
+
+
+def read_file(path: Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """A D4RL-layout file's arrays (checked: `_read_arrays`) and its metadata/* values."""
+    with _open(path) as f:
+        return _read_arrays(f, path), _read_metadata(f)
+
+
+def write_file(out: Path, arrays: dict[str, np.ndarray], metadata: dict[str, Any]) -> None:
+    """Arrays at their keys and metadata under metadata/<key>, written atomically (temp file + rename)."""
+    with atomic_path(out) as tmp:
+        with h5py.File(tmp, "w") as f:
+            for key, arr in arrays.items():
+                f.create_dataset(key, data=arr)
+            for key, value in metadata.items():
+                # str() turns str subclasses (torch's TorchVersion) into what h5py stores as a string.
+                f.create_dataset(f"metadata/{key}", data=str(value) if isinstance(value, str) else value)
