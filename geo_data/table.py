@@ -29,6 +29,7 @@ COLUMNS: dict[str, pa.DataType] = {
 }
 META_KEYS = ("schema_version", "dataset", "dataset_fingerprint", "params", "stats", "embedding", "versions")
 SCHEMA = pa.schema([pa.field(name, dtype, nullable=False) for name, dtype in COLUMNS.items()])
+PARQUET_MAGIC = b"PAR1"  # the first (and last) bytes of every Parquet file
 
 
 def valid_lambda_base(value: Any) -> bool:
@@ -84,6 +85,14 @@ class PenaltyTable:
                 f"{self.path}: the table was built for dataset fingerprint {self.meta['dataset_fingerprint']}, "
                 f"but {dataset_where} has fingerprint {fingerprint}; rebuild it with geo-build"
             )
+
+
+def index_path_for(table_path: str | Path) -> Path:
+    """The FAISS index beside its table: `x.parquet` → `x.faiss`; any other name keeps it whole, `x.pq` → `x.pq.faiss`,
+    so two tables of one stem (`a.parquet`, `a.pq`) never share an index (the one clash left, `a` beside
+    `a.parquet`, geo-build refuses: penalty_builder.build.check_outputs)."""
+    path = Path(table_path)
+    return path.with_suffix(".faiss") if path.suffix == ".parquet" else path.with_name(path.name + ".faiss")
 
 
 def write_table(path: str | Path, columns: dict[str, np.ndarray], meta: dict[str, Any]) -> Path:

@@ -38,7 +38,7 @@ from geo_common.digest import file_sha256
 from geo_common.errors import UserError
 from geo_common.versions import versions
 from geo_data.registry import known, load_dataset
-from geo_data.table import valid_lambda_base, write_table
+from geo_data.table import PARQUET_MAGIC, index_path_for, valid_lambda_base, write_table
 from geo_data.transitions import STATE_STD_EPS, Transitions
 from penalty_builder import knn
 from penalty_builder import penalty as pm
@@ -192,11 +192,6 @@ def default_table_path(dataset_name: str, k: int, alpha: float) -> Path:
     return ARTIFACTS / f"{dataset_name}-k{k}-a{alpha:g}.parquet"
 
 
-def index_path_for(table_path: str | Path) -> Path:
-    """The FAISS index lives beside its table: same path, suffix .faiss."""
-    return Path(table_path).with_suffix(".faiss")
-
-
 def _load(dataset: str | Path | Transitions) -> tuple[Transitions, str]:
     """The transitions and how the table names them: a registry name, or a file's absolute path."""
     if isinstance(dataset, Transitions):
@@ -219,12 +214,30 @@ def _input_files(dataset: str | Path | Transitions) -> set[Path]:
 def check_outputs(table_path: Path, inputs: set[Path]) -> None:
     """Refuse outputs that would destroy data: the table or its index replacing an input, or the index the table."""
     table, index = table_path.resolve(), index_path_for(table_path).resolve()
-    if table == index:
-        raise UserError(f"{table_path}: the table would be its own FAISS index ({index_path_for(table_path)}); "
+    if table.suffix == ".faiss":  # it would pass for (and be replaced as) another table's index
+        raise UserError(f"{table_path}: the table would be its own FAISS index or another table's; "
                         "give it another suffix, e.g. .parquet")
     for what, path in (("table", table), ("FAISS index", index)):
         if path in inputs:
             raise UserError(f"{table_path}: the {what} would overwrite the input dataset {path}; choose another --out")
+    if table.is_file() and not _starts_with(table, PARQUET_MAGIC):
+        raise UserError(f"{table_path}: exists and is not a Parquet table (not a file geo-build wrote); "
+                        "geo-build replaces only its own tables: move it or choose another --out")
+    if index.exists() and (owner := _index_owner(index, table)) is not None:
+        raise UserError(f"{table_path}: its FAISS index {index_path_for(table_path)} is the index of another table, "
+                        f"{owner}; choose another --out")
+
+
+def _starts_with(path: Path, magic: bytes) -> bool:
+    with path.open("rb") as f:
+        return f.read(len(magic)) == magic
+
+
+def _index_owner(index: Path, table: Path) -> Path | None:
+    """Another existing table whose index is `index` (the names index_path_for maps to it), or None."""
+    stem = index.with_suffix("")
+    candidates = (stem.with_name(stem.name + ".parquet"), stem)
+    return next((c for c in candidates if c.resolve() != table and c.is_file() and index_path_for(c).resolve() == index), None)
 
 
 def write_result(result: BuildResult, table_path: str | Path) -> Path:

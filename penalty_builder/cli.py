@@ -48,7 +48,7 @@ def _summary(result: B.BuildResult, table_path: Path) -> str:
               help=f"IVF cells; default {knn.IVF_CELLS_PER_SQRT_N:g}·sqrt(N).")
 @click.option("--nprobe", type=int, default=None, show_default=True, help=f"IVF cells searched per query; default {knn.IVF_NPROBE}.")
 @click.option("--out", type=str, default=None, metavar="PATH", show_default=True,
-              help="Table path or folder (default artifacts/<dataset>-k<k>-a<alpha>.parquet); the index goes beside it as .faiss.")
+              help="Table path or folder (default artifacts/<dataset>-k<k>-a<alpha>.parquet); the index goes beside it: x.parquet → x.faiss, another name → name + .faiss.")
 @click.option("--quiet", is_flag=True, default=False, show_default=True,
               help="No progress bars or summary; print only the table's path.")
 @cli_errors

@@ -21,21 +21,21 @@ import numpy as np
 
 from geo_common.digest import file_sha256
 from geo_common.errors import UserError
-from geo_data.table import read_meta
+from geo_data.table import index_path_for, read_meta
 from geo_data.transitions import encode_actions
 from penalty_builder import knn
 from penalty_builder import penalty as pm
 
 
 def find_index(table_path: Path, params: dict) -> Path:
-    """The table's FAISS index: beside it (same stem, .faiss) first, then the file it records (geo.params.index_file,
+    """The table's FAISS index: beside it (geo_data.table.index_path_for) first, then the file it records (geo.params.index_file,
     a name beside the table it was built as: what a renamed or copied table still points at).
 
     geo-build records the index's sha256 (geo.params.index_sha256): only a file with that checksum is taken, so
     another build's index of the same N and dimension is refused, not used silently. A table built before the
     checksum was recorded is not checked: the first file found is used as it is.
     """
-    beside = table_path.with_suffix(".faiss")
+    beside = index_path_for(table_path)
     candidates = [beside]
     if isinstance(params.get("index_file"), str) and params["index_file"]:
         candidates.append(table_path.parent / params["index_file"])

@@ -160,6 +160,8 @@ def _train(config: TrainConfig, stored: dict | None, held: contextlib.ExitStack)
     # run's folder is removed again if the run fails before writing to it.
     made = not config.resume and (not cfg.out or not Path(cfg.out).exists())
     run = RunDir(config.resume or cfg.out or new_run_dir(t.name, cfg.algo, cfg.run_name))
+    if not config.resume:
+        run.check_new()
     held.enter_context(run.lock(remove_if_unused=made))
     replay = DeviceReplay(t, setup.device, penalty=setup.penalty, reward_scale=setup.reward_scale,
                           scale_penalty=setup.settings.scale_penalty)

@@ -144,6 +144,32 @@ class RunDir:
         return (self.checkpoints / "latest.pt").is_file()
 
     # -- creation and config ------------------------------------------------------------------
+    def is_run(self) -> bool:
+        """A run directory geo-train made: its config.json is a dict with the sections every run records
+        (CONFIG_KEYS), as every version has written them. A user's folder with files of the same names is not."""
+        try:
+            config = json.loads(self.config_path.read_text())
+        except (OSError, ValueError):
+            return False
+        return isinstance(config, dict) and all(isinstance(config.get(key), kind) for key, kind in CONFIG_KEYS.items())
+
+    def check_new(self) -> None:
+        """Before a new run writes anything (its lock included): the folder is new, empty, or a run of geo-train's
+        (then create() refuses it); a folder of someone else's files is never written into."""
+        if not self.path.is_dir() or self.is_run():
+            return
+        theirs = sorted(p.name for p in self.path.iterdir() if not self._debris(p))
+        if theirs:
+            shown = ", ".join(theirs[:4]) + (", ..." if len(theirs) > 4 else "")
+            raise UserError(f"{self.path} is not empty and not a geo-train run directory (it holds {shown}); "
+                            "geo-train writes only into a new folder or its own run directory: pick another --out")
+
+    def _debris(self, path: Path) -> bool:
+        """What a run of ours killed before its config.json leaves: the lock, temp files, an empty checkpoints/."""
+        if path == self.checkpoints:
+            return path.is_dir() and not any(path.iterdir())
+        return path.name == RunLock.NAME or (path.name.startswith(".") and path.name.endswith(".tmp"))
+
     def create(self, config: dict) -> None:
         if self.config_path.exists():
             raise UserError(f"{self.path} already holds a run; continue it with --resume {self.path} or pick another --out")

@@ -1,0 +1,73 @@
+"""Issue 20, root cause 3: a tool writes only what it owns. geo-train writes into a new folder or its own run
+directory, never into a folder of the user's files; a table's FAISS index is never another table's; geo-build
+replaces only its own tables. Each refusal: exit 2, one `error:` line, every file byte-identical."""
+from __future__ import annotations
+
+import torch
+from click.testing import CliRunner
+
+from geo_data.table import index_path_for, read_meta
+from penalty_builder import cli as build_cli
+from trainer.cli import main as geo_train
+
+from test_geo_build_cli import d4rl_file
+from test_outputs_never_inputs import one_error_line
+
+torch.set_num_threads(1)
+
+
+def files(folder) -> dict:
+    return {p.relative_to(folder): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
+
+
+def test_train_into_a_folder_of_the_users_files_is_refused(tmp_path):
+    data = d4rl_file(tmp_path / "toy.hdf5")
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "metrics.csv").write_text("my,own\n1,2\n")
+    (mine / "summary.json").write_text('{"mine": true}\n')
+    (mine / "config.json").write_text('{"train": "not a run of geo-train"}\n')
+    before = files(tmp_path)
+    result = CliRunner().invoke(geo_train, ["--dataset", str(data), "--algo", "bc", "--steps", "2", "--env", "none",
+                                            "--no-progress", "--out", str(mine)])
+    line = one_error_line(result, "not a geo-train run directory")
+    assert str(mine) in line and "metrics.csv" in line
+    assert files(tmp_path) == before and sorted(p.name for p in mine.iterdir()) == ["config.json", "metrics.csv", "summary.json"]
+
+
+def test_train_into_a_new_or_empty_folder_is_fine(tmp_path):
+    data = d4rl_file(tmp_path / "toy.hdf5")
+    tiny = tmp_path / "tiny.toml"
+    tiny.write_text("[common]\nbatch_size = 16\n[bc]\nhidden = [8, 8]\n")
+    (tmp_path / "empty").mkdir()
+    for out in (tmp_path / "empty", tmp_path / "new"):
+        args = ["--dataset", str(data), "--algo", "bc", "--steps", "2", "--env", "none", "--config", str(tiny),
+                "--no-progress", "--out", str(out)]
+        assert CliRunner().invoke(geo_train, args).exit_code == 0
+        assert (out / "summary.json").is_file()
+        one_error_line(CliRunner().invoke(geo_train, args), "already holds a run")  # its own run: --resume, not overwritten
+
+
+def test_a_second_table_of_the_same_stem_keeps_the_first_ones_index(tmp_path):
+    data = d4rl_file(tmp_path / "toy.hdf5")
+    other = d4rl_file(tmp_path / "other.hdf5", seed=3)
+    build = lambda d, out: CliRunner().invoke(build_cli.geo_build, ["--dataset", str(d), "--k", "5", "--quiet", "--out", str(out)])  # noqa: E731
+    assert build(data, tmp_path / "a.parquet").exit_code == 0
+    first = files(tmp_path)
+    assert build(other, tmp_path / "a.pq").exit_code == 0  # its own index: a.pq.faiss
+    assert index_path_for(tmp_path / "a.pq") == tmp_path / "a.pq.faiss" and (tmp_path / "a.pq.faiss").is_file()
+    assert all(files(tmp_path)[name] == body for name, body in first.items())
+    assert read_meta(tmp_path / "a.pq")["params"]["index_file"] == "a.pq.faiss"
+    before = files(tmp_path)
+    line = one_error_line(build(other, tmp_path / "a"), "the index of another table")  # a's index would be a.faiss
+    assert str(tmp_path / "a.parquet") in line and files(tmp_path) == before
+
+
+def test_build_does_not_replace_a_file_that_is_not_its_table(tmp_path):
+    data = d4rl_file(tmp_path / "toy.hdf5")
+    notes = tmp_path / "notes.parquet"
+    notes.write_text("my notes, not a table\n")
+    before = files(tmp_path)
+    result = CliRunner().invoke(build_cli.geo_build, ["--dataset", str(data), "--k", "5", "--quiet", "--out", str(notes)])
+    one_error_line(result, "not a Parquet table")
+    assert files(tmp_path) == before
