@@ -68,6 +68,19 @@ def refuse_input(target: str | os.PathLike, inputs, flag: str) -> None:
                             f"choose another {flag}")
 
 
+def refuse_foreign(target: str | os.PathLike, magics: tuple[bytes, ...], what: str, flag: str) -> None:
+    """A UserError now if `target` exists and does not begin like a file this command writes (`magics`, the
+    format's first bytes): an output replaces only what a tool of ours wrote, never a file of someone else's."""
+    path = Path(target).expanduser()
+    if not path.is_file():
+        return
+    with path.open("rb") as f:
+        head = f.read(max(map(len, magics)))
+    if not any(head.startswith(m) for m in magics):
+        raise UserError(f"cannot write {target}: it exists and is not {what} (nothing was written); "
+                        f"move it or choose another {flag}")
+
+
 def pid_alive(pid: int) -> bool:
     """Whether a process with this pid runs on this machine (one we may not signal counts as alive)."""
     if pid == os.getpid():

@@ -1,9 +1,13 @@
-"""Figures without a display: matplotlib's Agg backend, PNGs written atomically."""
+"""Figures without a display: matplotlib's Agg backend, PNG, PDF or SVG (by the file's suffix) written atomically."""
 from __future__ import annotations
 
 from pathlib import Path
 
-from geo_common.atomic import atomic_path
+from geo_common.atomic import atomic_path, refuse_foreign
+from geo_common.errors import UserError
+
+# suffix → (matplotlib's format, the first bytes of such a file: an existing file is replaced only if it has them)
+FORMATS = {".png": ("png", b"\x89PNG"), ".pdf": ("pdf", b"%PDF"), ".svg": ("svg", b"<?xml")}
 
 
 def pyplot():
@@ -23,12 +27,24 @@ def steps_axis(ax) -> None:
     ax.xaxis.set_major_formatter(FuncFormatter(short))
 
 
+def figure_format(path: str | Path, flag: str = "--out") -> str:
+    """The format a figure at `path` is written in, from its suffix; a UserError for another suffix, or for an
+    existing file that is not a figure of that format (someone else's: never replaced)."""
+    suffix = Path(path).suffix.lower()
+    if suffix not in FORMATS:
+        raise UserError(f"{flag} {path}: a figure is written as {', '.join(FORMATS)} (by its suffix), not {suffix or 'no suffix'}")
+    kind, magic = FORMATS[suffix]
+    refuse_foreign(path, (magic,), f"a {kind.upper()} figure", flag)
+    return kind
+
+
 def save_figure(fig, path: str | Path) -> Path:
-    """Write `fig` as PNG through a temp file and close it."""
+    """Write `fig` in its suffix's format (figure_format) through a temp file and close it."""
     path = Path(path)
     try:
+        kind = figure_format(path)
         with atomic_path(path) as tmp:  # a filesystem error: a UserError naming `path`
-            fig.savefig(tmp, format="png", dpi=120, bbox_inches="tight")
+            fig.savefig(tmp, format=kind, dpi=120, bbox_inches="tight")
     finally:
         pyplot().close(fig)
     return path

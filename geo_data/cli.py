@@ -174,7 +174,7 @@ def _print_summary(path) -> None:
 
 @main.command()
 @click.argument("dataset")
-@click.option("--plot", type=click.Path(dir_okay=False), help="Also write a PNG: each episode's normalised score (else return) "
+@click.option("--plot", type=click.Path(dir_okay=False), help="Also write a figure (.png, .pdf or .svg): each episode's normalised score (else return) "
               "by where it starts, their histogram, and a regeneration's evaluation curve.")
 @cli_errors
 def info(dataset: str, plot: str | None) -> None:
@@ -190,7 +190,10 @@ def info(dataset: str, plot: str | None) -> None:
     if plot:
         from geo_common.atomic import refuse_input
 
+        from geo_common.figures import figure_format
+
         refuse_input(plot, [data.source], "--plot")  # the figure never replaces the dataset
+        figure_format(plot, "--plot")  # a known suffix, and no file of someone else's replaced
     scores = None
     returns = data.episode_returns()
     lengths = np.array([s.stop - s.start for s in data.episode_slices()])

@@ -28,11 +28,12 @@ from pathlib import Path
 import numpy as np
 
 from geo_common import cpu
+from geo_common.atomic import refuse_foreign
 from geo_common.errors import UserError
 from geo_common.threads import torch_threads
 from geo_common.versions import versions
 from geo_data.d4rl import load_hdf5
-from geo_data.hdf5 import write_file
+from geo_data.hdf5 import HDF5_MAGIC, write_file
 from geo_data.registry import TASKS, DatasetInfo, store_dir
 from geo_data.scores import GYMNASIUM_ENV, normalized_score
 from geo_data.shape import D4RL
@@ -489,6 +490,7 @@ def generate(
         max_episode_steps=int(max_episode_steps),
     )
     out = Path(out).expanduser() if out is not None else default_path(task, settings.rule)
+    refuse_foreign(out, (HDF5_MAGIC,), "an HDF5 dataset", "--out")  # before hours of SAC; never someone else's file
     ckpt = checkpoint_dir(out)
     found = _find_checkpoint(ckpt) if resume else None
     if resume and found is None and out.is_file():

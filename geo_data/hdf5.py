@@ -15,6 +15,7 @@ import numpy as np
 from geo_common.atomic import atomic_path
 from geo_common.errors import UserError
 
+HDF5_MAGIC = b"\x89HDF\r\n\x1a\n"  # an HDF5 file's first bytes (with no user block)
 REQUIRED_KEYS = ("observations", "actions", "rewards", "terminals")
 # metadata/* matrices (the behaviour policy's weights) and vectors longer than this are summarised, not
 # copied; a regeneration's learning curves (one value per evaluation) are kept.

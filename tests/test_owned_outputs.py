@@ -71,3 +71,41 @@ def test_build_does_not_replace_a_file_that_is_not_its_table(tmp_path):
     result = CliRunner().invoke(build_cli.geo_build, ["--dataset", str(data), "--k", "5", "--quiet", "--out", str(notes)])
     one_error_line(result, "not a Parquet table")
     assert files(tmp_path) == before
+
+
+def test_plot_writes_the_format_its_suffix_names_and_refuses_others(tmp_path):
+    from trainer import plot
+
+    from test_cli_extras import _fake_run
+
+    run = _fake_run(tmp_path / "a", {0: [1.0, 2.0], 1: [2.0, 3.0]})
+    for name, magic in (("fig.pdf", b"%PDF"), ("fig.png", b"\x89PNG"), ("fig.svg", b"<?xml")):
+        assert CliRunner().invoke(plot.main, [str(run), "--out", str(tmp_path / name)]).exit_code == 0
+        assert (tmp_path / name).read_bytes().startswith(magic)
+    before = files(tmp_path)
+    one_error_line(CliRunner().invoke(plot.main, [str(run), "--out", str(tmp_path / "fig.jpg")]), "not .jpg")
+    (tmp_path / "notes.png").write_text("my notes\n")
+    before = files(tmp_path)
+    one_error_line(CliRunner().invoke(plot.main, [str(run), "--out", str(tmp_path / "notes.png")]), "is not a PNG figure")
+    assert files(tmp_path) == before
+
+
+def test_export_and_generate_do_not_replace_a_file_of_another_kind(tmp_path):
+    from trainer.cli import export_main
+    from geo_data.cli import main as geo_data
+    from trainer.train import TrainConfig, train
+
+    data = d4rl_file(tmp_path / "toy.hdf5")
+    tiny = tmp_path / "tiny.toml"
+    tiny.write_text("[common]\nbatch_size = 16\n[bc]\nhidden = [8, 8]\n")
+    run = train(TrainConfig(dataset=str(data), algo="bc", steps=2, env="none", config=str(tiny), out=str(tmp_path / "run"),
+                            checkpoint_every=1, log_every=1, progress=False))
+    (tmp_path / "policy.pt").write_text("my own notes\n")
+    (tmp_path / "mine.hdf5").write_text("not an HDF5 file\n")
+    before = files(tmp_path)
+    one_error_line(CliRunner().invoke(export_main, [str(run), "--out", str(tmp_path / "policy.pt")]), "is not a TorchScript file")
+    one_error_line(CliRunner().invoke(geo_data, ["generate", "hopper", "--no-progress", "--out", str(tmp_path / "mine.hdf5")]),
+                   "is not an HDF5 dataset")
+    assert files(tmp_path) == before
+    assert CliRunner().invoke(export_main, [str(run), "--out", str(tmp_path / "p.pt")]).exit_code == 0
+    assert CliRunner().invoke(export_main, [str(run), "--out", str(tmp_path / "p.pt")]).exit_code == 0  # its own: replaced

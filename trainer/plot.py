@@ -68,9 +68,9 @@ def default_metric(run: str | Path, phase: str = "eval") -> str:
 
 def plot_runs(runs: list[str | Path], metric: str | None = None, out: str | Path | None = None, phase: str = "eval",
               kind: str = "std") -> Path:
-    """Draw every run's mean ± band over seeds per step into one PNG; return its path. `metric` defaults to the
+    """Draw every run's mean ± band over seeds per step into one figure (PNG, PDF or SVG by --out's suffix); return its path. `metric` defaults to the
     first run's domain metric (score, or true_survival on sepsis)."""
-    from geo_common.figures import pyplot, save_figure, steps_axis
+    from geo_common.figures import figure_format, pyplot, save_figure, steps_axis
 
     if kind not in BANDS:
         raise UserError(f"--band {kind!r}: expected one of {', '.join(BANDS)}")
@@ -78,6 +78,7 @@ def plot_runs(runs: list[str | Path], metric: str | None = None, out: str | Path
     curves = [(Path(run), *curve(run, metric, phase)) for run in runs]  # every run checked before drawing
     target = Path(out) if out else Path(runs[0]) / f"{metric}.png"
     refuse_input(target, [f for run in runs for f in run_files(run)], "--out")  # e.g. --out RUN/metrics.csv
+    figure_format(target)  # before drawing: a known suffix, and no file of someone else's replaced
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for run, steps, values, seeds in curves:
@@ -100,7 +101,7 @@ def plot_runs(runs: list[str | Path], metric: str | None = None, out: str | Path
 @click.option("--metric", help="Which metric of metrics.csv (eval: score, return, length, ood_distance; sepsis: true_survival, agreement, ...). Default: the run's own, score on MuJoCo, true_survival on sepsis (train: q_loss).")
 @click.option("--phase", type=click.Choice(("eval", "train")), default="eval", help="metrics.csv rows to read (train: losses).")
 @click.option("--band", "kind", type=click.Choice(BANDS), default="std", help="The shaded band: ± sample std over seeds, the seeds' min–max, or none.")
-@click.option("--out", type=click.Path(dir_okay=False), help="PNG to write (default: <first RUN>/<metric>.png).")
+@click.option("--out", type=click.Path(dir_okay=False), help="Figure to write, .png, .pdf or .svg (default: <first RUN>/<metric>.png).")
 @cli_errors
 def main(runs, metric, phase, kind, out) -> None:
     """Plot METRIC of one or more geo-train run directories by step: each run's mean over seeds with a band."""

@@ -29,7 +29,7 @@ import torch
 from numpy.typing import ArrayLike
 from torch import nn
 
-from geo_common.atomic import atomic_path, refuse_input
+from geo_common.atomic import atomic_path, refuse_foreign, refuse_input
 from geo_common.errors import UserError
 from geo_data.transitions import DISCRETE
 from trainer.nets import EnsembleLinear, set_precision
@@ -39,6 +39,9 @@ from trainer.trained import load_trained
 
 FORMATS = ("torchscript", "onnx")
 ONNX_OPSET = 17  # what onnxruntime ≥ 1.14 runs; the actor needs MatMul, Add, Relu, Tanh, Clip, ArgMax only
+# An existing --out is replaced only by a file of its own kind: a TorchScript file is a zip archive; an ONNX model a
+# protobuf whose first field is ir_version (field 1, varint: byte 0x08).
+MAGIC = {"torchscript": (b"PK\x03\x04", "a TorchScript file (a zip archive)"), "onnx": (b"\x08", "an ONNX model")}
 
 
 class Policy:
@@ -131,6 +134,7 @@ class Policy:
                 warnings.filterwarnings("ignore", message=r".*torch\.jit\.save.* is deprecated", category=DeprecationWarning)
                 torch.jit.save(traced, buffer)
         path = Path(path).expanduser()
+        refuse_foreign(path, (MAGIC[format][0],), MAGIC[format][1], "--out")
         with atomic_path(path) as tmp:
             tmp.write_bytes(buffer.getvalue())
         return path
