@@ -34,7 +34,7 @@ from geo_data.hdf5 import check_file, read_file
 from geo_data.manifest import verify
 from geo_data.registry import TASKS, DatasetInfo, store_dir
 from geo_data.scores import evaluation_env
-from geo_data.transitions import Transitions
+from geo_data.transitions import Transitions, as_flags
 
 AGENTS = ("hopper", "walker2d", "halfcheetah", "ant")
 KINDS = ("random", "medium", "expert", "medium-replay", "medium-expert", "full-replay")
@@ -202,8 +202,8 @@ def load_hdf5(path: str | Path, name: str | None = None) -> Transitions:
     arrays, metadata = read_file(path)
     name = name or _BY_FILENAME.get(path.name) or path.stem
     obs = arrays["observations"]
-    terminals = arrays["terminals"].reshape(-1).astype(bool)
-    timeouts = arrays["timeouts"].reshape(-1).astype(bool) if "timeouts" in arrays else np.zeros_like(terminals)
+    terminals = as_flags(arrays["terminals"].reshape(-1), str(path), "terminals")
+    timeouts = as_flags(arrays["timeouts"].reshape(-1), str(path), "timeouts") if "timeouts" in arrays else np.zeros_like(terminals)
     ends = terminals | timeouts
     extras = {key: a for key, a in arrays.items() if key.startswith("infos/")}
     if "next_observations" in arrays:

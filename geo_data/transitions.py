@@ -18,6 +18,19 @@ DISCRETE = "discrete"
 CANONICAL = ("observations", "actions", "rewards", "next_observations", "terminals", "episode_ends")
 
 
+def as_flags(values, where: str, key: str) -> np.ndarray:
+    """0/1 (or bool) values as a bool array; a UserError for any other value (NaN, 0.5, 2, -1), which a cast
+    to bool would read as true: a terminal nobody recorded."""
+    values = np.asarray(values)
+    if values.dtype != bool:
+        bad = ~((values == 0) | (values == 1))
+        if bad.any():
+            first = int(np.argwhere(bad.reshape(-1))[0, 0])
+            raise UserError(f"{where}: {key} must be 0 or 1 (true or false), got {values.reshape(-1)[first].item()!r} "
+                            f"(row {first}; {int(bad.sum())} such values)")
+    return values.astype(bool)
+
+
 @dataclass(eq=False)
 class Transitions:
     """N transitions in row order; row i is the key `transition_index = i` of a penalty table.
@@ -51,8 +64,8 @@ class Transitions:
         action_dtype = np.int64 if self.action_kind == DISCRETE else np.float32
         self.actions = np.ascontiguousarray(self.actions, dtype=action_dtype)
         self.rewards = np.ascontiguousarray(self.rewards, dtype=np.float32).reshape(-1)
-        self.terminals = np.ascontiguousarray(self.terminals, dtype=bool).reshape(-1)
-        self.episode_ends = np.ascontiguousarray(self.episode_ends, dtype=bool).reshape(-1)
+        self.terminals = np.ascontiguousarray(as_flags(self.terminals, self.where, "terminals")).reshape(-1)
+        self.episode_ends = np.ascontiguousarray(as_flags(self.episode_ends, self.where, "episode_ends")).reshape(-1)
         if self.action_kind == CONTINUOUS and self.actions.ndim == 1:
             self.actions = self.actions[:, None]
         self.validate()

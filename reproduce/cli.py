@@ -2,12 +2,13 @@
 from __future__ import annotations
 
 import dataclasses
+import sys
 import time
 from pathlib import Path
 
 import click
 
-from geo_common.errors import UserError, cli_errors
+from geo_common.errors import UserError, cli_errors, console_script
 from geo_common.threads import threads_option
 from reproduce.estimates import Rates, hms, machine, wall_estimate
 from reproduce.execution import execute, execute_parallel, make_executor, measure_when_ready, set_threads
@@ -139,4 +140,7 @@ def cli(profile: str, dry_run: bool, report_only: bool, publish_to: Path | None,
 
 
 def main(argv: list[str] | None = None) -> None:
-    cli.main(args=argv, standalone_mode=True)
+    """`python -m reproduce`: click's usage errors as one `error:` line too (console_script); exit 0 when done, as
+    click's standalone mode did."""
+    console_script(cli, "python -m reproduce")(argv)
+    sys.exit(0)

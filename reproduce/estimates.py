@@ -6,6 +6,7 @@ stage), the nominal speeds of reproduce/speeds.json stand.
 from __future__ import annotations
 
 import json
+import math
 import os
 import platform
 import re
@@ -16,6 +17,8 @@ from typing import Any
 
 from geo_common import cpu
 from geo_common.atomic import write_text_atomic
+from geo_common.errors import UserError
+from geo_common.jsonfile import read_json
 from geo_data.generate import D4RL_SIZES
 from reproduce.plan import DataJob, TrainJob
 
@@ -43,6 +46,15 @@ def _train_speeds(by_name: dict[str, float]) -> dict[tuple[str, str], float]:
     return {tuple(k.split("/")): v for k, v in by_name.items()}
 
 
+def _speed(value: Any) -> Any:
+    """A recorded speed as it must be: a finite number > 0, or a dict of them (per domain); else ValueError."""
+    if isinstance(value, dict):
+        return {str(k): _speed(v) for k, v in value.items()}
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value > 0):
+        raise ValueError(f"a speed must be a number > 0, got {value!r}")
+    return float(value)
+
+
 @dataclass
 class Rates:
     """Seconds per unit of work: measured on this machine where known, else NOMINAL."""
@@ -62,14 +74,16 @@ class Rates:
     @classmethod
     def load(cls, path: Path) -> Rates:
         """This machine's speeds from `path`; the nominal ones where it has none (or they are another machine's)."""
-        if not path.is_file():
+        damaged = "measured speeds are a cache: delete the file to start again from the nominal speeds"
+        data = read_json(path, "speeds file", damaged)
+        if data is None or not same_machine(str(data.get("machine", "")), machine()):
             return cls()
-        data = json.loads(path.read_text())
-        if not same_machine(data.get("machine", ""), machine()):
-            return cls()
-        rates = cls(source=data["source"], sac_steps_per_s=data["sac_steps_per_s"], build_s_per_row=data["build_s_per_row"],
-                    eval_s_per_episode=data["eval_s_per_episode"])
-        rates.train_steps_per_s.update(_train_speeds(data["train_steps_per_s"]))
+        try:
+            rates = cls(source=str(data["source"]), sac_steps_per_s=_speed(data["sac_steps_per_s"]),
+                        build_s_per_row=_speed(data["build_s_per_row"]), eval_s_per_episode=_speed(data["eval_s_per_episode"]))
+            rates.train_steps_per_s.update({key: _speed(v) for key, v in _train_speeds(data["train_steps_per_s"]).items()})
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise UserError(f"{path}: not a readable speeds file ({type(exc).__name__}: {exc}); {damaged}") from None
         return rates
 
     def learn_from_run(self, job: TrainJob, summary: dict[str, Any]) -> None:

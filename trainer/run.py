@@ -31,6 +31,7 @@ import torch
 
 from geo_common.atomic import atomic_path, write_error, write_text_atomic
 from geo_common.errors import UserError
+from geo_common.jsonfile import read_json
 from trainer.runlock import RunLock
 
 METRICS_HEADER = ("step", "seed", "phase", "metric", "value")
@@ -203,7 +204,7 @@ class RunDir:
 
     def recorded_config(self) -> dict:
         """config.json as written, {} where there is none: for readers that only report (a resume uses read_config)."""
-        return json.loads(self.config_path.read_text()) if self.config_path.is_file() else {}
+        return read_json(self.config_path, "run config", missing={})
 
     @staticmethod
     def precision(config: dict) -> str:
@@ -227,7 +228,8 @@ class RunDir:
 
     def read_summary(self) -> dict:
         """summary.json, {} before the run has written one."""
-        return json.loads(self.summary_path.read_text()) if self.summary_path.is_file() else {}
+        return read_json(self.summary_path, "run summary", "a damaged run record (metrics.csv holds what it summarises)",
+                         missing={})
 
     def lock(self, remove_if_unused: bool = False) -> RunLock:
         """The run's exclusive lock (a context manager), taken now; the folder is created if need be."""

@@ -6,7 +6,6 @@ contract can be reported.
 """
 from __future__ import annotations
 
-import json
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -14,6 +13,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
+from geo_common.jsonfile import read_json
 from reproduce import provenance
 from trainer.run import RunDir
 
@@ -82,7 +82,7 @@ def task_of(dataset: str) -> str:
 
 def load_run(path: Path) -> Run:
     run, stamp = RunDir(path), Path(path) / "reproduce.json"  # reproduce's own file beside the trainer's
-    return Run(path, run.read_summary(), run.recorded_config(), json.loads(stamp.read_text()) if stamp.is_file() else {})
+    return Run(path, run.read_summary(), run.recorded_config(), read_json(stamp, "reproduce record", missing={}))
 
 
 def find_runs(roots: Iterable[Path]) -> list[Run]:
