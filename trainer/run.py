@@ -18,6 +18,7 @@ import errno
 import io
 import json
 import math
+import os
 import re
 import shutil
 import sys
@@ -61,6 +62,63 @@ def default_run_dir(root: Path, dataset: str, algo: str) -> Path:
             suffix += 1
         except OSError as exc:
             raise write_error(path, exc, "no run directory could be made; pick another --out") from None
+
+
+# Absolute paths in a run record are written against one of these bases, so a committed record reads the same on
+# every machine: {run}/ (relative to the run directory), {store}/ (the dataset store), {configs}/ (the task files).
+def _bases(run_dir: Path) -> list[tuple[str, Path]]:
+    from geo_data.registry import store_dir
+    from trainer.task_files import configs_dir
+
+    bases = [("run", run_dir), ("store", store_dir())]
+    with contextlib.suppress(UserError, TypeError):  # a bad $GEO_CONFIGS_DIR was refused earlier; a wheel's copy
+        bases.append(("configs", Path(str(configs_dir()))))
+    return [(name, Path(os.path.abspath(folder))) for name, folder in bases]
+
+
+def portable_path(text: str, run_dir: Path) -> str:
+    """An absolute path as {base}/relative (the run directory, the store or the task files, the first that holds it;
+    else {run}/ with ../ steps); a name or relative path as it is."""
+    if not os.path.isabs(text):
+        return text
+    path = Path(os.path.abspath(text))
+    bases = _bases(run_dir)
+    for name, folder in bases:
+        if path == folder or folder in path.parents:
+            rel = path.relative_to(folder).as_posix()
+            return f"{{{name}}}" if rel == "." else f"{{{name}}}/{rel}"
+    return "{run}/" + Path(os.path.relpath(path, bases[0][1])).as_posix()
+
+
+def resolved_path(text: str, run_dir: Path) -> str:
+    """portable_path's inverse on this machine; an older record's absolute path (or a name) as it is."""
+    for name, folder in _bases(run_dir):
+        prefix = f"{{{name}}}"
+        if text == prefix or text.startswith(prefix + "/"):
+            return os.path.normpath(folder / text[len(prefix) + 1:])
+    return text
+
+
+def portable_record(config: dict, run_dir: Path) -> dict:
+    """config.json with its paths portable (portable_path): the dataset's `where`, the table's `path`, the task files
+    read (`config_files`, `config_sources`) and the command line. `train` keeps the flags as given: a resume reads them."""
+    out = dict(config)
+    if isinstance(config.get("dataset"), dict) and not config["dataset"].get("in_memory") and config["dataset"].get("where"):
+        out["dataset"] = {**config["dataset"], "where": portable_path(config["dataset"]["where"], run_dir)}
+    if isinstance(config.get("table"), dict):
+        out["table"] = {**config["table"], "path": portable_path(config["table"]["path"], run_dir)}
+    out["config_files"] = [portable_path(f, run_dir) for f in config.get("config_files", [])]
+    if isinstance(config.get("config_sources"), dict):  # "PATH [section]", "--flag" or "default"
+        out["config_sources"] = {key: _portable_source(str(v), run_dir) for key, v in config["config_sources"].items()}
+    if isinstance(config.get("command"), list):
+        out["command"] = [portable_path(str(a), run_dir) for a in config["command"]]
+    return out
+
+
+def _portable_source(source: str, run_dir: Path) -> str:
+    """A config_sources value: "PATH [section]" with PATH portable; a flag or "default" as it is."""
+    path, sep, section = source.partition(" [")
+    return portable_path(path, run_dir) + sep + section
 
 
 def run_state(path: Path) -> str:
@@ -177,7 +235,8 @@ class RunDir:
         made = not self.checkpoints.exists()
         self._mkdir(self.checkpoints)
         try:
-            write_text_atomic(self.config_path, json.dumps(config, indent=2, default=_json_default) + "\n")
+            record = portable_record(config, self.path)
+            write_text_atomic(self.config_path, json.dumps(record, indent=2, default=_json_default) + "\n")
             with atomic_path(self.metrics_path) as tmp:
                 tmp.write_text(",".join(METRICS_HEADER) + "\n")
         except UserError:
@@ -365,6 +424,11 @@ class RunDir:
             return state
         raise UserError(f"{latest} {problem}, and no checkpoints/step_<N>.pt is intact to resume from; "
                         "the run cannot be resumed, start a new one")
+
+    def dataset_where(self, config: dict) -> str:
+        """Where the run's dataset is on this machine: config.json's dataset `where` (portable_path's form, or an
+        older run's absolute path, or a name)."""
+        return resolved_path(str((config.get("dataset") or {}).get("where") or ""), self.path)
 
     # -- summary ----------------------------------------------------------------------------------
     def write_summary(self, base: dict, seeds: list[int], maximise: Iterable[str], reference: dict | None) -> dict:

@@ -60,7 +60,7 @@ def _state_normalisation(run: RunDir, config: dict) -> tuple[np.ndarray, np.ndar
     dataset = config.get("dataset") or {}
     if dataset.get("in_memory") or not dataset.get("where"):
         raise UserError(f"{run.config_path} records no state normalisation and no dataset to refit it on")
-    t = load_dataset(dataset["where"])
+    t = load_dataset(run.dataset_where(config))
     if t.fingerprint != dataset.get("fingerprint"):
         raise UserError(f"{run.config_path} records no state normalisation, and {t.where} is no longer the dataset "
                         f"it trained on (fingerprint {t.fingerprint}, the run's {dataset.get('fingerprint')})")
