@@ -47,6 +47,11 @@ def user_data_dir() -> Path:
     return (Path(xdg).expanduser() if xdg else Path.home() / ".local" / "share") / PROJECT
 
 
+def checkout_dir() -> Path | None:
+    """The repository checkout the code runs from (an editable install or a checkout on sys.path); None in a wheel."""
+    return _SOURCE_ROOT if _is_checkout(_SOURCE_ROOT) else None
+
+
 def store_dir() -> Path:
     """The local dataset store (generated and downloaded files), the first of:
 
@@ -61,7 +66,7 @@ def store_dir() -> Path:
     here = Path.cwd()
     if (here / "datasets").is_dir() and _is_checkout(here):
         return (here / "datasets").resolve()
-    if _is_checkout(_SOURCE_ROOT):
+    if checkout_dir() is not None:
         return _SOURCE_ROOT / "datasets"
     return user_data_dir() / "datasets"
 

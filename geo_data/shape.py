@@ -23,7 +23,7 @@ class Shape:
     max_normalised: float | None
 
 
-# D4RL's medium-replay-v2 files (../shared/DESIGN.md's sources: TFDS metadata, a printed run of Decision
+# D4RL's medium-replay-v2 files (docs/design.md's sources: TFDS metadata, a printed run of Decision
 # Transformer's download script). Their median, p90 and time-limit share are not published.
 D4RL = {
     "hopper": Shape("hopper-medium-replay-v2", 402_000, 2_041, None, 467.3, None, None, 3_192.9, 98.7),

@@ -1,20 +1,22 @@
 """A run record reads the same on every machine (issue 20): config.json's paths are written against the run
-directory, the dataset store or the task files ({run}/, {store}/, {configs}/), and resolve back on this machine;
-an older record's absolute paths still load."""
+directory, the dataset store, the task files or the checkout ({run}/, {store}/, {configs}/, {checkout}/), and
+resolve back on this machine; an older record's absolute paths still load."""
 from __future__ import annotations
 
 import json
 import os
 import shutil
+from pathlib import Path
 
 import torch
 
-from trainer.run import RunDir, portable_path, resolved_path
+from trainer.run import RunDir, _program, portable_path, resolved_path
 from trainer.train import TrainConfig, train
 
 from test_geo_build_cli import d4rl_file
 
 torch.set_num_threads(1)
+REPO = Path(__file__).resolve().parents[1]
 
 
 def _strings(value, where=""):
@@ -33,7 +35,10 @@ def test_config_json_holds_no_absolute_path_and_resolves_back(tmp_path, monkeypa
     store.mkdir()
     monkeypatch.setenv("GEO_DATASETS_DIR", str(store))
     data = d4rl_file(store / "toy.hdf5")
-    tiny = tmp_path / "tiny.toml"
+    configs = tmp_path / "configs"
+    shutil.copytree(REPO / "configs", configs)
+    monkeypatch.setenv("GEO_CONFIGS_DIR", str(configs))
+    tiny = configs / "tiny.toml"
     tiny.write_text("[common]\nbatch_size = 16\n[bc]\nhidden = [8, 8]\n")
     run = train(TrainConfig(dataset=str(data), algo="bc", steps=2, env="none", config=str(tiny), out=str(tmp_path / "runs" / "a"),
                             checkpoint_every=1, log_every=1, progress=False))
@@ -42,7 +47,7 @@ def test_config_json_holds_no_absolute_path_and_resolves_back(tmp_path, monkeypa
                 if os.path.isabs(text.split(" [")[0])]
     assert absolute == []
     assert config["dataset"]["where"] == "{store}/toy.hdf5"
-    assert config["config_files"][-1] == "{run}/../../tiny.toml" and config["config_sources"]["batch_size"] == "{run}/../../tiny.toml [common]"
+    assert config["config_files"][-1] == "{configs}/tiny.toml" and config["config_sources"]["batch_size"] == "{configs}/tiny.toml [common]"
     assert RunDir(run).dataset_where(config) == str(data)
     assert resolved_path(config["config_files"][-1], run) == str(tiny)
     # the same record, copied to another machine's layout (another store, another folder): it still resolves there
@@ -50,9 +55,12 @@ def test_config_json_holds_no_absolute_path_and_resolves_back(tmp_path, monkeypa
     shutil.copytree(tmp_path / "runs", other / "runs")
     monkeypatch.setenv("GEO_DATASETS_DIR", str(other / "store"))
     assert RunDir(other / "runs" / "a").dataset_where(config) == str(other / "store" / "toy.hdf5")
+    assert resolved_path("{run}/checkpoints/latest.pt", other / "runs" / "a") == str(other / "runs" / "a" / "checkpoints" / "latest.pt")
 
 
 def test_an_older_record_with_absolute_paths_still_loads(tmp_path):
     assert RunDir(tmp_path).dataset_where({"dataset": {"where": "/data/old/hopper.hdf5"}}) == "/data/old/hopper.hdf5"
     assert RunDir(tmp_path).dataset_where({"dataset": {"where": "icu-sepsis-v2"}}) == "icu-sepsis-v2"
     assert portable_path("icu-sepsis-v2", tmp_path) == "icu-sepsis-v2" and portable_path("a/b.parquet", tmp_path) == "a/b.parquet"
+    assert portable_path("/nowhere/known/x.hdf5", tmp_path) == "/nowhere/known/x.hdf5"  # no base holds it: as it is
+    assert _program("/work/x/reproduce/__main__.py") == "python -m reproduce" and _program("/venv/bin/geo-train") == "geo-train"

@@ -65,29 +65,30 @@ def default_run_dir(root: Path, dataset: str, algo: str) -> Path:
 
 
 # Absolute paths in a run record are written against one of these bases, so a committed record reads the same on
-# every machine: {run}/ (relative to the run directory), {store}/ (the dataset store), {configs}/ (the task files).
+# every machine: {run}/ (inside the run directory), {store}/ (the dataset store), {configs}/ (the task files),
+# {checkout}/ (the repository the code ran from). A file outside them all keeps its absolute path: no base holds it.
 def _bases(run_dir: Path) -> list[tuple[str, Path]]:
-    from geo_data.registry import store_dir
+    from geo_data.registry import checkout_dir, store_dir
     from trainer.task_files import configs_dir
 
     bases = [("run", run_dir), ("store", store_dir())]
-    with contextlib.suppress(UserError, TypeError):  # a bad $GEO_CONFIGS_DIR was refused earlier; a wheel's copy
+    with contextlib.suppress(UserError, TypeError):  # a bad $GEO_CONFIGS_DIR was refused earlier
         bases.append(("configs", Path(str(configs_dir()))))
+    if checkout_dir() is not None:
+        bases.append(("checkout", checkout_dir()))
     return [(name, Path(os.path.abspath(folder))) for name, folder in bases]
 
 
 def portable_path(text: str, run_dir: Path) -> str:
-    """An absolute path as {base}/relative (the run directory, the store or the task files, the first that holds it;
-    else {run}/ with ../ steps); a name or relative path as it is."""
+    """An absolute path as {base}/relative, the first base (_bases) that holds it; anything else as it is."""
     if not os.path.isabs(text):
         return text
     path = Path(os.path.abspath(text))
-    bases = _bases(run_dir)
-    for name, folder in bases:
+    for name, folder in _bases(run_dir):
         if path == folder or folder in path.parents:
             rel = path.relative_to(folder).as_posix()
             return f"{{{name}}}" if rel == "." else f"{{{name}}}/{rel}"
-    return "{run}/" + Path(os.path.relpath(path, bases[0][1])).as_posix()
+    return text
 
 
 def resolved_path(text: str, run_dir: Path) -> str:
@@ -99,9 +100,16 @@ def resolved_path(text: str, run_dir: Path) -> str:
     return text
 
 
+def _program(argv0: str) -> str:
+    """The command's program as typed on any machine: `geo-train`, or `python -m reproduce` for a package's __main__.py."""
+    path = Path(argv0)
+    return f"python -m {path.parent.name}" if path.name == "__main__.py" else path.name
+
+
 def portable_record(config: dict, run_dir: Path) -> dict:
     """config.json with its paths portable (portable_path): the dataset's `where`, the table's `path`, the task files
-    read (`config_files`, `config_sources`) and the command line. `train` keeps the flags as given: a resume reads them."""
+    read (`config_files`, `config_sources`) and the command line (its program by name). `train` keeps the flags as
+    given: a resume reads them."""
     out = dict(config)
     if isinstance(config.get("dataset"), dict) and not config["dataset"].get("in_memory") and config["dataset"].get("where"):
         out["dataset"] = {**config["dataset"], "where": portable_path(config["dataset"]["where"], run_dir)}
@@ -110,8 +118,9 @@ def portable_record(config: dict, run_dir: Path) -> dict:
     out["config_files"] = [portable_path(f, run_dir) for f in config.get("config_files", [])]
     if isinstance(config.get("config_sources"), dict):  # "PATH [section]", "--flag" or "default"
         out["config_sources"] = {key: _portable_source(str(v), run_dir) for key, v in config["config_sources"].items()}
-    if isinstance(config.get("command"), list):
-        out["command"] = [portable_path(str(a), run_dir) for a in config["command"]]
+    if isinstance(config.get("command"), list) and config["command"]:
+        first, *rest = map(str, config["command"])
+        out["command"] = [_program(first), *(portable_path(a, run_dir) for a in rest)]
     return out
 
 
