@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 TORCH_VERSION ?= 2.13.0
 PROFILE ?= paper
 
-.PHONY: setup demo test bench reproduce clean
+.PHONY: setup demo test sweep bench reproduce clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -26,6 +26,9 @@ demo: setup  ## penalties and a short Geo-IQL run on the embedded ICU-Sepsis dat
 
 test: setup
 	$(PY) -m pytest -q
+
+sweep: setup  ## the bad-input and fault sweep (tests/bad_inputs.py): every CLI case in a fresh process, ≈ 15 min
+	$(PY) -m pytest -q -m sweep --sweep tests/test_sweep.py
 
 bench: setup
 	$(PY) bench/bench_build.py

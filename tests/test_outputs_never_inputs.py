@@ -1,4 +1,4 @@
-"""Issue 13, item 1 beyond geo-build (found by bench/bad_inputs.py): geo-export's --out, geo-plot's --out and
+"""Issue 13, item 1 beyond geo-build (found by the sweep, tests/bad_inputs.py): geo-export's --out, geo-plot's --out and
 geo-data info's --plot never replace a file the command reads. One `error:` line, exit 2, the input byte-identical."""
 from __future__ import annotations
 

@@ -1,15 +1,13 @@
-"""bench/sweep_sepsis_lambda.py: λ_base / β chosen on split 1 (validation) only, reported on split 2 afterwards."""
+"""reproduce/sweep_sepsis_lambda.py: λ_base / β chosen on split 1 (validation) only, reported on split 2 afterwards."""
 import json
-import sys
 from pathlib import Path
 
 import pytest
 
 from geo_common.errors import UserError
+from reproduce import sweep_sepsis_lambda as sweep
 from trainer import sepsis_eval
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
-import sweep_sepsis_lambda as sweep  # noqa: E402
 from test_sepsis_e2e import table  # noqa: F401  (the fixture: a 300-patient sample's table)
 
 

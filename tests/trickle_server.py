@@ -3,7 +3,7 @@
     /trickle/<name>: one byte every 20 ms (never stalls, never finishes in time)
     /stall/<name>:   100 bytes, then silence
 
-Used by tests/test_d4rl.py and bench/bad_inputs.py.
+Used by tests/test_d4rl.py and tests/bad_inputs.py (the sweep).
 """
 from __future__ import annotations
 

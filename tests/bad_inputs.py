@@ -1,11 +1,14 @@
-"""Bad-input and fault sweep of the CLIs (issue 13's reviewer sweep, rerun): geo-build, geo-train, geo-data,
-geo-export, geo-plot, each case in its own temp dir, each CLI in a fresh process of this tree's code.
+"""Bad-input and fault sweep of the CLIs (issues 13 and 20): geo-build, geo-train, geo-data, geo-export, geo-plot,
+python -m reproduce(.report), each case in its own temp dir, each CLI in a fresh process of this tree's code.
 
-    OMP_NUM_THREADS=1 nice -n 19 env PYTHONPATH=. .venv/bin/python bench/bad_inputs.py          # everything
-    ... bench/bad_inputs.py --only 'train/ckpt*'      # cases whose tool/name matches a glob
-    ... bench/bad_inputs.py --quick                    # one case per root cause, for development
+    .venv/bin/python -m pytest -m sweep --sweep tests/test_sweep.py      # as tests (not in the default run: --sweep)
+    OMP_NUM_THREADS=1 nice -n 19 env PYTHONPATH=. .venv/bin/python tests/bad_inputs.py          # the counts and a table
+    ... tests/bad_inputs.py --only 'train/ckpt*'      # cases whose tool/name matches a glob
+    ... tests/bad_inputs.py --quick                    # one case per root cause, for development
 
-Not a pytest test: tests/ has one test per root cause; this is the done-when evidence (counts).
+The default test run has one test per root cause; this sweep is the wider evidence (counts), run on demand.
+Causes: issue 13's root causes 1..10 (0: a usual user mistake), and issue 20's, by name (20:concurrency,
+20:resume, 20:non-finite, 20:outputs, 20:save-faults, 20:typos, 20:shared-store, 20:hostile-files).
 
 A case is "clean" when all of these hold:
   * the exit code is the expected one: 2 for a usage error (a bad flag, file or table: UserError or click's),
@@ -58,6 +61,8 @@ ENTRY = {
     "data": ("geo_data.cli", "entry"),
     "export": ("trainer.cli", "export_entry"),
     "plot": ("trainer.plot", "entry"),
+    "reproduce": ("reproduce.cli", "main"),
+    "report": ("reproduce.report.__main__", "main"),
 }
 
 
@@ -150,6 +155,31 @@ def _apply_fault(spec: str) -> None:
             return f
 
         run_mod.Path.open = open_
+    elif kind == "full_json":  # the run's NAME (summary.json, config.json) written on a full disk
+        import trainer.run as run_mod
+
+        real_write = run_mod.write_text_atomic
+
+        def write_text_atomic(target, text):
+            if Path(target).name == arg:
+                with run_mod.atomic_path(target) as tmp:
+                    tmp.write_text(text[:5])
+                    raise OSError(errno.ENOSPC, "No space left on device")
+            return real_write(target, text)
+
+        run_mod.write_text_atomic = write_text_atomic
+    elif kind == "full_export":  # geo-export's TorchScript write on a full disk
+        import trainer.policy as policy_mod
+
+        real_atomic = policy_mod.atomic_path
+
+        @__import__("contextlib").contextmanager
+        def atomic_path(target):
+            with real_atomic(target) as tmp:
+                yield tmp
+                raise OSError(errno.ENOSPC, "No space left on device")
+
+        policy_mod.atomic_path = atomic_path
     elif kind == "full_png":
         import matplotlib.figure
 
@@ -215,19 +245,19 @@ class Ctx:
         self.copy(f"{name}.faiss")
         return self.copy(f"{name}.parquet"), self.copy(DATA[name])
 
-    def env(self, fault: str | None) -> dict:
+    def env(self, fault: str | None, extra: dict | None = None) -> dict:
         env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT), "GEO_SWEEP_FAULT": fault or "",
                "GEO_DATASETS_DIR": str(self.fx.parent / "store"), "D4RL_DATASET_DIR": str(self.dir / ".d4rl"),
                "HOME": str(self.fx.parent / "home"), "MPLCONFIGDIR": str(self.fx.parent / "mpl"), "MPLBACKEND": "Agg", "PYTHONWARNINGS": "ignore::DeprecationWarning"}
-        return env
+        return {**env, **{k: str(v).replace("{dir}", str(self.dir)) for k, v in (extra or {}).items()}}
 
     def argv(self, tool: str, args) -> list[str]:
         return [sys.executable, str(Path(__file__).resolve()), "--child", tool, "--", *map(str, args)]
 
-    def cli(self, tool: str, *args, fault: str | None = None, timeout: float = 180) -> Result:
+    def cli(self, tool: str, *args, fault: str | None = None, timeout: float = 180, env: dict | None = None) -> Result:
         try:
             p = subprocess.run(self.argv(tool, args), capture_output=True, text=True, cwd=self.dir,
-                               env=self.env(fault), timeout=timeout)
+                               env=self.env(fault, env), timeout=timeout)
         except subprocess.TimeoutExpired as exc:
             return Result(124, exc.stdout or "", f"(sweep: timed out after {timeout} s)\n{exc.stderr or ''}")
         return Result(p.returncode, p.stdout, p.stderr)
@@ -254,7 +284,7 @@ USAGE, FAULT, OK, SIGNAL = "exit 2", "exit !=0", "exit 0", "signal"
 class Case:
     name: str
     tool: str
-    cause: int  # issue 13's root cause 1..10; 0: a usual user mistake outside them
+    cause: int | str  # issue 13's root cause 1..10 (0: a usual user mistake outside them); issue 20's by name
     expect: str  # USAGE | FAULT | OK | SIGNAL (SIGNAL: the exit code in `code`)
     run: Callable[[Ctx], Result]  # prepares its files in ctx.dir, runs the CLI(s), returns the result to judge
     says: str = ""  # the error line (or for OK, stderr) must contain this; "{dir}" is the case dir
@@ -308,6 +338,7 @@ def run_case(case: Case, fixtures: Path) -> dict:
                 before = snapshot(folder)
 
         real_cli, real_popen = ctx.cli, ctx.popen
+        ctx.prepare = real_cli  # a CLI call that sets a case up: the snapshot is taken after it
         ctx.cli = lambda *a, **k: (start(), real_cli(*a, **k))[1]
         ctx.popen = lambda *a, **k: (start(), real_popen(*a, **k))[1]
         r = case.run(ctx)
@@ -358,6 +389,7 @@ def build_fixtures(fx: Path) -> None:
     d4rl_file(fx / "pend2.hdf5", seed=7, actions=np.random.default_rng(9).uniform(-2, 2, (N, 1)).astype(np.float32))
     for name, data in (("t", "toy"), ("t2", "toy2"), ("tp", "pend"), ("tq", "pend2")):
         build_table(str(fx / f"{data}.hdf5"), out=fx / f"{name}.parquet", k=5, index="flat")
+    build_table(str(fx / "toy.hdf5"), out=fx / "t_k3.parquet", k=3, index="flat")  # toy's table rebuilt with another k
     (fx / "tiny.toml").write_text(TINY)
     ctx = Ctx(fx, fx)
     for name, steps in (("ref8", 8), ("ref1000", 1000)):  # uninterrupted runs to compare resumed ones with
@@ -446,16 +478,16 @@ def resumes(extra_check: Callable[[Ctx], str | None] | None = None, run="run", w
 
 # ----------------------------------------------------------------------------------------- cases
 
-def cli(tool, *args, fault=None, pre=None):
+def cli(tool, *args, fault=None, pre=None, env=None):
     """A case body: optional file preparation `pre(ctx)` -> extra args, then one CLI call.
-    Args may be callables of ctx (a path prepared in ctx.dir)."""
+    Args may be callables of ctx (a path prepared in ctx.dir); env: extra variables ("{dir}": the case dir)."""
     def body(ctx: Ctx) -> Result:
         extra = pre(ctx) if pre else []
         resolved = []
         for a in args:
             v = a(ctx) if callable(a) else a
             resolved += v if isinstance(v, list) else [v]
-        return ctx.cli(tool, *resolved, *extra, fault=fault)
+        return ctx.cli(tool, *resolved, *extra, fault=fault, env=env)
     return body
 
 
@@ -846,6 +878,170 @@ def mkdir(name):
     return make
 
 
+# issue 20's cases ------------------------------------------------------------------------------------------------
+
+def interrupted(ctx: Ctx, steps: int = 8, config: Path | None = None) -> Path:
+    """The 8-step reference command on copies of the toy table and dataset in the case dir, SIGINT-ed at step 5
+    (a checkpoint at step 4, unfinished): set up before the snapshot, so a refused resume must leave it as it is."""
+    t, d = ctx.table()
+    args = ["--penalties", t, "--dataset", d, "--steps", steps, "--seeds", "0,1", "--env", "none", "--config",
+            config or ctx.fx / "tiny.toml", "--no-progress", "--log-every", 1, "--checkpoint-every", 2 if steps < 10 else 50,
+            "--out", ctx.dir / "run"]
+    r = ctx.prepare("train", *args, fault="signal:5:INT")
+    if r.code != 130:
+        raise RuntimeError(f"the interrupted run exited {r.code}: {r.err[-300:]}")
+    return ctx.dir / "run"
+
+
+def resume_after(change: Callable[[Ctx], None], steps: int = 8, config=None, *extra):
+    def body(ctx):
+        run = interrupted(ctx, steps, config(ctx) if config else None)
+        change(ctx)
+        return ctx.cli("train", "--resume", run, "--no-progress", *extra)
+    return body
+
+
+def replace_with(name: str, fixture: str):
+    return lambda ctx: shutil.copyfile(ctx.fx / fixture, ctx.dir / name)
+
+
+def edit_reward(ctx):
+    import h5py
+
+    with h5py.File(ctx.dir / "toy.hdf5", "r+") as f:
+        f["rewards"][7] += 1.0
+
+
+def concurrent_resumes(ctx):
+    run = interrupted(ctx, steps=1000)
+    ctx.allow.append("run*")
+    procs = [ctx.popen("train", "--resume", run, "--no-progress") for _ in range(2)]
+    results = []
+    for p in procs:
+        out, err = p.communicate(timeout=300)
+        results.append(Result(p.returncode, out, err))
+    ok = [r for r in results if r.code == 0]
+    bad = [r for r in results if r.code != 0]
+    if len(ok) != 1 or len(bad) != 1:
+        return Result(99, "", f"(sweep: exit codes {[r.code for r in results]})\n" + "".join(r.err for r in results))
+    return bad[0]
+
+
+def concurrent_builds(ctx):
+    data = ctx.copy("toy.hdf5")
+    ctx.allow += ["o.parquet", "o.faiss"]
+    procs = [ctx.popen("build", "--dataset", data, "--k", k, "--out", ctx.dir / "o.parquet", "--quiet") for k in (3, 5)]
+    results = []
+    for p in procs:
+        out, err = p.communicate(timeout=300)
+        results.append(Result(p.returncode, out, err))
+    if [r.code for r in results] != [0, 0]:
+        return Result(99, "", f"(sweep: exit codes {[r.code for r in results]})\n" + "".join(r.err for r in results))
+    return Result(0, "", "")
+
+
+def table_and_index_agree(ctx):
+    """The table read back, its index the one its footer's sha256 names (not the other writer's)."""
+    from geo_common.digest import file_sha256
+    from geo_data.table import read_meta
+
+    params = read_meta(ctx.dir / "o.parquet")["params"]
+    return None if params["index_sha256"] == file_sha256(ctx.dir / "o.faiss") else "the index is the other build's"
+
+
+def nan_checkpoint(which=("latest.pt",)):
+    def damage(ctx):
+        import torch
+
+        for name in which:
+            path = ctx.dir / "run" / "checkpoints" / name
+            state = torch.load(path, weights_only=True)
+            first = _first_float_tensor(state["algo"])
+            first.view(-1)[0] = float("nan")
+            torch.save(state, path)
+    return damage
+
+
+def _first_float_tensor(state):
+    import torch
+
+    if isinstance(state, torch.Tensor) and state.is_floating_point():
+        return state
+    values = state.values() if isinstance(state, dict) else state if isinstance(state, (list, tuple)) else ()
+    for value in values:
+        if (found := _first_float_tensor(value)) is not None:
+            return found
+    return None
+
+
+def no_nonfinite_checkpoint(ctx):
+    import torch
+
+    from trainer.run import non_finite
+
+    for path in (ctx.dir / "run" / "checkpoints").glob("*.pt"):
+        if (bad := non_finite(torch.load(path, weights_only=True)["algo"])):
+            return f"{path.name} holds non-finite weights ({bad})"
+    return None
+
+
+def starts_with(name: str, magic: bytes):
+    return lambda ctx, r: None if (ctx.dir / name).read_bytes().startswith(magic) else f"{name} is not {magic!r}"
+
+
+def index_kept(ctx, r):
+    return None if (ctx.dir / "a.faiss").read_bytes() == (ctx.fx / "t.faiss").read_bytes() else "a.faiss was replaced"
+
+
+def hostile_generation(ctx, progress: bytes | None = None):
+    """A generation's checkpoint folder in the case's own store: a state.pkl whose unpickling makes PWNED."""
+    import pickle
+
+    ckpt = ctx.dir / "store" / ".hopper-medium-replay-gen.ckpt"
+    ckpt.mkdir(parents=True)
+    (ckpt / "state.pkl").write_bytes(pickle.dumps(_Code(str(ctx.dir / "PWNED"))))
+    if progress is not None:
+        (ckpt / "progress.json").write_bytes(progress)
+    return []
+
+
+def in_store(name: str, data: bytes | None = None, manifest: bytes | None = None):
+    def make(ctx):
+        store = ctx.dir / "store"
+        store.mkdir(exist_ok=True)
+        if data is None:
+            shutil.copyfile(ctx.fx / "toy.hdf5", store / name)
+        else:
+            (store / name).write_bytes(data)
+        if manifest is not None:
+            (store / "manifest.json").write_bytes(manifest)
+        return store / name
+    return make
+
+
+def run_with(name: str, body: bytes):
+    """A copy of the 8-step reference run with one of its files replaced."""
+    def make(ctx):
+        run = ctx.copy("ref8", "runs/a")
+        (run / name).write_bytes(body)
+        return ctx.dir / "runs"
+    return make
+
+
+def flags_hdf5(key: str, value: float, name="bad.hdf5"):
+    def make(ctx):
+        import numpy as np
+
+        sys.path.insert(0, str(TESTS))
+        from test_geo_build_cli import d4rl_file
+
+        flags = np.zeros(N, np.float32)
+        flags[7] = value
+        return d4rl_file(ctx.dir / name, **{key: flags})
+    return make
+
+
+
 def cases() -> list[Case]:
     np = np_()
     tiny = lambda c: c.fx / "tiny.toml"
@@ -1115,6 +1311,137 @@ def cases() -> list[Case]:
     add("plot an unknown metric", "plot", 0, USAGE, cli("plot", C("ref8", "run"), "--metric", "nosuch", "--out", D("f.png")), "nosuch")
     add("generate an unknown task", "data", 0, USAGE, cli("data", "generate", "pong-expert", "--no-progress"), "pong-expert")
     add("info a missing file", "data", 0, USAGE, cli("data", "info", D("nope.hdf5")), "nope.hdf5")
+
+    # issue 20: concurrency --------------------------------------------------------------------------------------------
+    add("two --resume of one run at once", "train", "20:concurrency", USAGE, concurrent_resumes, "in use by pid",
+        recover=lambda c, r: no_double_rows(c) or same_as("ref1000")(c))
+    add("two geo-build at once onto one --out", "build", "20:concurrency", OK, concurrent_builds,
+        recover=lambda c, r: table_and_index_agree(c))
+    add("--resume while a new run starts on the same --out", "train", "20:concurrency", USAGE,
+        lambda c: (interrupted(c), c.cli("train", *c.train_args(), "--out", c.dir / "run"))[1], "already holds a run")
+    # issue 20: resume over changed inputs ------------------------------------------------------------------------------
+    add("resume: the dataset file replaced by another dataset", "train", "20:resume", USAGE,
+        resume_after(replace_with("toy.hdf5", "toy2.hdf5")), "fingerprint")
+    add("resume: one reward of the dataset edited in place", "train", "20:resume", USAGE, resume_after(edit_reward), "fingerprint")
+    add("resume: the table rebuilt with another --k", "train", "20:resume", USAGE,
+        resume_after(lambda c: (replace_with("t.parquet", "t_k3.parquet")(c), replace_with("t.faiss", "t_k3.faiss")(c))), "t.parquet")
+    add("resume: the table deleted", "train", "20:resume", USAGE, resume_after(lambda c: (c.dir / "t.parquet").unlink()), "t.parquet")
+    add("resume: the task file edited (the run keeps its own values)", "train", "20:resume", OK,
+        resume_after(lambda c: (c.dir / "tiny.toml").write_text(TINY.replace("batch_size = 32", "batch_size = 8")),
+                     config=lambda c: c.copy("tiny.toml")),
+        recover=lambda c, r: same_as("ref8")(c), allow=("run*", "tiny.toml"))
+    add("resume: the dataset moved, a symlink at its path", "train", "20:resume", OK,
+        resume_after(lambda c: ((c.dir / "toy.hdf5").rename(c.dir / "moved.hdf5"), (c.dir / "toy.hdf5").symlink_to(c.dir / "moved.hdf5"))),
+        recover=lambda c, r: same_as("ref8")(c), allow=("run*", "toy.hdf5", "moved.hdf5"))
+    add("resume with another --threads", "train", "20:resume", OK, resume_after(lambda c: None, 8, None, "--threads", "2"),
+        recover=lambda c, r: same_as("ref8")(c), allow=("run*",))
+    # issue 20: non-finite ----------------------------------------------------------------------------------------------
+    add("rewards of 1e30 (finite, float32)", "train", "20:non-finite", FAULT,
+        cli("train", "--dataset", hdf5(rewards=np_().full(N, 1e30, np_().float32)), "--algo", "iql", "--steps", 6, "--env", "none",
+            "--config", tiny, "--no-progress", "--checkpoint-every", 2, "--out", D("run")), "non-finite",
+        recover=lambda c, r: no_nonfinite_checkpoint(c), allow=("run*",))
+    add("export: latest.pt holds a NaN weight", "export", "20:non-finite", USAGE,
+        cli("export", lambda c: (c.copy("short", "run"), nan_checkpoint(("latest.pt", "step_4.pt", "step_2.pt"))(c), c.dir / "run")[2],
+            "--out", D("p.pt")), "non-finite")
+    add("resume from a checkpoint holding a NaN weight", "train", "20:non-finite", USAGE,
+        resume_after(nan_checkpoint(("latest.pt", "step_4.pt", "step_2.pt"))), "non-finite")
+    # issue 20: outputs the tool does not own ----------------------------------------------------------------------------
+    add("train --out a folder of the user's files", "train", "20:outputs", USAGE,
+        train("--out", lambda c: (write("mine/metrics.csv", "my,data\n")(c), write("mine/summary.json", "{}")(c), c.dir / "mine")[2]),
+        "not a geo-train run directory")
+    add("train --out a folder holding only the user's config.json", "train", "20:outputs", USAGE,
+        train("--out", lambda c: write("mine/config.json", '{"mine": 1}')(c).parent), "not a geo-train run directory")
+    add("build a.parquet, then a.pq of another dataset: a.faiss kept", "build", "20:outputs", OK,
+        cli("build", "--dataset", C("toy2.hdf5"), "--k", 5, "--quiet", "--out", D("a.pq"),
+            pre=lambda c: (c.copy("t.parquet", "a.parquet"), c.copy("t.faiss", "a.faiss"), [])[2]),
+        recover=index_kept, allow=("a.pq", "a.pq.faiss"))
+    add("build --out a (no suffix) beside a.parquet", "build", "20:outputs", USAGE,
+        cli("build", "--dataset", C("toy2.hdf5"), "--k", 5, "--quiet", "--out", D("a"),
+            pre=lambda c: (c.copy("t.parquet", "a.parquet"), c.copy("t.faiss", "a.faiss"), [])[2]), "index of another table")
+    add("build --out the user's notes.parquet", "build", "20:outputs", USAGE,
+        build("--out", lambda c: write("notes.parquet", "my notes\n")(c)), "not a Parquet table")
+    add("plot --out fig.pdf writes a PDF", "plot", "20:outputs", OK,
+        cli("plot", C("ref8", "run"), "--metric", "actor_loss", "--phase", "train", "--out", D("fig.pdf")),
+        recover=starts_with("fig.pdf", b"%PDF"), allow=("fig.pdf",))
+    add("plot --out fig.jpg (no such writer)", "plot", "20:outputs", USAGE,
+        cli("plot", C("ref8", "run"), "--metric", "actor_loss", "--phase", "train", "--out", D("fig.jpg")), ".jpg")
+    add("plot --out over the user's own file named .png", "plot", "20:outputs", USAGE,
+        cli("plot", C("ref8", "run"), "--metric", "actor_loss", "--phase", "train", "--out", lambda c: write("mine.png", "notes")(c)),
+        "not a PNG figure")
+    add("export --out over the user's own file", "export", "20:outputs", USAGE,
+        cli("export", C("short", "run"), "--out", lambda c: write("mine.pt", "notes")(c)), "not a TorchScript file")
+    add("generate --out over the user's own file", "data", "20:outputs", USAGE,
+        cli("data", "generate", "hopper", "--no-progress", "--no-resume", "--out", lambda c: write("mine.hdf5", "notes")(c)),
+        "not an HDF5 dataset")
+    # issue 20: faults inside saves ---------------------------------------------------------------------------------------
+    add("disk full writing summary.json at the end: resume finishes", "train", "20:save-faults", FAULT,
+        lambda c: c.cli("train", *reference_args(c.fx, 8), "--out", c.dir / "run", fault="full_json:summary.json"), "no space",
+        recover=lambda c, r: resumes(same_as("ref8"))(c), allow=("run*",))
+    add("disk full writing a new run's config.json", "train", "20:save-faults", USAGE,
+        train("--out", D("run"), fault="full_json:config.json"), "no space")
+    add("disk full writing the export", "export", "20:save-faults", USAGE,
+        cli("export", C("short", "run"), "--out", D("p.pt"), fault="full_export"), "no space")
+    # issue 20: typos ----------------------------------------------------------------------------------------------------
+    add("task file: batch_sise in [common]", "train", "20:typos", USAGE,
+        cli("train", lambda c: [a if a != c.fx / "tiny.toml" else write("typo.toml", TINY + "batch_sise = 64\n")(c) for a in c.train_args()],
+            "--out", D("never")), "batch_sise")
+    add("task file: a section [iqll]", "train", "20:typos", USAGE,
+        cli("train", lambda c: [a if a != c.fx / "tiny.toml" else write("typo.toml", TINY + "[iqll]\nbeta = 3\n")(c) for a in c.train_args()],
+            "--algo", "iql", "--out", D("never")), "iqll")
+    add("--set common.batch_sise=64", "train", "20:typos", USAGE, train("--set", "common.batch_sise=64", "--out", D("never")), "batch_sise")
+    add("GEO_CONFIGS_DIR an empty folder", "train", "20:typos", USAGE,
+        cli("train", "--dataset", TOY, "--algo", "bc", "--steps", 2, "--env", "none", "--no-progress", "--out", D("never"),
+            pre=lambda c: (mkdir("empty")(c), [])[1], env={"GEO_CONFIGS_DIR": "{dir}/empty"}), "empty")
+    add("GEO_CONFIGS_DIR a missing folder", "train", "20:typos", USAGE,
+        cli("train", "--dataset", TOY, "--algo", "bc", "--steps", 2, "--env", "none", "--no-progress", "--out", D("never"),
+            env={"GEO_CONFIGS_DIR": "{dir}/nope"}), "no such folder")
+    add("--config a file that is not TOML", "train", "20:typos", USAGE,
+        cli("train", lambda c: [a if a != c.fx / "tiny.toml" else write("bad.toml", "[common\nbatch_size = 3\n")(c) for a in c.train_args()],
+            "--out", D("never")), "bad.toml")
+    add("python -m reproduce --profile quik", "reproduce", "20:typos", USAGE, cli("reproduce", "--profile", "quik"), "--profile")
+    add("python -m reproduce --help still works", "reproduce", "20:typos", OK, cli("reproduce", "--help"), "Usage:")
+    add("python -m reproduce.report --run (a prefix)", "report", "20:typos", USAGE, cli("report", "--run", "x"), "--run")
+    # issue 20: shared stores ----------------------------------------------------------------------------------------------
+    add("list: a store generation's state.pkl holds code", "data", "20:shared-store", OK,
+        cli("data", "list", pre=lambda c: hostile_generation(c), env={"GEO_DATASETS_DIR": "{dir}/store"}),
+        recover=lambda c, r: not_executed(c))
+    add("list: a store generation's progress.json garbled", "data", "20:shared-store", OK,
+        cli("data", "list", pre=lambda c: hostile_generation(c, b'{"steps": 4'), env={"GEO_DATASETS_DIR": "{dir}/store"}),
+        "checkpoint present", recover=lambda c, r: not_executed(c))
+    add("info: a store generation's state.pkl holds code", "data", "20:shared-store", USAGE,
+        cli("data", "info", "hopper-medium-replay-gen", pre=lambda c: hostile_generation(c), env={"GEO_DATASETS_DIR": "{dir}/store"}),
+        "hopper-medium-replay-gen", recover=lambda c, r: not_executed(c))
+    add("a junk file under a D4RL name in the store", "build", "20:shared-store", USAGE,
+        cli("build", "--dataset", "hopper-medium-v2", "--out", D("o.parquet"),
+            pre=lambda c: (in_store("hopper_medium-v2.hdf5", b"junk" * 10)(c), [])[1], env={"GEO_DATASETS_DIR": "{dir}/store"}),
+        "not an HDF5 file")
+    add("a garbled manifest.json in the store", "build", "20:shared-store", USAGE,
+        cli("build", "--dataset", lambda c: in_store("x.hdf5", manifest=b'{"files": ')(c), "--out", D("o.parquet"),
+            env={"GEO_DATASETS_DIR": "{dir}/store"}), "manifest")
+    add("a store file whose manifest sha256 differs", "build", "20:shared-store", USAGE,
+        cli("build", "--dataset", lambda c: in_store("x.hdf5", manifest=json.dumps({"files": {"x.hdf5": {
+            "sha256": "0" * 64, "bytes": (c.fx / "toy.hdf5").stat().st_size}}}).encode())(c), "--out", D("o.parquet"),
+            env={"GEO_DATASETS_DIR": "{dir}/store"}), "sha256")
+    add("GEO_DATASETS_DIR a missing folder: list still works", "data", "20:shared-store", OK,
+        cli("data", "list", env={"GEO_DATASETS_DIR": "{dir}/nope"}))
+    # issue 20: hostile files ------------------------------------------------------------------------------------------------
+    for key, value in (("terminals", 0.5), ("terminals", float("nan")), ("timeouts", float("nan")), ("terminals", 2.0)):
+        add(f"float {key} holding {value}", "build", "20:hostile-files", USAGE,
+            cli("build", "--dataset", flags_hdf5(key, value), "--out", D("o.parquet")), f"{key} must be 0 or 1")
+    add("report: a truncated summary.json", "report", "20:hostile-files", USAGE,
+        cli("report", "--runs", run_with("summary.json", b'{"finished": tr'), "--tables", D("none"), "--out", D("report")), "summary.json")
+    add("report: a reproduce.json that is a list", "report", "20:hostile-files", USAGE,
+        cli("report", "--runs", run_with("reproduce.json", b"[1, 2]"), "--tables", D("none"), "--out", D("report")), "reproduce.json")
+    add("plot: a config.json that is a list", "plot", "20:hostile-files", USAGE,
+        cli("plot", lambda c: run_with("config.json", b"[1, 2]")(c) / "a", "--metric", "actor_loss", "--phase", "train",
+            "--out", D("f.png")), "config.json")
+    add("plot: a metrics.csv row of junk", "plot", "20:hostile-files", USAGE,
+        cli("plot", lambda c: (c.copy("ref8", "run"), (c.dir / "run" / "metrics.csv").open("a").write("x,y\n"), c.dir / "run")[2],
+            "--metric", "actor_loss", "--phase", "train", "--out", D("f.png")), "metrics.csv")
+    add("reproduce: a garbled speed.json", "reproduce", "20:hostile-files", USAGE,
+        cli("reproduce", "--profile", "quick", "--dry-run", "--tasks", "hopper", "--artifacts", D("art"),
+            pre=lambda c: (write("art/reproduce/speed.json", '{"machine": ')(c), [])[1]), "speed.json")
+    add("resume: config.json a JSON list", "train", "20:hostile-files", USAGE, config_json(b"[1, 2]"), "config.json")
     return L
 
 
@@ -1134,6 +1461,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", default="artifacts/bad-inputs", help="where results.csv and results.md go")
     parser.add_argument("--only", help="glob over 'tool/case name' (e.g. 'train/*checkpoint*')")
+    parser.add_argument("--cause", help="glob over the cases' root cause (e.g. '20:*': issue 20's)")
     parser.add_argument("--quick", action="store_true", help="one case per root cause")
     parser.add_argument("--keep", action="store_true", help="keep the fixtures folder")
     parser.add_argument("--jobs", type=int, default=1, help="cases at once, each in its own process (default 1: CPU is scarce)")
@@ -1146,6 +1474,8 @@ def main() -> int:
         selected = [c for c in selected if c.name in QUICK.values()]
     if opts.only:
         selected = [c for c in selected if fnmatch.fnmatch(f"{c.tool}/{c.name}", opts.only)]
+    if opts.cause:
+        selected = [c for c in selected if fnmatch.fnmatch(str(c.cause), opts.cause)]
     work = Path(tempfile.mkdtemp(prefix="geo-bad-inputs-"))
     fixtures = work / "fixtures"
     t0 = time.time()
@@ -1177,14 +1507,14 @@ def main() -> int:
     for r in results:
         n, k = by_cause.get(r["cause"], (0, 0))
         by_cause[r["cause"]] = (n + 1, k + r["clean"])
-    lines = ["# Bad-input sweep (issue 13)", "", summary, "", "| root cause | cases | clean |", "| --- | --- | --- |"]
-    lines += [f"| {c or 'other user mistakes'} | {n} | {k} |" for c, (n, k) in sorted(by_cause.items())]
+    lines = ["# Bad-input sweep (issues 13 and 20)", "", summary, "", "| root cause | cases | clean |", "| --- | --- | --- |"]
+    lines += [f"| {c or 'other user mistakes'} | {n} | {k} |" for c, (n, k) in sorted(by_cause.items(), key=lambda x: str(x[0]))]
     lines += ["", "| case | tool | cause | expected | got | clean? | problems | stderr's last line |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     esc = lambda s: str(s).replace("|", "\\|").replace("\n", " ")
     lines += [f"| {esc(r['case'])} | {r['tool']} | {r['cause']} | {r['expected']} | {r['got']} | {'yes' if r['clean'] else '**no**'} | "
               f"{esc(r['problems'])} | {esc(r['detail'])} |" for r in results]
     (out / "results.md").write_text("\n".join(lines) + "\n")
-    print("\nper root cause: " + ", ".join(f"{c}: {k}/{n}" for c, (n, k) in sorted(by_cause.items())))
+    print("\nper root cause: " + ", ".join(f"{c}: {k}/{n}" for c, (n, k) in sorted(by_cause.items(), key=lambda x: str(x[0]))))
     print(f"{summary}  ({time.time() - t0:.0f} s; {out / 'results.md'})")
     return 0 if clean == len(results) else 1
 

@@ -1,6 +1,6 @@
 """Choose Geo-IQL's λ_base and IQL's β for icu-sepsis-v2 on the validation patients; report the choices on the test patients.
 
-    python bench/sweep_sepsis_lambda.py --lambdas 0.003,0.01,0.03,0.1,0.3 --betas 1,2,3,5,10 \\
+    python -m reproduce.sweep_sepsis_lambda --lambdas 0.003,0.01,0.03,0.1,0.3 --betas 1,2,3,5,10 \\
         --steps 3000 --seeds 0,1,2 --jobs 2 [--out artifacts/sweeps/sepsis-select] [--report-seeds 3,4,5]
 
 Budget: Geo-IQL gets one candidate per λ_base (at the configured β, configs/icu-sepsis.toml [iql]),
@@ -146,10 +146,11 @@ def _evaluate(run_dir: Path, split: int) -> dict:
     from trainer.policy import load_policy
     from trainer.run import RunDir
 
-    config = RunDir(run_dir).read_config()
+    run = RunDir(run_dir)
+    config = run.read_config()
     seeds = [int(s) for s in config["train"]["seeds"]]
     policy = load_policy(run_dir, seeds[0])  # its .algo is the whole seed ensemble
-    transitions = load_dataset(config["dataset"]["where"])
+    transitions = load_dataset(run.dataset_where(config))
     if transitions.fingerprint != config["dataset"]["fingerprint"]:
         raise UserError(f"{run_dir} trained on another {transitions.where} (fingerprint {config['dataset']['fingerprint']})")
     evaluator = SepsisEvaluator(transitions, policy.obs_mean, policy.obs_std, seeds, "cpu", split=split,
