@@ -1383,6 +1383,9 @@ def cases() -> list[Case]:
         cli("export", C("short", "run"), "--out", D("p.pt"), fault="full_export"), "no space")
     # issue 20: typos ----------------------------------------------------------------------------------------------------
     add("task file: batch_sise in [common]", "train", "20:typos", USAGE,
+        cli("train", lambda c: [a if a != c.fx / "tiny.toml" else write("typo.toml", TINY.replace("[common]\n", "[common]\nbatch_sise = 64\n"))(c)
+                                for a in c.train_args()], "--out", D("never")), "batch_sise")
+    add("task file: batch_sise in another algorithm's section", "train", "20:typos", USAGE,
         cli("train", lambda c: [a if a != c.fx / "tiny.toml" else write("typo.toml", TINY + "batch_sise = 64\n")(c) for a in c.train_args()],
             "--out", D("never")), "batch_sise")
     add("task file: a section [iqll]", "train", "20:typos", USAGE,

@@ -117,6 +117,7 @@ def test_a_bad_set_is_one_error_line(data, tmp_path):
 @pytest.mark.parametrize("text, expect", [
     ("[common]\nbatch_sise = 64\n", "[common] 'batch_sise' is neither a trainer setting nor any algorithm's hyperparameter"),
     ("[iql]\nbetta = 5.0\n", "[iql] 'betta' is neither a trainer setting nor a iql hyperparameter"),
+    ("[cql]\nbatch_sise = 64\n", "[cql] 'batch_sise' is neither a trainer setting nor any algorithm's hyperparameter"),  # not this run's
     ("[commn]\nbatch_size = 64\n", "no section [commn] (known: common, iql, geo-iql, bc, cql)"),
 ])  # fmt: skip
 def test_a_typo_in_a_config_file_is_one_error_line_naming_file_section_and_key(data, tmp_path, text, expect):

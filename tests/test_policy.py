@@ -17,6 +17,7 @@ from geo_common.errors import UserError
 from geo_data.registry import load_dataset
 from test_geo_train import collected_hopper
 from trainer.cli import export_main
+from trainer.cli import main as geo_train
 from trainer.policy import load_policy
 from trainer.replay import DeviceReplay
 from trainer.loop import TrainConfig, train
@@ -139,6 +140,12 @@ def test_a_checkpoint_holding_a_nan_weight_is_neither_loaded_nor_exported(hopper
     lines = [line for line in result.output.splitlines() if line.strip()]
     assert result.exit_code == 2 and len(lines) == 1 and lines[0].startswith("error: ") and "non-finite" in lines[0], result.output
     assert not out.exists()
+    # nor resumed (issue 20, found by the sweep): it would train on NaN and rewrite metrics.csv and summary.json
+    before = {p: p.read_bytes() for p in edited.rglob("*") if p.is_file()}
+    result = CliRunner().invoke(geo_train, ["--resume", str(edited), "--no-progress"])
+    lines = [line for line in result.output.splitlines() if line.strip()]
+    assert result.exit_code == 2 and len(lines) == 1 and lines[0].startswith("error: ") and "non-finite" in lines[0], result.output
+    assert {p: p.read_bytes() for p in edited.rglob("*") if p.is_file()} == before
 
 
 # -- issue 21.3: SB3's predict and spaces; 21.4: the export holds the seed's actor only, TorchScript and ONNX ----------

@@ -7,8 +7,8 @@ installed copy's under site-packages), which the run's config.json records as `c
 Within a file: `[common]`, then the algorithm's own sections (geo-iql reads `[iql]` then `[geo-iql]`).
 A key is either a trainer setting (trainer.settings.Settings) or a field of the algorithm's Config.
 `[common]` may hold keys meant for other algorithms (skipped), but not a key no algorithm knows, and
-an algorithm's own section not one it does not know; a section no algorithm reads is an error too (a
-typo must not pass silently). A configs folder with neither `<task>.toml` nor `default.toml` is an
+an algorithm's own section not one it does not know, and another algorithm's section no key of no algorithm;
+a section no algorithm reads is an error too (a typo must not pass silently). A configs folder with neither `<task>.toml` nor `default.toml` is an
 error, not the built-in defaults.
 
 `--set SECTION.KEY=VALUE` (`overrides`) is layered last, over the files: VALUE is a TOML value
@@ -132,6 +132,10 @@ def resolve(algo: str, algo_config: type, dataset: str, extra: str | Path | None
                 elif section != "common":
                     raise _unknown_key(path, section, key, f"a {algo}", mine)
                 elif key not in (anyones := {*SETTINGS, *all_hyperparameters()}):
+                    raise _unknown_key(path, section, key, "any algorithm's", anyones)
+        for section in set(data) - {"common", *CONFIG_SECTIONS[algo]}:  # other algorithms': a typo there fails too
+            for key in data[section]:
+                if key not in (anyones := {*settings, *all_hyperparameters()}):
                     raise _unknown_key(path, section, key, "any algorithm's", anyones)
     overridden: dict[str, str] = {}
     for text in overrides:

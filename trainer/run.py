@@ -427,6 +427,9 @@ class RunDir:
                 continue
             if state["format"] != CHECKPOINT_FORMAT:
                 raise UserError(f"{path}: checkpoint format {state['format']!r} is not {CHECKPOINT_FORMAT}")
+            if bad := non_finite(state["algo"]):  # geo-train never writes one: resumed, it would train on NaN; loaded, act NaN
+                raise UserError(f"{self.checkpoints}: the step {state['step']} checkpoint holds non-finite values ({bad}); "
+                                "this run has no usable state to resume or act from")
             if path != latest:
                 print(f"warning: {latest} {problem}; resuming from {path} (step {state['step']}), "
                       "the newest intact checkpoint", file=sys.stderr)

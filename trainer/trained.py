@@ -11,7 +11,7 @@ import torch
 from geo_common.errors import UserError
 from trainer.algos import Dims, algorithm_class, build_algorithm
 from trainer.config import from_dict
-from trainer.run import RunDir, non_finite
+from trainer.run import RunDir
 from trainer.settings import check_hyperparameters
 
 
@@ -40,10 +40,7 @@ def load_trained(run: RunDir, device: torch.device) -> Trained:
     check_hyperparameters(hyperparameters, {}, str(run.config_path))
     precision = run.precision(config)
     algo = build_algorithm(train["algo"], hyperparameters, dims, seeds, device, precision, int(train["steps"]))
-    state = run.load_latest(device)
-    if bad := non_finite(state["algo"]):  # its actions would be NaN
-        raise UserError(f"{run.checkpoints}: the step {state['step']} checkpoint holds non-finite values ({bad}); "
-                        "this run has no usable policy")
+    state = run.load_latest(device)  # a non-finite one refused: its actions would be NaN
     algo.load_state_dict(state["algo"])
     mean, std = _state_normalisation(run, config)
     return Trained(algo, seeds, dims.action_kind, precision, int(state["step"]), mean, std)
