@@ -33,7 +33,7 @@ from typing import Any
 import faiss
 import numpy as np
 
-from geo_common.atomic import atomic_path, check_writable
+from geo_common.atomic import atomic_path, check_writable, refuse_foreign
 from geo_common.digest import file_sha256
 from geo_common.errors import UserError
 from geo_common.versions import versions
@@ -220,17 +220,10 @@ def check_outputs(table_path: Path, inputs: set[Path]) -> None:
     for what, path in (("table", table), ("FAISS index", index)):
         if path in inputs:
             raise UserError(f"{table_path}: the {what} would overwrite the input dataset {path}; choose another --out")
-    if table.is_file() and not _starts_with(table, PARQUET_MAGIC):
-        raise UserError(f"{table_path}: exists and is not a Parquet table (not a file geo-build wrote); "
-                        "geo-build replaces only its own tables: move it or choose another --out")
+    refuse_foreign(table_path, (PARQUET_MAGIC,), "a Parquet table", "--out")  # geo-build replaces only its own tables
     if index.exists() and (owner := _index_owner(index, table)) is not None:
         raise UserError(f"{table_path}: its FAISS index {index_path_for(table_path)} is the index of another table, "
                         f"{owner}; choose another --out")
-
-
-def _starts_with(path: Path, magic: bytes) -> bool:
-    with path.open("rb") as f:
-        return f.read(len(magic)) == magic
 
 
 def _index_owner(index: Path, table: Path) -> Path | None:

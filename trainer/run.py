@@ -130,6 +130,13 @@ def _portable_source(source: str, run_dir: Path) -> str:
     return portable_path(path, run_dir) + sep + section
 
 
+def _malformed_sections(config: Any) -> list[str]:
+    """The sections of CONFIG_KEYS that a run config lacks or holds as another type (all of them: not a dict)."""
+    if not isinstance(config, dict):
+        return list(CONFIG_KEYS)
+    return [key for key, kind in CONFIG_KEYS.items() if not isinstance(config.get(key), kind)]
+
+
 def run_state(path: Path) -> str:
     """finished | resume (a checkpoint to continue from) | restart (begun, nothing to continue) | new."""
     run = RunDir(path)
@@ -216,10 +223,9 @@ class RunDir:
         """A run directory geo-train made: its config.json is a dict with the sections every run records
         (CONFIG_KEYS), as every version has written them. A user's folder with files of the same names is not."""
         try:
-            config = json.loads(self.config_path.read_text())
+            return not _malformed_sections(json.loads(self.config_path.read_text()))
         except (OSError, ValueError):
             return False
-        return isinstance(config, dict) and all(isinstance(config.get(key), kind) for key, kind in CONFIG_KEYS.items())
 
     def check_new(self) -> None:
         """Before a new run writes anything (its lock included): the folder is new, empty, or a run of geo-train's
@@ -263,9 +269,7 @@ class RunDir:
         except (OSError, ValueError) as exc:  # ValueError: JSONDecodeError, UnicodeDecodeError
             raise UserError(f"{self.config_path}: not a readable run config ({exc}); "
                             "the run cannot be resumed, start a new one") from None
-        bad = list(CONFIG_KEYS) if not isinstance(config, dict) else [
-            key for key, kind in CONFIG_KEYS.items() if not isinstance(config.get(key), kind)]
-        if bad:
+        if bad := _malformed_sections(config):
             raise UserError(f"{self.config_path}: a damaged run config ({', '.join(bad)} missing or malformed); "
                             "the run cannot be resumed, start a new one")
         return config
