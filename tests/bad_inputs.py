@@ -54,6 +54,9 @@ TINY = "[common]\nbatch_size = 32\n[iql]\nhidden = [16, 16]\n[bc]\nhidden = [16,
 TIME_METRICS = {"steps_per_s"}
 DATA = {"t": "toy.hdf5", "t2": "toy2.hdf5", "tp": "pend.hdf5"}  # each fixture table's dataset
 TIME_KEYS = {"train_time_s", "wall_time_s"}
+# A CLI call that takes longer has hung (a lock never released, a server never answering); generous, since on a
+# shared 2-core machine the 1000-step reference run alone can take minutes. $GEO_SWEEP_TIMEOUT_S overrides it.
+TIMEOUT_S = float(os.environ.get("GEO_SWEEP_TIMEOUT_S", 600))
 
 ENTRY = {
     "build": ("penalty_builder.cli", "main"),
@@ -254,7 +257,7 @@ class Ctx:
     def argv(self, tool: str, args) -> list[str]:
         return [sys.executable, str(Path(__file__).resolve()), "--child", tool, "--", *map(str, args)]
 
-    def cli(self, tool: str, *args, fault: str | None = None, timeout: float = 180, env: dict | None = None) -> Result:
+    def cli(self, tool: str, *args, fault: str | None = None, timeout: float = TIMEOUT_S, env: dict | None = None) -> Result:
         try:
             p = subprocess.run(self.argv(tool, args), capture_output=True, text=True, cwd=self.dir,
                                env=self.env(fault, env), timeout=timeout)
@@ -688,7 +691,7 @@ def external_signal(sig: int):
             out, err = p.communicate()
             return Result(p.returncode, out, "(sweep: finished before the signal)\n" + err)
         p.send_signal(sig)
-        out, err = p.communicate(timeout=120)
+        out, err = p.communicate(timeout=TIMEOUT_S)
         return Result(p.returncode, out, err)
     return body
 
@@ -696,7 +699,7 @@ def external_signal(sig: int):
 def concurrent_same_out(ctx):
     args = ctx.train_args(steps=200) + ["--out", ctx.dir / "run"]
     procs = [ctx.popen("train", *args) for _ in range(2)]
-    results = [Result(p.returncode, *p.communicate(timeout=300)) for p in procs]
+    results = [Result(p.returncode, *p.communicate(timeout=TIMEOUT_S)) for p in procs]
     for p, r in zip(procs, results):
         r.code = p.returncode
     ok = [r for r in results if r.code == 0]
@@ -710,7 +713,7 @@ def concurrent_default_dirs(ctx):
     t, d = ctx.table()
     args = ["--penalties", t, "--dataset", d, "--steps", 30, "--env", "none", "--config", ctx.fx / "tiny.toml", "--no-progress"]
     procs = [ctx.popen("train", *args) for _ in range(3)]
-    codes = [(p.wait(timeout=300), p.communicate()) for p in procs]
+    codes = [(p.wait(timeout=TIMEOUT_S), p.communicate()) for p in procs]
     runs = sorted((ctx.dir / "artifacts" / "runs").glob("*/*/*"))
     if [c for c, _ in codes] != [0, 0, 0] or len(runs) != 3:
         return Result(99, "", f"(sweep: exits {[c for c, _ in codes]}, {len(runs)} run dirs)\n" + "".join(e for _, (o, e) in codes))
@@ -737,7 +740,7 @@ def resume_live(ctx):
     time.sleep(0.5)
     r = ctx.cli("train", "--resume", run, "--no-progress")
     p.send_signal(signal.SIGTERM)
-    p.communicate(timeout=120)
+    p.communicate(timeout=TIMEOUT_S)
     return r
 
 
@@ -918,7 +921,7 @@ def concurrent_resumes(ctx):
     procs = [ctx.popen("train", "--resume", run, "--no-progress") for _ in range(2)]
     results = []
     for p in procs:
-        out, err = p.communicate(timeout=300)
+        out, err = p.communicate(timeout=TIMEOUT_S)
         results.append(Result(p.returncode, out, err))
     ok = [r for r in results if r.code == 0]
     bad = [r for r in results if r.code != 0]
@@ -933,7 +936,7 @@ def concurrent_builds(ctx):
     procs = [ctx.popen("build", "--dataset", data, "--k", k, "--out", ctx.dir / "o.parquet", "--quiet") for k in (3, 5)]
     results = []
     for p in procs:
-        out, err = p.communicate(timeout=300)
+        out, err = p.communicate(timeout=TIMEOUT_S)
         results.append(Result(p.returncode, out, err))
     if [r.code for r in results] != [0, 0]:
         return Result(99, "", f"(sweep: exit codes {[r.code for r in results]})\n" + "".join(r.err for r in results))
