@@ -1320,7 +1320,7 @@ def cases() -> list[Case]:
         recover=lambda c, r: no_double_rows(c) or same_as("ref1000")(c))
     add("two geo-build at once onto one --out", "build", "20:concurrency", OK, concurrent_builds,
         recover=lambda c, r: table_and_index_agree(c))
-    add("--resume while a new run starts on the same --out", "train", "20:concurrency", USAGE,
+    add("a new run onto an interrupted run's --out", "train", "20:outputs", USAGE,
         lambda c: (interrupted(c), c.cli("train", *c.train_args(), "--out", c.dir / "run"))[1], "already holds a run")
     # issue 20: resume over changed inputs ------------------------------------------------------------------------------
     add("resume: the dataset file replaced by another dataset", "train", "20:resume", USAGE,
