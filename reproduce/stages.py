@@ -19,7 +19,7 @@ from geo_common.errors import UserError
 from reproduce.estimates import Rates, build_seconds, generation_seconds, generation_steps, machine, train_seconds
 from reproduce.identity import Fingerprints, job_identity
 from reproduce.plan import ALPHA, K, DataJob, Plan, TrainJob
-from trainer.run import RunDir, run_state
+from trainer.run import REPRODUCE_RECORD, RunDir, run_state
 
 
 class Stage:
@@ -168,7 +168,7 @@ class TrainStage(Stage):
                  "load_average_at_start": round(os.getloadavg()[0], 2),
                  "identity": job_identity(job, self.fps.dataset(job.data), self.fps.table(job.table)),
                  "command": job.command(path)}
-        write_text_atomic(path / "reproduce.json", json.dumps(stamp, indent=2, default=str) + "\n")
+        write_text_atomic(path / REPRODUCE_RECORD, json.dumps(stamp, indent=2, default=str) + "\n")
         return job.train_config(out=path, progress=progress)
 
     def complete(self) -> str:

@@ -3,8 +3,11 @@ directory, never into a folder of the user's files; a table's FAISS index is nev
 replaces only its own tables. Each refusal: exit 2, one `error:` line, every file byte-identical."""
 from __future__ import annotations
 
+import pytest
 import torch
 from click.testing import CliRunner
+
+from geo_common.errors import UserError
 
 from geo_data.table import index_path_for, read_meta
 from penalty_builder import cli as build_cli
@@ -109,3 +112,15 @@ def test_export_and_generate_do_not_replace_a_file_of_another_kind(tmp_path):
     assert files(tmp_path) == before
     assert CliRunner().invoke(export_main, [str(run), "--out", str(tmp_path / "p.pt")]).exit_code == 0
     assert CliRunner().invoke(export_main, [str(run), "--out", str(tmp_path / "p.pt")]).exit_code == 0  # its own: replaced
+
+
+def test_a_folder_holding_only_reproduces_record_takes_the_new_run(tmp_path):
+    """python -m reproduce writes reproduce.json into the run's folder before it starts the run (reproduce/stages.py)."""
+    from trainer.run import REPRODUCE_RECORD, RunDir
+
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / REPRODUCE_RECORD).write_text("{}\n")
+    RunDir(tmp_path / "run").check_new()
+    (tmp_path / "run" / "notes.txt").write_text("mine\n")
+    with pytest.raises(UserError, match=r"not a geo-train run directory \(it holds notes.txt\)"):
+        RunDir(tmp_path / "run").check_new()

@@ -40,6 +40,7 @@ CHECKPOINT_FORMAT = 1
 
 
 CONFIG_KEYS = {"train": dict, "hyperparameters": dict, "settings": dict, "config_files": list}  # what a resume reads
+REPRODUCE_RECORD = "reproduce.json"  # python -m reproduce's record of a run, written before the run (reproduce/stages.py)
 CHECKPOINT_KEYS = ("format", "step", "algo", "sample_generators", "device_type", "train_time_s", "wall_time_s")
 
 
@@ -232,17 +233,18 @@ class RunDir:
         (then create() refuses it); a folder of someone else's files is never written into."""
         if not self.path.is_dir() or self.is_run():
             return
-        theirs = sorted(p.name for p in self.path.iterdir() if not self._debris(p))
+        theirs = sorted(p.name for p in self.path.iterdir() if not self._ours(p))
         if theirs:
             shown = ", ".join(theirs[:4]) + (", ..." if len(theirs) > 4 else "")
             raise UserError(f"{self.path} is not empty and not a geo-train run directory (it holds {shown}); "
                             "geo-train writes only into a new folder or its own run directory: pick another --out")
 
-    def _debris(self, path: Path) -> bool:
-        """What a run of ours killed before its config.json leaves: the lock, temp files, an empty checkpoints/."""
+    def _ours(self, path: Path) -> bool:
+        """What a run of ours killed before its config.json leaves (the lock, temp files, an empty checkpoints/), and
+        what `python -m reproduce` writes before it starts the run (reproduce.json)."""
         if path == self.checkpoints:
             return path.is_dir() and not any(path.iterdir())
-        return path.name == RunLock.NAME or (path.name.startswith(".") and path.name.endswith(".tmp"))
+        return path.name in (RunLock.NAME, REPRODUCE_RECORD) or (path.name.startswith(".") and path.name.endswith(".tmp"))
 
     def create(self, config: dict) -> None:
         if self.config_path.exists():

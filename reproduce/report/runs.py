@@ -15,7 +15,7 @@ import numpy as np
 
 from geo_common.jsonfile import read_json
 from reproduce import provenance
-from trainer.run import RunDir
+from trainer.run import REPRODUCE_RECORD, RunDir
 
 MUJOCO_TASKS = ("halfcheetah-medium-replay", "hopper-medium-replay", "walker2d-medium-replay")
 SEPSIS_TASK = "icu-sepsis"
@@ -81,7 +81,7 @@ def task_of(dataset: str) -> str:
 
 
 def load_run(path: Path) -> Run:
-    run, stamp = RunDir(path), Path(path) / "reproduce.json"  # reproduce's own file beside the trainer's
+    run, stamp = RunDir(path), Path(path) / REPRODUCE_RECORD  # reproduce's own file beside the trainer's
     return Run(path, run.read_summary(), run.recorded_config(), read_json(stamp, "reproduce record", missing={}))
 
 
