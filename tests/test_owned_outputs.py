@@ -96,7 +96,7 @@ def test_plot_writes_the_format_its_suffix_names_and_refuses_others(tmp_path):
 def test_export_and_generate_do_not_replace_a_file_of_another_kind(tmp_path):
     from trainer.cli import export_main
     from geo_data.cli import main as geo_data
-    from trainer.train import TrainConfig, train
+    from trainer.loop import TrainConfig, train
 
     data = d4rl_file(tmp_path / "toy.hdf5")
     tiny = tmp_path / "tiny.toml"

@@ -11,7 +11,7 @@ from pathlib import Path
 import torch
 
 from trainer.run import RunDir, _program, portable_path, resolved_path
-from trainer.train import TrainConfig, train
+from trainer.loop import TrainConfig, train
 
 from test_geo_build_cli import d4rl_file
 
