@@ -11,7 +11,7 @@ import click
 from geo_common.errors import UserError, cli_errors, console_script
 from geo_common.threads import threads_option
 from reproduce.estimates import Rates, hms, machine, wall_estimate
-from reproduce.execution import execute, execute_parallel, make_executor, measure_when_ready, set_threads
+from reproduce.execution import execute, execute_parallel, make_executor, measure_when_ready, resources_for, set_threads
 from reproduce.identity import Fingerprints
 from reproduce.plan import ALGOS, MUJOCO, PROFILES, Plan, make_plan
 from reproduce.results import park, publish, report
@@ -22,8 +22,8 @@ from trainer.run import run_state
 def describe_plan(plan: Plan, prep: list[Stage], training: list[TrainStage], rates: Rates, fps: Fingerprints,
                   jobs: int = 1) -> str:
     precision = plan.profile.precision
-    computed = plan.profile.computed_precision()
-    lines = [f"reproduce: profile {plan.profile.name} on {machine()}", f"estimates: {rates.source}",
+    computed = plan.profile.computed_precision(plan.device)
+    lines = [f"reproduce: profile {plan.profile.name} on {machine()}" + (f", training on {plan.device}" if plan.device != "cpu" else ""), f"estimates: {rates.source}",
              f"precision: {computed}" + (f" (--precision {precision} on this CPU)" if computed != precision else ""), "datasets:"]
     lines += [f"  - {d.describe()}" for d in plan.data]
     lines.append("stages:")
@@ -88,6 +88,8 @@ def _split(value: str, allowed: tuple[str, ...]) -> list[str]:
 @click.option("--tasks", help="Comma-separated subset of hopper, walker2d, halfcheetah, sepsis (default: the profile's).")
 @click.option("--algos", help="Comma-separated subset of bc, cql, iql, geo-iql (default: the profile's).")
 @click.option("--precision", type=click.Choice(("auto", "fp32", "bf16")), help="geo-train --precision of every run (default: the profile's); auto is bf16 on a CPU with bf16 units, else fp32. The precision computed is part of each run's hash.")
+@click.option("--device", default="auto", help="Every run's geo-train --device: auto (CUDA when present) | cpu | "
+              "cuda[:i]. A run's hash names the device kind when it is not the CPU, so a GPU run is never a CPU one.")
 @click.option("--jobs", default="1", help="Training runs side by side: a count, or 'auto' for the cores no other process is using now. Each run trains with one torch thread and gives the same results as alone.")
 @click.option("--executor", "executor_kind", type=click.Choice(("local", "ray")), default="local",
               help="Where parallel runs go: local processes, or Ray (pip install '.[ray]').")
@@ -97,7 +99,8 @@ def _split(value: str, allowed: tuple[str, ...]) -> list[str]:
               "other process is using now (default: torch's own). Oversubscribed cores train tens of times slower.")
 @cli_errors
 def cli(profile: str, dry_run: bool, report_only: bool, publish_to: Path | None, park_runs: bool, measure: bool | None, tasks: str | None,
-        algos: str | None, precision: str | None, jobs: str, executor_kind: str, artifacts: Path, threads: int | None) -> None:
+        algos: str | None, precision: str | None, device: str, jobs: str, executor_kind: str, artifacts: Path,
+        threads: int | None) -> None:
     set_threads(threads)
     chosen_profile = PROFILES[profile]
     if precision:
@@ -105,7 +108,7 @@ def cli(profile: str, dry_run: bool, report_only: bool, publish_to: Path | None,
     families = tuple(_split(tasks, (*MUJOCO, "sepsis"))) if tasks else chosen_profile.families
     chosen = tuple(_split(algos, ALGOS)) if algos else chosen_profile.algos
     n_jobs = parse_jobs(jobs)
-    plan = make_plan(chosen_profile, artifacts, families, chosen)
+    plan = make_plan(chosen_profile, artifacts, families, chosen, device=device)
     rates, fps = Rates.load(plan.speeds), Fingerprints()
     measure = (profile == "paper" and not dry_run) if measure is None else measure
     prep, training = stages(plan, fps, rates)
@@ -131,8 +134,10 @@ def cli(profile: str, dry_run: bool, report_only: bool, publish_to: Path | None,
         measure_when_ready(plan, fps, rates)
         print(f"estimated training time: {hms(sum(s.estimate() for s in training))} ({rates.source})", flush=True)
     if n_jobs > 1:
-        with make_executor(executor_kind, n_jobs) as pool:
-            timings.update(execute_parallel(plan, training, rates, len(prep) + 1, total, started, pool))
+        resources = resources_for(plan, n_jobs)
+        with make_executor(executor_kind, n_jobs, resources) as pool:
+            timings.update(execute_parallel(plan, training, rates, len(prep) + 1, total, started, pool,
+                                            threads=None if plan.device == "cpu" else resources.cpus))
     else:
         timings.update(execute(plan, training, rates, len(prep) + 1, total, started, threads))
     timings["total"] = hms(time.perf_counter() - started)

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 import shutil
 import time
 from typing import Callable
@@ -39,17 +40,49 @@ def execute(plan: Plan, all_stages: list[Stage], rates: Rates, first: int, total
     return timings
 
 
-class RayExecutor:
-    """The `concurrent.futures` face of Ray (`pip install '.[ray]'`): one CPU per run, on a local or joined cluster."""
+@dataclasses.dataclass(frozen=True)
+class RunResources:
+    """What one parallel training run asks for: CPU threads (its torch threads and Ray's num_cpus) and a share of
+    a GPU (Ray's num_gpus; 0 on a CPU)."""
 
-    def __init__(self, jobs: int):
+    cpus: int
+    gpus: float
+
+
+def run_resources(device_kind: str, jobs: int, cores: int, gpus: int) -> RunResources:
+    """A CPU run: one thread (the runs are how a CPU's cores are used). A CUDA run: the GPU computes and its host
+    thread only feeds it and steps the evaluation envs, so one or two threads (not every core, N times over), and
+    an even share of the GPUs: ceil(jobs / gpus) runs per GPU, so that every run fits on one at once."""
+    if device_kind == "cpu":
+        return RunResources(cpus=1, gpus=0.0)
+    return RunResources(cpus=max(1, min(2, cores // jobs)), gpus=1.0 / math.ceil(jobs / max(gpus, 1)))
+
+
+def resources_for(plan: Plan, jobs: int) -> RunResources:
+    """run_resources on this machine, for the plan's device."""
+    from geo_common.threads import usable_cores
+
+    gpus = 0
+    if plan.device.startswith("cuda"):
+        import torch
+
+        gpus = torch.cuda.device_count()
+    return run_resources(plan.device.split(":")[0], jobs, usable_cores(), gpus)
+
+
+class RayExecutor:
+    """The `concurrent.futures` face of Ray (`pip install '.[ray]'`), on a local or joined cluster: each run asks
+    for its RunResources, so Ray shows a CUDA run its GPU share (without num_gpus it hides the GPUs)."""
+
+    def __init__(self, jobs: int, resources: RunResources = RunResources(cpus=1, gpus=0.0)):
         try:
             import ray
         except ImportError:
             raise UserError("--executor ray needs Ray: pip install '.[ray]'") from None
-        if not ray.is_initialized():
-            ray.init(num_cpus=jobs, include_dashboard=False, log_to_driver=False)
-        self._remote = ray.remote(num_cpus=1)(train_run)
+        if not ray.is_initialized():  # the GPUs Ray detects itself
+            ray.init(num_cpus=jobs * resources.cpus, include_dashboard=False, log_to_driver=False)
+        options = {"num_cpus": resources.cpus, **({"num_gpus": resources.gpus} if resources.gpus else {})}
+        self._remote = ray.remote(**options)(train_run)
 
     def submit(self, fn, *args):
         assert fn is train_run, "the Ray executor runs training jobs only"
@@ -62,10 +95,11 @@ class RayExecutor:
         return None
 
 
-def make_executor(kind: str, jobs: int):
-    """Where parallel training runs go: a local pool of spawned processes (each trains with one torch thread), or Ray."""
+def make_executor(kind: str, jobs: int, resources: RunResources = RunResources(cpus=1, gpus=0.0)):
+    """Where parallel training runs go: a local pool of spawned processes (each trains with `resources.cpus` torch
+    threads), or Ray."""
     if kind == "ray":
-        return RayExecutor(jobs)
+        return RayExecutor(jobs, resources)
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
@@ -73,8 +107,9 @@ def make_executor(kind: str, jobs: int):
 
 
 def execute_parallel(plan: Plan, training: list[TrainStage], rates: Rates, first: int, total: int, started: float,
-                     executor, log: Callable[[str], None] = print) -> dict[str, str]:
-    """Training stages side by side on `executor`, longest first; each run is the same as it would be alone."""
+                     executor, log: Callable[[str], None] = print, threads: int | None = None) -> dict[str, str]:
+    """Training stages side by side on `executor`, longest first; each run is the same as it would be alone.
+    `threads`: each run's torch threads (None: geo-train's own choice, one on a CPU)."""
     from concurrent.futures import as_completed
 
     timings, pending = {}, {}
@@ -86,6 +121,8 @@ def execute_parallel(plan: Plan, training: list[TrainStage], rates: Rates, first
             timings[stage.name] = stage.complete()
             log(f"[{n}/{total}] {stage.name}: {timings[stage.name]}")
             continue
+        if threads is not None:  # not part of a run's identity: set on its TrainConfig, not on the job
+            config = dataclasses.replace(config, threads=threads)
         log(f"[{n}/{total}] {stage.name} … queued | elapsed {hms(time.perf_counter() - started)}")
         pending[executor.submit(train_run, config)] = (n, stage, time.perf_counter())
     for future in as_completed(pending):

@@ -1,7 +1,8 @@
 """A run's identity: its full configuration, location-independent, hashed into its directory's name.
 
 The identity dict and its hashing are frozen: committed runs (docs/results/*/runs/<hash>/) are found by
-the hash, so any change here would make them strangers.
+the hash, so any change here would make them strangers. What was added since keeps every earlier hash: a key
+appears only where its value differs from what every earlier run had (the device: only when it is not the CPU).
 """
 from __future__ import annotations
 
@@ -32,6 +33,8 @@ def job_identity(job: TrainJob, dataset_fingerprint: str | None, penalty_sha: st
     identity["hyperparameters"], identity["settings"] = resolved_hyperparameters(job)
     if identity["settings"].get("scale_penalty") is True:  # the default, c·(r − P): what every earlier run did
         identity["settings"].pop("scale_penalty")
+    if job.device_kind != "cpu":  # a GPU run is another run: never found as (or resumed from) a CPU one
+        identity["device"] = job.device_kind
     return identity
 
 

@@ -41,16 +41,16 @@ class Profile:
     note: str = ""  # what the report says this profile cannot tell
     overrides: tuple[str, ...] = ()  # geo-train --set SECTION.KEY=VALUE of every run (part of its hash)
 
-    def budget(self, domain: str, algo: str) -> dict[str, Any]:
+    def budget(self, domain: str, algo: str, device: str = "auto") -> dict[str, Any]:
         steps, every = (self.mujoco_steps, self.mujoco_eval_every) if domain == "mujoco" else (self.sepsis_steps, self.sepsis_eval_every)
         if domain == "mujoco" and algo == "cql" and self.mujoco_cql_steps:
             steps, every = self.mujoco_cql_steps, min(every, self.mujoco_cql_steps)
         return {"profile": self.name, "steps": steps, "eval_every": every, "checkpoint_every": self.checkpoint_every,
                 "eval_episodes": self.eval_episodes if domain == "mujoco" else None, "seeds": list(self.seeds),
-                "precision": self.computed_precision()}
+                "precision": self.computed_precision(device)}
 
-    def computed_precision(self) -> str:
-        """The precision every run computes in on this machine's training device (geo-train's --device auto):
+    def computed_precision(self, device: str = "auto") -> str:
+        """The precision every run computes in on the plan's training device (`auto`: this machine's, as geo-train's):
         `auto` and `bf16` resolved here, before any stage runs, so a run's hash says what it computed, a bf16
         run is never found as an fp32 one, and bf16 on CUDA stops the plan, not its first training stage."""
         from geo_common.errors import UserError
@@ -58,9 +58,9 @@ class Profile:
         from trainer.setup import resolve_device
 
         try:
-            return effective_precision(self.precision, resolve_device("auto").type)[0]
+            return effective_precision(self.precision, resolve_device(device).type)[0]
         except ValueError as exc:
-            raise UserError(f"profile {self.name}: {exc}") from None
+            raise UserError(f"profile {self.name}: {exc}; give --precision fp32 (or auto), or --device cpu") from None
 
 
 PROFILES = {
@@ -157,18 +157,23 @@ class TrainJob:
     budget: dict[str, Any]
     table: Path
     overrides: tuple[str, ...] = ()  # --set SECTION.KEY=VALUE
+    device: str = "cpu"  # what geo-train's --device gets: the plan's, resolved (cpu, cuda, cuda:1)
+
+    @property
+    def device_kind(self) -> str:
+        return self.device.split(":")[0]
 
     def train_config(self, out: Path | None = None, resume: Path | None = None, progress: bool = False):
         from trainer.setup import TrainConfig
 
         if resume is not None:
-            return TrainConfig(resume=str(resume), progress=progress)
+            return TrainConfig(resume=str(resume), progress=progress, device=self.device)
         return TrainConfig(
             penalties=str(self.table),  # every algorithm: the table's index gives all of them the OOD signal
             dataset=self.data.dataset, algo=self.algo, steps=self.budget["steps"], seeds=tuple(self.budget["seeds"]),
             eval_every=self.budget["eval_every"], eval_episodes=self.budget["eval_episodes"] or 10,
             checkpoint_every=self.budget["checkpoint_every"], out=None if out is None else str(out), progress=progress,
-            precision=self.budget.get("precision", "fp32"), overrides=self.overrides,
+            precision=self.budget.get("precision", "fp32"), overrides=self.overrides, device=self.device,
         )  # fmt: skip
 
     def command(self, out: Path) -> str:
@@ -178,7 +183,8 @@ class TrainJob:
         if b["eval_episodes"]:
             cmd += f"--eval-episodes {b['eval_episodes']} "
         cmd += "".join(f"--set {o} " for o in self.overrides)
-        return cmd + f"--checkpoint-every {b['checkpoint_every']} --precision {b.get('precision', 'fp32')} --out {out}"
+        device = f"--device {self.device} " if self.device_kind != "cpu" else ""
+        return cmd + f"--checkpoint-every {b['checkpoint_every']} --precision {b.get('precision', 'fp32')} {device}--out {out}"
 
 
 @dataclass
@@ -188,6 +194,7 @@ class Plan:
     train: list[TrainJob]
     artifacts: Path
     published: Path | None = PUBLISHED
+    device: str = "cpu"  # every run's training device (make_plan resolves --device)
 
     @property
     def runs_root(self) -> Path:
@@ -263,10 +270,15 @@ def _relative(path: Path) -> str:
 
 
 def make_plan(profile: Profile, artifacts: Path, families: tuple[str, ...] = (*MUJOCO, "sepsis"),
-              algos: tuple[str, ...] = ALGOS, locate: Callable[[str], Path | None] | None = None) -> Plan:
+              algos: tuple[str, ...] = ALGOS, locate: Callable[[str], Path | None] | None = None, device: str = "auto") -> Plan:
+    """Every stage's settings are checked against the training device here, before any stage runs: a device this
+    machine lacks, or a precision it cannot compute in, stops the plan, not its first training stage."""
+    from trainer.setup import resolve_device
+
+    device = str(resolve_device(device))
     data = [resolve_data(f, profile, locate) for f in MUJOCO if f in families]
     if "sepsis" in families:
         data.append(DataJob(SEPSIS, "sepsis", SEPSIS))
-    jobs = [TrainJob(d, algo, profile.budget(d.domain, algo), d.table_path(artifacts), profile.overrides)
+    jobs = [TrainJob(d, algo, profile.budget(d.domain, algo, device), d.table_path(artifacts), profile.overrides, device)
             for d in data for algo in ALGOS if algo in algos]
-    return Plan(profile, data, jobs, artifacts)
+    return Plan(profile, data, jobs, artifacts, device=device)

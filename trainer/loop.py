@@ -38,6 +38,7 @@ from geo_common.threads import oversubscription, torch_threads
 from geo_common.versions import versions
 from geo_data.transitions import STATE_STD_EPS, Transitions
 from trainer.algos import Dims, build_algorithm
+from trainer.device import describe, label, pinned_fp32_matmuls
 from trainer.loggers import open_loggers
 from trainer.replay import DeviceReplay, sample_generators
 from trainer.run import RunDir, default_run_dir, non_finite
@@ -91,7 +92,8 @@ def run_config(setup: Setup, obs_mean: np.ndarray, obs_std: np.ndarray) -> dict:
             "penalty_used": setup.penalty is not None, "params": table.meta["params"], "stats": table.meta["stats"],
         },  # fmt: skip
         "versions": versions(("torch", "numpy", "geo-pessimism", "gymnasium", "mujoco", "faiss-cpu", "pyarrow")),
-        "device": str(setup.device) + (f" ({torch.cuda.get_device_name(setup.device)})" if setup.device.type == "cuda" else ""),
+        "device": label(setup.device),
+        "device_info": describe(setup.device),  # the GPU, CUDA/cuBLAS/cuDNN, matmul precision (trainer/device.py)
         "torch_threads": torch.get_num_threads(),
         "precision": setup.precision,  # what the networks computed in (train.precision is what was asked)
         "command": sys.argv,
@@ -145,8 +147,10 @@ def train(config: TrainConfig) -> Path:
     config, stored = with_stored(config)
     # One thread unless asked: torch's default (every core) collapses when another process holds a core,
     # and parallel runs (python -m reproduce --jobs) are how a CPU's cores are used.
-    cpu = resolve_device(config.device).type == "cpu"
-    with torch_threads(config.threads or (1 if cpu else None)) as threads, contextlib.ExitStack() as held:
+    device = resolve_device(config.device)
+    cpu = device.type == "cpu"
+    with torch_threads(config.threads or (1 if cpu else None)) as threads, pinned_fp32_matmuls(device), \
+            contextlib.ExitStack() as held:
         if (warning := oversubscription(threads)) and cpu:
             print(f"warning: {warning}", file=sys.stderr)
         return _train(config, stored, held)  # `held`: the run directory's lock, released however the run ends
@@ -183,6 +187,7 @@ def _train(config: TrainConfig, stored: dict | None, held: contextlib.ExitStack)
         step, train_time, wall_time = state["step"], state["train_time_s"], state["wall_time_s"]
         run.truncate_metrics(step)
         run.record_precision(step, setup.precision)
+        run.record_device(step, label(setup.device))
     else:
         run.create(run_config(setup, replay.obs_mean, replay.obs_std))
     loggers = open_loggers(cfg.logger, run.path, seeds, step if config.resume else None, run.read_config(),

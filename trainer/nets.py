@@ -32,6 +32,13 @@ def member_generators(seeds: Sequence[int]) -> list[torch.Generator]:
     return [torch.Generator().manual_seed(int(s)) for s in seeds]
 
 
+def device_generator(seed: int, device: torch.device | str) -> torch.Generator:
+    """A generator seeded with `seed` that draws on `device`. The meta device (the tests' device check: shapes and
+    devices, no numbers) has no generators: a CPU one stands in, whose draws on meta make no numbers either."""
+    device = torch.device(device)
+    return torch.Generator(device="cpu" if device.type == "meta" else device).manual_seed(int(seed))
+
+
 def adam(params: Iterable[torch.Tensor], lr: float) -> torch.optim.Adam:
     """Adam with the fused kernel (one pass over each tensor instead of ~10 elementwise ones)."""
     return torch.optim.Adam(params, lr=lr, fused=True)
@@ -156,7 +163,7 @@ def effective_precision(requested: str, device_type: str) -> tuple[str, str | No
     if device_type != "cpu":
         if requested == "auto":
             return "fp32", None
-        raise ValueError("--precision bf16 is oneDNN's CPU mode; on CUDA train with --precision fp32 (or auto)")
+        raise ValueError("--precision bf16 is oneDNN's CPU mode, not CUDA's")
     support = bf16_support()
     if requested == "auto":
         return ("bf16" if support == "native" else "fp32"), None

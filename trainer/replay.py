@@ -15,6 +15,7 @@ import torch
 from geo_data.transitions import DISCRETE, STATE_STD_EPS, Transitions
 from trainer.algos.common import Batch
 from trainer.algos.geo_iql import penalised_reward
+from trainer.nets import device_generator
 
 
 def state_normalisation(observations: np.ndarray, rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -28,7 +29,7 @@ def state_normalisation(observations: np.ndarray, rows: np.ndarray | None = None
 
 def sample_generators(seeds: Sequence[int], device: torch.device) -> list[torch.Generator]:
     """One sampling stream per seed, on the device that draws the indices."""
-    return [torch.Generator(device=device).manual_seed(int(s)) for s in seeds]
+    return [device_generator(s, device) for s in seeds]
 
 
 class DeviceReplay:

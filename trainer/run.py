@@ -292,13 +292,31 @@ class RunDir:
         said, and kept in config.json's "precision_from_step" ({step: precision}, the first entry the run's own)."""
         config = self.read_config()
         before = self.precision(config)
-        if before == precision:
+        self._record_change(config, "precision_from_step", step, before, precision,
+                            f"computed in {before} up to step {step}; it continues in {precision} on this machine")
+
+    @staticmethod
+    def device(config: dict) -> str:
+        """The device the run trains on now (trainer.device.label): its last device change, else config.json's."""
+        history = config.get("device_from_step") or {}
+        return list(history.values())[-1] if history else config.get("device", "cpu")
+
+    def record_device(self, step: int, device: str) -> None:
+        """A resume on another device of the same kind (another GPU model or index, asked with --device): said, and
+        kept in config.json's "device_from_step" ({step: device}, the first entry the run's own); its numbers from
+        that step on are that device's."""
+        config = self.read_config()
+        before = self.device(config)
+        self._record_change(config, "device_from_step", step, before, device, f"trained on {before} up to step {step}; it continues on {device}")
+
+    def _record_change(self, config: dict, key: str, step: int, before: str, now: str, said: str) -> None:
+        """config.json's `key` ({step: value}) gains `now` where it differs from `before`, with a warning (`said`)."""
+        if before == now:
             return
-        history = config.get("precision_from_step") or {"0": before}
-        warnings.warn(f"{self.path} computed in {before} up to step {step}; it continues in {precision} "
-                      "on this machine (recorded in config.json)", stacklevel=2)
-        history[str(step)] = precision
-        write_text_atomic(self.config_path, json.dumps({**config, "precision_from_step": history}, indent=2, default=_json_default) + "\n")
+        history = config.get(key) or {"0": before}
+        warnings.warn(f"{self.path} {said} (recorded in config.json)", stacklevel=3)
+        history[str(step)] = now
+        write_text_atomic(self.config_path, json.dumps({**config, key: history}, indent=2, default=_json_default) + "\n")
 
     def read_summary(self) -> dict:
         """summary.json, {} before the run has written one."""

@@ -25,6 +25,7 @@ from geo_data.table import PenaltyTable, read_meta, read_table
 from geo_data.transitions import DISCRETE, Transitions
 from trainer.algos import NAMES, algorithm_class
 from trainer.config import DEFAULT_SOURCE, Resolved, from_dict, resolve
+from trainer.device import check_resume_kind, resolve_device, resume_device
 from trainer.loggers import check_loggers
 from trainer.nets import effective_precision
 from trainer.run import RunDir
@@ -75,23 +76,16 @@ class TrainConfig:
 SETTING_FLAGS = tuple(f.name for f in dataclasses.fields(TrainConfig) if f.name in SETTING_NAMES)  # --steps, --lambda-base, ...
 
 
-def resolve_device(device: str) -> torch.device:
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise UserError(f"--device {device}: CUDA is not available on this machine")
-    try:
-        return torch.device(device)
-    except RuntimeError:
-        raise UserError(f"--device {device!r}: expected auto, cpu or cuda[:i]") from None
-
-
-def resolve_precision(requested: str, device: torch.device) -> str:
+def resolve_precision(requested: str, device: torch.device, resume: str | None = None) -> str:
     """What the run computes in (trainer.nets.effective_precision), its warning given here."""
     try:
         precision, warning = effective_precision(requested, device.type)
     except ValueError as exc:
-        raise UserError(f"--{exc}" if str(exc).startswith("precision") else str(exc)) from None
+        if str(exc).startswith("precision"):
+            raise UserError(f"--{exc}") from None
+        # A resume keeps its precision: the advice is where to run it, not another --precision.
+        advice = f"resume {resume} on a CPU (--device cpu)" if resume else "train with --precision fp32 (or auto), or --device cpu"
+        raise UserError(f"{exc}; {advice}") from None
     if warning:
         warnings.warn(warning, stacklevel=3)
     return precision
@@ -153,6 +147,11 @@ def check_unchanged(run: str, where: str, recorded: dict | None, now: dict) -> N
 
 
 def prepare(cfg: TrainConfig, stored: dict | None = None) -> Setup:
+    # The device first: a device this machine lacks, or a precision it cannot compute in, stops before any data loads.
+    device = resolve_device(cfg.device)
+    if stored is not None:
+        check_resume_kind(cfg.resume, stored, device)
+    precision = resolve_precision(cfg.precision, device, cfg.resume)
     table = None
     dataset = cfg.dataset
     if cfg.penalties:
@@ -196,8 +195,6 @@ def prepare(cfg: TrainConfig, stored: dict | None = None) -> Setup:
                                    overrides=tuple(resolved.overrides))  # fmt: skip
     if stored is None:
         _check_run_name(resolved.run_name, resolved.out)
-    device = resolve_device(cfg.device)
-    precision = resolve_precision(resolved.precision, device)
     return Setup(
         cfg=resolved,
         transitions=transitions,
@@ -300,12 +297,13 @@ def make_evaluator(setup: Setup, obs_mean: np.ndarray, obs_std: np.ndarray) -> E
 
 
 def with_stored(config: TrainConfig) -> tuple[TrainConfig, dict | None]:
-    """A resume's TrainConfig is the run's own (config.json), but for device, progress, threads and dataset."""
+    """A resume's TrainConfig is the run's own (config.json), but for progress, threads, dataset and an explicit
+    device (`auto`: the kind the run trained on, trainer.device.resume_device)."""
     if not config.resume:
         return config, None
     stored = RunDir(config.resume).read_config()
     saved = from_dict(TrainConfig, stored["train"])
-    return dataclasses.replace(saved, resume=config.resume, device=config.device, progress=config.progress,
+    return dataclasses.replace(saved, resume=config.resume, device=resume_device(config.device, stored), progress=config.progress,
                                threads=config.threads or saved.threads,
                                dataset=_resumed_dataset(config, stored, saved.dataset)), stored
 

@@ -23,7 +23,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from trainer.algos.common import Batch, Checkpointed, optimise
-from trainer.nets import EnsembleLinear, EnsembleMLP, adam, member_generators, soft_update
+from trainer.nets import EnsembleLinear, EnsembleMLP, adam, device_generator, member_generators, soft_update
 
 
 @dataclass
@@ -107,8 +107,7 @@ class CQL(Checkpointed):
         self.alpha_optimizer = adam([self.log_alpha], cfg.policy_lr)
         # Noise streams, one per seed, apart from the replay's sampling streams.
         self.noise = [
-            torch.Generator(device=self.device).manual_seed(int(np.random.SeedSequence([int(s), 1]).generate_state(1)[0]))
-            for s in seeds
+            device_generator(int(np.random.SeedSequence([int(s), 1]).generate_state(1)[0]), self.device) for s in seeds
         ]
         self.total_it = 0
 

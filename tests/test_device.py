@@ -1,0 +1,316 @@
+"""The training device without a GPU: every algorithm's step on the meta device, the device rules of a run's
+record, identity and resume, and the resources parallel runs ask for (docs/training.md, "On a GPU")."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+from trainer.algos import algorithm_class
+from trainer.replay import Batch
+
+SEEDS, B, OBS, ACT, N_ACTIONS = [0, 1], 8, 5, 3, 4
+ALGORITHMS = [("continuous", "bc"), ("continuous", "cql"), ("continuous", "iql"), ("continuous", "geo-iql"),
+              ("discrete", "bc"), ("discrete", "cql"), ("discrete", "iql"), ("discrete", "geo-iql")]
+
+
+def fixed_batch(kind: str, device: str, penalised: bool) -> Batch:
+    """One batch of fixed numbers (made on the CPU, then moved: the same values on every device)."""
+    g = torch.Generator().manual_seed(7)
+    S = len(SEEDS)
+    actions = (torch.randint(N_ACTIONS, (S, B), generator=g) if kind == "discrete"
+               else torch.rand(S, B, ACT, generator=g) * 2 - 1)
+    penalties = torch.rand(S, B, generator=g) if penalised else torch.zeros(S, B)
+    batch = Batch(observations=torch.randn(S, B, OBS, generator=g), actions=actions,
+                  rewards=torch.randn(S, B, generator=g) - penalties, next_observations=torch.randn(S, B, OBS, generator=g),
+                  dones=(torch.rand(S, B, generator=g) < 0.1).float(), indices=torch.randint(100, (S, B), generator=g),
+                  penalties=penalties)
+    return Batch(**{k: v.to(device) for k, v in vars(batch).items()})
+
+
+def build(kind: str, algo: str, device: str):
+    """As trainer/train.py builds it: the class, its Config (small networks), the seeds, the device."""
+    cls = algorithm_class(kind, algo)
+    cfg = cls.Config()
+    small = {f: (16, 16) for f in ("hidden", "q_hidden", "actor_hidden") if hasattr(cfg, f)}
+    cfg = type(cfg)(**{**vars(cfg), **small, **({"cql_n_actions": 2} if hasattr(cfg, "cql_n_actions") else {})})
+    return cls(cfg, OBS, N_ACTIONS if kind == "discrete" else ACT, SEEDS, device, 100)
+
+
+@pytest.fixture
+def meta_fused_adam(monkeypatch):
+    """Fused Adam (the trainer's optimiser) on meta: torch's fused kernels have meta implementations, only its
+    device list leaves meta out."""
+    import torch.optim.optimizer as optimizer
+
+    supported = optimizer._get_fused_kernels_supported_devices
+    monkeypatch.setattr(optimizer, "_get_fused_kernels_supported_devices", lambda: [*supported(), "meta"])
+
+
+@pytest.mark.parametrize("kind,algo", ALGORITHMS)
+def test_every_update_runs_on_the_meta_device_without_a_host_sync(kind, algo, meta_fused_adam):
+    """On meta, a tensor made without the device meets meta ones and fails, and a host sync (.item(), .cpu(),
+    float(t), bool(t), numpy) raises: what would silently slow or break a CUDA step fails here."""
+    model = build(kind, algo, "meta")
+    batch = fixed_batch(kind, "meta", penalised=algo == "geo-iql")
+    for _ in range(2):  # the second step: optimiser state and schedules exist
+        losses = model.update(batch)
+    assert losses and all(v.device.type == "meta" and v.shape == (len(SEEDS),) for v in losses.values())
+    obs = torch.zeros(len(SEEDS), 3, OBS, device="meta")
+    assert model.act(obs).device.type == "meta"
+
+
+def test_a_host_sync_fails_on_the_meta_device():
+    """The check's premise: each host sync the step must not do raises on meta."""
+    t = torch.ones(2, device="meta")
+    for sync in (lambda: t.sum().item(), lambda: t.cpu(), lambda: float(t.sum()), lambda: bool(t.sum() > 0)):
+        with pytest.raises((RuntimeError, NotImplementedError)):
+            sync()
+
+
+# --- the device of a run: resolution, record, resume ---------------------------------------------------------------
+
+@pytest.fixture
+def one_gpu(monkeypatch):
+    """This machine as one with one CUDA device (nothing runs on it: the rules only)."""
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+
+
+def test_a_cuda_index_beyond_the_device_count_is_one_error(one_gpu):
+    from geo_common.errors import UserError
+    from trainer.device import resolve_device
+
+    assert resolve_device("cuda:0") == torch.device("cuda:0") and resolve_device("auto") == torch.device("cuda")
+    with pytest.raises(UserError, match=r"--device cuda:1: this machine has 1 CUDA device \(cuda:0\)") as raised:
+        resolve_device("cuda:1")
+    assert "\n" not in str(raised.value)
+    with pytest.raises(UserError, match="expected auto, cpu or cuda"):
+        resolve_device("meta")
+
+
+def test_fp32_matmuls_are_pinned_for_the_run_and_restored(monkeypatch):
+    from geo_common.errors import UserError
+    from trainer.device import TF32_OVERRIDE, pinned_fp32_matmuls
+
+    before = torch.backends.cuda.matmul.fp32_precision
+    torch.backends.cuda.matmul.fp32_precision = "tf32"  # what a library may have set
+    try:
+        with pinned_fp32_matmuls(torch.device("cpu")):
+            assert torch.backends.cuda.matmul.fp32_precision == "ieee" and torch.backends.cudnn.fp32_precision == "ieee"
+        assert torch.backends.cuda.matmul.fp32_precision == "tf32"
+    finally:
+        torch.backends.cuda.matmul.fp32_precision = before
+    monkeypatch.setenv(TF32_OVERRIDE, "1")
+    with pytest.raises(UserError, match=TF32_OVERRIDE):
+        with pinned_fp32_matmuls(torch.device("cuda")):
+            pass
+
+
+def test_a_cuda_device_record_names_the_gpu_its_libraries_and_the_matmul_precision(one_gpu, monkeypatch):
+    from trainer.device import describe, label, pinned_fp32_matmuls
+
+    monkeypatch.setattr(torch.cuda, "get_device_name", lambda device=None: "NVIDIA H100")
+    monkeypatch.setattr(torch.cuda, "get_device_capability", lambda device=None: (9, 0))
+    monkeypatch.setattr(torch.cuda, "current_device", lambda: 0)
+    with pinned_fp32_matmuls(torch.device("cuda")):
+        record = describe(torch.device("cuda"))
+    assert record["kind"] == "cuda" and record["gpu"] == "NVIDIA H100" and record["matmul_precision"] == "ieee"
+    assert {"cuda", "cublas", "cudnn", "deterministic_algorithms", "cublas_workspace_config"} <= set(record)
+    assert label(torch.device("cuda")) == "cuda:0 (NVIDIA H100)"
+    assert describe(torch.device("cpu"))["kind"] == "cpu"
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    """An unfinished CPU run (20 of 30 steps checkpointed) and its inputs."""
+    from test_geo_train import collected_hopper
+    from trainer.train import TrainConfig, train
+
+    root = tmp_path_factory.mktemp("device")
+    dataset, tiny = collected_hopper(root, 600)
+    run = train(TrainConfig(dataset=str(dataset), algo="iql", env="none", steps=30, log_every=10, checkpoint_every=10,
+                            config=str(tiny), out=str(root / "run"), progress=False, device="cpu"))
+    (run / "checkpoints" / "latest.pt").write_bytes((run / "checkpoints" / "step_20.pt").read_bytes())
+    return run
+
+
+def test_a_run_records_its_device(tiny_run):
+    import json
+
+    stored = json.loads((tiny_run / "config.json").read_text())
+    assert stored["device"] == "cpu" and stored["device_info"]["kind"] == "cpu" and stored["device_info"]["cpu"]
+
+
+def test_a_resume_trains_on_the_runs_device_not_this_machines_auto(tiny_run, one_gpu, monkeypatch):
+    import json
+
+    from geo_common.errors import UserError
+    from trainer import setup
+    from trainer.train import TrainConfig, train
+
+    assert setup.with_stored(TrainConfig(resume=str(tiny_run)))[0].device == "cpu"  # auto would be CUDA here
+    # An explicit device of another kind is refused before any data loads.
+    monkeypatch.setattr(setup, "load_dataset", lambda *a: pytest.fail("data loaded before the device check"))
+    with pytest.raises(UserError, match=r"trained on cpu \(its config.json\); resume it on cpu \(--device cpu\)"):
+        train(TrainConfig(resume=str(tiny_run), device="cuda", progress=False))
+    monkeypatch.undo()
+    train(TrainConfig(resume=str(tiny_run), progress=False))
+    stored = json.loads((tiny_run / "config.json").read_text())
+    assert "device_from_step" not in stored and json.loads((tiny_run / "summary.json").read_text())["finished"]
+
+
+def test_a_resume_on_another_device_of_its_kind_says_so_and_records_the_step(tiny_run, tmp_path):
+    import json
+
+    from trainer.run import RunDir
+
+    run = RunDir(tmp_path / "run")
+    run.path.mkdir()
+    run.config_path.write_text(json.dumps({**json.loads((tiny_run / "config.json").read_text()), "device": "cuda:0 (NVIDIA A100)"}))
+    run.record_device(50, "cuda:0 (NVIDIA A100)")
+    assert "device_from_step" not in run.read_config()
+    with pytest.warns(UserWarning, match=r"trained on cuda:0 \(NVIDIA A100\) up to step 50; it continues on cuda:0 \(NVIDIA H100\)"):
+        run.record_device(50, "cuda:0 (NVIDIA H100)")
+    assert run.read_config()["device_from_step"] == {"0": "cuda:0 (NVIDIA A100)", "50": "cuda:0 (NVIDIA H100)"}
+    assert RunDir.device(run.read_config()) == "cuda:0 (NVIDIA H100)"
+
+
+def test_a_bf16_resume_on_cuda_is_told_to_resume_on_a_cpu():
+    from geo_common.errors import UserError
+    from trainer.setup import resolve_precision
+
+    with pytest.raises(UserError, match=r"resume runs/x on a CPU \(--device cpu\)"):
+        resolve_precision("bf16", torch.device("cuda"), resume="runs/x")
+    with pytest.raises(UserError, match=r"--precision fp32 \(or auto\), or --device cpu"):
+        resolve_precision("bf16", torch.device("cuda"))
+
+
+# --- reproduce: the device in a run's identity, checked at plan time, and what parallel runs ask for ---------------
+
+def _quick_plan(tmp_path, device: str = "cpu"):
+    from reproduce import plan as plans
+
+    return plans.make_plan(plans.PROFILES["quick"], tmp_path, ("hopper",), ("iql",), locate=lambda name: None, device=device)
+
+
+def test_a_cpu_runs_hash_is_what_it_was_before_the_device_was_in_the_identity(tmp_path, monkeypatch):
+    """Pinned: the hash this job had before the device could be part of a run's identity (committed CPU runs are
+    found by their hashes). It covers configs/hopper-medium-replay.toml and the quick profile's budget."""
+    from reproduce.identity import job_identity, job_key
+
+    monkeypatch.chdir(__file__.rsplit("/tests/", 1)[0])  # configs/ of this checkout; the dataset path relative to it
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    job = _quick_plan(tmp_path, "auto").train[0]
+    assert job.data.dataset == "datasets/capped-5000/hopper-medium-replay-gen.hdf5"
+    identity = job_identity(job, "fp-0123", "sha-4567")
+    assert "device" not in identity and job_key(identity) == "e4e6474b520f7497"
+
+
+def test_committed_runs_are_found_by_their_identitys_hash():
+    import json
+    from pathlib import Path
+
+    from reproduce.identity import job_key
+
+    root = Path(__file__).resolve().parents[1] / "docs" / "results"
+    stamps = sorted(root.glob("*/runs/*/reproduce.json"))
+    assert stamps
+    for stamp in stamps:
+        assert job_key(json.loads(stamp.read_text())["identity"]) == stamp.parent.name, stamp
+
+
+def test_a_cuda_run_is_another_run_and_is_told_its_device(tmp_path, one_gpu, monkeypatch):
+    from reproduce.identity import job_identity, job_key
+
+    monkeypatch.chdir(__file__.rsplit("/tests/", 1)[0])
+    cpu_job, cuda_job = _quick_plan(tmp_path, "cpu").train[0], _quick_plan(tmp_path, "auto").train[0]
+    assert cuda_job.device == "cuda" and cpu_job.device == "cpu"
+    cuda_identity = job_identity(cuda_job, "fp-0123", "sha-4567")
+    assert cuda_identity["device"] == "cuda"
+    assert job_key(cuda_identity) != job_key(job_identity(cpu_job, "fp-0123", "sha-4567"))
+    assert cuda_job.train_config().device == "cuda" and cuda_job.train_config(resume=tmp_path).device == "cuda"
+    assert "--device cuda " in cuda_job.command(tmp_path) and "--device" not in cpu_job.command(tmp_path)
+
+
+def test_bf16_on_cuda_stops_the_plan_with_advice_for_reproduce(tmp_path, one_gpu):
+    import dataclasses
+
+    from geo_common.errors import UserError
+    from reproduce import plan as plans
+
+    with pytest.raises(UserError, match=r"profile quick: .*oneDNN's CPU mode.*--precision fp32 \(or auto\), or --device cpu"):
+        plans.make_plan(dataclasses.replace(plans.PROFILES["quick"], precision="bf16"), tmp_path, ("hopper",),
+                        locate=lambda name: None, device="cuda")
+    with pytest.raises(UserError, match="this machine has 1 CUDA device"):
+        plans.make_plan(plans.PROFILES["quick"], tmp_path, ("hopper",), locate=lambda name: None, device="cuda:3")
+
+
+@pytest.mark.parametrize("kind,jobs,cores,gpus,cpus,share", [
+    ("cpu", 4, 16, 0, 1, 0.0), ("cuda", 4, 16, 1, 2, 0.25), ("cuda", 4, 4, 1, 1, 0.25), ("cuda", 3, 16, 2, 2, 0.5),
+    ("cuda", 1, 16, 1, 2, 1.0), ("cuda", 2, 16, 4, 2, 1.0)])
+def test_run_resources(kind, jobs, cores, gpus, cpus, share):
+    from reproduce.execution import RunResources, run_resources
+
+    assert run_resources(kind, jobs, cores, gpus) == RunResources(cpus=cpus, gpus=share)
+
+
+class FakeRay:
+    """What RayExecutor calls of Ray, recording the resources asked for (no Ray install needed)."""
+
+    def __init__(self):
+        self.init_kwargs, self.remote_options = None, None
+
+    def is_initialized(self):
+        return False
+
+    def init(self, **kwargs):
+        self.init_kwargs = kwargs
+
+    def remote(self, **options):
+        self.remote_options = options
+        return lambda fn: fn
+
+
+@pytest.mark.parametrize("device,options", [("cpu", {"num_cpus": 1}), ("cuda", {"num_cpus": 2, "num_gpus": 0.5})])
+def test_ray_asks_for_a_gpu_share_when_cuda_trains(device, options, monkeypatch):
+    import sys
+
+    from reproduce import execution
+
+    ray = FakeRay()
+    monkeypatch.setitem(sys.modules, "ray", ray)
+    resources = execution.run_resources(device, 2, 16, 1)
+    execution.make_executor("ray", 2, resources)
+    assert ray.remote_options == options and ray.init_kwargs["num_cpus"] == 2 * options["num_cpus"]
+
+
+def test_parallel_cuda_runs_get_their_threads(tmp_path):
+    from concurrent.futures import Future
+
+    from reproduce import execution
+    from trainer.setup import TrainConfig
+
+    class Stage:
+        name = "train x"
+
+        def estimate(self):
+            return 1.0
+
+        def prepare(self, progress):
+            return TrainConfig(dataset="x", device="cuda")
+
+        def complete(self):
+            return "trained"
+
+    class Pool:
+        submitted = []
+
+        def submit(self, fn, config):
+            self.submitted.append(config)
+            future = Future()
+            future.set_result(None)
+            return future
+
+    rates = type("Rates", (), {"save": lambda self, path: None})()
+    execution.execute_parallel(_quick_plan(tmp_path), [Stage()], rates, 1, 1, 0.0, Pool(), log=lambda line: None, threads=2)
+    assert [c.threads for c in Pool.submitted] == [2]
