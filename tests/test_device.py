@@ -2,38 +2,19 @@
 record, identity and resume, and the resources parallel runs ask for (docs/training.md, "On a GPU")."""
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import pytest
 import torch
 
-from trainer.algos import algorithm_class
-from trainer.replay import Batch
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+import gpu_check  # noqa: E402  (bench/gpu_check.py: the fixed batches and the algorithms as train.py builds them)
 
-SEEDS, B, OBS, ACT, N_ACTIONS = [0, 1], 8, 5, 3, 4
-ALGORITHMS = [("continuous", "bc"), ("continuous", "cql"), ("continuous", "iql"), ("continuous", "geo-iql"),
-              ("discrete", "bc"), ("discrete", "cql"), ("discrete", "iql"), ("discrete", "geo-iql")]
-
-
-def fixed_batch(kind: str, device: str, penalised: bool) -> Batch:
-    """One batch of fixed numbers (made on the CPU, then moved: the same values on every device)."""
-    g = torch.Generator().manual_seed(7)
-    S = len(SEEDS)
-    actions = (torch.randint(N_ACTIONS, (S, B), generator=g) if kind == "discrete"
-               else torch.rand(S, B, ACT, generator=g) * 2 - 1)
-    penalties = torch.rand(S, B, generator=g) if penalised else torch.zeros(S, B)
-    batch = Batch(observations=torch.randn(S, B, OBS, generator=g), actions=actions,
-                  rewards=torch.randn(S, B, generator=g) - penalties, next_observations=torch.randn(S, B, OBS, generator=g),
-                  dones=(torch.rand(S, B, generator=g) < 0.1).float(), indices=torch.randint(100, (S, B), generator=g),
-                  penalties=penalties)
-    return Batch(**{k: v.to(device) for k, v in vars(batch).items()})
-
-
-def build(kind: str, algo: str, device: str):
-    """As trainer/train.py builds it: the class, its Config (small networks), the seeds, the device."""
-    cls = algorithm_class(kind, algo)
-    cfg = cls.Config()
-    small = {f: (16, 16) for f in ("hidden", "q_hidden", "actor_hidden") if hasattr(cfg, f)}
-    cfg = type(cfg)(**{**vars(cfg), **small, **({"cql_n_actions": 2} if hasattr(cfg, "cql_n_actions") else {})})
-    return cls(cfg, OBS, N_ACTIONS if kind == "discrete" else ACT, SEEDS, device, 100)
+SEEDS, B = [0, 1], 8
 
 
 @pytest.fixture
@@ -46,16 +27,16 @@ def meta_fused_adam(monkeypatch):
     monkeypatch.setattr(optimizer, "_get_fused_kernels_supported_devices", lambda: [*supported(), "meta"])
 
 
-@pytest.mark.parametrize("kind,algo", ALGORITHMS)
+@pytest.mark.parametrize("kind,algo", gpu_check.ALGORITHMS)
 def test_every_update_runs_on_the_meta_device_without_a_host_sync(kind, algo, meta_fused_adam):
     """On meta, a tensor made without the device meets meta ones and fails, and a host sync (.item(), .cpu(),
     float(t), bool(t), numpy) raises: what would silently slow or break a CUDA step fails here."""
-    model = build(kind, algo, "meta")
-    batch = fixed_batch(kind, "meta", penalised=algo == "geo-iql")
+    model = gpu_check.build(kind, algo, "meta", SEEDS, hidden=16)
+    batch = gpu_check.fixed_batch(kind, "meta", len(SEEDS), B, penalised=algo == "geo-iql")
     for _ in range(2):  # the second step: optimiser state and schedules exist
         losses = model.update(batch)
     assert losses and all(v.device.type == "meta" and v.shape == (len(SEEDS),) for v in losses.values())
-    obs = torch.zeros(len(SEEDS), 3, OBS, device="meta")
+    obs = torch.zeros(len(SEEDS), 3, gpu_check.OBS, device="meta")
     assert model.act(obs).device.type == "meta"
 
 
@@ -314,3 +295,37 @@ def test_parallel_cuda_runs_get_their_threads(tmp_path):
     rates = type("Rates", (), {"save": lambda self, path: None})()
     execution.execute_parallel(_quick_plan(tmp_path), [Stage()], rates, 1, 1, 0.0, Pool(), log=lambda line: None, threads=2)
     assert [c.threads for c in Pool.submitted] == [2]
+
+
+def test_gpu_check_dry_run_passes(tmp_path):
+    """bench/gpu_check.sh --dry-run: every check of the GPU day, CPU against CPU at tiny sizes."""
+    out = tmp_path / "gpu_check.json"
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PYTHON": sys.executable, "PYTHONPATH": os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")])}
+    done = subprocess.run([str(root / "bench" / "gpu_check.sh"), "--dry-run", "--out", str(out)], env=env,
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    results = json.loads(out.read_text())
+    assert results["ok"] and results["dry_run"] and results["device"]["kind"] == "cpu"
+    assert set(results["losses"]) == {f"{kind}/{algo}" for kind, algo in gpu_check.ALGORITHMS}
+    assert results["run"]["resume"]["metrics_identical"] and results["run"]["resume"]["actor_weights_identical"]
+    assert results["run"]["cross_device"]["ok"] and results["evaluation"]["cpu_us_per_step"] > 0
+    assert {algo: r["steps_per_s"] > 0 for algo, r in results["speed"].items()} == {"iql": True, "geo-iql": True}
+
+
+def test_gpu_check_catches_a_loss_that_differs_between_devices(monkeypatch):
+    """The loss comparison can fail: a device copy whose critic learns at another rate is caught."""
+    real, built = gpu_check.build, []
+
+    def skewed(*args, **kwargs):
+        model = real(*args, **kwargs)
+        built.append(model)
+        if len(built) % 2 == 0:  # the second of each pair: the "device" copy
+            for optimizer in (v for v in vars(model).values() if isinstance(v, torch.optim.Optimizer)):
+                for group in optimizer.param_groups:
+                    group["lr"] *= 10
+        return model
+
+    monkeypatch.setattr(gpu_check, "build", skewed)
+    results = gpu_check.check_losses(torch.device("cpu"), gpu_check.DRY)
+    assert not any(r["ok"] for r in results.values()) and all(r["max_relative_gap_per_step"][0] == 0 for r in results.values())
