@@ -68,7 +68,7 @@ def test_the_package_names_are_lazy_and_the_clis_do_not_import_torch():
 
 def test_an_in_memory_dataset_trains_is_recorded_and_resumes_with_the_same_data(tmp_path, monkeypatch):
     data, run = toy(), tmp_path / "run"
-    common = dict(algo="bc", env="none", steps=6, log_every=2, out=str(run), progress=False)
+    common = dict(device="cpu", algo="bc", env="none", steps=6, log_every=2, out=str(run), progress=False)
     calls = {"n": 0}
     original = DeviceReplay.sample
 
@@ -106,7 +106,7 @@ def test_a_discrete_policy_acts_with_indices(tmp_path):
     data = Transitions(observations=obs, actions=(obs[:, 0] > 0).astype(np.int64) + 2 * (obs[:, 1] > 0),
                        rewards=np.zeros(400), next_observations=obs, terminals=np.zeros(400, bool),
                        episode_ends=np.arange(400) % 40 == 39, name="toy-discrete", action_kind="discrete", n_actions=4)  # fmt: skip
-    run = train(TrainConfig(dataset=data, algo="bc", env="none", steps=30, seeds=(3, 4), out=str(tmp_path / "run"), progress=False))
+    run = train(TrainConfig(device="cpu", dataset=data, algo="bc", env="none", steps=30, seeds=(3, 4), out=str(tmp_path / "run"), progress=False))
     policy = load_policy(run, seed=4)
     actions = policy(obs[:10])
     assert actions.shape == (10,) and actions.dtype == np.int64 and policy(obs[0]).shape == ()

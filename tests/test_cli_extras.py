@@ -339,7 +339,7 @@ def test_a_minari_dataset_is_evaluated_in_its_env_with_its_reference_scores(data
     low, high = 5.0, 500.0
     t = dataclasses.replace(d4rl_style, name="mujoco/hopper/fake-v0", env_id="Hopper-v5", source="minari:fake",
                             metadata={"env_id": "Hopper-v5", "ref_min_score": low, "ref_max_score": high})
-    run = train(TrainConfig(dataset=t, algo="bc", steps=4, log_every=2, eval_episodes=1, eval_max_steps=10,
+    run = train(TrainConfig(device="cpu", dataset=t, algo="bc", steps=4, log_every=2, eval_episodes=1, eval_max_steps=10,
                             config=str(data[1]), progress=False, out=str(tmp_path / "run")))  # no env given
     summary = json.loads((run / "summary.json").read_text())
     assert summary["reference"]["env"] == "Hopper-v5" and summary["reference"]["source"] == "dataset"

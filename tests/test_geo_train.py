@@ -102,7 +102,7 @@ def test_geo_iql_end_to_end_on_hopper_with_evaluation(hopper, tmp_path):
     # As the issue writes it: the table names its dataset; the env comes from the dataset (Hopper-v5).
     result = invoke(
         "--penalties", table, "--steps", 200, "--seeds", "0,1", "--eval-every", 100, "--eval-episodes", 2,
-        "--eval-max-steps", 150, "--log-every", 50, "--config", tiny, "--out", run, "--no-progress",
+        "--eval-max-steps", 150, "--log-every", 50, "--config", tiny, "--out", run, "--no-progress", "--device", "cpu",
     )  # fmt: skip
     assert result.exit_code == 0, result.output
     config = json.loads((run / "config.json").read_text())
@@ -229,7 +229,7 @@ def test_threads_flag_sets_torch_threads_and_a_resume_keeps_them(hopper, tmp_pat
     torch.set_num_threads(2)
     _interrupt_at(monkeypatch, 2)
     result = invoke("--penalties", table, "--threads", 1, "--steps", 4, "--env", "none", "--config", tiny,
-                    "--out", run, "--no-progress")  # fmt: skip
+                    "--out", run, "--no-progress", "--device", "cpu")  # fmt: skip
     assert result.exit_code == 128 + signal.SIGINT, result.output
     config = json.loads((run / "config.json").read_text())
     assert config["train"]["threads"] == 1 and config["torch_threads"] == 1
@@ -262,6 +262,7 @@ def _interrupt_at(monkeypatch, step: int) -> None:
 def test_resume_continues_exactly(hopper, tmp_path, monkeypatch, algo):
     data, table, tiny = hopper
     common = dict(
+        device="cpu",
         penalties=str(table), dataset=str(data), algo=algo, steps=40, seeds=(0, 1), eval_every=20, eval_episodes=1,
         eval_max_steps=40, log_every=5, checkpoint_every=1000, config=str(tiny), progress=False,
     )  # fmt: skip
@@ -513,7 +514,7 @@ def test_finite_losses_then_a_non_finite_weight_write_no_checkpoint(hopper, tmp_
 def test_geo_iql_at_lambda_zero_is_iql_exactly(hopper, tmp_path):
     """λ_base = 0 makes r' = c·r: the same code on the same reward, so every logged number must match IQL's."""
     data, table, tiny = hopper
-    common = dict(penalties=str(table), dataset=str(data), steps=30, seeds=(0, 1), env="none", log_every=10,
+    common = dict(device="cpu", penalties=str(table), dataset=str(data), steps=30, seeds=(0, 1), env="none", log_every=10,
                   config=str(tiny), progress=False)
     iql = train(TrainConfig(algo="iql", out=str(tmp_path / "iql"), **common))
     geo = train(TrainConfig(algo="geo-iql", lambda_base=0.0, out=str(tmp_path / "geo0"), **common))
@@ -715,7 +716,7 @@ def test_the_lock_goes_when_a_signal_stops_the_run(hopper, tmp_path, monkeypatch
     _signal_at(monkeypatch, 2, sig)
     # From Python SIGINT is a KeyboardInterrupt (a notebook's interrupt), SIGTERM SystemExit(128 + 15).
     with pytest.raises(KeyboardInterrupt if sig == signal.SIGINT else SystemExit) as stop:
-        train(TrainConfig(penalties=str(table), steps=5, env="none", config=str(tiny), out=str(run), progress=False))
+        train(TrainConfig(device="cpu", penalties=str(table), steps=5, env="none", config=str(tiny), out=str(run), progress=False))
     assert stop.value.signum == sig if sig == signal.SIGINT else stop.value.code == 128 + sig
     assert (run / "checkpoints" / "step_2.pt").is_file() and not (run / ".lock").exists()
 

@@ -47,7 +47,7 @@ def test_export_onto_a_runs_own_file_is_refused(tmp_path):
     data = d4rl_file(tmp_path / "toy.hdf5")
     tiny = tmp_path / "tiny.toml"
     tiny.write_text("[common]\nbatch_size = 16\n[bc]\nhidden = [8, 8]\n")
-    run = train(TrainConfig(dataset=str(data), algo="bc", steps=2, env="none", config=str(tiny), out=str(tmp_path / "run"),
+    run = train(TrainConfig(device="cpu", dataset=str(data), algo="bc", steps=2, env="none", config=str(tiny), out=str(tmp_path / "run"),
                             checkpoint_every=1, log_every=1, progress=False))
     files = [p for p in run.rglob("*") if p.is_file()]
     before = {p: p.read_bytes() for p in files}
@@ -62,7 +62,7 @@ def test_export_under_a_file_or_into_a_read_only_folder_is_one_error_line(tmp_pa
     data = d4rl_file(tmp_path / "toy.hdf5")
     tiny = tmp_path / "tiny.toml"
     tiny.write_text("[common]\nbatch_size = 16\n[bc]\nhidden = [8, 8]\n")
-    run = train(TrainConfig(dataset=str(data), algo="bc", steps=2, env="none", config=str(tiny), out=str(tmp_path / "run"),
+    run = train(TrainConfig(device="cpu", dataset=str(data), algo="bc", steps=2, env="none", config=str(tiny), out=str(tmp_path / "run"),
                             checkpoint_every=1, log_every=1, progress=False))
     (tmp_path / "notes.txt").write_text("mine")
     one_error_line(CliRunner().invoke(export_main, [str(run), "--out", str(tmp_path / "notes.txt" / "p.pt")]), "is a file")

@@ -32,7 +32,7 @@ def hopper_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("policy")
     data, tiny = collected_hopper(root, 2000)
     run = train(TrainConfig(
-        dataset=str(data), algo="iql", env="Hopper-v5", steps=150, seeds=SEEDS, eval_every=150, eval_episodes=EPISODES,
+        device="cpu", dataset=str(data), algo="iql", env="Hopper-v5", steps=150, seeds=SEEDS, eval_every=150, eval_episodes=EPISODES,
         eval_max_steps=MAX_STEPS, log_every=50, config=str(tiny), out=str(root / "run"), progress=False,
     ))  # fmt: skip
     return data, run

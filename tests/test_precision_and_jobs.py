@@ -22,7 +22,7 @@ def data(tmp_path_factory):
 
 def config(data, out, **extra) -> TrainConfig:
     dataset, tiny = data
-    return TrainConfig(dataset=str(dataset), algo="iql", env="none", steps=30, log_every=10, config=str(tiny),
+    return TrainConfig(device="cpu", dataset=str(dataset), algo="iql", env="none", steps=30, log_every=10, config=str(tiny),
                        out=str(out), progress=False, **extra)
 
 

@@ -26,7 +26,7 @@ def table(tmp_path_factory):
 
 @pytest.mark.parametrize("algo", ["geo-iql", "bc"])
 def test_geo_build_then_geo_train_writes_every_sepsis_metric(table, tmp_path, algo):
-    run = train(TrainConfig(penalties=str(table), algo=algo, steps=40, eval_every=20, seeds=(0, 1),
+    run = train(TrainConfig(device="cpu", penalties=str(table), algo=algo, steps=40, eval_every=20, seeds=(0, 1),
                             out=str(tmp_path / algo), progress=False, log_every=20, checkpoint_every=1000))
     summary = json.loads((run / "summary.json").read_text())
     assert summary["finished"] and summary["dataset"] == "icu-sepsis-v2"
@@ -55,7 +55,7 @@ def test_a_mimic_cohort_csv_trains_with_the_offline_metrics(tmp_path):
         for i in range(len(t)):
             w.writerow([e["patient"][i], e["step"][i], "2150-01-01", *t.observations[i], t.actions[i], t.rewards[i]])
     table = build_table(tmp_path / "cohort.csv", out=tmp_path / "cohort.parquet", index="flat")
-    run = train(TrainConfig(penalties=str(table), steps=20, eval_every=20, seeds=(0,), out=str(tmp_path / "run"),
+    run = train(TrainConfig(device="cpu", penalties=str(table), steps=20, eval_every=20, seeds=(0,), out=str(tmp_path / "run"),
                             progress=False, log_every=20, checkpoint_every=1000))
     metrics = json.loads((run / "summary.json").read_text())["metrics"]
     assert {"agreement", "delta_q", "terminal_agreement", "extreme_agreement"} <= set(metrics)

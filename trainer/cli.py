@@ -48,7 +48,8 @@ def _loggers(ctx, param, value: str) -> tuple[str, ...]:
 @click.option("--eval-every", type=int, help="Evaluate every N steps and at the end (default: configs/<task>.toml's, else 5000).")
 @click.option("--eval-episodes", type=int, default=TrainConfig.eval_episodes, help="Evaluation episodes per seed.")
 @click.option("--eval-max-steps", type=int, help="Cap on evaluation episode length (default: the env's own limit).")
-@click.option("--device", default=TrainConfig.device, help="auto (CUDA when present) | cpu | cuda[:i].")
+@click.option("--device", default=TrainConfig.device, help="auto (CUDA when present) | cpu | cuda[:i]. With --resume, auto is the "
+              "run's own device kind; another device of that kind is warned about and recorded, another kind refused.")
 @click.option("--out", type=click.Path(file_okay=False), help="Run directory (default: artifacts/runs/<dataset>/<algo>/<timestamp>/).")
 @click.option("--resume", type=click.Path(file_okay=False), help="Continue this run directory where it stopped (its own config.json).")
 @click.option("--scale-penalty/--no-scale-penalty", default=None, help="Where the reward scale c (normalize_reward) sits: r' = c·(r − P), the default, or r' = c·r − P, the paper's Algorithm 1 on CORL's normalised batches (1/c times stronger). Default: the task file's scale_penalty, else true; recorded in config.json's settings.")
