@@ -51,7 +51,7 @@ DRY = Sizes(hidden=16, batch=8, seeds=2, loss_steps=3, run_steps=20, speed_steps
 
 def fixed_batch(kind: str, device, seeds: int, batch: int, penalised: bool, obs: int = OBS):
     """One batch of fixed numbers, made on the CPU and moved: the same values on every device."""
-    from trainer.replay import Batch
+    from trainer.algos.common import Batch
 
     g = torch.Generator().manual_seed(7)
     actions = (torch.randint(N_ACTIONS, (seeds, batch), generator=g) if kind == "discrete"
@@ -66,13 +66,13 @@ def fixed_batch(kind: str, device, seeds: int, batch: int, penalised: bool, obs:
 
 
 def build(kind: str, algo: str, device, seeds: list[int], hidden: int, obs: int = OBS):
-    """The algorithm as trainer/train.py builds it (class, Config, seeds, device), with `hidden`-wide networks."""
-    from trainer.algos import algorithm_class
+    """The algorithm as trainer/train.py builds it (build_algorithm, fp32), its Config's defaults but `hidden`-wide."""
+    from trainer.algos import Dims, algorithm_class, build_algorithm
 
-    cls = algorithm_class(kind, algo)
-    cfg = cls.Config()
+    cfg = algorithm_class(kind, algo).Config()
     widths = {f: (hidden, hidden) for f in ("hidden", "q_hidden", "actor_hidden") if hasattr(cfg, f)}
-    return cls(dataclasses.replace(cfg, **widths), obs, N_ACTIONS if kind == "discrete" else ACT, seeds, device, 100)
+    dims = Dims(kind, obs, N_ACTIONS if kind == "discrete" else ACT)
+    return build_algorithm(algo, dataclasses.replace(cfg, **widths), dims, seeds, device, "fp32", 100)
 
 
 def relative_gap(a: torch.Tensor, b: torch.Tensor) -> float:
