@@ -140,7 +140,7 @@ def test_env_overrides_the_dataset(tmp_path):
 
 def test_the_summary_names_the_env_used(tmp_path):
     path = write_walker(tmp_path / "walker2d_medium_replay-v2.hdf5")
-    run = train(TrainConfig(device="cpu", dataset=str(path), algo="bc", steps=2, eval_every=2, eval_episodes=1, eval_max_steps=5,
+    run = train(TrainConfig(dataset=str(path), algo="bc", steps=2, eval_every=2, eval_episodes=1, eval_max_steps=5,
                             batch_size=8, out=str(tmp_path / "run"), device="cpu", progress=False))
     summary = json.loads((run / "summary.json").read_text())
     config = json.loads((run / "config.json").read_text())

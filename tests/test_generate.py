@@ -284,7 +284,7 @@ def test_stage1_and_stage2_read_the_generated_file(reference, tmp_path, monkeypa
     assert result.meta["dataset_fingerprint"] == data.fingerprint
 
     table = build_table("hopper-medium-replay-gen", out=tmp_path / "table.parquet", k=5, progress=False)
-    run = train(TrainConfig(device="cpu", penalties=str(table), env="none", steps=20, eval_every=10, log_every=5,
+    run = train(TrainConfig(penalties=str(table), env="none", steps=20, eval_every=10, log_every=5,
                             checkpoint_every=1000, out=str(tmp_path / "run"), device="cpu", progress=False))
     summary = json_.loads((run / "summary.json").read_text())
     assert summary["finished"] and summary["steps_done"] == 20 and summary["dataset"].startswith("hopper-medium-replay-gen")
