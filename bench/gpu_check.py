@@ -66,7 +66,7 @@ def fixed_batch(kind: str, device, seeds: int, batch: int, penalised: bool, obs:
 
 
 def build(kind: str, algo: str, device, seeds: list[int], hidden: int, obs: int = OBS):
-    """The algorithm as trainer/train.py builds it (build_algorithm, fp32), its Config's defaults but `hidden`-wide."""
+    """The algorithm as trainer/loop.py builds it (build_algorithm, fp32), its Config's defaults but `hidden`-wide."""
     from trainer.algos import Dims, algorithm_class, build_algorithm
 
     cfg = algorithm_class(kind, algo).Config()
@@ -126,7 +126,7 @@ def _rows(run: Path) -> list[str]:
 def check_run(device: torch.device, sizes: Sizes, root: Path) -> dict:
     """A run on the device: its resume ("resume") and its policy on another device ("cross_device")."""
     from trainer.policy import load_policy
-    from trainer.train import TrainConfig, train
+    from trainer.loop import TrainConfig, train
 
     data = synthetic(sizes.rows)
     half = sizes.run_steps // 2

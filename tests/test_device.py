@@ -12,7 +12,7 @@ import pytest
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
-import gpu_check  # noqa: E402  (bench/gpu_check.py: the fixed batches and the algorithms as train.py builds them)
+import gpu_check  # noqa: E402  (bench/gpu_check.py: the fixed batches and the algorithms as trainer/loop.py builds them)
 
 SEEDS, B = [0, 1], 8
 
@@ -105,7 +105,7 @@ def test_a_cuda_device_record_names_the_gpu_its_libraries_and_the_matmul_precisi
 def tiny_run(tmp_path_factory):
     """An unfinished CPU run (20 of 30 steps checkpointed) and its inputs."""
     from test_geo_train import collected_hopper
-    from trainer.train import TrainConfig, train
+    from trainer.loop import TrainConfig, train
 
     root = tmp_path_factory.mktemp("device")
     dataset, tiny = collected_hopper(root, 600)
@@ -127,7 +127,7 @@ def test_a_resume_trains_on_the_runs_device_not_this_machines_auto(tiny_run, one
 
     from geo_common.errors import UserError
     from trainer import setup
-    from trainer.train import TrainConfig, train
+    from trainer.loop import TrainConfig, train
 
     assert setup.with_stored(TrainConfig(resume=str(tiny_run)))[0].device == "cpu"  # auto would be CUDA here
     # An explicit device of another kind is refused before any data loads.

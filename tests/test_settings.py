@@ -93,9 +93,10 @@ def test_a_task_file_value_out_of_range_names_the_file_and_section(toy, tmp_path
 def test_python_callers_get_a_flags_coercion(toy):
     """TrainConfig's fields go through the task files' coercion: ints where ints belong, numbers as floats."""
     data, tiny = toy
-    with pytest.raises(UserError, match="--batch-size: batch_size must be int, got 16.5"):
+    # TrainConfig refuses a value of the wrong type when it is made (geo_common.fields), before any coercion
+    with pytest.raises(UserError, match=r"TrainConfig\(batch_size=16.5\): expected int"):
         prepare(TrainConfig(dataset=str(data), env="none", config=str(tiny), batch_size=16.5))
-    with pytest.raises(UserError, match="--steps: steps must be int, got True"):
+    with pytest.raises(UserError, match=r"TrainConfig\(steps=True\): expected int"):
         prepare(TrainConfig(dataset=str(data), env="none", config=str(tiny), steps=True))
     setup = prepare(TrainConfig(dataset=str(data), env="none", config=str(tiny), batch_size=np.int64(8), lambda_base=1))
     assert type(setup.settings.batch_size) is int and setup.settings.batch_size == 8
