@@ -696,27 +696,39 @@ def external_signal(sig: int):
     return body
 
 
+def finished(procs) -> list[Result]:
+    """Processes started together (a race), each waited for in turn."""
+    results = []
+    for p in procs:
+        out, err = p.communicate(timeout=TIMEOUT_S)
+        results.append(Result(p.returncode, out, err))
+    return results
+
+
+def unexpected(results: list[Result]) -> Result:
+    """A race that ended with other exit codes than the case expects: a defect, with every process's stderr."""
+    return Result(99, "", f"(sweep: exit codes {[r.code for r in results]})\n" + "".join(r.err for r in results))
+
+
+def one_wins(procs) -> Result:
+    """Processes racing for one thing (an --out, a run): exactly one succeeds, and the loser's result is the case's."""
+    results = finished(procs)
+    bad = [r for r in results if r.code != 0]
+    return bad[0] if len(bad) == 1 and len(results) == 2 else unexpected(results)
+
+
 def concurrent_same_out(ctx):
     args = ctx.train_args(steps=200) + ["--out", ctx.dir / "run"]
-    procs = [ctx.popen("train", *args) for _ in range(2)]
-    results = [Result(p.returncode, *p.communicate(timeout=TIMEOUT_S)) for p in procs]
-    for p, r in zip(procs, results):
-        r.code = p.returncode
-    ok = [r for r in results if r.code == 0]
-    bad = [r for r in results if r.code != 0]
-    if len(ok) != 1 or len(bad) != 1:
-        return Result(99, "", f"(sweep: exit codes {[r.code for r in results]})\n" + "".join(r.err for r in results))
-    return bad[0]
+    return one_wins([ctx.popen("train", *args) for _ in range(2)])
 
 
 def concurrent_default_dirs(ctx):
     t, d = ctx.table()
     args = ["--penalties", t, "--dataset", d, "--steps", 30, "--env", "none", "--config", ctx.fx / "tiny.toml", "--no-progress"]
-    procs = [ctx.popen("train", *args) for _ in range(3)]
-    codes = [(p.wait(timeout=TIMEOUT_S), p.communicate()) for p in procs]
+    results = finished([ctx.popen("train", *args) for _ in range(3)])
     runs = sorted((ctx.dir / "artifacts" / "runs").glob("*/*/*"))
-    if [c for c, _ in codes] != [0, 0, 0] or len(runs) != 3:
-        return Result(99, "", f"(sweep: exits {[c for c, _ in codes]}, {len(runs)} run dirs)\n" + "".join(e for _, (o, e) in codes))
+    if [r.code for r in results] != [0, 0, 0] or len(runs) != 3:
+        return Result(99, "", f"(sweep: exits {[r.code for r in results]}, {len(runs)} run dirs)\n" + "".join(r.err for r in results))
     return Result(0, "", "")
 
 
@@ -918,29 +930,15 @@ def edit_reward(ctx):
 def concurrent_resumes(ctx):
     run = interrupted(ctx, steps=1000)
     ctx.allow.append("run*")
-    procs = [ctx.popen("train", "--resume", run, "--no-progress") for _ in range(2)]
-    results = []
-    for p in procs:
-        out, err = p.communicate(timeout=TIMEOUT_S)
-        results.append(Result(p.returncode, out, err))
-    ok = [r for r in results if r.code == 0]
-    bad = [r for r in results if r.code != 0]
-    if len(ok) != 1 or len(bad) != 1:
-        return Result(99, "", f"(sweep: exit codes {[r.code for r in results]})\n" + "".join(r.err for r in results))
-    return bad[0]
+    return one_wins([ctx.popen("train", "--resume", run, "--no-progress") for _ in range(2)])
 
 
 def concurrent_builds(ctx):
     data = ctx.copy("toy.hdf5")
     ctx.allow += ["o.parquet", "o.faiss"]
-    procs = [ctx.popen("build", "--dataset", data, "--k", k, "--out", ctx.dir / "o.parquet", "--quiet") for k in (3, 5)]
-    results = []
-    for p in procs:
-        out, err = p.communicate(timeout=TIMEOUT_S)
-        results.append(Result(p.returncode, out, err))
-    if [r.code for r in results] != [0, 0]:
-        return Result(99, "", f"(sweep: exit codes {[r.code for r in results]})\n" + "".join(r.err for r in results))
-    return Result(0, "", "")
+    results = finished([ctx.popen("build", "--dataset", data, "--k", k, "--out", ctx.dir / "o.parquet", "--quiet")
+                        for k in (3, 5)])
+    return Result(0, "", "") if [r.code for r in results] == [0, 0] else unexpected(results)
 
 
 def table_and_index_agree(ctx):
