@@ -6,6 +6,7 @@ already done is skipped, so the plan can be run again and again.
 """
 from __future__ import annotations
 
+import functools
 import json
 import os
 import shutil
@@ -88,21 +89,22 @@ class PenaltyStage(Stage):
     def _table_matches(self) -> bool:
         return self._matches(self._table_meta())
 
+    @functools.cached_property
     def _committed(self) -> Path | None:
         """The committed table for this data: the one the committed runs' hashes name (a rebuild on another CPU may
-        differ in the last bits, and so in every hash)."""
+        differ in the last bits, and so in every hash). Read once: estimates are asked for again and again."""
         from geo_data.table import read_meta
 
         path = self.plan.committed_table(self.table)
         return path if path is not None and self._matches(read_meta(path)) else None
 
     def estimate(self) -> float:
-        return 0.0 if self._table_matches() or self._committed() else build_seconds(self.data, self.rates)
+        return 0.0 if self._table_matches() or self._committed else build_seconds(self.data, self.rates)
 
     def run(self) -> str:
         if self._table_matches():
             return "skipped (table for this data exists)"
-        if (committed := self._committed()) is not None:
+        if (committed := self._committed) is not None:
             self.table.parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(committed, self.table)
             self.fps.forget(self.table)
