@@ -210,6 +210,9 @@ def test_tensorboard_gets_what_metrics_csv_gets(data, tmp_path, monkeypatch):
             events.append(("close", self.log_dir.name, None))
 
     monkeypatch.setattr(loggers_module, "tensorboard_writer", lambda: Writer)
+    # The HParams summaries need the tensorboard package too; this test is about the scalars (the hyperparameters'
+    # own test runs where the package is installed), so they are faked alike: the test runs without the extra.
+    monkeypatch.setitem(sys.modules, "torch.utils.tensorboard.summary", types.SimpleNamespace(hparams=lambda hp, metrics: []))
     run = tmp_path / "run"
     assert invoke(*base(data, "--logger", "tensorboard", "--seeds", "0,3", "--out", run)).exit_code == 0
     assert json.loads((run / "config.json").read_text())["train"]["logger"] == ["csv", "tensorboard"]
