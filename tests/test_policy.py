@@ -79,12 +79,15 @@ def test_load_policy_and_the_torchscript_export_reproduce_the_runs_evaluation(ho
         result = CliRunner().invoke(export_main, [str(run), "--seed", str(seed), "--format", "torchscript", "--out", str(out)])
         assert result.exit_code == 0, result.output
         scripted = torch.jit.load(str(out))
-        assert rollout(lambda obs: scripted(torch.from_numpy(obs)).numpy(), seed) == expected[seed]
+        # The export holds one seed's actor, so its matmuls have 1 batch member where the policy's have one per
+        # seed; BLAS may block the two differently (seen on an AMD EPYC, Zen 1, AVX2: 1-ulp differences, where
+        # Intel's CPUs agree to the bit). So the export matches to float32 rounding, not to the bit.
+        assert rollout(lambda obs: scripted(torch.from_numpy(obs)).numpy(), seed) == pytest.approx(expected[seed], rel=1e-4)
         rng = np.random.default_rng(seed)
         for m in (1, 7):  # any batch size, float32 and float64 observations
             obs = rng.normal(size=(m, policy.obs_dim))
             for x in (obs, obs.astype(np.float32)):
-                np.testing.assert_array_equal(scripted(torch.from_numpy(x)).numpy(), policy(x))
+                np.testing.assert_allclose(scripted(torch.from_numpy(x)).numpy(), policy(x), rtol=0, atol=1e-6)
         single = policy(obs[0])
         assert single.shape == (3,) and single.dtype == np.float32
         np.testing.assert_array_equal(single, policy(obs[:1])[0])
