@@ -39,7 +39,7 @@ def job_identity(job: TrainJob, dataset_fingerprint: str | None, penalty_sha: st
 
 
 def resolved_hyperparameters(job: TrainJob) -> tuple[dict, dict]:
-    """The algorithm's Config after configs/<task>.toml, by the trainer's own flags → hyperparameters step."""
+    """The algorithm's Config after trainer/configs/<task>.toml, by the trainer's own flags → hyperparameters step."""
     from trainer.setup import resolve_hyperparameters
 
     kind = "discrete" if job.data.domain == "sepsis" else "continuous"

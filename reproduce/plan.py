@@ -241,7 +241,7 @@ def located(name: str) -> Path | None:
 
 
 def capped_path(task: str, cap: int) -> Path:
-    """A capped regeneration keeps the full one's file name (so configs/<task>.toml applies) in its own folder."""
+    """A capped regeneration keeps the full one's file name (so trainer/configs/<task>.toml applies) in its own folder."""
     from geo_data.registry import store_dir
 
     return store_dir() / f"capped-{cap}" / f"{task}-gen.hdf5"

@@ -3,7 +3,7 @@
     python -m reproduce.sweep_sepsis_lambda --lambdas 0.003,0.01,0.03,0.1,0.3 --betas 1,2,3,5,10 \\
         --steps 3000 --seeds 0,1,2 --jobs 2 [--out artifacts/sweeps/sepsis-select] [--report-seeds 3,4,5]
 
-Budget: Geo-IQL gets one candidate per λ_base (at the configured β, configs/icu-sepsis.toml [iql]),
+Budget: Geo-IQL gets one candidate per λ_base (at the configured β, trainer/configs/icu-sepsis.toml [iql]),
 IQL one per β; both lists must be equally long, and every candidate trains the same steps on the same
 seeds (all seeds batched, one geo-build table: the trainer rescales P to each λ_base). The configured
 IQL (λ = 0, the configured β) is the baseline row; when that β is among --betas it is the same run.
@@ -89,7 +89,7 @@ class Budget:
 
 
 def configured_beta() -> float:
-    """IQL's β for icu-sepsis-v2 as configs/icu-sepsis.toml gives it (CORL's 3.0)."""
+    """IQL's β for icu-sepsis-v2 as trainer/configs/icu-sepsis.toml gives it (CORL's 3.0)."""
     from trainer.algos import algorithm_class
     from trainer.config import resolve
 

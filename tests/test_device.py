@@ -176,10 +176,10 @@ def _quick_plan(tmp_path, device: str = "cpu"):
 
 def test_a_cpu_runs_hash_is_what_it_was_before_the_device_was_in_the_identity(tmp_path, monkeypatch):
     """Pinned: the hash this job had before the device could be part of a run's identity (committed CPU runs are
-    found by their hashes). It covers configs/hopper-medium-replay.toml and the quick profile's budget."""
+    found by their hashes). It covers trainer/configs/hopper-medium-replay.toml and the quick profile's budget."""
     from reproduce.identity import job_identity, job_key
 
-    monkeypatch.chdir(__file__.rsplit("/tests/", 1)[0])  # configs/ of this checkout; the dataset path relative to it
+    monkeypatch.chdir(__file__.rsplit("/tests/", 1)[0])  # the dataset path is relative to the checkout
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     job = _quick_plan(tmp_path, "auto").train[0]
     assert job.data.dataset == "datasets/capped-5000/hopper-medium-replay-gen.hdf5"

@@ -347,7 +347,7 @@ def test_sigint_writes_a_checkpoint_and_the_run_resumes(hopper, tmp_path):
 
 
 def test_hopper_medium_replay_normalises_reward_and_penalty_alike(hopper, tmp_path):
-    """configs/hopper-medium-replay.toml: c = 1000/(max − min episode return) scales r and P together."""
+    """trainer/configs/hopper-medium-replay.toml: c = 1000/(max − min episode return) scales r and P together."""
     import shutil
 
     from geo_data.registry import load_dataset

@@ -85,7 +85,7 @@ def test_the_d4rl_size_rule_names_stops_and_refuses_a_target(generated, tmp_path
         gen.generate("hopper", rule="best", out=tmp_path / "x.hdf5", **TINY)
     from trainer.config import task_name
 
-    assert task_name("hopper-medium-replay-d4rlsize-gen") == "hopper-medium-replay"  # configs/hopper-medium-replay.toml
+    assert task_name("hopper-medium-replay-d4rlsize-gen") == "hopper-medium-replay"  # trainer/configs/hopper-medium-replay.toml
 
 
 def test_reaching_the_rules_size_finishes_for_good(tmp_path, monkeypatch):

@@ -20,7 +20,8 @@ from trainer import task_files
 from trainer.config import layered
 
 REPO = Path(__file__).resolve().parents[1]
-TASK_FILES = sorted(p.name for p in (REPO / "configs").glob("*.toml"))
+SHIPPED = REPO / "trainer" / "configs"  # the task files, package data of trainer
+TASK_FILES = sorted(p.name for p in SHIPPED.glob("*.toml"))
 # What a checkout holds that a build must not see (large, or build leftovers).
 NOT_SOURCES = {".venv", ".git", "artifacts", "datasets", "build", "dist", ".pytest_cache", "__pycache__"}
 
@@ -49,8 +50,8 @@ def wheel(tmp_path_factory) -> Path:
 
 def test_the_wheel_ships_the_task_files_and_its_metadata(wheel):
     names = set(zipfile.ZipFile(wheel).namelist())
-    assert TASK_FILES and {f"configs/{name}" for name in TASK_FILES} <= names
-    assert {"configs/__init__.py", "trainer/task_files.py", "trainer/config.py", "geo_data/registry.py"} <= names
+    assert TASK_FILES and {f"trainer/configs/{name}" for name in TASK_FILES} <= names
+    assert {"trainer/task_files.py", "trainer/config.py", "geo_data/registry.py"} <= names
     assert not any(n.startswith(("datasets/", "artifacts/", "tests/")) for n in names)
     packages = {n.split("/")[0] for n in names if n.count("/") == 1 and n.endswith("/__init__.py")}
     assert {"trainer", "geo_data", "penalty_builder"} <= packages
@@ -91,9 +92,9 @@ print(json.dumps({"trainer": task_files.__file__, "dir": str(task_files.configs_
     out = subprocess.run([sys.executable, "-c", script], cwd=elsewhere, env=env, check=True, capture_output=True, text=True)
     got = json.loads(out.stdout)
     assert Path(got["trainer"]).is_relative_to(site)  # the wheel's code, not the checkout's
-    assert got["dir"] == str(site / "configs")
-    assert got["paper"] == str(site / "configs" / "paper_results.toml")
-    assert got["files"] == [str(site / "configs" / "icu-sepsis.toml")]
+    assert got["dir"] == str(site / "trainer" / "configs")
+    assert got["paper"] == str(site / "trainer" / "configs" / "paper_results.toml")
+    assert got["files"] == [str(site / "trainer" / "configs" / "icu-sepsis.toml")]
     assert (got["steps"], got["beta"]) == (10_000, 3.0)  # icu-sepsis.toml's, not 1,000,000 and the default
     assert got["store"] == str(tmp_path / "xdg" / "geo-pessimism" / "datasets")
 
@@ -101,8 +102,8 @@ print(json.dumps({"trainer": task_files.__file__, "dir": str(task_files.configs_
 def test_configs_dir_lookup_order(tmp_path, monkeypatch):
     monkeypatch.delenv(task_files.ENV, raising=False)
     packaged = task_files.packaged_configs()
-    assert packaged.joinpath("icu-sepsis.toml").is_file()
-    # Outside any checkout: the installed copy (in this checkout, the source tree's configs/).
+    assert packaged.joinpath("icu-sepsis.toml").is_file() and str(packaged) == str(SHIPPED)
+    # Anywhere: the shipped copy (from this checkout's code, its trainer/configs/).
     monkeypatch.chdir(tmp_path)
     assert str(task_files.configs_dir()) == str(packaged)
     # ./configs counts only when it is a set of task files (it has default.toml).
@@ -122,7 +123,7 @@ def test_configs_dir_lookup_order(tmp_path, monkeypatch):
 
 
 @dataclasses.dataclass
-class _Cfg:  # the fields of IQL's Config that configs/icu-sepsis.toml sets, without importing torch
+class _Cfg:  # the fields of IQL's Config that trainer/configs/icu-sepsis.toml sets, without importing torch
     discount: float = 0.5
     beta: float = 1.0
     iql_tau: float = 0.5
@@ -143,10 +144,10 @@ def test_layered_records_the_resolved_files_it_read(tmp_path, monkeypatch):
     # No task file and no default.toml in the folder: an error, not the built-in defaults.
     with pytest.raises(UserError, match="holds neither hopper-medium-replay.toml nor default.toml"):
         layered("iql", _Cfg, "hopper-medium-replay-v2")
-    # The checkout's own files, as absolute paths, from its root.
+    # The checkout's own files, as absolute paths, from its root (which has no ./configs).
     monkeypatch.delenv(task_files.ENV)
     monkeypatch.chdir(REPO)
-    assert layered("iql", _Cfg, "icu-sepsis-v2")[2] == [str(REPO / "configs" / "icu-sepsis.toml")]
+    assert layered("iql", _Cfg, "icu-sepsis-v2")[2] == [str(SHIPPED / "icu-sepsis.toml")]
 
 
 def test_paper_results_path_falls_back_to_the_installed_copy(tmp_path, monkeypatch):

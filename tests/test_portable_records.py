@@ -36,7 +36,7 @@ def test_config_json_holds_no_absolute_path_and_resolves_back(tmp_path, monkeypa
     monkeypatch.setenv("GEO_DATASETS_DIR", str(store))
     data = d4rl_file(store / "toy.hdf5")
     configs = tmp_path / "configs"
-    shutil.copytree(REPO / "configs", configs)
+    shutil.copytree(REPO / "trainer" / "configs", configs)
     monkeypatch.setenv("GEO_CONFIGS_DIR", str(configs))
     tiny = configs / "tiny.toml"
     tiny.write_text("[common]\nbatch_size = 16\n[bc]\nhidden = [8, 8]\n")
@@ -64,3 +64,13 @@ def test_an_older_record_with_absolute_paths_still_loads(tmp_path):
     assert portable_path("icu-sepsis-v2", tmp_path) == "icu-sepsis-v2" and portable_path("a/b.parquet", tmp_path) == "a/b.parquet"
     assert portable_path("/nowhere/known/x.hdf5", tmp_path) == "/nowhere/known/x.hdf5"  # no base holds it: as it is
     assert _program("/work/x/reproduce/__main__.py") == "python -m reproduce" and _program("/venv/bin/geo-train") == "geo-train"
+
+
+def test_the_shipped_task_files_are_the_configs_base(tmp_path, monkeypatch):
+    """{configs}/ is trainer/configs/ when nothing overrides it, from any directory: a record's {configs}/<task>.toml
+    names the shipped file."""
+    monkeypatch.delenv("GEO_CONFIGS_DIR", raising=False)
+    monkeypatch.chdir(tmp_path)
+    shipped = REPO / "trainer" / "configs" / "hopper-medium-replay.toml"
+    assert portable_path(str(shipped), tmp_path) == "{configs}/hopper-medium-replay.toml"
+    assert resolved_path("{configs}/hopper-medium-replay.toml", tmp_path) == str(shipped) and shipped.is_file()

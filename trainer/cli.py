@@ -16,7 +16,7 @@ from trainer.run import RunDir
 from trainer.setup import TrainConfig, describe_config
 from trainer.loop import RunInterrupted, train
 
-FROM_TASK = "(default: configs/<task>.toml, else CORL's)"
+FROM_TASK = "(default: trainer/configs/<task>.toml, else CORL's)"
 
 
 def _seeds(ctx, param, value: str) -> tuple[int, ...]:
@@ -42,10 +42,10 @@ def _loggers(ctx, param, value: str) -> tuple[str, ...]:
 @click.option("--dataset", help="Dataset name or path (default: the table's geo.dataset).")
 @click.option("--env", help="Evaluation env id, or 'none' to train without evaluation (default: the dataset file's metadata/env_id, e.g. Walker2d-v5 for a -gen regeneration; for D4RL's -v2 files the v4 env of the model they were collected on, e.g. Walker2d-v4; see docs/datasets.md).")
 @click.option("--algo", type=click.Choice(NAMES), help="Algorithm (default: geo-iql with --penalties, else iql).")
-@click.option("--steps", type=int, help="Gradient steps, every seed takes each (default: configs/<task>.toml's, else 1000000).")
+@click.option("--steps", type=int, help="Gradient steps, every seed takes each (default: trainer/configs/<task>.toml's, else 1000000).")
 @click.option("--seeds", default="0", callback=_seeds, help="Comma-separated seeds, trained at once as a batched ensemble.")
 @click.option("--seed", type=int, help="One seed: the same as --seeds N (the singular geo-export takes).")
-@click.option("--eval-every", type=int, help="Evaluate every N steps and at the end (default: configs/<task>.toml's, else 5000).")
+@click.option("--eval-every", type=int, help="Evaluate every N steps and at the end (default: trainer/configs/<task>.toml's, else 5000).")
 @click.option("--eval-episodes", type=int, default=TrainConfig.eval_episodes, help="Evaluation episodes per seed.")
 @click.option("--eval-max-steps", type=int, help="Cap on evaluation episode length (default: the env's own limit).")
 @click.option("--device", default=TrainConfig.device, help="auto (CUDA when present) | cpu | cuda[:i]. With --resume, auto is the "
@@ -53,12 +53,12 @@ def _loggers(ctx, param, value: str) -> tuple[str, ...]:
 @click.option("--out", type=click.Path(file_okay=False), help="Run directory (default: artifacts/runs/<dataset>/<algo>/<timestamp>/).")
 @click.option("--resume", type=click.Path(file_okay=False), help="Continue this run directory where it stopped (its own config.json).")
 @click.option("--scale-penalty/--no-scale-penalty", default=None, help="Where the reward scale c (normalize_reward) sits: r' = c·(r − P), the default, or r' = c·r − P, the paper's Algorithm 1 on CORL's normalised batches (1/c times stronger). Default: the task file's scale_penalty, else true; recorded in config.json's settings.")
-@click.option("--lambda-base", type=float, help="Rescale the table's penalty to this λ_base, P·λ/λ_table (default: [geo-iql] lambda_base of configs/<task>.toml, else the table's own).")
+@click.option("--lambda-base", type=float, help="Rescale the table's penalty to this λ_base, P·λ/λ_table (default: [geo-iql] lambda_base of trainer/configs/<task>.toml, else the table's own).")
 @click.option("--batch-size", type=int, help=f"Batch size per seed {FROM_TASK}.")
 @click.option("--checkpoint-every", type=int, default=TrainConfig.checkpoint_every, help="Write checkpoints/step_<N>.pt every N steps (and at the end).")
 @click.option("--log-every", type=int, default=TrainConfig.log_every, help="Append training metrics to metrics.csv every N steps.")
-@click.option("--config", "config_file", type=click.Path(dir_okay=False), help="A TOML file layered over configs/<task>.toml ([common], [iql], [geo-iql], [bc], [cql]).")
-@click.option("--set", "overrides", multiple=True, metavar="SECTION.KEY=VALUE", help="Override one setting or hyperparameter, layered last over configs/<task>.toml and --config; repeatable, VALUE a TOML value: --set iql.beta=5 --set common.batch_size=128 --set iql.hidden=[64,64].")
+@click.option("--config", "config_file", type=click.Path(dir_okay=False), help="A TOML file layered over trainer/configs/<task>.toml ([common], [iql], [geo-iql], [bc], [cql]).")
+@click.option("--set", "overrides", multiple=True, metavar="SECTION.KEY=VALUE", help="Override one setting or hyperparameter, layered last over trainer/configs/<task>.toml and --config; repeatable, VALUE a TOML value: --set iql.beta=5 --set common.batch_size=128 --set iql.hidden=[64,64].")
 @click.option("--print-config", is_flag=True, help="Print the resolved settings and hyperparameters with the file or flag each came from, then exit without training.")
 @click.option("--logger", default="csv", callback=_loggers, help="Comma-separated: csv (metrics.csv, always written), tensorboard (DIR/tensorboard/seed_<s>/, scalars and hyperparameters; pip install tensorboard, or '.[tensorboard]' from a checkout) and wandb (a W&B run per seed, grouped by the run directory, files under DIR/wandb/; $WANDB_PROJECT, default geo-pessimism; WANDB_MODE=offline works without a network; pip install wandb, or '.[wandb]').")
 @click.option("--run-name", help="The default run directory's last component: artifacts/runs/<dataset>/<algo>/NAME/ instead of a timestamp.")

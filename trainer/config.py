@@ -1,7 +1,7 @@
-"""Hyperparameter layering: the algorithm's Config defaults ← configs/<task>.toml ← --config FILE ← flags.
+"""Hyperparameter layering: the algorithm's Config defaults ← trainer/configs/<task>.toml ← --config FILE ← flags.
 
-`configs/` is `trainer.task_files.configs_dir()`: $GEO_CONFIGS_DIR, else ./configs (a checkout), else
-the copy installed with the package. `layered` returns the files it read as absolute paths (the
+The folder is `trainer.task_files.configs_dir()`: $GEO_CONFIGS_DIR, else a copy in ./configs, else the
+shipped trainer/configs/. `layered` returns the files it read as absolute paths (the
 installed copy's under site-packages), which the run's config.json records as `config_files`.
 
 Within a file: `[common]`, then the algorithm's own sections (geo-iql reads `[iql]` then `[geo-iql]`).
@@ -42,14 +42,14 @@ def task_name(dataset: str) -> str:
 
 
 def task_file(dataset: str, configs_dir: Path | Traversable | None = None) -> Path | Traversable:
-    """configs/<task>.toml, else configs/default.toml, in `configs_dir` (default: the lookup's folder)."""
+    """<task>.toml, else default.toml, in `configs_dir` (default: the lookup's folder)."""
     folder = _configs_dir() if configs_dir is None else configs_dir
     task = f"{task_name(dataset)}.toml"
     for candidate in (folder / task, folder / DEFAULT):
         if candidate.is_file():
             return candidate
     raise UserError(f"{folder} holds neither {task} nor {DEFAULT}, the task files a run reads; point ${ENV} "
-                    "at a folder that has them (a copy of the package's configs/), or unset it")
+                    "at a folder that has them (a copy of trainer/configs/), or unset it")
 
 
 def _read(path: Path | Traversable) -> dict[str, dict[str, Any]]:
@@ -106,7 +106,7 @@ class Resolved:
 
 def resolve(algo: str, algo_config: type, dataset: str, extra: str | Path | None = None, flags: dict | None = None,
             overrides: tuple[str, ...] | list[str] = ()) -> Resolved:
-    """Config defaults ← configs/<task>.toml ← `extra` (--config) ← `overrides` (--set) ← `flags` (never both)."""
+    """Config defaults ← trainer/configs/<task>.toml ← `extra` (--config) ← `overrides` (--set) ← `flags` (never both)."""
     fields = {f.name: f for f in dataclasses.fields(algo_config)}
     algo_values = {name: getattr(algo_config(), name) for name in fields}
     settings = Settings().to_dict()

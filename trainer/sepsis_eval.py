@@ -20,7 +20,7 @@ TERMINAL_STEPS = 3  # terminal_agreement: each stay's last 3 steps (12 hours of 
 EXTREME_ACTIONS = (0, 24)  # no treatment; both drugs at the top dose level
 LOG_EPS = 1e-12  # floor inside log π in the KL divergence
 TRAIN, VALIDATION, TEST = 0, 1, 2  # extras["split"]: train / validation / held-out test patients
-DEFAULT_DISCOUNT = 0.99  # the common critic's γ when the algorithm has none (BC); configs/icu-sepsis.toml's [common]
+DEFAULT_DISCOUNT = 0.99  # the common critic's γ when the algorithm has none (BC); trainer/configs/icu-sepsis.toml's [common]
 
 
 # --- clinician agreement ------------------------------------------------------------------------

@@ -38,7 +38,7 @@ if TYPE_CHECKING:  # gymnasium loads only when a run evaluates
 
 @dataclass
 class TrainConfig:
-    """Every `geo-train` option. None means: from the table / dataset / configs/<task>.toml."""
+    """Every `geo-train` option. None means: from the table / dataset / trainer/configs/<task>.toml."""
 
     penalties: str | None = None  # geo-build table; names its dataset
     dataset: str | Transitions | None = None  # name, path, or Transitions in memory; default: the table's geo.dataset
@@ -57,12 +57,12 @@ class TrainConfig:
     batch_size: int | None = None
     checkpoint_every: int = 50_000
     log_every: int = 1_000
-    config: str | None = None  # a TOML file layered over configs/<task>.toml
+    config: str | None = None  # a TOML file layered over trainer/configs/<task>.toml
     progress: bool = True
     threads: int | None = None  # torch CPU threads; None: one on a CPU (never oversubscribed). Results are exact per count.
     precision: str = "fp32"  # fp32 | bf16 | auto: the hidden layers' matmuls in oneDNN's bf16 mode (trainer/nets.py);
     # config.json's "precision" is what the run computed in on its machine
-    overrides: tuple[str, ...] = ()  # --set SECTION.KEY=VALUE, layered over configs/<task>.toml and `config`
+    overrides: tuple[str, ...] = ()  # --set SECTION.KEY=VALUE, layered over trainer/configs/<task>.toml and `config`
     logger: tuple[str, ...] = ("csv",)  # csv (metrics.csv, always), optionally tensorboard (DIR/tensorboard/seed_<s>/), wandb
     run_name: str | None = None  # the default run directory's last component instead of a timestamp
 
@@ -130,7 +130,7 @@ def _check_run_name(name: str | None, out: str | None) -> None:
 
 def resolve_hyperparameters(cfg: TrainConfig, algo: str, action_kind: str, dataset_name: str) -> Resolved:
     """The flags → hyperparameters step, for geo-train and for reproduce's run hashes alike: the algorithm's
-    Config ← configs/<task>.toml ← --config ← --set ← the flags: the options named like a setting (SETTING_FLAGS)."""
+    Config ← trainer/configs/<task>.toml ← --config ← --set ← the flags: the options named like a setting (SETTING_FLAGS)."""
     flags = {name: getattr(cfg, name) for name in SETTING_FLAGS}
     config_cls = algorithm_class(action_kind, algo).Config
     return resolve(algo, config_cls, dataset_name, cfg.config, flags, tuple(cfg.overrides))

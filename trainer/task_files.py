@@ -4,17 +4,15 @@ the paper's published numbers (`paper_results.toml`).
 Lookup order for the folder, `configs_dir()`:
 
 1. `$GEO_CONFIGS_DIR`, when set (it must be a folder);
-2. `./configs` in the current directory, when it holds `default.toml` (a checkout, or a copy of the
-   task files to edit); an unrelated `configs/` folder elsewhere is not taken for ours;
-3. the copy installed with the package (the `configs` package's data, via importlib.resources).
-
-A wheel ships the files as package data of the small `configs` package (configs/__init__.py).
+2. `./configs` in the current directory, when it holds `default.toml` (a copy of the task files to
+   edit); an unrelated `configs/` folder elsewhere is not taken for ours;
+3. the copy shipped with the code, `trainer/configs/`: package data of `trainer`, found with
+   importlib.resources, so a checkout, an editable install and a wheel read it alike.
 """
 from __future__ import annotations
 
 import atexit
 import contextlib
-import importlib
 import os
 from importlib import resources
 from importlib.resources.abc import Traversable
@@ -23,38 +21,31 @@ from pathlib import Path
 from geo_common.errors import UserError
 
 ENV = "GEO_CONFIGS_DIR"
-PACKAGE = "configs"
+PACKAGE, FOLDER = "trainer", "configs"  # the shipped copy: trainer/configs/, package data of `trainer`
 DEFAULT = "default.toml"  # every copy of the task files has it
 PAPER_RESULTS = "paper_results.toml"
-# The source tree's copy, beside the code: an editable install made before configs/ was a package
-# maps only geo_data/, penalty_builder/ and trainer/; in a wheel install this is the installed copy.
-_BESIDE = Path(__file__).resolve().parents[1] / "configs"
 
 _extracted = contextlib.ExitStack()  # packaged files copied out to real paths (zip installs only)
 atexit.register(_extracted.close)
 
 
+def _shipped() -> Traversable:
+    return resources.files(PACKAGE).joinpath(FOLDER)
+
+
 def packaged_configs() -> Traversable:
     """The task files installed with the package."""
-    try:
-        module = importlib.import_module(PACKAGE)
-    except ImportError:
-        module = None
-    # `configs` is a generic name: only a package that says it is ours counts.
-    if module is not None and getattr(module, "GEO_PESSIMISM_TASK_FILES", False):
-        folder = resources.files(module)
-        if folder.joinpath(DEFAULT).is_file():
-            return folder
-    if (_BESIDE / DEFAULT).is_file():
-        return _BESIDE
+    folder = _shipped()
+    if folder.joinpath(DEFAULT).is_file():
+        return folder
     raise UserError(
-        "geo-pessimism's task files (configs/*.toml) are not installed: reinstall the package "
+        f"geo-pessimism's task files ({PACKAGE}/{FOLDER}/*.toml) are not installed: reinstall the package "
         f"(pip install .), or set ${ENV} to a folder of task files"
     )
 
 
 def configs_dir() -> Path | Traversable:
-    """The folder the task files are read from: $GEO_CONFIGS_DIR, else ./configs (a checkout), else the installed copy."""
+    """The folder the task files are read from: $GEO_CONFIGS_DIR, else a copy in ./configs, else the shipped one."""
     env = os.environ.get(ENV)
     if env:
         path = Path(env).expanduser().resolve()
@@ -80,4 +71,4 @@ def paper_results_path() -> Path:
             continue
         if candidate.is_file():
             return candidate if isinstance(candidate, Path) else _extracted.enter_context(resources.as_file(candidate))
-    return _BESIDE / PAPER_RESULTS
+    return Path(str(_shipped().joinpath(PAPER_RESULTS)))

@@ -1,4 +1,4 @@
-"""What the paper reports: its algorithms and metrics, and its numbers (configs/paper_results.toml)."""
+"""What the paper reports: its algorithms and metrics, and its numbers (trainer/configs/paper_results.toml)."""
 from __future__ import annotations
 
 import tomllib

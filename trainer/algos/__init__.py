@@ -13,7 +13,7 @@ import torch
 from geo_common.errors import UserError
 from trainer.nets import set_precision
 
-# --algo → its class for each action kind, and which [section]s of configs/<task>.toml it reads, in order
+# --algo → its class for each action kind, and which [section]s of trainer/configs/<task>.toml it reads, in order
 # (later wins). The one list of algorithms: geo-train's choices, the registry and the config layering.
 _IQL = {"continuous": "trainer.algos.iql:IQL", "discrete": "trainer.algos.discrete_iql:DiscreteIQL"}
 _ALGORITHMS = {
