@@ -35,7 +35,7 @@ bench: setup
 	$(PY) bench/bench_train.py
 
 reproduce: setup
-	$(PY) -m reproduce --profile $(PROFILE)
+	$(PY) -m geo_reproduce --profile $(PROFILE)
 
 clean:
 	rm -rf $(VENV) artifacts/*

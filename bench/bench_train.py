@@ -3,7 +3,7 @@
     python bench/bench_train.py [--quick] [--baseline-rev REV] [--algos iql,geo-iql,bc,cql] [--seeds 1,5,10]
 
 Rows: seed-steps/s of each algorithm × precision (fp32, bf16) × seeds per run (1, 5, 10) × processes
-side by side (1, or 2 each with one thread: `python -m reproduce --jobs 2`). Every measurement runs in
+side by side (1, or 2 each with one thread: `python -m geo_reproduce --jobs 2`). Every measurement runs in
 its own fresh process with one torch thread, as real runs do; "2 procs" is the sum of two at once.
 Beside each row: the share of the compute limit, seed-steps/s × FLOPs per seed-step (counted by
 torch's FlopCounterMode on one update) ÷ the measured matmul peak of the cores it used.

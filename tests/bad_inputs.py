@@ -1,5 +1,5 @@
 """Bad-input and fault sweep of the CLIs (issues 13 and 20): geo-build, geo-train, geo-data, geo-export, geo-plot,
-python -m reproduce(.report), each case in its own temp dir, each CLI in a fresh process of this tree's code.
+python -m geo_reproduce(.report), each case in its own temp dir, each CLI in a fresh process of this tree's code.
 
     .venv/bin/python -m pytest -m sweep --sweep tests/test_sweep.py      # as tests (not in the default run: --sweep)
     OMP_NUM_THREADS=1 nice -n 19 env PYTHONPATH=. .venv/bin/python tests/bad_inputs.py          # the counts and a table
@@ -64,8 +64,8 @@ ENTRY = {
     "data": ("geo_data.cli", "entry"),
     "export": ("trainer.cli", "export_entry"),
     "plot": ("trainer.plot", "entry"),
-    "reproduce": ("reproduce.cli", "main"),
-    "report": ("reproduce.report.__main__", "main"),
+    "reproduce": ("geo_reproduce.cli", "main"),
+    "report": ("geo_reproduce.report.__main__", "main"),
 }
 
 
@@ -1402,9 +1402,9 @@ def cases() -> list[Case]:
     add("--config a file that is not TOML", "train", "20:typos", USAGE,
         cli("train", lambda c: [a if a != c.fx / "tiny.toml" else write("bad.toml", "[common\nbatch_size = 3\n")(c) for a in c.train_args()],
             "--out", D("never")), "bad.toml")
-    add("python -m reproduce --profile quik", "reproduce", "20:typos", USAGE, cli("reproduce", "--profile", "quik"), "--profile")
-    add("python -m reproduce --help still works", "reproduce", "20:typos", OK, cli("reproduce", "--help"), "Usage:")
-    add("python -m reproduce.report --run (a prefix)", "report", "20:typos", USAGE, cli("report", "--run", "x"), "--run")
+    add("python -m geo_reproduce --profile quik", "reproduce", "20:typos", USAGE, cli("reproduce", "--profile", "quik"), "--profile")
+    add("python -m geo_reproduce --help still works", "reproduce", "20:typos", OK, cli("reproduce", "--help"), "Usage:")
+    add("python -m geo_reproduce.report --run (a prefix)", "report", "20:typos", USAGE, cli("report", "--run", "x"), "--run")
     # issue 20: shared stores ----------------------------------------------------------------------------------------------
     add("list: a store generation's state.pkl holds code", "data", "20:shared-store", OK,
         cli("data", "list", pre=lambda c: hostile_generation(c), env={"GEO_DATASETS_DIR": "{dir}/store"}),

@@ -169,7 +169,7 @@ def test_a_bf16_resume_on_cuda_is_told_to_resume_on_a_cpu():
 # --- reproduce: the device in a run's identity, checked at plan time, and what parallel runs ask for ---------------
 
 def _quick_plan(tmp_path, device: str = "cpu"):
-    from reproduce import plan as plans
+    from geo_reproduce import plan as plans
 
     return plans.make_plan(plans.PROFILES["quick"], tmp_path, ("hopper",), ("iql",), locate=lambda name: None, device=device)
 
@@ -177,7 +177,7 @@ def _quick_plan(tmp_path, device: str = "cpu"):
 def test_a_cpu_runs_hash_is_what_it_was_before_the_device_was_in_the_identity(tmp_path, monkeypatch):
     """Pinned: the hash this job had before the device could be part of a run's identity (committed CPU runs are
     found by their hashes). It covers trainer/configs/hopper-medium-replay.toml and the quick profile's budget."""
-    from reproduce.identity import job_identity, job_key
+    from geo_reproduce.identity import job_identity, job_key
 
     monkeypatch.chdir(__file__.rsplit("/tests/", 1)[0])  # the dataset path is relative to the checkout
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
@@ -191,7 +191,7 @@ def test_committed_runs_are_found_by_their_identitys_hash():
     import json
     from pathlib import Path
 
-    from reproduce.identity import job_key
+    from geo_reproduce.identity import job_key
 
     root = Path(__file__).resolve().parents[1] / "docs" / "results"
     stamps = sorted(root.glob("*/runs/*/reproduce.json"))
@@ -201,7 +201,7 @@ def test_committed_runs_are_found_by_their_identitys_hash():
 
 
 def test_a_cuda_run_is_another_run_and_is_told_its_device(tmp_path, one_gpu, monkeypatch):
-    from reproduce.identity import job_identity, job_key
+    from geo_reproduce.identity import job_identity, job_key
 
     monkeypatch.chdir(__file__.rsplit("/tests/", 1)[0])
     cpu_job, cuda_job = _quick_plan(tmp_path, "cpu").train[0], _quick_plan(tmp_path, "auto").train[0]
@@ -217,7 +217,7 @@ def test_bf16_on_cuda_stops_the_plan_with_advice_for_reproduce(tmp_path, one_gpu
     import dataclasses
 
     from geo_common.errors import UserError
-    from reproduce import plan as plans
+    from geo_reproduce import plan as plans
 
     with pytest.raises(UserError, match=r"profile quick: .*oneDNN's CPU mode.*--precision fp32 \(or auto\), or --device cpu"):
         plans.make_plan(dataclasses.replace(plans.PROFILES["quick"], precision="bf16"), tmp_path, ("hopper",),
@@ -230,7 +230,7 @@ def test_bf16_on_cuda_stops_the_plan_with_advice_for_reproduce(tmp_path, one_gpu
     ("cpu", 4, 16, 0, 1, 0.0), ("cuda", 4, 16, 1, 2, 0.25), ("cuda", 4, 4, 1, 1, 0.25), ("cuda", 3, 16, 2, 2, 0.5),
     ("cuda", 1, 16, 1, 2, 1.0), ("cuda", 2, 16, 4, 2, 1.0)])
 def test_run_resources(kind, jobs, cores, gpus, cpus, share):
-    from reproduce.execution import RunResources, run_resources
+    from geo_reproduce.execution import RunResources, run_resources
 
     assert run_resources(kind, jobs, cores, gpus) == RunResources(cpus=cpus, gpus=share)
 
@@ -256,7 +256,7 @@ class FakeRay:
 def test_ray_asks_for_a_gpu_share_when_cuda_trains(device, options, monkeypatch):
     import sys
 
-    from reproduce import execution
+    from geo_reproduce import execution
 
     ray = FakeRay()
     monkeypatch.setitem(sys.modules, "ray", ray)
@@ -268,7 +268,7 @@ def test_ray_asks_for_a_gpu_share_when_cuda_trains(device, options, monkeypatch)
 def test_parallel_cuda_runs_get_their_threads(tmp_path):
     from concurrent.futures import Future
 
-    from reproduce import execution
+    from geo_reproduce import execution
     from trainer.setup import TrainConfig
 
     class Stage:

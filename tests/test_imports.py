@@ -4,7 +4,7 @@ import ast
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-LAYERS = ("geo_common", "geo_data", "penalty_builder", "trainer", "reproduce")  # lowest first (ARCHITECTURE.md)
+LAYERS = ("geo_common", "geo_data", "penalty_builder", "trainer", "geo_reproduce")  # lowest first (ARCHITECTURE.md)
 
 
 def _module(path: Path) -> str:

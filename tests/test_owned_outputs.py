@@ -115,7 +115,7 @@ def test_export_and_generate_do_not_replace_a_file_of_another_kind(tmp_path):
 
 
 def test_a_folder_holding_only_reproduces_record_takes_the_new_run(tmp_path):
-    """python -m reproduce writes reproduce.json into the run's folder before it starts the run (reproduce/stages.py)."""
+    """python -m geo_reproduce writes reproduce.json into the run's folder before it starts the run (geo_reproduce/stages.py)."""
     from trainer.run import REPRODUCE_RECORD, RunDir
 
     (tmp_path / "run").mkdir()

@@ -160,7 +160,7 @@ def test_paper_results_path_falls_back_to_the_installed_copy(tmp_path, monkeypat
     assert "table1" in tomllib.loads(installed.read_text())
     (mine / "paper_results.toml").write_text("[table1]\n")
     assert task_files.paper_results_path() == mine.resolve() / "paper_results.toml"
-    monkeypatch.setenv(task_files.ENV, str(tmp_path / "missing"))  # never raises: reproduce.report.paper calls it at import
+    monkeypatch.setenv(task_files.ENV, str(tmp_path / "missing"))  # never raises: geo_reproduce.report.paper calls it at import
     assert task_files.paper_results_path() == installed
 
 

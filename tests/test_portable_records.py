@@ -63,7 +63,7 @@ def test_an_older_record_with_absolute_paths_still_loads(tmp_path):
     assert RunDir(tmp_path).dataset_where({"dataset": {"where": "icu-sepsis-v2"}}) == "icu-sepsis-v2"
     assert portable_path("icu-sepsis-v2", tmp_path) == "icu-sepsis-v2" and portable_path("a/b.parquet", tmp_path) == "a/b.parquet"
     assert portable_path("/nowhere/known/x.hdf5", tmp_path) == "/nowhere/known/x.hdf5"  # no base holds it: as it is
-    assert _program("/work/x/reproduce/__main__.py") == "python -m reproduce" and _program("/venv/bin/geo-train") == "geo-train"
+    assert _program("/work/x/geo_reproduce/__main__.py") == "python -m geo_reproduce" and _program("/venv/bin/geo-train") == "geo-train"
 
 
 def test_the_shipped_task_files_are_the_configs_base(tmp_path, monkeypatch):

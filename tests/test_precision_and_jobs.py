@@ -1,4 +1,4 @@
-"""geo-train --precision and the one-thread default; python -m reproduce --jobs gives each run the results it has alone."""
+"""geo-train --precision and the one-thread default; python -m geo_reproduce --jobs gives each run the results it has alone."""
 from __future__ import annotations
 
 import json
@@ -9,7 +9,7 @@ import torch
 from click.testing import CliRunner
 
 from geo_common.errors import UserError
-from reproduce import cli, estimates, execution, identity, plan as plans, stages
+from geo_reproduce import cli, estimates, execution, identity, plan as plans, stages
 from test_geo_train import collected_hopper, read_rows
 from trainer.cli import main
 from trainer.loop import TrainConfig, train
@@ -142,7 +142,7 @@ def test_jobs_values():
 
 def tiny_plan(data, artifacts) -> tuple[plans.Plan, list]:
     """A reproduce plan of two training runs (BC, IQL; two seeds, 30 steps, one evaluation episode) on a small hopper
-    file, its table built here: what `python -m reproduce --jobs 2` runs, at a size a test can afford."""
+    file, its table built here: what `python -m geo_reproduce --jobs 2` runs, at a size a test can afford."""
     from penalty_builder.build import build_table
 
     job = plans.DataJob("hopper-medium-replay", "capped-regeneration", str(data[0]), cap=1500)

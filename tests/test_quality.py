@@ -1,10 +1,10 @@
-"""Penalty vs data quality (reproduce.report.quality) against loops written out, and in the report."""
+"""Penalty vs data quality (geo_reproduce.report.quality) against loops written out, and in the report."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from reproduce.report.quality import episode_returns_per_row, penalty_vs_quality, returns_to_go
+from geo_reproduce.report.quality import episode_returns_per_row, penalty_vs_quality, returns_to_go
 
 
 def episodes(seed=0, n_episodes=40):
@@ -61,7 +61,7 @@ def test_spearman_and_bands_match_an_independent_computation():
 
 def test_the_report_shows_penalty_against_quality(tmp_path):
     from geo_data.table import read_table
-    from reproduce.report.render import build_report
+    from geo_reproduce.report.render import build_report
     from test_reproduce import tiny_transitions, write_tiny_table
 
     t = tiny_transitions()

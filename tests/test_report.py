@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 
 from geo_data.table import write_table
-from reproduce import provenance
-from reproduce.report.paper import WIS_METRIC
-from reproduce.report.render import build_report
-from reproduce.report.runs import (dataset_short, dataset_source, describe_dataset, display_name, find_runs, labelled,
+from geo_reproduce import provenance
+from geo_reproduce.report.paper import WIS_METRIC
+from geo_reproduce.report.render import build_report
+from geo_reproduce.report.runs import (dataset_short, dataset_source, describe_dataset, display_name, find_runs, labelled,
                                    load_run, task_of)
-from reproduce.report.verdicts import verdict_hopper_gain, verdict_speed
+from geo_reproduce.report.verdicts import verdict_hopper_gain, verdict_speed
 
 PNG = b"\x89PNG\r\n\x1a\n"
 

@@ -1,4 +1,4 @@
-"""reproduce's plan, run keys and skip / resume logic, without training anything."""
+"""geo_reproduce's plan, run keys and skip / resume logic, without training anything."""
 import dataclasses
 import json
 from pathlib import Path
@@ -9,7 +9,7 @@ import pytest
 from geo_common.errors import UserError
 from geo_data.table import write_table
 from geo_data.transitions import Transitions
-from reproduce import cli, estimates, identity, plan as plans, results, stages
+from geo_reproduce import cli, estimates, identity, plan as plans, results, stages
 from trainer.run import run_state
 
 QUICK = plans.PROFILES["quick"]

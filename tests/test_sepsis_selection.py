@@ -1,11 +1,11 @@
-"""reproduce/sweep_sepsis_lambda.py: λ_base / β chosen on split 1 (validation) only, reported on split 2 afterwards."""
+"""geo_reproduce/sweep_sepsis_lambda.py: λ_base / β chosen on split 1 (validation) only, reported on split 2 afterwards."""
 import json
 from pathlib import Path
 
 import pytest
 
 from geo_common.errors import UserError
-from reproduce import sweep_sepsis_lambda as sweep
+from geo_reproduce import sweep_sepsis_lambda as sweep
 from trainer import sepsis_eval
 
 from test_sepsis_e2e import table  # noqa: F401  (the fixture: a 300-patient sample's table)

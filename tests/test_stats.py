@@ -1,8 +1,8 @@
-"""reproduce.stats against direct computations: rliable's CIs, the difference bootstrap, P(improvement), verdicts."""
+"""geo_reproduce.stats against direct computations: rliable's CIs, the difference bootstrap, P(improvement), verdicts."""
 import numpy as np
 import pytest
 
-from reproduce import stats
+from geo_reproduce import stats
 
 
 def direct_percentile_ci(x, aggregate, reps=20_000, seed=1):

@@ -1,6 +1,6 @@
 """Issue 20, root cause 6 (the rest): what the tools read from files they did not just write. A truncated or
 garbled summary.json, speed.json or reproduce.json is one `error:` line naming it; float terminals other than
-0/1 (NaN, 0.5) are refused, not read as terminals; `python -m reproduce` with a bad flag is one `error:` line.
+0/1 (NaN, 0.5) are refused, not read as terminals; `python -m geo_reproduce` with a bad flag is one `error:` line.
 Each: exit 2, no traceback, every file byte-identical."""
 from __future__ import annotations
 
@@ -15,10 +15,10 @@ import pytest
 
 from geo_common.errors import UserError
 from geo_data.transitions import as_flags
-from reproduce import cli as reproduce_cli
-from reproduce import plan as plans
-from reproduce.estimates import Rates
-from reproduce.report.__main__ import main as report_main
+from geo_reproduce import cli as reproduce_cli
+from geo_reproduce import plan as plans
+from geo_reproduce.estimates import Rates
+from geo_reproduce.report.__main__ import main as report_main
 from penalty_builder import cli as build_cli
 
 from test_cli_extras import _fake_run
@@ -56,7 +56,7 @@ def test_a_damaged_summary_json_is_one_error_line(tmp_path, capsys, body):
 @pytest.mark.parametrize("body", ['{"machine": "', '{"machine": "%s", "source": "x"}', '{"machine": "%s", "source": "x", '
                                   '"sac_steps_per_s": -1, "build_s_per_row": 1, "eval_s_per_episode": {}, "train_steps_per_s": {}}'])
 def test_a_damaged_speed_json_is_one_error_line(tmp_path, capsys, monkeypatch, body):
-    from reproduce.estimates import machine
+    from geo_reproduce.estimates import machine
 
     monkeypatch.setattr(plans, "located", lambda name: None)
     speeds = tmp_path / "reproduce" / "speed.json"
@@ -96,10 +96,10 @@ def test_float_flags_of_0_and_1_still_load():
 def test_python_m_reproduce_bad_flags_are_one_error_line_and_help_still_works(tmp_path):
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     for args, expect in ((["--profile", "nope"], "--profile"), (["--bogus"], "No such option"), (["--jobs"], "--jobs")):
-        p = subprocess.run([sys.executable, "-m", "reproduce", *args], capture_output=True, text=True, cwd=tmp_path, env=env)
+        p = subprocess.run([sys.executable, "-m", "geo_reproduce", *args], capture_output=True, text=True, cwd=tmp_path, env=env)
         lines = [line for line in p.stderr.splitlines() if line.strip()]
         assert p.returncode == 2 and len(lines) == 1 and lines[0].startswith("error: ") and expect in lines[0], p.stderr
         assert "Usage:" not in p.stderr + p.stdout
-    p = subprocess.run([sys.executable, "-m", "reproduce", "--help"], capture_output=True, text=True, cwd=tmp_path, env=env)
+    p = subprocess.run([sys.executable, "-m", "geo_reproduce", "--help"], capture_output=True, text=True, cwd=tmp_path, env=env)
     assert p.returncode == 0 and "Usage:" in p.stdout and "--profile" in p.stdout
     assert list(tmp_path.iterdir()) == []

@@ -146,7 +146,7 @@ def train(config: TrainConfig) -> Path:
     gets a UserError, not a shared metrics.csv."""
     config, stored = with_stored(config)
     # One thread unless asked: torch's default (every core) collapses when another process holds a core,
-    # and parallel runs (python -m reproduce --jobs) are how a CPU's cores are used.
+    # and parallel runs (python -m geo_reproduce --jobs) are how a CPU's cores are used.
     device = resolve_device(config.device)
     cpu = device.type == "cpu"
     with torch_threads(config.threads or (1 if cpu else None)) as threads, pinned_fp32_matmuls(device), \

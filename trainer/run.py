@@ -40,7 +40,7 @@ CHECKPOINT_FORMAT = 1
 
 
 CONFIG_KEYS = {"train": dict, "hyperparameters": dict, "settings": dict, "config_files": list}  # what a resume reads
-REPRODUCE_RECORD = "reproduce.json"  # python -m reproduce's record of a run, written before the run (reproduce/stages.py)
+REPRODUCE_RECORD = "reproduce.json"  # python -m geo_reproduce's record of a run, written before the run (geo_reproduce/stages.py)
 CHECKPOINT_KEYS = ("format", "step", "algo", "sample_generators", "device_type", "train_time_s", "wall_time_s")
 
 
@@ -102,7 +102,7 @@ def resolved_path(text: str, run_dir: Path) -> str:
 
 
 def _program(argv0: str) -> str:
-    """The command's program as typed on any machine: `geo-train`, or `python -m reproduce` for a package's __main__.py."""
+    """The command's program as typed on any machine: `geo-train`, or `python -m geo_reproduce` for a package's __main__.py."""
     path = Path(argv0)
     return f"python -m {path.parent.name}" if path.name == "__main__.py" else path.name
 
@@ -241,7 +241,7 @@ class RunDir:
 
     def _ours(self, path: Path) -> bool:
         """What a run of ours killed before its config.json leaves (the lock, temp files, an empty checkpoints/), and
-        what `python -m reproduce` writes before it starts the run (reproduce.json)."""
+        what `python -m geo_reproduce` writes before it starts the run (reproduce.json)."""
         if path == self.checkpoints:
             return path.is_dir() and not any(path.iterdir())
         return path.name in (RunLock.NAME, REPRODUCE_RECORD) or (path.name.startswith(".") and path.name.endswith(".tmp"))

@@ -272,7 +272,7 @@ class SepsisEvaluator:
 
     `split`: the patients whose rows the metrics are computed on, 2 (the held-out test patients, what the
     trainer reports) unless told; 1 (validation) is what model selection may look at
-    (reproduce/sweep_sepsis_lambda.py). Only rows of that split are kept; the common critic is fitted on
+    (geo_reproduce/sweep_sepsis_lambda.py). Only rows of that split are kept; the common critic is fitted on
     split 0 (the training patients) whatever `split` is. `discount`: the common critic's γ (the trainer's;
     None, for an algorithm without one (BC): DEFAULT_DISCOUNT, the task file's [common] 0.99).
 

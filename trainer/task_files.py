@@ -61,7 +61,7 @@ def configs_dir() -> Path | Traversable:
 def paper_results_path() -> Path:
     """paper_results.toml as a file on disk: configs_dir()'s if it has one, else the installed copy.
 
-    Never raises (reproduce.report.paper calls it at import): when no copy is found, the path it would have,
+    Never raises (geo_reproduce.report.paper calls it at import): when no copy is found, the path it would have,
     so that reading it fails with that path.
     """
     for find in (configs_dir, packaged_configs):

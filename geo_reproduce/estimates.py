@@ -1,7 +1,7 @@
 """How long the plan takes: seconds per unit of work, measured on this machine where known.
 
 Until this machine has measured itself (artifacts/reproduce/speed.json, refreshed by every finished
-stage), the nominal speeds of reproduce/speeds.json stand.
+stage), the nominal speeds of geo_reproduce/speeds.json stand.
 """
 from __future__ import annotations
 
@@ -20,9 +20,9 @@ from geo_common.atomic import write_text_atomic
 from geo_common.errors import UserError
 from geo_common.jsonfile import read_json
 from geo_data.generate import D4RL_SIZES
-from reproduce.plan import DataJob, TrainJob
+from geo_reproduce.plan import DataJob, TrainJob
 
-NOMINAL = json.loads(resources.files("reproduce").joinpath("speeds.json").read_text())
+NOMINAL = json.loads(resources.files("geo_reproduce").joinpath("speeds.json").read_text())
 SEPSIS_ROWS = 17_083 * 13  # icu-sepsis-v2: patients × steps each
 
 

@@ -1,7 +1,7 @@
 """Compare run directories trained on one schedule, seed set against seed set: bf16 vs fp32, or λ_base values.
 
-    python -m reproduce.compare_runs fp32=RUN bf16=RUN [--baseline fp32] [--step N] [--out DIR]
-    python -m reproduce.compare_runs λ0=IQL_RUN λ0.1=RUN λ0.3=RUN λ1=RUN --baseline λ0 --out DIR
+    python -m geo_reproduce.compare_runs fp32=RUN bf16=RUN [--baseline fp32] [--step N] [--out DIR]
+    python -m geo_reproduce.compare_runs λ0=IQL_RUN λ0.1=RUN λ0.3=RUN λ1=RUN --baseline λ0 --out DIR
 
 The runs must share dataset, seeds and step budget (so their schedules, e.g. IQL's cosine actor lr,
 agree); the script prints what else differs between them (algorithm, precision, λ_base). At
@@ -22,9 +22,9 @@ from pathlib import Path
 import numpy as np
 
 from geo_common.figures import pyplot, save_figure, steps_axis
-from reproduce import stats
-from reproduce.report.runs import load_run
-from reproduce.report.tables import csv_text
+from geo_reproduce import stats
+from geo_reproduce.report.runs import load_run
+from geo_reproduce.report.tables import csv_text
 
 SHARED = ("dataset", "steps", "seeds")  # a schedule: runs that differ here are not comparable step by step
 DIFFERING = ("algo", "precision", "lambda_base")

@@ -5,7 +5,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from reproduce import provenance
+from geo_reproduce import provenance
 from trainer.run import run_state
 
 MUJOCO = ("hopper", "walker2d", "halfcheetah")
@@ -14,7 +14,7 @@ ALGOS = ("bc", "cql", "iql", "geo-iql")  # trainer.algos.NAMES in the paper's or
 K, ALPHA = 10, 0.3  # the paper's geo-build settings
 PUBLISHED = Path("docs/results")  # committed results: <name>/runs/<hash>/ holds a finished run's small files
 RUN_FILES = ("config.json", "summary.json", "metrics.csv", "reproduce.json")  # what publishing keeps of a run
-# Under PUBLISHED, what another machine needs to go on (`python -m reproduce --park`): in-progress/runs/<hash>/ holds an
+# Under PUBLISHED, what another machine needs to go on (`python -m geo_reproduce --park`): in-progress/runs/<hash>/ holds an
 # unfinished run's small files and latest checkpoint, tables/ the penalty tables committed runs trained on (a run's hash
 # covers its table's penalties, and FAISS on another CPU need not give the same bits).
 PARKED, TABLES = "in-progress", "tables"

@@ -1,6 +1,6 @@
 """`make reproduce`'s report: the paper's tables with its numbers beside ours, claim verdicts, figures.
 
-    python -m reproduce.report --runs artifacts/reproduce --tables artifacts --out artifacts/report
+    python -m geo_reproduce.report --runs artifacts/reproduce --tables artifacts --out artifacts/report
 
 Modules: runs (reading run directories, naming their data and budget), paper (its numbers), tables,
 verdicts, figures, render (REPORT.md and its CSVs).

@@ -1,4 +1,4 @@
-"""`make reproduce` (`python -m reproduce --profile quick|paper|cpu|smoke`): every experiment of the paper,
+"""`make reproduce` (`python -m geo_reproduce --profile quick|paper|cpu|smoke`): every experiment of the paper,
 from data to report, resumable.
 
 The plan, in order:
@@ -9,7 +9,7 @@ The plan, in order:
   3. training   BC, CQL, IQL, Geo-IQL per dataset, the seeds batched in one run each, under
                 artifacts/reproduce/<hash>/ where the hash covers the run's full configuration:
                 finished runs are skipped, interrupted ones resumed from their last checkpoint.
-  4. report     artifacts/report/ (reproduce/report/).
+  4. report     artifacts/report/ (geo_reproduce/report/).
 
 Modules: plan (profiles, data and training jobs), provenance (where data came from, in words),
 identity (a run's hash), estimates (speeds and times), stages, execution, results (report, publish), cli.

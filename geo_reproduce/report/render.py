@@ -11,15 +11,15 @@ import numpy as np
 from geo_common.atomic import write_text_atomic
 from geo_common.versions import versions
 from geo_data.table import PenaltyTable, read_table
-from reproduce.report.figures import (fig_delta_q, fig_embedding, fig_learning_curves, fig_penalty_by_quality,
+from geo_reproduce.report.figures import (fig_delta_q, fig_embedding, fig_learning_curves, fig_penalty_by_quality,
                                       fig_penalty_histogram, fig_performance_profiles, fig_sepsis_curves)
-from reproduce.report.paper import PAPER_RESULTS, TABLE2_METRICS, TABLE3_METRICS, load_paper, paper_sepsis, paper_table1
-from reproduce.report.runs import Run, budget_of, dataset_source, display_name
-from reproduce.report.tables import (CONVERGENCE_RULE, TableSet, comparisons_table, compute_table, convergence_table,
+from geo_reproduce.report.paper import PAPER_RESULTS, TABLE2_METRICS, TABLE3_METRICS, load_paper, paper_sepsis, paper_table1
+from geo_reproduce.report.runs import Run, budget_of, dataset_source, display_name
+from geo_reproduce.report.tables import (CONVERGENCE_RULE, TableSet, comparisons_table, compute_table, convergence_table,
                                      penalties_table, quality_table, sepsis_statistics_table, sepsis_table,
                                      statistics_table, survival_table, table1)
-from reproduce.report.quality import Quality, penalty_vs_quality
-from reproduce.report.verdicts import verdicts, verdicts_table
+from geo_reproduce.report.quality import Quality, penalty_vs_quality
+from geo_reproduce.report.verdicts import verdicts, verdicts_table
 
 
 PACKAGES = ("numpy", "torch", "faiss-cpu", "pyarrow", "gymnasium", "mujoco", "stable-baselines3", "icu-sepsis", "matplotlib")

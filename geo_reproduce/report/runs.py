@@ -14,7 +14,7 @@ from typing import Any, Iterable
 import numpy as np
 
 from geo_common.jsonfile import read_json
-from reproduce import provenance
+from geo_reproduce import provenance
 from trainer.run import REPRODUCE_RECORD, RunDir
 
 MUJOCO_TASKS = ("halfcheetah-medium-replay", "hopper-medium-replay", "walker2d-medium-replay")

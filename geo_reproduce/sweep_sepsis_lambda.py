@@ -1,6 +1,6 @@
 """Choose Geo-IQL's λ_base and IQL's β for icu-sepsis-v2 on the validation patients; report the choices on the test patients.
 
-    python -m reproduce.sweep_sepsis_lambda --lambdas 0.003,0.01,0.03,0.1,0.3 --betas 1,2,3,5,10 \\
+    python -m geo_reproduce.sweep_sepsis_lambda --lambdas 0.003,0.01,0.03,0.1,0.3 --betas 1,2,3,5,10 \\
         --steps 3000 --seeds 0,1,2 --jobs 2 [--out artifacts/sweeps/sepsis-select] [--report-seeds 3,4,5]
 
 Budget: Geo-IQL gets one candidate per λ_base (at the configured β, trainer/configs/icu-sepsis.toml [iql]),

@@ -7,12 +7,12 @@ import numpy as np
 
 from geo_common.figures import pyplot, save_figure, steps_axis
 from geo_data.table import PenaltyTable
-from reproduce import stats
-from reproduce.plan import ALGOS
-from reproduce.report.paper import ALGO_NAMES
-from reproduce.report.runs import MUJOCO_TASKS, SEPSIS_TASK, Run, budget_of, dataset_short, final_scores, labelled
-from reproduce.report.quality import Quality
-from reproduce.report.tables import penalty_stats
+from geo_reproduce import stats
+from geo_reproduce.plan import ALGOS
+from geo_reproduce.report.paper import ALGO_NAMES
+from geo_reproduce.report.runs import MUJOCO_TASKS, SEPSIS_TASK, Run, budget_of, dataset_short, final_scores, labelled
+from geo_reproduce.report.quality import Quality
+from geo_reproduce.report.tables import penalty_stats
 
 
 ALGO_COLORS = {"bc": "tab:gray", "cql": "tab:blue", "iql": "tab:orange", "geo-iql": "tab:green"}

@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # The runs behind two pieces of evidence on hopper-medium-replay-gen (5 seeds, 50k steps each):
-#   bf16 vs fp32 (IQL and Geo-IQL at λ_base 0.3)     -> reproduce/compare_runs.py
+#   bf16 vs fp32 (IQL and Geo-IQL at λ_base 0.3)     -> geo_reproduce/compare_runs.py
 #   Geo-IQL's λ_base in {0, 0.1, 0.3, 1} at bf16      (λ_base 0 is IQL: tests/ prove it bit for bit)
 # Two lanes, one core and one torch thread each. Re-running resumes what stopped and skips what finished.
-#     bash reproduce/hopper_precision_lambda.sh [OUT_ROOT]     (default artifacts/evidence/hopper-50k)
+#     bash geo_reproduce/hopper_precision_lambda.sh [OUT_ROOT]     (default artifacts/evidence/hopper-50k)
 set -euo pipefail
 root=${1:-artifacts/evidence/hopper-50k}
 table=artifacts/hopper-medium-replay-gen-k10-a0.3.parquet

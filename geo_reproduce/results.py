@@ -8,17 +8,17 @@ from typing import Callable
 import numpy as np
 
 from geo_common.errors import UserError
-from reproduce.estimates import machine
-from reproduce.identity import Fingerprints
-from reproduce.plan import PARKED, RUN_FILES, TABLES, Plan
+from geo_reproduce.estimates import machine
+from geo_reproduce.identity import Fingerprints
+from geo_reproduce.plan import PARKED, RUN_FILES, TABLES, Plan
 from trainer.run import RunDir, run_state
 
 
 def report(plan: Plan, fps: Fingerprints, timings: dict[str, str], commands: list[str], out: Path | None = None,
            run_dirs: list[Path] | None = None) -> Path:
     """REPORT.md and its tables and figures under `out` (default artifacts/report/) from the plan's runs."""
-    from reproduce.report.render import build_report
-    from reproduce.report.runs import load_run
+    from geo_reproduce.report.render import build_report
+    from geo_reproduce.report.runs import load_run
 
     if run_dirs is None:
         run_dirs = [plan.run_path(key) for job in plan.train if (key := fps.key(job))]

@@ -17,9 +17,9 @@ from typing import Callable
 
 from geo_common.atomic import write_text_atomic
 from geo_common.errors import UserError
-from reproduce.estimates import Rates, build_seconds, generation_seconds, generation_steps, machine, train_seconds
-from reproduce.identity import Fingerprints, job_identity
-from reproduce.plan import ALPHA, K, DataJob, Plan, TrainJob
+from geo_reproduce.estimates import Rates, build_seconds, generation_seconds, generation_steps, machine, train_seconds
+from geo_reproduce.identity import Fingerprints, job_identity
+from geo_reproduce.plan import ALPHA, K, DataJob, Plan, TrainJob
 from trainer.run import REPRODUCE_RECORD, RunDir, run_state
 
 

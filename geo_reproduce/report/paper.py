@@ -5,7 +5,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from reproduce.report.runs import Stat, task_of
+from geo_reproduce.report.runs import Stat, task_of
 from trainer.task_files import paper_results_path
 
 PAPER_RESULTS = paper_results_path()

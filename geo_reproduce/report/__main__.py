@@ -1,4 +1,4 @@
-"""`python -m reproduce.report`: the report of any run directories and penalty tables, outside a plan."""
+"""`python -m geo_reproduce.report`: the report of any run directories and penalty tables, outside a plan."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -6,8 +6,8 @@ from pathlib import Path
 import click
 
 from geo_common.errors import cli_errors, console_script
-from reproduce.report.render import build_report
-from reproduce.report.runs import find_runs
+from geo_reproduce.report.render import build_report
+from geo_reproduce.report.runs import find_runs
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -21,10 +21,10 @@ def main(argv: list[str] | None = None) -> None:
     @cli_errors
     def cli(run_roots: tuple[Path, ...], table_root: Path, out: Path) -> None:
         tables = [table_root] if table_root.is_file() else sorted(table_root.glob("*.parquet"))
-        path = build_report(find_runs(run_roots), tables, out, context={"commands": ["python -m reproduce.report"]})
+        path = build_report(find_runs(run_roots), tables, out, context={"commands": ["python -m geo_reproduce.report"]})
         print(path)
 
-    console_script(cli, "python -m reproduce.report")(argv)  # a bad flag: one `error:` line, as every CLI here
+    console_script(cli, "python -m geo_reproduce.report")(argv)  # a bad flag: one `error:` line, as every CLI here
 
 
 if __name__ == "__main__":  # importable, so tests can call main()

@@ -1,6 +1,6 @@
 """The reward scale c under this project's episode rule and under CORL's, on one D4RL-layout file.
 
-    python -m reproduce.reward_scale_rules [FILE] [--max-episode-steps 1000]
+    python -m geo_reproduce.reward_scale_rules [FILE] [--max-episode-steps 1000]
 
 c = max_episode_steps / (max episode return − min episode return) (CORL's normalize_reward). The
 project splits episodes at terminals or timeouts and keeps every row (`Transitions.episode_returns`).

@@ -8,10 +8,10 @@ import time
 from typing import Callable
 
 from geo_common.errors import UserError
-from reproduce.estimates import Rates, hms
-from reproduce.identity import Fingerprints
-from reproduce.plan import Plan
-from reproduce.stages import Stage, TrainStage, train_run
+from geo_reproduce.estimates import Rates, hms
+from geo_reproduce.identity import Fingerprints
+from geo_reproduce.plan import Plan
+from geo_reproduce.stages import Stage, TrainStage, train_run
 from trainer.run import RunDir
 
 

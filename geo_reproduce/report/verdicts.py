@@ -6,10 +6,10 @@ from typing import Iterable
 
 import numpy as np
 
-from reproduce import stats
-from reproduce.report.paper import ALGO_NAMES
-from reproduce.report.runs import MUJOCO_TASKS, SEPSIS_TASK, Run, budget_of, dataset_short, final_scores, machine_of
-from reproduce.report.tables import CONVERGENCE_RULE, Table, TableSet, steps_to_threshold
+from geo_reproduce import stats
+from geo_reproduce.report.paper import ALGO_NAMES
+from geo_reproduce.report.runs import MUJOCO_TASKS, SEPSIS_TASK, Run, budget_of, dataset_short, final_scores, machine_of
+from geo_reproduce.report.tables import CONVERGENCE_RULE, Table, TableSet, steps_to_threshold
 
 
 @dataclass

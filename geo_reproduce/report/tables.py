@@ -11,11 +11,11 @@ import numpy as np
 
 from geo_common.atomic import write_text_atomic
 from geo_data.table import PenaltyTable
-from reproduce import stats
-from reproduce.plan import ALGOS
-from reproduce.report.paper import ALGO_NAMES, METRIC_NAMES, WIS_METRIC
-from reproduce.report.quality import BANDS, Quality
-from reproduce.report.runs import (MUJOCO_TASKS, SEPSIS_TASK, Run, Stat, budget_of, dataset_short, dataset_source,
+from geo_reproduce import stats
+from geo_reproduce.plan import ALGOS
+from geo_reproduce.report.paper import ALGO_NAMES, METRIC_NAMES, WIS_METRIC
+from geo_reproduce.report.quality import BANDS, Quality
+from geo_reproduce.report.runs import (MUJOCO_TASKS, SEPSIS_TASK, Run, Stat, budget_of, dataset_short, dataset_source,
                                    final_scores, labelled, machine_of)
 
 
@@ -217,7 +217,7 @@ def penalties_table(tables: list[PenaltyTable]) -> TableSet:
 
 
 def quality_table(found: list[tuple[str, Quality]]) -> TableSet:
-    """Penalty vs data quality per dataset (reproduce.report.quality): ρ with return-to-go and episode return,
+    """Penalty vs data quality per dataset (geo_reproduce.report.quality): ρ with return-to-go and episode return,
     mean P by episode-return band."""
     labels = found[0][1].band_labels if found else tuple(f"p{lo}–{hi}" for lo, hi in zip(BANDS[:-1], BANDS[1:]))
     md_rows = [[labelled(name), f"{q.rho_return_to_go:+.3f}", f"{q.rho_episode_return:+.3f}",

@@ -12,7 +12,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from reproduce.plan import DataJob, TrainJob
+from geo_reproduce.plan import DataJob, TrainJob
 
 
 def _sha(obj: Any) -> str:

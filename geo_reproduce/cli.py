@@ -1,4 +1,4 @@
-"""`python -m reproduce` (`make reproduce`): the plan, its estimate, the stages, the report."""
+"""`python -m geo_reproduce` (`make reproduce`): the plan, its estimate, the stages, the report."""
 from __future__ import annotations
 
 import dataclasses
@@ -10,12 +10,12 @@ import click
 
 from geo_common.errors import UserError, cli_errors, console_script
 from geo_common.threads import threads_option
-from reproduce.estimates import Rates, hms, machine, wall_estimate
-from reproduce.execution import execute, execute_parallel, make_executor, measure_when_ready, resources_for, set_threads
-from reproduce.identity import Fingerprints
-from reproduce.plan import ALGOS, MUJOCO, PROFILES, Plan, make_plan
-from reproduce.results import park, publish, report
-from reproduce.stages import Stage, TrainStage, stages
+from geo_reproduce.estimates import Rates, hms, machine, wall_estimate
+from geo_reproduce.execution import execute, execute_parallel, make_executor, measure_when_ready, resources_for, set_threads
+from geo_reproduce.identity import Fingerprints
+from geo_reproduce.plan import ALGOS, MUJOCO, PROFILES, Plan, make_plan
+from geo_reproduce.results import park, publish, report
+from geo_reproduce.stages import Stage, TrainStage, stages
 from trainer.run import run_state
 
 
@@ -43,7 +43,7 @@ def describe_plan(plan: Plan, prep: list[Stage], training: list[TrainStage], rat
 def commands(plan: Plan, prep: list[Stage], fps: Fingerprints) -> list[str]:
     """The equivalent command lines, each run with its real directory."""
     name = plan.profile.name
-    found = [f"make reproduce PROFILE={name}   # = python -m reproduce --profile {name}"]
+    found = [f"make reproduce PROFILE={name}   # = python -m geo_reproduce --profile {name}"]
     found += [s.command for s in prep]
     return found + [job.command(plan.runs_root / (fps.key(job) or "<hash>")) for job in plan.train]
 
@@ -145,7 +145,7 @@ def cli(profile: str, dry_run: bool, report_only: bool, publish_to: Path | None,
 
 
 def main(argv: list[str] | None = None) -> None:
-    """`python -m reproduce`: click's usage errors as one `error:` line too (console_script); exit 0 when done, as
+    """`python -m geo_reproduce`: click's usage errors as one `error:` line too (console_script); exit 0 when done, as
     click's standalone mode did."""
-    console_script(cli, "python -m reproduce")(argv)
+    console_script(cli, "python -m geo_reproduce")(argv)
     sys.exit(0)

@@ -1,0 +1,3 @@
+from geo_reproduce.cli import main
+
+main()

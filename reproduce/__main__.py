@@ -1,3 +1,0 @@
-from reproduce.cli import main
-
-main()
