@@ -1,5 +1,6 @@
-"""Outside the repository: the wheel ships the task files, and every lookup (task files, the paper's
-numbers, the dataset store) finds them from an installed copy as well as from a checkout."""
+"""Outside the repository: the wheel ships the task files (inside trainer), and every lookup (task files, the
+paper's numbers, the dataset store) finds them from an installed copy as well as from a checkout; its top-level
+names are ours alone, so a user's own configs.py or reproduce.py shadows nothing."""
 import dataclasses
 import importlib.metadata
 import json
@@ -22,6 +23,9 @@ from trainer.config import layered
 REPO = Path(__file__).resolve().parents[1]
 SHIPPED = REPO / "trainer" / "configs"  # the task files, package data of trainer
 TASK_FILES = sorted(p.name for p in SHIPPED.glob("*.toml"))
+# The wheel's top-level names: penalty_builder, trainer and the geo_-prefixed rest, none a generic word that a
+# user's own configs.py or reproduce.py beside their script would shadow.
+TOP_LEVEL = {"geo_common", "geo_data", "geo_reproduce", "penalty_builder", "trainer"}
 # What a checkout holds that a build must not see (large, or build leftovers).
 NOT_SOURCES = {".venv", ".git", "artifacts", "datasets", "build", "dist", ".pytest_cache", "__pycache__"}
 
@@ -48,18 +52,59 @@ def wheel(tmp_path_factory) -> Path:
     return found
 
 
-def test_the_wheel_ships_the_task_files_and_its_metadata(wheel):
+def test_the_wheel_ships_typed_packages_and_its_metadata(wheel):
     names = set(zipfile.ZipFile(wheel).namelist())
-    assert TASK_FILES and {f"trainer/configs/{name}" for name in TASK_FILES} <= names
-    assert {"trainer/task_files.py", "trainer/config.py", "geo_data/registry.py"} <= names
+    assert {"trainer/task_files.py", "trainer/config.py", "geo_data/registry.py", "geo_reproduce/speeds.json"} <= names
     assert not any(n.startswith(("datasets/", "artifacts/", "tests/")) for n in names)
     packages = {n.split("/")[0] for n in names if n.count("/") == 1 and n.endswith("/__init__.py")}
-    assert {"trainer", "geo_data", "penalty_builder"} <= packages
+    assert packages == TOP_LEVEL
     assert {f"{p}/py.typed" for p in packages} <= names  # PEP 561: a type checker reads every package's annotations
     (meta,) = [n for n in names if n.endswith(".dist-info/METADATA")]
     lines = zipfile.ZipFile(wheel).read(meta).decode().splitlines()
     assert "License-Expression: MIT" in lines
     assert any(line.startswith("Requires-Dist: mujoco") for line in lines)
+
+
+def test_the_wheels_top_level_names_are_its_packages_and_the_task_files_are_trainers(wheel):
+    names = zipfile.ZipFile(wheel).namelist()
+    assert {n.split("/")[0] for n in names if not n.split("/")[0].endswith(".dist-info")} == TOP_LEVEL
+    assert TASK_FILES and {n for n in names if n.endswith(".toml")} == {f"trainer/configs/{name}" for name in TASK_FILES}
+    assert "trainer/configs/__init__.py" not in names  # a data folder of trainer, not a package
+
+
+@pytest.mark.parametrize("code", ["checkout", "wheel"])
+def test_a_users_configs_py_and_reproduce_py_shadow_nothing(code, tmp_path, request):
+    """A user's own configs.py and reproduce.py beside their script (and in the current directory, for
+    python -m): the task files, the paper's numbers and geo_reproduce are still ours, from either copy."""
+    if code == "wheel":
+        root = tmp_path / "site"
+        zipfile.ZipFile(request.getfixturevalue("wheel")).extractall(root)
+    else:
+        root = REPO
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    for name in ("configs", "reproduce"):
+        (mine / f"{name}.py").write_text(f"raise RuntimeError('the user\'s own {name}.py was imported')\n")
+    (mine / "script.py").write_text("""
+import json, sys
+import geo_reproduce.report.paper  # reads paper_results.toml at import
+from trainer.config import task_file
+from trainer.task_files import paper_results_path
+
+print(json.dumps({"task": str(task_file("hopper-medium-replay-v2")), "paper": str(paper_results_path()),
+                  "geo_reproduce": geo_reproduce.__file__, "users": sorted({"configs", "reproduce"} & set(sys.modules))}))
+""")
+    env = {k: v for k, v in os.environ.items() if k != "GEO_CONFIGS_DIR"}
+    env["PYTHONPATH"] = str(root)
+    run = lambda *args: subprocess.run([sys.executable, *args], cwd=mine, env=env, capture_output=True, text=True)  # noqa: E731
+    script = run("script.py")
+    assert script.returncode == 0, script.stderr
+    got = json.loads(script.stdout)
+    shipped = root / "trainer" / "configs"
+    assert got == {"task": str(shipped / "hopper-medium-replay.toml"), "paper": str(shipped / "paper_results.toml"),
+                   "geo_reproduce": str(root / "geo_reproduce" / "__init__.py"), "users": []}
+    usage = run("-m", "geo_reproduce", "--help")
+    assert usage.returncode == 0 and "Usage: python -m geo_reproduce" in usage.stdout, usage.stderr
 
 
 def test_an_installed_copy_reads_its_own_task_files_from_anywhere(wheel, tmp_path):
