@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import shutil
 import time
 from typing import Callable
@@ -80,6 +81,10 @@ class RayExecutor:
         except ImportError:
             raise UserError("--executor ray needs Ray: pip install '.[ray]'") from None
         if not ray.is_initialized():  # the GPUs Ray detects itself
+            # Ray starts its workers at niceness 15, so on a machine with any other load a training run gets the
+            # leftovers (a torch import took 84 s instead of 4 beside two busy processes on 2 cores): at 0 they
+            # share the cores as the local pool's processes do. A joined cluster keeps its own setting.
+            os.environ.setdefault("RAY_worker_niceness", "0")
             ray.init(num_cpus=jobs * resources.cpus, include_dashboard=False, log_to_driver=False)
         options = {"num_cpus": resources.cpus, **({"num_gpus": resources.gpus} if resources.gpus else {})}
         self._remote = ray.remote(**options)(train_run)

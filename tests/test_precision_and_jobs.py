@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import os
 from concurrent.futures import ThreadPoolExecutor
 
 import pytest
@@ -171,6 +172,8 @@ def test_a_plan_on_a_local_ray_cluster_gives_the_local_pools_results(data, tmp_p
                 pytest.skip(f"Ray could not start a local node here: {exc}")
             with pool:
                 timings = execution.execute_parallel(plan, training, estimates.Rates(), 1, 2, 0.0, pool, log=lambda line: None)
+            if kind == "ray":  # Ray's default niceness of 15 starves its runs beside any other load
+                assert ray.get(ray.remote(lambda: os.nice(0)).remote()) == 0  # by value: tests/ is not on Ray's path
         finally:
             ray.shutdown()
         assert [t.split(" ")[0] for t in timings.values()] == ["trained", "trained"]
