@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from geo_common import cpu
+from geo_common import cpu, envs
 from geo_common.atomic import refuse_foreign
 from geo_common.errors import UserError
 from geo_common.threads import torch_threads
@@ -334,9 +334,7 @@ def _rebuilt_replay(arrays: dict[str, np.ndarray], env_id: str) -> dict[str, np.
     env's own float64, from the recorded MuJoCo states; next observations the next row's inside an episode;
     actions in SB3's [-1, 1] scale; dones = terminals or time limits. What differs (an episode's true last next
     observation, float rounding) is the checkpoint's patch."""
-    import gymnasium as gym
-
-    env = gym.make(env_id)
+    env = envs.make(env_id)
     raw = env.unwrapped
     n = len(arrays["rewards"])
     obs = np.empty((n, *env.observation_space.shape), env.observation_space.dtype)
@@ -508,13 +506,12 @@ def generate(
 def _run(settings: Settings, out: Path, found: Path | None, max_steps: int, progress: bool, threads: int,
          checkpoint_every_s: float) -> Path:
     """generate()'s run: a fresh SAC, or the one in checkpoint `found`, trained and recorded up to the stop."""
-    import gymnasium as gym
     from stable_baselines3.common.vec_env import DummyVecEnv
 
     family = settings.task.split("-")[0]
     ckpt = checkpoint_dir(out)
-    env = gym.make(settings.env_id, max_episode_steps=settings.max_episode_steps)
-    eval_env = gym.make(settings.env_id, max_episode_steps=settings.max_episode_steps)
+    env = envs.make(settings.env_id, max_episode_steps=settings.max_episode_steps)
+    eval_env = envs.make(settings.env_id, max_episode_steps=settings.max_episode_steps)
     if not (np.all(env.action_space.low == -1) and np.all(env.action_space.high == 1)):
         raise AssertionError("the recorded log-probs assume SB3's tanh policy acts in the env's own [-1, 1] box")
     vec_env = DummyVecEnv([lambda: env])

@@ -14,6 +14,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from geo_common import envs
 from geo_data.scores import REFERENCE_SCORES, normalized_score, task_family
 
 
@@ -56,7 +57,7 @@ class MujocoEvaluator:
         self.scorer = scorer  # penalty_builder.scoring.ManifoldScorer or None
         kwargs = {} if max_episode_steps is None else {"max_episode_steps": int(max_episode_steps)}
         n = len(self.seeds) * self.episodes
-        self.envs = gym.vector.SyncVectorEnv([lambda: gym.make(env_id, **kwargs) for _ in range(n)])
+        self.envs = gym.vector.SyncVectorEnv([lambda: envs.make(env_id, **kwargs) for _ in range(n)])
         # A dataset's own reference returns (Minari's ref_min_score / ref_max_score) win over D4RL's for the family.
         self.dataset_reference = None if reference_scores is None else (float(reference_scores[0]), float(reference_scores[1]))
         self.scored = self.dataset_reference is not None or self.family is not None
