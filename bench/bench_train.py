@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
+import math
 import os
 import subprocess
 import sys
@@ -126,12 +127,17 @@ def matmul_peak() -> dict:
     flops = 2 * 10 * 256**3
 
     def rate(a, b) -> float:
+        """The best of 10 blocks of 20 calls: a virtual core's speed wanders (an AMD EPYC here gave 22 and 28
+        GFLOP/s in two back-to-back single timings), and a peak is what the core can do, not its average."""
         for _ in range(10):
             torch.bmm(a, b)
-        start = time.perf_counter()
-        for _ in range(100):
-            torch.bmm(a, b)
-        return flops * 100 / (time.perf_counter() - start) / 1e9
+        best = math.inf
+        for _ in range(10):
+            start = time.perf_counter()
+            for _ in range(20):
+                torch.bmm(a, b)
+            best = min(best, time.perf_counter() - start)
+        return flops * 20 / best / 1e9
 
     fp32 = rate(x, w)
     flags = torch.backends.mkldnn.matmul
