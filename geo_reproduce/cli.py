@@ -80,7 +80,8 @@ def _split(value: str, allowed: tuple[str, ...]) -> list[str]:
               help="Copy every finished run's small files (config, summary, metrics) to DIR/runs/<hash>/ and build the "
                    "report there, e.g. docs/results/cpu-2026-12-14; train nothing. Committed runs are not redone.")
 @click.option("--park", "park_runs", is_flag=True,
-              help="Commit-sized copies of what another machine needs to continue the plan: each unfinished run's "
+              help="Commit-sized copies of what another machine needs to continue the plan (stop it first): each "
+                   "unfinished generation's checkpoint compacted in place (datasets/.<name>.ckpt/), each unfinished run's "
                    "small files and latest checkpoint (docs/results/in-progress/runs/<hash>/, continued from there "
                    "wherever no local run exists) and the runs' penalty tables (docs/results/tables/); train nothing.")
 @click.option("--measure/--no-measure", default=None,

@@ -123,6 +123,13 @@ class DataJob:
         return None if self.kind == "sepsis" else located(self.dataset)
 
     @property
+    def generated_file(self) -> Path:
+        """Where `geo-data generate` writes this dataset; its checkpoint lies beside it (datasets/.<name>.ckpt/)."""
+        from geo_data.generate import default_path
+
+        return Path(self.dataset) if self.kind == "capped-regeneration" else default_path(self.task, "d4rl-size")
+
+    @property
     def needs_generation(self) -> bool:
         return self.kind in ("capped-regeneration", "generate-full") and self.local_file() is None
 

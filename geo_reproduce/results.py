@@ -78,11 +78,27 @@ def commit_tables(plan: Plan) -> list[str]:
     return done
 
 
+def park_generations(plan: Plan) -> list[str]:
+    """Each unfinished generation's checkpoint rewritten without SB3's pickled replay buffer (300 MB for 1M rows;
+    geo_data.generate.compact_checkpoint, which checks the rewrite gives the buffer back), so that it can be
+    committed where it lies and another machine continues the generation. Stop the generation first."""
+    from geo_data.generate import checkpoint_dir, compact_checkpoint
+
+    done = []
+    for data in plan.data:
+        ckpt = None if data.kind in ("d4rl", "sepsis") else checkpoint_dir(data.generated_file)
+        if ckpt is not None and (ckpt / "replay.pkl").is_file():
+            compact_checkpoint(ckpt)
+            done.append(f"{data.label}: generation checkpoint compacted in {ckpt} (commit it)")
+    return done
+
+
 def park(plan: Plan, fps: Fingerprints) -> list[str]:
-    """What another machine needs to continue the plan, commit-sized, under the published folder: each unfinished run's
-    small files and latest checkpoint (in-progress/runs/<hash>/) and the runs' penalty tables (tables/). The parked
+    """What another machine needs to continue the plan, commit-sized: each unfinished generation's checkpoint compacted
+    in place, and under the published folder each unfinished run's small files and latest checkpoint
+    (in-progress/runs/<hash>/) and the runs' penalty tables (tables/). The parked
     copy of a run that has finished since is removed. Returns what it did, one line each."""
-    done = commit_tables(plan)
+    done = commit_tables(plan) + park_generations(plan)
     for job in plan.train:
         key = fps.key(job)
         if key is None:

@@ -40,9 +40,8 @@ class GenerationStage(Stage):
     def __init__(self, data: DataJob, rates: Rates):
         self.data, self.rates = data, rates
         self.name = f"data {data.label}"
-        self.out = None if data.kind == "generate-full" else data.dataset
         self.command = f"geo-data generate {data.family}" + (
-            f" --max-steps {data.cap} --buffer-size {data.cap} --out {self.out}" if data.cap else " --rule d4rl-size")
+            f" --max-steps {data.cap} --buffer-size {data.cap} --out {data.dataset}" if data.cap else " --rule d4rl-size")
 
     def estimate(self) -> float:
         return generation_seconds(self.data, self.rates)
@@ -56,8 +55,9 @@ class GenerationStage(Stage):
 
         started = time.perf_counter()
         cap = self.data.cap
-        kwargs = {"max_steps": cap, "buffer_size": cap, "out": self.out} if cap else {"rule": "d4rl-size"}
-        generate(self.data.family, seed=0, progress=sys.stderr.isatty(), threads=torch.get_num_threads(), **kwargs)
+        kwargs = {"max_steps": cap, "buffer_size": cap} if cap else {"rule": "d4rl-size"}
+        generate(self.data.family, seed=0, out=self.data.generated_file, progress=sys.stderr.isatty(),
+                 threads=torch.get_num_threads(), **kwargs)
         self.rates.sac_steps_per_s = generation_steps(self.data) / (time.perf_counter() - started)
         return "generated"
 

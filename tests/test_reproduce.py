@@ -3,6 +3,7 @@ import dataclasses
 import json
 from pathlib import Path
 
+import h5py
 import numpy as np
 import pytest
 
@@ -334,3 +335,26 @@ def test_a_committed_table_is_never_replaced_by_another(d4rl_plan, tmp_path):
     write_tiny_table(plan.train[0].table, data["hopper-medium-replay-v2"], penalty_scale=2.0)
     (line,) = results.commit_tables(plan)
     assert line.startswith("warning:") and committed.read_bytes() == before
+
+
+def test_park_compacts_an_unfinished_generation_where_it_lies(tmp_path):
+    """--park leaves a stopped generation's checkpoint commit-sized (no pickled replay buffer) and the generation
+    continues from it to the same file as an uninterrupted one."""
+    from geo_data import generate as gen
+
+    small = dict(seed=3, eval_every=200, eval_episodes=1, learning_starts=300, buffer_size=2000, max_episode_steps=25,
+                 progress=False)
+    out = tmp_path / "hopper-small.hdf5"
+    data = plans.DataJob("hopper-medium-replay", "capped-regeneration", str(out), cap=500)
+    plan = plans.Plan(plans.PROFILES["smoke"], [data], [], tmp_path / "artifacts", published=tmp_path / "results")
+    gen.generate("hopper-medium-replay", max_steps=350, out=out, **small)  # stopped short of its cap: a checkpoint
+    ckpt = gen.checkpoint_dir(out)
+    assert (ckpt / "replay.pkl").is_file()
+    assert results.park(plan, identity.Fingerprints()) == [f"{data.label}: generation checkpoint compacted in {ckpt} (commit it)"]
+    assert not (ckpt / "replay.pkl").exists() and (ckpt / "replay_patch.npz").is_file()
+    assert results.park(plan, identity.Fingerprints()) == []  # already compact: nothing to do
+    continued = gen.generate("hopper-medium-replay", max_steps=500, out=out, **small)
+    alone = gen.generate("hopper-medium-replay", max_steps=500, out=tmp_path / "alone.hdf5", **small)
+    with h5py.File(continued) as a, h5py.File(alone) as b:
+        for key in ("observations", "actions", "rewards", "terminals", "timeouts"):
+            np.testing.assert_array_equal(a[key][:], b[key][:], err_msg=key)
