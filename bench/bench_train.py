@@ -1,6 +1,7 @@
 """geo-train speed, side by side in one run on the same synthetic data, against this CPU's own peak.
 
     python bench/bench_train.py [--quick] [--baseline-rev REV] [--algos iql,geo-iql,bc,cql] [--seeds 1,5,10]
+                                [--jax-corl DIR --jax-python PY]
 
 Rows: seed-steps/s of each algorithm × precision (fp32, bf16) × seeds per run (1, 5, 10) × processes
 side by side (1, or 2 each with one thread: `python -m geo_reproduce --jobs 2`). Every measurement runs in
@@ -12,11 +13,21 @@ path), fp32, one process, torch's default threads (every core), timed in this sa
 The peer row, when d3rlpy is installed (`pip install '.[peers]'`; it pins gymnasium 1.0.0, so use a
 separate environment): d3rlpy's IQL (its defaults: 2×256 MLPs, batch 256, τ 0.7, β 3) on the same
 data, one seed, one thread, fp32, its own sampler and update — against geo-train's 1-seed IQL.
+The JAX-CORL row, with --jax-corl DIR (a checkout of nissymori/JAX-CORL, from GitHub; or $JAX_CORL) and
+--jax-python PY (an interpreter with its imports; or $JAX_PYTHON): JAX-CORL's IQL, its own train state and
+jitted update (8 updates per call, each drawing its batch inside the jit) with its defaults (2×256 MLPs,
+batch 256, τ 0.7, β 3), on the same data, one seed, one thread, fp32 (`jax_corl_worker` says how its script
+is loaded). Its environment, separate from the project's (JAX-CORL pins only gym, cython and mujoco-py, for
+D4RL, which the row does without; run with jax 0.10.2, flax 0.12.8, optax 0.2.9, distrax 0.1.9, pydantic 2.14,
+omegaconf 2.4):
+    python3 -m venv ~/jaxpeer && ~/jaxpeer/bin/pip install jax flax optax distrax pydantic omegaconf tqdm numpy
+    python bench/bench_train.py --algos iql --seeds 1 --jax-corl ~/JAX-CORL --jax-python ~/jaxpeer/bin/python
 
 Targets (issue 10; ratios from one run on idle cores):
   IQL 5 seeds on both cores ≥ 4× the baseline      geo-iql / iql ≥ 0.97 per precision
   5 batched seeds ≥ 2× five 1-seed runs            CQL ≥ 4× the baseline's CQL
   geo-train's IQL ≥ 3× d3rlpy's, one seed and one thread each
+and, with no target (issue 25), geo-train's IQL ÷ JAX-CORL's, one seed and one thread each.
 A step is what the training loop does: sample I [S, B], gather the batch (r' = c·(r − P[I])), update.
 """
 from __future__ import annotations
@@ -30,7 +41,9 @@ import subprocess
 import sys
 import tempfile
 import time
+import types
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -38,6 +51,7 @@ REPO = Path(__file__).resolve().parent.parent
 BATCH = 256
 BASELINE_REV = "c044237"  # the last commit before fp32/bf16 precision, fused Adam and the one-thread default
 STEPS = {"iql": 60, "geo-iql": 60, "bc": 300, "cql": 4}  # per measurement at 5 seeds (scaled by 5/S)
+JAX_CORL_IMPORTS = "jax, flax, optax, distrax, pydantic, omegaconf, tqdm"  # what its algos/iql.py needs, stand-ins aside
 
 
 def synthetic(n: int, ds: int = 11, da: int = 3):
@@ -94,6 +108,21 @@ def worker(algo: str, seeds: int, precision: str, steps: int, rows: int, threads
             "threads": torch.get_num_threads()}
 
 
+def calls_per_s(call: Callable[[], None], calls: int, finish: Callable[[], None] = lambda: None) -> float:
+    """Calls/s of `call`, timed after max(2, calls // 10) warm-up calls (a JIT compile, the allocator, Adam's
+    state); `finish` waits for work still in flight (JAX dispatches asynchronously)."""
+
+    def run(n: int) -> float:
+        start = time.perf_counter()
+        for _ in range(n):
+            call()
+        finish()
+        return time.perf_counter() - start
+
+    run(max(2, calls // 10))
+    return calls / run(calls)
+
+
 def peer_worker(steps: int, rows: int) -> dict:
     """Seed-steps/s of d3rlpy's IQL: its replay sampling and update, one seed, one thread, fp32."""
     import d3rlpy
@@ -107,15 +136,85 @@ def peer_worker(steps: int, rows: int) -> dict:
     )  # fmt: skip
     iql = d3rlpy.algos.IQLConfig(batch_size=BATCH).create(device="cpu:0")
     iql.build_with_dataset(dataset)
+    rate = calls_per_s(lambda: iql.update(dataset.sample_transition_batch(BATCH)), steps)
+    return {"seed_steps_per_s": rate, "version": d3rlpy.__version__}
 
-    def run(n: int) -> float:
-        start = time.perf_counter()
-        for _ in range(n):
-            iql.update(dataset.sample_transition_batch(BATCH))
-        return time.perf_counter() - start
 
-    run(max(2, steps // 10))
-    return {"seed_steps_per_s": steps / run(steps), "version": d3rlpy.__version__}
+def one_thread_jax():
+    """JAX computing on one thread, like torch's workers. XLA:CPU sizes its thread pools by the CPUs the process
+    may use when its client is made, and XLA_FLAGS' --xla_cpu_multi_thread_eigen=false alone leaves them their
+    threads (jax 0.10.2 ran a jitted matmul on 4): so the client is made while this thread may use one CPU, then
+    every thread may use all of them again (its work then ran on one thread, not pinned to a core)."""
+    os.environ.update(JAX_PLATFORMS="cpu", XLA_FLAGS="--xla_cpu_multi_thread_eigen=false")
+    import jax
+
+    cpus = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {min(cpus)})
+    jax.devices()  # makes the client, and reads XLA_FLAGS once
+    for thread in os.listdir("/proc/self/task"):  # threads made meanwhile inherited the one CPU
+        os.sched_setaffinity(int(thread), cpus)
+    return jax
+
+
+def jax_corl_worker(steps: int, rows: int, checkout: str) -> dict:
+    """Seed-steps/s of JAX-CORL's IQL (the checkout's algos/iql.py), run as its own main loop runs it: its
+    `create_iql_train_state`, its `IQL.update_n_times` under jax.jit (n_jitted_updates updates per call, each
+    drawing its batch's indices inside the jit), its config's defaults; one seed, one thread, fp32.
+
+    algos/iql.py is a script, loaded as a module with three concessions that leave its update as it is: d4rl,
+    gym and wandb (its data loading, evaluation and logging) are empty stand-ins; sys.argv is empty while it
+    loads (it reads its config from the command line, OmegaConf.from_cli); and the CPU client is made before it
+    sets XLA_FLAGS for GPUs, so one_thread_jax's flags hold. The data is `synthetic` as its Transition, without
+    its reward normalisation and action clipping (data preparation, no part of a step)."""
+    jax = one_thread_jax()
+    import jax.numpy as jnp
+
+    gym = types.ModuleType("gym")
+    gym.Env = object  # its signatures are annotated with gym.Env
+    sys.modules.update(d4rl=types.ModuleType("d4rl"), gym=gym, wandb=types.ModuleType("wandb"))
+    spec = importlib.util.spec_from_file_location("jax_corl_iql", Path(checkout) / "algos" / "iql.py")
+    iql = importlib.util.module_from_spec(spec)
+    argv, sys.argv = sys.argv, sys.argv[:1]
+    try:
+        spec.loader.exec_module(iql)
+    finally:
+        sys.argv = argv
+
+    t, _ = synthetic(rows)
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    dataset = iql.Transition(
+        observations=f32(t.observations), actions=f32(t.actions), rewards=f32(t.rewards),
+        next_observations=f32(t.next_observations), dones=f32(t.terminals), dones_float=f32(t.terminals | t.episode_ends),
+    )  # fmt: skip
+    config = iql.IQLConfig(batch_size=BATCH)
+    rng, key = jax.random.split(jax.random.PRNGKey(config.seed))
+    state = iql.create_iql_train_state(key, dataset.observations[0], dataset.actions[0], config)
+    update = jax.jit(iql.IQL.update_n_times, static_argnums=(3,))
+
+    def call() -> None:
+        nonlocal rng, state
+        rng, key = jax.random.split(rng)
+        state, _ = update(state, dataset, key, config)
+
+    n = config.n_jitted_updates
+    rate = n * calls_per_s(call, max(2, steps // n), finish=lambda: jax.block_until_ready(state))
+    commit = subprocess.run(["git", "-C", checkout, "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
+    return {"seed_steps_per_s": rate, "version": jax.__version__, "commit": commit.stdout.strip() or "(not a git checkout)"}
+
+
+def jax_corl_missing(checkout: str, python: str) -> str | None:
+    """Why the JAX-CORL row cannot run (a checkout without algos/iql.py, an interpreter without its imports), or
+    None when it can."""
+    if not (Path(checkout) / "algos" / "iql.py").is_file():
+        return f"{checkout}/algos/iql.py not found (--jax-corl: a checkout of JAX-CORL)"
+    try:
+        probe = subprocess.run([python, "-c", f"import {JAX_CORL_IMPORTS}"], capture_output=True, text=True)
+    except OSError as e:
+        return f"--jax-python {python}: {e.strerror}"
+    if probe.returncode:
+        error = (probe.stderr.strip().splitlines() or [f"exit {probe.returncode}"])[-1]
+        return f"--jax-python {python} lacks JAX-CORL's imports ({error})"
+    return None
 
 
 def matmul_peak() -> dict:
@@ -148,6 +247,15 @@ def matmul_peak() -> dict:
 
 
 # ----------------------------------------------------------------------------- the orchestrator
+
+def run_json(args: list[str], python: str = sys.executable) -> dict:
+    """`python bench_train.py *args` (the peak, a peer): its last line of output, as JSON."""
+    done = subprocess.run([python, __file__, *args], capture_output=True, text=True, cwd=REPO,
+                          env={**os.environ, "PYTHONPATH": str(REPO)})
+    if done.returncode:
+        raise SystemExit(f"{args[0]} failed (exit {done.returncode}):\n{done.stderr[-3000:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
 
 def spawn(args: list[str], pythonpath: Path) -> subprocess.Popen:
     env = {**os.environ, "PYTHONPATH": str(pythonpath)}
@@ -202,15 +310,23 @@ def main() -> None:
     parser.add_argument("--seeds", default="1,5,10", help="comma-separated seeds-per-run counts")
     parser.add_argument("--rows", type=int, default=400_000, help="dataset rows (hopper-medium-replay: ~400k)")
     parser.add_argument("--baseline-rev", default=BASELINE_REV, help="git revision timed as today's baseline ('' to skip)")
+    parser.add_argument("--jax-corl", metavar="DIR", default=os.environ.get("JAX_CORL"),
+                        help="a checkout of JAX-CORL: adds its IQL as a peer row (default $JAX_CORL)")
+    parser.add_argument("--jax-python", metavar="PY", default=os.environ.get("JAX_PYTHON", sys.executable),
+                        help="the interpreter with JAX-CORL's imports, for that row (default $JAX_PYTHON, else this one)")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     parser.add_argument("--peak", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--peer", help=argparse.SUPPRESS)
+    parser.add_argument("--jax-peer", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:
         print(json.dumps(worker(*json.loads(args.worker))))
         return
     if args.peer:
         print(json.dumps(peer_worker(*json.loads(args.peer))))
+        return
+    if args.jax_peer:
+        print(json.dumps(jax_corl_worker(*json.loads(args.jax_peer))))
         return
     if args.peak:
         print(json.dumps(matmul_peak()))
@@ -221,8 +337,11 @@ def main() -> None:
     steps_for = lambda algo, S: max(2, int(STEPS[algo] * scale * 5 / S))  # noqa: E731
     load = os.getloadavg()[0]
     print(f"geo-train bench: {os.cpu_count()} cores, load average {load:.2f} at start; data {args.rows:,} × 11 (da 3), batch {BATCH}")
-    peak = json.loads(subprocess.run([sys.executable, __file__, "--peak"], capture_output=True, text=True, check=True,
-                                     cwd=REPO).stdout.strip().splitlines()[-1])
+    jax_corl = args.jax_corl and str(Path(args.jax_corl).resolve())
+    if jax_corl and (missing := jax_corl_missing(jax_corl, args.jax_python)):
+        print(f"JAX-CORL's peer row skipped: {missing}")
+        jax_corl = None
+    peak = run_json(["--peak"])
     print(f"matmul peak, one core (bmm 10×256×256): fp32 {peak['fp32']:.0f} GFLOP/s, fp32 in oneDNN bf16 mode "
           f"{peak['fp32_bf16_mode']:.0f}, native bf16 {peak['bf16']:.0f}")
 
@@ -257,11 +376,16 @@ def main() -> None:
     for algo, b in baseline.items():
         print(f"  {algo + ' baseline':<16}{b['seed_steps_per_s']:10.1f}  (5 seeds, fp32, 1 process, "
               f"{b['threads']} threads, code at {args.baseline_rev})")
-    peer = None
-    if "iql" in algos and 1 in seed_counts and importlib.util.find_spec("d3rlpy"):
-        cmd = [sys.executable, __file__, "--peer", json.dumps([steps_for("iql", 1), args.rows])]
-        peer = json.loads(subprocess.run(cmd, capture_output=True, text=True, check=True, cwd=REPO).stdout.strip().splitlines()[-1])
-        print(f"  {'d3rlpy iql':<16}{peer['seed_steps_per_s']:10.1f}  (peer: d3rlpy {peer['version']}, 1 seed, fp32, 1 process, 1 thread)")
+    peer = jax_peer = None
+    if "iql" in algos and 1 in seed_counts:
+        peer_args = [steps_for("iql", 1), args.rows]
+        if importlib.util.find_spec("d3rlpy"):
+            peer = run_json(["--peer", json.dumps(peer_args)])
+            print(f"  {'d3rlpy iql':<16}{peer['seed_steps_per_s']:10.1f}  (peer: d3rlpy {peer['version']}, 1 seed, fp32, 1 process, 1 thread)")
+        if jax_corl:
+            jax_peer = run_json(["--jax-peer", json.dumps([*peer_args, jax_corl])], args.jax_python)
+            print(f"  {'jax-corl iql':<16}{jax_peer['seed_steps_per_s']:10.1f}  (peer: JAX-CORL {jax_peer['commit']}, "
+                  f"jax {jax_peer['version']}, 1 seed, fp32, 1 process, 1 thread)")
 
     print("\ntargets")
     for algo in ("iql", "cql"):
@@ -269,10 +393,20 @@ def main() -> None:
             best = max(rate[(algo, p, 5, 2)] for p in ("fp32", "bf16"))
             ratio = best / baseline[algo]["seed_steps_per_s"]
             print(f"  {algo} 5 seeds, both cores vs baseline   {ratio:.2f}×   (target ≥ 4×: {'met' if ratio >= 4 else 'NOT met'})")
+
+    def against(peer: dict) -> tuple[float, float]:
+        """geo-train's 1-seed, 1-process IQL ÷ the peer's seed-steps/s: in its faster precision, and in fp32."""
+        return (max(rate[("iql", p, 1, 1)] for p in ("fp32", "bf16")) / peer["seed_steps_per_s"],
+                rate[("iql", "fp32", 1, 1)] / peer["seed_steps_per_s"])
+
     if peer is not None:
-        ratio = max(rate[("iql", p, 1, 1)] for p in ("fp32", "bf16")) / peer["seed_steps_per_s"]
-        fp32 = rate[("iql", "fp32", 1, 1)] / peer["seed_steps_per_s"]
+        ratio, fp32 = against(peer)
         print(f"  geo-train iql vs d3rlpy, 1 seed 1 thread   {ratio:.2f}× (fp32 alone {fp32:.2f}×)   (target ≥ 3×: {'met' if ratio >= 3 else 'NOT met'})")
+    if jax_peer is not None:
+        ratio, fp32 = against(jax_peer)
+        faster = (f"JAX-CORL is faster, {1 / ratio:.2f}× geo-train's best" if ratio < 1
+                  else f"JAX-CORL is faster than geo-train's fp32, {1 / fp32:.2f}×" if fp32 < 1 else "geo-train is faster")
+        print(f"  geo-train iql vs JAX-CORL, 1 seed 1 thread {ratio:.2f}× (fp32 alone {fp32:.2f}×)   (no target: {faster})")
     if {"iql", "geo-iql"} <= set(algos):
         worst = min(rate[("geo-iql", p, S, 1)] / rate[("iql", p, S, 1)] for p in ("fp32", "bf16") for S in seed_counts)
         print(f"  geo-iql / iql, worst cell           {worst:.3f}   (target ≥ 0.97: {'met' if worst >= 0.97 else 'NOT met'})")
