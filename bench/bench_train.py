@@ -3,7 +3,7 @@
     python bench/bench_train.py [--quick] [--baseline-rev REV] [--algos iql,geo-iql,bc,cql] [--seeds 1,5,10]
                                 [--jax-corl DIR --jax-python PY]
 
-Rows: seed-steps/s of each algorithm × precision (fp32, bf16) × seeds per run (1, 5, 10) × processes
+Rows: seed-steps/s of each algorithm × precision (fp32; bf16 where the bf16 mode rounds) × seeds per run × processes
 side by side (1, or 2 each with one thread: `python -m geo_reproduce --jobs 2`). Every measurement runs in
 its own fresh process with one torch thread, as real runs do; "2 procs" is the sum of two at once.
 Beside each row: the share of the compute limit, seed-steps/s × FLOPs per seed-step (counted by
@@ -238,12 +238,15 @@ def matmul_peak() -> dict:
             best = min(best, time.perf_counter() - start)
         return flops * 20 / best / 1e9
 
+    from trainer.nets import bf16_support
+
     fp32 = rate(x, w)
     flags = torch.backends.mkldnn.matmul
     flags.fp32_precision = "bf16"
     fp32_as_bf16 = rate(x, w)
     flags.fp32_precision = "none"
-    return {"fp32": fp32, "fp32_bf16_mode": fp32_as_bf16, "bf16": rate(x.bfloat16(), w.bfloat16())}
+    return {"fp32": fp32, "fp32_bf16_mode": fp32_as_bf16, "bf16": rate(x.bfloat16(), w.bfloat16()),
+            "bf16_support": bf16_support()}
 
 
 # ----------------------------------------------------------------------------- the orchestrator
@@ -344,6 +347,11 @@ def main() -> None:
     peak = run_json(["--peak"])
     print(f"matmul peak, one core (bmm 10×256×256): fp32 {peak['fp32']:.0f} GFLOP/s, fp32 in oneDNN bf16 mode "
           f"{peak['fp32_bf16_mode']:.0f}, native bf16 {peak['bf16']:.0f}")
+    # --precision bf16 is fp32 tensors in oneDNN's bf16 mode: its limit is that mode's peak. Where the mode computes
+    # plain fp32 (no bf16 units: trainer.nets.bf16_support() "none") geo-train trains in fp32, so no bf16 rows.
+    precisions = ("fp32", "bf16") if peak["bf16_support"] != "none" else ("fp32",)
+    if len(precisions) == 1:
+        print("no bf16 rows: oneDNN's bf16 mode computes plain fp32 on this CPU (geo-train's --precision bf16 trains in fp32)")
 
     baseline: dict[str, dict] = {}
     if args.baseline_rev:
@@ -355,15 +363,15 @@ def main() -> None:
 
     rows = []
     for algo in algos:
-        for precision in ("fp32", "bf16"):
+        for precision in precisions:
             for S in seed_counts:
                 for procs in (1, 2):
                     r = measure(algo, S, precision, procs, steps_for(algo, S), args.rows)
-                    limit = peak["fp32"] if precision == "fp32" else peak["bf16"]
+                    limit = peak["fp32"] if precision == "fp32" else peak["fp32_bf16_mode"]
                     share = r["seed_steps_per_s"] * r["flops_per_seed_step"] / (procs * limit * 1e9)
                     rows.append((algo, precision, S, procs, r["seed_steps_per_s"], share))
                     print(f"  {algo:<8} {precision}  {S:2d} seeds  {procs} proc  {r['seed_steps_per_s']:9.1f} seed-steps/s"
-                          f"  {100 * share:5.1f} % of the {precision} matmul peak"
+                          f"  {100 * share:5.1f} % of the {'fp32' if precision == 'fp32' else 'bf16-mode'} matmul peak"
                           f"  ({r['flops_per_seed_step'] / 1e9:.3f} GFLOP/seed-step)", flush=True)
 
     rate = {(a, p, S, n): v for a, p, S, n, v, _ in rows}
@@ -371,7 +379,7 @@ def main() -> None:
     cols = [(S, n) for S in seed_counts for n in (1, 2)]
     print(f"  {'':<16}" + "".join(f"{f'{S}s×{n}p':>10}" for S, n in cols))
     for algo in algos:
-        for precision in ("fp32", "bf16"):
+        for precision in precisions:
             print(f"  {algo + ' ' + precision:<16}" + "".join(f"{rate[(algo, precision, S, n)]:10.1f}" for S, n in cols))
     for algo, b in baseline.items():
         print(f"  {algo + ' baseline':<16}{b['seed_steps_per_s']:10.1f}  (5 seeds, fp32, 1 process, "
@@ -390,13 +398,13 @@ def main() -> None:
     print("\ntargets")
     for algo in ("iql", "cql"):
         if algo in baseline and 5 in seed_counts:
-            best = max(rate[(algo, p, 5, 2)] for p in ("fp32", "bf16"))
+            best = max(rate[(algo, p, 5, 2)] for p in precisions)
             ratio = best / baseline[algo]["seed_steps_per_s"]
             print(f"  {algo} 5 seeds, both cores vs baseline   {ratio:.2f}×   (target ≥ 4×: {'met' if ratio >= 4 else 'NOT met'})")
 
     def against(peer: dict) -> tuple[float, float]:
         """geo-train's 1-seed, 1-process IQL ÷ the peer's seed-steps/s: in its faster precision, and in fp32."""
-        return (max(rate[("iql", p, 1, 1)] for p in ("fp32", "bf16")) / peer["seed_steps_per_s"],
+        return (max(rate[("iql", p, 1, 1)] for p in precisions) / peer["seed_steps_per_s"],
                 rate[("iql", "fp32", 1, 1)] / peer["seed_steps_per_s"])
 
     if peer is not None:
@@ -408,10 +416,10 @@ def main() -> None:
                   else f"JAX-CORL is faster than geo-train's fp32, {1 / fp32:.2f}×" if fp32 < 1 else "geo-train is faster")
         print(f"  geo-train iql vs JAX-CORL, 1 seed 1 thread {ratio:.2f}× (fp32 alone {fp32:.2f}×)   (no target: {faster})")
     if {"iql", "geo-iql"} <= set(algos):
-        worst = min(rate[("geo-iql", p, S, 1)] / rate[("iql", p, S, 1)] for p in ("fp32", "bf16") for S in seed_counts)
+        worst = min(rate[("geo-iql", p, S, 1)] / rate[("iql", p, S, 1)] for p in precisions for S in seed_counts)
         print(f"  geo-iql / iql, worst cell           {worst:.3f}   (target ≥ 0.97: {'met' if worst >= 0.97 else 'NOT met'})")
     if "iql" in algos and {1, 5} <= set(seed_counts):
-        batched = min(rate[("iql", p, 5, 1)] / rate[("iql", p, 1, 1)] for p in ("fp32", "bf16"))
+        batched = min(rate[("iql", p, 5, 1)] / rate[("iql", p, 1, 1)] for p in precisions)
         print(f"  5 batched seeds vs 1-seed runs      {batched:.2f}× seed-steps/s, steady state   (target ≥ 2×: {'met' if batched >= 2 else 'NOT met'})")
     gather = {n: gather_cost_us(n) for n in (10**4, 10**5, 10**6, 10**7)}
     spread = max(gather.values()) / min(gather.values()) - 1
