@@ -225,28 +225,29 @@ def matmul_peak() -> dict:
     x, w = torch.randn(10, 256, 256), torch.randn(10, 256, 256)
     flops = 2 * 10 * 256**3
 
-    def rate(a, b) -> float:
-        """The best of 10 blocks of 20 calls: a virtual core's speed wanders (an AMD EPYC here gave 22 and 28
-        GFLOP/s in two back-to-back single timings), and a peak is what the core can do, not its average."""
-        for _ in range(10):
-            torch.bmm(a, b)
-        best = math.inf
-        for _ in range(10):
-            start = time.perf_counter()
-            for _ in range(20):
+    from trainer.nets import _matmul_precision, bf16_support
+
+    def seconds(a, b, mode: str) -> float:
+        """Seconds per call over a block of ≥ 0.1 s in oneDNN's float32 matmul mode `mode`."""
+        with _matmul_precision(mode):
+            calls, start = 0, time.perf_counter()
+            while (elapsed := time.perf_counter() - start) < 0.1:
                 torch.bmm(a, b)
-            best = min(best, time.perf_counter() - start)
-        return flops * 20 / best / 1e9
+                calls += 1
+            return elapsed / calls
 
-    from trainer.nets import bf16_support
-
-    fp32 = rate(x, w)
-    flags = torch.backends.mkldnn.matmul
-    flags.fp32_precision = "bf16"
-    fp32_as_bf16 = rate(x, w)
-    flags.fp32_precision = "none"
-    return {"fp32": fp32, "fp32_bf16_mode": fp32_as_bf16, "bf16": rate(x.bfloat16(), w.bfloat16()),
-            "bf16_support": bf16_support()}
+    # The best block of each kind over 8 interleaved rounds, after a second of warm-up: a virtual core's speed
+    # wanders (an AMD EPYC here gave one kind 20 GFLOP/s in one round and 30 in the next), and a peak is what the
+    # core can do, not its average; interleaving keeps a slow spell from landing on one kind only.
+    kinds = {"fp32": (x, w, "none"), "fp32_bf16_mode": (x, w, "bf16"), "bf16": (x.bfloat16(), w.bfloat16(), "none")}
+    warm = time.perf_counter()
+    while time.perf_counter() - warm < 1.0:
+        torch.bmm(x, w)
+    best = dict.fromkeys(kinds, math.inf)
+    for _ in range(8):
+        for kind, args in kinds.items():
+            best[kind] = min(best[kind], seconds(*args))
+    return {**{kind: flops / t / 1e9 for kind, t in best.items()}, "bf16_support": bf16_support()}
 
 
 # ----------------------------------------------------------------------------- the orchestrator
