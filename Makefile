@@ -17,12 +17,13 @@ $(VENV)/.installed: pyproject.toml
 
 setup: $(VENV)/.installed
 
-# The demo's budget: about two minutes on the slower CPU here. DEMO_STEPS=10000 is the task file's own budget (≈ 8 min).
+# The demo's budget: about two minutes on the Xeon without AMX, three on an AMD EPYC (Zen 1). DEMO_STEPS=10000 is the
+# task file's own budget (≈ 8 min). --threads auto: the one run may use every idle core (one where another process runs).
 DEMO_STEPS ?= 2000
 
 demo: setup  ## penalties and a short Geo-IQL run on the embedded ICU-Sepsis dataset
 	$(VENV)/bin/geo-build --dataset icu-sepsis-v2
-	$(VENV)/bin/geo-train --penalties artifacts/icu-sepsis-v2-k10-a0.3.parquet --seeds 0,1,2 --steps $(DEMO_STEPS) --eval-every 1000
+	$(VENV)/bin/geo-train --penalties artifacts/icu-sepsis-v2-k10-a0.3.parquet --seeds 0,1,2 --steps $(DEMO_STEPS) --eval-every 1000 --threads auto
 
 test: setup
 	$(PY) -m pytest -q
