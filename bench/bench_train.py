@@ -93,18 +93,14 @@ def worker(algo: str, seeds: int, precision: str, steps: int, rows: int, threads
     replay = DeviceReplay(t, "cpu", penalty=penalty if algo == "geo-iql" else None)
     gens = sample_generators(range(seeds), "cpu")
 
-    def run(n: int) -> float:
-        start = time.perf_counter()
-        for _ in range(n):
-            model.update(replay.sample(BATCH, gens))
-        return time.perf_counter() - start
+    def step() -> None:
+        model.update(replay.sample(BATCH, gens))
 
-    run(max(2, steps // 10))  # warm-up: allocator, Adam state
     from torch.utils.flop_counter import FlopCounterMode
 
-    with FlopCounterMode(display=False) as counter:
-        run(1)
-    return {"seed_steps_per_s": seeds * steps / run(steps), "flops_per_seed_step": counter.get_total_flops() / seeds,
+    with FlopCounterMode(display=False) as counter:  # FLOPs of one update (the count does not depend on warm-up)
+        step()
+    return {"seed_steps_per_s": seeds * calls_per_s(step, steps), "flops_per_seed_step": counter.get_total_flops() / seeds,
             "threads": torch.get_num_threads()}
 
 
