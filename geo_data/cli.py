@@ -93,7 +93,7 @@ def fetch(name: str, timeout: float, stall_timeout: float, progress: bool) -> No
 @click.option("--out", type=click.Path(dir_okay=False), help="Output HDF5 (default: the store's <task>-gen.hdf5); its checkpoint sits beside it.")
 @click.option("--resume/--no-resume", default=True, help="Continue from the checkpoint beside --out if there is one (a finished file is kept).")
 @click.option("--threads", type=int, default=1, help="torch CPU threads (1 is fastest per core for 256-wide nets; results are reproducible per thread count).")
-@click.option("--checkpoint-every", type=float, default=300.0, help="Seconds between checkpoints (taken at evaluation boundaries).")
+@click.option("--checkpoint-every", type=float, default=300.0, help=f"Seconds between checkpoints (SIGINT/SIGTERM also write one, within {gen.STOP_CHECK_STEPS} SAC steps, then stop).")
 @click.option("--progress/--no-progress", default=True, help="Show a progress bar (steps, recent return, score, ETA to --max-steps).")
 @cli_errors
 def generate_(task: str, checkpoint_every: float, **options) -> None:
@@ -105,7 +105,10 @@ def generate_(task: str, checkpoint_every: float, **options) -> None:
     """
     try:
         path = gen.generate(task, checkpoint_every_s=checkpoint_every, **options)
-    except KeyboardInterrupt:
+    except gen.GenerationInterrupted as stop:  # SIGINT, answered with a checkpoint
+        click.echo(f"\n{stop}", err=True)
+        sys.exit(130)
+    except KeyboardInterrupt:  # a second Ctrl-C, or one before the loop began
         click.echo("\ninterrupted: rerun the same command to continue from the last checkpoint", err=True)
         sys.exit(130)
     _print_summary(path)

@@ -8,8 +8,9 @@ D4RL's names: it is a faithful regeneration, not D4RL's file, and reports must s
 
 Resumable and deterministic for a seed on the same machine (same thread count): a checkpoint holds the
 SB3 model and optimisers, its replay buffer, the recorded arrays, every RNG state and the full MuJoCo
-integration state, and is written only at evaluation boundaries, so a resumed run replays exactly the
-step sequence an uninterrupted one would.
+integration state, and is written between SAC's steps (every --checkpoint-every seconds, and on SIGINT/SIGTERM
+within STOP_CHECK_STEPS steps), so a resumed run replays exactly the step sequence an uninterrupted one would.
+SIGINT then raises GenerationInterrupted (a KeyboardInterrupt; geo-data exits 130), SIGTERM SystemExit(143).
 """
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ import os
 import pickle
 import random
 import shutil
+import signal
 import sys
 import time
 from collections import deque
@@ -30,6 +32,7 @@ import numpy as np
 from geo_common import cpu, envs
 from geo_common.atomic import refuse_foreign
 from geo_common.errors import UserError
+from geo_common.signals import StopSignals
 from geo_common.threads import torch_threads
 from geo_common.versions import versions
 from geo_data.d4rl import load_hdf5
@@ -51,6 +54,8 @@ DEFAULT_MAX_STEPS = 1_000_000
 # Evaluation episodes start from fixed seeds (the same start states at every evaluation), drawn
 # from the env's own RNG so that evaluating never disturbs the training run's random streams.
 EVAL_SEED_OFFSET = 1_000_000
+# SAC steps between looks at a stop signal (about 15 s on a slow core): how long SIGTERM waits for its checkpoint.
+STOP_CHECK_STEPS = 250
 NOTES = {
     "medium": "Generated locally by geo-data (SAC from scratch on Gymnasium MuJoCo v5, every environment step recorded, "
               "stopped at the first evaluation reaching D4RL's medium level). It follows D4RL's medium-replay protocol "
@@ -59,6 +64,15 @@ NOTES = {
                  "for D4RL's number of transitions, whatever the score). It has the size of D4RL's medium-replay file "
                  "but is NOT D4RL's released file.",
 }
+
+
+class GenerationInterrupted(KeyboardInterrupt):
+    """SIGINT stopped generate() after writing a checkpoint at `step` in `checkpoint`: a KeyboardInterrupt for
+    Python callers, exit status 130 from geo-data generate."""
+
+    def __init__(self, message: str, checkpoint: Path, step: int):
+        super().__init__(message)
+        self.checkpoint, self.step = checkpoint, step
 
 
 @dataclass(frozen=True)
@@ -580,26 +594,42 @@ def _run(settings: Settings, out: Path, found: Path | None, max_steps: int, prog
     last_checkpoint = started
     sized = settings.rule == "d4rl-size"
     finished = False  # the rule's stop: a checkpoint is never taken once it is reached
+
+    def checkpoint() -> None:
+        wall = wall_before + time.monotonic() - started
+        _save_checkpoint(ckpt, model, env, recorder, {"curve": curve, "wall_time_s": wall, "machines": machines}, settings)
+
     try:
-        while model.num_timesteps < max_steps and not finished:
-            steps = model.num_timesteps
-            chunk = min(settings.eval_every - steps % settings.eval_every, max_steps - steps)
-            # learn() in chunks continues the same step/update sequence as one long call would.
-            model.learn(chunk, reset_num_timesteps=False, log_interval=None)
-            steps = model.num_timesteps
-            if steps % settings.eval_every == 0 or steps == max_steps:
-                returns = _evaluate(model, eval_env, settings.eval_episodes, settings.seed)
-                score = float(normalized_score(family, returns.mean()))
-                curve.append({"steps": steps, "return": float(returns.mean()), "score": score, "episodes": recorder.episodes})
-                finished = score >= settings.target_score or (sized and steps >= D4RL_SIZES[family])
-            if bar is not None:
-                recent = np.mean(recorder.recent_returns) if recorder.recent_returns else float("nan")
-                bar.set_postfix(ret=f"{recent:.0f}", score=f"{curve[-1]['score']:.1f}" if curve else "-", target=settings.target_score)
-            now = time.monotonic()
-            if not finished and (now - last_checkpoint >= checkpoint_every_s or steps == max_steps):
-                wall = wall_before + now - started
-                _save_checkpoint(ckpt, model, env, recorder, {"curve": curve, "wall_time_s": wall, "machines": machines}, settings)
-                last_checkpoint = now
+        with StopSignals() as signals:
+            while model.num_timesteps < max_steps and not finished:
+                steps = model.num_timesteps
+                # learn() in chunks continues the same step/update sequence as one long call would; a chunk ends at
+                # the next evaluation or after STOP_CHECK_STEPS steps, where a stop signal is answered.
+                chunk = min(settings.eval_every - steps % settings.eval_every, max_steps - steps, STOP_CHECK_STEPS)
+                model.learn(chunk, reset_num_timesteps=False, log_interval=None)
+                steps = model.num_timesteps
+                if steps % settings.eval_every == 0 or steps == max_steps:
+                    returns = _evaluate(model, eval_env, settings.eval_episodes, settings.seed)
+                    score = float(normalized_score(family, returns.mean()))
+                    curve.append({"steps": steps, "return": float(returns.mean()), "score": score, "episodes": recorder.episodes})
+                    finished = score >= settings.target_score or (sized and steps >= D4RL_SIZES[family])
+                if bar is not None:
+                    recent = np.mean(recorder.recent_returns) if recorder.recent_returns else float("nan")
+                    bar.set_postfix(ret=f"{recent:.0f}", score=f"{curve[-1]['score']:.1f}" if curve else "-", target=settings.target_score)
+                if finished:
+                    break
+                now = time.monotonic()
+                if signals.received is not None and steps < max_steps:
+                    checkpoint()
+                    message = (f"{signals.name}: checkpoint at step {steps:,} of {max_steps:,} written; "
+                               "rerun the same command to continue")
+                    if signals.received == signal.SIGINT:  # Python callers get a KeyboardInterrupt; geo-data exits 130
+                        raise GenerationInterrupted(message, ckpt, steps)
+                    print(f"\n{message}", file=sys.stderr)
+                    raise SystemExit(128 + signals.received)
+                if now - last_checkpoint >= checkpoint_every_s or steps == max_steps:
+                    checkpoint()
+                    last_checkpoint = now
     finally:
         if bar is not None:
             bar.close()

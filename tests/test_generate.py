@@ -6,7 +6,9 @@ path of a full regeneration is taken: the random warm-up, SAC updates, evaluatio
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import signal
 
 import h5py
 import numpy as np
@@ -106,6 +108,46 @@ def test_resume_is_bit_identical(reference, tmp_path, monkeypatch):
     monkeypatch.setattr(gen, "_evaluate", evaluate)
     gen.generate("hopper-medium-replay", max_steps=CAP, out=out, **SMALL)  # the same command again
 
+    resumed, meta = read(out)
+    expected, expected_meta = read(reference)
+    for key in KEYS:
+        np.testing.assert_array_equal(resumed[key], expected[key], err_msg=key)
+    np.testing.assert_array_equal(meta["learning_curve_scores"], expected_meta["learning_curve_scores"])
+
+
+def test_stop_signals_checkpoint_between_evaluations_and_resume_bit_identically(reference, tmp_path, monkeypatch):
+    """SIGTERM and SIGINT, arriving between evaluations, stop the run within STOP_CHECK_STEPS steps with a checkpoint
+    there (SystemExit 143; GenerationInterrupted for SIGINT); the same command then ends equal to one uninterrupted run,
+    whose learn() calls ended at evaluations only."""
+    monkeypatch.setattr(gen, "STOP_CHECK_STEPS", 37)
+    out = tmp_path / "stopped.hdf5"
+    add = gen._Recorder.add
+
+    def signalled_at(step, signum):
+        def add_then_signal(self, **row):
+            add(self, **row)
+            if self.n == step:
+                os.kill(os.getpid(), signum)
+        return add_then_signal
+
+    def checkpointed_steps() -> int:
+        return json.loads((gen.checkpoint_dir(out) / "progress.json").read_text())["steps"]
+
+    monkeypatch.setattr(gen._Recorder, "add", signalled_at(250, signal.SIGTERM))
+    with pytest.raises(SystemExit) as stop:
+        gen.generate("hopper-medium-replay", max_steps=CAP, out=out, **SMALL)
+    assert stop.value.code == 128 + signal.SIGTERM and not out.exists()
+    assert 250 <= checkpointed_steps() < 250 + 37 and checkpointed_steps() % SMALL["eval_every"] != 0
+
+    monkeypatch.setattr(gen._Recorder, "add", signalled_at(450, signal.SIGINT))
+    with pytest.raises(KeyboardInterrupt) as interrupt:  # a KeyboardInterrupt for Python callers, with its checkpoint
+        gen.generate("hopper-medium-replay", max_steps=CAP, out=out, **SMALL)
+    assert isinstance(interrupt.value, gen.GenerationInterrupted) and 450 <= interrupt.value.step < 450 + 37
+    assert checkpointed_steps() == interrupt.value.step and "rerun the same command" in str(interrupt.value)
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handlers are put back
+
+    monkeypatch.setattr(gen._Recorder, "add", add)
+    gen.generate("hopper-medium-replay", max_steps=CAP, out=out, **SMALL)
     resumed, meta = read(out)
     expected, expected_meta = read(reference)
     for key in KEYS:

@@ -23,10 +23,9 @@ import contextlib
 import dataclasses
 import signal
 import sys
-import threading
 import time
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import NoReturn
 
 import numpy as np
 import torch
@@ -34,6 +33,7 @@ from tqdm import tqdm
 
 from geo_common.digest import file_sha256
 from geo_common.errors import UserError
+from geo_common.signals import StopSignals
 from geo_common.threads import oversubscription, torch_threads
 from geo_common.versions import versions
 from geo_data.transitions import STATE_STD_EPS, Transitions
@@ -114,29 +114,6 @@ class RunInterrupted(KeyboardInterrupt):
     def __init__(self, message: str, run_dir: Path, step: int, signum: int = signal.SIGINT):
         super().__init__(message)
         self.run_dir, self.step, self.signum = run_dir, step, signum
-
-
-class _Signals:
-    """SIGINT/SIGTERM set a flag; the loop checkpoints at the end of the current step and exits."""
-
-    def __init__(self):
-        self.received: int | None = None
-        self._previous: dict[int, Any] = {}
-
-    def __enter__(self):
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                self._previous[sig] = signal.signal(sig, self._handle)
-        return self
-
-    def _handle(self, signum, frame):
-        if self.received is not None:  # a second Ctrl-C: stop now, without the checkpoint
-            raise KeyboardInterrupt
-        self.received = signum
-
-    def __exit__(self, *exc):
-        for sig, handler in self._previous.items():
-            signal.signal(sig, handler)
 
 
 def train(config: TrainConfig) -> Path:
@@ -248,7 +225,7 @@ def _train(config: TrainConfig, stored: dict | None, held: contextlib.ExitStack)
     window_start, window_steps = time.perf_counter(), 0
     first_bad = None  # first_non_finite's
     try:
-        with _Signals() as signals:
+        with StopSignals() as signals:
             while step < cfg.steps and signals.received is None:
                 tick = time.perf_counter()
                 losses = algo.update(replay.sample(batch_size, generators))
@@ -280,7 +257,7 @@ def _train(config: TrainConfig, stored: dict | None, held: contextlib.ExitStack)
             if signals.received is not None and step < cfg.steps:
                 checkpoint()
                 summary(finished=False)
-                name = signal.Signals(signals.received).name
+                name = signals.name
                 how = (f"train(TrainConfig(resume={str(run.path)!r}, dataset=<the same Transitions>))" if in_memory
                        else f"geo-train --resume {run.path}")
                 message = f"{name}: checkpoint at step {step} written; continue with {how}"

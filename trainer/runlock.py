@@ -111,7 +111,7 @@ class RunLock:
 
     def _catch_sigterm(self) -> None:
         """SIGTERM's default ends the process without unwinding; as SystemExit the lock is released
-        (the training loop's own handler, trainer.loop._Signals, checkpoints first and restores this one)."""
+        (the training loop's own handler, geo_common.signals.StopSignals, checkpoints first and restores this one)."""
         if threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGTERM) == signal.SIG_DFL:
             self._sigterm = signal.signal(signal.SIGTERM, _exit_on_sigterm)
 
