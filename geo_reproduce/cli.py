@@ -16,7 +16,6 @@ from geo_reproduce.identity import Fingerprints
 from geo_reproduce.plan import ALGOS, MUJOCO, PROFILES, Plan, make_plan
 from geo_reproduce.results import park, publish, report
 from geo_reproduce.stages import Stage, TrainStage, stages
-from trainer.run import run_state
 
 
 def describe_plan(plan: Plan, prep: list[Stage], training: list[TrainStage], rates: Rates, fps: Fingerprints,
@@ -30,9 +29,9 @@ def describe_plan(plan: Plan, prep: list[Stage], training: list[TrainStage], rat
     for i, stage in enumerate([*prep, *training], 1):
         lines.append(f"  {i:2d}. {stage.name:<72s} ~{hms(stage.estimate())}")
     lines.append("runs:")
-    for job in plan.train:
-        key = fps.key(job)
-        where = f"{plan.run_path(key)} [{run_state(plan.run_path(key))}]" if key else "(hash pending: data or table not built yet)"
+    for stage in training:
+        job, path = stage.job, stage.run_dir()
+        where = f"{path} [{stage.status()}]" if path else "(hash pending: data or table not built yet)"
         lines.append(f"  - {job.data.label} {job.algo} ({job.budget['precision']}): {where}")
     one_at_a_time = sum(s.estimate() for s in [*prep, *training])
     lines.append(f"estimated total: {hms(wall_estimate(prep, training, jobs))} with --jobs {jobs} "

@@ -10,7 +10,7 @@ import dataclasses
 import hashlib
 import json
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from geo_reproduce.plan import DataJob, TrainJob
 
@@ -57,6 +57,12 @@ class Fingerprints:
     def __init__(self):
         self._data: dict[str, str] = {}
         self._tables: dict[Path, str] = {}
+        self._copies: dict[Path, Callable[[], Path | None]] = {}  # a missing table → the committed one to be copied there
+
+    def expect_copy(self, path: Path, source: Callable[[], Path | None]) -> None:
+        """The plan's penalty stage will copy `source()` (when not None) to the missing table `path`: a dry run names
+        the runs' hashes, and so their committed or parked copies, before the copy is made."""
+        self._copies[path] = source
 
     def dataset(self, data: DataJob) -> str | None:
         if data.needs_generation:
@@ -68,12 +74,13 @@ class Fingerprints:
         return self._data[data.dataset]
 
     def table(self, path: Path) -> str | None:
-        if not path.is_file():
-            return None
         if path not in self._tables:
+            read = path if path.is_file() else (self._copies[path]() if path in self._copies else None)
+            if read is None:
+                return None
             from geo_data.table import read_table
 
-            self._tables[path] = hashlib.sha256(read_table(path).penalty.tobytes()).hexdigest()
+            self._tables[path] = hashlib.sha256(read_table(read).penalty.tobytes()).hexdigest()
         return self._tables[path]
 
     def forget(self, path: Path) -> None:

@@ -90,7 +90,7 @@ class PenaltyStage(Stage):
         return self._matches(self._table_meta())
 
     @functools.cached_property
-    def _committed(self) -> Path | None:
+    def committed(self) -> Path | None:
         """The committed table for this data: the one the committed runs' hashes name (a rebuild on another CPU may
         differ in the last bits, and so in every hash). Read once: estimates are asked for again and again."""
         from geo_data.table import read_meta
@@ -99,12 +99,12 @@ class PenaltyStage(Stage):
         return path if path is not None and self._matches(read_meta(path)) else None
 
     def estimate(self) -> float:
-        return 0.0 if self._table_matches() or self._committed else build_seconds(self.data, self.rates)
+        return 0.0 if self._table_matches() or self.committed else build_seconds(self.data, self.rates)
 
     def run(self) -> str:
         if self._table_matches():
             return "skipped (table for this data exists)"
-        if (committed := self._committed) is not None:
+        if (committed := self.committed) is not None:
             self.table.parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(committed, self.table)
             self.fps.forget(self.table)
@@ -146,9 +146,32 @@ class TrainStage(Stage):
         key = self.fps.key(self.job)
         return None if key is None else self.plan.run_path(key)
 
-    def estimate(self) -> float:
+    def _continued(self) -> tuple[str, Path | None, int]:
+        """(the run's state, the directory it goes on from, its steps done there): a local run, else the committed
+        copy another machine parked (`--park`), which `prepare` copies in."""
         path = self.run_dir()
-        return 0.0 if path is not None and run_state(path) == "finished" else train_seconds(self.job, self.rates)
+        if path is None:
+            return "new", None, 0
+        state = run_state(path)
+        if state == "new" and (parked := self.plan.parked(path.name)) is not None:
+            state, path = "parked", parked
+        done = int(RunDir(path).read_summary().get("steps_done") or 0) if state in ("resume", "parked") else 0
+        return state, path, done
+
+    def status(self) -> str:
+        """What --dry-run says of the run: new | restart | finished | resume from step N | parked at step N (where)."""
+        state, path, done = self._continued()
+        if state == "resume":
+            return f"resume from step {done:,}"
+        if state == "parked":
+            return f"parked at step {done:,} in {path}: continues from there"
+        return state
+
+    def estimate(self) -> float:
+        state, _, done = self._continued()
+        if state == "finished":
+            return 0.0
+        return train_seconds(self.job, self.rates) * (1 - done / self.job.budget["steps"])
 
     def prepare(self, progress: bool):
         path, job = self.run_dir(), self.job
@@ -188,5 +211,8 @@ class TrainStage(Stage):
 def stages(plan: Plan, fps: Fingerprints, rates: Rates, train_fn: Callable | None = None) -> tuple[list[Stage], list[TrainStage]]:
     """(data and penalty stages, training stages): the training estimate can be timed in between."""
     prep: list[Stage] = [GenerationStage(d, rates) for d in plan.data if d.kind != "sepsis"]
-    prep += [PenaltyStage(d, plan, fps, rates) for d in plan.data]
+    penalties = [PenaltyStage(d, plan, fps, rates) for d in plan.data]
+    for stage in penalties:
+        fps.expect_copy(stage.table, lambda stage=stage: stage.committed)
+    prep += penalties
     return prep, [TrainStage(job, plan, fps, rates, train_fn) for job in plan.train]

@@ -307,6 +307,29 @@ def test_a_parked_run_continues_on_a_machine_without_it(d4rl_plan, tmp_path):
     assert any("finished" in line for line in results.park(plan, fps)) and not parked.exists()  # done: not kept
 
 
+def test_a_dry_run_on_another_machine_names_the_parked_runs_and_what_is_left_of_them(d4rl_plan, tmp_path):
+    """Only the committed table and a parked run are here (no artifacts): the plan already has the run's hash (from the
+    table its penalty stage will copy), says where it continues from and estimates only its remaining steps."""
+    import shutil
+
+    plan, _ = d4rl_plan
+    job, fps = plan.train[0], identity.Fingerprints()
+    key, steps = fps.key(job), job.budget["steps"]
+    parked = unfinished_run(plan.published / "in-progress" / "runs" / key)
+    (parked / "summary.json").write_text(json.dumps({"steps_done": steps // 4, "finished": False}))
+    results.commit_tables(plan)
+    shutil.rmtree(plan.artifacts)  # another machine: only what is committed
+
+    fps, rates = identity.Fingerprints(), estimates.Rates()
+    assert fps.key(job) is None  # no table here yet, and nobody said one will be copied
+    train = stages.stages(plan, fps, rates)[1][0]
+    assert train.run_dir() == plan.runs_root / key
+    assert train.status() == f"parked at step {steps // 4:,} in {parked}: continues from there"
+    assert train.estimate() == pytest.approx(0.75 * estimates.train_seconds(job, rates))
+    shutil.rmtree(parked)
+    assert train.status() == "new" and train.estimate() == pytest.approx(estimates.train_seconds(job, rates))
+
+
 def test_a_committed_table_is_used_instead_of_a_rebuild(d4rl_plan, tmp_path, monkeypatch):
     plan, data = d4rl_plan
     plan = dataclasses.replace(plan, published=tmp_path / "results")
