@@ -4,8 +4,11 @@
                                 [--jax-corl DIR --jax-python PY]
 
 Rows: seed-steps/s of each algorithm × precision (fp32; bf16 where the bf16 mode rounds) × seeds per run × processes
-side by side (1, or 2 each with one thread: `python -m geo_reproduce --jobs 2`). Every measurement runs in
-its own fresh process with one torch thread, as real runs do; "2 procs" is the sum of two at once.
+side by side (1, or 2 each with one thread: `python -m geo_reproduce --jobs 2`). Every row runs in processes of
+its own with one torch thread, as real runs do; "2 procs" is the sum of two at once. The rows are timed in
+interleaved rounds (--rounds, default 5): each round times every row once, a block of steps each, one after
+another, so a slow spell of the (virtual) machine falls on all the rows of a round; a row's number is its median
+over rounds, and each ratio the median of the rounds' own ratios, with their smallest and largest.
 Beside each row: the share of the compute limit, seed-steps/s × FLOPs per seed-step (counted by
 torch's FlopCounterMode on one update) ÷ the measured matmul peak of the cores it used.
 The baseline row ("today's") is the code at --baseline-rev (default: the commit before the fast
@@ -23,7 +26,7 @@ omegaconf 2.4):
     python3 -m venv ~/jaxpeer && ~/jaxpeer/bin/pip install jax flax optax distrax pydantic omegaconf tqdm numpy
     python bench/bench_train.py --algos iql --seeds 1 --jax-corl ~/JAX-CORL --jax-python ~/jaxpeer/bin/python
 
-Targets (issue 10; ratios from one run on idle cores):
+Targets (issue 10; ratios from one run on idle cores, paired by round):
   IQL 5 seeds on both cores ≥ 4× the baseline      geo-iql / iql ≥ 0.97 per precision
   5 batched seeds ≥ 2× five 1-seed runs            CQL ≥ 4× the baseline's CQL
   geo-train's IQL ≥ 3× d3rlpy's, one seed and one thread each
@@ -38,6 +41,7 @@ import json
 import math
 import os
 import subprocess
+import statistics
 import sys
 import tempfile
 import time
@@ -50,7 +54,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 BATCH = 256
 BASELINE_REV = "c044237"  # the last commit before fp32/bf16 precision, fused Adam and the one-thread default
-STEPS = {"iql": 60, "geo-iql": 60, "bc": 300, "cql": 4}  # per measurement at 5 seeds (scaled by 5/S)
+STEPS = {"iql": 60, "geo-iql": 60, "bc": 300, "cql": 4}  # per block (one row, one round) at 5 seeds (scaled by 5/S)
+REPLY = "bench-reply: "  # the prefix of a worker's answers on its stdout
 JAX_CORL_IMPORTS = "jax, flax, optax, distrax, pydantic, omegaconf, tqdm"  # what its algos/iql.py needs, stand-ins aside
 
 
@@ -71,8 +76,8 @@ def synthetic(n: int, ds: int = 11, da: int = 3):
 
 # ----------------------------------------------------------------------------- one measurement (a worker process)
 
-def worker(algo: str, seeds: int, precision: str, steps: int, rows: int, threads: int | None) -> dict:
-    """Seed-steps/s of one training loop; FLOPs per seed-step from one counted update."""
+def worker(algo: str, seeds: int, precision: str, steps: int, rows: int, threads: int | None) -> None:
+    """Serves blocks of one training loop's steps (seed-steps/s); FLOPs per seed-step from one counted update."""
     import torch
 
     if threads:
@@ -100,13 +105,14 @@ def worker(algo: str, seeds: int, precision: str, steps: int, rows: int, threads
 
     with FlopCounterMode(display=False) as counter:  # FLOPs of one update (the count does not depend on warm-up)
         step()
-    return {"seed_steps_per_s": seeds * calls_per_s(step, steps), "flops_per_seed_step": counter.get_total_flops() / seeds,
-            "threads": torch.get_num_threads()}
+    serve(step, steps, seeds, {"flops_per_seed_step": counter.get_total_flops() / seeds, "threads": torch.get_num_threads()})
 
 
-def calls_per_s(call: Callable[[], None], calls: int, finish: Callable[[], None] = lambda: None) -> float:
-    """Calls/s of `call`, timed after max(2, calls // 10) warm-up calls (a JIT compile, the allocator, Adam's
-    state); `finish` waits for work still in flight (JAX dispatches asynchronously)."""
+def serve(call: Callable[[], None], calls: int, seeds: int, info: dict, finish: Callable[[], None] = lambda: None) -> None:
+    """A worker's side of the rounds: warm up (a JIT compile, the allocator, Adam's state), say `info`, then at each
+    line on stdin time a block of `calls` calls, after max(1, calls // 10) more untimed ones (the worker sat idle
+    while the other rows ran), and answer seed-steps/s; until stdin closes. `finish` waits for work still in flight
+    (JAX dispatches asynchronously). Answers are the lines beginning with REPLY: libraries print too."""
 
     def run(n: int) -> float:
         start = time.perf_counter()
@@ -116,11 +122,14 @@ def calls_per_s(call: Callable[[], None], calls: int, finish: Callable[[], None]
         return time.perf_counter() - start
 
     run(max(2, calls // 10))
-    return calls / run(calls)
+    print(REPLY + json.dumps(info), flush=True)
+    for _ in sys.stdin:
+        run(max(1, calls // 10))
+        print(REPLY + json.dumps({"seed_steps_per_s": seeds * calls / run(calls)}), flush=True)
 
 
-def peer_worker(steps: int, rows: int) -> dict:
-    """Seed-steps/s of d3rlpy's IQL: its replay sampling and update, one seed, one thread, fp32."""
+def peer_worker(steps: int, rows: int) -> None:
+    """Serves blocks of d3rlpy's IQL: its replay sampling and update, one seed, one thread, fp32."""
     import d3rlpy
     import torch
 
@@ -132,8 +141,7 @@ def peer_worker(steps: int, rows: int) -> dict:
     )  # fmt: skip
     iql = d3rlpy.algos.IQLConfig(batch_size=BATCH).create(device="cpu:0")
     iql.build_with_dataset(dataset)
-    rate = calls_per_s(lambda: iql.update(dataset.sample_transition_batch(BATCH)), steps)
-    return {"seed_steps_per_s": rate, "version": d3rlpy.__version__}
+    serve(lambda: iql.update(dataset.sample_transition_batch(BATCH)), steps, 1, {"version": d3rlpy.__version__})
 
 
 def one_thread_jax():
@@ -152,8 +160,8 @@ def one_thread_jax():
     return jax
 
 
-def jax_corl_worker(steps: int, rows: int, checkout: str) -> dict:
-    """Seed-steps/s of JAX-CORL's IQL (the checkout's algos/iql.py), run as its own main loop runs it: its
+def jax_corl_worker(steps: int, rows: int, checkout: str) -> None:
+    """Serves blocks of JAX-CORL's IQL (the checkout's algos/iql.py), run as its own main loop runs it: its
     `create_iql_train_state`, its `IQL.update_n_times` under jax.jit (n_jitted_updates updates per call, each
     drawing its batch's indices inside the jit), its config's defaults; one seed, one thread, fp32.
 
@@ -192,10 +200,10 @@ def jax_corl_worker(steps: int, rows: int, checkout: str) -> dict:
         rng, key = jax.random.split(rng)
         state, _ = update(state, dataset, key, config)
 
-    n = config.n_jitted_updates
-    rate = n * calls_per_s(call, max(2, steps // n), finish=lambda: jax.block_until_ready(state))
     commit = subprocess.run(["git", "-C", checkout, "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
-    return {"seed_steps_per_s": rate, "version": jax.__version__, "commit": commit.stdout.strip() or "(not a git checkout)"}
+    n = config.n_jitted_updates  # seed-steps per call
+    serve(call, max(2, steps // n), n, {"version": jax.__version__, "commit": commit.stdout.strip() or "(not a git checkout)"},
+          finish=lambda: jax.block_until_ready(state))
 
 
 def jax_corl_missing(checkout: str, python: str) -> str | None:
@@ -249,7 +257,7 @@ def matmul_peak() -> dict:
 # ----------------------------------------------------------------------------- the orchestrator
 
 def run_json(args: list[str], python: str = sys.executable) -> dict:
-    """`python bench_train.py *args` (the peak, a peer): its last line of output, as JSON."""
+    """`python bench_train.py *args` (the peak): its last line of output, as JSON."""
     done = subprocess.run([python, __file__, *args], capture_output=True, text=True, cwd=REPO,
                           env={**os.environ, "PYTHONPATH": str(REPO)})
     if done.returncode:
@@ -257,24 +265,57 @@ def run_json(args: list[str], python: str = sys.executable) -> dict:
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
-def spawn(args: list[str], pythonpath: Path) -> subprocess.Popen:
-    env = {**os.environ, "PYTHONPATH": str(pythonpath)}
-    return subprocess.Popen([sys.executable, __file__, *args], stdout=subprocess.PIPE, text=True, env=env, cwd=REPO)
+class Cell:
+    """One row × column of the table: `procs` worker processes (serve), started once and kept for every round; a
+    block times them at once and sums their seed-steps/s into `rates`, one entry per round."""
+
+    def __init__(self, label: str, args: list[str], procs: int = 1, python: str = sys.executable, code: Path = REPO):
+        self.label, self.rates = label, []
+        env = {**os.environ, "PYTHONPATH": str(code)}
+        self._errors = [tempfile.TemporaryFile("w+") for _ in range(procs)]
+        self._procs = [subprocess.Popen([python, __file__, *args], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                        stderr=err, text=True, env=env, cwd=REPO) for err in self._errors]
+        self.info: dict | None = None
+
+    def _reply(self, i: int) -> dict:
+        proc = self._procs[i]
+        for line in proc.stdout:
+            if line.startswith(REPLY):
+                return json.loads(line[len(REPLY):])
+        self._errors[i].seek(0)
+        raise SystemExit(f"{self.label} failed (exit {proc.wait()}):\n{self._errors[i].read()[-3000:]}")
+
+    def ready(self) -> Cell:
+        """Wait for every process's warm-up; `info` is the first one's."""
+        self.info = [self._reply(i) for i in range(len(self._procs))][0]
+        return self
+
+    def block(self) -> None:
+        for proc in self._procs:
+            proc.stdin.write("go\n")
+            proc.stdin.flush()
+        self.rates.append(sum(self._reply(i)["seed_steps_per_s"] for i in range(len(self._procs))))
+
+    @property
+    def rate(self) -> float:
+        """The median over rounds."""
+        return statistics.median(self.rates)
+
+    def close(self) -> None:
+        for proc, err in zip(self._procs, self._errors):
+            proc.stdin.close()
+            proc.wait()
+            err.close()
 
 
-def measure(algo: str, seeds: int, precision: str, procs: int, steps: int, rows: int,
-            code: Path = REPO, threads: int | None = 1) -> dict:
-    """`procs` identical workers at once; their seed-steps/s summed."""
-    cmd = ["--worker", json.dumps([algo, seeds, precision, steps, rows, threads])]
-    running = [spawn(cmd, code) for _ in range(procs)]
-    results = []
-    for p in running:
-        out, _ = p.communicate()
-        if p.returncode != 0:
-            raise SystemExit(f"worker {algo} S={seeds} {precision} failed (exit {p.returncode})")
-        results.append(json.loads(out.strip().splitlines()[-1]))
-    return {"seed_steps_per_s": sum(r["seed_steps_per_s"] for r in results),
-            "flops_per_seed_step": results[0]["flops_per_seed_step"], "threads": results[0]["threads"]}
+def ratio(a: Cell, b: Cell) -> tuple[float, float, float]:
+    """a ÷ b paired by round (both timed in the same round, close together in time): the median, min and max."""
+    per_round = [x / y for x, y in zip(a.rates, b.rates)]
+    return statistics.median(per_round), min(per_round), max(per_round)
+
+
+def show(r: tuple[float, float, float]) -> str:
+    return f"{r[0]:.2f}× [{r[1]:.2f}, {r[2]:.2f}]"
 
 
 def gather_cost_us(rows: int, seeds: int = 5, reps: int = 3000) -> float:
@@ -314,26 +355,32 @@ def main() -> None:
                         help="a checkout of JAX-CORL: adds its IQL as a peer row (default $JAX_CORL)")
     parser.add_argument("--jax-python", metavar="PY", default=os.environ.get("JAX_PYTHON", sys.executable),
                         help="the interpreter with JAX-CORL's imports, for that row (default $JAX_PYTHON, else this one)")
+    parser.add_argument("--rounds", type=int, help="interleaved rounds, each timing every row once (default 5; --quick 3)")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     parser.add_argument("--peak", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--peer", help=argparse.SUPPRESS)
     parser.add_argument("--jax-peer", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:
-        print(json.dumps(worker(*json.loads(args.worker))))
+        worker(*json.loads(args.worker))
         return
     if args.peer:
-        print(json.dumps(peer_worker(*json.loads(args.peer))))
+        peer_worker(*json.loads(args.peer))
         return
     if args.jax_peer:
-        print(json.dumps(jax_corl_worker(*json.loads(args.jax_peer))))
+        jax_corl_worker(*json.loads(args.jax_peer))
         return
     if args.peak:
         print(json.dumps(matmul_peak()))
         return
+    with tempfile.TemporaryDirectory() as tmp:
+        bench(args, Path(tmp))
 
+
+def bench(args: argparse.Namespace, tmp: Path) -> None:
     algos, seed_counts = args.algos.split(","), [int(s) for s in args.seeds.split(",")]
     scale = 0.2 if args.quick else 1.0
+    rounds = args.rounds or (3 if args.quick else 5)
     steps_for = lambda algo, S: max(2, int(STEPS[algo] * scale * 5 / S))  # noqa: E731
     load = os.getloadavg()[0]
     print(f"geo-train bench: {os.cpu_count()} cores, load average {load:.2f} at start; data {args.rows:,} × 11 (da 3), batch {BATCH}")
@@ -350,74 +397,100 @@ def main() -> None:
     if len(precisions) == 1:
         print("no bf16 rows: oneDNN's bf16 mode computes plain fp32 on this CPU (geo-train's --precision bf16 trains in fp32)")
 
-    baseline: dict[str, dict] = {}
-    if args.baseline_rev:
-        with tempfile.TemporaryDirectory() as tmp:
-            code = export_revision(args.baseline_rev, Path(tmp))
-            for algo in ("iql", "cql"):
-                if algo in algos:
-                    baseline[algo] = measure(algo, 5, "fp32", 1, steps_for(algo, 5), args.rows, code, threads=None)
+    # Every cell of one group is timed once per round, one after another, for `rounds` rounds: a slow spell of the
+    # machine lands on every row of the round alike, and each ratio below is taken within rounds. A group is the
+    # rows compared with each other (an algorithm, its baseline and peers), so few processes are alive at once.
+    groups: list[dict[tuple, Cell]] = []
+    for family in (("iql", "geo-iql"), ("bc",), ("cql",)):
+        group: dict[tuple, Cell] = {}
+        for algo in (a for a in family if a in algos):
+            for precision in precisions:
+                for S in seed_counts:
+                    for procs in (1, 2):
+                        group[(algo, precision, S, procs)] = Cell(
+                            f"{algo} {precision} S={S} ×{procs}",
+                            ["--worker", json.dumps([algo, S, precision, steps_for(algo, S), args.rows, 1])], procs)
+            if args.baseline_rev and algo in ("iql", "cql"):
+                code = tmp / "baseline" if (tmp / "baseline").exists() else export_revision(args.baseline_rev, tmp / "baseline")
+                group[(algo, "baseline")] = Cell(f"{algo} baseline", ["--worker", json.dumps(
+                    [algo, 5, "fp32", steps_for(algo, 5), args.rows, None])], code=code)
+        if "iql" in algos and 1 in seed_counts and family[0] == "iql":
+            peer_args = [steps_for("iql", 1), args.rows]
+            if importlib.util.find_spec("d3rlpy"):
+                group[("d3rlpy",)] = Cell("d3rlpy iql", ["--peer", json.dumps(peer_args)])
+            if jax_corl:
+                group[("jax-corl",)] = Cell("JAX-CORL iql", ["--jax-peer", json.dumps([*peer_args, jax_corl])], python=args.jax_python)
+        if group:
+            groups.append(group)
+    cells: dict[tuple, Cell] = {}
+    for group in groups:
+        for cell in group.values():
+            cell.ready()
+        for r in range(rounds):
+            for cell in group.values():
+                cell.block()
+            print(f"  round {r + 1}/{rounds} of {', '.join(dict.fromkeys(k[0] for k in group))} done", flush=True)
+        for cell in group.values():
+            cell.close()
+        cells.update(group)
+    report(cells, algos, precisions, seed_counts, peak, rounds, args.baseline_rev)
 
-    rows = []
-    for algo in algos:
-        for precision in precisions:
-            for S in seed_counts:
-                for procs in (1, 2):
-                    r = measure(algo, S, precision, procs, steps_for(algo, S), args.rows)
-                    limit = peak["fp32"] if precision == "fp32" else peak["fp32_bf16_mode"]
-                    share = r["seed_steps_per_s"] * r["flops_per_seed_step"] / (procs * limit * 1e9)
-                    rows.append((algo, precision, S, procs, r["seed_steps_per_s"], share))
-                    print(f"  {algo:<8} {precision}  {S:2d} seeds  {procs} proc  {r['seed_steps_per_s']:9.1f} seed-steps/s"
-                          f"  {100 * share:5.1f} % of the {'fp32' if precision == 'fp32' else 'bf16-mode'} matmul peak"
-                          f"  ({r['flops_per_seed_step'] / 1e9:.3f} GFLOP/seed-step)", flush=True)
 
-    rate = {(a, p, S, n): v for a, p, S, n, v, _ in rows}
-    print("\nseed-steps/s (rows: algorithm, precision; columns: seeds per run × processes)")
+def report(cells: dict[tuple, Cell], algos: list[str], precisions: tuple[str, ...], seed_counts: list[int], peak: dict,
+           rounds: int, baseline_rev: str) -> None:
+    print(f"\nseed-steps/s, the median of {rounds} interleaved rounds (rows: algorithm, precision; columns: seeds per run ×"
+          " processes), and the share of the compute limit of the cores used: seed-steps/s × FLOPs per seed-step ÷ the"
+          " matmul peak")
     cols = [(S, n) for S in seed_counts for n in (1, 2)]
-    print(f"  {'':<16}" + "".join(f"{f'{S}s×{n}p':>10}" for S, n in cols))
+    print(f"  {'':<16}" + "".join(f"{f'{S}s×{n}p':>16}" for S, n in cols))
     for algo in algos:
         for precision in precisions:
-            print(f"  {algo + ' ' + precision:<16}" + "".join(f"{rate[(algo, precision, S, n)]:10.1f}" for S, n in cols))
-    for algo, b in baseline.items():
-        print(f"  {algo + ' baseline':<16}{b['seed_steps_per_s']:10.1f}  (5 seeds, fp32, 1 process, "
-              f"{b['threads']} threads, code at {args.baseline_rev})")
-    peer = jax_peer = None
-    if "iql" in algos and 1 in seed_counts:
-        peer_args = [steps_for("iql", 1), args.rows]
-        if importlib.util.find_spec("d3rlpy"):
-            peer = run_json(["--peer", json.dumps(peer_args)])
-            print(f"  {'d3rlpy iql':<16}{peer['seed_steps_per_s']:10.1f}  (peer: d3rlpy {peer['version']}, 1 seed, fp32, 1 process, 1 thread)")
-        if jax_corl:
-            jax_peer = run_json(["--jax-peer", json.dumps([*peer_args, jax_corl])], args.jax_python)
-            print(f"  {'jax-corl iql':<16}{jax_peer['seed_steps_per_s']:10.1f}  (peer: JAX-CORL {jax_peer['commit']}, "
-                  f"jax {jax_peer['version']}, 1 seed, fp32, 1 process, 1 thread)")
-
-    print("\ntargets")
+            limit = peak["fp32"] if precision == "fp32" else peak["fp32_bf16_mode"]
+            line = ""
+            for S, n in cols:
+                cell = cells[(algo, precision, S, n)]
+                share = cell.rate * cell.info["flops_per_seed_step"] / (n * limit * 1e9)
+                line += f"{cell.rate:9.1f} ({100 * share:3.0f}%)"
+            print(f"  {algo + ' ' + precision:<16}" + line)
     for algo in ("iql", "cql"):
-        if algo in baseline and 5 in seed_counts:
-            best = max(rate[(algo, p, 5, 2)] for p in precisions)
-            ratio = best / baseline[algo]["seed_steps_per_s"]
-            print(f"  {algo} 5 seeds, both cores vs baseline   {ratio:.2f}×   (target ≥ 4×: {'met' if ratio >= 4 else 'NOT met'})")
+        if (b := cells.get((algo, "baseline"))) is not None:
+            print(f"  {algo + ' baseline':<16}{b.rate:9.1f}  (5 seeds, fp32, 1 process, {b.info['threads']} threads, "
+                  f"code at {baseline_rev})")
+    peer, jax_peer = cells.get(("d3rlpy",)), cells.get(("jax-corl",))
+    if peer is not None:
+        print(f"  {'d3rlpy iql':<16}{peer.rate:9.1f}  (peer: d3rlpy {peer.info['version']}, 1 seed, fp32, 1 process, 1 thread)")
+    if jax_peer is not None:
+        print(f"  {'jax-corl iql':<16}{jax_peer.rate:9.1f}  (peer: JAX-CORL {jax_peer.info['commit']}, "
+              f"jax {jax_peer.info['version']}, 1 seed, fp32, 1 process, 1 thread)")
 
-    def against(peer: dict) -> tuple[float, float]:
+    print(f"\ntargets (ratios: the median over rounds of each round's ratio [its smallest, largest])")
+    for algo in ("iql", "cql"):
+        if (b := cells.get((algo, "baseline"))) is not None and 5 in seed_counts:
+            best = max((ratio(cells[(algo, p, 5, 2)], b) for p in precisions), key=lambda r: r[0])
+            print(f"  {algo} 5 seeds, both cores vs baseline   {show(best)}   (target ≥ 4×: {'met' if best[0] >= 4 else 'NOT met'})")
+
+    def against(other: Cell) -> tuple[tuple, tuple]:
         """geo-train's 1-seed, 1-process IQL ÷ the peer's seed-steps/s: in its faster precision, and in fp32."""
-        return (max(rate[("iql", p, 1, 1)] for p in precisions) / peer["seed_steps_per_s"],
-                rate[("iql", "fp32", 1, 1)] / peer["seed_steps_per_s"])
+        best = max((ratio(cells[("iql", p, 1, 1)], other) for p in precisions), key=lambda r: r[0])
+        return best, ratio(cells[("iql", "fp32", 1, 1)], other)
 
     if peer is not None:
-        ratio, fp32 = against(peer)
-        print(f"  geo-train iql vs d3rlpy, 1 seed 1 thread   {ratio:.2f}× (fp32 alone {fp32:.2f}×)   (target ≥ 3×: {'met' if ratio >= 3 else 'NOT met'})")
+        best, fp32 = against(peer)
+        print(f"  geo-train iql vs d3rlpy, 1 seed 1 thread   {show(best)} (fp32 alone {fp32[0]:.2f}×)   "
+              f"(target ≥ 3×: {'met' if best[0] >= 3 else 'NOT met'})")
     if jax_peer is not None:
-        ratio, fp32 = against(jax_peer)
-        faster = (f"JAX-CORL is faster, {1 / ratio:.2f}× geo-train's best" if ratio < 1
-                  else f"JAX-CORL is faster than geo-train's fp32, {1 / fp32:.2f}×" if fp32 < 1 else "geo-train is faster")
-        print(f"  geo-train iql vs JAX-CORL, 1 seed 1 thread {ratio:.2f}× (fp32 alone {fp32:.2f}×)   (no target: {faster})")
+        best, fp32 = against(jax_peer)
+        faster = (f"JAX-CORL is faster, {1 / best[0]:.2f}× geo-train's best" if best[0] < 1
+                  else f"JAX-CORL is faster than geo-train's fp32, {1 / fp32[0]:.2f}×" if fp32[0] < 1 else "geo-train is faster")
+        print(f"  geo-train iql vs JAX-CORL, 1 seed 1 thread {show(best)} (fp32 alone {fp32[0]:.2f}×)   (no target: {faster})")
     if {"iql", "geo-iql"} <= set(algos):
-        worst = min(rate[("geo-iql", p, S, 1)] / rate[("iql", p, S, 1)] for p in precisions for S in seed_counts)
-        print(f"  geo-iql / iql, worst cell           {worst:.3f}   (target ≥ 0.97: {'met' if worst >= 0.97 else 'NOT met'})")
+        worst = min((ratio(cells[("geo-iql", p, S, 1)], cells[("iql", p, S, 1)]) for p in precisions for S in seed_counts),
+                    key=lambda r: r[0])
+        print(f"  geo-iql / iql, worst cell           {show(worst)}   (target ≥ 0.97: {'met' if worst[0] >= 0.97 else 'NOT met'})")
     if "iql" in algos and {1, 5} <= set(seed_counts):
-        batched = min(rate[("iql", p, 5, 1)] / rate[("iql", p, 1, 1)] for p in precisions)
-        print(f"  5 batched seeds vs 1-seed runs      {batched:.2f}× seed-steps/s, steady state   (target ≥ 2×: {'met' if batched >= 2 else 'NOT met'})")
+        batched = min((ratio(cells[("iql", p, 5, 1)], cells[("iql", p, 1, 1)]) for p in precisions), key=lambda r: r[0])
+        print(f"  5 batched seeds vs 1-seed runs      {show(batched)} seed-steps/s, steady state   "
+              f"(target ≥ 2×: {'met' if batched[0] >= 2 else 'NOT met'})")
     gather = {n: gather_cost_us(n) for n in (10**4, 10**5, 10**6, 10**7)}
     spread = max(gather.values()) / min(gather.values()) - 1
     print("  P[I] gather, I [5, 256]           " + ", ".join(f"{n:.0e} rows {us:.1f} µs" for n, us in gather.items())

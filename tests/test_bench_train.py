@@ -1,8 +1,10 @@
-"""bench/bench_train.py's JAX-CORL peer row without JAX: when it is skipped, and that the skip says why."""
+"""bench/bench_train.py without a real worker: when the JAX-CORL row is skipped and why, and the rounds' protocol."""
 from __future__ import annotations
 
 import sys
 from pathlib import Path
+
+import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 import bench_train  # noqa: E402
@@ -41,3 +43,29 @@ def test_an_interpreter_without_jax_gives_its_import_error(tmp_path):
 def test_a_checkout_and_an_interpreter_with_its_imports_run_the_row(tmp_path):
     python = fake_python(tmp_path, f'[ "$2" = "import {bench_train.JAX_CORL_IMPORTS}" ] || exit 1')
     assert bench_train.jax_corl_missing(jax_corl_checkout(tmp_path), python) is None
+
+
+def test_a_cell_keeps_its_processes_for_every_round_and_sums_them(tmp_path):
+    """The rounds' protocol against a stand-in worker: what libraries print is skipped, each block sums the processes'
+    answers, the rate is the median over rounds, and a ratio pairs rounds."""
+    script = tmp_path / "worker.sh"  # answers 10, 20, 30, ... seed-steps/s, one per line it is sent
+    script.write_text(f'echo "a library prints this"\necho \'{bench_train.REPLY}{{"version": "x"}}\'\n'
+                      f'n=0; while read line; do n=$((n + 10)); echo \'{bench_train.REPLY}\'"{{\\"seed_steps_per_s\\": $n}}"; done\n')
+    python = fake_python(tmp_path, f"sh {script}")
+    cell = bench_train.Cell("stand-in", [], procs=2, python=python).ready()
+    assert cell.info == {"version": "x"}
+    for _ in range(3):
+        cell.block()
+    cell.close()
+    assert cell.rates == [20, 40, 60] and cell.rate == 40
+    other = bench_train.Cell("other", [], python=python).ready()
+    for _ in range(3):
+        other.block()
+    other.close()
+    assert bench_train.ratio(cell, other) == (2.0, 2.0, 2.0)
+
+
+def test_a_worker_that_dies_is_named_with_its_error(tmp_path):
+    python = fake_python(tmp_path, "echo 'Traceback: no module named trainer' >&2; exit 3")
+    with pytest.raises(SystemExit, match=r"stand-in failed \(exit 3\):\nTraceback: no module named trainer"):
+        bench_train.Cell("stand-in", [], python=python).ready()
