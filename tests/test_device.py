@@ -138,6 +138,7 @@ def test_a_resume_trains_on_the_runs_device_not_this_machines_auto(tiny_run, one
     train(TrainConfig(resume=str(tiny_run), progress=False))
     stored = json.loads((tiny_run / "config.json").read_text())
     assert "device_from_step" not in stored and json.loads((tiny_run / "summary.json").read_text())["finished"]
+    assert not {"cpu_from_step", "versions_from_step"} & set(stored)  # the same machine and libraries: nothing to say
 
 
 def test_a_resume_on_another_device_of_its_kind_says_so_and_records_the_step(tiny_run, tmp_path):
@@ -154,6 +155,31 @@ def test_a_resume_on_another_device_of_its_kind_says_so_and_records_the_step(tin
         run.record_device(50, "cuda:0 (NVIDIA H100)")
     assert run.read_config()["device_from_step"] == {"0": "cuda:0 (NVIDIA A100)", "50": "cuda:0 (NVIDIA H100)"}
     assert RunDir.device(run.read_config()) == "cuda:0 (NVIDIA H100)"
+
+
+def test_a_resume_on_another_cpu_or_with_other_libraries_says_so_and_records_the_step(tiny_run, tmp_path):
+    import json
+
+    from geo_common import cpu
+    from trainer.run import RunDir
+
+    stored = json.loads((tiny_run / "config.json").read_text())
+    assert stored["cpu"] == cpu.describe() and stored["versions"]["mujoco"]
+    run = RunDir(tmp_path / "run")
+    run.path.mkdir()
+    old = {k: v for k, v in stored.items() if k != "cpu"}  # a run from before config.json named its CPU
+    run.config_path.write_text(json.dumps(old))
+    newer = {**stored["versions"], "mujoco": "99.0.0"}
+    with pytest.warns(UserWarning) as said:
+        run.record_machine(44_694, "AMD EPYC", newer)
+    messages = [str(w.message) for w in said]
+    assert any("trained on (not recorded) up to step 44694; it continues on AMD EPYC" in m for m in messages)
+    assert any(f"continues at step 44694 with mujoco {stored['versions']['mujoco']} → 99.0.0" in m for m in messages)
+    config = run.read_config()
+    assert config["cpu_from_step"] == {"0": "(not recorded)", "44694": "AMD EPYC"}
+    assert config["versions_from_step"] == {"0": stored["versions"], "44694": newer}
+    run.record_machine(50_000, "AMD EPYC", newer)  # the same again: nothing new
+    assert run.read_config() == config
 
 
 def test_a_bf16_resume_on_cuda_is_told_to_resume_on_a_cpu():

@@ -31,6 +31,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from geo_common import cpu
 from geo_common.digest import file_sha256
 from geo_common.errors import UserError
 from geo_common.signals import StopSignals
@@ -59,6 +60,11 @@ def new_run_dir(dataset: str, algo: str, name: str | None) -> Path:
     except FileExistsError:
         raise UserError(f"{path} exists already: pick another --run-name, or continue it with --resume {path}") from None
     return path
+
+
+def run_versions() -> dict[str, str]:
+    """The versions that set a run's numbers: the libraries of training and evaluation (MuJoCo's are its dynamics)."""
+    return versions(("torch", "numpy", "geo-pessimism", "gymnasium", "mujoco", "faiss-cpu", "pyarrow"))
 
 
 def run_config(setup: Setup, obs_mean: np.ndarray, obs_std: np.ndarray) -> dict:
@@ -91,7 +97,8 @@ def run_config(setup: Setup, obs_mean: np.ndarray, obs_std: np.ndarray) -> dict:
             "lambda_base_used": setup.settings.lambda_base if setup.settings.lambda_base is not None else table.lambda_base,
             "penalty_used": setup.penalty is not None, "params": table.meta["params"], "stats": table.meta["stats"],
         },  # fmt: skip
-        "versions": versions(("torch", "numpy", "geo-pessimism", "gymnasium", "mujoco", "faiss-cpu", "pyarrow")),
+        "versions": run_versions(),
+        "cpu": cpu.describe(),  # floats differ across CPU kinds (a resume on another one is recorded: cpu_from_step)
         "device": label(setup.device),
         "device_info": describe(setup.device),  # the GPU, CUDA/cuBLAS/cuDNN, matmul precision (trainer/device.py)
         "torch_threads": torch.get_num_threads(),
@@ -125,10 +132,10 @@ def train(config: TrainConfig) -> Path:
     # One thread unless asked: torch's default (every core) collapses when another process holds a core,
     # and parallel runs (python -m geo_reproduce --jobs) are how a CPU's cores are used.
     device = resolve_device(config.device)
-    cpu = device.type == "cpu"
-    with torch_threads(config.threads or (1 if cpu else None)) as threads, pinned_fp32_matmuls(device), \
+    on_cpu = device.type == "cpu"
+    with torch_threads(config.threads or (1 if on_cpu else None)) as threads, pinned_fp32_matmuls(device), \
             contextlib.ExitStack() as held:
-        if (warning := oversubscription(threads)) and cpu:
+        if (warning := oversubscription(threads)) and on_cpu:
             print(f"warning: {warning}", file=sys.stderr)
         return _train(config, stored, held)  # `held`: the run directory's lock, released however the run ends
 
@@ -165,6 +172,7 @@ def _train(config: TrainConfig, stored: dict | None, held: contextlib.ExitStack)
         run.truncate_metrics(step)
         run.record_precision(step, setup.precision)
         run.record_device(step, label(setup.device))
+        run.record_machine(step, cpu.describe(), run_versions())
     else:
         run.create(run_config(setup, replay.obs_mean, replay.obs_std))
     loggers = open_loggers(cfg.logger, run.path, seeds, step if config.resume else None, run.read_config(),

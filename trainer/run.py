@@ -309,7 +309,19 @@ class RunDir:
         before = self.device(config)
         self._record_change(config, "device_from_step", step, before, device, f"trained on {before} up to step {step}; it continues on {device}")
 
-    def _record_change(self, config: dict, key: str, step: int, before: str, now: str, said: str) -> None:
+    def record_machine(self, step: int, cpu: str, versions: dict[str, str]) -> None:
+        """A resume on another CPU, or with other library versions (a MuJoCo release changes the evaluation's
+        dynamics): said, and kept in config.json's "cpu_from_step" and "versions_from_step" ({step: value}, the first
+        entry the run's own; "(not recorded)" for a CPU the run's config.json does not name)."""
+        config = self.read_config()
+        before = list((config.get("cpu_from_step") or {"": config.get("cpu", "(not recorded)")}).values())[-1]
+        self._record_change(config, "cpu_from_step", step, before, cpu, f"trained on {before} up to step {step}; it continues on {cpu}")
+        config = self.read_config()
+        before = list((config.get("versions_from_step") or {"": config.get("versions", {})}).values())[-1]
+        changed = ", ".join(f"{name} {before.get(name)} → {version}" for name, version in versions.items() if before.get(name) != version)
+        self._record_change(config, "versions_from_step", step, before, versions, f"continues at step {step} with {changed}")
+
+    def _record_change(self, config: dict, key: str, step: int, before, now, said: str) -> None:
         """config.json's `key` ({step: value}) gains `now` where it differs from `before`, with a warning (`said`)."""
         if before == now:
             return
