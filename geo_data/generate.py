@@ -601,7 +601,7 @@ def _run(settings: Settings, out: Path, found: Path | None, max_steps: int, prog
 
     try:
         with StopSignals() as signals:
-            while model.num_timesteps < max_steps and not finished:
+            while model.num_timesteps < max_steps:
                 steps = model.num_timesteps
                 # learn() in chunks continues the same step/update sequence as one long call would; a chunk ends at
                 # the next evaluation or after STOP_CHECK_STEPS steps, where a stop signal is answered.
