@@ -400,6 +400,7 @@ def bench(args: argparse.Namespace, tmp: Path) -> None:
     # Every cell of one group is timed once per round, one after another, for `rounds` rounds: a slow spell of the
     # machine lands on every row of the round alike, and each ratio below is taken within rounds. A group is the
     # rows compared with each other (an algorithm, its baseline and peers), so few processes are alive at once.
+    baseline = export_revision(args.baseline_rev, tmp) if args.baseline_rev and {"iql", "cql"} & set(algos) else None
     groups: list[dict[tuple, Cell]] = []
     for family in (("iql", "geo-iql"), ("bc",), ("cql",)):
         group: dict[tuple, Cell] = {}
@@ -410,10 +411,9 @@ def bench(args: argparse.Namespace, tmp: Path) -> None:
                         group[(algo, precision, S, procs)] = Cell(
                             f"{algo} {precision} S={S} ×{procs}",
                             ["--worker", json.dumps([algo, S, precision, steps_for(algo, S), args.rows, 1])], procs)
-            if args.baseline_rev and algo in ("iql", "cql"):
-                code = tmp / "baseline" if (tmp / "baseline").exists() else export_revision(args.baseline_rev, tmp / "baseline")
+            if baseline is not None and algo in ("iql", "cql"):
                 group[(algo, "baseline")] = Cell(f"{algo} baseline", ["--worker", json.dumps(
-                    [algo, 5, "fp32", steps_for(algo, 5), args.rows, None])], code=code)
+                    [algo, 5, "fp32", steps_for(algo, 5), args.rows, None])], code=baseline)
         if "iql" in algos and 1 in seed_counts and family[0] == "iql":
             peer_args = [steps_for("iql", 1), args.rows]
             if importlib.util.find_spec("d3rlpy"):
