@@ -401,38 +401,40 @@ def bench(args: argparse.Namespace, tmp: Path) -> None:
     # machine lands on every row of the round alike, and each ratio below is taken within rounds. A group is the
     # rows compared with each other (an algorithm, its baseline and peers), so few processes are alive at once.
     baseline = export_revision(args.baseline_rev, tmp) if args.baseline_rev and {"iql", "cql"} & set(algos) else None
-    groups: list[dict[tuple, Cell]] = []
-    for family in (("iql", "geo-iql"), ("bc",), ("cql",)):
-        group: dict[tuple, Cell] = {}
+
+    def group(family: tuple[str, ...]) -> dict[tuple, Cell]:
+        """The cells of one family of algorithms (their processes started now), its baseline and, for IQL, the peers."""
+        cells: dict[tuple, Cell] = {}
         for algo in (a for a in family if a in algos):
             for precision in precisions:
                 for S in seed_counts:
                     for procs in (1, 2):
-                        group[(algo, precision, S, procs)] = Cell(
+                        cells[(algo, precision, S, procs)] = Cell(
                             f"{algo} {precision} S={S} ×{procs}",
                             ["--worker", json.dumps([algo, S, precision, steps_for(algo, S), args.rows, 1])], procs)
             if baseline is not None and algo in ("iql", "cql"):
-                group[(algo, "baseline")] = Cell(f"{algo} baseline", ["--worker", json.dumps(
+                cells[(algo, "baseline")] = Cell(f"{algo} baseline", ["--worker", json.dumps(
                     [algo, 5, "fp32", steps_for(algo, 5), args.rows, None])], code=baseline)
-        if "iql" in algos and 1 in seed_counts and family[0] == "iql":
+        if "iql" in family and "iql" in algos and 1 in seed_counts:
             peer_args = [steps_for("iql", 1), args.rows]
             if importlib.util.find_spec("d3rlpy"):
-                group[("d3rlpy",)] = Cell("d3rlpy iql", ["--peer", json.dumps(peer_args)])
+                cells[("d3rlpy",)] = Cell("d3rlpy iql", ["--peer", json.dumps(peer_args)])
             if jax_corl:
-                group[("jax-corl",)] = Cell("JAX-CORL iql", ["--jax-peer", json.dumps([*peer_args, jax_corl])], python=args.jax_python)
-        if group:
-            groups.append(group)
+                cells[("jax-corl",)] = Cell("JAX-CORL iql", ["--jax-peer", json.dumps([*peer_args, jax_corl])], python=args.jax_python)
+        return cells
+
     cells: dict[tuple, Cell] = {}
-    for group in groups:
-        for cell in group.values():
+    for family in (("iql", "geo-iql"), ("bc",), ("cql",)):
+        timed = group(family)
+        for cell in timed.values():
             cell.ready()
-        for r in range(rounds):
-            for cell in group.values():
+        for r in range(rounds if timed else 0):
+            for cell in timed.values():
                 cell.block()
-            print(f"  round {r + 1}/{rounds} of {', '.join(dict.fromkeys(k[0] for k in group))} done", flush=True)
-        for cell in group.values():
+            print(f"  round {r + 1}/{rounds} of {', '.join(dict.fromkeys(k[0] for k in timed))} done", flush=True)
+        for cell in timed.values():
             cell.close()
-        cells.update(group)
+        cells.update(timed)
     report(cells, algos, precisions, seed_counts, peak, rounds, args.baseline_rev)
 
 
