@@ -62,8 +62,10 @@ def test_warning_only_when_threads_and_others_exceed_the_cores(monkeypatch, tmp_
 
 
 def test_a_busy_process_is_counted():
-    busy = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    # Sampled once the child is spinning: while Python starts it may wait on disk, which is not runnable.
+    busy = subprocess.Popen([sys.executable, "-c", "print('spinning', flush=True)\nwhile True: pass"], stdout=subprocess.PIPE, text=True)
     try:
+        assert busy.stdout.readline() == "spinning\n"
         assert threads.other_runnable() >= 1
     finally:
         busy.kill()
