@@ -164,10 +164,10 @@ def test_a_resume_on_another_cpu_or_with_other_libraries_says_so_and_records_the
     from trainer.run import RunDir
 
     stored = json.loads((tiny_run / "config.json").read_text())
-    assert stored["cpu"] == cpu.describe() and stored["versions"]["mujoco"]
+    assert stored["device_info"]["cpu"] == cpu.describe() and stored["versions"]["mujoco"]
     run = RunDir(tmp_path / "run")
     run.path.mkdir()
-    old = {k: v for k, v in stored.items() if k != "cpu"}  # a run from before config.json named its CPU
+    old = {k: v for k, v in stored.items() if k != "device_info"}  # a run from before config.json named its CPU
     run.config_path.write_text(json.dumps(old))
     newer = {**stored["versions"], "mujoco": "99.0.0"}
     with pytest.warns(UserWarning) as said:

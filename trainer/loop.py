@@ -98,7 +98,6 @@ def run_config(setup: Setup, obs_mean: np.ndarray, obs_std: np.ndarray) -> dict:
             "penalty_used": setup.penalty is not None, "params": table.meta["params"], "stats": table.meta["stats"],
         },  # fmt: skip
         "versions": run_versions(),
-        "cpu": cpu.describe(),  # floats differ across CPU kinds (a resume on another one is recorded: cpu_from_step)
         "device": label(setup.device),
         "device_info": describe(setup.device),  # the GPU, CUDA/cuBLAS/cuDNN, matmul precision (trainer/device.py)
         "torch_threads": torch.get_num_threads(),

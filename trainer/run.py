@@ -312,9 +312,10 @@ class RunDir:
     def record_machine(self, step: int, cpu: str, versions: dict[str, str]) -> None:
         """A resume on another CPU, or with other library versions (a MuJoCo release changes the evaluation's
         dynamics): said, and kept in config.json's "cpu_from_step" and "versions_from_step" ({step: value}, the first
-        entry the run's own; "(not recorded)" for a CPU the run's config.json does not name)."""
+        entry the run's own, its device_info's "cpu"; "(not recorded)" where config.json has none)."""
         config = self.read_config()
-        before = list((config.get("cpu_from_step") or {"": config.get("cpu", "(not recorded)")}).values())[-1]
+        first = (config.get("device_info") or {}).get("cpu", "(not recorded)")
+        before = list((config.get("cpu_from_step") or {"": first}).values())[-1]
         self._record_change(config, "cpu_from_step", step, before, cpu, f"trained on {before} up to step {step}; it continues on {cpu}")
         config = self.read_config()
         before = list((config.get("versions_from_step") or {"": config.get("versions", {})}).values())[-1]
