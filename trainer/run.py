@@ -138,6 +138,12 @@ def _malformed_sections(config: Any) -> list[str]:
     return [key for key, kind in CONFIG_KEYS.items() if not isinstance(config.get(key), kind)]
 
 
+def _latest(config: dict, history: str, first):
+    """The value now of what config.json's `history` ({step: value}) records changes of; `first` before any change."""
+    changes = config.get(history) or {}
+    return list(changes.values())[-1] if changes else first
+
+
 def run_state(path: Path) -> str:
     """finished | resume (a checkpoint to continue from) | restart (begun, nothing to continue) | new."""
     run = RunDir(path)
@@ -284,8 +290,7 @@ class RunDir:
     def precision(config: dict) -> str:
         """What the run computes in now: its last precision change, else config.json's "precision", else (a run from
         before both were recorded) what it was asked."""
-        history = config.get("precision_from_step") or {}
-        return list(history.values())[-1] if history else config.get("precision", config["train"].get("precision", "fp32"))
+        return _latest(config, "precision_from_step", config.get("precision", config["train"].get("precision", "fp32")))
 
     def record_precision(self, step: int, precision: str) -> None:
         """A resume that computes in another precision than the run did (bf16 asked, a CPU without bf16 units):
@@ -298,8 +303,7 @@ class RunDir:
     @staticmethod
     def device(config: dict) -> str:
         """The device the run trains on now (trainer.device.label): its last device change, else config.json's."""
-        history = config.get("device_from_step") or {}
-        return list(history.values())[-1] if history else config.get("device", "cpu")
+        return _latest(config, "device_from_step", config.get("device", "cpu"))
 
     def record_device(self, step: int, device: str) -> None:
         """A resume on another device of the same kind (another GPU model or index, asked with --device): said, and
@@ -314,11 +318,10 @@ class RunDir:
         dynamics): said, and kept in config.json's "cpu_from_step" and "versions_from_step" ({step: value}, the first
         entry the run's own, its device_info's "cpu"; "(not recorded)" where config.json has none)."""
         config = self.read_config()
-        first = (config.get("device_info") or {}).get("cpu", "(not recorded)")
-        before = list((config.get("cpu_from_step") or {"": first}).values())[-1]
+        before = _latest(config, "cpu_from_step", (config.get("device_info") or {}).get("cpu", "(not recorded)"))
         self._record_change(config, "cpu_from_step", step, before, cpu, f"trained on {before} up to step {step}; it continues on {cpu}")
         config = self.read_config()
-        before = list((config.get("versions_from_step") or {"": config.get("versions", {})}).values())[-1]
+        before = _latest(config, "versions_from_step", config.get("versions", {}))
         changed = ", ".join(f"{name} {before.get(name)} → {version}" for name, version in versions.items() if before.get(name) != version)
         self._record_change(config, "versions_from_step", step, before, versions, f"continues at step {step} with {changed}")
 
