@@ -23,6 +23,7 @@ import shutil
 import signal
 import sys
 import time
+import warnings
 from collections import deque
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -535,7 +536,7 @@ def _run(settings: Settings, out: Path, found: Path | None, max_steps: int, prog
 
     curve: list[dict] = []  # one row per evaluation
     wall_before = 0.0  # wall time of earlier sessions of this run
-    machines: list[str] = []  # the CPU of each session (SAC's floats differ across CPU kinds)
+    sessions: list[dict] = []  # the CPU and versions of each session (SAC's floats differ across CPUs and MuJoCo releases)
     if found is not None:
         with open(found / "state.pkl", "rb") as fh:
             state = pickle.load(fh)
@@ -558,7 +559,8 @@ def _run(settings: Settings, out: Path, found: Path | None, max_steps: int, prog
         if not (found / "replay.pkl").is_file():  # a compact checkpoint (compact_checkpoint): the buffer is the record
             _fill_replay(model.replay_buffer, recorder.filled(), settings.env_id, found / "replay_patch.npz")
         curve, wall_before = state["curve"], state["wall_time_s"]
-        machines = state.get("machines", [])
+        # A checkpoint from before sessions were recorded has each session's CPU only.
+        sessions = state.get("sessions") or [{"from_step": None, "cpu": m, "versions": None} for m in state.get("machines", [])]
     else:
         model = RecordingSAC(
             "MlpPolicy",
@@ -578,8 +580,7 @@ def _run(settings: Settings, out: Path, found: Path | None, max_steps: int, prog
             verbose=0,
         )
     model.recorder = recorder
-    if cpu.describe() not in machines[-1:]:
-        machines.append(cpu.describe())
+    sessions = _with_this_session(sessions, model.num_timesteps)
 
     bar = None
     if progress:
@@ -597,7 +598,7 @@ def _run(settings: Settings, out: Path, found: Path | None, max_steps: int, prog
 
     def checkpoint() -> None:
         wall = wall_before + time.monotonic() - started
-        _save_checkpoint(ckpt, model, env, recorder, {"curve": curve, "wall_time_s": wall, "machines": machines}, settings)
+        _save_checkpoint(ckpt, model, env, recorder, {"curve": curve, "wall_time_s": wall, "sessions": sessions}, settings)
 
     try:
         with StopSignals() as signals:
@@ -635,14 +636,43 @@ def _run(settings: Settings, out: Path, found: Path | None, max_steps: int, prog
             bar.close()
 
     wall = wall_before + time.monotonic() - started
-    _write_hdf5(out, recorder.filled(), settings, curve, finished, wall, threads, machines)
+    _write_hdf5(out, recorder.filled(), settings, curve, finished, wall, threads, sessions)
     if finished:  # for good: the checkpoint (model + replay buffer) is no longer needed
         shutil.rmtree(ckpt, ignore_errors=True)
     return out
 
 
+def _versions() -> dict[str, str]:
+    return versions({"gymnasium_version": "gymnasium", "mujoco_version": "mujoco", "sb3_version": "stable-baselines3",
+                     "torch_version": "torch", "numpy_version": "numpy"}, python=False)
+
+
+def _with_this_session(sessions: list[dict], step: int) -> list[dict]:
+    """`sessions` with this one appended where its CPU or versions differ from the last one's (warned: the run
+    continues under them, so its data after `step` comes from other floating-point arithmetic or another MuJoCo)."""
+    this = {"from_step": step, "cpu": cpu.describe(), "versions": _versions()}
+    if sessions and (sessions[-1]["cpu"], sessions[-1]["versions"]) == (this["cpu"], this["versions"]):
+        return sessions
+    if sessions:
+        last = sessions[-1]
+        what = [f"on {this['cpu']}"] if last["cpu"] != this["cpu"] else []
+        if last["versions"] is None:
+            what.append("the versions it ran with before were not recorded")
+        else:
+            what += [f"{k.removesuffix('_version')} {last['versions'].get(k)} → {v}"
+                     for k, v in this["versions"].items() if last["versions"].get(k) != v]
+        warnings.warn(f"this generation continues at step {step:,}, {', '.join(what)} (recorded in metadata/sessions)",
+                      stacklevel=2)
+    return [*sessions, this]
+
+
+def _cpus(sessions: list[dict]) -> list[str]:
+    """Each session's CPU, a CPU repeated by consecutive sessions once."""
+    return [s["cpu"] for i, s in enumerate(sessions) if i == 0 or sessions[i - 1]["cpu"] != s["cpu"]]
+
+
 def _write_hdf5(out: Path, arrays: dict[str, np.ndarray], settings: Settings, curve: list[dict], finished: bool, wall: float, threads: int,
-                machines: list[str]) -> None:
+                sessions: list[dict]) -> None:
     arrays = dict(arrays)
     n = len(arrays["rewards"])
     # The run stops mid-episode; mark its last step a time-limit end so every episode is delimited.
@@ -654,8 +684,7 @@ def _write_hdf5(out: Path, arrays: dict[str, np.ndarray], settings: Settings, cu
     metadata = {
         "algorithm": "SAC (stable-baselines3)",
         "env_id": settings.env_id,
-        **versions({"gymnasium_version": "gymnasium", "mujoco_version": "mujoco", "sb3_version": "stable-baselines3",
-                    "torch_version": "torch", "numpy_version": "numpy"}, python=False),
+        **_versions(),  # the last session's; `sessions` has each one's
         "seed": settings.seed,
         "target_score": settings.target_score,
         "rule": settings.rule,
@@ -666,7 +695,8 @@ def _write_hdf5(out: Path, arrays: dict[str, np.ndarray], settings: Settings, cu
         "steps": n,
         "wall_time_s": wall,
         "torch_threads": threads,
-        "generated_on": "; then ".join(machines),  # one CPU, or the CPUs of each resumed session in turn
+        "generated_on": "; then ".join(_cpus(sessions)),  # one CPU, or the CPUs of each resumed session in turn
+        "sessions": json.dumps(sessions),  # [{from_step, cpu, versions}] in turn; null where a session did not record it
         "generator_settings": json.dumps(asdict(settings)),
         "learning_curve_steps": np.array([row["steps"] for row in curve], np.int64),
         "learning_curve_scores": np.array([row["score"] for row in curve], np.float64),

@@ -90,6 +90,7 @@ def publish(path: str | Path, made_by: str) -> dict[str, Any]:
         "made_by": made_by,
         "generator_settings": json.loads(text(meta["generator_settings"])) if "generator_settings" in meta else None,
         "generated_on": text(meta.get("generated_on", "")),
+        "sessions": json.loads(text(meta["sessions"])) if "sessions" in meta else None,  # each session's CPU and versions
         "dropped": list(DROPPED),
         "note": text(meta.get("note", "")),
     }

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import pickle
 import shutil
 import signal
 
@@ -170,6 +171,34 @@ def test_a_compact_checkpoint_resumes_bit_identically(reference, tmp_path):
     resumed, expected = read(out)[0], read(reference)[0]
     for key in KEYS:
         np.testing.assert_array_equal(resumed[key], expected[key], err_msg=key)
+
+
+def test_each_session_records_its_cpu_and_versions(tmp_path, monkeypatch):
+    """A resume under another MuJoCo (or CPU) warns and starts a session in metadata/sessions; one from a checkpoint
+    made before sessions were recorded keeps that session's CPU, its versions null."""
+    out = tmp_path / "sessions.hdf5"
+    gen.generate("hopper-medium-replay", max_steps=400, out=out, **SMALL)
+    here = gen._versions()
+    [first] = json.loads(read(out)[1]["sessions"])
+    assert first == {"from_step": 0, "cpu": gen.cpu.describe(), "versions": here} and here["mujoco_version"]
+
+    state_file = gen.checkpoint_dir(out) / "state.pkl"  # rewritten as a checkpoint of the older format
+    state = pickle.loads(state_file.read_bytes())
+    state["machines"] = ["An older CPU"]
+    del state["sessions"]
+    state_file.write_bytes(pickle.dumps(state))
+    with pytest.warns(UserWarning, match="continues at step 400, on .*, the versions it ran with before were not recorded"):
+        gen.generate("hopper-medium-replay", max_steps=600, out=out, **SMALL)
+
+    monkeypatch.setattr(gen, "_versions", lambda: {**here, "mujoco_version": "9.9.9"})
+    with pytest.warns(UserWarning, match=rf"continues at step 600, mujoco {here['mujoco_version']} → 9\.9\.9"):
+        gen.generate("hopper-medium-replay", max_steps=CAP, out=out, **SMALL)
+    meta = read(out)[1]
+    sessions = json.loads(meta["sessions"])
+    assert [(s["from_step"], s["cpu"]) for s in sessions] == [(None, "An older CPU"), (400, gen.cpu.describe()), (600, gen.cpu.describe())]
+    assert sessions[0]["versions"] is None and sessions[1]["versions"] == here
+    assert sessions[2]["versions"]["mujoco_version"] == meta["mujoco_version"].decode() == "9.9.9"  # the last session's
+    assert meta["generated_on"].decode() == f"An older CPU; then {gen.cpu.describe()}"
 
 
 def test_a_replay_buffer_that_is_not_the_record_is_not_compacted(tmp_path):

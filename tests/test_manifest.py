@@ -39,6 +39,7 @@ def test_publish_keeps_the_dataset_and_records_its_sha256(generated, tmp_path):
     written = json.loads((tmp_path / "manifest.json").read_text())["files"][path.name]
     assert written == record and record["transitions"] == 300 and record["bytes"] == path.stat().st_size
     assert record["generator_settings"]["target_score"] == math.inf and record["generated_on"]
+    assert [s["cpu"] for s in record["sessions"]] == [record["generated_on"]]
     manifest.verify(path)  # unchanged: loads
 
 
