@@ -422,19 +422,30 @@ def _find_checkpoint(ckpt: Path) -> Path | None:
     return None
 
 
-def unfinished(name: str, out: Path | None = None) -> str | None:
-    """'checkpoint at 45,000 steps, last score 7.3' for a generation of dataset `name` (any rule's name, or a task)
-    that can be continued, else None. Reads the checkpoint's progress.json only, never its pickles."""
-    rule = "d4rl-size" if name.endswith(RULES["d4rl-size"]) else "medium"
-    found = _find_checkpoint(checkpoint_dir(Path(out) if out else default_path(name, rule)))
+def checkpoint_progress(out: Path) -> dict | None:
+    """The progress.json of the checkpoint a generation writing `out` would continue from ({"steps", "last_score"}),
+    {} for a checkpoint without a readable one, None for none. Never reads the checkpoint's pickles."""
+    found = _find_checkpoint(checkpoint_dir(Path(out)))
     if found is None:
         return None
     try:
         progress = json.loads((found / "progress.json").read_text())
-        steps, score = int(progress["steps"]), progress.get("last_score")
+        return {"steps": int(progress["steps"]), "last_score": progress.get("last_score")}
     except (OSError, ValueError, KeyError, TypeError):  # a checkpoint from before progress.json, or a damaged one
+        return {}
+
+
+def unfinished(name: str, out: Path | None = None) -> str | None:
+    """'checkpoint at 45,000 steps, last score 7.3' for a generation of dataset `name` (any rule's name, or a task)
+    that can be continued, else None."""
+    rule = "d4rl-size" if name.endswith(RULES["d4rl-size"]) else "medium"
+    progress = checkpoint_progress(Path(out) if out else default_path(name, rule))
+    if progress is None:
+        return None
+    if not progress:
         return "checkpoint present"
-    return f"checkpoint at {steps:,} steps" + (f", last score {score:.1f}" if isinstance(score, (int, float)) else "")
+    score = progress["last_score"]
+    return f"checkpoint at {progress['steps']:,} steps" + (f", last score {score:.1f}" if isinstance(score, (int, float)) else "")
 
 
 def _evaluate(model, env, episodes: int, seed: int) -> np.ndarray:

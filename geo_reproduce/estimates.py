@@ -113,7 +113,8 @@ def generation_steps(data: DataJob) -> int:
 
 
 def generation_seconds(data: DataJob, rates: Rates) -> float:
-    return generation_steps(data) / rates.sac_steps_per_s if data.needs_generation else 0.0
+    """The steps still to go (a checkpoint's are done) at the measured SAC rate."""
+    return (generation_steps(data) - data.generated_steps()) / rates.sac_steps_per_s if data.needs_generation else 0.0
 
 
 def build_seconds(data: DataJob, rates: Rates) -> float:

@@ -129,6 +129,12 @@ class DataJob:
 
         return Path(self.dataset) if self.kind == "capped-regeneration" else default_path(self.task, "d4rl-size")
 
+    def generated_steps(self) -> int:
+        """Steps of the generation's checkpoint (0 when there is none, or it says nothing)."""
+        from geo_data.generate import checkpoint_progress
+
+        return (checkpoint_progress(self.generated_file) or {}).get("steps", 0)
+
     @property
     def needs_generation(self) -> bool:
         return self.kind in ("capped-regeneration", "generate-full") and self.local_file() is None

@@ -30,6 +30,10 @@ class Stage:
     def estimate(self) -> float:
         raise NotImplementedError
 
+    def status(self) -> str:
+        """What --dry-run says of the stage beyond its estimate ("" for nothing)."""
+        return ""
+
     def run(self) -> str:
         raise NotImplementedError
 
@@ -45,6 +49,13 @@ class GenerationStage(Stage):
 
     def estimate(self) -> float:
         return generation_seconds(self.data, self.rates)
+
+    def status(self) -> str:
+        """What --dry-run says of a generation still to run: new | continues from step N of M."""
+        if not self.data.needs_generation:
+            return ""
+        done = self.data.generated_steps()
+        return f"continues from step {done:,} of {generation_steps(self.data):,}" if done else "new"
 
     def run(self) -> str:
         if not self.data.needs_generation:

@@ -330,6 +330,35 @@ def test_a_dry_run_on_another_machine_names_the_parked_runs_and_what_is_left_of_
     assert train.status() == "new" and train.estimate() == pytest.approx(estimates.train_seconds(job, rates))
 
 
+def test_a_dry_run_counts_only_the_steps_a_generation_has_left(tmp_path, monkeypatch, capsys):
+    """A D4RL-sized regeneration with a checkpoint (a parked one, committed) is estimated from its remaining steps
+    and the stage line says where it continues from."""
+    from geo_data.generate import checkpoint_dir
+
+    monkeypatch.setattr(plans, "located", lambda name: None)
+    monkeypatch.setenv("GEO_DATASETS_DIR", str(tmp_path / "store"))
+    plan = plans.make_plan(plans.PROFILES["cpu"], tmp_path, ("walker2d",))
+    [data] = plan.data
+    assert data.kind == "generate-full" and data.generated_steps() == 0
+    rates = estimates.Rates()
+    stage = stages.GenerationStage(data, rates)
+    full = stage.estimate()
+    assert stage.status() == "new" and full == pytest.approx(estimates.generation_steps(data) / rates.sac_steps_per_s)
+
+    ckpt = checkpoint_dir(data.generated_file)
+    ckpt.mkdir(parents=True)
+    (ckpt / "state.pkl").write_bytes(b"never read")
+    (ckpt / "progress.json").write_text(json.dumps({"steps": 75_500, "last_score": 41.0}))
+    assert data.generated_steps() == 75_500
+    assert stage.status() == f"continues from step 75,500 of {estimates.generation_steps(data):,}"
+    assert stage.estimate() == pytest.approx(full * (1 - 75_500 / estimates.generation_steps(data)))
+    with pytest.raises(SystemExit):
+        cli.main(["--profile", "cpu", "--dry-run", "--tasks", "walker2d", "--artifacts", str(tmp_path)])
+    assert "[continues from step 75,500 of" in capsys.readouterr().out
+    (ckpt / "progress.json").write_text("{not json")  # a checkpoint that says nothing: the whole generation
+    assert data.generated_steps() == 0 and stage.estimate() == pytest.approx(full)
+
+
 def test_a_committed_table_is_used_instead_of_a_rebuild(d4rl_plan, tmp_path, monkeypatch):
     plan, data = d4rl_plan
     plan = dataclasses.replace(plan, published=tmp_path / "results")
