@@ -201,6 +201,27 @@ def test_each_session_records_its_cpu_and_versions(tmp_path, monkeypatch):
     assert meta["generated_on"].decode() == f"An older CPU; then {gen.cpu.describe()}"
 
 
+def test_one_generation_of_a_file_at_a_time_and_its_checkpoint_kept(tmp_path):
+    """While a generation holds a file's lock, another (resuming, or --no-resume, which would delete the checkpoint)
+    is refused before it touches anything; an --out that cannot be written is refused before SAC starts."""
+    out = tmp_path / "locked.hdf5"
+    ckpt = gen.checkpoint_dir(out)
+    ckpt.mkdir()
+    (ckpt / "state.pkl").write_bytes(b"the first generation's")
+    with gen.generation_lock(out):
+        for resume in (True, False):
+            with pytest.raises(UserError, match=rf"{out} is in use by pid {os.getpid()} .*one process at a time"):
+                gen.generate("hopper-medium-replay", max_steps=CAP, out=out, resume=resume, **SMALL)
+        assert (ckpt / "state.pkl").read_bytes() == b"the first generation's"
+    assert not (tmp_path / ".locked.lock").exists()
+    with gen.generation_lock(out):  # released: free to take again
+        pass
+
+    (tmp_path / "a-file").write_text("")
+    with pytest.raises(UserError, match="a-file is a file, not a folder.*no SAC run started"):
+        gen.generate("hopper-medium-replay", max_steps=CAP, out=tmp_path / "a-file" / "x.hdf5", **SMALL)
+
+
 def test_a_replay_buffer_that_is_not_the_record_is_not_compacted(tmp_path):
     from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
 
