@@ -69,3 +69,24 @@ def test_a_worker_that_dies_is_named_with_its_error(tmp_path):
     python = fake_python(tmp_path, "echo 'Traceback: no module named trainer' >&2; exit 3")
     with pytest.raises(SystemExit, match=r"stand-in failed \(exit 3\):\nTraceback: no module named trainer"):
         bench_train.Cell("stand-in", [], python=python).ready()
+
+
+def test_the_step_profile_sorts_each_operator_by_its_shapes_and_accounts_for_the_step():
+    import profile_step
+
+    assert profile_step.matmul_flops("aten::baddbmm", [[5, 1, 256], [5, 256, 14], [5, 14, 256]]) == (2.0 * 5 * 256 * 14 * 256, 14)
+    assert profile_step.kind_of("aten::bmm", [[1, 256, 256], [1, 256, 256]]) == "matmul 256-wide"
+    assert profile_step.kind_of("aten::bmm", [[1, 256, 256], [1, 256, 1]]) == "matmul narrow"
+    assert profile_step.kind_of("aten::_fused_adam_", []) == "optimiser"
+    assert profile_step.kind_of("aten::threshold_backward", [[1, 256, 256]]) == "elementwise etc."
+
+    result = profile_step.profile("iql", seeds=2, steps=3, rows=2_000)
+    shares = result["shares"]
+    assert set(shares) == {"matmul 256-wide", "matmul narrow", "optimiser", "elementwise etc."}
+    # IQL's hidden layers: 4 networks' (twin Q counted as 2) 256×256 products, forward and backward, per seed
+    wide = shares["matmul 256-wide"].flops / (3 * 2)
+    assert wide >= 2 * 256 * 256 * 256 * 3 * 4
+    text = profile_step.table(result, peak=100.0)
+    assert "python and dispatch (untraced)" in text and "of the 100 peak" in text
+    traced_ms = sum(s.us for s in shares.values()) / 3 / 1e3
+    assert 0 < traced_ms <= result["profiled_ms"] * 1.05  # self times add up to no more than the step's wall time
