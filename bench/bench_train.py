@@ -344,18 +344,40 @@ def export_revision(rev: str, into: Path) -> Path:
     return into
 
 
+def positive(text: str) -> int:
+    """An argparse type: a whole number ≥ 1 (argparse then gives one usage error line)."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number ≥ 1, got {text!r}")
+    return value
+
+
+def listed(item: Callable[[str], object]) -> Callable[[str], list]:
+    """An argparse type: a comma-separated list of `item`s."""
+    return lambda text: [item(part) for part in text.split(",")]
+
+
+def algo_name(text: str) -> str:
+    if text not in STEPS:
+        raise argparse.ArgumentTypeError(f"unknown algorithm {text!r} (expected {', '.join(STEPS)})")
+    return text
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="a fifth of the steps (a smoke run; noisier numbers)")
-    parser.add_argument("--algos", default="iql,geo-iql,bc,cql", help="comma-separated algorithms")
-    parser.add_argument("--seeds", default="1,5,10", help="comma-separated seeds-per-run counts")
-    parser.add_argument("--rows", type=int, default=400_000, help="dataset rows (hopper-medium-replay: ~400k)")
+    parser.add_argument("--algos", type=listed(algo_name), default="iql,geo-iql,bc,cql", help="comma-separated algorithms")
+    parser.add_argument("--seeds", type=listed(positive), default="1,5,10", help="comma-separated seeds-per-run counts")
+    parser.add_argument("--rows", type=positive, default=400_000, help="dataset rows (hopper-medium-replay: ~400k)")
     parser.add_argument("--baseline-rev", default=BASELINE_REV, help="git revision timed as today's baseline ('' to skip)")
     parser.add_argument("--jax-corl", metavar="DIR", default=os.environ.get("JAX_CORL"),
                         help="a checkout of JAX-CORL: adds its IQL as a peer row (default $JAX_CORL)")
     parser.add_argument("--jax-python", metavar="PY", default=os.environ.get("JAX_PYTHON", sys.executable),
                         help="the interpreter with JAX-CORL's imports, for that row (default $JAX_PYTHON, else this one)")
-    parser.add_argument("--rounds", type=int, help="interleaved rounds, each timing every row once (default 5; --quick 3)")
+    parser.add_argument("--rounds", type=positive, help="interleaved rounds, each timing every row once (default 5; --quick 3)")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     parser.add_argument("--peak", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--peer", help=argparse.SUPPRESS)
@@ -378,7 +400,7 @@ def main() -> None:
 
 
 def bench(args: argparse.Namespace, tmp: Path) -> None:
-    algos, seed_counts = args.algos.split(","), [int(s) for s in args.seeds.split(",")]
+    algos, seed_counts = args.algos, args.seeds
     scale = 0.2 if args.quick else 1.0
     rounds = args.rounds or (3 if args.quick else 5)
     steps_for = lambda algo, S: max(2, int(STEPS[algo] * scale * 5 / S))  # noqa: E731

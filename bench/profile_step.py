@@ -128,10 +128,10 @@ def table(result: dict, peak: float | None = None, shapes: int = 0) -> str:
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--algo", default="iql", choices=["iql", "geo-iql", "bc", "cql"], help="the algorithm's update")
-    parser.add_argument("--seeds", type=int, default=1, help="seeds batched in the run (default 1)")
-    parser.add_argument("--steps", type=int, default=50, help="updates timed and profiled (default 50)")
+    parser.add_argument("--seeds", type=bench_train.positive, default=1, help="seeds batched in the run (default 1)")
+    parser.add_argument("--steps", type=bench_train.positive, default=50, help="updates timed and profiled (default 50)")
     parser.add_argument("--peak", action="store_true", help="also measure this core's fp32 matmul peak (~10 s)")
-    parser.add_argument("--shapes", type=int, default=0, metavar="N", help="list each kind's N costliest operator calls")
+    parser.add_argument("--shapes", type=bench_train.positive, default=0, metavar="N", help="list each kind's N costliest operator calls")
     args = parser.parse_args(argv)
     peak = bench_train.matmul_peak()["fp32"] if args.peak else None
     print(table(profile(args.algo, args.seeds, args.steps), peak, args.shapes))

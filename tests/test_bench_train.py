@@ -90,3 +90,21 @@ def test_the_step_profile_sorts_each_operator_by_its_shapes_and_accounts_for_the
     assert "python and dispatch (untraced)" in text and "of the 100 peak" in text
     traced_ms = sum(s.us for s in shares.values()) / 3 / 1e3
     assert 0 < traced_ms <= result["profiled_ms"] * 1.05  # self times add up to no more than the step's wall time
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["bench_train.py", "--seeds", "1,0"], "argument --seeds: expected a whole number ≥ 1, got '0'"),
+    (["bench_train.py", "--algos", "iql,iqll"], "argument --algos: unknown algorithm 'iqll'"),
+    (["bench_train.py", "--rounds", "x"], "argument --rounds: expected a whole number ≥ 1, got 'x'"),
+])
+def test_a_bad_flag_is_one_usage_error_before_anything_runs(argv, message, monkeypatch, capsys):
+    monkeypatch.setattr(sys, "argv", argv)
+    monkeypatch.setattr(bench_train, "bench", lambda *a: pytest.fail("benchmarked despite a bad flag"))
+    with pytest.raises(SystemExit) as stop:
+        bench_train.main()
+    assert stop.value.code == 2 and message in capsys.readouterr().err
+    import profile_step
+
+    with pytest.raises(SystemExit):
+        profile_step.main(["--seeds", "0"])
+    assert "argument --seeds: expected a whole number ≥ 1" in capsys.readouterr().err
