@@ -29,7 +29,7 @@ def seeds_around(mean, std, n=3):
 
 
 def write_run(root: Path, dataset: str, algo: str, metrics: dict, curves: dict | None = None, *,
-              steps=1000, steps_per_s=100.0, reference=None, stamp=None) -> Path:
+              steps=1000, steps_per_s=100.0, reference=None, stamp=None, config=None) -> Path:
     path = root / f"{dataset}-{algo}"
     path.mkdir(parents=True)
     seeds = [0, 1, 2]
@@ -37,7 +37,7 @@ def write_run(root: Path, dataset: str, algo: str, metrics: dict, curves: dict |
                "wall_time_s": steps / steps_per_s, "steps_per_s": steps_per_s,
                "metrics": {k: summary_metric(v) for k, v in metrics.items()}, "reference": reference or {}}
     (path / "summary.json").write_text(json.dumps(summary))
-    (path / "config.json").write_text(json.dumps({"train": {"algo": algo, "dataset": dataset}, "device": "cpu"}))
+    (path / "config.json").write_text(json.dumps({"train": {"algo": algo, "dataset": dataset}, "device": "cpu", **(config or {})}))
     if stamp:
         (path / "reproduce.json").write_text(json.dumps(stamp))
     rows = ["step,seed,phase,metric,value"]
@@ -91,11 +91,13 @@ def built(tmp_path_factory):
     tmp_path = tmp_path_factory.mktemp("report")
     runs = tmp_path / "runs"
     mujoco(runs, "hopper-medium-replay", "geo-iql", 100.0, 5.0, steps_per_s=99.0,
-           stamp={"budget": {"profile": "quick", "steps": 1000}})
+           stamp={"budget": {"profile": "quick", "steps": 1000}},
+           config={"reward_scale": 0.25, "settings": {"scale_penalty": True}, "table": {"lambda_base_used": 0.3}})
     mujoco(runs, "hopper-medium-replay", "iql", 80.0, 21.0)
     mujoco(runs, "hopper-medium-replay", "cql", 85.0, 10.0, steps_per_s=40.0)
     mujoco(runs, "hopper-medium-replay", "bc", 50.0, 10.0)
-    mujoco(runs, "walker2d-medium-replay", "geo-iql", 70.0, 5.0)
+    mujoco(runs, "walker2d-medium-replay", "geo-iql", 70.0, 5.0,
+           config={"reward_scale": 0.5, "settings": {"scale_penalty": False}, "table": {"lambda_base_used": 0.3}})
     mujoco(runs, "walker2d-medium-replay", "iql", 90.0, 5.0)  # gap 20 > std sum 10: not equivalent
     sepsis(runs, "iql", -0.02, agreement=0.7, terminal=0.75, entropy=0.8, vaso=0.4, dq_curve=[-0.01, -0.02, -0.02])
     sepsis(runs, "geo-iql", 0.01, agreement=0.6, terminal=0.86, entropy=0.7, vaso=0.6, dq_curve=[-0.01, 0.01, 0.01],
@@ -213,7 +215,7 @@ def test_speed_claim_not_held_when_geo_iql_is_slower(tmp_path):
 
 def test_csvs_figures_and_labels(built):
     out, text = built
-    for name in ("table1", "table2", "table3", "survival", "compute", "penalties", "verdicts"):
+    for name in ("table1", "table2", "table3", "survival", "compute", "penalties", "reward_scale", "verdicts"):
         assert (out / f"{name}.csv").is_file() and f"`{name}.csv`" in text
     figures = sorted((out / "figures").glob("*.png"))
     names = {p.name for p in figures}
@@ -226,6 +228,18 @@ def test_csvs_figures_and_labels(built):
     assert "D4RL's dataset file" not in text
     assert "not the paper's MIMIC-III cohort" in text
     assert "    make reproduce" in text and "- torch:" in text
+
+
+def test_the_reward_scale_section_weighs_the_penalty_under_each_form(built):
+    """c·(r − P) weighs P as one unit of r; the paper's c·r − P as 1/c (issue 24, 4c); a run without the record is left out."""
+    out, text = built
+    rows = {r["task"]: r for r in read_csv(out / "reward_scale.csv")}
+    assert set(rows) == {"hopper-medium-replay", "walker2d-medium-replay"}  # sepsis' geo-iql run records neither
+    hopper, walker = rows["hopper-medium-replay"], rows["walker2d-medium-replay"]
+    assert (hopper["scale_penalty"], float(hopper["penalty_weight"]), float(hopper["paper_form_weight"])) == ("True", 1.0, 4.0)
+    assert (walker["scale_penalty"], float(walker["penalty_weight"]), float(walker["paper_form_weight"])) == ("False", 2.0, 2.0)
+    assert "| hopper-medium-replay | 0.2500 | c·(r − P) | 0.30 | 1.00 | 4.00 |" in text
+    assert "c·r − P (the paper's Algorithm 1)" in text
 
 
 def test_penalty_statistics_from_the_table(built):

@@ -16,7 +16,7 @@ from geo_reproduce.report.figures import (fig_delta_q, fig_embedding, fig_learni
 from geo_reproduce.report.paper import PAPER_RESULTS, TABLE2_METRICS, TABLE3_METRICS, load_paper, paper_sepsis, paper_table1
 from geo_reproduce.report.runs import Run, budget_of, dataset_source, display_name
 from geo_reproduce.report.tables import (CONVERGENCE_RULE, TableSet, comparisons_table, compute_table, convergence_table,
-                                     penalties_table, quality_table, sepsis_statistics_table, sepsis_table,
+                                     penalties_table, quality_table, reward_scale_table, sepsis_statistics_table, sepsis_table,
                                      statistics_table, survival_table, table1)
 from geo_reproduce.report.quality import Quality, penalty_vs_quality
 from geo_reproduce.report.verdicts import verdicts, verdicts_table
@@ -69,6 +69,10 @@ def build_report(runs: Iterable[Run], tables: Iterable[Path], out: Path, *, pape
         "compute": ("Compute: wall time and steps/s on this machine", compute_table(by_key)),
         "penalties": ("Penalty statistics per dataset (geo-build: P at the table's own λ_base; Geo-IQL trains on "
                       "P · λ/λ_table, λ as its config.json's table.lambda_base_used)", penalties_table(penalty_tables)),
+        "reward_scale": ("Where the reward scale c sits (issue 24, 4c): this project trains Geo-IQL on r' = c·(r − P) by "
+                         "default, so λ means the same whatever c; the paper's Algorithm 1, run on CORL's already-scaled "
+                         "batches, is c·r − P, a penalty 1/c times stronger for the same λ (`--no-scale-penalty`). c = 1 "
+                         "(no reward normalisation) makes the two one", reward_scale_table(by_key)),
         "quality": ("Penalty vs data quality (no training involved): Spearman's ρ of P with the return-to-go and the episode "
                     "return, and mean P by band of episode return. The penalty keeps a policy on good trajectories only "
                     "where these are dense: ρ < 0 and the best band's P lowest", quality_table(quality)),

@@ -189,6 +189,29 @@ def compute_table(runs: dict[tuple[str, str], Run]) -> TableSet:
                          "budget"], csv_rows)
 
 
+def reward_scale_table(runs: dict[tuple[str, str], Run]) -> TableSet:
+    """Per Geo-IQL run: the reward scale c, where it sits, and the penalty's weight in the reward's own units under
+    each form: c·(r − P) weighs P as 1 unit of r, the paper's Algorithm 1 on CORL's scaled batches, c·r − P, as 1/c."""
+    md_rows, csv_rows = [], []
+    for task in (*MUJOCO_TASKS, SEPSIS_TASK):
+        run = runs.get((task, "geo-iql"))
+        if run is None:
+            continue
+        c = run.config.get("reward_scale")
+        inside = run.config.get("settings", {}).get("scale_penalty")
+        lam = run.config.get("table", {}).get("lambda_base_used")
+        if c is None or inside is None:
+            continue
+        form = "c·(r − P)" if inside else "c·r − P (the paper's Algorithm 1)"
+        weight = 1.0 if inside else 1.0 / c
+        md_rows.append([task, fmt(c, 4), form, fmt(lam, 2), fmt(weight, 2), fmt(1.0 / c, 2), budget_of(run)])
+        csv_rows.append([task, c, bool(inside), _num(lam), weight, 1.0 / c, budget_of(run)])
+    md = Table("Reward scale", ["Task", "c (reward scale)", "Trained on", "λ_base", "P's weight in r's units",
+                                "…in the paper's c·r − P", "Budget"], md_rows)
+    return TableSet(md, ["task", "reward_scale", "scale_penalty", "lambda_base", "penalty_weight", "paper_form_weight",
+                         "budget"], csv_rows)
+
+
 def penalty_stats(table: PenaltyTable) -> dict[str, Any]:
     """N, τ, σ_MAD, share penalised and penalty quantiles: from the metadata, the columns where it is silent."""
     stats, params = table.meta.get("stats", {}), table.meta.get("params", {})
