@@ -215,6 +215,40 @@ def test_bf16_gives_the_fp32_losses_on_a_fixed_batch(algo):
     assert any(not torch.equal(losses["bf16"][-1][k], losses["fp32"][-1][k]) for k in losses["fp32"][-1])  # bf16 ran
 
 
+@pytest.mark.parametrize("out", [1, 3, 6])
+def test_a_narrow_layer_computes_baddbmm_with_exact_gradients(out):
+    """The output layers' rearranged products (trainer.nets._NarrowBaddbmm) against torch's baddbmm, in float64."""
+    from trainer.nets import _NarrowBaddbmm
+
+    g = torch.Generator().manual_seed(out)
+    b, x, w = (torch.randn(*shape, generator=g, dtype=torch.float64, requires_grad=True)
+               for shape in ((3, 1, out), (3, 9, 7), (3, 7, out)))
+    torch.testing.assert_close(_NarrowBaddbmm.apply(b, x, w), torch.baddbmm(b, x, w))
+    assert torch.autograd.gradcheck(_NarrowBaddbmm.apply, (b, x, w))
+
+
+@pytest.mark.parametrize("algo", ["iql", "geo-iql", "bc", "cql"])
+def test_the_narrow_output_layers_give_the_losses_of_plain_baddbmm(algo, monkeypatch):
+    """The fast path for the ≤ 16-wide output layers (on the CPU) changes only the order of float32 sums."""
+    from trainer import nets
+
+    t = synthetic(n=2000)
+    cls = algorithm_class("continuous", algo)
+    replay = DeviceReplay(t, "cpu", penalty=np.full(len(t), 0.2, np.float32))
+    batch = replay.sample(256, sample_generators([0, 1], "cpu"))
+    losses, calls, apply = {}, [], nets._NarrowBaddbmm.apply
+    monkeypatch.setattr(nets._NarrowBaddbmm, "apply", lambda *args: calls.append(1) or apply(*args))
+    for path, narrow in (("fast", nets.NARROW_OUT), ("plain", 0)):
+        monkeypatch.setattr(nets, "NARROW_OUT", narrow)
+        model = cls(cls.Config(), t.obs_dim, t.action_dim, [0, 1], "cpu", total_steps=100)
+        before = len(calls)
+        losses[path] = [model.update(batch) for _ in range(3)]
+        assert (len(calls) > before) == (path == "fast")
+    for fast, plain in zip(losses["fast"], losses["plain"]):
+        for name, value in plain.items():
+            torch.testing.assert_close(fast[name], value, rtol=1e-4, atol=1e-5, msg=f"{algo} {name}")
+
+
 def test_bf16_keeps_every_tensor_float32_and_the_output_layer_exact():
     from trainer.nets import EnsembleMLP, member_generators, set_precision
 

@@ -62,7 +62,33 @@ class EnsembleLinear(nn.Module):
     def forward(self, x: torch.Tensor, reduced: bool = False) -> torch.Tensor:
         if reduced:
             return _ReducedPrecisionBaddbmm.apply(self.bias, x, self.weight)
+        if self.weight.shape[2] <= NARROW_OUT and x.device.type == "cpu":
+            return _NarrowBaddbmm.apply(self.bias, x, self.weight)
         return torch.baddbmm(self.bias, x, self.weight)
+
+
+# Output layers at most this wide (Q and V: 1, the actor: the action's size) take _NarrowBaddbmm on the CPU.
+NARROW_OUT = 16
+
+
+class _NarrowBaddbmm(torch.autograd.Function):
+    """b + x @ W for a narrow W [M, in, out ≤ NARROW_OUT], each product arranged so that the GEMM's output is wide."""
+
+    @staticmethod
+    def forward(ctx, bias, x, weight):
+        ctx.save_for_backward(x, weight)
+        return torch.baddbmm(bias.transpose(1, 2), weight.transpose(1, 2), x.transpose(1, 2)).transpose(1, 2).contiguous()
+
+    @staticmethod
+    def backward(ctx, grad):
+        x, weight = ctx.saved_tensors
+        need_bias, need_x, need_weight = ctx.needs_input_grad
+        grad_x = grad_weight = None
+        if need_x:  # grad @ Wᵀ: an outer product where out is 1
+            grad_x = grad * weight.transpose(1, 2) if weight.shape[2] == 1 else torch.bmm(grad, weight.transpose(1, 2))
+        if need_weight:  # xᵀ @ grad = (gradᵀ @ x)ᵀ
+            grad_weight = torch.bmm(grad.transpose(1, 2), x).transpose(1, 2).contiguous()
+        return grad.sum(1, keepdim=True) if need_bias else None, grad_x, grad_weight
 
 
 @contextmanager
