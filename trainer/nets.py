@@ -72,7 +72,9 @@ NARROW_OUT = 16
 
 
 class _NarrowBaddbmm(torch.autograd.Function):
-    """b + x @ W for a narrow W [M, in, out ≤ NARROW_OUT], each product arranged so that the GEMM's output is wide."""
+    """b + x @ W for a narrow W [M, in, out ≤ NARROW_OUT], each product arranged so that the GEMM's output is wide:
+    on the CPU a GEMM with N = 1–16 runs several times slower than its transpose (a 256 → 1 layer's ∂W 5–8×). Worth
+    it where the step is bound by arithmetic (CQL: 1.08×; IQL's memory-bound step: no change; docs/training.md)."""
 
     @staticmethod
     def forward(ctx, bias, x, weight):
