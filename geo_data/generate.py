@@ -516,15 +516,15 @@ def generate(
     )
     out = Path(out).expanduser() if out is not None else default_path(task, settings.rule)
     refuse_foreign(out, (HDF5_MAGIC,), "an HDF5 dataset", "--out")  # before hours of SAC; never someone else's file
+    ckpt = checkpoint_dir(out)
+    if resume and _already_generated(out, progress):  # read only: a finished file in a read-only store is fine
+        return out
     check_writable(out, "no SAC run started")  # now, not at its first checkpoint minutes later
     out.parent.mkdir(parents=True, exist_ok=True)  # the lock and the checkpoint lie beside `out`
     # One process at a time: a second one would resume the same checkpoint and swap checkpoints under the first.
     with generation_lock(out):
-        ckpt = checkpoint_dir(out)
         found = _find_checkpoint(ckpt) if resume else None
-        if resume and found is None and out.is_file():
-            if progress:
-                print(f"{out} is already generated; pass --no-resume to generate it again", file=sys.stderr)
+        if resume and _already_generated(out, progress):
             return out
         if not resume:
             shutil.rmtree(ckpt, ignore_errors=True)
@@ -532,6 +532,14 @@ def generate(
 
         with torch_threads(threads):
             return _run(settings, out, found, max_steps, progress, threads, checkpoint_every_s)
+
+
+def _already_generated(out: Path, progress: bool) -> bool:
+    """Whether `out` is a finished generation (the file, no checkpoint to continue), said on stderr with `progress`."""
+    done = out.is_file() and _find_checkpoint(checkpoint_dir(out)) is None
+    if done and progress:
+        print(f"{out} is already generated; pass --no-resume to generate it again", file=sys.stderr)
+    return done
 
 
 def generation_lock(out: Path) -> ProcessLock:
