@@ -62,8 +62,9 @@ class EnsembleLinear(nn.Module):
     def forward(self, x: torch.Tensor, reduced: bool = False) -> torch.Tensor:
         if reduced:
             return _ReducedPrecisionBaddbmm.apply(self.bias, x, self.weight)
-        if self.weight.shape[2] <= NARROW_OUT and x.device.type == "cpu":
-            return _NarrowBaddbmm.apply(self.bias, x, self.weight)
+        if self.weight.shape[2] <= NARROW_OUT and x.device.type == "cpu" and torch.is_grad_enabled() and not torch.jit.is_tracing():
+            return _NarrowBaddbmm.apply(self.bias, x, self.weight)  # training: its backward is the gain
+        # Inference (evaluation, exports: a traced graph cannot hold a Python autograd.Function) takes plain baddbmm.
         return torch.baddbmm(self.bias, x, self.weight)
 
 
