@@ -27,8 +27,8 @@ def dataset_figure(data: Transitions, path: str | Path, scores: np.ndarray | Non
     if "learning_curve_steps" in meta and scores is not None:
         steps, curve = np.asarray(meta["learning_curve_steps"]), np.asarray(meta["learning_curve_scores"])
         left.plot(steps, curve, color="tab:orange", marker="o", ms=3, label="evaluation (deterministic policy)")
-        if "target_score" in meta:
-            left.axhline(float(np.asarray(meta["target_score"])), color="gray", ls="--", label="target")
+        if "target_score" in meta and np.isfinite(target := float(np.asarray(meta["target_score"]))):  # d4rl-size: none
+            left.axhline(target, color="gray", ls="--", label="target")
     left.set(xlabel="transition index (env step)", ylabel=unit, title=data.name)
     left.legend(loc="upper left", fontsize=8)
     right.hist(values, bins=40, color="tab:blue", alpha=0.8)

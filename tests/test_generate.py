@@ -361,6 +361,10 @@ def test_dataset_figure_draws_every_episode_and_the_evaluation_curve(reference, 
     np.testing.assert_array_equal(curve.get_xdata(), data.metadata["learning_curve_steps"])
     np.testing.assert_allclose(curve.get_ydata(), data.metadata["learning_curve_scores"])
     assert sum(p.get_height() for p in right.patches) == len(scores)
+    assert [line.get_label() for line in left.lines] == ["evaluation (deterministic policy)", "target"]
+    data.metadata["target_score"] = np.inf  # --rule d4rl-size: no target to draw (nor to name in the legend)
+    figures.dataset_figure(data, tmp_path / "unused.png", scores)
+    assert [line.get_label() for line in drawn[1].axes[0].lines] == ["evaluation (deterministic policy)"]
 
 
 def test_stage1_and_stage2_read_the_generated_file(reference, tmp_path, monkeypatch):
