@@ -225,6 +225,34 @@ def test_one_generation_of_a_file_at_a_time_and_its_checkpoint_kept(tmp_path):
         gen.generate("hopper-medium-replay", max_steps=CAP, out=tmp_path / "a-file" / "x.hdf5", **SMALL)
 
 
+HOLDER = ("import sys\nfrom pathlib import Path\nfrom geo_data.generate import generation_lock\n"
+          "with generation_lock(Path(sys.argv[1])):\n    print('locked', flush=True)\n    sys.stdin.read()\n")
+
+
+def test_geo_data_generate_beside_another_process_generating_the_file_is_one_error_line(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from click.testing import CliRunner
+
+    from geo_data.cli import main
+
+    out = tmp_path / "busy.hdf5"
+    holder = subprocess.Popen([sys.executable, "-c", HOLDER, str(out)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                              text=True, cwd=Path(__file__).parents[1])
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        result = CliRunner().invoke(main, ["generate", "hopper", "--max-steps", "150", "--out", str(out), "--no-progress"])
+        lines = [line for line in result.output.splitlines() if line.strip()]
+        assert result.exit_code == 2 and len(lines) == 1, result.output
+        assert lines[0].startswith(f"error: {out} is in use by pid {holder.pid} ")
+    finally:
+        holder.kill()
+        holder.wait()
+    assert not gen.checkpoint_dir(out).exists()  # nothing started
+
+
 def test_a_replay_buffer_that_is_not_the_record_is_not_compacted(tmp_path):
     from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
 
