@@ -38,11 +38,10 @@ class Share:
 
     us: float = 0.0
     flops: float = 0.0
-    ops: set[str] = field(default_factory=set)
     calls: dict[str, float] = field(default_factory=dict)  # "name shapes" → µs, for --shapes
 
 
-def matmul_flops(name: str, shapes: list[list[int]]) -> tuple[float, int]:
+def matmul_flops(shapes: list[list[int]]) -> tuple[float, int]:
     """(FLOPs, smallest of M, K, N) of one call of a matmul operator, from its input shapes."""
     operands = [s for s in shapes if len(s) >= 2][-2:]  # [.., M, K] and [.., K, N]; a bias/self operand comes first
     (*batch, m, k), (*_, n) = operands
@@ -54,7 +53,7 @@ def matmul_flops(name: str, shapes: list[list[int]]) -> tuple[float, int]:
 
 def kind_of(name: str, shapes: list[list[int]]) -> str:
     if name in MATMULS:
-        return "matmul 256-wide" if matmul_flops(name, shapes)[1] >= WIDE else "matmul narrow"
+        return "matmul 256-wide" if matmul_flops(shapes)[1] >= WIDE else "matmul narrow"
     if any(word in name.lower() for word in OPTIMISER):
         return "optimiser"
     return "elementwise etc."
@@ -98,10 +97,9 @@ def profile(algo: str, seeds: int, steps: int, rows: int = 100_000) -> dict:
         shapes = [list(s) for s in event.input_shapes]
         share = shares.setdefault(kind_of(event.key, shapes), Share())
         share.us += event.self_cpu_time_total
-        share.ops.add(event.key)
         share.calls[f"{event.key} {shapes}"] = event.self_cpu_time_total
         if event.key in MATMULS:
-            share.flops += event.count * matmul_flops(event.key, shapes)[0]
+            share.flops += event.count * matmul_flops(shapes)[0]
     return {"sample_ms": sample_ms, "update_ms": update_ms, "profiled_ms": profiled_ms, "shares": shares,
             "steps": steps, "seeds": seeds, "algo": algo}
 

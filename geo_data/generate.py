@@ -715,7 +715,7 @@ def _write_hdf5(out: Path, arrays: dict[str, np.ndarray], settings: Settings, cu
     metadata = {
         "algorithm": "SAC (stable-baselines3)",
         "env_id": settings.env_id,
-        **_versions(),  # the last session's; `sessions` has each one's
+        **sessions[-1]["versions"],  # this (the last) session's; `sessions` has each one's
         "seed": settings.seed,
         "target_score": settings.target_score,
         "rule": settings.rule,

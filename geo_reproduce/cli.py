@@ -27,7 +27,7 @@ def describe_plan(plan: Plan, prep: list[Stage], training: list[TrainStage], rat
     lines += [f"  - {d.describe()}" for d in plan.data]
     lines.append("stages:")
     for i, stage in enumerate([*prep, *training], 1):
-        note = f" [{stage.status()}]" if stage in prep and stage.status() else ""  # a run's status is under runs:
+        note = f" [{status}]" if stage in prep and (status := stage.status()) else ""  # a run's status is under runs:
         lines.append(f"  {i:2d}. {stage.name:<72s} ~{hms(stage.estimate())}{note}")
     lines.append("runs:")
     for stage in training:

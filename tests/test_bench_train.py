@@ -74,7 +74,7 @@ def test_a_worker_that_dies_is_named_with_its_error(tmp_path):
 def test_the_step_profile_sorts_each_operator_by_its_shapes_and_accounts_for_the_step():
     import profile_step
 
-    assert profile_step.matmul_flops("aten::baddbmm", [[5, 1, 256], [5, 256, 14], [5, 14, 256]]) == (2.0 * 5 * 256 * 14 * 256, 14)
+    assert profile_step.matmul_flops([[5, 1, 256], [5, 256, 14], [5, 14, 256]]) == (2.0 * 5 * 256 * 14 * 256, 14)
     assert profile_step.kind_of("aten::bmm", [[1, 256, 256], [1, 256, 256]]) == "matmul 256-wide"
     assert profile_step.kind_of("aten::bmm", [[1, 256, 256], [1, 256, 1]]) == "matmul narrow"
     assert profile_step.kind_of("aten::_fused_adam_", []) == "optimiser"

@@ -203,9 +203,10 @@ def reward_scale_table(runs: dict[tuple[str, str], Run]) -> TableSet:
         if c is None or inside is None:
             continue
         form = "c·(r − P)" if inside else "c·r − P (the paper's Algorithm 1)"
-        weight = 1.0 if inside else 1.0 / c
-        md_rows.append([task, fmt(c, 4), form, fmt(lam, 2), fmt(weight, 2), fmt(1.0 / c, 2), budget_of(run)])
-        csv_rows.append([task, c, bool(inside), _num(lam), weight, 1.0 / c, budget_of(run)])
+        paper = 1.0 / c  # P's weight in r's units under c·r − P
+        weight = 1.0 if inside else paper
+        md_rows.append([task, fmt(c, 4), form, fmt(lam, 2), fmt(weight, 2), fmt(paper, 2), budget_of(run)])
+        csv_rows.append([task, c, bool(inside), _num(lam), weight, paper, budget_of(run)])
     md = Table("Reward scale", ["Task", "c (reward scale)", "Trained on", "λ_base", "P's weight in r's units",
                                 "…in the paper's c·r − P", "Budget"], md_rows)
     return TableSet(md, ["task", "reward_scale", "scale_penalty", "lambda_base", "penalty_weight", "paper_form_weight",
