@@ -60,15 +60,21 @@ def kind_of(name: str, shapes: list[list[int]]) -> str:
 
 
 def profile(algo: str, seeds: int, steps: int, rows: int = 100_000) -> dict:
-    """{"sample_ms", "update_ms", "profiled_ms", "shares": {kind: Share}} per step for `algo` at `seeds` seeds."""
-    import torch
+    """{"sample_ms", "update_ms", "profiled_ms", "shares": {kind: Share}} per step for `algo` at `seeds` seeds, on one
+    torch thread (the caller's thread count put back after)."""
+    from geo_common.threads import torch_threads
+
+    with torch_threads(1):
+        return _profile(algo, seeds, steps, rows)
+
+
+def _profile(algo: str, seeds: int, steps: int, rows: int) -> dict:
     from torch.profiler import ProfilerActivity
     from torch.profiler import profile as torch_profile
 
     from trainer.algos import algorithm_class
     from trainer.replay import DeviceReplay, sample_generators
 
-    torch.set_num_threads(1)
     t, penalty = bench_train.synthetic(rows)
     cls = algorithm_class("continuous", algo)
     model = cls(cls.Config(), t.obs_dim, t.action_dim, list(range(seeds)), "cpu", total_steps=10**6)
@@ -81,7 +87,7 @@ def profile(algo: str, seeds: int, steps: int, rows: int = 100_000) -> dict:
             call()
         return (time.perf_counter() - start) / n * 1e3
 
-    batches = [replay.sample(bench_train.BATCH, gens) for _ in range(3 * steps + 10)]
+    batches = [replay.sample(bench_train.BATCH, gens) for _ in range(10 + 2 * steps)]  # warm-up, timed, profiled
     sample_ms = timed(lambda: replay.sample(bench_train.BATCH, gens), steps)
     feed = iter(batches)
     for _ in range(10):  # warm-up: the allocator, Adam's state

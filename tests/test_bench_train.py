@@ -80,7 +80,15 @@ def test_the_step_profile_sorts_each_operator_by_its_shapes_and_accounts_for_the
     assert profile_step.kind_of("aten::_fused_adam_", []) == "optimiser"
     assert profile_step.kind_of("aten::threshold_backward", [[1, 256, 256]]) == "elementwise etc."
 
-    result = profile_step.profile("iql", seeds=2, steps=3, rows=2_000)
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        result = profile_step.profile("iql", seeds=2, steps=3, rows=2_000)
+        assert torch.get_num_threads() == 2  # profiled on one thread, the caller's count put back
+    finally:
+        torch.set_num_threads(threads)
     shares = result["shares"]
     assert set(shares) == {"matmul 256-wide", "matmul narrow", "optimiser", "elementwise etc."}
     # IQL's hidden layers: 4 networks' (twin Q counted as 2) 256×256 products, forward and backward, per seed
