@@ -12,7 +12,8 @@ from geo_reproduce.report.paper import WIS_METRIC
 from geo_reproduce.report.render import build_report
 from geo_reproduce.report.runs import (dataset_short, dataset_source, describe_dataset, display_name, find_runs, labelled,
                                    load_run, task_of)
-from geo_reproduce.report.verdicts import verdict_hopper_gain, verdict_speed
+from geo_reproduce.report.tables import comparisons_table
+from geo_reproduce.report.verdicts import verdict_beats, verdict_equivalent, verdict_hopper_gain, verdict_speed
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
@@ -29,11 +30,12 @@ def seeds_around(mean, std, n=3):
 
 
 def write_run(root: Path, dataset: str, algo: str, metrics: dict, curves: dict | None = None, *,
-              steps=1000, steps_per_s=100.0, reference=None, stamp=None, config=None) -> Path:
+              steps=1000, steps_per_s=100.0, reference=None, stamp=None, config=None, done=None) -> Path:
+    """A run directory; `done` < `steps`: unfinished at step `done`."""
     path = root / f"{dataset}-{algo}"
     path.mkdir(parents=True)
-    seeds = [0, 1, 2]
-    summary = {"algo": algo, "dataset": dataset, "seeds": seeds, "steps": steps, "steps_done": steps, "finished": True,
+    seeds, done = [0, 1, 2], steps if done is None else done
+    summary = {"algo": algo, "dataset": dataset, "seeds": seeds, "steps": steps, "steps_done": done, "finished": done == steps,
                "wall_time_s": steps / steps_per_s, "steps_per_s": steps_per_s,
                "metrics": {k: summary_metric(v) for k, v in metrics.items()}, "reference": reference or {}}
     (path / "summary.json").write_text(json.dumps(summary))
@@ -317,3 +319,53 @@ def test_sepsis_statistics_give_iqm_cis_and_the_difference(built):
     assert float(agreement["diff_geo_iql"]) == pytest.approx(-0.1)
     assert float(rows["true_survival"]["diff_low"]) > 0  # Geo-IQL 0.84-0.86 against IQL's 0.80-0.82
     assert "Geo-IQL lower" in text and "Geo-IQL higher" in text
+
+
+def curve_run(root, task, algo, curve, *, steps, done=None, **kw):
+    """A MuJoCo run whose eval curve is {step: per-seed scores}; its final scores are the last step's."""
+    final = curve[max(curve)]
+    return write_run(root, f"{task}-gen", algo, {"score": final}, {"score": curve}, steps=steps, done=done, **kw)
+
+
+def test_an_unfinished_pair_is_compared_at_the_last_step_both_evaluated_and_decides_nothing(tmp_path):
+    # IQL at step 30 is ahead only because it trained longer: at step 10, the one both evaluated, Geo-IQL leads.
+    curve_run(tmp_path, "halfcheetah-medium-replay", "iql", {10: [40, 41, 42], 20: [50, 51, 52], 30: [60, 61, 62]},
+              steps=100, done=31)
+    curve_run(tmp_path, "halfcheetah-medium-replay", "geo-iql", {10: [47, 48, 49]}, steps=100, done=12)
+    runs = {(r.task, r.algo): r for r in find_runs([tmp_path])}
+    v = verdict_equivalent(runs, "halfcheetah-medium-replay")
+    assert v.status == "not tested" and "interim" in v.evidence and "at step 10," in v.evidence
+    assert "IQM Geo-IQL − IQL = +7.00" in v.evidence  # 48 − 41, not 48 − 61
+    assert "IQL at 31/100 steps" in v.evidence and "Geo-IQL at 12/100 steps" in v.evidence
+    row = comparisons_table(runs).csv_rows[0]
+    assert row[:4] == ["halfcheetah-medium-replay", "iql", 10, True]
+    assert row[4] == pytest.approx(7.0) and row[-1] == "none (interim: Geo-IQL higher)"
+
+
+def test_finished_runs_of_two_budgets_compare_at_the_shorter_one(tmp_path):
+    # CQL's 20-step budget against Geo-IQL's 100-step run: Geo-IQL's score at ITS step 20, not its final one.
+    curve_run(tmp_path, "hopper-medium-replay", "cql", {10: [30, 31, 32], 20: [50, 51, 52]}, steps=20)
+    curve_run(tmp_path, "hopper-medium-replay", "geo-iql", {10: [20, 21, 22], 20: [40, 41, 42], 100: [90, 91, 92]}, steps=100)
+    runs = {(r.task, r.algo): r for r in find_runs([tmp_path])}
+    v = verdict_beats(runs, "hopper-medium-replay", "geo-iql", "cql", "Geo-IQL surpasses CQL")
+    assert v.status == "not held" and "at step 20, the shorter budget" in v.evidence and "= -10.00" in v.evidence
+    geo_vs_cql = {r[1]: r for r in comparisons_table(runs).csv_rows}["cql"]
+    assert geo_vs_cql[2:4] == [20, False] and geo_vs_cql[-1] == "not held"
+
+
+def test_finished_runs_of_one_budget_compare_their_finals(tmp_path):
+    mujoco(tmp_path, "hopper-medium-replay", "geo-iql", 100.0, 5.0)
+    mujoco(tmp_path, "hopper-medium-replay", "iql", 80.0, 5.0)
+    runs = {(r.task, r.algo): r for r in find_runs([tmp_path])}
+    v = verdict_hopper_gain(runs)
+    assert v.status == "held" and v.evidence.startswith("IQM Geo-IQL − IQL = +20.00")
+
+
+def test_a_run_continued_on_another_cpu_has_no_speed_to_compare(tmp_path):
+    moved = {"cpu_from_step": {"0": "Xeon, AVX-512, no AMX", "78328": "AMD EPYC, no AMX"}}
+    mujoco(tmp_path, "hopper-medium-replay", "geo-iql", 90.0, 5.0, steps_per_s=50.0)
+    mujoco(tmp_path, "hopper-medium-replay", "iql", 80.0, 21.0, steps_per_s=100.0, config=moved)
+    runs = {(r.task, r.algo): r for r in find_runs([tmp_path])}
+    geo, _ = verdict_speed(runs)
+    assert geo.status == "not tested" and "0.50×" not in geo.evidence
+    assert "IQL continued on another CPU: Xeon, AVX-512, no AMX → AMD EPYC, no AMX" in geo.evidence

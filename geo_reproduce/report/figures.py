@@ -9,6 +9,7 @@ from geo_common.figures import pyplot, save_figure, steps_axis
 from geo_data.table import PenaltyTable
 from geo_reproduce import stats
 from geo_reproduce.plan import ALGOS
+from geo_reproduce.report.pairs import finished, progress
 from geo_reproduce.report.paper import ALGO_NAMES
 from geo_reproduce.report.runs import MUJOCO_TASKS, SEPSIS_TASK, Run, budget_of, dataset_short, final_scores, labelled
 from geo_reproduce.report.quality import Quality
@@ -66,15 +67,15 @@ def fig_performance_profiles(runs: dict[tuple[str, str], Run], path: Path) -> Pa
 
     fig, axes = _task_panels(tasks)
     for ax, task in zip(axes, tasks):
-        scores = {ALGO_NAMES[a]: v[:, None] for a in ALGOS if (v := final_scores(runs.get((task, a)))) is not None}
+        scores = {a: v[:, None] for a in ALGOS if (v := final_scores(runs.get((task, a)))) is not None}
         top = max(float(v.max()) for v in scores.values())
         taus = np.linspace(0.0, max(top * 1.05, 1.0), 101)
         with stats._quiet():
             profiles, cis = rly.create_performance_profile(scores, taus, reps=2000)
-        for name, profile in profiles.items():
-            algo = next(a for a, n in ALGO_NAMES.items() if n == name)
+        for algo, profile in profiles.items():
+            name = progress(runs[(task, algo)]) if not finished(runs[(task, algo)]) else ALGO_NAMES[algo]
             ax.plot(taus, profile, label=name, color=ALGO_COLORS[algo])
-            ax.fill_between(taus, cis[name][0], cis[name][1], alpha=0.2, color=ALGO_COLORS[algo])
+            ax.fill_between(taus, cis[algo][0], cis[algo][1], alpha=0.2, color=ALGO_COLORS[algo])
         run = next(runs[(task, a)] for a in ALGOS if (task, a) in runs)
         _label(ax, f"{task}\n{dataset_short(run)}, {budget_of(run)}", "final D4RL normalised score τ",
                "fraction of runs with score > τ")

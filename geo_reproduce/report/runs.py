@@ -171,6 +171,12 @@ def budget_of(run: Run) -> str:
     return text
 
 
+def cpus_of(run: Run) -> list[str]:
+    """The CPUs a run computed on, in order (config.json's cpu_from_step: one entry per change, the first at its start)."""
+    history = run.config.get("cpu_from_step") or {}
+    return [str(history[k]) for k in sorted(history, key=int)]
+
+
 def machine_of(run: Run) -> str:
     """Machine, device and thread count a run's speed was measured on."""
     return str(run.stamp.get("machine") or run.summary.get("device", ""))

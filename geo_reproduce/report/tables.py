@@ -13,6 +13,7 @@ from geo_common.atomic import write_text_atomic
 from geo_data.table import PenaltyTable
 from geo_reproduce import stats
 from geo_reproduce.plan import ALGOS
+from geo_reproduce.report.pairs import finished, paired, progress
 from geo_reproduce.report.paper import ALGO_NAMES, METRIC_NAMES, WIS_METRIC
 from geo_reproduce.report.quality import BANDS, Quality
 from geo_reproduce.report.runs import (MUJOCO_TASKS, SEPSIS_TASK, Run, Stat, budget_of, dataset_short, dataset_source,
@@ -136,11 +137,11 @@ def sepsis_statistics_table(runs: dict[tuple[str, str], Run], metrics: tuple[str
             continue
         est = stats.interval_estimates(present)
         cells = [_ci(est[a]["iqm"], 4) if a in est else "—" for a in ALGOS]
-        pair = finals["geo-iql"] is not None and finals["iql"] is not None
-        delta = stats.difference(finals["geo-iql"], finals["iql"]) if pair else None
+        pair = paired(runs, SEPSIS_TASK, "geo-iql", "iql", metric)
+        delta = stats.difference(pair[0], pair[1]) if pair else None
+        says = "—" if pair is None or delta is None else _direction(delta) if not pair[2].note else f"{pair[2].note}: {_direction(delta)}"
         md_rows.append([METRIC_NAMES.get(metric, metric), *cells,
-                        f"{delta.point:+.4f} [{delta.low:+.4f}, {delta.high:+.4f}]" if delta else "—",
-                        _direction(delta) if delta else "—"])
+                        f"{delta.point:+.4f} [{delta.low:+.4f}, {delta.high:+.4f}]" if delta else "—", says])
         csv_rows.append([metric, *(_num(est[a]["iqm"].point) if a in est else "" for a in ALGOS),
                          *((_num(delta.point), _num(delta.low), _num(delta.high)) if delta else ("", "", ""))])
     md = Table("Sepsis statistics", ["Metric", *(f"{ALGO_NAMES[a]} IQM [95% CI]" for a in ALGOS),
@@ -283,20 +284,23 @@ def statistics_table(runs: dict[tuple[str, str], Run], paper: dict[tuple[str, st
 
 
 def comparisons_table(runs: dict[tuple[str, str], Run]) -> TableSet:
-    """Geo-IQL against each baseline per task: Δ IQM with its CI, P(Geo-IQL > baseline), the verdict it gives."""
+    """Geo-IQL against each baseline per task, at the step the pair shares (pairs.align): Δ IQM with its CI,
+    P(Geo-IQL > baseline), the verdict it gives; a pair with an unfinished run gives its direction, no verdict."""
     md_rows, csv_rows = [], []
     for task in MUJOCO_TASKS:
-        geo = final_scores(runs.get((task, "geo-iql")))
         for algo in ("iql", "cql", "bc"):
-            other = final_scores(runs.get((task, algo)))
-            if geo is None or other is None:
+            if (pair := paired(runs, task, "geo-iql", algo)) is None:
                 continue
+            geo, other, at = pair
             delta, poi = stats.difference(geo, other), stats.probability_of_improvement(geo, other)
-            md_rows.append([task, f"Geo-IQL vs {ALGO_NAMES[algo]}", _ci(delta), _ci(poi), f"**{stats.verdict(delta)}**"])
-            csv_rows.append([task, algo, *(_num(getattr(e, a)) for e in (delta, poi) for a in ("point", "low", "high")),
-                             stats.verdict(delta)])
-    md = Table("Comparisons", ["Task", "Pair", "Δ IQM [95% CI]", "P(Geo-IQL > other) [95% CI]", "Geo-IQL > other"], md_rows)
-    columns = ["task", "other", "delta_iqm", "delta_low", "delta_high", "p_improvement", "p_low", "p_high", "verdict"]
+            verdict = f"none (interim: {_direction(delta).removesuffix(' at this budget')})" if at.interim else stats.verdict(delta)
+            where = "final" if at.step is None else f"step {at.step:,}" + (" (interim)" if at.interim else "")
+            md_rows.append([task, f"Geo-IQL vs {ALGO_NAMES[algo]}", where, _ci(delta), _ci(poi), f"**{verdict}**"])
+            csv_rows.append([task, algo, "" if at.step is None else at.step, at.interim,
+                             *(_num(getattr(e, a)) for e in (delta, poi) for a in ("point", "low", "high")), verdict])
+    md = Table("Comparisons", ["Task", "Pair", "At", "Δ IQM [95% CI]", "P(Geo-IQL > other) [95% CI]", "Geo-IQL > other"], md_rows)
+    columns = ["task", "other", "step", "interim", "delta_iqm", "delta_low", "delta_high", "p_improvement", "p_low",
+               "p_high", "verdict"]
     return TableSet(md, columns, csv_rows)
 
 
@@ -334,6 +338,8 @@ def convergence_table(runs: dict[tuple[str, str], Run]) -> TableSet:
         for algo, per_seed in steps.items():
             est = stats.interval_estimates({"s": per_seed})["s"]["iqm"]
             bound = "" if reached[algo] == len(per_seed) else " (lower bound)"
+            if not finished(run := runs[(task, algo)]):
+                bound += f" (unfinished: {progress(run)})"
             md_rows.append([task, ALGO_NAMES[algo], f"{threshold:.1f}", f"{reached[algo]}/{len(per_seed)}", _ci(est, 0) + bound])
             csv_rows.append([task, algo, _num(threshold), reached[algo], len(per_seed), _num(est.point), _num(est.low), _num(est.high)])
     md = Table("Convergence", ["Task", "Algorithm", "Threshold (score)", "Seeds reaching it", "Steps to reach, IQM [95% CI]"], md_rows)

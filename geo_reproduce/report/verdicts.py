@@ -7,8 +7,9 @@ from typing import Iterable
 import numpy as np
 
 from geo_reproduce import stats
+from geo_reproduce.report.pairs import Alignment, finished, paired, progress, steps_done
 from geo_reproduce.report.paper import ALGO_NAMES
-from geo_reproduce.report.runs import MUJOCO_TASKS, SEPSIS_TASK, Run, budget_of, dataset_short, final_scores, machine_of
+from geo_reproduce.report.runs import MUJOCO_TASKS, SEPSIS_TASK, Run, budget_of, cpus_of, dataset_short, machine_of
 from geo_reproduce.report.tables import CONVERGENCE_RULE, Table, TableSet, steps_to_threshold
 
 
@@ -22,6 +23,14 @@ class Verdict:
 
 def _missing(claim: str, what: str) -> Verdict:
     return Verdict(claim, "not tested", f"no finished run for {what}")
+
+
+def _at(verdict: Verdict, at: Alignment) -> Verdict:
+    """`verdict` as the step of its numbers allows: said where they stand, and a pair with an unfinished run
+    decides nothing ('not tested', its interim numbers kept)."""
+    if not at.note:
+        return verdict
+    return Verdict(verdict.claim, "not tested" if at.interim else verdict.status, f"{at.note}: {verdict.evidence}")
 
 
 def _status(ok: bool) -> str:
@@ -38,25 +47,27 @@ def _greater(x: np.ndarray, y: np.ndarray, x_name: str, y_name: str, digits: int
 
 def verdict_hopper_gain(runs: dict[tuple[str, str], Run]) -> Verdict:
     claim = "Geo-IQL beats IQL on hopper-medium-replay (paper: +18.85 points, IQL's std ≈ 4× Geo-IQL's) (Table 1)"
-    g, i = (final_scores(runs.get(("hopper-medium-replay", a))) for a in ("geo-iql", "iql"))
-    if g is None or i is None:
+    pair = paired(runs, "hopper-medium-replay", "geo-iql", "iql")
+    if pair is None:
         return _missing(claim, "hopper-medium-replay IQL and Geo-IQL")
+    g, i, at = pair
     status, evidence = _greater(g, i, "Geo-IQL", "IQL")
     sg, si = stats.sample_std(g), stats.sample_std(i)
     ratio = si / sg if sg > 0 else float("inf")
-    return Verdict(claim, status, f"{evidence}; sample std (ddof 1) Geo-IQL {sg:.2f}, IQL {si:.2f}: "
-                                  f"IQL's / Geo-IQL's = {ratio:.2f}")
+    return _at(Verdict(claim, status, f"{evidence}; sample std (ddof 1) Geo-IQL {sg:.2f}, IQL {si:.2f}: "
+                                      f"IQL's / Geo-IQL's = {ratio:.2f}"), at)
 
 
 def verdict_hopper_spread(runs: dict[tuple[str, str], Run]) -> Verdict:
     claim = "Geo-IQL's spread across seeds is lower than IQL's on hopper-medium-replay (paper: ≈ 4× lower std) (Table 1)"
-    g, i = (final_scores(runs.get(("hopper-medium-replay", a))) for a in ("geo-iql", "iql"))
-    if g is None or i is None or len(g) < 3 or len(i) < 3:
+    pair = paired(runs, "hopper-medium-replay", "geo-iql", "iql")
+    if pair is None or len(pair[0]) < 3 or len(pair[1]) < 3:
         return _missing(claim, "hopper-medium-replay IQL and Geo-IQL with 3 or more seeds")
+    g, i, at = pair
     delta = stats.difference(i, g, statistic="std")
     ratio = stats.sample_std(i) / stats.sample_std(g) if stats.sample_std(g) > 0 else float("inf")
-    return Verdict(claim, stats.verdict(delta), f"sample std IQL − Geo-IQL = {delta.point:+.2f} [{delta.low:+.2f}, "
-                                                f"{delta.high:+.2f}] (95% CI); ratio {ratio:.2f}")
+    return _at(Verdict(claim, stats.verdict(delta), f"sample std IQL − Geo-IQL = {delta.point:+.2f} [{delta.low:+.2f}, "
+                                                    f"{delta.high:+.2f}] (95% CI); ratio {ratio:.2f}"), at)
 
 
 def verdict_convergence(runs: dict[tuple[str, str], Run], task: str = "hopper-medium-replay") -> Verdict:
@@ -65,6 +76,9 @@ def verdict_convergence(runs: dict[tuple[str, str], Run], task: str = "hopper-me
     threshold, steps, _ = steps_to_threshold(runs, task)
     if "geo-iql" not in steps or "iql" not in steps:
         return _missing(claim, f"{task} IQL and Geo-IQL learning curves")
+    geo, iql = runs[(task, "geo-iql")], runs[(task, "iql")]
+    if not (finished(geo) and finished(iql) and steps_done(geo) == steps_done(iql)):  # a curve cut short counts less
+        return Verdict(claim, "not tested", f"the curves must end at one finished budget: {progress(geo)}, {progress(iql)}")
     delta = stats.difference(steps["iql"], steps["geo-iql"])
     return Verdict(claim, stats.verdict(delta), f"threshold {threshold:.1f}; IQM steps IQL − Geo-IQL = {delta.point:+,.0f} "
                                                 f"[{delta.low:+,.0f}, {delta.high:+,.0f}] (95% CI; a seed that never "
@@ -76,9 +90,10 @@ EQUIVALENCE_MARGIN = 5.0  # points of normalised score: "≈" in the paper's sen
 
 def verdict_equivalent(runs: dict[tuple[str, str], Run], task: str) -> Verdict:
     claim = f"Geo-IQL ≈ IQL on {task}: the 95% CI of Δ IQM inside ±{EQUIVALENCE_MARGIN:g} points (Table 1)"
-    g, i = (final_scores(runs.get((task, a))) for a in ("geo-iql", "iql"))
-    if g is None or i is None:
+    pair = paired(runs, task, "geo-iql", "iql")
+    if pair is None:
         return _missing(claim, f"{task} IQL and Geo-IQL")
+    g, i, at = pair
     delta = stats.difference(g, i)
     if -EQUIVALENCE_MARGIN <= delta.low and delta.high <= EQUIVALENCE_MARGIN:
         status = "held"
@@ -86,30 +101,32 @@ def verdict_equivalent(runs: dict[tuple[str, str], Run], task: str) -> Verdict:
         status = "not held"
     else:
         status = "inconclusive at this budget"
-    return Verdict(claim, status, f"IQM Geo-IQL − IQL = {delta.point:+.2f} [{delta.low:+.2f}, {delta.high:+.2f}] (95% CI)")
+    return _at(Verdict(claim, status, f"IQM Geo-IQL − IQL = {delta.point:+.2f} [{delta.low:+.2f}, {delta.high:+.2f}] (95% CI)"), at)
 
 
 def verdict_beats(runs: dict[tuple[str, str], Run], task: str, winner: str, loser: str, claim: str) -> Verdict:
-    a, b = final_scores(runs.get((task, winner))), final_scores(runs.get((task, loser)))
-    if a is None or b is None:
+    pair = paired(runs, task, winner, loser)
+    if pair is None:
         return _missing(claim, f"{task} {ALGO_NAMES[winner]} and {ALGO_NAMES[loser]}")
-    return Verdict(claim, *_greater(a, b, ALGO_NAMES[winner], ALGO_NAMES[loser]))
+    a, b, at = pair
+    return _at(Verdict(claim, *_greater(a, b, ALGO_NAMES[winner], ALGO_NAMES[loser])), at)
 
 
 def verdict_bc_floor(runs: dict[tuple[str, str], Run]) -> Verdict:
     claim = "BC is the floor: CQL, IQL and Geo-IQL each score above BC on every task (Table 1)"
     found = []
     for task in MUJOCO_TASKS:
-        bc = final_scores(runs.get((task, "bc")))
         for algo in ("cql", "iql", "geo-iql"):
-            other = final_scores(runs.get((task, algo)))
-            if bc is not None and other is not None:
+            if (pair := paired(runs, task, algo, "bc")) is not None:
+                other, bc, at = pair
                 delta = stats.difference(other, bc)
-                found.append((stats.verdict(delta), f"{ALGO_NAMES[algo]} − BC on {task}: {delta}"))
+                verdict = _at(Verdict(claim, stats.verdict(delta), f"{ALGO_NAMES[algo]} − BC on {task}: {delta}"), at)
+                found.append((verdict.status, verdict.evidence))
     if not found:
         return _missing(claim, "BC and an offline RL algorithm on one task")
     statuses = {v for v, _ in found}
-    status = "not held" if "not held" in statuses else "held" if statuses == {"held"} else "inconclusive at this budget"
+    status = ("not held" if "not held" in statuses else "not tested" if "not tested" in statuses
+              else "held" if statuses == {"held"} else "inconclusive at this budget")
     return Verdict(claim, status, "; ".join(text for _, text in found) + " (IQM differences, 95% CIs)")
 
 
@@ -119,9 +136,10 @@ def verdict_delta_q_signs(runs: dict[tuple[str, str], Run], metric: str = "delta
     scores both policies under one critic fitted to the clinicians' behaviour, comparable across algorithms."""
     which = "own critic, the paper's ΔQ" if metric == "delta_q" else "one common critic"
     claim = f"On sepsis IQL's ΔQ < 0 and Geo-IQL's ΔQ > 0 (Table 2; {which})"
-    g, i = (final_scores(runs.get((SEPSIS_TASK, a)), metric) for a in ("geo-iql", "iql"))
-    if g is None or i is None:
+    pair = paired(runs, SEPSIS_TASK, "geo-iql", "iql", metric)
+    if pair is None:
         return _missing(claim, "sepsis IQL and Geo-IQL")
+    g, i, at = pair
     est = stats.interval_estimates({"geo": g, "iql": i})
     ge, ie = est["geo"]["iqm"], est["iql"]["iqm"]
     if ie.high < 0 < ge.low:
@@ -130,20 +148,20 @@ def verdict_delta_q_signs(runs: dict[tuple[str, str], Run], metric: str = "delta
         status = "not held"
     else:
         status = "inconclusive at this budget"
-    return Verdict(claim, status, f"IQM ΔQ (95% CI): IQL {ie.point:.4f} [{ie.low:.4f}, {ie.high:.4f}], "
-                                  f"Geo-IQL {ge.point:.4f} [{ge.low:.4f}, {ge.high:.4f}]")
+    return _at(Verdict(claim, status, f"IQM ΔQ (95% CI): IQL {ie.point:.4f} [{ie.low:.4f}, {ie.high:.4f}], "
+                                      f"Geo-IQL {ge.point:.4f} [{ge.low:.4f}, {ge.high:.4f}]"), at)
 
 
 def verdict_iql_over_regularises(runs: dict[tuple[str, str], Run]) -> Verdict:
     """The paper: IQL 'collapses to behaviour cloning' — high agreement with the clinicians, no outcome gain.
     Tested on the outcome itself: IQL's exact survival is not above the clinicians' (CI of the IQM difference)."""
     claim = "IQL over-regularises: it agrees with the clinicians more than Geo-IQL does and does not survive more than they do"
-    g, i = (final_scores(runs.get((SEPSIS_TASK, a)), "agreement") for a in ("geo-iql", "iql"))
-    surv = final_scores(runs.get((SEPSIS_TASK, "iql")), "true_survival")
-    iql = runs.get((SEPSIS_TASK, "iql"))
+    pair, iql = paired(runs, SEPSIS_TASK, "geo-iql", "iql", "agreement"), runs.get((SEPSIS_TASK, "iql"))
+    surv = pair[2].scores(iql, "true_survival") if pair and iql else None
     clin = iql.summary.get("reference", {}).get("clinician_survival") if iql else None
-    if g is None or i is None or surv is None or clin is None:
+    if pair is None or surv is None or clin is None:
         return _missing(claim, "sepsis IQL and Geo-IQL with true survival")
+    g, i, at = pair
     agrees = stats.difference(i, g)
     gain = stats.difference(surv, np.array([clin]))
     if agrees.low > 0 and gain.high <= 0:
@@ -152,26 +170,29 @@ def verdict_iql_over_regularises(runs: dict[tuple[str, str], Run]) -> Verdict:
         status = "not held"
     else:
         status = "inconclusive at this budget"
-    return Verdict(claim, status, f"IQM agreement IQL − Geo-IQL = {agrees.point:+.4f} [{agrees.low:+.4f}, {agrees.high:+.4f}]; "
-                                  f"IQL's true survival − clinicians' = {gain.point:+.4f} [{gain.low:+.4f}, {gain.high:+.4f}] (95% CIs)")
+    return _at(Verdict(claim, status, f"IQM agreement IQL − Geo-IQL = {agrees.point:+.4f} [{agrees.low:+.4f}, {agrees.high:+.4f}]; "
+                                      f"IQL's true survival − clinicians' = {gain.point:+.4f} [{gain.low:+.4f}, {gain.high:+.4f}] (95% CIs)"), at)
 
 
 def verdict_sepsis_order(runs: dict[tuple[str, str], Run], metric: str, higher: str, claim: str, digits: int = 4) -> Verdict:
     """`higher` ('geo-iql' or 'iql') has the larger `metric`, by the CI of the IQM difference."""
-    g, i = (final_scores(runs.get((SEPSIS_TASK, a)), metric) for a in ("geo-iql", "iql"))
-    if g is None or i is None:
+    pair = paired(runs, SEPSIS_TASK, "geo-iql", "iql", metric)
+    if pair is None:
         return _missing(claim, "sepsis IQL and Geo-IQL")
-    pair = (g, i, "Geo-IQL", "IQL") if higher == "geo-iql" else (i, g, "IQL", "Geo-IQL")
-    return Verdict(claim, *_greater(*pair, digits=digits))
+    g, i, at = pair
+    ordered = (g, i, "Geo-IQL", "IQL") if higher == "geo-iql" else (i, g, "IQL", "Geo-IQL")
+    return _at(Verdict(claim, *_greater(*ordered, digits=digits)), at)
 
 
 def verdict_delta_q_curves(runs: dict[tuple[str, str], Run]) -> Verdict:
     claim = "Over training (Fig. 7) IQL's ΔQ is negative at every evaluation and Geo-IQL's ends positive"
     geo, iql = (runs.get((SEPSIS_TASK, a)) for a in ("geo-iql", "iql"))
-    curves = [r.curve("delta_q") if r else None for r in (geo, iql)]
-    if any(c is None for c in curves):
+    geo_curve, iql_curve = (r.curve("delta_q") if r else None for r in (geo, iql))
+    if geo is None or iql is None or geo_curve is None or iql_curve is None:
         return _missing(claim, "sepsis IQL and Geo-IQL ΔQ curves")
-    (_, g), (_, i) = curves
+    if not (finished(geo) and finished(iql)):
+        return Verdict(claim, "not tested", f"a curve is unfinished: {progress(geo)}, {progress(iql)}")
+    (_, g), (_, i) = geo_curve, iql_curve
     i_mean, g_mean = np.nanmean(i, axis=1), np.nanmean(g, axis=1)
     negative = int(np.sum(i_mean < 0))
     return Verdict(claim, _status(negative == len(i_mean) and g_mean[-1] > 0),
@@ -181,11 +202,11 @@ def verdict_delta_q_curves(runs: dict[tuple[str, str], Run]) -> Verdict:
 def verdict_survival(runs: dict[tuple[str, str], Run]) -> Verdict:
     claim = ("Geo-IQL improves on the clinicians ('active policy improvement'), tested beyond the paper by exact "
              "survival in the ICU-Sepsis MDP: Geo-IQL's true survival > clinicians' and ≥ IQL's")
-    g, i = (final_scores(runs.get((SEPSIS_TASK, a)), "true_survival") for a in ("geo-iql", "iql"))
-    geo = runs.get((SEPSIS_TASK, "geo-iql"))
+    pair, geo = paired(runs, SEPSIS_TASK, "geo-iql", "iql", "true_survival"), runs.get((SEPSIS_TASK, "geo-iql"))
     clin = geo.summary.get("reference", {}).get("clinician_survival") if geo else None
-    if g is None or i is None or clin is None:
+    if pair is None or clin is None:
         return _missing(claim, "sepsis IQL and Geo-IQL with true survival")
+    g, i, at = pair
     above = stats.difference(g, np.array([clin]))  # the clinicians' survival is exact: one value, no spread
     vs_iql = stats.difference(g, i)
     if above.low > 0 and vs_iql.low >= 0:
@@ -194,12 +215,13 @@ def verdict_survival(runs: dict[tuple[str, str], Run]) -> Verdict:
         status = "not held"
     else:
         status = "inconclusive at this budget"
-    return Verdict(claim, status, f"IQM Geo-IQL − clinicians = {above.point:+.4f} [{above.low:+.4f}, {above.high:+.4f}], "
-                                  f"Geo-IQL − IQL = {vs_iql.point:+.4f} [{vs_iql.low:+.4f}, {vs_iql.high:+.4f}] (95% CIs)")
+    return _at(Verdict(claim, status, f"IQM Geo-IQL − clinicians = {above.point:+.4f} [{above.low:+.4f}, {above.high:+.4f}], "
+                                      f"Geo-IQL − IQL = {vs_iql.point:+.4f} [{vs_iql.low:+.4f}, {vs_iql.high:+.4f}] (95% CIs)"), at)
 
 
 def verdict_speed(runs: dict[tuple[str, str], Run], min_ratio: float = 0.97) -> list[Verdict]:
-    """Geo-IQL at IQL's speed (≥ 0.97×, issue 3's bar) and CQL slower than IQL, per dataset, same machine."""
+    """Geo-IQL at IQL's speed (≥ 0.97×, issue 3's bar) and CQL slower than IQL, per dataset, each pair on one
+    machine from start to end."""
     geo_claim = f"Geo-IQL trains at IQL's speed (steps/s ≥ {min_ratio}× IQL's on every dataset)"
     cql_claim = "CQL trains slower than IQL (steps/s below IQL's on every dataset)"
     geo_lines, cql_lines, geo_ok, cql_ok = [], [], [], []
@@ -211,7 +233,11 @@ def verdict_speed(runs: dict[tuple[str, str], Run], min_ratio: float = 0.97) -> 
         for algo, lines, oks, ok_fn in (("geo-iql", geo_lines, geo_ok, lambda r: r >= min_ratio),
                                         ("cql", cql_lines, cql_ok, lambda r: r < 1)):
             run = runs.get((task, algo))
-            if run and run.summary.get("steps_per_s") and machine_of(run) != machine_of(iql):
+            moved = [r for r in (run, iql) if r and len(set(cpus_of(r))) > 1]
+            if run and run.summary.get("steps_per_s") and moved:  # its steps/s averages over both CPUs
+                lines.append(f"{task} not comparable ({' and '.join(ALGO_NAMES.get(r.algo, r.algo) for r in moved)} "
+                             f"continued on another CPU: {'; '.join(' → '.join(cpus_of(r)) for r in moved)})")
+            elif run and run.summary.get("steps_per_s") and machine_of(run) != machine_of(iql):
                 lines.append(f"{task} not comparable (ran on {machine_of(run)}, IQL on {machine_of(iql)})")
             elif run and run.summary.get("steps_per_s"):
                 ratio = run.summary["steps_per_s"] / base

@@ -1,0 +1,76 @@
+"""Two runs side by side at one step: their finals when both finished one budget, else the last step both evaluated.
+
+A run's final score is its score at its own last evaluation, so two runs at different steps (one
+unfinished, or a shorter budget) compare different amounts of training. Every comparison of the
+report goes through `align`: it names the step it compares at, and a pair with an unfinished run
+gives interim numbers that decide no claim.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from geo_reproduce.report.paper import ALGO_NAMES
+from geo_reproduce.report.runs import Run, final_scores
+
+
+@dataclass(frozen=True)
+class Alignment:
+    """Where two runs' scores are read: `step` None is each one's final evaluation (both finished one budget)."""
+
+    step: int | None
+    interim: bool  # one run is unfinished: the numbers describe `step`, not the budget, and decide nothing
+    note: str  # "" for finals at one budget; else the step and why
+
+    def scores(self, run: Run, metric: str = "score") -> np.ndarray | None:
+        """`run`'s `metric` per seed at the aligned step; None where it was not evaluated there."""
+        if self.step is None:
+            return final_scores(run, metric)
+        curve = run.curve(metric)
+        if curve is None or self.step not in curve[0]:
+            return None
+        return curve[1][int(np.flatnonzero(curve[0] == self.step)[0])]
+
+
+def steps_done(run: Run) -> int:
+    return int(run.summary.get("steps_done", run.summary.get("steps", 0)) or 0)
+
+
+def finished(run: Run) -> bool:
+    return bool(run.summary.get("finished", False))
+
+
+def progress(run: Run) -> str:
+    """'IQL at 112,506/200,000 steps' (unfinished) or 'CQL 20,000 steps'."""
+    name, done, budget = ALGO_NAMES.get(run.algo, run.algo), steps_done(run), run.summary.get("steps")
+    return f"{name} {done:,} steps" if finished(run) else f"{name} at {done:,}/{int(budget or 0):,} steps"
+
+
+def align(a: Run | None, b: Run | None, metric: str = "score") -> Alignment | None:
+    """Where `a` and `b` compare; None when one is missing or they share no evaluated step."""
+    if a is None or b is None:
+        return None
+    if finished(a) and finished(b) and steps_done(a) == steps_done(b):
+        return Alignment(None, False, "")
+    ca, cb = a.curve(metric), b.curve(metric)
+    if ca is None or cb is None:
+        return None
+    common = set(ca[0].tolist()) & set(cb[0].tolist())
+    if not common:
+        return None
+    step, interim = int(max(common)), not (finished(a) and finished(b))
+    why = "the last step both evaluated" if interim else "the shorter budget"
+    note = f"at step {step:,}, {why} ({progress(a)}, {progress(b)})"
+    return Alignment(step, interim, ("interim, unfinished: " if interim else "") + note)
+
+
+def paired(runs: dict[tuple[str, str], Run], task: str, a: str, b: str,
+           metric: str = "score") -> tuple[np.ndarray, np.ndarray, Alignment] | None:
+    """(a's scores, b's scores, where) for algorithms `a` and `b` on `task`; None when they cannot be compared."""
+    ra, rb = runs.get((task, a)), runs.get((task, b))
+    at = align(ra, rb, metric)
+    if ra is None or rb is None or at is None:
+        return None
+    x, y = at.scores(ra, metric), at.scores(rb, metric)
+    return None if x is None or y is None else (x, y, at)
