@@ -4,8 +4,10 @@
     python -m geo_reproduce.compare_runs λ0=IQL_RUN λ0.1=RUN λ0.3=RUN λ1=RUN --baseline λ0 --out DIR
 
 The runs must share dataset, seeds and step budget (so their schedules, e.g. IQL's cosine actor lr,
-agree); the script prints what else differs between them (algorithm, precision, λ_base). At
-evaluation step N (default: the last one every run has reached, so unfinished runs compare too) it
+agree), or, with --any-budget, only dataset and seeds (CQL's 20,000-step run against IQL's 200,000-step
+one at step 20,000: each at that step of its own schedule, said in the output); the script prints what
+else differs between them (algorithm, precision, λ_base). At
+evaluation step N (default: the last one every run evaluated, so unfinished runs compare too) it
 reports per run the evaluation metric (--metric: score for MuJoCo, e.g. true_survival for sepsis), its
 best up to N and the mean Q logged at N, each as an IQM with a
 95% stratified-bootstrap CI over seeds, and for every other run the CI of its difference from the
@@ -26,7 +28,7 @@ from geo_reproduce import stats
 from geo_reproduce.report.runs import load_run
 from geo_reproduce.report.tables import csv_text
 
-SHARED = ("dataset", "steps", "seeds")  # a schedule: runs that differ here are not comparable step by step
+SHARED = ("dataset", "seeds", "steps")  # a schedule: runs that differ here are not comparable step by step
 DIFFERING = ("algo", "precision", "lambda_base")
 
 
@@ -34,6 +36,18 @@ def at_step(curve, step: int) -> np.ndarray:
     """Per-seed value of a curve at `step` (train metrics: the last log at or before it)."""
     steps, values = curve
     return values[np.flatnonzero(steps <= step)[-1]]
+
+
+def evaluated_at(evals: dict, step: int | None) -> int:
+    """The evaluation step to compare at: `step` if every run evaluated there (another step's score must not stand
+    in for it), else the last step every run evaluated; SystemExit when there is none."""
+    common = set.intersection(*(set(int(s) for s in steps) for steps, _ in evals.values()))
+    if step is None and common:
+        return max(common)
+    if step not in common:
+        raise SystemExit(f"--step {step}: not an evaluation step of every run (all of them evaluated at: "
+                         f"{', '.join(f'{s:,}' for s in sorted(common)) or 'no common step'})")
+    return step
 
 
 def best_until(curve, step: int) -> np.ndarray:
@@ -56,35 +70,45 @@ def setting(run, key: str):
     return run.config["settings"].get(key, run.config["train"].get(key))
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", nargs="+", type=labelled, metavar="LABEL=RUN", help="a label and a run directory")
     parser.add_argument("--baseline", help="the label every other run is compared with (default: the first)")
     parser.add_argument("--metric", default="score", help="the evaluation metric compared (default: score)")
-    parser.add_argument("--step", type=int, help="the evaluation step to compare at (default: the last all reached)")
+    parser.add_argument("--step", type=int, help="the evaluation step to compare at (default: the last every run evaluated)")
     parser.add_argument("--out", type=Path, default=Path("artifacts/comparison"), help="where the CSV, figure and runs.json go")
-    args = parser.parse_args()
+    parser.add_argument("--any-budget", action="store_true",
+                        help="compare runs of different step budgets, each at the step of its own schedule "
+                             "(e.g. CQL's 20,000-step run with IQL's 200,000-step run at step 20,000)")
+    args = parser.parse_args(argv)
     runs = {label: load_run(path) for label, path in args.runs}
     baseline = args.baseline or next(iter(runs))
     if baseline not in runs:
         raise SystemExit(f"--baseline {baseline}: not one of {', '.join(runs)}")
-    for key in SHARED:
+    for key in SHARED[:2] if args.any_budget else SHARED:
         if len({json.dumps(setting(r, key)) for r in runs.values()}) > 1:
-            raise SystemExit(f"the runs differ in {key}: {({label: setting(r, key) for label, r in runs.items()})}")
+            hint = " (--any-budget compares them at one step of their own schedules)" if key == "steps" else ""
+            raise SystemExit(f"the runs differ in {key}: {({label: setting(r, key) for label, r in runs.items()})}{hint}")
 
     metric = args.metric
     evals = {label: r.curve(metric) for label, r in runs.items()}  # each metrics.csv read twice: eval, train
     q_means = {label: r.curve("q_mean", phase="train") for label, r in runs.items()}
-    step = args.step or min(int(steps[-1]) for steps, _ in evals.values())
+    if missing := [label for label, curve in evals.items() if curve is None]:
+        raise SystemExit(f"no {metric} evaluations in {', '.join(missing)}")
+    step = evaluated_at(evals, args.step)
     dataset, seeds, budget = runs[baseline].config["train"]["dataset"], setting(runs[baseline], "seeds"), setting(runs[baseline], "steps")
-    print(f"{dataset}, {len(seeds)} seeds, at step {step:,} of a {budget:,}-step schedule; baseline {baseline}")
+    budgets = {label: setting(r, "steps") for label, r in runs.items()}
+    schedule = (f"a {budget:,}-step schedule" if len(set(budgets.values())) == 1 else
+                "each run's own schedule (" + ", ".join(f"{label} {b:,} steps" for label, b in budgets.items()) + ")")
+    print(f"{dataset}, {len(seeds)} seeds, at step {step:,} of {schedule}; baseline {baseline}")
     for label, run in runs.items():
         print(f"  {label}: {run.path} ({', '.join(f'{k} {setting(run, k)}' for k in DIFFERING)})")
     quantities = {
         metric: {label: at_step(curve, step) for label, curve in evals.items()},
         f"best {metric}": {label: best_until(curve, step) for label, curve in evals.items()},
-        "mean Q": {label: at_step(curve, step) for label, curve in q_means.items()},
     }
+    if all(curve is not None for curve in q_means.values()):  # BC learns no Q
+        quantities["mean Q"] = {label: at_step(curve, step) for label, curve in q_means.items()}
     rows = []
     for name, values in quantities.items():
         est = stats.interval_estimates(values)
@@ -110,12 +134,13 @@ def main() -> None:
 
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(6, 4))
-    for (label, (steps, values)), color in zip(evals.items(), plt.rcParams["axes.prop_cycle"].by_key()["color"]):
-        iqm, low, high = stats.curve_bands(values)
+    for (label, (steps, per_seed)), color in zip(evals.items(), plt.rcParams["axes.prop_cycle"].by_key()["color"]):
+        iqm, low, high = stats.curve_bands(per_seed)
         ax.plot(steps, iqm, color=color, label=label, marker="o", markersize=3)
         ax.fill_between(steps, low, high, color=color, alpha=0.2)
     algos = "/".join(dict.fromkeys(setting(r, "algo") for r in runs.values()))
-    ax.set_title(f"{algos} on {dataset}, {len(seeds)} seeds, {budget:,} steps: {metric} IQM, 95% bootstrap band", fontsize=8)
+    steps_text = f"{budget:,} steps" if len(set(budgets.values())) == 1 else "budgets " + "/".join(f"{b:,}" for b in budgets.values())
+    ax.set_title(f"{algos} on {dataset}, {len(seeds)} seeds, {steps_text}: {metric} IQM, 95% bootstrap band", fontsize=8)
     ax.set_xlabel("gradient steps")
     steps_axis(ax)
     ax.set_ylabel("D4RL normalised score" if metric == "score" else metric)

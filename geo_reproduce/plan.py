@@ -92,11 +92,12 @@ PROFILES = {
     # Issue 24's CQL row: hopper CQL × 5 seeds at the largest budget that fits these machines, fixed before it runs:
     # 20,000 steps, a tenth of the cpu profile's (CQL's 7,936-row critic passes make a step ~25× IQL's: ≈ 5.5 h on
     # the AMX machine's core, ≈ 16 h on the AMD EPYC's at 1.7 seed-steps/s), parked and continued like the cpu runs.
-    # It is compared with the cpu profile's IQL and Geo-IQL at the same step (geo_reproduce.compare_runs).
+    # It is compared with the cpu profile's IQL and Geo-IQL at the same step (geo_reproduce.compare_runs --any-budget;
+    # the report's comparisons align any two runs at their common step).
     "cpu-cql": Profile("cpu-cql", 20_000, 20_000, 5_000, 5_000, 10, checkpoint_every=1_000, families=("hopper",),
                        algos=("cql",),
                        note="CQL at 20,000 steps, a tenth of the cpu profile's budget: compare it with IQL and Geo-IQL at "
-                            "their step 20,000 (geo_reproduce.compare_runs), not with their final scores."),
+                            "their step 20,000 (geo_reproduce.compare_runs --any-budget), not with their final scores."),
     # Tables 2-3 and Fig. 7: BC, CQL, IQL and Geo-IQL × 5 seeds on icu-sepsis-v2 at the task file's budget
     # (10,000 steps, where docs/sepsis.md saw its metrics settle; the curves every 500 steps show whether
     # they have), with the λ_base and β chosen on the validation patients. About 45 min on one core.

@@ -1,0 +1,77 @@
+"""geo_reproduce.compare_runs on run directories written here: which runs compare, and at which step."""
+import csv
+import json
+from pathlib import Path
+
+import pytest
+
+from geo_reproduce.compare_runs import main
+
+SEEDS = [0, 1, 2]
+
+
+def run_dir(root: Path, name: str, algo: str, steps: int, evals: dict, *, q=True, fingerprint="f" * 8) -> Path:
+    """A run of `steps` budget evaluated at {step: per-seed score}, logging q_mean every evaluation step."""
+    path = root / name
+    path.mkdir()
+    done = max(evals)
+    (path / "summary.json").write_text(json.dumps({"algo": algo, "dataset": "hopper", "seeds": SEEDS, "steps": steps,
+                                                   "steps_done": done, "finished": done == steps, "metrics": {}}))
+    (path / "config.json").write_text(json.dumps({"train": {"algo": algo, "dataset": "hopper"}, "dataset": {"fingerprint": fingerprint},
+                                                  "settings": {"steps": steps, "seeds": SEEDS}}))
+    rows = ["step,seed,phase,metric,value"]
+    for step, scores in evals.items():
+        rows += [f"{step},{s},eval,score,{v}" for s, v in zip(SEEDS, scores)]
+        rows += [f"{step},{s},train,q_mean,{10 * v}" for s, v in zip(SEEDS, scores)] if q else []
+    (path / "metrics.csv").write_text("\n".join(rows) + "\n")
+    return path
+
+
+def compared(out: Path) -> dict:
+    with open(out / "comparison.csv", newline="") as f:
+        return {(r["quantity"], r["run"]): r for r in csv.DictReader(f)}
+
+
+@pytest.fixture
+def cql_and_iql(tmp_path):
+    cql = run_dir(tmp_path, "cql", "cql", 20, {5: [1, 2, 3], 10: [4, 5, 6], 15: [7, 8, 9], 20: [10, 11, 12]})
+    iql = run_dir(tmp_path, "iql", "iql", 200, {10: [20, 21, 22], 20: [30, 31, 32], 30: [90, 91, 92]})
+    return cql, iql
+
+
+def test_runs_of_two_budgets_are_refused_without_any_budget(cql_and_iql, tmp_path):
+    cql, iql = cql_and_iql
+    with pytest.raises(SystemExit, match="differ in steps.*--any-budget"):
+        main([f"cql={cql}", f"iql={iql}", "--out", str(tmp_path / "out")])
+
+
+def test_any_budget_compares_each_run_at_the_last_step_both_evaluated(cql_and_iql, tmp_path, capsys):
+    cql, iql = cql_and_iql
+    main([f"cql={cql}", f"iql={iql}", "--any-budget", "--out", str(tmp_path / "out")])
+    rows = compared(tmp_path / "out")
+    assert rows[("score", "iql")]["step"] == "20" and float(rows[("score", "iql")]["iqm"]) == pytest.approx(31.0)
+    assert float(rows[("score", "iql")]["delta"]) == pytest.approx(20.0)  # IQL's 31 at step 20 − CQL's 11, not 91 − 11
+    assert float(rows[("mean Q", "iql")]["delta"]) == pytest.approx(200.0)
+    assert "each run's own schedule (cql 20 steps, iql 200 steps)" in capsys.readouterr().out
+
+
+def test_a_step_one_run_did_not_evaluate_is_refused(cql_and_iql, tmp_path):
+    cql, iql = cql_and_iql  # CQL evaluated at 15, IQL did not: IQL's step-10 score must not stand in for it
+    with pytest.raises(SystemExit, match="--step 15: not an evaluation step of every run .*10, 20"):
+        main([f"cql={cql}", f"iql={iql}", "--any-budget", "--step", "15", "--out", str(tmp_path / "out")])
+
+
+def test_runs_on_other_data_never_compare(tmp_path):
+    a = run_dir(tmp_path, "a", "iql", 20, {10: [1, 2, 3]})
+    b = run_dir(tmp_path, "b", "iql", 20, {10: [1, 2, 3]}, fingerprint="e" * 8)
+    with pytest.raises(SystemExit, match="differ in dataset"):
+        main([f"a={a}", f"b={b}", "--any-budget", "--out", str(tmp_path / "out")])
+
+
+def test_a_run_without_q_compares_scores_only(tmp_path):
+    bc = run_dir(tmp_path, "bc", "bc", 20, {10: [1, 2, 3], 20: [4, 5, 6]}, q=False)
+    iql = run_dir(tmp_path, "iql", "iql", 20, {10: [2, 3, 4], 20: [5, 6, 7]})
+    main([f"bc={bc}", f"iql={iql}", "--out", str(tmp_path / "out")])
+    rows = compared(tmp_path / "out")
+    assert {q for q, _ in rows} == {"score", "best score"} and float(rows[("score", "iql")]["delta"]) == pytest.approx(1.0)
+    assert (tmp_path / "out" / "curves.png").read_bytes().startswith(b"\x89PNG")
