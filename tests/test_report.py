@@ -369,3 +369,21 @@ def test_a_run_continued_on_another_cpu_has_no_speed_to_compare(tmp_path):
     geo, _ = verdict_speed(runs)
     assert geo.status == "not tested" and "0.50×" not in geo.evidence
     assert "IQL continued on another CPU: Xeon, AVX-512, no AMX → AMD EPYC, no AMX" in geo.evidence
+
+
+def test_runs_of_two_profiles_are_said_and_one_profile_picks_its_own(tmp_path):
+    mujoco(tmp_path / "cpu", "hopper-medium-replay", "geo-iql", 90.0, 5.0, stamp={"budget": {"profile": "cpu"}})
+    mujoco(tmp_path / "lambda", "hopper-medium-replay", "geo-iql", 70.0, 5.0, stamp={"budget": {"profile": "cpu-lambda"}})
+    with pytest.warns(UserWarning, match=r"two geo-iql runs on hopper-medium-replay: .*cpu.* set aside .*profile cpu-lambda"):
+        assert [r.path.parent.name for r in find_runs([tmp_path])] == ["lambda"]  # the newer
+    assert [r.path.parent.name for r in find_runs([tmp_path], profile="cpu")] == ["cpu"]
+
+
+def test_the_report_cli_refuses_a_profile_with_no_runs(tmp_path, capsys):
+    from geo_reproduce.report.__main__ import main
+
+    mujoco(tmp_path, "hopper-medium-replay", "iql", 80.0, 5.0, stamp={"budget": {"profile": "cpu"}})
+    with pytest.raises(SystemExit) as exit_:
+        main(["--runs", str(tmp_path), "--profile", "cpo", "--out", str(tmp_path / "out")])
+    assert exit_.value.code == 2 and "error: no runs of profile cpo" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()

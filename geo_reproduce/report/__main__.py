@@ -5,7 +5,7 @@ from pathlib import Path
 
 import click
 
-from geo_common.errors import cli_errors, console_script
+from geo_common.errors import UserError, cli_errors, console_script
 from geo_reproduce.report.render import build_report
 from geo_reproduce.report.runs import find_runs
 
@@ -18,10 +18,16 @@ def main(argv: list[str] | None = None) -> None:
                   help="A penalty table or a folder whose *.parquet files are penalty tables.")
     @click.option("--out", default="artifacts/report", show_default=True, type=click.Path(path_type=Path),
                   help="Where REPORT.md, the CSVs and figures go.")
+    @click.option("--profile", help="Only the runs this reproduce profile planned (their reproduce.json), e.g. cpu; "
+                                    "default: every run, the newest per task and algorithm.")
     @cli_errors
-    def cli(run_roots: tuple[Path, ...], table_root: Path, out: Path) -> None:
+    def cli(run_roots: tuple[Path, ...], table_root: Path, out: Path, profile: str | None) -> None:
         tables = [table_root] if table_root.is_file() else sorted(table_root.glob("*.parquet"))
-        path = build_report(find_runs(run_roots), tables, out, context={"commands": ["python -m geo_reproduce.report"]})
+        runs = find_runs(run_roots, profile)
+        if profile and not runs:  # a typo must not give an empty report
+            raise UserError(f"no runs of profile {profile} under {', '.join(map(str, run_roots))}")
+        context = {"commands": ["python -m geo_reproduce.report"], **({"profile": profile} if profile else {})}
+        path = build_report(runs, tables, out, context=context)
         print(path)
 
     console_script(cli, "python -m geo_reproduce.report")(argv)  # a bad flag: one `error:` line, as every CLI here

@@ -7,6 +7,7 @@ contract can be reported.
 from __future__ import annotations
 
 import re
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
@@ -85,8 +86,15 @@ def load_run(path: Path) -> Run:
     return Run(path, run.read_summary(), run.recorded_config(), read_json(stamp, "reproduce record", missing={}))
 
 
-def find_runs(roots: Iterable[Path]) -> list[Run]:
-    """Every run under the roots (a run directory or a folder of them); the newest per (task, algo) wins."""
+def profile_of(run: Run) -> str | None:
+    """The reproduce profile that planned the run (its stamp's budget), None for a run trained by hand."""
+    return run.stamp.get("budget", {}).get("profile")
+
+
+def find_runs(roots: Iterable[Path], profile: str | None = None) -> list[Run]:
+    """Every run under the roots (a run directory or a folder of them), only `profile`'s if given; the newest per
+    (task, algo) wins, and each run it sets aside is said (artifacts/reproduce holds every profile's runs: a
+    λ_base sensitivity run would otherwise stand in for the profile's Geo-IQL unannounced)."""
     runs: dict[tuple[str, str], Run] = {}
     found = []
     for root in roots:
@@ -94,6 +102,12 @@ def find_runs(roots: Iterable[Path]) -> list[Run]:
         found += [root] if (root / "summary.json").is_file() else sorted(p.parent for p in root.rglob("summary.json"))
     for path in sorted(found, key=lambda p: (p / "summary.json").stat().st_mtime):
         run = load_run(path)
+        if profile is not None and profile_of(run) != profile:
+            continue
+        if (older := runs.get((run.task, run.algo))) is not None:
+            warnings.warn(f"two {run.algo} runs on {run.task}: {older.path} (profile {profile_of(older)}) set aside for "
+                          f"the newer {run.path} (profile {profile_of(run)}); --profile picks one profile's runs",
+                          stacklevel=2)
         runs[(run.task, run.algo)] = run
     return list(runs.values())
 
