@@ -15,8 +15,9 @@ K, ALPHA = 10, 0.3  # the paper's geo-build settings
 PUBLISHED = Path("docs/results")  # committed results: <name>/runs/<hash>/ holds a finished run's small files
 RUN_FILES = ("config.json", "summary.json", "metrics.csv", "reproduce.json")  # what publishing keeps of a run
 # Under PUBLISHED, what another machine needs to go on (`python -m geo_reproduce --park`): in-progress/runs/<hash>/ holds an
-# unfinished run's small files and latest checkpoint, tables/ the penalty tables committed runs trained on (a run's hash
-# covers its table's penalties, and FAISS on another CPU need not give the same bits).
+# unfinished run's small files and latest checkpoint, or a finished one's small files until its plan is published,
+# tables/ the penalty tables committed runs trained on (a run's hash covers its table's penalties, and FAISS on another
+# CPU need not give the same bits).
 PARKED, TABLES = "in-progress", "tables"
 
 

@@ -54,6 +54,10 @@ def publish(plan: Plan, fps: Fingerprints, out: Path, commands: list[str]) -> Pa
             if (source / name).is_file() and source.resolve() != target.resolve():
                 shutil.copy2(source / name, target / name)
         targets.append(target)
+        parked = None if plan.published is None else plan.published / PARKED / "runs" / key
+        if parked is not None and parked.exists() and published_elsewhere(plan, key) == target:
+            shutil.rmtree(parked)  # the published copy is the one later plans find
+            print(f"{job.data.label} {job.algo}: published in {target}, {parked} removed")
     for line in commit_tables(plan):
         print(line)
     return report(plan, fps, {}, commands, out, run_dirs=targets)
@@ -93,32 +97,52 @@ def park_generations(plan: Plan) -> list[str]:
     return done
 
 
+def _replace_with_copy(source: Path, target: Path, checkpoint: bool) -> None:
+    """`target` becomes the run's small files (and its latest checkpoint), swapped in whole: never half a copy."""
+    staging = target.with_name(f"{target.name}.partial")
+    shutil.rmtree(staging, ignore_errors=True)
+    staging.mkdir(parents=True)
+    for name in RUN_FILES:
+        if (source / name).is_file():
+            shutil.copy2(source / name, staging / name)
+    if checkpoint:
+        (staging / "checkpoints").mkdir()
+        shutil.copy2(source / "checkpoints" / "latest.pt", staging / "checkpoints" / "latest.pt")
+    if target.exists():
+        shutil.rmtree(target)
+    staging.rename(target)
+
+
+def published_elsewhere(plan: Plan, key: str) -> Path | None:
+    """A finished copy of the run in a published results folder (not in-progress/), if there is one."""
+    assert plan.published is not None
+    return next((p for p in sorted(plan.published.glob(f"*/runs/{key}"))
+                 if p.parent.parent.name != PARKED and run_state(p) == "finished"), None)
+
+
 def park(plan: Plan, fps: Fingerprints) -> list[str]:
     """What another machine needs to continue the plan, commit-sized: each unfinished generation's checkpoint compacted
-    in place, and under the published folder each unfinished run's small files and latest checkpoint
-    (in-progress/runs/<hash>/) and the runs' penalty tables (tables/). The parked
-    copy of a run that has finished since is removed. Returns what it did, one line each."""
+    in place, and under the published folder (in-progress/runs/<hash>/) each unfinished run's small files and latest
+    checkpoint, each finished run's small files until a --publish holds them (the plan is published whole, so a run
+    finished in one session would otherwise live only on that machine), and the runs' penalty tables (tables/).
+    Returns what it did, one line each."""
+    assert plan.published is not None
     done = commit_tables(plan) + park_generations(plan)
     for job in plan.train:
         key = fps.key(job)
         if key is None:
             continue
         parked, source = plan.published / PARKED / "runs" / key, plan.run_path(key)
-        state = run_state(source)
-        if state == "finished" and parked.exists():
-            shutil.rmtree(parked)
-            done.append(f"{job.data.label} {job.algo}: finished, {parked} removed")
-        elif state == "resume" and source.resolve() != parked.resolve():
-            staging = parked.with_name(f"{key}.partial")
-            shutil.rmtree(staging, ignore_errors=True)
-            (staging / "checkpoints").mkdir(parents=True)
-            for name in RUN_FILES:
-                if (source / name).is_file():
-                    shutil.copy2(source / name, staging / name)
-            shutil.copy2(source / "checkpoints" / "latest.pt", staging / "checkpoints" / "latest.pt")
+        state, same = run_state(source), source.resolve() == parked.resolve()
+        if state == "finished" and (published := published_elsewhere(plan, key)) is not None:
             if parked.exists():
                 shutil.rmtree(parked)
-            staging.rename(parked)
+                done.append(f"{job.data.label} {job.algo}: finished and published in {published}, {parked} removed")
+        elif state == "finished" and not same:
+            _replace_with_copy(source, parked, checkpoint=False)
+            done.append(f"{job.data.label} {job.algo}: finished, its results kept in {parked} until --publish")
+        elif state == "resume" and not same:
+            _replace_with_copy(source, parked, checkpoint=True)
             newest = RunDir(source).step_checkpoints()[:1]
             at = f" ({newest[0].stem.replace('_', ' ')})" if newest else ""
             done.append(f"{job.data.label} {job.algo}: parked{at} in {parked}")

@@ -256,9 +256,13 @@ def test_publish_copies_finished_runs_and_reports_from_the_copies(d4rl_plan, tmp
         (plan.runs_root / fps.key(job) / "checkpoints").mkdir()  # big files stay behind
     seen = {}
     monkeypatch.setattr(results, "report", lambda plan, fps, timings, commands, out, run_dirs: seen.update(out=out, runs=run_dirs) or out / "REPORT.md")
+    plan = dataclasses.replace(plan, published=tmp_path / "docs" / "results")
+    assert any("its results kept in" in line for line in results.park(plan, fps))  # finished before the plan was
+    parked = [plan.published / "in-progress" / "runs" / fps.key(job) for job in plan.train]
     out = tmp_path / "docs" / "results" / "cpu-test"
     results.publish(plan, fps, out, ["cmd"])
     assert seen["out"] == out and seen["runs"] == [out / "runs" / fps.key(job) for job in plan.train]
+    assert not any(p.exists() for p in parked)  # published: the in-progress copies go
     for run in seen["runs"]:
         assert sorted(p.name for p in run.iterdir()) == ["reproduce.json", "summary.json"]  # what the fake run wrote
     with pytest.raises(UserError, match="no finished run"):
@@ -304,7 +308,17 @@ def test_a_parked_run_continues_on_a_machine_without_it(d4rl_plan, tmp_path):
     assert stages.TrainStage(job, plan, fps, estimates.Rates(), train_fn=fake_train(calls)).run() == "resumed and finished"
     assert Path(calls[0].resume) == plan.runs_root / key
     assert (plan.runs_root / key / "checkpoints" / "latest.pt").read_bytes() == b"latest.pt"
-    assert any("finished" in line for line in results.park(plan, fps)) and not parked.exists()  # done: not kept
+    # Finished, the plan not yet published: its small files stay committed, or the run would live on this machine only.
+    assert any("finished, its results kept in" in line for line in results.park(plan, fps))
+    assert sorted(p.name for p in parked.iterdir()) == ["config.json", "metrics.csv", "summary.json"]  # no checkpoint
+    shutil.rmtree(plan.runs_root)  # a third machine finds it finished, by hash, and trains nothing
+    assert plan.run_path(key) == parked
+    assert stages.TrainStage(job, plan, fps, estimates.Rates(), train_fn=fake_train(calls)).run() == "skipped (finished)"
+    # Published, the in-progress copy goes: the published one is what later plans find.
+    published = plan.published / "cpu-test" / "runs" / key
+    shutil.copytree(parked, published)
+    assert any("published in" in line for line in results.park(plan, fps)) and not parked.exists()
+    assert plan.run_path(key) == published
 
 
 def test_a_dry_run_on_another_machine_names_the_parked_runs_and_what_is_left_of_them(d4rl_plan, tmp_path):
