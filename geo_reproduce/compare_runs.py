@@ -81,6 +81,8 @@ def main(argv: list[str] | None = None) -> None:
                         help="compare runs of different step budgets, each at the step of its own schedule "
                              "(e.g. CQL's 20,000-step run with IQL's 200,000-step run at step 20,000)")
     args = parser.parse_args(argv)
+    if strays := [f"{label}={path}" for label, path in args.runs if not (path / "config.json").is_file()]:
+        raise SystemExit(f"not a run directory (no config.json): {', '.join(strays)}")
     runs = {label: load_run(path) for label, path in args.runs}
     baseline = args.baseline or next(iter(runs))
     if baseline not in runs:

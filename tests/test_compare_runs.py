@@ -75,3 +75,9 @@ def test_a_run_without_q_compares_scores_only(tmp_path):
     rows = compared(tmp_path / "out")
     assert {q for q, _ in rows} == {"score", "best score"} and float(rows[("score", "iql")]["delta"]) == pytest.approx(1.0)
     assert (tmp_path / "out" / "curves.png").read_bytes().startswith(b"\x89PNG")
+
+
+def test_a_path_that_is_no_run_is_one_message(tmp_path):
+    a = run_dir(tmp_path, "a", "iql", 20, {10: [1, 2, 3]})
+    with pytest.raises(SystemExit, match=r"not a run directory \(no config.json\): b=.*typo"):
+        main([f"a={a}", f"b={tmp_path / 'typo'}", "--out", str(tmp_path / "out")])
