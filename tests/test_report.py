@@ -12,7 +12,7 @@ from geo_reproduce.report.paper import WIS_METRIC
 from geo_reproduce.report.render import build_report
 from geo_reproduce.report.runs import (dataset_short, dataset_source, describe_dataset, display_name, find_runs, labelled,
                                    load_run, task_of)
-from geo_reproduce.report.tables import comparisons_table
+from geo_reproduce.report.tables import comparisons_table, compute_table
 from geo_reproduce.report.verdicts import verdict_beats, verdict_equivalent, verdict_hopper_gain, verdict_speed
 
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -369,6 +369,9 @@ def test_a_run_continued_on_another_cpu_has_no_speed_to_compare(tmp_path):
     geo, _ = verdict_speed(runs)
     assert geo.status == "not tested" and "0.50×" not in geo.evidence
     assert "IQL continued on another CPU: Xeon, AVX-512, no AMX → AMD EPYC, no AMX" in geo.evidence
+    rows = {r[1]: r for r in compute_table(runs).csv_rows}
+    assert rows["geo-iql"][4] == "" and rows["iql"][4] == ""  # no ratio to IQL
+    assert rows["iql"][5].endswith("; CPUs Xeon, AVX-512, no AMX → AMD EPYC, no AMX")
 
 
 def test_runs_of_two_profiles_are_said_and_one_profile_picks_its_own(tmp_path):

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from geo_reproduce.report.paper import ALGO_NAMES
-from geo_reproduce.report.runs import Run, final_scores
+from geo_reproduce.report.runs import Run, cpus_of, final_scores, machine_of
 
 
 @dataclass(frozen=True)
@@ -74,3 +74,14 @@ def paired(runs: dict[tuple[str, str], Run], task: str, a: str, b: str,
         return None
     x, y = at.scores(ra, metric), at.scores(rb, metric)
     return None if x is None or y is None else (x, y, at)
+
+
+def speeds_incomparable(a: Run, b: Run) -> str | None:
+    """Why `a`'s and `b`'s steps/s cannot be set side by side (None when they can): each must have run on one CPU
+    from start to end (a rate averaged over two CPUs is neither's), and both on the same machine."""
+    if moved := [r for r in (a, b) if len(set(cpus_of(r))) > 1]:
+        return (f"{' and '.join(ALGO_NAMES.get(r.algo, r.algo) for r in moved)} continued on another CPU: "
+                f"{'; '.join(' → '.join(cpus_of(r)) for r in moved)}")
+    if machine_of(a) != machine_of(b):
+        return f"ran on {machine_of(a)}, {ALGO_NAMES.get(b.algo, b.algo)} on {machine_of(b)}"
+    return None

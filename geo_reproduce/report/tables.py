@@ -13,11 +13,11 @@ from geo_common.atomic import write_text_atomic
 from geo_data.table import PenaltyTable
 from geo_reproduce import stats
 from geo_reproduce.plan import ALGOS
-from geo_reproduce.report.pairs import finished, paired, progress
+from geo_reproduce.report.pairs import finished, paired, progress, speeds_incomparable
 from geo_reproduce.report.paper import ALGO_NAMES, METRIC_NAMES, WIS_METRIC
 from geo_reproduce.report.quality import BANDS, Quality
-from geo_reproduce.report.runs import (MUJOCO_TASKS, SEPSIS_TASK, Run, Stat, budget_of, dataset_short, dataset_source,
-                                   final_scores, labelled, machine_of)
+from geo_reproduce.report.runs import (MUJOCO_TASKS, SEPSIS_TASK, Run, Stat, budget_of, cpus_of, dataset_short,
+                                   dataset_source, final_scores, labelled, machine_of)
 
 
 def fmt(value: float | None, digits: int = 2) -> str:
@@ -168,7 +168,8 @@ def survival_table(runs: dict[tuple[str, str], Run]) -> TableSet:
 
 
 def compute_table(runs: dict[tuple[str, str], Run]) -> TableSet:
-    """Wall time and steps/s per (dataset, algorithm), with the ratio to IQL on the same data and machine."""
+    """Wall time and steps/s per (dataset, algorithm), with the ratio to IQL on the same data and machine (none where
+    pairs.speeds_incomparable says why not)."""
     md_rows, csv_rows = [], []
     for task in (*MUJOCO_TASKS, SEPSIS_TASK):
         iql = runs.get((task, "iql"))
@@ -177,8 +178,10 @@ def compute_table(runs: dict[tuple[str, str], Run]) -> TableSet:
             if run is None:
                 continue
             sps = run.summary.get("steps_per_s")
-            ratio = sps / iql.summary["steps_per_s"] if iql and sps and iql.summary.get("steps_per_s") else None
-            machine = machine_of(run)
+            comparable = iql and sps and iql.summary.get("steps_per_s") and not speeds_incomparable(run, iql)
+            ratio = sps / iql.summary["steps_per_s"] if comparable else None
+            cpus = cpus_of(run)
+            machine = machine_of(run) + (f"; CPUs {' → '.join(cpus)}" if len(set(cpus)) > 1 else "")
             load = run.stamp.get("load_average_at_start")  # other work on a shared machine skews speeds
             md_rows.append([task, ALGO_NAMES[algo], fmt(run.summary.get("wall_time_s"), 0), fmt(sps, 1),
                             fmt(ratio, 2), machine, fmt(load, 1), budget_of(run)])

@@ -7,9 +7,9 @@ from typing import Iterable
 import numpy as np
 
 from geo_reproduce import stats
-from geo_reproduce.report.pairs import Alignment, finished, paired, progress, steps_done
+from geo_reproduce.report.pairs import Alignment, finished, paired, progress, speeds_incomparable, steps_done
 from geo_reproduce.report.paper import ALGO_NAMES
-from geo_reproduce.report.runs import MUJOCO_TASKS, SEPSIS_TASK, Run, budget_of, cpus_of, dataset_short, machine_of
+from geo_reproduce.report.runs import MUJOCO_TASKS, SEPSIS_TASK, Run, budget_of, dataset_short
 from geo_reproduce.report.tables import CONVERGENCE_RULE, Table, TableSet, steps_to_threshold
 
 
@@ -233,12 +233,8 @@ def verdict_speed(runs: dict[tuple[str, str], Run], min_ratio: float = 0.97) -> 
         for algo, lines, oks, ok_fn in (("geo-iql", geo_lines, geo_ok, lambda r: r >= min_ratio),
                                         ("cql", cql_lines, cql_ok, lambda r: r < 1)):
             run = runs.get((task, algo))
-            moved = [r for r in (run, iql) if r and len(set(cpus_of(r))) > 1]
-            if run and run.summary.get("steps_per_s") and moved:  # its steps/s averages over both CPUs
-                lines.append(f"{task} not comparable ({' and '.join(ALGO_NAMES.get(r.algo, r.algo) for r in moved)} "
-                             f"continued on another CPU: {'; '.join(' → '.join(cpus_of(r)) for r in moved)})")
-            elif run and run.summary.get("steps_per_s") and machine_of(run) != machine_of(iql):
-                lines.append(f"{task} not comparable (ran on {machine_of(run)}, IQL on {machine_of(iql)})")
+            if run and run.summary.get("steps_per_s") and (why := speeds_incomparable(run, iql)):
+                lines.append(f"{task} not comparable ({why})")
             elif run and run.summary.get("steps_per_s"):
                 ratio = run.summary["steps_per_s"] / base
                 oks.append(ok_fn(ratio))
