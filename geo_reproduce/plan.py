@@ -1,6 +1,7 @@
 """The plan: profiles (budgets), where each dataset comes from, and the training runs over them."""
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
@@ -41,6 +42,9 @@ class Profile:
     algos: tuple[str, ...] = ALGOS
     note: str = ""  # what the report says this profile cannot tell
     overrides: tuple[str, ...] = ()  # geo-train --set SECTION.KEY=VALUE of every run (part of its hash)
+    # Profiles whose runs this one's report shows (results.companion_runs): a run of an algorithm it lacks fills that
+    # row, labelled with its own budget; one of a task and algorithm it has is a sensitivity run, in its own section.
+    companions: tuple[str, ...] = ()
 
     def budget(self, domain: str, algo: str, device: str = "auto") -> dict[str, Any]:
         steps, every = (self.mujoco_steps, self.mujoco_eval_every) if domain == "mujoco" else (self.sepsis_steps, self.sepsis_eval_every)
@@ -81,6 +85,7 @@ PROFILES = {
     # comparisons would mix precisions.
     "cpu": Profile("cpu", 200_000, 200_000, 10_000, 10_000, 10, checkpoint_every=10_000,
                    families=("hopper", "walker2d", "halfcheetah"), algos=("bc", "iql", "geo-iql"),
+                   companions=("cpu-cql", "cpu-lambda"),
                    note="What a GPU run of the paper profile (`--profile paper`: 1M steps × 5 seeds, four algorithms, "
                         "three MuJoCo tasks and sepsis) would add: the paper's budget (this profile trains 20% of it), "
                         "CQL, sepsis, and D4RL's own files wherever they can be downloaded."),
@@ -125,7 +130,8 @@ class DataJob:
 
     @property
     def family(self) -> str:
-        return self.task.split("-")[0]
+        """What --tasks and Profile.families name it: hopper, walker2d, halfcheetah or sepsis."""
+        return "sepsis" if self.kind == "sepsis" else self.task.split("-")[0]
 
     def local_file(self) -> Path | None:
         if self.kind == "capped-regeneration":
@@ -302,6 +308,18 @@ def make_plan(profile: Profile, artifacts: Path, families: tuple[str, ...] = (*M
     data = [resolve_data(f, profile, locate) for f in MUJOCO if f in families]
     if "sepsis" in families:
         data.append(DataJob(SEPSIS, "sepsis", SEPSIS))
-    jobs = [TrainJob(d, algo, profile.budget(d.domain, algo, device), d.table_path(artifacts), profile.overrides, device)
+    return Plan(profile, data, train_jobs(profile, data, algos, artifacts, device), artifacts, device=device)
+
+
+def train_jobs(profile: Profile, data: list[DataJob], algos: tuple[str, ...], artifacts: Path, device: str) -> list[TrainJob]:
+    """The profile's runs on `data`, every algorithm of `algos` on each, in ALGOS' order."""
+    return [TrainJob(d, algo, profile.budget(d.domain, algo, device), d.table_path(artifacts), profile.overrides, device)
             for d in data for algo in ALGOS if algo in algos]
-    return Plan(profile, data, jobs, artifacts, device=device)
+
+
+def companion_plan(plan: Plan, name: str) -> Plan:
+    """Companion profile `name`'s runs on the plan's own data (Profile.companions), on the tasks both have."""
+    profile = PROFILES[name]
+    data = [d for d in plan.data if d.family in profile.families]
+    return dataclasses.replace(plan, profile=profile, data=data,
+                               train=train_jobs(profile, data, profile.algos, plan.artifacts, plan.device))

@@ -10,7 +10,7 @@ import numpy as np
 from geo_common.errors import UserError
 from geo_reproduce.estimates import machine
 from geo_reproduce.identity import Fingerprints
-from geo_reproduce.plan import PARKED, RUN_FILES, TABLES, Plan
+from geo_reproduce.plan import PARKED, RUN_FILES, TABLES, Plan, companion_plan
 from trainer.run import RunDir, run_state
 
 
@@ -21,13 +21,34 @@ def report(plan: Plan, fps: Fingerprints, timings: dict[str, str], commands: lis
     from geo_reproduce.report.runs import load_run
 
     if run_dirs is None:
-        run_dirs = [plan.run_path(key) for job in plan.train if (key := fps.key(job))]
+        run_dirs = [path for job in plan.train if (key := fps.key(job)) and (path := run_with_summary(plan, key))]
     runs = [load_run(path) for path in run_dirs if (path / "summary.json").is_file()]
+    own, companions = {(r.task, r.algo) for r in runs}, companion_runs(plan, fps)
+    runs += [r for r in companions if (r.task, r.algo) not in own]
     tables = [d.table_path(plan.artifacts) for d in plan.data if d.table_path(plan.artifacts).is_file()]
     context = {"profile": plan.profile.name, "commands": commands, "timings": timings, "machine": machine(),
                "note": plan.profile.note}
     return build_report(runs, tables, out or plan.artifacts / "report", context=context, embeddings=embedding_loader(runs),
-                        datasets=dataset_loader)
+                        datasets=dataset_loader, variants=[r for r in companions if (r.task, r.algo) in own])
+
+
+def companion_runs(plan: Plan, fps: Fingerprints) -> list:
+    """The runs of the plan's companion profiles (Profile.companions) on its tasks, found by hash wherever they are:
+    here, committed finished, or parked unfinished."""
+    from geo_reproduce.report.runs import load_run
+
+    found = []
+    for other in (companion_plan(plan, name) for name in plan.profile.companions):
+        found += [load_run(path) for job in other.train if (key := fps.key(job)) and (path := run_with_summary(other, key))]
+    return found
+
+
+def run_with_summary(plan: Plan, key: str) -> Path | None:
+    """The run's directory with what it has done so far: here or committed finished (plan.run_path), else parked."""
+    path: Path | None = plan.run_path(key)
+    if path is None or not (path / "summary.json").is_file():
+        path = plan.parked(key)
+    return path if path is not None and (path / "summary.json").is_file() else None
 
 
 def dataset_loader(table):

@@ -390,3 +390,22 @@ def test_the_report_cli_refuses_a_profile_with_no_runs(tmp_path, capsys):
         main(["--runs", str(tmp_path), "--profile", "cpo", "--out", str(tmp_path / "out")])
     assert exit_.value.code == 2 and "error: no runs of profile cpo" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+def test_a_sensitivity_run_stands_beside_its_run_and_changes_no_verdict(tmp_path):
+    runs = tmp_path / "runs"
+    curve_run(runs / "main", "hopper-medium-replay", "geo-iql", {10: [50, 51, 52], 20: [60, 61, 62]}, steps=20,
+              config={"table": {"lambda_base_used": 0.3}})
+    curve_run(runs / "main", "hopper-medium-replay", "iql", {10: [40, 41, 42], 20: [50, 51, 52]}, steps=20)
+    curve_run(runs / "lambda", "hopper-medium-replay", "geo-iql", {10: [30, 31, 32]}, steps=20, done=12,
+              config={"overrides": ["geo-iql.lambda_base=0.1"], "table": {"lambda_base_used": 0.1}})
+    main, variant = find_runs([runs / "main"]), find_runs([runs / "lambda"])
+    build_report(main, [], tmp_path / "out", variants=variant)
+    rows = read_csv(tmp_path / "out" / "sensitivity.csv")
+    assert [(r["variant"], r["lambda_base"], r["lambda_base_report"], r["step"], r["interim"]) for r in rows] == \
+        [("geo-iql.lambda_base=0.1", "0.1", "0.3", "10", "True")]  # the variant is unfinished: at its step 10
+    assert float(rows[0]["delta"]) == pytest.approx(-20.0)  # 31 − 51, not 31 − 61
+    verdict = {r["claim"]: r for r in read_csv(tmp_path / "out" / "verdicts.csv")}
+    gain = next(v for c, v in verdict.items() if c.startswith("Geo-IQL beats IQL on hopper"))
+    assert gain["status"] == "held" and "+10.00" in gain["evidence"]  # the report's own Geo-IQL run, not the variant
+    assert "## Sensitivity runs (nothing is chosen from them)" in (tmp_path / "out" / "REPORT.md").read_text()

@@ -424,3 +424,29 @@ def test_park_compacts_an_unfinished_generation_where_it_lies(tmp_path):
     with h5py.File(continued) as a, h5py.File(alone) as b:
         for key in ("observations", "actions", "rewards", "terminals", "timeouts"):
             np.testing.assert_array_equal(a[key][:], b[key][:], err_msg=key)
+
+
+def test_a_profiles_report_shows_its_companions_runs_a_missing_algorithm_as_a_row_the_same_one_as_a_variant(
+        d4rl_plan, tmp_path, monkeypatch):
+    """The cpu profile's report holds CQL's row (cpu-cql) and the λ_base sensitivity run (cpu-lambda): found by hash
+    on the plan's own data, the CQL run where the profile has none, the λ run beside (never instead of) its Geo-IQL."""
+    plan, _ = d4rl_plan
+    monkeypatch.setitem(plans.PROFILES, "t-cql", dataclasses.replace(QUICK, name="t-cql", algos=("cql",), families=("hopper",)))
+    monkeypatch.setitem(plans.PROFILES, "t-lambda", dataclasses.replace(QUICK, name="t-lambda", algos=("geo-iql",),
+                                                                        overrides=("geo-iql.lambda_base=0.1",)))
+    plan = dataclasses.replace(plan, profile=dataclasses.replace(QUICK, companions=("t-cql", "t-lambda")))
+    fps = identity.Fingerprints()
+    cql, lam = (plans.companion_plan(plan, name).train for name in ("t-cql", "t-lambda"))
+    assert [j.algo for j in cql] == ["cql"] and [j.algo for j in lam] == ["geo-iql"] and lam[0].data == plan.data[0]
+    assert fps.key(lam[0]) != fps.key(plan.train[1])  # the override is another run
+    for job, tag in [(plan.train[0], "own"), (plan.train[1], "own"), (cql[0], "cql"), (lam[0], "lambda")]:
+        path = plan.runs_root / fps.key(job)
+        path.mkdir(parents=True)
+        (path / "summary.json").write_text(json.dumps({"algo": job.algo, "dataset": "hopper-medium-replay-v2", "finished": True,
+                                                       "tag": tag}))
+    seen = {}
+    monkeypatch.setattr("geo_reproduce.report.render.build_report",
+                        lambda runs, tables, out, variants=(), **kw: seen.update(runs=runs, variants=variants) or out)
+    results.report(plan, fps, {}, [], tmp_path / "report")
+    assert sorted((r.algo, r.summary["tag"]) for r in seen["runs"]) == [("cql", "cql"), ("geo-iql", "own"), ("iql", "own")]
+    assert [(r.algo, r.summary["tag"]) for r in seen["variants"]] == [("geo-iql", "lambda")]

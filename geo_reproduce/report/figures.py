@@ -9,7 +9,7 @@ from geo_common.figures import pyplot, save_figure, steps_axis
 from geo_data.table import PenaltyTable
 from geo_reproduce import stats
 from geo_reproduce.plan import ALGOS
-from geo_reproduce.report.pairs import finished, progress
+from geo_reproduce.report.pairs import progress
 from geo_reproduce.report.paper import ALGO_NAMES
 from geo_reproduce.report.runs import MUJOCO_TASKS, SEPSIS_TASK, Run, budget_of, dataset_short, final_scores, labelled
 from geo_reproduce.report.quality import Quality
@@ -19,11 +19,20 @@ from geo_reproduce.report.tables import penalty_stats
 ALGO_COLORS = {"bc": "tab:gray", "cql": "tab:blue", "iql": "tab:orange", "geo-iql": "tab:green"}
 
 
-def _band(ax, steps: np.ndarray, values: np.ndarray, algo: str) -> None:
-    """IQM over seeds with its 95% stratified-bootstrap band."""
+def _band(ax, steps: np.ndarray, values: np.ndarray, algo: str, label: str | None = None) -> None:
+    """IQM over seeds with its 95% stratified-bootstrap band (markers: a run with one evaluation is a point)."""
     iqm, low, high = stats.curve_bands(values)
-    ax.plot(steps, iqm, label=ALGO_NAMES[algo], color=ALGO_COLORS[algo])
+    ax.plot(steps, iqm, label=label or ALGO_NAMES[algo], color=ALGO_COLORS[algo], marker="o", markersize=2.5)
     ax.fill_between(steps, low, high, alpha=0.2, color=ALGO_COLORS[algo])
+
+
+def _panel_labels(runs: list[Run]) -> tuple[str, dict[str, str]]:
+    """(a panel's data and budget, {algo: legend name}): one budget in the title where its runs share it, else each
+    run's steps in the legend (an unfinished run, or CQL's shorter budget, stands at other steps)."""
+    budgets = {budget_of(r) for r in runs}
+    shared = len(budgets) == 1
+    title = f"{dataset_short(runs[0])}\n" + (budgets.pop() if shared else "budgets differ: see the legend")
+    return title, {r.algo: ALGO_NAMES[r.algo] if shared else progress(r) for r in runs}
 
 
 def _task_panels(tasks: list[str]):
@@ -41,19 +50,16 @@ def _label(ax, title: str, xlabel: str, ylabel: str) -> None:
 
 def fig_learning_curves(runs: dict[tuple[str, str], Run], path: Path) -> Path | None:
     """Fig. 6: normalised score over training, IQM over seeds with a 95% bootstrap band, one panel per task."""
-    tasks = [t for t in MUJOCO_TASKS if any((t, a) in runs for a in ALGOS)]
+    curves = {key: c for key, run in runs.items() if key[0] in MUJOCO_TASKS and (c := run.curve("score")) is not None}
+    tasks = [t for t in MUJOCO_TASKS if any((t, a) in curves for a in ALGOS)]
     if not tasks:
         return None
     fig, axes = _task_panels(tasks)
     for ax, task in zip(axes, tasks):
-        stamp = ""
-        for algo in ALGOS:
-            run = runs.get((task, algo))
-            curve = run.curve("score") if run else None
-            if curve is not None:
-                _band(ax, *curve, algo)
-                stamp = f"{dataset_short(run)}\n{budget_of(run)}"
-        _label(ax, f"{task}\n{stamp}", "gradient steps", "D4RL normalised score (IQM, 95% CI band)")
+        title, names = _panel_labels([runs[(task, a)] for a in ALGOS if (task, a) in curves])
+        for algo, name in names.items():
+            _band(ax, *curves[(task, algo)], algo, name)
+        _label(ax, f"{task}\n{title}", "gradient steps", "D4RL normalised score (IQM, 95% CI band)")
         steps_axis(ax)
     return save_figure(fig, path)
 
@@ -72,13 +78,11 @@ def fig_performance_profiles(runs: dict[tuple[str, str], Run], path: Path) -> Pa
         taus = np.linspace(0.0, max(top * 1.05, 1.0), 101)
         with stats._quiet():
             profiles, cis = rly.create_performance_profile(scores, taus, reps=2000)
+        title, names = _panel_labels([runs[(task, a)] for a in scores])
         for algo, profile in profiles.items():
-            name = progress(runs[(task, algo)]) if not finished(runs[(task, algo)]) else ALGO_NAMES[algo]
-            ax.plot(taus, profile, label=name, color=ALGO_COLORS[algo])
+            ax.plot(taus, profile, label=names[algo], color=ALGO_COLORS[algo])
             ax.fill_between(taus, cis[algo][0], cis[algo][1], alpha=0.2, color=ALGO_COLORS[algo])
-        run = next(runs[(task, a)] for a in ALGOS if (task, a) in runs)
-        _label(ax, f"{task}\n{dataset_short(run)}, {budget_of(run)}", "final D4RL normalised score τ",
-               "fraction of runs with score > τ")
+        _label(ax, f"{task}\n{title}", "final D4RL normalised score τ", "fraction of runs with score > τ")
     return save_figure(fig, path)
 
 

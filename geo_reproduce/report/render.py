@@ -17,7 +17,7 @@ from geo_reproduce.report.paper import PAPER_RESULTS, TABLE2_METRICS, TABLE3_MET
 from geo_reproduce.report.runs import Run, budget_of, dataset_source, display_name
 from geo_reproduce.report.tables import (CONVERGENCE_RULE, TableSet, comparisons_table, compute_table, convergence_table,
                                      penalties_table, quality_table, reward_scale_table, sepsis_statistics_table, sepsis_table,
-                                     statistics_table, survival_table, table1)
+                                     statistics_table, survival_table, table1, variants_table)
 from geo_reproduce.report.quality import Quality, penalty_vs_quality
 from geo_reproduce.report.verdicts import verdicts, verdicts_table
 
@@ -35,9 +35,11 @@ def slug(text: str) -> str:
 
 def build_report(runs: Iterable[Run], tables: Iterable[Path], out: Path, *, paper_path: Path = PAPER_RESULTS,
                  context: dict[str, Any] | None = None, embeddings: EmbeddingFn | None = None,
-                 datasets: DatasetFn | None = None) -> Path:
+                 datasets: DatasetFn | None = None, variants: Iterable[Run] = ()) -> Path:
     """Write REPORT.md, the tables as CSV and the figures under `out`; return REPORT.md's path.
 
+    variants: sensitivity runs, each of a task and algorithm among `runs` with other settings (e.g. λ_base), set
+    beside that run at their common step in a section of their own; they change no table and no verdict.
     context: what reproduce knows (profile, commands, machine, timings) for the report's header.
     embeddings: table → (dataset φ [N, d], policy φ [M, d] or None), for Figs. 1–2; skipped if None.
     datasets: table → its Transitions (or None), for penalty vs data quality; skipped if None.
@@ -79,6 +81,9 @@ def build_report(runs: Iterable[Run], tables: Iterable[Path], out: Path, *, pape
                     "where these are dense: ρ < 0 and the best band's P lowest", quality_table(quality)),
         "verdicts": ("Verdicts on the paper's claims", verdicts_table(verdicts(by_key))),
     }
+    if variants := list(variants):
+        sections["sensitivity"] = ("Sensitivity runs (nothing is chosen from them): each beside the report's run of its task "
+                                   "and algorithm at their common step", variants_table(by_key, variants))
     for name, (_, table) in sections.items():
         table.write_csv(out / f"{name}.csv")
     figures = write_figures(by_key, penalty_tables, out / "figures", embeddings)

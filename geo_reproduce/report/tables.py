@@ -13,7 +13,7 @@ from geo_common.atomic import write_text_atomic
 from geo_data.table import PenaltyTable
 from geo_reproduce import stats
 from geo_reproduce.plan import ALGOS
-from geo_reproduce.report.pairs import finished, paired, progress, speeds_incomparable
+from geo_reproduce.report.pairs import align, finished, paired, progress, speeds_incomparable
 from geo_reproduce.report.paper import ALGO_NAMES, METRIC_NAMES, WIS_METRIC
 from geo_reproduce.report.quality import BANDS, Quality
 from geo_reproduce.report.runs import (MUJOCO_TASKS, SEPSIS_TASK, Run, Stat, budget_of, cpus_of, dataset_short,
@@ -178,8 +178,8 @@ def compute_table(runs: dict[tuple[str, str], Run]) -> TableSet:
             if run is None:
                 continue
             sps = run.summary.get("steps_per_s")
-            comparable = iql and sps and iql.summary.get("steps_per_s") and not speeds_incomparable(run, iql)
-            ratio = sps / iql.summary["steps_per_s"] if comparable else None
+            base = iql.summary.get("steps_per_s") if iql is not None and not speeds_incomparable(run, iql) else None
+            ratio = sps / base if sps and base else None
             cpus = cpus_of(run)
             machine = machine_of(run) + (f"; CPUs {' → '.join(cpus)}" if len(set(cpus)) > 1 else "")
             load = run.stamp.get("load_average_at_start")  # other work on a shared machine skews speeds
@@ -305,6 +305,34 @@ def comparisons_table(runs: dict[tuple[str, str], Run]) -> TableSet:
     columns = ["task", "other", "step", "interim", "delta_iqm", "delta_low", "delta_high", "p_improvement", "p_low",
                "p_high", "verdict"]
     return TableSet(md, columns, csv_rows)
+
+
+def variants_table(runs: dict[tuple[str, str], Run], variants: list[Run]) -> TableSet:
+    """Each sensitivity run (a companion profile's run of a task and algorithm this report already has, with other
+    settings) against that run, at their common step: the IQMs, Δ with its CI and what the CI says. No claim and no
+    choice is made from these: a value picked from reported scores would be tuned on the test."""
+    md_rows, csv_rows = [], []
+    for variant in variants:
+        base = runs.get((variant.task, variant.algo))
+        if (at := align(base, variant)) is None or base is None:
+            continue
+        x, y = at.scores(variant), at.scores(base)
+        if x is None or y is None:
+            continue
+        est, delta = stats.interval_estimates({"v": x, "b": y}), stats.difference(x, y)
+        differs = ", ".join(variant.config.get("overrides") or []) or "(no override)"
+        lam = lambda r: (r.config.get("table") or {}).get("lambda_base_used")  # noqa: E731
+        where = "final" if at.step is None else f"step {at.step:,}" + (" (interim)" if at.interim else "")
+        md_rows.append([variant.task, ALGO_NAMES.get(variant.algo, variant.algo), differs, fmt(lam(variant)), fmt(lam(base)),
+                        where, _ci(est["v"]["iqm"]), _ci(est["b"]["iqm"]), _ci(delta),
+                        "higher" if delta.low > 0 else "lower" if delta.high < 0 else "within seed noise", budget_of(variant)])
+        csv_rows.append([variant.task, variant.algo, differs, _num(lam(variant)), _num(lam(base)),
+                         "" if at.step is None else at.step, at.interim, _num(est["v"]["iqm"].point),
+                         _num(est["b"]["iqm"].point), _num(delta.point), _num(delta.low), _num(delta.high), budget_of(variant)])
+    md = Table("Sensitivity", ["Task", "Algorithm", "Variant", "λ_base used", "…the report's run", "At", "Variant IQM [95% CI]",
+                               "Report's run IQM [95% CI]", "Δ IQM [95% CI]", "The variant's score", "Budget"], md_rows)
+    return TableSet(md, ["task", "algo", "variant", "lambda_base", "lambda_base_report", "step", "interim", "iqm",
+                         "iqm_report", "delta", "delta_low", "delta_high", "budget"], csv_rows)
 
 
 CONVERGENCE_SHARE = 0.5  # the threshold: this share of the way from the task's first-evaluation IQM to its best final one
