@@ -34,6 +34,9 @@ def describe_plan(plan: Plan, prep: list[Stage], training: list[TrainStage], rat
         job, path = stage.job, stage.run_dir()
         where = f"{path} [{stage.status()}]" if path else "(hash pending: data or table not built yet)"
         lines.append(f"  - {job.data.label} {job.algo} ({job.budget['precision']}): {where}")
+    if plan.profile.companions:
+        lines.append(f"the report also holds the runs of {', '.join(plan.profile.companions)} (found by hash; "
+                     f"`make reproduce PROFILE=<name>` trains them), not counted here")
     one_at_a_time = sum(s.estimate() for s in [*prep, *training])
     lines.append(f"estimated total: {hms(wall_estimate(prep, training, jobs))} with --jobs {jobs} "
                  f"({hms(one_at_a_time)} one stage at a time; + the report, under a minute)")
