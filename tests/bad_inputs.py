@@ -1405,6 +1405,9 @@ def cases() -> list[Case]:
     add("python -m geo_reproduce --profile quik", "reproduce", "20:typos", USAGE, cli("reproduce", "--profile", "quik"), "--profile")
     add("python -m geo_reproduce --help still works", "reproduce", "20:typos", OK, cli("reproduce", "--help"), "Usage:")
     add("python -m geo_reproduce.report --run (a prefix)", "report", "20:typos", USAGE, cli("report", "--run", "x"), "--run")
+    add("python -m geo_reproduce.report --profile a typo", "report", "20:typos", USAGE,
+        cli("report", "--runs", run_with("summary.json", b'{"finished": true}'), "--profile", "cpo", "--tables", D("none"),
+            "--out", D("report")), "no runs of profile cpo")
     # issue 20: shared stores ----------------------------------------------------------------------------------------------
     add("list: a store generation's state.pkl holds code", "data", "20:shared-store", OK,
         cli("data", "list", pre=lambda c: hostile_generation(c), env={"GEO_DATASETS_DIR": "{dir}/store"}),
