@@ -409,3 +409,11 @@ def test_a_sensitivity_run_stands_beside_its_run_and_changes_no_verdict(tmp_path
     gain = next(v for c, v in verdict.items() if c.startswith("Geo-IQL beats IQL on hopper"))
     assert gain["status"] == "held" and "+10.00" in gain["evidence"]  # the report's own Geo-IQL run, not the variant
     assert "## Sensitivity runs (nothing is chosen from them)" in (tmp_path / "out" / "REPORT.md").read_text()
+
+
+def test_a_step_where_a_seed_has_no_evaluation_is_not_the_common_one(tmp_path):
+    # IQL's last evaluation lost a seed (a run killed while writing it): the pair compares at step 10.
+    curve_run(tmp_path, "halfcheetah-medium-replay", "iql", {10: [40, 41, 42], 20: [50, 51, float("nan")]}, steps=100, done=21)
+    curve_run(tmp_path, "halfcheetah-medium-replay", "geo-iql", {10: [47, 48, 49], 20: [57, 58, 59]}, steps=100, done=22)
+    runs = {(r.task, r.algo): r for r in find_runs([tmp_path])}
+    assert comparisons_table(runs).csv_rows[0][2] == 10

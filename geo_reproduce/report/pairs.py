@@ -56,7 +56,8 @@ def align(a: Run | None, b: Run | None, metric: str = "score") -> Alignment | No
     ca, cb = a.curve(metric), b.curve(metric)
     if ca is None or cb is None:
         return None
-    common = set(ca[0].tolist()) & set(cb[0].tolist())
+    complete = lambda c: {int(s) for s, v in zip(*c) if np.isfinite(v).all()}  # noqa: E731  every seed evaluated
+    common = complete(ca) & complete(cb)
     if not common:
         return None
     step, interim = int(max(common)), not (finished(a) and finished(b))
