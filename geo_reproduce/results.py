@@ -76,7 +76,8 @@ def publish(plan: Plan, fps: Fingerprints, out: Path, commands: list[str]) -> Pa
                 shutil.copy2(source / name, target / name)
         targets.append(target)
         parked = None if plan.published is None else plan.published / PARKED / "runs" / key
-        if parked is not None and parked.exists() and (found := published_elsewhere(plan, key)) is not None and found.resolve() == target.resolve():
+        found = published_elsewhere(plan, key) if parked is not None and parked.exists() else None
+        if parked is not None and found is not None and found.resolve() == target.resolve():
             shutil.rmtree(parked)  # the published copy is the one later plans find
             print(f"{job.data.label} {job.algo}: published in {target}, {parked} removed")
     for line in commit_tables(plan):
