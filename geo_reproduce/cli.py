@@ -13,7 +13,7 @@ from geo_common.threads import threads_option
 from geo_reproduce.estimates import Rates, hms, machine, wall_estimate
 from geo_reproduce.execution import execute, execute_parallel, make_executor, measure_when_ready, resources_for, set_threads
 from geo_reproduce.identity import Fingerprints
-from geo_reproduce.plan import ALGOS, MUJOCO, PROFILES, Plan, make_plan
+from geo_reproduce.plan import ALGOS, MUJOCO, PARKED, PROFILES, Plan, make_plan
 from geo_reproduce.results import park, publish, report
 from geo_reproduce.stages import Stage, TrainStage, stages
 
@@ -86,7 +86,9 @@ def _split(value: str, allowed: tuple[str, ...]) -> list[str]:
               help="Commit-sized copies of what another machine needs to continue the plan (stop it first): each "
                    "unfinished generation's checkpoint compacted in place (datasets/.<name>.ckpt/), each unfinished run's "
                    "small files and latest checkpoint (docs/results/in-progress/runs/<hash>/, continued from there "
-                   "wherever no local run exists) and the runs' penalty tables (docs/results/tables/); train nothing.")
+                   "wherever no local run exists; a finished run's small files until --publish), the runs' penalty "
+                   "tables (docs/results/tables/) and an interim report (docs/results/in-progress/<profile>/); "
+                   "train nothing.")
 @click.option("--measure/--no-measure", default=None,
               help="Time short probe runs before estimating (default: on for paper, off for quick and --dry-run).")
 @click.option("--tasks", help="Comma-separated subset of hopper, walker2d, halfcheetah, sepsis (default: the profile's).")
@@ -129,6 +131,8 @@ def cli(profile: str, dry_run: bool, report_only: bool, publish_to: Path | None,
         return
     if park_runs:
         print("\n".join(park(plan, fps)) or "park: nothing to park (no unfinished run with a checkpoint, no new table)")
+        if plan.published is not None:  # where the runs stand, committed beside them (after the parking, which matters more)
+            print(f"interim report: {report(plan, fps, {}, commands(plan, prep, fps), plan.published / PARKED / plan.profile.name)}")
         return
     started = time.perf_counter()
     total = len(prep) + len(training)

@@ -450,3 +450,14 @@ def test_a_profiles_report_shows_its_companions_runs_a_missing_algorithm_as_a_ro
     results.report(plan, fps, {}, [], tmp_path / "report")
     assert sorted((r.algo, r.summary["tag"]) for r in seen["runs"]) == [("cql", "cql"), ("geo-iql", "own"), ("iql", "own")]
     assert [(r.algo, r.summary["tag"]) for r in seen["variants"]] == [("geo-iql", "lambda")]
+
+
+def test_park_leaves_an_interim_report_beside_the_parked_runs(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(plans, "located", lambda name: None)
+    monkeypatch.setattr(cli, "park", lambda plan, fps: ["parked"])  # both faked: nothing is written
+    seen = {}
+    monkeypatch.setattr(cli, "report", lambda plan, fps, timings, commands, out: seen.update(out=out) or out / "REPORT.md")
+    with pytest.raises(SystemExit):
+        cli.main(["--profile", "quick", "--park", "--tasks", "hopper", "--artifacts", str(tmp_path)])
+    assert seen["out"] == plans.PUBLISHED / "in-progress" / "quick"
+    assert f"interim report: {seen['out'] / 'REPORT.md'}" in capsys.readouterr().out
