@@ -121,9 +121,9 @@ def sepsis_table(name: str, metrics: tuple[str, ...], runs: dict[tuple[str, str]
     return TableSet(md, ["algo", "metric", "unit", "mean", "std", "paper", "diff", "dataset_source", "budget"], csv_rows)
 
 
-def _direction(delta: stats.Estimate) -> str:
-    """What the CI of Geo-IQL − IQL excludes: 'Geo-IQL higher', 'Geo-IQL lower', else inconclusive."""
-    return "Geo-IQL higher" if delta.low > 0 else "Geo-IQL lower" if delta.high < 0 else "inconclusive at this budget"
+def _direction(delta: stats.Estimate, subject: str = "Geo-IQL", undecided: str = "inconclusive at this budget") -> str:
+    """What the CI of subject − other excludes: 'Geo-IQL higher', 'Geo-IQL lower', else `undecided`."""
+    return f"{subject} higher" if delta.low > 0 else f"{subject} lower" if delta.high < 0 else undecided
 
 
 def sepsis_statistics_table(runs: dict[tuple[str, str], Run], metrics: tuple[str, ...]) -> TableSet:
@@ -296,7 +296,7 @@ def comparisons_table(runs: dict[tuple[str, str], Run]) -> TableSet:
                 continue
             geo, other, at = pair
             delta, poi = stats.difference(geo, other), stats.probability_of_improvement(geo, other)
-            verdict = f"none (interim: {_direction(delta).removesuffix(' at this budget')})" if at.interim else stats.verdict(delta)
+            verdict = f"none (interim: {_direction(delta, undecided='inconclusive')})" if at.interim else stats.verdict(delta)
             where = "final" if at.step is None else f"step {at.step:,}" + (" (interim)" if at.interim else "")
             md_rows.append([task, f"Geo-IQL vs {ALGO_NAMES[algo]}", where, _ci(delta), _ci(poi), f"**{verdict}**"])
             csv_rows.append([task, algo, "" if at.step is None else at.step, at.interim,
@@ -325,12 +325,12 @@ def variants_table(runs: dict[tuple[str, str], Run], variants: list[Run]) -> Tab
         where = "final" if at.step is None else f"step {at.step:,}" + (" (interim)" if at.interim else "")
         md_rows.append([variant.task, ALGO_NAMES.get(variant.algo, variant.algo), differs, fmt(lam(variant)), fmt(lam(base)),
                         where, _ci(est["v"]["iqm"]), _ci(est["b"]["iqm"]), _ci(delta),
-                        "higher" if delta.low > 0 else "lower" if delta.high < 0 else "within seed noise", budget_of(variant)])
+                        _direction(delta, "variant", "within seed noise"), budget_of(variant)])
         csv_rows.append([variant.task, variant.algo, differs, _num(lam(variant)), _num(lam(base)),
                          "" if at.step is None else at.step, at.interim, _num(est["v"]["iqm"].point),
                          _num(est["b"]["iqm"].point), _num(delta.point), _num(delta.low), _num(delta.high), budget_of(variant)])
     md = Table("Sensitivity", ["Task", "Algorithm", "Variant", "λ_base used", "…the report's run", "At", "Variant IQM [95% CI]",
-                               "Report's run IQM [95% CI]", "Δ IQM [95% CI]", "The variant's score", "Budget"], md_rows)
+                               "Report's run IQM [95% CI]", "Δ IQM [95% CI]", "The CI says", "Budget"], md_rows)
     return TableSet(md, ["task", "algo", "variant", "lambda_base", "lambda_base_report", "step", "interim", "iqm",
                          "iqm_report", "delta", "delta_low", "delta_high", "budget"], csv_rows)
 
