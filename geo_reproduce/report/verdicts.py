@@ -22,7 +22,7 @@ class Verdict:
 
 
 def _missing(claim: str, what: str) -> Verdict:
-    return Verdict(claim, "not tested", f"no finished run for {what}")
+    return Verdict(claim, "not tested", f"no runs of {what} evaluated at a common step")
 
 
 def _at(verdict: Verdict, at: Alignment) -> Verdict:
@@ -243,7 +243,7 @@ def verdict_speed(runs: dict[tuple[str, str], Run], min_ratio: float = 0.97) -> 
     for claim, lines, oks in ((geo_claim, geo_lines, geo_ok), (cql_claim, cql_lines, cql_ok)):
         if not oks:
             verdicts.append(Verdict(claim, "not tested", "; ".join(lines)) if lines else
-                            _missing(claim, "IQL and the compared algorithm on one dataset"))
+                            Verdict(claim, "not tested", "no IQL run beside a run of the compared algorithm on one dataset"))
         else:
             verdicts.append(Verdict(claim, _status(all(oks)), "ratio to IQL: " + ", ".join(lines)))
     return verdicts
