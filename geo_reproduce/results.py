@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import shutil
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
@@ -12,6 +12,9 @@ from geo_reproduce.estimates import machine
 from geo_reproduce.identity import Fingerprints
 from geo_reproduce.plan import PARKED, RUN_FILES, TABLES, Plan, companion_plan
 from trainer.run import RunDir, run_state
+
+if TYPE_CHECKING:
+    from geo_reproduce.report.runs import Run
 
 
 def report(plan: Plan, fps: Fingerprints, timings: dict[str, str], commands: list[str], out: Path | None = None,
@@ -32,7 +35,7 @@ def report(plan: Plan, fps: Fingerprints, timings: dict[str, str], commands: lis
                         datasets=dataset_loader, variants=[r for r in companions if (r.task, r.algo) in own])
 
 
-def companion_runs(plan: Plan, fps: Fingerprints) -> list:
+def companion_runs(plan: Plan, fps: Fingerprints) -> list[Run]:
     """The runs of the plan's companion profiles (Profile.companions) on its tasks, found by hash wherever they are:
     here, committed finished, or parked unfinished."""
     from geo_reproduce.report.runs import load_run
@@ -45,10 +48,10 @@ def companion_runs(plan: Plan, fps: Fingerprints) -> list:
 
 def run_with_summary(plan: Plan, key: str) -> Path | None:
     """The run's directory with what it has done so far: here or committed finished (plan.run_path), else parked."""
-    path: Path | None = plan.run_path(key)
-    if path is None or not (path / "summary.json").is_file():
-        path = plan.parked(key)
-    return path if path is not None and (path / "summary.json").is_file() else None
+    for path in (plan.run_path(key), plan.parked(key)):
+        if path is not None and (path / "summary.json").is_file():
+            return path
+    return None
 
 
 def dataset_loader(table):
@@ -66,9 +69,9 @@ def publish(plan: Plan, fps: Fingerprints, out: Path, commands: list[str]) -> Pa
     targets = []
     for job in plan.train:
         key = fps.key(job)
-        source = plan.run_path(key) if key else None
-        if source is None or run_state(source) != "finished":
-            raise UserError(f"{job.data.label} {job.algo}: no finished run to publish ({source or 'data or table missing'})")
+        if key is None or run_state(source := plan.run_path(key)) != "finished":
+            where = "data or table missing" if key is None else plan.run_path(key)
+            raise UserError(f"{job.data.label} {job.algo}: no finished run to publish ({where})")
         target = out / "runs" / key
         target.mkdir(parents=True, exist_ok=True)
         for name in RUN_FILES:
