@@ -33,34 +33,32 @@ class Alignment:
         return curve[1][int(np.flatnonzero(curve[0] == self.step)[0])]
 
 
-def steps_done(run: Run) -> int:
-    return int(run.summary.get("steps_done", run.summary.get("steps", 0)) or 0)
-
-
-def finished(run: Run) -> bool:
-    return bool(run.summary.get("finished", False))
+def evaluated_steps(curve) -> set[int]:
+    """The steps of a curve (steps [T], values [T, seeds]) where every seed was evaluated (a run killed while writing
+    an evaluation leaves a seed without one)."""
+    steps, values = curve
+    return {int(s) for s, v in zip(steps, values) if np.isfinite(v).all()}
 
 
 def progress(run: Run) -> str:
     """'IQL at 112,506/200,000 steps' (unfinished) or 'CQL 20,000 steps'."""
-    name, done, budget = ALGO_NAMES.get(run.algo, run.algo), steps_done(run), run.summary.get("steps")
-    return f"{name} {done:,} steps" if finished(run) else f"{name} at {done:,}/{int(budget or 0):,} steps"
+    name, done, budget = ALGO_NAMES.get(run.algo, run.algo), run.steps_done, run.summary.get("steps")
+    return f"{name} {done:,} steps" if run.finished else f"{name} at {done:,}/{int(budget or 0):,} steps"
 
 
 def align(a: Run | None, b: Run | None, metric: str = "score") -> Alignment | None:
     """Where `a` and `b` compare; None when one is missing or they share no evaluated step."""
     if a is None or b is None:
         return None
-    if finished(a) and finished(b) and steps_done(a) == steps_done(b):
+    if a.finished and b.finished and a.steps_done == b.steps_done:
         return Alignment(None, False, "")
     ca, cb = a.curve(metric), b.curve(metric)
     if ca is None or cb is None:
         return None
-    complete = lambda c: {int(s) for s, v in zip(*c) if np.isfinite(v).all()}  # noqa: E731  every seed evaluated
-    common = complete(ca) & complete(cb)
+    common = evaluated_steps(ca) & evaluated_steps(cb)
     if not common:
         return None
-    step, interim = int(max(common)), not (finished(a) and finished(b))
+    step, interim = int(max(common)), not (a.finished and b.finished)
     why = "the last step both evaluated" if interim else "the shorter budget"
     note = f"at step {step:,}, {why} ({progress(a)}, {progress(b)})"
     return Alignment(step, interim, ("interim, unfinished: " if interim else "") + note)

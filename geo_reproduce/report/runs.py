@@ -44,6 +44,15 @@ class Run:
         return task_of(self.dataset)
 
     @property
+    def finished(self) -> bool:
+        return bool(self.summary.get("finished", False))
+
+    @property
+    def steps_done(self) -> int:
+        """The steps trained so far (summary.json's steps_done, else its step budget)."""
+        return int(self.summary.get("steps_done", self.summary.get("steps", 0)) or 0)
+
+    @property
     def seeds(self) -> list[int]:
         return list(self.summary.get("seeds") or [])
 
@@ -178,9 +187,9 @@ def budget_of(run: Run) -> str:
     precision = run.config.get("precision", run.config.get("train", {}).get("precision"))  # computed, else asked
     if precision and precision != "fp32":
         text += f", {precision}"
-    if budget.get("profile"):
-        text = f"{budget['profile']}: {text}"
-    if not run.summary.get("finished", False):
+    if profile := profile_of(run):
+        text = f"{profile}: {text}"
+    if not run.finished:
         text += " (unfinished)"
     return text
 

@@ -13,7 +13,7 @@ from geo_common.atomic import write_text_atomic
 from geo_data.table import PenaltyTable
 from geo_reproduce import stats
 from geo_reproduce.plan import ALGOS
-from geo_reproduce.report.pairs import align, finished, paired, progress, speeds_incomparable
+from geo_reproduce.report.pairs import align, paired, progress, speeds_incomparable
 from geo_reproduce.report.paper import ALGO_NAMES, METRIC_NAMES, WIS_METRIC
 from geo_reproduce.report.quality import BANDS, Quality
 from geo_reproduce.report.runs import (MUJOCO_TASKS, SEPSIS_TASK, Run, Stat, budget_of, cpus_of, dataset_short,
@@ -312,6 +312,7 @@ def variants_table(runs: dict[tuple[str, str], Run], variants: list[Run]) -> Tab
     settings) against that run, at their common step: the IQMs, Δ with its CI and what the CI says. No claim and no
     choice is made from these: a value picked from reported scores would be tuned on the test."""
     md_rows, csv_rows = [], []
+    lam = lambda r: (r.config.get("table") or {}).get("lambda_base_used")  # noqa: E731
     for variant in variants:
         base = runs.get((variant.task, variant.algo))
         if (at := align(base, variant)) is None or base is None:
@@ -321,7 +322,6 @@ def variants_table(runs: dict[tuple[str, str], Run], variants: list[Run]) -> Tab
             continue
         est, delta = stats.interval_estimates({"v": x, "b": y}), stats.difference(x, y)
         differs = ", ".join(variant.config.get("overrides") or []) or "(no override)"
-        lam = lambda r: (r.config.get("table") or {}).get("lambda_base_used")  # noqa: E731
         where = "final" if at.step is None else f"step {at.step:,}" + (" (interim)" if at.interim else "")
         md_rows.append([variant.task, ALGO_NAMES.get(variant.algo, variant.algo), differs, fmt(lam(variant)), fmt(lam(base)),
                         where, _ci(est["v"]["iqm"]), _ci(est["b"]["iqm"]), _ci(delta),
@@ -369,7 +369,7 @@ def convergence_table(runs: dict[tuple[str, str], Run]) -> TableSet:
         for algo, per_seed in steps.items():
             est = stats.interval_estimates({"s": per_seed})["s"]["iqm"]
             bound = "" if reached[algo] == len(per_seed) else " (lower bound)"
-            if not finished(run := runs[(task, algo)]):
+            if not (run := runs[(task, algo)]).finished:
                 bound += f" (unfinished: {progress(run)})"
             md_rows.append([task, ALGO_NAMES[algo], f"{threshold:.1f}", f"{reached[algo]}/{len(per_seed)}", _ci(est, 0) + bound])
             csv_rows.append([task, algo, _num(threshold), reached[algo], len(per_seed), _num(est.point), _num(est.low), _num(est.high)])
