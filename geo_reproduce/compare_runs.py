@@ -25,6 +25,7 @@ import numpy as np
 
 from geo_common.figures import pyplot, save_figure, steps_axis
 from geo_reproduce import stats
+from geo_reproduce.report.pairs import evaluated_steps
 from geo_reproduce.report.runs import load_run
 from geo_reproduce.report.tables import csv_text
 
@@ -41,8 +42,10 @@ def at_step(curve, step: int) -> np.ndarray:
 def evaluated_at(evals: dict, step: int | None) -> int:
     """The evaluation step to compare at: `step` if every run evaluated there (another step's score must not stand
     in for it), else the last step every run evaluated; SystemExit when there is none."""
-    common = set.intersection(*(set(int(s) for s in steps) for steps, _ in evals.values()))
-    if step is None and common:
+    common = set.intersection(*(evaluated_steps(curve) for curve in evals.values()))
+    if step is None:
+        if not common:
+            raise SystemExit("no evaluation step every run has (each run's every seed evaluated there)")
         return max(common)
     if step not in common:
         raise SystemExit(f"--step {step}: not an evaluation step of every run (all of them evaluated at: "

@@ -81,3 +81,11 @@ def test_a_path_that_is_no_run_is_one_message(tmp_path):
     a = run_dir(tmp_path, "a", "iql", 20, {10: [1, 2, 3]})
     with pytest.raises(SystemExit, match=r"not a run directory \(no config.json\): b=.*typo"):
         main([f"a={a}", f"b={tmp_path / 'typo'}", "--out", str(tmp_path / "out")])
+
+
+def test_runs_without_a_common_evaluation_step_are_one_message(tmp_path):
+    # b's step 10 lost a seed (nan): no step where every seed of both runs was evaluated
+    a = run_dir(tmp_path, "a", "iql", 20, {10: [1, 2, 3]})
+    b = run_dir(tmp_path, "b", "iql", 20, {10: [1, 2, float("nan")]})
+    with pytest.raises(SystemExit, match="no evaluation step every run has"):
+        main([f"a={a}", f"b={b}", "--out", str(tmp_path / "out")])
