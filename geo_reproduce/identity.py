@@ -33,6 +33,8 @@ def job_identity(job: TrainJob, dataset_fingerprint: str | None, penalty_sha: st
     identity["hyperparameters"], identity["settings"] = resolved_hyperparameters(job)
     if identity["settings"].get("scale_penalty") is True:  # the default, c·(r − P): what every earlier run did
         identity["settings"].pop("scale_penalty")
+    if identity["settings"].get("shuffle_penalty_seed", 0) is None:  # likewise: the table's own P
+        identity["settings"].pop("shuffle_penalty_seed")
     if job.device_kind != "cpu":  # a GPU run is another run: never found as (or resumed from) a CPU one
         identity["device"] = job.device_kind
     return identity

@@ -85,7 +85,7 @@ PROFILES = {
     # comparisons would mix precisions.
     "cpu": Profile("cpu", 200_000, 200_000, 10_000, 10_000, 10, checkpoint_every=10_000,
                    families=("hopper", "walker2d", "halfcheetah"), algos=("bc", "iql", "geo-iql"),
-                   companions=("cpu-cql", "cpu-lambda"),
+                   companions=("cpu-cql", "cpu-lambda", "cpu-shuffle"),
                    note="What a GPU run of the paper profile (`--profile paper`: 1M steps × 5 seeds, four algorithms, "
                         "three MuJoCo tasks and sepsis) would add: the paper's budget (this profile trains 20% of it), "
                         "CQL, sepsis, and D4RL's own files wherever they can be downloaded."),
@@ -95,6 +95,13 @@ PROFILES = {
                           families=("hopper",), algos=("geo-iql",), overrides=("geo-iql.lambda_base=0.1",),
                           note="A λ_base sensitivity run (0.1 beside the cpu profile's 0.3 on hopper), not a tuned "
                                "value: nothing is chosen from it."),
+    # A control beyond the paper, fixed before it ran: the cpu profile's hopper Geo-IQL run with its P permuted across
+    # transitions (seed 0): the same penalty values with no geometry. Where Geo-IQL beats IQL and this run does as
+    # well, the gain is not the geometry's.
+    "cpu-shuffle": Profile("cpu-shuffle", 200_000, 200_000, 10_000, 10_000, 10, checkpoint_every=10_000,
+                           families=("hopper",), algos=("geo-iql",), overrides=("geo-iql.shuffle_penalty_seed=0",),
+                           note="A control (the cpu profile's hopper Geo-IQL run with P permuted across transitions), "
+                                "not a method: nothing is chosen from it."),
     # Issue 24's CQL row: hopper CQL × 5 seeds at the largest budget that fits these machines, fixed before it runs:
     # 20,000 steps, a tenth of the cpu profile's (CQL's 7,936-row critic passes make a step ~25× IQL's: ≈ 5.5 h on
     # the AMX machine's core, ≈ 16 h on the AMD EPYC's at 1.7 seed-steps/s), parked and continued like the cpu runs.

@@ -200,6 +200,31 @@ def test_lambda_base_flag_rescales_the_table(hopper, tmp_path):
     np.testing.assert_allclose(replay.penalty.numpy(), P * 4.0, rtol=1e-6)
 
 
+def test_the_shuffle_control_trains_on_the_tables_values_at_other_rows_and_records_its_seed(hopper, tmp_path):
+    """shuffle_penalty_seed: P permuted across transitions (the same values, the geometry gone), one permutation per seed."""
+    from geo_data.table import read_table
+    from trainer.setup import prepare, with_stored
+
+    data, table, tiny = hopper
+    run = tmp_path / "run"
+    result = invoke("--penalties", table, "--set", "geo-iql.shuffle_penalty_seed=3", "--steps", 1, "--env", "none",
+                    "--config", tiny, "--out", run, "--no-progress")
+    assert result.exit_code == 0, result.output
+    assert json.loads((run / "config.json").read_text())["settings"]["shuffle_penalty_seed"] == 3
+    P = read_table(table).penalty
+    def shuffled(seed: int) -> np.ndarray:
+        return prepare(TrainConfig(penalties=str(table), env="none", config=str(tiny),
+                                   overrides=(f"geo-iql.shuffle_penalty_seed={seed}",))).penalty
+
+    plain = prepare(TrainConfig(penalties=str(table), env="none", config=str(tiny))).penalty
+    np.testing.assert_allclose(plain, P, rtol=1e-6)
+    three = shuffled(3)
+    np.testing.assert_allclose(np.sort(three), np.sort(P), rtol=1e-6)  # every value, once
+    assert np.isclose(three, P, rtol=1e-6)[P > 0].mean() < 0.05  # a penalised row keeps its own P by chance only
+    assert np.array_equal(shuffled(3), three) and not np.allclose(shuffled(4), three)  # a seed, one permutation
+    assert np.array_equal(three, prepare(*with_stored(TrainConfig(resume=str(run)))).penalty)  # a resume keeps it
+
+
 def test_no_scale_penalty_subtracts_p_after_the_reward_scale_and_is_recorded(hopper, tmp_path):
     """--no-scale-penalty: r' = c·r − P (the paper's Algorithm 1 on CORL's normalised batches), in config.json."""
     from trainer.setup import prepare

@@ -414,7 +414,7 @@ def test_a_sensitivity_run_stands_beside_its_run_and_changes_no_verdict(tmp_path
     verdict = {r["claim"]: r for r in read_csv(tmp_path / "out" / "verdicts.csv")}
     gain = next(v for c, v in verdict.items() if c.startswith("Geo-IQL beats IQL on hopper"))
     assert gain["status"] == "held" and "+10.00" in gain["evidence"]  # the report's own Geo-IQL run, not the variant
-    assert "## Sensitivity runs (nothing is chosen from them)" in (tmp_path / "out" / "REPORT.md").read_text()
+    assert "## Sensitivity and control runs (nothing is chosen from them)" in (tmp_path / "out" / "REPORT.md").read_text()
 
 
 def test_a_step_where_a_seed_has_no_evaluation_is_not_the_common_one(tmp_path):

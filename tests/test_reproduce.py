@@ -112,6 +112,9 @@ def test_run_key_changes_with_the_configuration(d4rl_plan):
     assert fps.key(lam) != fps.key(geo) and "--set geo-iql.lambda_base=0.1 " in lam.command(Path("out"))
     assert lam.train_config().overrides == ("geo-iql.lambda_base=0.1",)
     assert identity.resolved_hyperparameters(lam)[1]["lambda_base"] == 0.1
+    shuffled = dataclasses.replace(geo, overrides=("geo-iql.shuffle_penalty_seed=0",))  # the cpu-shuffle profile's run
+    assert fps.key(shuffled) not in (fps.key(geo), fps.key(lam))
+    assert "shuffle_penalty_seed" not in identity.job_identity(geo, "fp", "sha")["settings"]  # older hashes unchanged
     data["hopper-medium-replay-v2"] = tiny_transitions(seed=1)  # other data, same name and path
     write_tiny_table(iql.table, data["hopper-medium-replay-v2"])
     assert identity.Fingerprints().key(iql) != key

@@ -71,6 +71,8 @@ def snapshot(*roots: Path) -> dict[str, bytes]:
     (["--eval-episodes", "0"], ["--eval-episodes must be >= 1"]),
     (["--eval-max-steps", "0"], ["--eval-max-steps must be >= 1"]),
     (["--lambda-base", "-1"], ["--lambda-base", "lambda_base must be a finite number >= 0", "-1"]),
+    (["--set", "common.shuffle_penalty_seed=-1"], ["--set common.shuffle_penalty_seed=-1", "an integer from 0 to", "-1"]),
+    (["--set", "common.shuffle_penalty_seed=0.5"], ["shuffle_penalty_seed must be int, got 0.5"]),
 ])
 def test_a_value_out_of_range_is_one_error_line_before_anything_is_written(toy, tmp_path, args, words):
     data, tiny = toy
@@ -120,6 +122,7 @@ def finished(toy, tmp_path) -> Path:
     ("settings", "batch_size", "16", "batch_size must be int, got '16'"),
     ("settings", "batch_size", 0, "batch_size must be an integer >= 1"),
     ("settings", "lambda_base", -0.5, "lambda_base must be a finite number >= 0, got -0.5"),
+    ("settings", "shuffle_penalty_seed", 2**64, "shuffle_penalty_seed must be an integer from 0 to"),
     ("settings", "batch_sise", 16, "settings holds ['batch_sise']"),
     ("train", "seeds", [0, "x"], "seeds is [0, 'x'], not tuple[int, ...]"),
     ("train", "seeds", [-1], "train.seeds must be distinct integers"),
@@ -147,12 +150,13 @@ def test_a_loaded_policy_checks_its_config_json_too(finished):
 
 
 def test_settings_round_trip_and_keep_an_older_runs_defaults():
-    s = Settings(steps=10, batch_size=64, lambda_base=0.3, scale_penalty=False)
+    s = Settings(steps=10, batch_size=64, lambda_base=0.3, scale_penalty=False, shuffle_penalty_seed=7)
     assert Settings.from_record(s.to_dict()) == s
     assert list(s.to_dict()) == ["steps", "eval_every", "batch_size", "normalize_reward", "max_episode_steps",
-                                 "lambda_base", "scale_penalty"]
+                                 "lambda_base", "scale_penalty", "shuffle_penalty_seed"]
     older = Settings.from_record({"batch_size": 64, "normalize_reward": True, "max_episode_steps": 1000, "lambda_base": None})
     assert older.scale_penalty is True and older.lambda_base is None and older.steps == Settings().steps
+    assert older.shuffle_penalty_seed is None
     with pytest.raises(UserError, match="lambda_base must be float, got 'x'"):
         Settings.from_record({"lambda_base": "x"})
 

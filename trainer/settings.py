@@ -5,7 +5,8 @@ A value reaches a run from a flag, a task file, `--set` or (a resume) config.jso
 run directory is made, so no value reaches torch, numpy or gymnasium unchecked. An error names where
 the value came from (the flag, "<file> [section]", "--set ...", "config.json").
 
-    Settings            steps, eval_every, batch_size, normalize_reward, max_episode_steps, lambda_base, scale_penalty
+    Settings            steps, eval_every, batch_size, normalize_reward, max_episode_steps, lambda_base, scale_penalty,
+                        shuffle_penalty_seed
     check_settings      ranges of the trainer's settings (λ_base: geo_data.table.valid_lambda_base)
     check_hyperparameters  ranges of an algorithm's Config (learning rates, hidden sizes, rates, counts)
     check_run_options   step counts, episodes, seeds of geo-train's own options
@@ -43,6 +44,9 @@ class Settings:
     # Where the reward scale c sits: true, r' = c·(r − P) (the table means the same whatever c); false,
     # r' = c·r − P, the paper's Algorithm 1 run on CORL's already-normalised batches (1/c times stronger).
     scale_penalty: bool = True
+    # A control, beyond the paper: P permuted across transitions with this seed (trainer/algos/geo_iql.py,
+    # shuffled_penalty), keeping P's values and dropping which (s, a) each belongs to. None: the table's P.
+    shuffle_penalty_seed: int | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """config.json's "settings" (and a run hash's): every field, in this order."""
@@ -59,13 +63,15 @@ class Settings:
 
 
 NAMES = tuple(f.name for f in dataclasses.fields(Settings))
+HINTS = typing.get_type_hints(Settings)
 DEFAULTS = Settings()
 
 
 def example(key: str) -> Any:
-    """A value of the setting's type, for coercion: its default (λ_base's is None: a float)."""
+    """A value of the setting's type, for coercion: its default, or where that is None (λ_base's, the shuffle
+    seed's) a zero of the field's other type."""
     default = getattr(DEFAULTS, key)
-    return 0.0 if default is None else default
+    return (0 if int in typing.get_args(HINTS[key]) else 0.0) if default is None else default
 
 
 def coerce(where: Any, key: str, value: Any, default: Any) -> Any:
@@ -107,6 +113,8 @@ def check_settings(settings: Settings, sources: dict[str, str], where: str = CON
             raise _fail(sources, key, value, f"an integer >= 1 and <= {high:,}", where)
     if settings.lambda_base is not None and not valid_lambda_base(settings.lambda_base):
         raise _fail(sources, "lambda_base", settings.lambda_base, "a finite number >= 0", where)
+    if settings.shuffle_penalty_seed is not None and not _whole(settings.shuffle_penalty_seed, 0, MAX_SEED):
+        raise _fail(sources, "shuffle_penalty_seed", settings.shuffle_penalty_seed, f"an integer from 0 to {MAX_SEED:,}", where)
 
 
 # Hyperparameter ranges by field name (CORL's names, shared by every algorithm file): which fields, the test, the words.

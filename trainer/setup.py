@@ -24,6 +24,7 @@ from geo_data.scores import dataset_reference_scores, evaluation_env
 from geo_data.table import PenaltyTable, read_meta, read_table
 from geo_data.transitions import DISCRETE, Transitions
 from trainer.algos import NAMES, algorithm_class
+from trainer.algos.geo_iql import shuffled_penalty
 from trainer.config import DEFAULT_SOURCE, Resolved, from_dict, resolve
 from trainer.device import check_resume_kind, resolve_device, resume_device
 from trainer.loggers import check_loggers
@@ -188,6 +189,8 @@ def prepare(cfg: TrainConfig, stored: dict | None = None) -> Setup:
         files = stored["config_files"]
         sources = stored.get("config_sources") or {k: CONFIG_JSON for k in (*stored["settings"], *stored["hyperparameters"])}
     penalty = table.rescaled(settings.lambda_base).penalty if algo == "geo-iql" else None
+    if penalty is not None and settings.shuffle_penalty_seed is not None:
+        penalty = shuffled_penalty(penalty, settings.shuffle_penalty_seed)
     resolved = dataclasses.replace(cfg, dataset=dataset, algo=algo, steps=settings.steps, eval_every=settings.eval_every)
     check_run_options(resolved, (lambda name: f"{cfg.resume}/{CONFIG_JSON} train.{name}") if stored is not None
                       else (lambda name: f"--{name.replace('_', '-')}"))
