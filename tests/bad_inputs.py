@@ -105,9 +105,9 @@ def _apply_fault(spec: str) -> None:
 
         DeviceReplay.sample = sample
     elif kind in ("full_ckpt", "kill_ckpt"):  # torch.save of checkpoint step N: disk full, or kill -9 mid-write
-        import trainer.run as run_mod
+        import torch
 
-        real = run_mod.torch.save
+        real = torch.save
 
         def save(obj, path, *args, **kwargs):
             if obj.get("step") == int(arg):
@@ -117,7 +117,7 @@ def _apply_fault(spec: str) -> None:
                 raise RuntimeError("[enforce fail at inline_container.cc:595] . PytorchStreamWriter failed writing file data/3: file write failed")
             return real(obj, path, *args, **kwargs)
 
-        run_mod.torch.save = save
+        torch.save = save  # trainer/run.py's save_checkpoint reads it at the call
     elif kind in ("full_table", "kill_table"):  # the Parquet write of geo-build
         import geo_data.table as table_mod
 

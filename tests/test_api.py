@@ -7,6 +7,7 @@ import re
 import signal
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -64,6 +65,22 @@ def test_the_package_names_are_lazy_and_the_clis_do_not_import_torch():
                           env={**os.environ, "OMP_NUM_THREADS": "1"})  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == "[]"
+
+
+def test_every_commands_help_answers_without_torch():
+    """--help answers in a second, not torch's three: the options' choices and defaults come from torch-free modules
+    (trainer/options.py; geo-build's --help loads FAISS, a tenth of that)."""
+    scripts = tomllib.loads((Path(__file__).resolve().parents[1] / "pyproject.toml").read_text())["project"]["scripts"]
+    targets = {name: target.split(":") for name, target in scripts.items()} | {"geo_reproduce": ["geo_reproduce.cli", "main"]}
+    assert {"geo-build", "geo-train", "geo-data", "geo-export", "geo-plot"} <= set(targets)
+    for name, (module, function) in targets.items():
+        code = (f"import sys\nsys.argv = [{name!r}, '--help']\nfrom {module} import {function}\n"
+                f"try:\n    {function}()\nexcept SystemExit as exit:\n    assert exit.code in (0, None), exit.code\n"
+                "print('torch' in sys.modules, file=sys.stderr)")
+        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                              env={**os.environ, "OMP_NUM_THREADS": "1"})  # fmt: skip
+        assert proc.returncode == 0 and "Usage:" in proc.stdout, (name, proc.stdout, proc.stderr)
+        assert proc.stderr.strip().splitlines()[-1] == "False", (name, proc.stderr)
 
 
 def test_an_in_memory_dataset_trains_is_recorded_and_resumes_with_the_same_data(tmp_path, monkeypatch):

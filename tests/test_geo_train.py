@@ -823,8 +823,6 @@ def test_a_run_directory_under_a_file_is_one_error_line(hopper, tmp_path, monkey
 
 
 def test_a_full_disk_at_a_checkpoint_stops_the_run_with_one_line(hopper, tmp_path, monkeypatch):
-    import trainer.run as run_mod
-
     real_save = torch.save
 
     def save(obj, path, *args, **kwargs):
@@ -833,14 +831,14 @@ def test_a_full_disk_at_a_checkpoint_stops_the_run_with_one_line(hopper, tmp_pat
                                "data/3: file write failed")
         return real_save(obj, path, *args, **kwargs)
 
-    monkeypatch.setattr(run_mod.torch, "save", save)
+    monkeypatch.setattr(torch, "save", save)
     run = tmp_path / "run"
     line = one_error_line(_tiny_run(hopper, "--out", run))
     assert line.startswith(f"error: cannot write {run / 'checkpoints' / 'step_4.pt'} (") and "file write failed" in line
     assert f"the run stopped at step 4; make room (or fix the folder) and continue it with geo-train --resume {run}" in line
     assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["latest.pt", "step_2.pt"]  # no temp file
     assert not (run / ".lock").exists()
-    monkeypatch.setattr(run_mod.torch, "save", real_save)
+    monkeypatch.setattr(torch, "save", real_save)
     result = invoke("--resume", run, "--no-progress")  # once there is room, the run continues from step 2
     assert result.exit_code == 0, result.output
     assert json.loads((run / "summary.json").read_text())["finished"] is True

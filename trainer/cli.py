@@ -10,11 +10,7 @@ from geo_common.errors import UserError, cli_errors, console_script
 from geo_common.threads import threads_option
 from trainer.algos import NAMES
 from trainer.loggers import LOGGERS
-from trainer.nets import REQUESTS
-from trainer.policy import FORMATS
-from trainer.run import RunDir
-from trainer.setup import TrainConfig, describe_config
-from trainer.loop import RunInterrupted, train
+from trainer.options import FORMATS, REQUESTS, TrainConfig
 
 FROM_TASK = "(default: trainer/configs/<task>.toml, else CORL's)"
 
@@ -91,6 +87,10 @@ def main(ctx: click.Context, config_file, print_config, seed, **options) -> None
             opts = {p.name: p.opts[0] for p in ctx.command.params}
             flags = ", ".join(dict.fromkeys(opts[n] for n in given + (["config_file"] if config_file else [])))
             raise UserError(f"--resume continues a run with its own config.json; drop {flags}")
+    # torch loads here, after click has parsed (and answered --help) without it
+    from trainer.loop import RunInterrupted, train
+    from trainer.setup import describe_config
+
     if print_config:
         click.echo(describe_config(TrainConfig(config=config_file, **options)))
         return
@@ -104,6 +104,8 @@ def main(ctx: click.Context, config_file, print_config, seed, **options) -> None
 
 def summary_lines(run_dir) -> str:
     """The run's headline numbers (mean ± std over seeds) and where its files are."""
+    from trainer.run import RunDir
+
     summary = RunDir(run_dir).read_summary()
     head = f"{summary['algo']} on {summary['dataset']}: {summary['steps_done']:,} steps × {len(summary['seeds'])} seeds"
     rows = [f"  {name:<24} {m['mean']:.4f}" + (f" ± {m['std']:.4f}" if m["std"] is not None else "")

@@ -23,9 +23,8 @@ import torch
 from torch import nn
 
 from geo_common import cpu
+from trainer.options import PRECISIONS, REQUESTS
 
-PRECISIONS = ("fp32", "bf16")  # what a network computes in
-REQUESTS = ("auto", *PRECISIONS)  # what --precision accepts: auto is bf16 where the bf16 mode runs on bf16 units
 
 
 def member_generators(seeds: Sequence[int]) -> list[torch.Generator]:

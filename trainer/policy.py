@@ -33,11 +33,11 @@ from geo_common.atomic import atomic_path, refuse_foreign, refuse_input
 from geo_common.errors import UserError
 from geo_data.transitions import DISCRETE
 from trainer.nets import EnsembleLinear, set_precision
+from trainer.options import FORMATS
 from trainer.run import RunDir
 from trainer.runlock import run_files
 from trainer.trained import load_trained
 
-FORMATS = ("torchscript", "onnx")
 ONNX_OPSET = 17  # what onnxruntime ≥ 1.14 runs; the actor needs MatMul, Add, Relu, Tanh, Clip, ArgMax only
 # An existing --out is replaced only by a file of its own kind: a TorchScript file is a zip archive; an ONNX model a
 # protobuf whose first field is ir_version (field 1, varint: byte 0x08).

@@ -28,7 +28,6 @@ from pathlib import Path
 from typing import Any, Iterable, NamedTuple
 
 import numpy as np
-import torch
 
 from geo_common.atomic import atomic_path, write_error, write_text_atomic
 from geo_common.errors import UserError
@@ -168,6 +167,8 @@ def _load_checkpoint(path: Path, map_location) -> dict:
     if path.stat().st_size == 0:
         raise DamagedCheckpoint("empty file")
     try:
+        import torch
+
         # weights_only: tensors, numbers, strings and containers only, so a run directory cannot run code
         state = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # truncated, junk or code: EOFError, RuntimeError, UnpicklingError, ... have no common base
@@ -187,7 +188,10 @@ def _json_default(value: Any):
         return float(value)
     if isinstance(value, (np.ndarray,)):
         return value.tolist()
-    if isinstance(value, (Path, torch.device)):
+    # torch is imported where it is needed, never here: geo-plot's and geo_reproduce's --help read this module, and
+    # nothing is one of torch's types before torch has loaded
+    torch = sys.modules.get("torch")
+    if isinstance(value, Path) or (torch is not None and isinstance(value, torch.device)):
         return str(value)
     raise TypeError(f"cannot write {type(value).__name__} to JSON")
 
@@ -207,7 +211,8 @@ def _non_finite(state: Any, name: str) -> list[str]:
         return [bad for key, value in state.items() for bad in _non_finite(value, f"{name}{key}.")]
     if isinstance(state, (list, tuple)):
         return [bad for i, value in enumerate(state) for bad in _non_finite(value, f"{name}{i}.")]
-    if isinstance(state, torch.Tensor) and state.is_floating_point() and not bool(torch.isfinite(state).all()):
+    torch = sys.modules.get("torch")  # as in _json_default: no tensor exists before torch has loaded
+    if torch is not None and isinstance(state, torch.Tensor) and state.is_floating_point() and not bool(torch.isfinite(state).all()):
         return [name.rstrip(".")]
     return []
 
@@ -435,6 +440,8 @@ class RunDir:
         try:
             with atomic_path(target) as tmp:
                 try:
+                    import torch
+
                     torch.save({"format": CHECKPOINT_FORMAT, "step": step, **state}, tmp)
                 except RuntimeError as exc:  # torch's writer reports a failed write (disk full) as a RuntimeError
                     if "writ" not in str(exc).lower():

@@ -17,7 +17,6 @@ import torch
 
 from geo_common.digest import file_sha256
 from geo_common.errors import UserError
-from geo_common.fields import checked_fields
 from geo_common.threads import torch_threads
 from geo_data.registry import load_dataset
 from geo_data.scores import dataset_reference_scores, evaluation_env
@@ -29,52 +28,15 @@ from trainer.config import DEFAULT_SOURCE, Resolved, from_dict, resolve
 from trainer.device import check_resume_kind, resolve_device, resume_device
 from trainer.loggers import check_loggers
 from trainer.nets import effective_precision
+from trainer.options import SETTING_FLAGS, TrainConfig
 from trainer.run import RunDir
-from trainer.settings import CONFIG_JSON, NAMES as SETTING_NAMES, Settings, check_hyperparameters, check_run_options, check_settings
+from trainer.settings import CONFIG_JSON, Settings, check_hyperparameters, check_run_options, check_settings
 
 if TYPE_CHECKING:  # gymnasium loads only when a run evaluates
     from trainer.evaluation import Evaluator
 
 
 
-@dataclass
-class TrainConfig:
-    """Every `geo-train` option. None means: from the table / dataset / trainer/configs/<task>.toml."""
-
-    penalties: str | None = None  # geo-build table; names its dataset
-    dataset: str | Transitions | None = None  # name, path, or Transitions in memory; default: the table's geo.dataset
-    env: str | None = None  # evaluation env id, or "none"; default from the dataset
-    algo: str | None = None  # geo-iql | iql | bc | cql; default geo-iql with a table, else iql
-    steps: int | None = None  # default: the task file's, else 1M (the paper's protocol)
-    seeds: tuple[int, ...] = (0,)
-    eval_every: int | None = None  # default: the task file's, else 5000
-    eval_episodes: int = 10
-    eval_max_steps: int | None = None  # cap on evaluation episode length; default: the env's own
-    device: str = "auto"  # auto | cpu | cuda[:i]
-    out: str | None = None  # run directory; default artifacts/runs/<dataset>/<algo>/<timestamp>/
-    resume: str | None = None  # continue this run directory (its own config.json)
-    lambda_base: float | None = None  # rescale the table's P to this λ_base (P is linear in it)
-    scale_penalty: bool | None = None  # r' = c·(r − P) (true) or c·r − P (false, the paper's Algorithm 1); default: task file
-    batch_size: int | None = None
-    checkpoint_every: int = 50_000
-    log_every: int = 1_000
-    config: str | None = None  # a TOML file layered over trainer/configs/<task>.toml
-    progress: bool = True
-    threads: int | None = None  # torch CPU threads; None: one on a CPU (never oversubscribed). Results are exact per count.
-    precision: str = "fp32"  # fp32 | bf16 | auto: the hidden layers' matmuls in oneDNN's bf16 mode (trainer/nets.py);
-    # config.json's "precision" is what the run computed in on its machine
-    overrides: tuple[str, ...] = ()  # --set SECTION.KEY=VALUE, layered over trainer/configs/<task>.toml and `config`
-    logger: tuple[str, ...] = ("csv",)  # csv (metrics.csv, always), optionally tensorboard (DIR/tensorboard/seed_<s>/), wandb
-    run_name: str | None = None  # the default run directory's last component instead of a timestamp
-
-    def __post_init__(self) -> None:
-        """Each option checked against its annotation (a UserError naming it); a list, or one seed or logger
-        name, for a tuple option becomes the tuple."""
-        for name, value in checked_fields(self).items():
-            setattr(self, name, value)
-
-
-SETTING_FLAGS = tuple(f.name for f in dataclasses.fields(TrainConfig) if f.name in SETTING_NAMES)  # --steps, --lambda-base, ...
 
 
 def resolve_precision(requested: str, device: torch.device, resume: str | None = None) -> str:

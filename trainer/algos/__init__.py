@@ -6,12 +6,12 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
-from typing import Any, NamedTuple, Sequence
-
-import torch
+from typing import TYPE_CHECKING, Any, NamedTuple, Sequence
 
 from geo_common.errors import UserError
-from trainer.nets import set_precision
+
+if TYPE_CHECKING:  # torch loads with the first algorithm built: geo-train --help reads NAMES only
+    import torch
 
 # --algo → its class for each action kind, and which [section]s of trainer/configs/<task>.toml it reads, in order
 # (later wins). The one list of algorithms: geo-train's choices, the registry and the config layering.
@@ -53,6 +53,8 @@ def build_algorithm(algo: str, config: Any, dims: Dims, seeds: Sequence[int], de
     """The one place an algorithm is made: --algo's class for the action kind, `config` its hyperparameters
     (its Config), one ensemble member per seed, its networks computing in `precision` (trainer/nets.py);
     `total_steps` sets the learning-rate schedules. A new run, a resume and a loaded policy all come from here."""
+    from trainer.nets import set_precision
+
     algorithm = algorithm_class(dims.action_kind, algo)(config, int(dims.obs_dim), int(dims.action_dim), [int(s) for s in seeds],
                                                         device, int(total_steps))
     set_precision(algorithm.networks().values(), precision)
