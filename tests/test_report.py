@@ -411,6 +411,7 @@ def test_a_sensitivity_run_stands_beside_its_run_and_changes_no_verdict(tmp_path
     assert [(r["variant"], r["lambda_base"], r["lambda_base_report"], r["step"], r["interim"]) for r in rows] == \
         [("geo-iql.lambda_base=0.1", "0.1", "0.3", "10", "True")]  # the variant is unfinished: at its step 10
     assert float(rows[0]["delta"]) == pytest.approx(-20.0)  # 31 − 51, not 31 − 61
+    assert (rows[0]["step_iql"], float(rows[0]["delta_iql"])) == ("10", pytest.approx(-10.0))  # and 31 − 41, IQL's at 10
     verdict = {r["claim"]: r for r in read_csv(tmp_path / "out" / "verdicts.csv")}
     gain = next(v for c, v in verdict.items() if c.startswith("Geo-IQL beats IQL on hopper"))
     assert gain["status"] == "held" and "+10.00" in gain["evidence"]  # the report's own Geo-IQL run, not the variant

@@ -83,7 +83,8 @@ def build_report(runs: Iterable[Run], tables: Iterable[Path], out: Path, *, pape
     }
     if variants := list(variants):
         sections["sensitivity"] = ("Sensitivity and control runs (nothing is chosen from them): each beside the report's run "
-                                   "of its task and algorithm at their common step", variants_table(by_key, variants))
+                                   "of its task and algorithm, and beside the task's IQL, at their common step",
+                                   variants_table(by_key, variants))
     for name, (_, table) in sections.items():
         table.write_csv(out / f"{name}.csv")
     figures = write_figures(by_key, penalty_tables, out / "figures", embeddings)

@@ -13,7 +13,7 @@ from geo_common.atomic import write_text_atomic
 from geo_data.table import PenaltyTable
 from geo_reproduce import stats
 from geo_reproduce.plan import ALGOS
-from geo_reproduce.report.pairs import align, paired, progress, speeds_incomparable
+from geo_reproduce.report.pairs import Alignment, align, paired, progress, speeds_incomparable
 from geo_reproduce.report.paper import ALGO_NAMES, METRIC_NAMES, WIS_METRIC
 from geo_reproduce.report.quality import BANDS, Quality
 from geo_reproduce.report.runs import (MUJOCO_TASKS, SEPSIS_TASK, Run, Stat, budget_of, cpus_of, dataset_short,
@@ -297,8 +297,7 @@ def comparisons_table(runs: dict[tuple[str, str], Run]) -> TableSet:
             geo, other, at = pair
             delta, poi = stats.difference(geo, other), stats.probability_of_improvement(geo, other)
             verdict = f"none (interim: {_direction(delta, undecided='inconclusive')})" if at.interim else stats.verdict(delta)
-            where = "final" if at.step is None else f"step {at.step:,}" + (" (interim)" if at.interim else "")
-            md_rows.append([task, f"Geo-IQL vs {ALGO_NAMES[algo]}", where, _ci(delta), _ci(poi), f"**{verdict}**"])
+            md_rows.append([task, f"Geo-IQL vs {ALGO_NAMES[algo]}", _where(at), _ci(delta), _ci(poi), f"**{verdict}**"])
             csv_rows.append([task, algo, "" if at.step is None else at.step, at.interim,
                              *(_num(getattr(e, a)) for e in (delta, poi) for a in ("point", "low", "high")), verdict])
     md = Table("Comparisons", ["Task", "Pair", "At", "Δ IQM [95% CI]", "P(Geo-IQL > other) [95% CI]", "Geo-IQL > other"], md_rows)
@@ -308,31 +307,54 @@ def comparisons_table(runs: dict[tuple[str, str], Run]) -> TableSet:
 
 
 def variants_table(runs: dict[tuple[str, str], Run], variants: list[Run]) -> TableSet:
-    """Each sensitivity run (a companion profile's run of a task and algorithm this report already has, with other
-    settings) against that run, at their common step: the IQMs, Δ with its CI and what the CI says. No claim and no
-    choice is made from these: a value picked from reported scores would be tuned on the test."""
+    """Each sensitivity or control run (a companion profile's run of a task and algorithm this report already has,
+    with other settings) against that run, and against the task's IQL run, each at their common step: the IQMs, Δ
+    with its CI and what the CI says. No claim and no choice is made from these: a value picked from reported scores
+    would be tuned on the test."""
     md_rows, csv_rows = [], []
     lam = lambda r: (r.config.get("table") or {}).get("lambda_base_used")  # noqa: E731
     for variant in variants:
         base = runs.get((variant.task, variant.algo))
-        if (at := align(base, variant)) is None or base is None:
+        if (beside := _set_beside(variant, base)) is None:
             continue
-        x, y = at.scores(variant), at.scores(base)
-        if x is None or y is None:
-            continue
-        est, delta = stats.interval_estimates({"v": x, "b": y}), stats.difference(x, y)
+        at, est, delta = beside
+        against_iql = _set_beside(variant, runs.get((variant.task, "iql"))) if variant.algo != "iql" else None
+        iql_md: list[Any] = ["—", "—"]
+        iql_csv: list[Any] = ["", "", "", ""]
+        if against_iql is not None:
+            iql_at, _, iql_delta = against_iql
+            iql_md = [f"{_ci(iql_delta)} ({_where(iql_at)})", _direction(iql_delta, "variant", "within seed noise")]
+            iql_csv = ["" if iql_at.step is None else iql_at.step, _num(iql_delta.point), _num(iql_delta.low),
+                       _num(iql_delta.high)]
         differs = ", ".join(variant.config.get("overrides") or []) or "(no override)"
-        where = "final" if at.step is None else f"step {at.step:,}" + (" (interim)" if at.interim else "")
         md_rows.append([variant.task, ALGO_NAMES.get(variant.algo, variant.algo), differs, fmt(lam(variant)), fmt(lam(base)),
-                        where, _ci(est["v"]["iqm"]), _ci(est["b"]["iqm"]), _ci(delta),
-                        _direction(delta, "variant", "within seed noise"), budget_of(variant)])
+                        _where(at), _ci(est["v"]["iqm"]), _ci(est["b"]["iqm"]), _ci(delta),
+                        _direction(delta, "variant", "within seed noise"), *iql_md, budget_of(variant)])
         csv_rows.append([variant.task, variant.algo, differs, _num(lam(variant)), _num(lam(base)),
                          "" if at.step is None else at.step, at.interim, _num(est["v"]["iqm"].point),
-                         _num(est["b"]["iqm"].point), _num(delta.point), _num(delta.low), _num(delta.high), budget_of(variant)])
+                         _num(est["b"]["iqm"].point), _num(delta.point), _num(delta.low), _num(delta.high), *iql_csv,
+                         budget_of(variant)])
     md = Table("Sensitivity", ["Task", "Algorithm", "Variant", "λ_base used", "…the report's run", "At", "Variant IQM [95% CI]",
-                               "Report's run IQM [95% CI]", "Δ IQM [95% CI]", "The CI says", "Budget"], md_rows)
+                               "Report's run IQM [95% CI]", "Δ IQM [95% CI]", "The CI says", "Δ IQM vs IQL [95% CI]",
+                               "…the CI says", "Budget"], md_rows)
     return TableSet(md, ["task", "algo", "variant", "lambda_base", "lambda_base_report", "step", "interim", "iqm",
-                         "iqm_report", "delta", "delta_low", "delta_high", "budget"], csv_rows)
+                         "iqm_report", "delta", "delta_low", "delta_high", "step_iql", "delta_iql", "delta_iql_low",
+                         "delta_iql_high", "budget"], csv_rows)
+
+
+def _set_beside(variant: Run, other: Run | None) -> tuple[Alignment, dict, stats.Estimate] | None:
+    """(where, the IQMs' estimates {"v": variant's, "b": other's}, variant − other) at their common step, or None."""
+    if (at := align(other, variant)) is None or other is None:
+        return None
+    x, y = at.scores(variant), at.scores(other)
+    if x is None or y is None:
+        return None
+    return at, stats.interval_estimates({"v": x, "b": y}), stats.difference(x, y)
+
+
+def _where(at: Alignment) -> str:
+    """Where two runs were compared: their finals, or a step (interim while one is unfinished)."""
+    return "final" if at.step is None else f"step {at.step:,}" + (" (interim)" if at.interim else "")
 
 
 CONVERGENCE_SHARE = 0.5  # the threshold: this share of the way from the task's first-evaluation IQM to its best final one
