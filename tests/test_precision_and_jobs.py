@@ -38,10 +38,10 @@ def test_precision_is_recorded_and_kept_on_resume(data, tmp_path, monkeypatch):
     assert stored["torch_threads"] == 1  # the CPU default: one thread, whatever torch had
     assert torch.get_num_threads() == 2
     seen = []
-    import trainer.algos as algos_module
+    import trainer.nets as nets_module  # build_algorithm reads set_precision from it at the call
 
-    original = algos_module.set_precision
-    monkeypatch.setattr(algos_module, "set_precision", lambda modules, p: seen.append(p) or original(modules, p))
+    original = nets_module.set_precision
+    monkeypatch.setattr(nets_module, "set_precision", lambda modules, p: seen.append(p) or original(modules, p))
     (run / "checkpoints" / "latest.pt").write_bytes((run / "checkpoints" / "step_20.pt").read_bytes())  # back to step 20
     train(TrainConfig(resume=str(run), progress=False))
     assert seen == [computed]
