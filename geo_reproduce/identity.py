@@ -19,6 +19,11 @@ def _sha(obj: Any) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()
 
 
+# Settings added after runs were committed, with the value every earlier run had: at that value a setting stays out
+# of the hash (c·(r − P); the table's own P, unshuffled).
+LATER_SETTINGS = {"scale_penalty": True, "shuffle_penalty_seed": None}
+
+
 def job_identity(job: TrainJob, dataset_fingerprint: str | None, penalty_sha: str | None) -> dict[str, Any]:
     """The full configuration of a run, location-independent: the data by fingerprint, not by path."""
     cfg = dataclasses.asdict(job.train_config())
@@ -31,10 +36,9 @@ def job_identity(job: TrainJob, dataset_fingerprint: str | None, penalty_sha: st
         cfg.pop("scale_penalty")
     identity = {"train": cfg, "dataset_fingerprint": dataset_fingerprint, "penalty_sha256": penalty_sha}
     identity["hyperparameters"], identity["settings"] = resolved_hyperparameters(job)
-    if identity["settings"].get("scale_penalty") is True:  # the default, c·(r − P): what every earlier run did
-        identity["settings"].pop("scale_penalty")
-    if identity["settings"].get("shuffle_penalty_seed", 0) is None:  # likewise: the table's own P
-        identity["settings"].pop("shuffle_penalty_seed")
+    for key, earlier in LATER_SETTINGS.items():
+        if key in identity["settings"] and identity["settings"][key] is earlier:
+            identity["settings"].pop(key)
     if job.device_kind != "cpu":  # a GPU run is another run: never found as (or resumed from) a CPU one
         identity["device"] = job.device_kind
     return identity

@@ -212,6 +212,7 @@ def test_the_shuffle_control_trains_on_the_tables_values_at_other_rows_and_recor
     assert result.exit_code == 0, result.output
     assert json.loads((run / "config.json").read_text())["settings"]["shuffle_penalty_seed"] == 3
     P = read_table(table).penalty
+
     def shuffled(seed: int) -> np.ndarray:
         return prepare(TrainConfig(penalties=str(table), env="none", config=str(tiny),
                                    overrides=(f"geo-iql.shuffle_penalty_seed={seed}",))).penalty

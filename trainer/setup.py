@@ -36,9 +36,6 @@ if TYPE_CHECKING:  # gymnasium loads only when a run evaluates
     from trainer.evaluation import Evaluator
 
 
-
-
-
 def resolve_precision(requested: str, device: torch.device, resume: str | None = None) -> str:
     """What the run computes in (trainer.nets.effective_precision), its warning given here."""
     try:
