@@ -35,10 +35,9 @@ def job_identity(job: TrainJob, dataset_fingerprint: str | None, penalty_sha: st
     if cfg["scale_penalty"] is None:  # likewise for hashes from before scale_penalty existed
         cfg.pop("scale_penalty")
     identity = {"train": cfg, "dataset_fingerprint": dataset_fingerprint, "penalty_sha256": penalty_sha}
-    identity["hyperparameters"], identity["settings"] = resolved_hyperparameters(job)
-    for key, earlier in LATER_SETTINGS.items():
-        if key in identity["settings"] and identity["settings"][key] is earlier:
-            identity["settings"].pop(key)
+    identity["hyperparameters"], settings = resolved_hyperparameters(job)
+    identity["settings"] = {key: value for key, value in settings.items()
+                            if not (key in LATER_SETTINGS and value is LATER_SETTINGS[key])}
     if job.device_kind != "cpu":  # a GPU run is another run: never found as (or resumed from) a CPU one
         identity["device"] = job.device_kind
     return identity
