@@ -74,3 +74,29 @@ def test_the_report_shows_penalty_against_quality(tmp_path):
     # Another dataset than the table's (its fingerprint differs) is not compared.
     other = build_report([], [table], tmp_path / "other", datasets=lambda tab: tiny_transitions(seed=1)).read_text()
     assert f"{q.rho_episode_return:+.3f}" not in other
+
+
+def test_a_shuffle_control_shows_the_p_it_trained_on_beside_the_tables(tmp_path):
+    import dataclasses
+
+    from geo_reproduce.report.render import build_report
+    from geo_reproduce.report.runs import find_runs
+    from test_report import read_csv, write_run
+    from test_reproduce import tiny_transitions, write_tiny_table
+
+    # Rewards that fall as the tiny table's P (a ramp over the rows) rises: ρ(P, quality) ≈ −1 in the table.
+    t = tiny_transitions(n=1000)
+    t = dataclasses.replace(t, rewards=-np.arange(1000.0))
+    table = write_tiny_table(tmp_path / "t.parquet", t)
+    write_run(tmp_path / "runs", t.name, "geo-iql", {"score": [1.0, 2.0, 3.0]},
+              config={"settings": {"shuffle_penalty_seed": 7}})
+    build_report([], [table], tmp_path / "report", datasets=lambda tab: t, variants=find_runs([tmp_path / "runs"]))
+    rows = {r["penalty"]: r for r in read_csv(tmp_path / "report" / "quality.csv")}
+    assert list(rows) == ["table", "shuffled, seed 7"]
+    assert float(rows["table"]["rho_episode_return"]) < -0.95
+    shuffled = np.linspace(0, 1, 1000, dtype=np.float32)[np.random.default_rng(7).permutation(1000)]
+    q = penalty_vs_quality(shuffled, t.rewards, t.episode_ends)
+    assert float(rows["shuffled, seed 7"]["rho_episode_return"]) == pytest.approx(q.rho_episode_return)
+    assert abs(q.rho_episode_return) < 0.1  # the values kept, the geometry gone
+    assert (tmp_path / "report" / "figures" / "penalty_by_return_hopper-medium-replay-v2_shuffled7.png").is_file()
+    assert "shuffled (seed 7): the control's" in (tmp_path / "report" / "REPORT.md").read_text()

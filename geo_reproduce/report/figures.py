@@ -12,7 +12,7 @@ from geo_reproduce.plan import ALGOS
 from geo_reproduce.report.pairs import progress
 from geo_reproduce.report.paper import ALGO_NAMES
 from geo_reproduce.report.runs import MUJOCO_TASKS, SEPSIS_TASK, Run, budget_of, dataset_short, final_scores, labelled
-from geo_reproduce.report.quality import Quality
+from geo_reproduce.report.quality import Measured
 from geo_reproduce.report.tables import penalty_stats
 
 
@@ -137,16 +137,18 @@ def fig_embedding(table: PenaltyTable, embedding: np.ndarray, path: Path, policy
     return save_figure(fig, path)
 
 
-def fig_penalty_by_quality(name: str, quality: Quality, path: Path) -> Path:
+def fig_penalty_by_quality(measured: Measured, path: Path) -> Path:
     """Mean P of the transitions in each band of episode return (worst quarter … best 10 %)."""
     plt = pyplot()
+    quality = measured.quality
     fig, ax = plt.subplots(figsize=(6, 3.5))
     x = np.arange(len(quality.band_labels))
-    ax.bar(x, quality.band_mean_penalty, color="tab:purple")
+    ax.bar(x, quality.band_mean_penalty, color="tab:purple" if measured.shuffle_seed is None else "tab:gray")
     ax.set_xticks(x, [f"{b}\n({n:,} ep.)" for b, n in zip(quality.band_labels, quality.band_episodes)], fontsize=8)
     ax.set_xlabel("episodes by return (percentile band)")
     ax.set_ylabel("mean penalty P of their transitions")
-    ax.set_title(f"{labelled(name)}\nρ(P, return-to-go) {quality.rho_return_to_go:+.3f}, "
+    whose = "" if measured.shuffle_seed is None else f", P shuffled (seed {measured.shuffle_seed}): the control's"
+    ax.set_title(f"{labelled(measured.dataset)}{whose}\nρ(P, return-to-go) {quality.rho_return_to_go:+.3f}, "
                  f"ρ(P, episode return) {quality.rho_episode_return:+.3f}", fontsize=9)
     return save_figure(fig, path)
 

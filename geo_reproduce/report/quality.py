@@ -26,6 +26,20 @@ class Quality:
     band_episodes: tuple[int, ...]
 
 
+@dataclass(frozen=True)
+class Measured:
+    """One dataset's penalty against its quality; `penalty` says whose P: the table's, or the P permuted by a
+    shuffle control's seed (what that control trained on: its ρ should sit near 0)."""
+
+    dataset: str
+    quality: Quality
+    shuffle_seed: int | None = None
+
+    @property
+    def penalty(self) -> str:
+        return "table" if self.shuffle_seed is None else f"shuffled, seed {self.shuffle_seed}"
+
+
 def episode_ids(episode_ends: np.ndarray) -> np.ndarray:
     """Row → its episode's index (an episode ends at a True of `episode_ends`; the last one at the last row)."""
     ends = np.asarray(episode_ends, dtype=bool)

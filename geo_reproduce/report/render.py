@@ -18,8 +18,9 @@ from geo_reproduce.report.runs import Run, budget_of, dataset_source, display_na
 from geo_reproduce.report.tables import (CONVERGENCE_RULE, TableSet, comparisons_table, compute_table, convergence_table,
                                      penalties_table, quality_table, reward_scale_table, sepsis_statistics_table, sepsis_table,
                                      statistics_table, survival_table, table1, variants_table)
-from geo_reproduce.report.quality import Quality, penalty_vs_quality
+from geo_reproduce.report.quality import Measured, penalty_vs_quality
 from geo_reproduce.report.verdicts import verdicts, verdicts_table
+from trainer.algos.geo_iql import shuffled_penalty
 
 
 PACKAGES = ("numpy", "torch", "faiss-cpu", "pyarrow", "gymnasium", "mujoco", "stable-baselines3", "icu-sepsis", "matplotlib")
@@ -50,7 +51,8 @@ def build_report(runs: Iterable[Run], tables: Iterable[Path], out: Path, *, pape
     by_key = {(r.task, r.algo): r for r in runs}
     paper = load_paper(paper_path)
     penalty_tables = [read_table(p) for p in tables]
-    quality = [(t.meta.get("dataset"), q) for t in penalty_tables if (q := _quality(t, datasets)) is not None]
+    variants = list(variants)
+    quality = [m for t in penalty_tables for m in _quality(t, datasets, [*by_key.values(), *variants])]
     t2_paper, t2_units = paper_sepsis(paper, "table2")
     t3_paper, t3_units = paper_sepsis(paper, "table3")
     sections = {
@@ -81,25 +83,36 @@ def build_report(runs: Iterable[Run], tables: Iterable[Path], out: Path, *, pape
                     "where these are dense: ρ < 0 and the best band's P lowest", quality_table(quality)),
         "verdicts": ("Verdicts on the paper's claims", verdicts_table(verdicts(by_key))),
     }
-    if variants := list(variants):
+    if variants:
         sections["sensitivity"] = ("Sensitivity and control runs (nothing is chosen from them): each beside the report's run "
                                    "of its task and algorithm, and beside the task's IQL, at their common step",
                                    variants_table(by_key, variants))
     for name, (_, table) in sections.items():
         table.write_csv(out / f"{name}.csv")
     figures = write_figures(by_key, penalty_tables, out / "figures", embeddings)
-    figures += [fig_penalty_by_quality(name, q, out / "figures" / f"penalty_by_return_{slug(name)}.png") for name, q in quality]
+    figures += [fig_penalty_by_quality(m, out / "figures" / f"penalty_by_return_{slug(m.dataset)}{_shuffled(m)}.png")
+                for m in quality]
     text = render(sections, figures, by_key, context, out)
     write_text_atomic(out / "REPORT.md", text)
     return out / "REPORT.md"
 
 
-def _quality(table: PenaltyTable, datasets: DatasetFn | None) -> Quality | None:
-    """Penalty vs quality for a table whose dataset is at hand (the same rows: its fingerprint is the table's)."""
+def _quality(table: PenaltyTable, datasets: DatasetFn | None, runs: list[Run]) -> list[Measured]:
+    """Penalty vs quality for a table whose dataset is at hand (the same rows: its fingerprint is the table's), and
+    for each permutation of its P a shuffle control among `runs` trained on: the control's own evidence that it
+    kept the values and lost the geometry."""
     t = datasets(table) if datasets is not None else None
     if t is None or t.fingerprint != table.meta.get("dataset_fingerprint"):
-        return None
-    return penalty_vs_quality(table.penalty, t.rewards, t.episode_ends)
+        return []
+    name = str(table.meta.get("dataset"))
+    seeds = sorted({s for r in runs if r.dataset == name and (s := r.shuffle_penalty_seed) is not None})
+    return [Measured(name, penalty_vs_quality(table.penalty, t.rewards, t.episode_ends)),
+            *(Measured(name, penalty_vs_quality(shuffled_penalty(table.penalty, s), t.rewards, t.episode_ends), s)
+              for s in seeds)]
+
+
+def _shuffled(m: Measured) -> str:
+    return "" if m.shuffle_seed is None else f"_shuffled{m.shuffle_seed}"
 
 
 def write_figures(runs: dict[tuple[str, str], Run], tables: list[PenaltyTable], folder: Path,

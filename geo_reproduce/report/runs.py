@@ -53,6 +53,12 @@ class Run:
         return int(self.summary.get("steps_done", self.summary.get("steps", 0)) or 0)
 
     @property
+    def shuffle_penalty_seed(self) -> int | None:
+        """The seed of the permutation a shuffle control trained its P under (trainer.algos.geo_iql); None: P as built."""
+        seed = self.config.get("settings", {}).get("shuffle_penalty_seed")
+        return None if seed is None else int(seed)
+
+    @property
     def seeds(self) -> list[int]:
         return list(self.summary.get("seeds") or [])
 

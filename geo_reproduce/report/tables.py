@@ -15,7 +15,7 @@ from geo_reproduce import stats
 from geo_reproduce.plan import ALGOS
 from geo_reproduce.report.pairs import Alignment, align, paired, progress, speeds_incomparable
 from geo_reproduce.report.paper import ALGO_NAMES, METRIC_NAMES, WIS_METRIC
-from geo_reproduce.report.quality import BANDS, Quality
+from geo_reproduce.report.quality import BANDS, Measured
 from geo_reproduce.report.runs import (MUJOCO_TASKS, SEPSIS_TASK, Run, Stat, budget_of, cpus_of, dataset_short,
                                    dataset_source, final_scores, labelled, machine_of)
 
@@ -244,17 +244,19 @@ def penalties_table(tables: list[PenaltyTable]) -> TableSet:
     return TableSet(md, keys, [[s[k] if s[k] is not None else "" for k in keys] for s in stats])
 
 
-def quality_table(found: list[tuple[str, Quality]]) -> TableSet:
+def quality_table(found: list[Measured]) -> TableSet:
     """Penalty vs data quality per dataset (geo_reproduce.report.quality): ρ with return-to-go and episode return,
-    mean P by episode-return band."""
-    labels = found[0][1].band_labels if found else tuple(f"p{lo}–{hi}" for lo, hi in zip(BANDS[:-1], BANDS[1:]))
-    md_rows = [[labelled(name), f"{q.rho_return_to_go:+.3f}", f"{q.rho_episode_return:+.3f}",
-                *(fmt(m, 4) for m in q.band_mean_penalty)] for name, q in found]
-    md = Table("Penalty vs data quality", ["Dataset", "ρ(P, return-to-go)", "ρ(P, episode return)",
+    mean P by episode-return band; a shuffle control's P in a row of its own."""
+    labels = found[0].quality.band_labels if found else tuple(f"p{lo}–{hi}" for lo, hi in zip(BANDS[:-1], BANDS[1:]))
+    md_rows = [[labelled(m.dataset), "the table's" if m.shuffle_seed is None else f"shuffled (seed {m.shuffle_seed}): the control's",
+                f"{m.quality.rho_return_to_go:+.3f}", f"{m.quality.rho_episode_return:+.3f}",
+                *(fmt(v, 4) for v in m.quality.band_mean_penalty)] for m in found]
+    md = Table("Penalty vs data quality", ["Dataset", "P", "ρ(P, return-to-go)", "ρ(P, episode return)",
                                            *(f"mean P, episodes {b}" for b in labels)], md_rows)
-    keys = ["dataset", "rho_return_to_go", "rho_episode_return", *(f"mean_penalty_{b}" for b in labels),
+    keys = ["dataset", "penalty", "rho_return_to_go", "rho_episode_return", *(f"mean_penalty_{b}" for b in labels),
             *(f"rows_{b}" for b in labels)]
-    csv_rows = [[name, q.rho_return_to_go, q.rho_episode_return, *q.band_mean_penalty, *q.band_rows] for name, q in found]
+    csv_rows = [[m.dataset, m.penalty, m.quality.rho_return_to_go, m.quality.rho_episode_return, *m.quality.band_mean_penalty,
+                 *m.quality.band_rows] for m in found]
     return TableSet(md, keys, csv_rows)
 
 
