@@ -181,6 +181,10 @@ def test_verdicts_on_crafted_numbers(built):
     assert find("IQL's speed")["status"] == "held"  # 99 vs 100 steps/s ≥ 0.97
     assert find("CQL trains slower")["status"] == "held"
     assert "**not held**" in text and "**held**" in text
+    # Each verdict names the data of the runs it read, not every run of its domain.
+    assert "hopper-medium-replay-gen" in hopper["ran_on"] and "walker2d" not in hopper["ran_on"]
+    assert "walker2d-medium-replay-gen" in find("IQL on walker2d")["ran_on"] and "hopper" not in find("IQL on walker2d")["ran_on"]
+    assert "icu-sepsis" in find("entropy")["ran_on"] and "hopper" not in find("entropy")["ran_on"]
 
 
 def test_hopper_claim_is_inconclusive_when_the_ci_spans_zero(tmp_path):
@@ -285,6 +289,18 @@ def test_speeds_from_different_machines_are_not_compared(tmp_path):
     runs = {(r.task, r.algo): r for r in find_runs([tmp_path])}
     geo, _ = verdict_speed(runs)
     assert geo.status == "not tested" and "not comparable" in geo.evidence and "0.50×" not in geo.evidence
+
+
+def test_an_unfinished_run_decides_no_speed(tmp_path):
+    mujoco(tmp_path, "hopper-medium-replay", "geo-iql", 90.0, 5.0, steps_per_s=50.0, done=500)  # a rate so far
+    mujoco(tmp_path, "hopper-medium-replay", "iql", 80.0, 21.0, steps_per_s=100.0)
+    mujoco(tmp_path, "walker2d-medium-replay", "geo-iql", 90.0, 5.0, steps_per_s=99.0)
+    mujoco(tmp_path, "walker2d-medium-replay", "iql", 80.0, 21.0, steps_per_s=100.0)
+    geo, _ = verdict_speed(runs := {(r.task, r.algo): r for r in find_runs([tmp_path])})
+    assert geo.status == "held" and "0.50×" not in geo.evidence and "where both finished" in geo.claim
+    assert "1 of 2 datasets compared" in geo.evidence and "hopper-medium-replay not compared (unfinished)" in geo.evidence
+    runs[("hopper-medium-replay", "geo-iql")].summary["finished"] = True
+    assert verdict_speed(runs)[0].status == "not held"  # 0.50× once it is finished
 
 
 def test_a_file_dataset_is_shown_by_folder_and_name():

@@ -220,10 +220,11 @@ def verdict_survival(runs: dict[tuple[str, str], Run]) -> Verdict:
 
 
 def verdict_speed(runs: dict[tuple[str, str], Run], min_ratio: float = 0.97) -> list[Verdict]:
-    """Geo-IQL at IQL's speed (≥ 0.97×, issue 3's bar) and CQL slower than IQL, per dataset, each pair on one
-    machine from start to end."""
-    geo_claim = f"Geo-IQL trains at IQL's speed (steps/s ≥ {min_ratio}× IQL's on every dataset)"
-    cql_claim = "CQL trains slower than IQL (steps/s below IQL's on every dataset)"
+    """Geo-IQL at IQL's speed (≥ 0.97×, issue 3's bar) and CQL slower than IQL, per dataset where both runs
+    finished, each on one machine from start to end; the evidence says which datasets could not be compared."""
+    scope = "on every dataset where both finished on one CPU"
+    geo_claim = f"Geo-IQL trains at IQL's speed (steps/s ≥ {min_ratio}× IQL's {scope})"
+    cql_claim = f"CQL trains slower than IQL (steps/s below IQL's {scope})"
     geo_lines, cql_lines, geo_ok, cql_ok = [], [], [], []
     for task in (*MUJOCO_TASKS, SEPSIS_TASK):
         iql = runs.get((task, "iql"))
@@ -233,9 +234,13 @@ def verdict_speed(runs: dict[tuple[str, str], Run], min_ratio: float = 0.97) -> 
         for algo, lines, oks, ok_fn in (("geo-iql", geo_lines, geo_ok, lambda r: r >= min_ratio),
                                         ("cql", cql_lines, cql_ok, lambda r: r < 1)):
             run = runs.get((task, algo))
-            if run and run.summary.get("steps_per_s") and (why := speeds_incomparable(run, iql)):
+            if not (run and run.summary.get("steps_per_s")):
+                continue
+            if not (run.finished and iql.finished):  # a rate so far may yet move to another machine
+                lines.append(f"{task} not compared (unfinished)")
+            elif why := speeds_incomparable(run, iql):
                 lines.append(f"{task} not comparable ({why})")
-            elif run and run.summary.get("steps_per_s"):
+            else:
                 ratio = run.summary["steps_per_s"] / base
                 oks.append(ok_fn(ratio))
                 lines.append(f"{task} {ratio:.2f}×")
@@ -245,47 +250,46 @@ def verdict_speed(runs: dict[tuple[str, str], Run], min_ratio: float = 0.97) -> 
             verdicts.append(Verdict(claim, "not tested", "; ".join(lines)) if lines else
                             Verdict(claim, "not tested", "no IQL run beside a run of the compared algorithm on one dataset"))
         else:
-            verdicts.append(Verdict(claim, _status(all(oks)), "ratio to IQL: " + ", ".join(lines)))
+            verdicts.append(Verdict(claim, _status(all(oks)),
+                                    f"ratio to IQL, {len(oks)} of {len(lines)} datasets compared: " + ", ".join(lines)))
     return verdicts
 
 
-def ran_on(runs: dict[tuple[str, str], Run], tasks: Iterable[str]) -> str:
-    """The distinct datasets and budgets of a domain's runs: what a verdict's numbers stand on."""
-    chosen = [r for (task, _), r in runs.items() if task in tasks]
+def ran_on(runs: dict[tuple[str, str], Run], keys: Iterable[tuple[str, str]]) -> str:
+    """The distinct datasets and budgets of the runs a verdict read (its (task, algorithm) pairs)."""
+    chosen = [runs[key] for key in keys if key in runs]
     datasets, budgets = sorted({dataset_short(r) for r in chosen}), sorted({budget_of(r) for r in chosen})
     return "; ".join(datasets) + (" — " + "; ".join(budgets) if budgets else "")
 
 
 def verdicts(runs: dict[tuple[str, str], Run]) -> list[Verdict]:
-    hopper = "hopper-medium-replay"
-    groups = [
-        (MUJOCO_TASKS, [
-            verdict_hopper_gain(runs),
-            verdict_hopper_spread(runs),
-            verdict_convergence(runs),
-            verdict_beats(runs, hopper, "geo-iql", "cql", "Geo-IQL surpasses CQL on hopper-medium-replay (Table 1)"),
-            verdict_equivalent(runs, "halfcheetah-medium-replay"),
-            verdict_equivalent(runs, "walker2d-medium-replay"),
-            verdict_bc_floor(runs),
-        ]),
-        ([SEPSIS_TASK], [
-            verdict_delta_q_signs(runs),
-            verdict_delta_q_signs(runs, "delta_q_common"),
-            verdict_delta_q_curves(runs),
-            verdict_iql_over_regularises(runs),
-            verdict_sepsis_order(runs, "terminal_agreement", "geo-iql", "Geo-IQL's terminal agreement > IQL's (Table 2)"),
-            verdict_sepsis_order(runs, "agreement", "iql", "IQL agrees with clinicians more often than Geo-IQL (Table 2)"),
-            verdict_sepsis_order(runs, "entropy", "iql", "Geo-IQL's policy entropy < IQL's (Table 2)"),
-            verdict_sepsis_order(runs, "vaso_deviation", "geo-iql",
-                                 "IQL deviates less from clinicians' vasopressor doses than Geo-IQL (Table 3)"),
-            verdict_survival(runs),
-        ]),
-        ((*MUJOCO_TASKS, SEPSIS_TASK), verdict_speed(runs)),
+    hopper, sepsis = "hopper-medium-replay", [(SEPSIS_TASK, "iql"), (SEPSIS_TASK, "geo-iql")]
+    pair = lambda task, a="geo-iql", b="iql": [(task, a), (task, b)]  # noqa: E731
+    found = [  # each verdict with the runs it reads
+        (pair(hopper), verdict_hopper_gain(runs)),
+        (pair(hopper), verdict_hopper_spread(runs)),
+        (pair(hopper), verdict_convergence(runs)),
+        (pair(hopper, b="cql"), verdict_beats(runs, hopper, "geo-iql", "cql",
+                                              "Geo-IQL surpasses CQL on hopper-medium-replay (Table 1)")),
+        (pair("halfcheetah-medium-replay"), verdict_equivalent(runs, "halfcheetah-medium-replay")),
+        (pair("walker2d-medium-replay"), verdict_equivalent(runs, "walker2d-medium-replay")),
+        ([(t, a) for t in MUJOCO_TASKS for a in ("bc", "cql", "iql", "geo-iql")], verdict_bc_floor(runs)),
+        (sepsis, verdict_delta_q_signs(runs)),
+        (sepsis, verdict_delta_q_signs(runs, "delta_q_common")),
+        (sepsis, verdict_delta_q_curves(runs)),
+        (sepsis, verdict_iql_over_regularises(runs)),
+        (sepsis, verdict_sepsis_order(runs, "terminal_agreement", "geo-iql", "Geo-IQL's terminal agreement > IQL's (Table 2)")),
+        (sepsis, verdict_sepsis_order(runs, "agreement", "iql", "IQL agrees with clinicians more often than Geo-IQL (Table 2)")),
+        (sepsis, verdict_sepsis_order(runs, "entropy", "iql", "Geo-IQL's policy entropy < IQL's (Table 2)")),
+        (sepsis, verdict_sepsis_order(runs, "vaso_deviation", "geo-iql",
+                                      "IQL deviates less from clinicians' vasopressor doses than Geo-IQL (Table 3)")),
+        (sepsis, verdict_survival(runs)),
+        *zip(([(t, a) for t in (*MUJOCO_TASKS, SEPSIS_TASK) for a in ("iql", other)] for other in ("geo-iql", "cql")),
+             verdict_speed(runs)),
     ]
-    for tasks, group in groups:
-        for verdict in group:
-            verdict.ran_on = ran_on(runs, tasks)
-    return [v for _, group in groups for v in group]
+    for keys, verdict in found:
+        verdict.ran_on = ran_on(runs, keys)
+    return [verdict for _, verdict in found]
 
 
 def verdicts_table(found: list[Verdict]) -> TableSet:
