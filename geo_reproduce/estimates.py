@@ -15,12 +15,15 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from geo_common import cpu
 from geo_common.atomic import write_text_atomic
 from geo_common.errors import UserError
 from geo_common.jsonfile import read_json
 from geo_data.generate import D4RL_SIZES
 from geo_reproduce.plan import DataJob, TrainJob
+from trainer.run import RunDir
 
 NOMINAL = json.loads(resources.files("geo_reproduce").joinpath("speeds.json").read_text())
 SEPSIS_ROWS = 17_083 * 13  # icu-sepsis-v2: patients × steps each
@@ -86,15 +89,29 @@ class Rates:
             raise UserError(f"{path}: not a readable speeds file ({type(exc).__name__}: {exc}); {damaged}") from None
         return rates
 
-    def learn_from_run(self, job: TrainJob, summary: dict[str, Any]) -> None:
-        """A finished run's own speed replaces the estimate for its (domain, algorithm)."""
+    def learn_from_run(self, job: TrainJob, run: RunDir) -> None:
+        """A finished run's speed on this machine replaces the estimate for its (domain, algorithm)."""
+        summary = run.read_summary()
         sps, wall, steps = summary.get("steps_per_s"), summary.get("wall_time_s"), summary.get("steps_done", 0)
         if not sps or not wall or not steps:
             return
-        self.train_steps_per_s[(job.data.domain, job.algo)] = sps
+        self.train_steps_per_s[(job.data.domain, job.algo)] = window_rate(run) or sps
         episodes = n_evals(job) * (job.budget["eval_episodes"] or 1)
-        self.eval_s_per_episode[job.data.domain] = max(0.0, wall - steps / sps) / episodes
+        self.eval_s_per_episode[job.data.domain] = max(0.0, wall - steps / sps) / episodes  # whole-run times, both
         self.source = "measured on this machine"
+
+
+def window_rate(run: RunDir) -> float | None:
+    """The median steps/s of the windows a run logged since it last changed CPU: this machine's rate. The summary's
+    is the whole run's, steps trained on other machines included, and a pause (SIGSTOP) lands in it whole, where
+    here it moves one window. None where no window was logged (a run shorter than its log interval)."""
+    curve = run.curve("steps_per_s", "train")
+    if curve is None:
+        return None
+    since = max((int(step) for step in run.recorded_config().get("cpu_from_step") or {}), default=0)
+    rates = curve.values[curve.steps > since, 0]  # every seed logs the one rate of their shared steps
+    rates = rates[np.isfinite(rates) & (rates > 0)]
+    return float(np.median(rates)) if rates.size else None
 
 
 def n_evals(job: TrainJob) -> int:

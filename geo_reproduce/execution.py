@@ -151,7 +151,7 @@ def measure(plan: Plan, fps: Fingerprints, rates: Rates, steps: int = 200) -> No
         shutil.rmtree(out, ignore_errors=True)
         probe = dataclasses.replace(job, budget={**job.budget, "steps": steps, "eval_every": steps, "eval_episodes": 1})
         train_run(probe.train_config(out=out))
-        rates.learn_from_run(probe, RunDir(out).read_summary())
+        rates.learn_from_run(probe, RunDir(out))
         shutil.rmtree(out, ignore_errors=True)
     rates.source = f"measured on this machine ({steps}-step probes)"
 

@@ -209,7 +209,7 @@ class TrainStage(Stage):
 
     def complete(self) -> str:
         if self.state != "finished":
-            self.rates.learn_from_run(self.job, RunDir(self.run_dir()).read_summary())
+            self.rates.learn_from_run(self.job, RunDir(self.run_dir()))
         return {"finished": "skipped (finished)", "resume": "resumed and finished"}.get(self.state, "trained")
 
     def run(self) -> str:

@@ -11,7 +11,7 @@ from geo_common.errors import UserError
 from geo_data.table import write_table
 from geo_data.transitions import Transitions
 from geo_reproduce import cli, estimates, identity, plan as plans, results, stages
-from trainer.run import run_state
+from trainer.run import RunDir, run_state
 
 QUICK = plans.PROFILES["quick"]
 
@@ -204,6 +204,24 @@ def test_estimates_add_up(tmp_path):
     assert estimates.train_seconds(job, rates) == pytest.approx(expected)
     assert estimates.generation_seconds(plan.data[0], rates) == pytest.approx(QUICK.generation_cap / rates.sac_steps_per_s)
     assert estimates.hms(3725) == "1h02m" and estimates.hms(65) == "1m05s"
+
+
+def test_a_run_teaches_its_speed_on_this_machine_not_its_whole_run_average(tmp_path):
+    # 3,000 steps on a slower CPU, then this one: 20 steps/s but for one paused window; the summary averages both.
+    plan = plans.make_plan(QUICK, tmp_path, ("hopper",), ("iql",), locate=lambda name: None)
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"cpu_from_step": {"0": "slow CPU", "3000": "this CPU"}}))
+    (run / "summary.json").write_text(json.dumps({"finished": True, "steps_done": 7000, "steps_per_s": 8.0, "wall_time_s": 900.0}))
+    windows = {1000: 5.0, 2000: 5.0, 3000: 5.0, 4000: 20.0, 5000: 21.0, 6000: 0.5, 7000: 19.0}
+    (run / "metrics.csv").write_text("step,seed,phase,metric,value\n" + "".join(
+        f"{step},{seed},train,steps_per_s,{rate}\n" for step, rate in windows.items() for seed in (0, 1)))
+    rates = estimates.Rates()
+    rates.learn_from_run(plan.train[0], RunDir(run))
+    assert rates.train_steps_per_s[("mujoco", "iql")] == pytest.approx(19.5)  # median of 20, 21, 0.5, 19
+    (run / "metrics.csv").write_text("step,seed,phase,metric,value\n")  # no window logged: the summary's rate
+    rates.learn_from_run(plan.train[0], RunDir(run))
+    assert rates.train_steps_per_s[("mujoco", "iql")] == 8.0
 
 
 def test_measured_speeds_apply_whatever_the_thread_count_but_not_on_another_machine(tmp_path, monkeypatch):
