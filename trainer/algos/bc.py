@@ -5,6 +5,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TypeAlias
 
 import torch
 from torch import nn
@@ -20,7 +21,7 @@ class Config:
 
 
 class BC(Checkpointed):
-    Config = Config
+    Config: TypeAlias = Config  # what build_algorithm reads; an alias, so annotations inside see the dataclass
     STATE = ("actor", "optimizer")  # a checkpoint's contents, each under its own name
 
     def __init__(self, cfg: Config, obs_dim: int, action_dim: int, seeds: list[int], device, total_steps: int):

@@ -16,6 +16,7 @@ from __future__ import annotations
 import copy
 import math
 from dataclasses import dataclass
+from typing import TypeAlias
 
 import numpy as np
 import torch
@@ -75,7 +76,7 @@ def _tanh_log_det(u: torch.Tensor) -> torch.Tensor:
 
 
 class CQL(Checkpointed):
-    Config = Config
+    Config: TypeAlias = Config  # what build_algorithm reads; an alias, so annotations inside see the dataclass
     # What a checkpoint holds, each under its own name (old checkpoints load: the keys are theirs).
     STATE = (
         "critics", "target_critics", "actor", "actor_optimizer", "critic_optimizer", "alpha_optimizer", "noise",
@@ -117,12 +118,10 @@ class CQL(Checkpointed):
     def _rand_uniform(self, n: int) -> torch.Tensor:
         return torch.stack([torch.rand(n, self.action_dim, generator=g, device=self.device) for g in self.noise]) * 2 - 1
 
-    def _policy(self, obs: torch.Tensor, deterministic: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+    def _policy(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Tanh-Gaussian: a = tanh(μ + σε); log π(a|s) = Σ log N(u; μ, σ) − log(1 − tanh²u). [S, M, ·]."""
         mean, log_std = self.actor(obs).split(self.action_dim, dim=-1)
         log_std = (self.log_std_multiplier * log_std + self.log_std_offset).clamp(self.cfg.log_std_min, self.cfg.log_std_max)
-        if deterministic:
-            return torch.tanh(mean), None
         eps = self._randn(obs.shape[1])
         u = mean + log_std.exp() * eps
         log_prob = (-0.5 * eps**2 - log_std - 0.5 * math.log(2 * math.pi) - _tanh_log_det(u)).sum(-1)
@@ -200,7 +199,8 @@ class CQL(Checkpointed):
 
     @torch.no_grad()
     def act(self, obs: torch.Tensor) -> torch.Tensor:
-        return self._policy(obs, deterministic=True)[0]
+        """The deterministic action tanh(μ)."""
+        return torch.tanh(self.actor(obs)[..., : self.action_dim])
 
     def state_dict(self) -> dict:
         return {**super().state_dict(), "scalars": {k: getattr(self, k).detach().clone() for k in self.SCALARS}}

@@ -7,6 +7,7 @@ It has no critic, so it offers no `q_values` (the evaluator then reports no `del
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TypeAlias
 
 import torch
 import torch.nn.functional as F
@@ -22,7 +23,7 @@ class Config:
 
 
 class DiscreteBC(Checkpointed):
-    Config = Config
+    Config: TypeAlias = Config  # what build_algorithm reads; an alias, so annotations inside see the dataclass
     STATE = ("actor", "optimizer")  # a checkpoint's contents, each under its own name
 
     def __init__(self, cfg: Config, obs_dim: int, action_dim: int, seeds: list[int], device, total_steps: int):

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
+from typing import TypeAlias
 
 import torch
 
@@ -31,7 +32,7 @@ class Config:
 
 
 class DiscreteCQL(Checkpointed):
-    Config = Config
+    Config: TypeAlias = Config  # what build_algorithm reads; an alias, so annotations inside see the dataclass
     STATE = ("qf", "q_target", "q_optimizer")  # a checkpoint's contents, each under its own name
 
     def __init__(self, cfg: Config, obs_dim: int, action_dim: int, seeds: list[int], device, total_steps: int):

@@ -10,6 +10,7 @@ gather; the actor is a softmax over the n actions, L_π = E[ min(exp(β u), 100)
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TypeAlias
 
 import torch
 import torch.nn.functional as F
@@ -43,7 +44,7 @@ class DiscreteTwinQ(nn.Module):
 
 
 class DiscreteIQL(IQLSteps):
-    Config = Config
+    Config: TypeAlias = Config  # what build_algorithm reads; an alias, so annotations inside see the dataclass
     # What a checkpoint holds, each under its own name (old checkpoints load: the keys are theirs).
     STATE = (
         "qf", "q_target", "vf", "actor", "v_optimizer", "q_optimizer", "actor_optimizer", "actor_lr_schedule",

@@ -14,6 +14,7 @@ from __future__ import annotations
 import copy
 import math
 from dataclasses import dataclass
+from typing import Any, Sequence, TypeAlias
 
 import torch
 from torch import nn
@@ -71,7 +72,23 @@ class IQLSteps(Checkpointed):
     makes qf, q_target, vf and the actor, and says how the data action enters: `_data_actions`, `_target_q`
     (min_j Q̄_j(s, a)), `_both_q` (Q_1, Q_2 at (s, a): [S, 2, B]) and `_actor_losses` (−log π(a|s): [S, B])."""
 
-    def _optimisers(self, actor_params: list[torch.Tensor], total_steps: int) -> None:
+    cfg: Any  # the subclass's Config: discount, tau, beta, iql_tau, exp_adv_max and the three learning rates
+    qf: Any  # twin Q with .both(...): TwinQ here, DiscreteIQL's own twin
+    vf: nn.Module
+
+    def _data_actions(self, batch: Batch) -> torch.Tensor:
+        raise NotImplementedError
+
+    def _target_q(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def _both_q(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def _actor_losses(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def _optimisers(self, actor_params: Sequence[torch.Tensor], total_steps: int) -> None:
         """Q̄ a frozen copy of Q; an Adam per network; the actor's lr on a cosine schedule over the run."""
         cfg = self.cfg
         self.q_target = copy.deepcopy(self.qf).requires_grad_(False)
@@ -119,7 +136,7 @@ class IQLSteps(Checkpointed):
 
 
 class IQL(IQLSteps):
-    Config = Config
+    Config: TypeAlias = Config  # what build_algorithm reads; an alias, so annotations inside see the dataclass
     # What a checkpoint holds, each under its own name (old checkpoints load: the keys are theirs).
     STATE = (
         "qf", "q_target", "vf", "actor", "log_std", "v_optimizer", "q_optimizer", "actor_optimizer",
