@@ -28,11 +28,16 @@ def report(plan: Plan, fps: Fingerprints, timings: dict[str, str], commands: lis
     runs = [load_run(path) for path in run_dirs if (path / "summary.json").is_file()]
     own, companions = {(r.task, r.algo) for r in runs}, companion_runs(plan, fps)
     runs += [r for r in companions if (r.task, r.algo) not in own]
-    tables = [d.table_path(plan.artifacts) for d in plan.data if d.table_path(plan.artifacts).is_file()]
+    tables = [path for d in plan.data if (path := table_at_hand(plan, d.table_path(plan.artifacts))) is not None]
     context = {"profile": plan.profile.name, "commands": commands, "timings": timings, "machine": machine(),
                "note": plan.profile.note}
     return build_report(runs, tables, out or plan.artifacts / "report", context=context, embeddings=embedding_loader(runs),
                         datasets=dataset_loader, variants=[r for r in companions if (r.task, r.algo) in own])
+
+
+def table_at_hand(plan: Plan, local: Path) -> Path | None:
+    """A plan's penalty table: built here, else its committed copy (so a fresh clone's report has the tables' sections)."""
+    return local if local.is_file() else plan.committed_table(local)
 
 
 def companion_runs(plan: Plan, fps: Fingerprints) -> list[Run]:

@@ -1,6 +1,7 @@
 """geo_reproduce's plan, run keys and skip / resume logic, without training anything."""
 import dataclasses
 import json
+import shutil
 from pathlib import Path
 
 import h5py
@@ -471,6 +472,22 @@ def test_a_profiles_report_shows_its_companions_runs_a_missing_algorithm_as_a_ro
     results.report(plan, fps, {}, [], tmp_path / "report")
     assert sorted((r.algo, r.summary["tag"]) for r in seen["runs"]) == [("cql", "cql"), ("geo-iql", "own"), ("iql", "own")]
     assert [(r.algo, r.summary["tag"]) for r in seen["variants"]] == [("geo-iql", "lambda")]
+
+
+def test_a_report_reads_the_committed_table_where_none_was_built_here(d4rl_plan, tmp_path, monkeypatch):
+    plan, _ = d4rl_plan
+    local = plan.train[0].table
+    committed = plan.published / "tables" / local.name
+    committed.parent.mkdir(parents=True)
+    local.rename(committed)  # a fresh clone: the table only in docs/results/tables/
+    seen = {}
+    monkeypatch.setattr("geo_reproduce.report.render.build_report",
+                        lambda runs, tables, out, **kw: seen.update(tables=list(tables)) or out)
+    results.report(plan, identity.Fingerprints(), {}, [], tmp_path / "report")
+    assert seen["tables"] == [committed]
+    shutil.copy2(committed, local)  # one built here comes first
+    results.report(plan, identity.Fingerprints(), {}, [], tmp_path / "report")
+    assert seen["tables"] == [local]
 
 
 def test_park_leaves_an_interim_report_beside_the_parked_runs(tmp_path, monkeypatch, capsys):
