@@ -147,7 +147,7 @@ def fig_penalty_by_quality(measured: Measured, path: Path) -> Path:
     ax.set_xticks(x, [f"{b}\n({n:,} ep.)" for b, n in zip(quality.band_labels, quality.band_episodes)], fontsize=8)
     ax.set_xlabel("episodes by return (percentile band)")
     ax.set_ylabel("mean penalty P of their transitions")
-    whose = "" if measured.shuffle_seed is None else f", P shuffled (seed {measured.shuffle_seed}): the control's"
+    whose = "" if measured.shuffle_seed is None else f", P {measured.label}"
     ax.set_title(f"{labelled(measured.dataset)}{whose}\nρ(P, return-to-go) {quality.rho_return_to_go:+.3f}, "
                  f"ρ(P, episode return) {quality.rho_episode_return:+.3f}", fontsize=9)
     return save_figure(fig, path)

@@ -37,7 +37,17 @@ class Measured:
 
     @property
     def penalty(self) -> str:
+        """The CSV's key."""
         return "table" if self.shuffle_seed is None else f"shuffled, seed {self.shuffle_seed}"
+
+    @property
+    def label(self) -> str:
+        """Whose P, in the report's words."""
+        return "the table's" if self.shuffle_seed is None else f"shuffled (seed {self.shuffle_seed}): the control's"
+
+    @property
+    def file_suffix(self) -> str:
+        return "" if self.shuffle_seed is None else f"_shuffled{self.shuffle_seed}"
 
 
 def episode_ids(episode_ends: np.ndarray) -> np.ndarray:

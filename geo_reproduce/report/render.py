@@ -90,7 +90,7 @@ def build_report(runs: Iterable[Run], tables: Iterable[Path], out: Path, *, pape
     for name, (_, table) in sections.items():
         table.write_csv(out / f"{name}.csv")
     figures = write_figures(by_key, penalty_tables, out / "figures", embeddings)
-    figures += [fig_penalty_by_quality(m, out / "figures" / f"penalty_by_return_{slug(m.dataset)}{_shuffled(m)}.png")
+    figures += [fig_penalty_by_quality(m, out / "figures" / f"penalty_by_return_{slug(m.dataset)}{m.file_suffix}.png")
                 for m in quality]
     text = render(sections, figures, by_key, context, out)
     write_text_atomic(out / "REPORT.md", text)
@@ -109,10 +109,6 @@ def _quality(table: PenaltyTable, datasets: DatasetFn | None, runs: list[Run]) -
     return [Measured(name, penalty_vs_quality(table.penalty, t.rewards, t.episode_ends)),
             *(Measured(name, penalty_vs_quality(shuffled_penalty(table.penalty, s), t.rewards, t.episode_ends), s)
               for s in seeds)]
-
-
-def _shuffled(m: Measured) -> str:
-    return "" if m.shuffle_seed is None else f"_shuffled{m.shuffle_seed}"
 
 
 def write_figures(runs: dict[tuple[str, str], Run], tables: list[PenaltyTable], folder: Path,

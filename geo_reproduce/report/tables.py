@@ -248,7 +248,7 @@ def quality_table(found: list[Measured]) -> TableSet:
     """Penalty vs data quality per dataset (geo_reproduce.report.quality): ρ with return-to-go and episode return,
     mean P by episode-return band; a shuffle control's P in a row of its own."""
     labels = found[0].quality.band_labels if found else tuple(f"p{lo}–{hi}" for lo, hi in zip(BANDS[:-1], BANDS[1:]))
-    md_rows = [[labelled(m.dataset), "the table's" if m.shuffle_seed is None else f"shuffled (seed {m.shuffle_seed}): the control's",
+    md_rows = [[labelled(m.dataset), m.label,
                 f"{m.quality.rho_return_to_go:+.3f}", f"{m.quality.rho_episode_return:+.3f}",
                 *(fmt(v, 4) for v in m.quality.band_mean_penalty)] for m in found]
     md = Table("Penalty vs data quality", ["Dataset", "P", "ρ(P, return-to-go)", "ρ(P, episode return)",
