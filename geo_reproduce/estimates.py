@@ -69,22 +69,31 @@ class Rates:
     source: str = NOMINAL["source"]
 
     def save(self, path: Path) -> None:
-        data = {"machine": machine(), "source": self.source, "sac_steps_per_s": self.sac_steps_per_s,
-                "build_s_per_row": self.build_s_per_row, "eval_s_per_episode": self.eval_s_per_episode,
-                "train_steps_per_s": {f"{d}/{a}": v for (d, a), v in self.train_steps_per_s.items()}}
-        write_text_atomic(path, json.dumps(data, indent=2) + "\n")
+        """What this machine measured, and only that: a nominal speed frozen into the cache would outlive every
+        better nominal one (a measured speed equal to the nominal one is lost, and nothing with it)."""
+        nominal = Rates()
+        measured: dict[str, Any] = {
+            "train_steps_per_s": {f"{d}/{a}": v for (d, a), v in self.train_steps_per_s.items() if v != nominal.train_steps_per_s.get((d, a))},
+            "eval_s_per_episode": {d: v for d, v in self.eval_s_per_episode.items() if v != nominal.eval_s_per_episode.get(d)},
+            **{key: getattr(self, key) for key in ("sac_steps_per_s", "build_s_per_row") if getattr(self, key) != getattr(nominal, key)}}
+        write_text_atomic(path, json.dumps({"machine": machine(), "source": self.source, "measured": measured}, indent=2) + "\n")
 
     @classmethod
     def load(cls, path: Path) -> Rates:
-        """This machine's speeds from `path`; the nominal ones where it has none (or they are another machine's)."""
+        """This machine's measured speeds from `path` over the nominal ones. A file of another machine, or of the
+        older format that cached nominal speeds beside measured ones without telling them apart, counts for nothing."""
         damaged = "measured speeds are a cache: delete the file to start again from the nominal speeds"
         data = read_json(path, "speeds file", damaged)
-        if data is None or not same_machine(str(data.get("machine", "")), machine()):
+        if data is None or not same_machine(str(data.get("machine", "")), machine()) or "measured" not in data:
             return cls()
         try:
-            rates = cls(source=str(data["source"]), sac_steps_per_s=_speed(data["sac_steps_per_s"]),
-                        build_s_per_row=_speed(data["build_s_per_row"]), eval_s_per_episode=_speed(data["eval_s_per_episode"]))
-            rates.train_steps_per_s.update({key: _speed(v) for key, v in _train_speeds(data["train_steps_per_s"]).items()})
+            measured = data["measured"]
+            rates = cls(source=str(data["source"]))
+            rates.train_steps_per_s.update({key: _speed(v) for key, v in _train_speeds(measured.get("train_steps_per_s", {})).items()})
+            rates.eval_s_per_episode.update(_speed(measured.get("eval_s_per_episode", {})))
+            for key in ("sac_steps_per_s", "build_s_per_row"):
+                if key in measured:
+                    setattr(rates, key, _speed(measured[key]))
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise UserError(f"{path}: not a readable speeds file ({type(exc).__name__}: {exc}); {damaged}") from None
         return rates

@@ -237,6 +237,24 @@ def test_measured_speeds_apply_whatever_the_thread_count_but_not_on_another_mach
     assert estimates.Rates.load(path).train_steps_per_s == estimates.Rates().train_steps_per_s
 
 
+def test_the_speed_cache_keeps_what_was_measured_so_a_better_nominal_speed_still_applies(tmp_path, monkeypatch):
+    path = tmp_path / "speed.json"
+    measured = estimates.Rates(source="measured on this machine")
+    measured.train_steps_per_s[("mujoco", "iql")] = 33.0
+    measured.sac_steps_per_s = 4.0
+    measured.save(path)
+    assert json.loads(path.read_text())["measured"] == {"train_steps_per_s": {"mujoco/iql": 33.0}, "eval_s_per_episode": {},
+                                                        "sac_steps_per_s": 4.0}
+    monkeypatch.setitem(estimates.NOMINAL["train_steps_per_s"], "mujoco/bc", 99.0)  # a later release's better guess
+    loaded = estimates.Rates.load(path)
+    assert loaded.train_steps_per_s[("mujoco", "bc")] == 99.0 and loaded.train_steps_per_s[("mujoco", "iql")] == 33.0
+    assert loaded.sac_steps_per_s == 4.0 and loaded.build_s_per_row == estimates.NOMINAL["build_s_per_row"]
+    # the older format froze nominal speeds in beside measured ones, not telling them apart: it counts for nothing
+    path.write_text(json.dumps({"machine": estimates.machine(), "source": "measured on this machine", "sac_steps_per_s": 1.0,
+                                "build_s_per_row": 1.0, "eval_s_per_episode": {}, "train_steps_per_s": {"mujoco/bc": 15.0}}))
+    assert estimates.Rates.load(path).train_steps_per_s[("mujoco", "bc")] == 99.0
+
+
 class FakeStage:
     """All wall_estimate asks of a stage: its estimate."""
 

@@ -53,8 +53,9 @@ def test_a_damaged_summary_json_is_one_error_line(tmp_path, capsys, body):
     assert files(tmp_path) == before
 
 
-@pytest.mark.parametrize("body", ['{"machine": "', '{"machine": "%s", "source": "x"}', '{"machine": "%s", "source": "x", '
-                                  '"sac_steps_per_s": -1, "build_s_per_row": 1, "eval_s_per_episode": {}, "train_steps_per_s": {}}'])
+@pytest.mark.parametrize("body", ['{"machine": "', '{"machine": "%s", "measured": {}}', '{"machine": "%s", "source": "x", "measured": [1]}',
+                                  '{"machine": "%s", "source": "x", "measured": {"sac_steps_per_s": -1}}',
+                                  '{"machine": "%s", "source": "x", "measured": {"train_steps_per_s": {"mujoco/iql": "fast"}}}'])
 def test_a_damaged_speed_json_is_one_error_line(tmp_path, capsys, monkeypatch, body):
     from geo_reproduce.estimates import machine
 
