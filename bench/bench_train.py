@@ -26,6 +26,8 @@ omegaconf 2.4):
     python3 -m venv ~/jaxpeer && ~/jaxpeer/bin/pip install jax flax optax distrax pydantic omegaconf tqdm numpy
     python bench/bench_train.py --algos iql --seeds 1 --jax-corl ~/JAX-CORL --jax-python ~/jaxpeer/bin/python
 
+Beside them, each algorithm at 5 seeds with torch's huge pages (the trainer's default) against 4 KiB pages.
+
 Targets (issue 10; ratios from one run on idle cores, paired by round):
   IQL 5 seeds on both cores ≥ 4× the baseline      geo-iql / iql ≥ 0.97 per precision
   5 batched seeds ≥ 2× five 1-seed runs            CQL ≥ 4× the baseline's CQL
@@ -269,9 +271,10 @@ class Cell:
     """One row × column of the table: `procs` worker processes (serve), started once and kept for every round; a
     block times them at once and sums their seed-steps/s into `rates`, one entry per round."""
 
-    def __init__(self, label: str, args: list[str], procs: int = 1, python: str = sys.executable, code: Path = REPO):
+    def __init__(self, label: str, args: list[str], procs: int = 1, python: str = sys.executable, code: Path = REPO,
+                 env: dict[str, str] | None = None):
         self.label, self.rates = label, []
-        env = {**os.environ, "PYTHONPATH": str(code)}
+        env = {**os.environ, "PYTHONPATH": str(code), **(env or {})}
         self._errors = [tempfile.TemporaryFile("w+") for _ in range(procs)]
         self._procs = [subprocess.Popen([python, __file__, *args], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                         stderr=err, text=True, env=env, cwd=REPO) for err in self._errors]
@@ -435,6 +438,9 @@ def bench(args: argparse.Namespace, tmp: Path) -> None:
                         cells[(algo, precision, S, procs)] = Cell(
                             f"{algo} {precision} S={S} ×{procs}",
                             ["--worker", json.dumps([algo, S, precision, steps_for(algo, S), args.rows, 1])], procs)
+            if 5 in seed_counts:  # the trainer's huge pages (trainer/__init__.py) against the 4 KiB pages without them
+                cells[(algo, "small pages")] = Cell(f"{algo} fp32 S=5 4 KiB pages", ["--worker", json.dumps(
+                    [algo, 5, "fp32", steps_for(algo, 5), args.rows, 1])], env={"THP_MEM_ALLOC_ENABLE": "0"})
             if baseline is not None and algo in ("iql", "cql"):
                 cells[(algo, "baseline")] = Cell(f"{algo} baseline", ["--worker", json.dumps(
                     [algo, 5, "fp32", steps_for(algo, 5), args.rows, None])], code=baseline)
@@ -516,6 +522,10 @@ def report(cells: dict[tuple, Cell], algos: list[str], precisions: tuple[str, ..
         batched = min((ratio(cells[("iql", p, 5, 1)], cells[("iql", p, 1, 1)]) for p in precisions), key=lambda r: r[0])
         print(f"  5 batched seeds vs 1-seed runs      {show(batched)} seed-steps/s, steady state   "
               f"(target ≥ 2×: {'met' if batched[0] >= 2 else 'NOT met'})")
+    for algo in algos:
+        if (small := cells.get((algo, "small pages"))) is not None:
+            print(f"  {algo} huge pages vs 4 KiB pages{'':<{9 - len(algo)}}{show(ratio(cells[(algo, 'fp32', 5, 1)], small))}   "
+                  "(5 seeds, fp32, 1 process; no target: THP_MEM_ALLOC_ENABLE=1 is the trainer's default)")
     gather = {n: gather_cost_us(n) for n in (10**4, 10**5, 10**6, 10**7)}
     spread = max(gather.values()) / min(gather.values()) - 1
     print("  P[I] gather, I [5, 256]           " + ", ".join(f"{n:.0e} rows {us:.1f} µs" for n, us in gather.items())

@@ -1,6 +1,12 @@
 """geo-train's parts on synthetic data: the gather, λ rescaling, splits, batched-seed independence, layering."""
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -272,3 +278,21 @@ def test_bf16_keeps_every_tensor_float32_and_the_output_layer_exact():
     torch.testing.assert_close(y, exact, rtol=2e-2, atol=2e-2)
     with pytest.raises(ValueError):
         set_precision([net], "fp16")
+
+
+THP_MODE = Path("/sys/kernel/mm/transparent_hugepage/enabled")
+
+
+@pytest.mark.parametrize("user_value", [None, "0"])
+def test_the_trainer_asks_torch_for_huge_pages_unless_the_user_said_otherwise(user_value):
+    env = {k: v for k, v in os.environ.items() if k != "THP_MEM_ALLOC_ENABLE"} | ({"THP_MEM_ALLOC_ENABLE": user_value} if user_value else {})
+    # a 64 MB tensor, touched: whether the kernel backs half of it or more with huge pages (AnonHugePages, in kB)
+    probe = ("import os, trainer.loop, torch\n"
+             "rollup = '/proc/self/smaps_rollup'\n"
+             "huge = lambda: next((int(l.split()[1]) for l in open(rollup) if l.startswith('AnonHugePages')), 0) if os.path.exists(rollup) else 0\n"
+             "before = huge(); t = torch.ones(2**24); print(os.environ['THP_MEM_ALLOC_ENABLE'], huge() - before > 2**15)")
+    setting, backed = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, check=True).stdout.split()
+    assert setting == (user_value or "1")
+    # Where the kernel gives huge pages only to memory that asks for them, torch asks exactly when the setting is on.
+    if THP_MODE.is_file() and "[madvise]" in THP_MODE.read_text():
+        assert backed == str(user_value is None)

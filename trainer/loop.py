@@ -141,23 +141,23 @@ def train(config: TrainConfig) -> Path:
 
 def _train(config: TrainConfig, stored: dict | None, held: contextlib.ExitStack) -> Path:
     setup = prepare(config, stored)
-    cfg = setup.cfg
+    cfg, settings = setup.cfg, setup.settings  # settings: the resolved, typed values a run reads
     t = setup.transitions
     # Locked before anything is written, until train() returns. default_run_dir makes a fresh folder; a new
     # run's folder is removed again if the run fails before writing to it.
     made = not config.resume and (not cfg.out or not Path(cfg.out).exists())
-    run = RunDir(config.resume or cfg.out or new_run_dir(t.name, cfg.algo, cfg.run_name))
+    run = RunDir(config.resume or cfg.out or new_run_dir(t.name, setup.algo, cfg.run_name))
     if not config.resume:
         run.check_new()
     held.enter_context(run.lock(remove_if_unused=made))
     replay = DeviceReplay(t, setup.device, penalty=setup.penalty, reward_scale=setup.reward_scale,
-                          scale_penalty=setup.settings.scale_penalty)
+                          scale_penalty=settings.scale_penalty)
     seeds = list(cfg.seeds)
-    algo = build_algorithm(cfg.algo, setup.algo_cfg, Dims(t.action_kind, t.obs_dim, t.algorithm_action_dim), seeds,
-                           setup.device, setup.precision, setup.settings.steps)
+    algo = build_algorithm(setup.algo, setup.algo_cfg, Dims(t.action_kind, t.obs_dim, t.algorithm_action_dim), seeds,
+                           setup.device, setup.precision, settings.steps)
     generators = sample_generators(seeds, setup.device)
     evaluator = make_evaluator(setup, replay.obs_mean, replay.obs_std)
-    batch_size = setup.settings.batch_size
+    batch_size = settings.batch_size
 
     step, train_time, wall_time = 0, 0.0, 0.0
     if config.resume:
@@ -188,7 +188,7 @@ def _train(config: TrainConfig, stored: dict | None, held: contextlib.ExitStack)
 
     def summary(finished: bool, stopped: str | None = None) -> None:
         base = {
-            "algo": cfg.algo, "dataset": t.name if in_memory else cfg.dataset, "steps": cfg.steps, "steps_done": step, "finished": finished,
+            "algo": setup.algo, "dataset": t.name if in_memory else cfg.dataset, "steps": settings.steps, "steps_done": step, "finished": finished,
             "wall_time_s": wall_time + (time.perf_counter() - session_start),
             "steps_per_s": step / train_time if train_time > 0 else None, "device": str(setup.device),
             **({"stopped": stopped} if stopped else {}),
@@ -228,12 +228,12 @@ def _train(config: TrainConfig, stored: dict | None, held: contextlib.ExitStack)
         )
 
     session_start = time.perf_counter()
-    bar = tqdm(total=cfg.steps, initial=step, unit="step", dynamic_ncols=True, mininterval=0.5, disable=not cfg.progress, desc=f"{cfg.algo} S={len(seeds)}")
+    bar = tqdm(total=settings.steps, initial=step, unit="step", dynamic_ncols=True, mininterval=0.5, disable=not cfg.progress, desc=f"{setup.algo} S={len(seeds)}")
     window_start, window_steps = time.perf_counter(), 0
     first_bad = None  # first_non_finite's
     try:
         with StopSignals() as signals:
-            while step < cfg.steps and signals.received is None:
+            while step < settings.steps and signals.received is None:
                 tick = time.perf_counter()
                 losses = algo.update(replay.sample(batch_size, generators))
                 step += 1
@@ -251,17 +251,17 @@ def _train(config: TrainConfig, stored: dict | None, held: contextlib.ExitStack)
                 else:
                     train_time += time.perf_counter() - tick
                 bar.update(1)
-                if evaluator is not None and (step % cfg.eval_every == 0 or step == cfg.steps):
+                if evaluator is not None and (step % settings.eval_every == 0 or step == settings.steps):
                     stop_if_non_finite()  # a NaN policy's actions would reach the env
                     results = evaluator.evaluate(algo, step)
                     log_metrics(step, "eval", results)
                     if "score" in results:
                         bar.set_postfix(score=f"{float(np.mean(results['score'])):.1f}")
                     window_start, window_steps = time.perf_counter(), 0
-                if step % cfg.checkpoint_every == 0 or step == cfg.steps:
+                if step % cfg.checkpoint_every == 0 or step == settings.steps:
                     checkpoint()
-                    summary(finished=step == cfg.steps)
-            if signals.received is not None and step < cfg.steps:
+                    summary(finished=step == settings.steps)
+            if signals.received is not None and step < settings.steps:
                 checkpoint()
                 summary(finished=False)
                 name = signals.name

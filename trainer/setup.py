@@ -67,10 +67,11 @@ class Setup:
     """Everything a run needs, resolved and checked before anything is written."""
 
     cfg: TrainConfig
+    algo: str  # --algo resolved: geo-iql with a table, else iql
     transitions: Transitions
     table: PenaltyTable | None
     algo_cfg: Any
-    settings: Settings  # steps and eval_every as cfg's
+    settings: Settings  # steps and eval_every as cfg's (this, typed, is what a run reads)
     config_files: list[str]
     device: torch.device
     reward_scale: float
@@ -159,6 +160,7 @@ def prepare(cfg: TrainConfig, stored: dict | None = None) -> Setup:
         _check_run_name(resolved.run_name, resolved.out)
     return Setup(
         cfg=resolved,
+        algo=algo,
         transitions=transitions,
         table=table,
         algo_cfg=algo_cfg,
@@ -196,7 +198,7 @@ def describe_config(config: TrainConfig) -> str:
     def rows(values: dict) -> list[str]:
         return [f"  {k:<{width}} = {_value(v):<{vwidth}}  # {setup.sources.get(k, DEFAULT_SOURCE)}" for k, v in values.items()]
 
-    head = f"{cfg.algo} on {t.name}" + (f" (resumed: {config.resume})" if config.resume else "")
+    head = f"{setup.algo} on {t.name}" + (f" (resumed: {config.resume})" if config.resume else "")
     files = [f"  {f}" for f in setup.config_files] or ["  (none: the algorithm's defaults)"]
     return "\n".join([head, "config files:", *files, *(["overrides:", *(f"  --set {o}" for o in cfg.overrides)] if cfg.overrides else []),
                       "settings:", *rows(settings), f"hyperparameters ({type(setup.algo_cfg).__module__}):", *rows(hyper)])
