@@ -46,7 +46,7 @@ def same_machine(a: str, b: str) -> bool:
 
 def _train_speeds(by_name: dict[str, float]) -> dict[tuple[str, str], float]:
     """{"mujoco/iql": x} → {("mujoco", "iql"): x}."""
-    return {tuple(k.split("/")): v for k, v in by_name.items()}
+    return {(domain, algo): v for k, v in by_name.items() for domain, algo in [k.split("/", 1)]}
 
 
 def _speed(value: Any) -> Any:

@@ -6,7 +6,7 @@ import math
 import os
 import shutil
 import time
-from typing import Callable
+from typing import Callable, Sequence
 
 from geo_common.errors import UserError
 from geo_reproduce.estimates import Rates, hms
@@ -23,7 +23,7 @@ def set_threads(threads: int | None) -> None:
         torch.set_num_threads(threads)
 
 
-def execute(plan: Plan, all_stages: list[Stage], rates: Rates, first: int, total: int, started: float,
+def execute(plan: Plan, all_stages: Sequence[Stage], rates: Rates, first: int, total: int, started: float,
             threads: int | None = None, log: Callable[[str], None] = print) -> dict[str, str]:
     """Run stages in order (numbered `first`.. of `total`) with a progress line each; {stage: what happened, timing}."""
     timings = {}

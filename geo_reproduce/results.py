@@ -98,6 +98,8 @@ def commit_tables(plan: Plan) -> list[str]:
     (committed runs' hashes name its penalties). Returns what it did or refused, one line each."""
     from geo_common.digest import file_sha256
 
+    if plan.published is None:  # a plan with no published folder (tests') commits nothing
+        return []
     done = []
     for table in dict.fromkeys(job.table for job in plan.train):
         target = plan.published / TABLES / table.name

@@ -92,8 +92,7 @@ def fig_sepsis_curves(runs: dict[tuple[str, str], Run], metric: str, title: str,
                       algos: tuple[str, ...] = ALGOS, reference: float | None = None) -> Path | None:
     """A sepsis metric over training, mean and bootstrap band over seeds per algorithm: whether it has flattened."""
     pairs = [(a, runs[(SEPSIS_TASK, a)]) for a in algos if (SEPSIS_TASK, a) in runs]
-    curves = [(a, r, r.curve(metric)) for a, r in pairs]
-    curves = [c for c in curves if c[2] is not None]
+    curves = [(a, r, curve) for a, r in pairs if (curve := r.curve(metric)) is not None]
     if not curves:
         return None
     plt = pyplot()
@@ -132,7 +131,7 @@ def fig_embedding(table: PenaltyTable, embedding: np.ndarray, path: Path, policy
     if others:
         ax.scatter(*projected[1].T, c="red", s=6, marker="^", label="Geo-IQL's (s, π(s)) on dataset states")
         ax.legend(fontsize=8)
-    ax.set_title(f"{labelled(table.meta.get('dataset'))}: φ(s, a), first 3 principal axes\n"
+    ax.set_title(f"{labelled(table.meta['dataset'])}: φ(s, a), first 3 principal axes\n"
                  f"{len(keep):,} of {len(embedding):,} points", fontsize=9)
     return save_figure(fig, path)
 
@@ -165,5 +164,5 @@ def fig_penalty_histogram(table: PenaltyTable, path: Path) -> Path:
     penalised = table.penalty[table.penalty > 0]
     right.hist(penalised if len(penalised) else [0.0], bins=100, color="tab:orange", log=True)
     right.set_xlabel(f"penalty P > 0 ({100 * stats['share_penalised']:.1f} % of {stats['N']:,} rows)")
-    fig.suptitle(labelled(table.meta.get("dataset")), fontsize=10)
+    fig.suptitle(labelled(table.meta["dataset"]), fontsize=10)
     return save_figure(fig, path)

@@ -120,7 +120,7 @@ def write_figures(runs: dict[tuple[str, str], Run], tables: list[PenaltyTable], 
                                  folder / "sepsis_delta_q_common.png", reference=0.0),
                fig_performance_profiles(runs, folder / "performance_profiles.png")]
     for table in tables:
-        name = slug(table.meta.get("dataset"))
+        name = slug(table.meta["dataset"])
         written.append(fig_penalty_histogram(table, folder / f"penalty_hist_{name}.png"))
         found = embeddings(table) if embeddings else None
         if found is not None:

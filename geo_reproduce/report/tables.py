@@ -108,7 +108,7 @@ def sepsis_table(name: str, metrics: tuple[str, ...], runs: dict[tuple[str, str]
         run = runs.get((SEPSIS_TASK, algo))
         for metric in metrics:
             factor = 100.0 if metric in percent else 1.0
-            ours = run.stat(metric).scaled(factor) if run and run.stat(metric) else None
+            ours = stat.scaled(factor) if run and (stat := run.stat(metric)) else None
             ref = paper.get((algo, metric))
             digits = 2 if metric in percent else 4
             unit = " %" if metric in percent else ""
@@ -271,7 +271,7 @@ def statistics_table(runs: dict[tuple[str, str], Run], paper: dict[tuple[str, st
         for algo in ALGOS:
             run = runs.get((task, algo))
             last, best = final_scores(run), final_scores(run, "score_best")
-            if last is None:
+            if run is None or last is None:
                 continue
             est = stats.interval_estimates({"last": last, **({"best": best} if best is not None else {})})
             ref = paper.get((task, algo))

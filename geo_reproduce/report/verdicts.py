@@ -225,11 +225,13 @@ def verdict_speed(runs: dict[tuple[str, str], Run], min_ratio: float = 0.97) -> 
     scope = "on every dataset where both finished on one CPU"
     geo_claim = f"Geo-IQL trains at IQL's speed (steps/s ≥ {min_ratio}× IQL's {scope})"
     cql_claim = f"CQL trains slower than IQL (steps/s below IQL's {scope})"
-    geo_lines, cql_lines, geo_ok, cql_ok = [], [], [], []
+    geo_lines: list[str] = []
+    cql_lines: list[str] = []
+    geo_ok: list[bool] = []
+    cql_ok: list[bool] = []
     for task in (*MUJOCO_TASKS, SEPSIS_TASK):
         iql = runs.get((task, "iql"))
-        base = iql.summary.get("steps_per_s") if iql else None
-        if not base:
+        if iql is None or not (base := iql.summary.get("steps_per_s")):
             continue
         for algo, lines, oks, ok_fn in (("geo-iql", geo_lines, geo_ok, lambda r: r >= min_ratio),
                                         ("cql", cql_lines, cql_ok, lambda r: r < 1)):
