@@ -13,6 +13,8 @@ from geo_common.errors import UserError
 if TYPE_CHECKING:  # torch loads with the first algorithm built: geo-train --help reads NAMES only
     import torch
 
+    from trainer.algos.common import Algorithm
+
 # --algo → its class for each action kind, and which [section]s of trainer/configs/<task>.toml it reads, in order
 # (later wins). The one list of algorithms: geo-train's choices, the registry and the config layering.
 _IQL = {"continuous": "trainer.algos.iql:IQL", "discrete": "trainer.algos.discrete_iql:DiscreteIQL"}
@@ -26,7 +28,7 @@ NAMES = tuple(_ALGORITHMS)
 CONFIG_SECTIONS = {name: sections for name, (_, sections) in _ALGORITHMS.items()}
 
 
-def algorithm_class(action_kind: str, algo: str) -> type:
+def algorithm_class(action_kind: str, algo: str) -> type[Algorithm]:
     spec = _ALGORITHMS[algo][0].get(action_kind) if algo in _ALGORITHMS else None
     if spec is None:
         raise UserError(f"no {algo!r} algorithm for {action_kind} actions (known: {', '.join(NAMES)})")
@@ -49,7 +51,7 @@ class Dims(NamedTuple):
 
 
 def build_algorithm(algo: str, config: Any, dims: Dims, seeds: Sequence[int], device: torch.device | str,
-                    precision: str, total_steps: int):
+                    precision: str, total_steps: int) -> Algorithm:
     """The one place an algorithm is made: --algo's class for the action kind, `config` its hyperparameters
     (its Config), one ensemble member per seed, its networks computing in `precision` (trainer/nets.py);
     `total_steps` sets the learning-rate schedules. A new run, a resume and a loaded policy all come from here."""

@@ -1,8 +1,9 @@
-"""What every algorithm file shares: the batch it learns from, one optimiser step, and its state as a
-checkpoint holds it."""
+"""What every algorithm file shares: the batch it learns from, one optimiser step, its state as a checkpoint
+holds it, and what the trainer asks of an algorithm (Algorithm)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any, ClassVar, Protocol
 
 import torch
 from torch import nn
@@ -19,6 +20,25 @@ class Batch:
     dones: torch.Tensor  # [S, B] float: true terminals (no bootstrap)
     indices: torch.Tensor  # [S, B] long: rows of the full table
     penalties: torch.Tensor  # [S, B]: P[I] in raw reward units (zeros without a table)
+
+
+class Algorithm(Protocol):
+    """What the registry's classes are to the trainer: built by build_algorithm, trained by the loop, saved and
+    resumed by Checkpointed's methods, acted with by the evaluators and policies."""
+
+    Config: ClassVar[type]  # its hyperparameters, a dataclass
+
+    def __init__(self, cfg: Any, obs_dim: int, action_dim: int, seeds: list[int], device: Any, total_steps: int) -> None: ...
+
+    def update(self, batch: Batch) -> dict[str, torch.Tensor]: ...
+
+    def act(self, obs: torch.Tensor) -> torch.Tensor: ...
+
+    def networks(self) -> dict[str, nn.Module]: ...
+
+    def state_dict(self) -> dict: ...
+
+    def load_state_dict(self, state: dict) -> None: ...
 
 
 def optimise(optimizer: torch.optim.Optimizer, loss: torch.Tensor) -> None:
