@@ -69,12 +69,12 @@ DEFAULT_SOURCE = "default"
 SECTIONS = ("common", *dict.fromkeys(s for sections in CONFIG_SECTIONS.values() for s in sections))  # any run's
 
 
-def _check_section(where: Path | str, section: str) -> None:
+def _check_section(where: object, section: str) -> None:  # where: a file (a Path, a package's Traversable) or a flag
     if section not in SECTIONS:
         raise UserError(f"{where}: no section [{section}] (known: {', '.join(SECTIONS)})")
 
 
-def _unknown_key(where: Path | str, section: str, key: str, whose: str, known: set[str]) -> UserError:
+def _unknown_key(where: object, section: str, key: str, whose: str, known: set[str]) -> UserError:
     return UserError(f"{where}: [{section}] {key!r} is neither a trainer setting nor {whose} hyperparameter "
                      f"(known: {', '.join(sorted(known))})")
 
@@ -112,7 +112,7 @@ def resolve(algo: str, algo_config: type, dataset: str, extra: str | Path | None
     settings = Settings().to_dict()
     sources = {name: DEFAULT_SOURCE for name in (*settings, *algo_values)}
 
-    def put(where: str, key: str, value: Any) -> None:
+    def put(where: object, key: str, value: Any) -> None:
         if key in settings:
             settings[key] = coerce(where, key, value, example(key))
         else:

@@ -61,7 +61,7 @@ class MujocoEvaluator:
         # A dataset's own reference returns (Minari's ref_min_score / ref_max_score) win over D4RL's for the family.
         self.dataset_reference = None if reference_scores is None else (float(reference_scores[0]), float(reference_scores[1]))
         self.scored = self.dataset_reference is not None or self.family is not None
-        self.maximise = ("score",) if self.scored else ("return",)
+        self.maximise: tuple[str, ...] = ("score",) if self.scored else ("return",)
 
     def reference(self) -> dict:
         ref = {"env": self.env_id, "episodes_per_seed": self.episodes}

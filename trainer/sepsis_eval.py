@@ -281,7 +281,7 @@ class SepsisEvaluator:
     kl_divergence, no survival, no delta_q_common).
     """
 
-    maximise = ("true_survival",)
+    maximise: tuple[str, ...] = ("true_survival",)
 
     def __init__(self, transitions, obs_mean: np.ndarray, obs_std: np.ndarray, seeds, device, split: int = TEST,
                  discount: float | None = None):
