@@ -98,7 +98,7 @@ def clean_stale_temps(target: str | os.PathLike) -> list[Path]:
     """Remove the temp files a killed writer of `target` left beside it (module docstring); the removed paths."""
     target = Path(target)
     pattern = re.compile(re.escape(f".{target.name}.") + r"(?:(\d+)\.)?[A-Za-z0-9_]+\.tmp")
-    removed = []
+    removed: list[Path] = []
     try:
         candidates = list(target.parent.glob(f".{glob_escape(target.name)}.*.tmp"))
     except OSError:
@@ -167,11 +167,11 @@ def atomic_path(target: str | os.PathLike) -> Iterator[Path]:
     _ensure_folder(target.parent, target)
     clean_stale_temps(target)
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.{os.getpid()}.", suffix=".tmp", dir=target.parent)
+        fd, name = tempfile.mkstemp(prefix=f".{target.name}.{os.getpid()}.", suffix=".tmp", dir=target.parent)
         os.close(fd)
     except OSError as exc:
         raise write_error(target, exc) from None
-    tmp = Path(tmp)
+    tmp = Path(name)
     umask = os.umask(0)
     os.umask(umask)
     try:

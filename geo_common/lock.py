@@ -13,6 +13,8 @@ import socket
 import sys
 import threading
 from pathlib import Path
+from types import FrameType
+from typing import Any, Callable
 
 from geo_common.atomic import pid_alive, write_error
 from geo_common.errors import UserError
@@ -32,7 +34,7 @@ class ProcessLock:
         self.path = Path(path)
         self.guarded, self.advice, self.writable = guarded, in_use, writable
         self._fd: int | None = None
-        self._sigterm = None
+        self._sigterm: Callable[[int, FrameType | None], Any] | int | None = None  # the handler replaced, until release
 
     def __enter__(self) -> "ProcessLock":
         if self._fd is None:  # taken already (RunDir.lock())

@@ -29,6 +29,7 @@ class StopSignals:
     @property
     def name(self) -> str:
         """'SIGINT' or 'SIGTERM' (only once one was received)."""
+        assert self.received is not None, "no signal received yet"
         return signal.Signals(self.received).name
 
     def __exit__(self, *exc):
