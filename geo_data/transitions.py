@@ -85,7 +85,10 @@ class Transitions:
     @property
     def algorithm_action_dim(self) -> int:
         """The `action_dim` an algorithm is built with: the number of actions (discrete), else the action's width."""
-        return self.n_actions if self.action_kind == DISCRETE else self.action_dim
+        if self.action_kind == DISCRETE:
+            assert self.n_actions is not None  # __post_init__ refuses discrete actions without it
+            return self.n_actions
+        return self.action_dim
 
     @property
     def domain(self) -> str:
