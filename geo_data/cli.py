@@ -8,17 +8,9 @@ import numpy as np
 
 from geo_common.errors import UserError, cli_errors, console_script
 from geo_data import generate as gen
+from geo_data.d4rl import size_text
 
 CONTEXT = {"help_option_names": ["-h", "--help"], "show_default": True}
-
-
-def _size(n_bytes: int) -> str:
-    size = float(n_bytes)
-    for unit in ("B", "KiB", "MiB"):
-        if size < 1024:
-            return f"{size:.0f} {unit}" if unit == "B" else f"{size:.1f} {unit}"
-        size /= 1024
-    return f"{size:.1f} GiB"
 
 
 def _text(value) -> str:
@@ -48,7 +40,7 @@ def list_() -> None:
     for name, info in sorted(known().items()):
         path = info.locate()
         if path is not None:
-            local = f"{path} ({_size(path.stat().st_size)})"
+            local = f"{path} ({size_text(path.stat().st_size)})"
         else:  # a regeneration under way, or killed (rerunning it continues), says how far it got
             progress = gen.unfinished(name) if info.source == "generated" else None
             local = f"- (unfinished: {progress})" if progress else "-"
@@ -159,7 +151,7 @@ def publish(dataset: str, made_by: str) -> None:
     info = known().get(dataset)
     path = info.locate() if info is not None else None
     record = publish_file(path or dataset, made_by)
-    click.echo(f"{record['name']}: {record['transitions']:,} transitions, {_size(record['bytes'])}, sha256 {record['sha256']}")
+    click.echo(f"{record['name']}: {record['transitions']:,} transitions, {size_text(record['bytes'])}, sha256 {record['sha256']}")
 
 
 def _print_summary(path) -> None:

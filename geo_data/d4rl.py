@@ -127,13 +127,13 @@ def download(name: str, dest_dir: str | Path | None = None, timeout: float = DOW
                         bar.update(len(chunk))
         except _Deadline:
             raise UserError(f"could not download {url}: not complete within the {timeout:g} s timeout (--timeout), "
-                            f"{_size(received)}{f' of {_size(total)}' if total else ''} received") from None
+                            f"{size_text(received)}{f' of {size_text(total)}' if total else ''} received") from None
         except TimeoutError:  # socket.timeout: a read waited stall_timeout (or the deadline) for a byte
             if time.monotonic() >= deadline - 0.05:
                 raise UserError(f"could not download {url}: not complete within the {timeout:g} s timeout (--timeout), "
-                                f"{_size(received)}{f' of {_size(total)}' if total else ''} received") from None
+                                f"{size_text(received)}{f' of {size_text(total)}' if total else ''} received") from None
             raise UserError(f"could not download {url}: no data for {stall_timeout:g} s (--stall-timeout) after "
-                            f"{_size(received)}{f' of {_size(total)}' if total else ''}") from None
+                            f"{size_text(received)}{f' of {size_text(total)}' if total else ''}") from None
         except (urllib.error.URLError, http.client.HTTPException, OSError) as exc:
             why = getattr(exc, "reason", exc)
             if isinstance(why, TimeoutError):
@@ -153,12 +153,14 @@ def _set_read_timeout(response, seconds: float) -> None:
         sock.settimeout(max(seconds, 0.01))
 
 
-def _size(n: int) -> str:
+def size_text(n_bytes: int) -> str:
+    """'512 B', '3.2 MiB': a byte count as people read it (downloads here, files in `geo-data list`)."""
+    size = float(n_bytes)
     for unit in ("B", "KiB", "MiB"):
-        if n < 1024:
-            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
-        n /= 1024
-    return f"{n:.1f} GiB"
+        if size < 1024:
+            return f"{size:.0f} {unit}" if unit == "B" else f"{size:.1f} {unit}"
+        size /= 1024
+    return f"{size:.1f} GiB"
 
 
 def _missing_message(name: str, reason: str) -> str:
