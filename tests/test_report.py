@@ -13,7 +13,7 @@ from geo_reproduce.report.render import build_report
 from geo_reproduce.report.runs import (dataset_short, dataset_source, describe_dataset, display_name, find_runs, labelled,
                                    load_run, task_of)
 from geo_reproduce.report.tables import comparisons_table, compute_table
-from geo_reproduce.report.verdicts import verdict_beats, verdict_equivalent, verdict_hopper_gain, verdict_speed
+from geo_reproduce.report.verdicts import verdict_bc_floor, verdict_beats, verdict_equivalent, verdict_hopper_gain, verdict_speed
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
@@ -362,6 +362,19 @@ def test_an_unfinished_pair_is_compared_at_the_last_step_both_evaluated_and_deci
     row = comparisons_table(runs).csv_rows[0]
     assert row[:4] == ["halfcheetah-medium-replay", "iql", 10, True]
     assert row[4] == pytest.approx(7.0) and row[-1] == "none (interim: Geo-IQL higher)"
+
+
+def test_the_bc_floor_is_not_held_while_one_of_its_algorithms_has_no_step_in_common_with_bc(tmp_path):
+    # IQL is above BC; CQL (unfinished, evaluated at step 5 only) shares no evaluated step with BC's 10, 20: untested.
+    curve_run(tmp_path, "hopper-medium-replay", "bc", {10: [10, 11, 12], 20: [20, 21, 22]}, steps=20)
+    curve_run(tmp_path, "hopper-medium-replay", "iql", {10: [40, 41, 42], 20: [60, 61, 62]}, steps=20)
+    curve_run(tmp_path, "hopper-medium-replay", "cql", {5: [1, 2, 3]}, steps=200, done=7)
+    runs = {(r.task, r.algo): r for r in find_runs([tmp_path])}
+    v = verdict_bc_floor(runs)
+    assert v.status == "not tested" and "IQL − BC on hopper-medium-replay" in v.evidence
+    assert "CQL − BC on hopper-medium-replay: no step both evaluated yet (CQL at 7/200 steps, BC 20 steps)" in v.evidence
+    del runs[("hopper-medium-replay", "cql")]
+    assert verdict_bc_floor(runs).status == "held"  # where CQL was not run, the claim is over the algorithms that were
 
 
 def test_finished_runs_of_two_budgets_compare_at_the_shorter_one(tmp_path):

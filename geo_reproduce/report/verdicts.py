@@ -122,6 +122,9 @@ def verdict_bc_floor(runs: dict[tuple[str, str], Run]) -> Verdict:
                 delta = stats.difference(other, bc)
                 verdict = _at(Verdict(claim, stats.verdict(delta), f"{ALGO_NAMES[algo]} − BC on {task}: {delta}"), at)
                 found.append((verdict.status, verdict.evidence))
+            elif (task, algo) in runs and (task, "bc") in runs:  # both ran, but were never evaluated at one step
+                found.append(("not tested", f"{ALGO_NAMES[algo]} − BC on {task}: no step both evaluated yet "
+                                            f"({progress(runs[(task, algo)])}, {progress(runs[(task, 'bc')])})"))
     if not found:
         return _missing(claim, "BC and an offline RL algorithm on one task")
     statuses = {v for v, _ in found}
