@@ -67,7 +67,6 @@ class Setup:
     """Everything a run needs, resolved and checked before anything is written."""
 
     cfg: TrainConfig
-    algo: str  # --algo resolved: geo-iql with a table, else iql
     transitions: Transitions
     table: PenaltyTable | None
     algo_cfg: Any
@@ -78,6 +77,12 @@ class Setup:
     penalty: np.ndarray | None  # the table's P at settings.lambda_base (geo-iql; None for the others)
     precision: str  # what the networks compute in: --precision resolved on this machine (auto, bf16 without units)
     sources: dict = dataclasses.field(default_factory=dict)  # setting/hyperparameter → the file or flag it came from
+
+    @property
+    def algo(self) -> str:
+        """--algo resolved (prepare sets cfg.algo: geo-iql with a table, else iql)."""
+        assert self.cfg.algo is not None
+        return self.cfg.algo
 
 
 def _check_run_name(name: str | None, out: str | None) -> None:
@@ -160,7 +165,6 @@ def prepare(cfg: TrainConfig, stored: dict | None = None) -> Setup:
         _check_run_name(resolved.run_name, resolved.out)
     return Setup(
         cfg=resolved,
-        algo=algo,
         transitions=transitions,
         table=table,
         algo_cfg=algo_cfg,
