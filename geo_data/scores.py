@@ -47,7 +47,9 @@ def normalized_score(family: str | None, returns: np.ndarray | float, reference:
 
 def is_d4rl_name(name: str | None) -> bool:
     """True for D4RL's own gym-mujoco dataset names, 'walker2d-medium-replay-v2' (or D4RL's file stem, with '_')."""
-    return bool(name) and task_family(str(name).replace("_", "-")) is not None and str(name).lower().endswith("-v2")
+    if not name:
+        return False
+    return task_family(name.replace("_", "-")) is not None and name.lower().endswith("-v2")
 
 
 def evaluation_env(name: str | None, recorded: str | None = None) -> str | None:
