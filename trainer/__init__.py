@@ -12,7 +12,7 @@ from geo_common.lazy import lazy_attributes
 
 # Torch's CPU allocator backs each tensor of 2 MB or more with transparent huge pages where this is set; it reads it
 # at its first allocation, so it is set here, before any trainer module imports torch. CQL's [S, B·31, 256]
-# activations otherwise fault in one 4 KiB page at a time every step: 1.4× slower on the Zen 4 guest
+# activations otherwise fault in one 4 KiB page at a time every step: 1.23× slower on the Zen 4 guest, idle cores
 # (bench/bench_train.py's "huge pages" line). Results are bit-identical (only the pages change); a user's own
 # value, e.g. 0, stands.
 os.environ.setdefault("THP_MEM_ALLOC_ENABLE", "1")
