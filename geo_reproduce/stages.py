@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from geo_common.atomic import write_text_atomic
+from geo_common.atomic import atomic_path, write_text_atomic
 from geo_common.errors import UserError
 from geo_reproduce.estimates import Rates, build_seconds, generation_seconds, generation_steps, machine, train_seconds
 from geo_reproduce.identity import Fingerprints, job_identity
@@ -116,8 +116,9 @@ class PenaltyStage(Stage):
         if self._table_matches():
             return "skipped (table for this data exists)"
         if (committed := self.committed) is not None:
-            self.table.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(committed, self.table)
+            # Renamed into place whole: another process planning the same data must never read half a table.
+            with atomic_path(self.table) as tmp:
+                shutil.copy2(committed, tmp)
             self.fps.forget(self.table)
             self._meta = None
             return f"copied (committed table {committed})"

@@ -432,6 +432,30 @@ def test_a_committed_table_is_used_instead_of_a_rebuild(d4rl_plan, tmp_path, mon
     assert stages.PenaltyStage(stage_data, plan, identity.Fingerprints(), estimates.Rates()).run() == "built" and built
 
 
+def test_a_stage_planning_beside_a_copy_never_reads_half_a_table(d4rl_plan, tmp_path, monkeypatch):
+    """Two profiles started together on the same data: the second plans while the first copies the committed
+    table into artifacts/, and must see no table or the whole one (it once read half and stopped: no Parquet footer)."""
+    plan, data = d4rl_plan
+    plan = dataclasses.replace(plan, published=tmp_path / "results")
+    stage_data, table = plan.data[0], plan.train[0].table
+    committed = plan.published / "tables" / table.name
+    committed.parent.mkdir(parents=True)
+    table.rename(committed)
+    beside = stages.PenaltyStage(stage_data, plan, identity.Fingerprints(), estimates.Rates())
+    copy2, seen = shutil.copy2, []
+
+    def slow_copy(src, dst):
+        raw = Path(src).read_bytes()
+        Path(dst).write_bytes(raw[: len(raw) // 2])
+        seen.append(beside.estimate())  # the other process plans mid-copy
+        return copy2(src, dst)
+
+    monkeypatch.setattr(shutil, "copy2", slow_copy)
+    assert stages.PenaltyStage(stage_data, plan, identity.Fingerprints(), estimates.Rates()).run().startswith("copied")
+    assert seen == [0.0] and table.read_bytes() == committed.read_bytes()
+    assert not [p for p in table.parent.iterdir() if p.name.endswith(".tmp")]
+
+
 def test_a_committed_table_is_never_replaced_by_another(d4rl_plan, tmp_path):
     plan, data = d4rl_plan
     plan = dataclasses.replace(plan, published=tmp_path / "results")
