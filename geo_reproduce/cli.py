@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
+import signal
 import sys
 import time
 from pathlib import Path
@@ -141,13 +142,21 @@ def cli(profile: str, dry_run: bool, report_only: bool, publish_to: Path | None,
         set_threads(threads)
         measure_when_ready(plan, fps, rates)
         print(f"estimated training time: {hms(sum(s.estimate() for s in training))} ({rates.source})", flush=True)
-    if n_jobs > 1:
-        resources = resources_for(plan, n_jobs)
-        with make_executor(executor_kind, n_jobs, resources) as pool:
-            timings.update(execute_parallel(plan, training, rates, len(prep) + 1, total, started, pool,
-                                            threads=None if plan.device == "cpu" else resources.cpus))
-    else:
-        timings.update(execute(plan, training, rates, len(prep) + 1, total, started, threads))
+    from trainer.loop import RunInterrupted
+
+    try:
+        if n_jobs > 1:
+            resources = resources_for(plan, n_jobs)
+            with make_executor(executor_kind, n_jobs, resources) as pool:
+                timings.update(execute_parallel(plan, training, rates, len(prep) + 1, total, started, pool,
+                                                threads=None if plan.device == "cpu" else resources.cpus))
+        else:
+            timings.update(execute(plan, training, rates, len(prep) + 1, total, started, threads))
+    except KeyboardInterrupt as stop:  # click would say only "aborted"; where the runs stand is what the user needs
+        where = (f"{stop.run_dir} has its checkpoint at step {stop.step:,}" if isinstance(stop, RunInterrupted)
+                 else f"each run under {plan.runs_root} keeps its latest checkpoint")  # --jobs, or a second Ctrl-C
+        print(f"\ninterrupted: {where}; the same command continues the plan from there", file=sys.stderr)
+        sys.exit(128 + (stop.signum if isinstance(stop, RunInterrupted) else signal.SIGINT))
     timings["total"] = hms(time.perf_counter() - started)
     print(f"report: {report(plan, fps, timings, commands(plan, prep, fps))}")
 

@@ -532,6 +532,28 @@ def test_a_report_reads_the_committed_table_where_none_was_built_here(d4rl_plan,
     assert seen["tables"] == [local]
 
 
+def test_an_interrupted_run_ends_in_a_line_that_says_where_it_stopped(d4rl_plan, monkeypatch, capsys):
+    """Ctrl-C during a profile's training: where the runs stand and how to go on, exit 130 (it said 'error: aborted').
+    A run's own stop names its checkpoint; a bare KeyboardInterrupt (a second Ctrl-C, or --jobs) the runs' folder."""
+    import pickle
+
+    from trainer.loop import RunInterrupted
+
+    plan, _ = d4rl_plan
+    monkeypatch.setattr(plans, "located", lambda name: Path("/d4rl") / name if name.endswith("-v2") else None)
+    for stop, said in ((lambda out: RunInterrupted("SIGINT: checkpoint at step 1234 written", out, 1234),
+                        "has its checkpoint at step 1,234; the same command continues"),
+                       (lambda out: KeyboardInterrupt(), "keeps its latest checkpoint; the same command continues")):
+        monkeypatch.setattr(stages, "train_run", lambda config, stop=stop: (_ for _ in ()).throw(stop(Path(config.out))))
+        with pytest.raises(SystemExit) as done:
+            cli.main(["--profile", "quick", "--tasks", "hopper", "--algos", "iql", "--artifacts", str(plan.artifacts)])
+        err = capsys.readouterr().err
+        assert done.value.code == 130 and "aborted" not in err
+        assert err.strip().startswith("interrupted:") and str(plan.runs_root) in err and said in err
+    again = pickle.loads(pickle.dumps(RunInterrupted("SIGTERM: ...", Path("/r"), 7, 15)))  # as a process pool returns it
+    assert (str(again), again.run_dir, again.step, again.signum) == ("SIGTERM: ...", Path("/r"), 7, 15)
+
+
 def test_park_leaves_an_interim_report_beside_the_parked_runs(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(plans, "located", lambda name: None)
     monkeypatch.setattr(cli, "park", lambda plan, fps: ["parked"])  # both faked: nothing is written

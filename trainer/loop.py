@@ -121,6 +121,9 @@ class RunInterrupted(KeyboardInterrupt):
         super().__init__(message)
         self.run_dir, self.step, self.signum = run_dir, step, signum
 
+    def __reduce__(self):  # rebuilt whole where a process pool hands a worker's exception back
+        return type(self), (self.args[0], self.run_dir, self.step, self.signum)
+
 
 def train(config: TrainConfig) -> Path:
     """Train (or resume) one run of every seed at once; return its run directory.
