@@ -102,8 +102,9 @@ def _split(value: str, allowed: tuple[str, ...]) -> list[str]:
               help="Where parallel runs go: local processes, or Ray (pip install '.[ray]').")
 @click.option("--artifacts", default="artifacts", type=click.Path(file_okay=False, path_type=Path),
               help="Where tables, runs (reproduce/<hash>/) and the report go.")
-@click.option("--threads", callback=threads_option, help="torch CPU threads: a count, or 'auto' for the cores no "
-              "other process is using now (default: torch's own). Oversubscribed cores train tens of times slower.")
+@click.option("--threads", callback=threads_option, help="torch CPU threads of every training run and of the "
+              "stages before them: a count, or 'auto' for the cores no other process is using now (default: one per "
+              "run on a CPU). Not part of a run's hash. Oversubscribed cores train tens of times slower.")
 @cli_errors
 def cli(profile: str, dry_run: bool, report_only: bool, publish_to: Path | None, park_runs: bool, measure: bool | None, tasks: str | None,
         algos: str | None, precision: str | None, device: str, jobs: str, executor_kind: str, artifacts: Path,
@@ -118,7 +119,7 @@ def cli(profile: str, dry_run: bool, report_only: bool, publish_to: Path | None,
     plan = make_plan(chosen_profile, artifacts, families, chosen, device=device)
     rates, fps = Rates.load(plan.speeds), Fingerprints()
     measure = (profile == "paper" and not dry_run) if measure is None else measure
-    prep, training = stages(plan, fps, rates)
+    prep, training = stages(plan, fps, rates, threads=threads)
     if measure and dry_run:
         measure_when_ready(plan, fps, rates)
     print(describe_plan(plan, prep, training, rates, fps, n_jobs), flush=True)
@@ -147,9 +148,11 @@ def cli(profile: str, dry_run: bool, report_only: bool, publish_to: Path | None,
     try:
         if n_jobs > 1:
             resources = resources_for(plan, n_jobs)
+            if threads:  # each run's own count (the stages carry it), and Ray's share of the cores to match
+                resources = dataclasses.replace(resources, cpus=threads)
             with make_executor(executor_kind, n_jobs, resources) as pool:
                 timings.update(execute_parallel(plan, training, rates, len(prep) + 1, total, started, pool,
-                                                threads=None if plan.device == "cpu" else resources.cpus))
+                                                threads=None if threads or plan.device == "cpu" else resources.cpus))
         else:
             timings.update(execute(plan, training, rates, len(prep) + 1, total, started, threads))
     except KeyboardInterrupt as stop:  # click would say only "aborted"; where the runs stand is what the user needs

@@ -199,17 +199,19 @@ class TrainJob:
     def device_kind(self) -> str:
         return self.device.split(":")[0]
 
-    def train_config(self, out: Path | None = None, resume: Path | None = None, progress: bool = False):
+    def train_config(self, out: Path | None = None, resume: Path | None = None, progress: bool = False,
+                     threads: int | None = None):
+        """The run's TrainConfig; `threads` (not part of its identity) None: geo-train's own choice, one on a CPU."""
         from trainer.setup import TrainConfig
 
         if resume is not None:
-            return TrainConfig(resume=str(resume), progress=progress, device=self.device)
+            return TrainConfig(resume=str(resume), progress=progress, device=self.device, threads=threads)
         return TrainConfig(
             penalties=str(self.table),  # every algorithm: the table's index gives all of them the OOD signal
             dataset=self.data.dataset, algo=self.algo, steps=self.budget["steps"], seeds=tuple(self.budget["seeds"]),
             eval_every=self.budget["eval_every"], eval_episodes=self.budget["eval_episodes"] or 10,
             checkpoint_every=self.budget["checkpoint_every"], out=None if out is None else str(out), progress=progress,
-            precision=self.budget.get("precision", "fp32"), overrides=self.overrides, device=self.device,
+            precision=self.budget.get("precision", "fp32"), overrides=self.overrides, device=self.device, threads=threads,
         )  # fmt: skip
 
     def command(self, out: Path) -> str:

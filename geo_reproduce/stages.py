@@ -147,8 +147,9 @@ class TrainStage(Stage):
     `complete` (what happened); the parallel runner calls the three apart.
     """
 
-    def __init__(self, job: TrainJob, plan: Plan, fps: Fingerprints, rates: Rates, train_fn: Callable | None = None):
-        self.job, self.plan, self.fps, self.rates = job, plan, fps, rates
+    def __init__(self, job: TrainJob, plan: Plan, fps: Fingerprints, rates: Rates, train_fn: Callable | None = None,
+                 threads: int | None = None):
+        self.job, self.plan, self.fps, self.rates, self.threads = job, plan, fps, rates, threads
         self.train_fn = train_fn or train_run
         self.name = f"train {job.data.label} {job.algo} ({len(job.budget['seeds'])} seeds × {job.budget['steps']:,} steps)"
         self.command = job.command(plan.runs_root / "<hash>")
@@ -198,7 +199,7 @@ class TrainStage(Stage):
         if self.state == "restart":  # begun but killed before its first checkpoint: nothing to continue
             shutil.rmtree(path)
         if self.state == "resume":
-            return job.train_config(resume=path, progress=progress)
+            return job.train_config(resume=path, progress=progress, threads=self.threads)
         path.mkdir(parents=True)
         prov = job.data.provenance()
         stamp = {"budget": job.budget, "dataset_source": job.data.describe(), "provenance": prov, "machine": machine(),
@@ -206,7 +207,7 @@ class TrainStage(Stage):
                  "identity": job_identity(job, self.fps.dataset(job.data), self.fps.table(job.table)),
                  "command": job.command(path)}
         write_text_atomic(path / REPRODUCE_RECORD, json.dumps(stamp, indent=2, default=str) + "\n")
-        return job.train_config(out=path, progress=progress)
+        return job.train_config(out=path, progress=progress, threads=self.threads)
 
     def complete(self) -> str:
         if self.state != "finished":
@@ -220,11 +221,13 @@ class TrainStage(Stage):
         return self.complete()
 
 
-def stages(plan: Plan, fps: Fingerprints, rates: Rates, train_fn: Callable | None = None) -> tuple[list[Stage], list[TrainStage]]:
-    """(data and penalty stages, training stages): the training estimate can be timed in between."""
+def stages(plan: Plan, fps: Fingerprints, rates: Rates, train_fn: Callable | None = None,
+           threads: int | None = None) -> tuple[list[Stage], list[TrainStage]]:
+    """(data and penalty stages, training stages): the training estimate can be timed in between. `threads`: each
+    training run's torch threads (--threads; None: geo-train's own choice)."""
     prep: list[Stage] = [GenerationStage(d, rates) for d in plan.data if d.kind != "sepsis"]
     penalties = [PenaltyStage(d, plan, fps, rates) for d in plan.data]
     for stage in penalties:
         fps.expect_copy(stage.table, lambda stage=stage: stage.committed)
     prep += penalties
-    return prep, [TrainStage(job, plan, fps, rates, train_fn) for job in plan.train]
+    return prep, [TrainStage(job, plan, fps, rates, train_fn, threads) for job in plan.train]

@@ -554,6 +554,20 @@ def test_an_interrupted_run_ends_in_a_line_that_says_where_it_stopped(d4rl_plan,
     assert (str(again), again.run_dir, again.step, again.signum) == ("SIGTERM: ...", Path("/r"), 7, 15)
 
 
+def test_threads_reach_every_training_run(d4rl_plan, monkeypatch):
+    """--threads is each run's torch thread count (it set only the reproduce process's own, and geo-train then chose
+    one thread), and never part of the run's hash."""
+    plan, _ = d4rl_plan
+    monkeypatch.setattr(plans, "located", lambda name: Path("/d4rl") / name if name.endswith("-v2") else None)
+    seen = []
+    monkeypatch.setattr(stages, "train_run", lambda config: seen.append((config.threads, Path(config.out).name)) or 1 / 0)
+    for threads in ("2", None):
+        with pytest.raises(ZeroDivisionError):  # stopped at the first run: its config is what is tested
+            cli.main(["--profile", "quick", "--tasks", "hopper", "--algos", "iql", "--artifacts", str(plan.artifacts)]
+                     + (["--threads", threads] if threads else []))
+    assert [t for t, _ in seen] == [2, None] and seen[0][1] == seen[1][1]
+
+
 def test_park_leaves_an_interim_report_beside_the_parked_runs(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(plans, "located", lambda name: None)
     monkeypatch.setattr(cli, "park", lambda plan, fps: ["parked"])  # both faked: nothing is written
