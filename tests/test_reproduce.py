@@ -413,13 +413,18 @@ def test_a_dry_run_counts_only_the_steps_a_generation_has_left(tmp_path, monkeyp
     assert data.generated_steps() == 0 and stage.estimate() == pytest.approx(full)
 
 
-def test_a_committed_table_is_used_instead_of_a_rebuild(d4rl_plan, tmp_path, monkeypatch):
-    plan, data = d4rl_plan
-    plan = dataclasses.replace(plan, published=tmp_path / "results")
-    stage_data, table = plan.data[0], plan.train[0].table
-    committed = plan.published / "tables" / table.name
+def only_committed(plan) -> tuple[Path, Path]:
+    """A fresh clone: the plan's table moved to docs/results/tables/ (plan.published); (local path, committed path)."""
+    local = plan.train[0].table
+    committed = plan.published / "tables" / local.name
     committed.parent.mkdir(parents=True)
-    table.rename(committed)
+    local.rename(committed)
+    return local, committed
+
+
+def test_a_committed_table_is_used_instead_of_a_rebuild(d4rl_plan, monkeypatch):
+    plan, data = d4rl_plan
+    stage_data, (table, committed) = plan.data[0], only_committed(plan)
     monkeypatch.setattr("penalty_builder.build.build_table", lambda *a, **k: pytest.fail("rebuilt a committed table"))
     stage = stages.PenaltyStage(stage_data, plan, identity.Fingerprints(), estimates.Rates())
     assert stage.estimate() == 0.0 and stage.run().startswith("copied")
@@ -432,15 +437,11 @@ def test_a_committed_table_is_used_instead_of_a_rebuild(d4rl_plan, tmp_path, mon
     assert stages.PenaltyStage(stage_data, plan, identity.Fingerprints(), estimates.Rates()).run() == "built" and built
 
 
-def test_a_stage_planning_beside_a_copy_never_reads_half_a_table(d4rl_plan, tmp_path, monkeypatch):
+def test_a_stage_planning_beside_a_copy_never_reads_half_a_table(d4rl_plan, monkeypatch):
     """Two profiles started together on the same data: the second plans while the first copies the committed
     table into artifacts/, and must see no table or the whole one (it once read half and stopped: no Parquet footer)."""
-    plan, data = d4rl_plan
-    plan = dataclasses.replace(plan, published=tmp_path / "results")
-    stage_data, table = plan.data[0], plan.train[0].table
-    committed = plan.published / "tables" / table.name
-    committed.parent.mkdir(parents=True)
-    table.rename(committed)
+    plan, _ = d4rl_plan
+    stage_data, (table, committed) = plan.data[0], only_committed(plan)
     beside = stages.PenaltyStage(stage_data, plan, identity.Fingerprints(), estimates.Rates())
     copy2, seen = shutil.copy2, []
 
@@ -518,10 +519,7 @@ def test_a_profiles_report_shows_its_companions_runs_a_missing_algorithm_as_a_ro
 
 def test_a_report_reads_the_committed_table_where_none_was_built_here(d4rl_plan, tmp_path, monkeypatch):
     plan, _ = d4rl_plan
-    local = plan.train[0].table
-    committed = plan.published / "tables" / local.name
-    committed.parent.mkdir(parents=True)
-    local.rename(committed)  # a fresh clone: the table only in docs/results/tables/
+    local, committed = only_committed(plan)
     seen = {}
     monkeypatch.setattr("geo_reproduce.report.render.build_report",
                         lambda runs, tables, out, **kw: seen.update(tables=list(tables)) or out)
