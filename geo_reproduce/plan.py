@@ -111,6 +111,14 @@ PROFILES = {
                        algos=("cql",),
                        note="CQL at 20,000 steps, a tenth of the cpu profile's budget: compare it with IQL and Geo-IQL at "
                             "their step 20,000 (geo_reproduce.compare_runs --any-budget), not with their final scores."),
+    # Table 1's hopper claim at the paper's budget: IQL and Geo-IQL × 5 seeds × 1M steps on the committed hopper buffer,
+    # fp32 (a run continues as it began, across sessions and CPUs), evaluated as the cpu profile's runs are. Each run's
+    # cosine actor schedule spans its own 1M steps, so its step 200k is not the cpu profile's 200k run. Predictions
+    # written before either passed 200k: docs/notebook.md.
+    "cpu-1m": Profile("cpu-1m", 1_000_000, 1_000_000, 10_000, 10_000, 10, checkpoint_every=10_000, families=("hopper",),
+                      algos=("iql", "geo-iql"),
+                      note="The paper's 1M steps on hopper only, IQL and Geo-IQL: a 1M run's step 200k is not the cpu "
+                           "profile's 200k run (each run's cosine actor schedule spans its own budget)."),
     # Tables 2-3 and Fig. 7: BC, CQL, IQL and Geo-IQL × 5 seeds on icu-sepsis-v2 at the task file's budget
     # (10,000 steps, where docs/sepsis.md saw its metrics settle; the curves every 500 steps show whether
     # they have), with the λ_base and β chosen on the validation patients. About 45 min on one core.
