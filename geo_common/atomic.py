@@ -1,7 +1,7 @@
-"""Every write is a temp file beside the target, renamed over it on success.
+"""Every write is a temp file (or folder) beside the target, renamed over it on success.
 
-Temp files are named `.<target name>.<pid>.<random>.tmp`. A writer killed hard (kill -9, power loss)
-leaves its temp file behind; the next write of the same target removes it: one whose pid no longer
+Temp files and folders are named `.<target name>.<pid>.<random>.tmp`. A writer killed hard (kill -9, power
+loss) leaves its temp file behind; the next write of the same target removes it: one whose pid no longer
 runs here, or, for a name without a pid (an older writer's), one untouched for STALE_TMP_AGE_S.
 
 Filesystem errors (a full or read-only disk, no permission, a parent that is a file) become one
@@ -13,6 +13,7 @@ import contextlib
 import errno
 import os
 import re
+import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -113,7 +114,10 @@ def clean_stale_temps(target: str | os.PathLike) -> list[Path]:
             # A pid-named temp file: stale once its writer is gone. Without a pid (mkstemp's random part alone):
             # stale once untouched for a minute (a live writer keeps touching it).
             stale = not pid_alive(int(pid)) if pid is not None else now - path.stat().st_mtime > STALE_TMP_AGE_S
-            if stale and path.is_file():
+            if stale and path.is_dir() and not path.is_symlink():  # atomic_folder's
+                shutil.rmtree(path)
+                removed.append(path)
+            elif stale and path.is_file():
                 path.unlink()
                 removed.append(path)
         except OSError:
@@ -189,6 +193,45 @@ def atomic_path(target: str | os.PathLike) -> Iterator[Path]:
             tmp.unlink(missing_ok=True)
         except OSError:
             pass
+
+
+@contextlib.contextmanager
+def atomic_folder(target: str | os.PathLike) -> Iterator[Path]:
+    """Yield an empty temp folder beside `target`; on success it becomes `target`, and an earlier `target` folder
+    (the caller has checked that it may be replaced) is moved aside and removed only once the new one is in place.
+
+    Errors as atomic_path's; on failure the temp folder is removed and an earlier `target` is left as it was.
+    """
+    target = Path(target)
+    _ensure_folder(target.parent, target)
+    clean_stale_temps(target)
+    prefix = f".{target.name}.{os.getpid()}."
+    try:
+        tmp = Path(tempfile.mkdtemp(prefix=prefix, suffix=".tmp", dir=target.parent))
+    except OSError as exc:
+        raise write_error(target, exc) from None
+    umask = os.umask(0)
+    os.umask(umask)
+    old: Path | None = None
+    try:
+        os.chmod(tmp, 0o777 & ~umask)  # mkdtemp's 0700 would make the output private to its writer
+        yield tmp
+        if target.is_file() or target.is_symlink():
+            raise NotADirectoryError(errno.ENOTDIR, "Not a directory", str(target))
+        if target.exists():
+            # Two renames, so a reader never sees half a folder; a crash between them leaves no target, and the old
+            # and new folders as temps that the next write removes.
+            old = Path(tempfile.mkdtemp(prefix=prefix, suffix=".tmp", dir=target.parent))
+            os.replace(target, old)
+        os.replace(tmp, target)
+    except UserError:
+        raise
+    except OSError as exc:
+        raise write_error(target, exc) from None
+    finally:
+        for leftover in (tmp, old):
+            if leftover is not None and leftover.is_dir():
+                shutil.rmtree(leftover, ignore_errors=True)
 
 
 def write_text_atomic(target: str | os.PathLike, text: str) -> None:
