@@ -154,6 +154,33 @@ def publish(dataset: str, made_by: str) -> None:
     click.echo(f"{record['name']}: {record['transitions']:,} transitions, {size_text(record['bytes'])}, sha256 {record['sha256']}")
 
 
+@main.command()
+@click.argument("dataset")
+@click.option("--penalties", required=True, type=click.Path(dir_okay=False), metavar="TABLE",
+              help="The penalty table (geo-build's .parquet) whose P is subtracted; it must be this DATASET's (fingerprint).")
+@click.option("--lambda-base", type=float, help="Rescale the table's P to this λ_base, P·λ/λ_table, as geo-train's "
+              "--lambda-base does (default: the table's own; geo-train's default is its task file's [geo-iql] "
+              "lambda_base: `geo-train --penalties TABLE --print-config` shows it).")
+@click.option("--format", "format_", type=click.Choice(("d4rl", "minari")), default="d4rl",
+              help="d4rl: one HDF5 file in D4RL's layout; minari: a Minari dataset folder named by its id (needs the "
+                   "minari extra).")
+@click.option("--out", required=True, type=click.Path(), help="The copy to write: a new path, or a copy an earlier "
+              "export wrote (nothing else is replaced).")
+@cli_errors
+def export(dataset: str, penalties: str, lambda_base: float | None, format_: str, out: str) -> None:
+    """Write a copy of DATASET (a name or a path) whose rewards are r − P, for another offline-RL library.
+
+    Rewards r − P in float32 (no reward scale c; the raw returns' range is in the metadata for a library's
+    reward scaler), the raw rewards in infos/raw_rewards, P in infos/penalties; docs/other-libraries.md.
+    """
+    from geo_data.export import penalised_copy, read_provenance
+
+    found = read_provenance(penalised_copy(dataset, penalties, out, lambda_base=lambda_base, format=format_))
+    click.echo(f"{out}: {found['geo.dataset']}, rewards r - P at lambda_base {found['geo.lambda_base']:g} (the table's "
+               f"{found['geo.params']['lambda_base']:g}); raw episode returns {found['geo.raw_return_min']:.6g} to "
+               f"{found['geo.raw_return_max']:.6g} (metadata geo.raw_return_min/max, for a reward scaler)")
+
+
 def _print_summary(path) -> None:
     import h5py
 

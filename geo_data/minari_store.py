@@ -119,7 +119,7 @@ def not_found(name: str) -> UserError:
                      f"downloaded here: fetch it with Minari (minari download {name}), then give its id, or give its folder")
 
 
-def _package() -> Any:
+def package() -> Any:
     minari = _minari()
     if minari is None:
         raise UserError("Minari datasets need the optional package: pip install minari, or the extra from a checkout or "
@@ -132,7 +132,7 @@ def load_folder(path: str | os.PathLike) -> Transitions:
     folder = dataset_folder(path)
     if folder is None:
         raise UserError(f"{path}: not a Minari dataset (no data/{MAIN_DATA} with {METADATA} beside it)")
-    minari = _package()
+    minari = package()
     try:
         dataset = minari.MinariDataset(folder)
     except Exception as exc:  # minari raises its own error types for unreadable datasets
@@ -143,7 +143,7 @@ def load_folder(path: str | os.PathLike) -> Transitions:
 
 def load(dataset_id: str) -> Transitions:
     """A local Minari dataset by id, as Transitions."""
-    minari = _package()
+    minari = package()
     try:
         dataset = minari.load_dataset(dataset_id)
     except FileNotFoundError:
