@@ -1,0 +1,221 @@
+"""Geo-IQL's penalty in another library's IQL (issue 47, part 3): d3rlpy's IQL on a penalised copy's r − P beside
+d3rlpy's IQL on the raw rewards, the same seeds, settings and evaluation, compared as the report compares runs.
+
+    .venv-peers/bin/python -m geo_reproduce.peers --out docs/results/d3rlpy-hopper-<date> --jobs 2
+
+Run it in the peers environment (d3rlpy pins gymnasium 1.0.0: docs/other-libraries.md, "Environment"). Both rows
+take geo-train's own settings for the task: λ_base, the reward scale c, batch size and IQL's hyperparameters
+(`trainer.setup.prepare`, the task file), c applied by d3rlpy's reward scaler from the raw returns' range, so the
+critics see c·r and c·(r − P) as geo-train's IQL and Geo-IQL do. What d3rlpy cannot take is said in the report:
+its actor is Gaussian (the hopper task file's is deterministic), and it learns from the rows with a successor (a
+time-limit row's is not the next row's state). Each run is scored by geo-train's own evaluator (the dataset's env,
+env seeds 1000·seed + e, D4RL-normalised) every --eval-every steps; a finished run's curve is kept in
+OUT/runs/<row>-seed<S>.csv and skipped on a rerun, so an interrupted command continues (unfinished runs restart).
+"""
+from __future__ import annotations
+
+import argparse
+import concurrent.futures
+import csv
+import json
+import multiprocessing
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from geo_common.atomic import write_text_atomic
+from geo_common.errors import UserError
+from geo_data.export import penalised_copy, read_provenance
+from geo_reproduce.stats import difference, interval_estimates, probability_of_improvement, sample_std, verdict
+
+DATASET = "hopper-medium-replay-d4rlsize-gen"
+TABLE = f"docs/results/tables/{DATASET}-k10-a0.3.parquet"
+ROWS = {"IQL (d3rlpy)": "infos/raw_rewards", "Geo-IQL (d3rlpy: IQL on r − P)": "rewards"}  # row → the copy's rewards
+CLAIM = "Geo-IQL (d3rlpy: IQL on r − P) beats IQL (d3rlpy)"
+
+
+def d3rlpy_inputs(copy, rewards="rewards", max_episode_steps=1000, normalize_reward=True):
+    """A penalised copy (geo-data export, D4RL's layout) as d3rlpy's dataset, and the reward scaler that gives
+    geo-train's r' = c·(r − P): c = max_episode_steps / (max − min episode return) of the *raw* rewards, the range
+    the copy's metadata holds (a scaler fitted on the copy itself would take the penalised returns' range).
+    rewards="infos/raw_rewards": the raw rewards, for IQL's c·r; normalize_reward=False: c = 1, no scaler."""
+    import d3rlpy
+    import h5py
+
+    with h5py.File(copy, "r") as f:
+        dataset = d3rlpy.dataset.MDPDataset(
+            observations=f["observations"][:], actions=f["actions"][:], rewards=f[rewards][:],
+            terminals=f["terminals"][:].astype(np.float32), timeouts=f["timeouts"][:].astype(np.float32),
+        )
+        low, high = float(f["metadata/geo.raw_return_min"][()]), float(f["metadata/geo.raw_return_max"][()])
+    scaler = d3rlpy.preprocessing.ReturnBasedRewardScaler(return_max=high, return_min=low, multiplier=float(max_episode_steps))
+    return dataset, scaler if normalize_reward else None
+
+
+def d3rlpy_iql(setup, steps: int, reward_scaler):
+    """d3rlpy's IQL with geo-train's hyperparameters for the task (setup: trainer.setup.prepare's), its actor's
+    learning rate on a cosine schedule over the run, as geo-train's; states standardised with σ + 1e-3, as geo-train."""
+    import d3rlpy
+
+    cfg = setup.algo_cfg
+    encoder = d3rlpy.models.VectorEncoderFactory(hidden_units=list(cfg.hidden))
+    return d3rlpy.algos.IQLConfig(
+        batch_size=setup.settings.batch_size, gamma=cfg.discount, tau=cfg.tau, expectile=cfg.iql_tau, weight_temp=cfg.beta,
+        max_weight=cfg.exp_adv_max, actor_learning_rate=cfg.actor_lr, critic_learning_rate=cfg.qf_lr,
+        actor_optim_factory=d3rlpy.optimizers.AdamFactory(lr_scheduler_factory=d3rlpy.optimizers.CosineAnnealingLRFactory(T_max=steps)),
+        actor_encoder_factory=encoder, critic_encoder_factory=encoder, value_encoder_factory=encoder,
+        observation_scaler=d3rlpy.preprocessing.StandardObservationScaler(eps=1e-3), reward_scaler=reward_scaler,
+    ).create(device="cpu:0")  # fmt: skip
+
+
+class _Actor:
+    """d3rlpy's deterministic policy in geo-train's evaluator, which hands it observations [1, E, ds] (raw here:
+    the evaluator is given μ = 0, σ = 1, as d3rlpy scales observations itself)."""
+
+    def __init__(self, algo):
+        self.algo = algo
+
+    def act(self, obs):
+        import torch
+
+        flat = obs.reshape(-1, obs.shape[-1]).cpu().numpy()
+        return torch.as_tensor(self.algo.predict(flat)).reshape(*obs.shape[:-1], -1)
+
+
+def prepared(dataset, table: str, seed: int, episodes: int):
+    """geo-train's setup for Geo-IQL on this table (the task file's λ_base and c), one seed, no run written."""
+    from trainer import TrainConfig
+    from trainer.setup import prepare
+
+    return prepare(TrainConfig(penalties=table, dataset=dataset, seeds=(seed,), eval_episodes=episodes, progress=False))
+
+
+def train_one(dataset, table: str, copy: str, row: str, seed: int, steps: int, eval_every: int, episodes: int, out: str) -> str:
+    """One run: d3rlpy's IQL on the copy's rewards of `row`, evaluated every eval_every steps; its curve written at the end."""
+    import d3rlpy
+    import torch
+
+    from trainer.setup import make_evaluator
+
+    torch.set_num_threads(1)  # one core a run, as geo-train's runs
+    setup = prepared(dataset, table, seed, episodes)
+    data, scaler = d3rlpy_inputs(copy, ROWS[row], setup.settings.max_episode_steps, setup.settings.normalize_reward)
+    d3rlpy.seed(seed)
+    algo = d3rlpy_iql(setup, steps, scaler)
+    dims = setup.transitions.obs_dim
+    evaluator = make_evaluator(setup, np.zeros(dims, np.float32), np.ones(dims, np.float32))
+    curve: list[tuple[int, float]] = []
+
+    def evaluate(algo, epoch, step):
+        curve.append((step, float(evaluator.evaluate(_Actor(algo), step)["score"][0])))
+
+    algo.fit(data, n_steps=steps, n_steps_per_epoch=eval_every, show_progress=False, epoch_callback=evaluate,
+             logger_adapter=d3rlpy.logging.NoopAdapterFactory())  # fmt: skip
+    evaluator.close()
+    write_text_atomic(out, "step,seed,score\n" + "".join(f"{s},{seed},{v!r}\n" for s, v in curve))
+    return out
+
+
+def read_curve(path: Path) -> dict[int, float]:
+    with path.open() as f:
+        return {int(r["step"]): float(r["score"]) for r in csv.DictReader(f)}
+
+
+def report(curves: dict[str, list[dict[int, float]]], meta: dict) -> str:
+    """REPORT.md: each row's final score (IQM, mean, std over seeds) and the claim's Δ IQM with its CI and verdict."""
+    finals = {row: np.array([c[max(c)] for c in runs]) for row, runs in curves.items()}
+    estimates = interval_estimates(finals)
+    geo, iql = finals[list(ROWS)[1]], finals[list(ROWS)[0]]
+    delta = difference(geo, iql)
+    lines = [f"# {CLAIM}?", "",
+             f"{meta['dataset']} (not D4RL's file), d3rlpy {meta['d3rlpy']} IQL, {len(geo)} seeds × {meta['steps']:,} steps, "
+             f"evaluated every {meta['eval_every']:,} steps × {meta['episodes']} episodes in {meta['env']} "
+             f"(geo-train's evaluator; D4RL-normalised). Rewards: the penalised copy's r − P at λ_base {meta['lambda_base']:g} "
+             f"(geo-train's for the task; table {meta['table']}) and its raw r, both ×c = {meta['c']:.6g} by d3rlpy's "
+             "reward scaler (raw returns' range). Differences from geo-train's IQL: d3rlpy's actor is Gaussian "
+             f"(geo-train's task file: deterministic = {meta['deterministic']}), one critic learning rate for Q and V, "
+             "and a time-limit row without its successor is not learned from.", "",
+             "| row | final IQM [95% CI] | mean [95% CI] | std | per seed |", "| --- | --- | --- | --- | --- |"]
+    for row, x in finals.items():
+        lines.append(f"| {row} | {estimates[row]['iqm']} | {estimates[row]['mean']} | {sample_std(x):.2f} | "
+                     + ", ".join(f"{v:.1f}" for v in x) + " |")
+    lines += ["", f"Δ IQM (Geo-IQL − IQL, both d3rlpy): {delta.point:+.2f} [{delta.low:+.2f}, {delta.high:+.2f}]",
+              f"P(Geo-IQL > IQL): {probability_of_improvement(geo, iql)}", "",
+              f"**{CLAIM}: {verdict(delta)}** (held only when the CI of Δ lies above 0).", ""]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--dataset", default=DATASET, help=f"the dataset, a name or a path (default: {DATASET})")
+    parser.add_argument("--penalties", default=TABLE, help=f"its penalty table (default: the committed {TABLE})")
+    parser.add_argument("--seeds", default="0,1,2,3,4", help="comma-separated seeds, each row trains all (default: 0,1,2,3,4)")
+    parser.add_argument("--steps", type=int, default=200_000, help="training steps a run (default: 200000, the cpu profile's budget)")
+    parser.add_argument("--eval-every", type=int, default=10_000, help="steps between evaluations (default: 10000)")
+    parser.add_argument("--eval-episodes", type=int, default=10, help="episodes an evaluation (default: 10)")
+    parser.add_argument("--jobs", type=int, default=1, help="runs trained side by side, one process and one thread each (default: 1)")
+    parser.add_argument("--out", type=Path, required=True, help="the results folder: the copy, runs/*.csv, REPORT.md")
+    args = parser.parse_args(argv)
+    try:
+        write_report(args)
+    except UserError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        sys.exit(2)
+
+
+def write_report(args) -> None:
+    try:
+        seeds = [int(s) for s in args.seeds.split(",")]
+    except ValueError:
+        raise UserError(f"--seeds {args.seeds!r}: expected comma-separated whole numbers, e.g. 0,1,2") from None
+    for flag in ("steps", "eval_every", "eval_episodes", "jobs"):
+        if getattr(args, flag) < 1:
+            raise UserError(f"--{flag.replace('_', '-')} {getattr(args, flag)}: must be >= 1")
+    try:
+        import d3rlpy
+    except ImportError:
+        raise UserError("d3rlpy is not installed here: run this in the peers environment (docs/other-libraries.md)") from None
+    setup = prepared(args.dataset, args.penalties, seeds[0], args.eval_episodes)
+    if not setup.settings.scale_penalty:  # a reward scaler multiplies the whole reward: c·(r − P), never c·r − P
+        raise UserError(f"{args.penalties}: the task trains c·r − P (scale_penalty = false); this comparison trains c·(r − P)")
+    copy = penalised_copy(setup.transitions, args.penalties, args.out / "penalised.hdf5", lambda_base=setup.settings.lambda_base)
+    found = read_provenance(copy)
+    # A rerun continues only the runs of the same settings: finished runs of others are never mixed in.
+    settings = {"dataset_fingerprint": found["geo.dataset_fingerprint"], "table_sha256": found["geo.table_sha256"],
+                "lambda_base": found["geo.lambda_base"], "steps": args.steps, "eval_every": args.eval_every,
+                "eval_episodes": args.eval_episodes}
+    recorded = args.out / "settings.json"
+    if recorded.is_file() and json.loads(recorded.read_text()) != settings:
+        raise UserError(f"{args.out} holds runs of other settings ({recorded}); choose another --out")
+    write_text_atomic(recorded, json.dumps(settings, indent=1) + "\n")
+    (args.out / "runs").mkdir(parents=True, exist_ok=True)
+    paths = {(row, s): args.out / "runs" / f"{'geo-iql' if ROWS[row] == 'rewards' else 'iql'}-seed{s}.csv" for row in ROWS for s in seeds}
+    todo = [key for key, path in paths.items() if not path.is_file()]
+    jobs = [(args.dataset, args.penalties, str(copy), row, s, args.steps, args.eval_every, args.eval_episodes, str(paths[row, s]))
+            for row, s in todo]
+    if args.jobs == 1:
+        for job in jobs:
+            print(f"trained {train_one(*job)}", flush=True)
+    else:
+        spawn = multiprocessing.get_context("spawn")  # torch and MuJoCo in fresh processes, not forked threads
+        with concurrent.futures.ProcessPoolExecutor(args.jobs, mp_context=spawn) as pool:
+            for done in concurrent.futures.as_completed([pool.submit(train_one, *job) for job in jobs]):
+                print(f"trained {done.result()}", flush=True)
+    from trainer.setup import make_evaluator
+
+    dims = setup.transitions.obs_dim
+    evaluator = make_evaluator(setup, np.zeros(dims, np.float32), np.ones(dims, np.float32))
+    env = evaluator.reference()["env"]
+    evaluator.close()
+    meta = {"dataset": setup.transitions.name, "d3rlpy": d3rlpy.__version__, "steps": args.steps, "eval_every": args.eval_every,
+            "episodes": args.eval_episodes, "env": env, "lambda_base": found["geo.lambda_base"],
+            "table": os.path.basename(args.penalties), "c": setup.reward_scale, "deterministic": setup.algo_cfg.deterministic}
+    text = report({row: [read_curve(paths[row, s]) for s in seeds] for row in ROWS}, meta)
+    write_text_atomic(args.out / "REPORT.md", text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()

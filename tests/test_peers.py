@@ -1,0 +1,95 @@
+"""The d3rlpy recipe (docs/other-libraries.md, issue 47) on a tiny exported copy: its reward scaler gives geo-train's
+own c·(r − P), d3rlpy's IQL trains a handful of steps on it, and `python -m geo_reproduce.peers` writes its report.
+Only where d3rlpy is installed: the peers environment (it pins gymnasium 1.0.0), which .ci/run builds."""
+from __future__ import annotations
+
+import inspect
+import re
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+d3rlpy = pytest.importorskip("d3rlpy", reason="the peers extra, in its own environment: docs/other-libraries.md")
+
+from geo_data.export import penalised_copy  # noqa: E402
+from geo_reproduce import peers  # noqa: E402
+
+from test_export import table_file  # noqa: E402
+
+DOCS = Path(__file__).resolve().parent.parent / "docs" / "other-libraries.md"
+N = 300
+pytestmark = pytest.mark.filterwarnings("ignore:no OOD signal:UserWarning")  # the tiny table has no FAISS index
+
+
+@pytest.fixture
+def hopper(tmp_path):
+    """N rows shaped like hopper's (11-dim states, 3-dim actions, Hopper-v5), named so that the hopper task file
+    applies (normalize_reward, λ_base 0.3), in episodes of 50 ending at terminals and time limits."""
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(N + 1, 11)).astype(np.float32)
+    ends = np.arange(N) % 50 == 49
+    path = tmp_path / "hopper-medium-replay-gen.hdf5"
+    with h5py.File(path, "w") as f:
+        f["observations"], f["next_observations"] = obs[:-1], obs[1:]
+        f["actions"] = rng.uniform(-1, 1, (N, 3)).astype(np.float32)
+        f["rewards"] = rng.uniform(0, 3, N).astype(np.float32)
+        f["terminals"], f["timeouts"] = ends & (np.arange(N) < 150), ends & (np.arange(N) >= 150)
+        f["metadata/env_id"] = "Hopper-v5"
+    return path, table_file(tmp_path / "hopper.parquet", path)
+
+
+def test_the_docs_recipe_is_the_code_that_runs_and_trains(hopper, tmp_path, monkeypatch):
+    """docs/other-libraries.md's d3rlpy blocks, executed on a tiny copy: the first is peers.d3rlpy_inputs itself,
+    the second trains on it (200,000 steps shrunk to 5)."""
+    data, table = hopper
+    monkeypatch.chdir(tmp_path)
+    penalised_copy(data, table, "hopper-penalised.hdf5", lambda_base=0.3)
+    recipe, training = re.findall(r"```python\n(.*?)```", DOCS.read_text(), re.S)
+    assert inspect.getsource(peers.d3rlpy_inputs) in recipe
+    shrunk = training.replace("n_steps=200_000, n_steps_per_epoch=10_000", "n_steps=5, n_steps_per_epoch=5, show_progress=False")
+    assert shrunk != training
+    namespace: dict = {}
+    exec(compile(recipe + shrunk, str(DOCS), "exec"), namespace)
+    assert namespace["iql"].grad_step == 5 and namespace["scaler"].multiplier == 1000.0
+
+
+def test_the_recipes_scaler_gives_geo_trains_reward_and_iql_trains_on_it(hopper, tmp_path):
+    import torch
+
+    from trainer.replay import DeviceReplay
+
+    data, table = hopper
+    setup = peers.prepared(str(data), str(table), 0, 1)
+    assert setup.settings.normalize_reward and setup.settings.lambda_base == 0.3  # the hopper task file's
+    copy = penalised_copy(data, table, tmp_path / "copy.hdf5", lambda_base=setup.settings.lambda_base)
+    dataset, scaler = peers.d3rlpy_inputs(copy)
+    with h5py.File(copy) as f:
+        rewards = f["rewards"][:]
+    replay = DeviceReplay(setup.transitions, "cpu", setup.penalty, setup.reward_scale, setup.settings.scale_penalty)
+    trained = replay.gather(torch.arange(N)[None]).rewards[0].numpy()  # geo-train's c·(r − P) at every row
+    assert np.allclose(scaler.transform_numpy(rewards), trained, rtol=1e-6, atol=0)
+    assert np.array_equal(np.concatenate([e.rewards[:, 0] for e in dataset.episodes]), rewards)
+    iql = peers.d3rlpy_iql(setup, 5, scaler)
+    iql.fit(dataset, n_steps=5, n_steps_per_epoch=5, show_progress=False, logger_adapter=d3rlpy.logging.NoopAdapterFactory())
+    assert iql.grad_step == 5 and iql.predict(dataset.episodes[0].observations[:2]).shape == (2, 3)
+
+
+def test_the_comparison_command_trains_both_rows_and_reports_the_claim(hopper, tmp_path, capsys):
+    data, table = hopper
+    out = tmp_path / "results"
+    args = ["--dataset", str(data), "--penalties", str(table), "--seeds", "0,1", "--steps", "20", "--eval-every", "10",
+            "--eval-episodes", "1", "--out", str(out)]
+    peers.main(args)
+    text = (out / "REPORT.md").read_text()
+    assert "| IQL (d3rlpy) |" in text and "| Geo-IQL (d3rlpy: IQL on r − P) |" in text and "Hopper-v5" in text
+    assert f"**{peers.CLAIM}: " in text and "λ_base 0.3" in text
+    assert sorted(p.name for p in (out / "runs").iterdir()) == ["geo-iql-seed0.csv", "geo-iql-seed1.csv", "iql-seed0.csv", "iql-seed1.csv"]
+    assert list(peers.read_curve(out / "runs" / "geo-iql-seed1.csv")) == [10, 20]
+    capsys.readouterr()
+    peers.main(args)  # a rerun trains nothing more
+    assert "trained" not in capsys.readouterr().out
+    with pytest.raises(SystemExit) as stop:
+        peers.main([*args[:-2], "--steps", "30", "--out", str(out)])  # other settings: never mixed in
+    assert stop.value.code == 2 and "holds runs of other settings" in capsys.readouterr().err
