@@ -21,6 +21,7 @@ import json
 import multiprocessing
 import os
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -130,8 +131,8 @@ def report(curves: dict[str, list[dict[int, float]]], meta: dict) -> str:
     geo, iql = finals[list(ROWS)[1]], finals[list(ROWS)[0]]
     delta = difference(geo, iql)
     lines = [f"# {CLAIM}?", "",
-             f"{meta['dataset']} (not D4RL's file), d3rlpy {meta['d3rlpy']} IQL, {len(geo)} seeds × {meta['steps']:,} steps, "
-             f"evaluated every {meta['eval_every']:,} steps × {meta['episodes']} episodes in {meta['env']} "
+             f"{meta['dataset']} (not D4RL's file), d3rlpy {meta['d3rlpy']} IQL, {len(geo)} seed(s) × {meta['steps']:,} steps, "
+             f"evaluated every {meta['eval_every']:,} steps × {meta['episodes']} episode(s) in {meta['env']} "
              f"(geo-train's evaluator; D4RL-normalised). Rewards: the penalised copy's r − P at λ_base {meta['lambda_base']:g} "
              f"(geo-train's for the task; table {meta['table']}) and its raw r, both ×c = {meta['c']:.6g} by d3rlpy's "
              "reward scaler (raw returns' range). Differences from geo-train's IQL: d3rlpy's actor is Gaussian "
@@ -156,7 +157,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--eval-every", type=int, default=10_000, help="steps between evaluations (default: 10000)")
     parser.add_argument("--eval-episodes", type=int, default=10, help="episodes an evaluation (default: 10)")
     parser.add_argument("--jobs", type=int, default=1, help="runs trained side by side, one process and one thread each (default: 1)")
-    parser.add_argument("--out", type=Path, required=True, help="the results folder: the copy, runs/*.csv, REPORT.md")
+    parser.add_argument("--out", type=Path, required=True, help="the results folder: settings.json, runs/*.csv, REPORT.md (the penalised copy is a temporary file)")
     args = parser.parse_args(argv)
     try:
         write_report(args)
@@ -180,29 +181,13 @@ def write_report(args) -> None:
     setup = prepared(args.dataset, args.penalties, seeds[0], args.eval_episodes)
     if not setup.settings.scale_penalty:  # a reward scaler multiplies the whole reward: c·(r − P), never c·r − P
         raise UserError(f"{args.penalties}: the task trains c·r − P (scale_penalty = false); this comparison trains c·(r − P)")
-    copy = penalised_copy(setup.transitions, args.penalties, args.out / "penalised.hdf5", lambda_base=setup.settings.lambda_base)
-    found = read_provenance(copy)
-    # A rerun continues only the runs of the same settings: finished runs of others are never mixed in.
-    settings = {"dataset_fingerprint": found["geo.dataset_fingerprint"], "table_sha256": found["geo.table_sha256"],
-                "lambda_base": found["geo.lambda_base"], "steps": args.steps, "eval_every": args.eval_every,
-                "eval_episodes": args.eval_episodes}
-    recorded = args.out / "settings.json"
-    if recorded.is_file() and json.loads(recorded.read_text()) != settings:
-        raise UserError(f"{args.out} holds runs of other settings ({recorded}); choose another --out")
-    write_text_atomic(recorded, json.dumps(settings, indent=1) + "\n")
-    (args.out / "runs").mkdir(parents=True, exist_ok=True)
-    paths = {(row, s): args.out / "runs" / f"{'geo-iql' if ROWS[row] == 'rewards' else 'iql'}-seed{s}.csv" for row in ROWS for s in seeds}
-    todo = [key for key, path in paths.items() if not path.is_file()]
-    jobs = [(args.dataset, args.penalties, str(copy), row, s, args.steps, args.eval_every, args.eval_episodes, str(paths[row, s]))
-            for row, s in todo]
-    if args.jobs == 1:
-        for job in jobs:
-            print(f"trained {train_one(*job)}", flush=True)
-    else:
-        spawn = multiprocessing.get_context("spawn")  # torch and MuJoCo in fresh processes, not forked threads
-        with concurrent.futures.ProcessPoolExecutor(args.jobs, mp_context=spawn) as pool:
-            for done in concurrent.futures.as_completed([pool.submit(train_one, *job) for job in jobs]):
-                print(f"trained {done.result()}", flush=True)
+    # The copy lives while the runs do (≈ 50 MB for hopper: not for a results folder that is committed), made anew
+    # each time from the same inputs, so a rerun trains on the same rewards.
+    with tempfile.TemporaryDirectory(prefix="geo-peers-") as folder:
+        copy = penalised_copy(setup.transitions, args.penalties, Path(folder) / "penalised.hdf5",
+                              lambda_base=setup.settings.lambda_base)
+        found = read_provenance(copy)
+        paths = train_all(args, seeds, copy, found)
     from trainer.setup import make_evaluator
 
     dims = setup.transitions.obs_dim
@@ -216,6 +201,30 @@ def write_report(args) -> None:
     write_text_atomic(args.out / "REPORT.md", text)
     print(text)
 
+
+def train_all(args, seeds: list[int], copy: Path, found: dict) -> dict[tuple[str, int], Path]:
+    """Every (row, seed) run not finished in args.out yet, --jobs at a time; each run's curve file, by (row, seed)."""
+    # A rerun continues only the runs of the same settings: finished runs of others are never mixed in.
+    settings = {"dataset_fingerprint": found["geo.dataset_fingerprint"], "table_sha256": found["geo.table_sha256"],
+                "lambda_base": found["geo.lambda_base"], "steps": args.steps, "eval_every": args.eval_every,
+                "eval_episodes": args.eval_episodes}
+    recorded = args.out / "settings.json"
+    if recorded.is_file() and json.loads(recorded.read_text()) != settings:
+        raise UserError(f"{args.out} holds runs of other settings ({recorded}); choose another --out")
+    write_text_atomic(recorded, json.dumps(settings, indent=1) + "\n")
+    (args.out / "runs").mkdir(parents=True, exist_ok=True)
+    paths = {(row, s): args.out / "runs" / f"{'geo-iql' if ROWS[row] == 'rewards' else 'iql'}-seed{s}.csv" for row in ROWS for s in seeds}
+    jobs = [(args.dataset, args.penalties, str(copy), row, s, args.steps, args.eval_every, args.eval_episodes, str(path))
+            for (row, s), path in paths.items() if not path.is_file()]
+    if args.jobs == 1:
+        for job in jobs:
+            print(f"trained {train_one(*job)}", flush=True)
+    else:
+        spawn = multiprocessing.get_context("spawn")  # torch and MuJoCo in fresh processes, not forked threads
+        with concurrent.futures.ProcessPoolExecutor(args.jobs, mp_context=spawn) as pool:
+            for done in concurrent.futures.as_completed([pool.submit(train_one, *job) for job in jobs]):
+                print(f"trained {done.result()}", flush=True)
+    return paths
 
 if __name__ == "__main__":
     main()

@@ -87,6 +87,7 @@ def test_the_comparison_command_trains_both_rows_and_reports_the_claim(hopper, t
     assert f"**{peers.CLAIM}: " in text and "λ_base 0.3" in text
     assert sorted(p.name for p in (out / "runs").iterdir()) == ["geo-iql-seed0.csv", "geo-iql-seed1.csv", "iql-seed0.csv", "iql-seed1.csv"]
     assert list(peers.read_curve(out / "runs" / "geo-iql-seed1.csv")) == [10, 20]
+    assert not list(out.rglob("*.hdf5"))  # the copy was temporary: a results folder is committed
     capsys.readouterr()
     peers.main(args)  # a rerun trains nothing more
     assert "trained" not in capsys.readouterr().out
