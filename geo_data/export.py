@@ -30,7 +30,7 @@ from geo_common.versions import versions
 from geo_data import minari_store
 from geo_data.hdf5 import write_file
 from geo_data.registry import load_dataset
-from geo_data.table import read_meta, read_table, valid_lambda_base
+from geo_data.table import PenaltyTable, read_meta, read_table, valid_lambda_base
 from geo_data.transitions import DISCRETE, Transitions
 
 FORMATS = ("d4rl", "minari")
@@ -51,8 +51,9 @@ def read_provenance(path: str | os.PathLike) -> dict[str, Any]:
             found = json.loads((folder / minari_store.METADATA).read_text())
         elif path.is_file() and h5py.is_hdf5(path):
             with h5py.File(path, "r") as f:
-                group = f.get("metadata")
-                found = {key: _plain(group[key][()]) for key in group} if isinstance(group, h5py.Group) else {}
+                if not isinstance(f.get(f"metadata/{MARK}"), h5py.Dataset):  # D4RL's own: nothing more is read
+                    return {}
+                found = {key: _plain(obj[()]) for key, obj in f["metadata"].items() if isinstance(obj, h5py.Dataset)}
         else:
             return {}
     except (OSError, ValueError):
@@ -79,14 +80,11 @@ def _check_out(out: Path, format: str, inputs: list[str]) -> None:
         raise UserError(f"cannot write {out}: --format minari writes a folder (data/main_data.hdf5 and metadata.json), "
                         "and this is a file; choose a folder path for --out")
     check_writable(out, "nothing was written", folder=format == "minari")
+    if format == "minari":
+        minari_store.package()  # the extra's install hint before the data loads
 
 
-def penalised_rewards(transitions: Transitions, penalty: np.ndarray) -> np.ndarray:
-    """r − P in float32, the subtraction geo-train's gather makes (on float32 tensors) before its scale c."""
-    return (transitions.rewards - np.asarray(penalty, dtype=np.float32)).astype(np.float32)
-
-
-def provenance(transitions: Transitions, table, lambda_base: float) -> dict[str, Any]:
+def provenance(transitions: Transitions, table: PenaltyTable, lambda_base: float) -> dict[str, Any]:
     """The copy's metadata: which dataset and table made it, λ_base, what its rewards are, the raw returns' range."""
     returns = transitions.episode_returns()  # the episodes geo-train's reward scale c is computed over
     found = {
@@ -133,7 +131,7 @@ def penalised_copy(dataset: str | os.PathLike | Transitions | None, penalties: s
                        n=len(transitions), meta=meta)
     lam = table.lambda_base if lambda_base is None else lambda_base
     penalty = table.rescaled(lam).penalty
-    rewards = penalised_rewards(transitions, penalty)
+    rewards = transitions.rewards - penalty  # float32 − float32: geo-train's r − P (trainer/algos/geo_iql.py) before c
     found = provenance(transitions, table, lam)
     if format == "d4rl":
         _write_d4rl(out, transitions, rewards, penalty, found)

@@ -204,6 +204,8 @@ def test_an_export_replaces_only_its_own_copies(inputs, tmp_path):
     data, table = inputs
     mine = tmp_path / "mine.hdf5"
     dataset_file(mine, seed=9)  # the user's own HDF5 dataset: not an input here, and not a copy
+    with h5py.File(mine, "a") as f:
+        f["metadata/policy/fc0/weight"] = np.ones((4, 3))  # as D4RL's files keep their behaviour policy
     (tmp_path / "notes.txt").write_text("mine\n")
     (tmp_path / "folder").mkdir()
     (tmp_path / "folder" / "x").write_text("mine\n")
@@ -273,3 +275,12 @@ def test_a_copy_under_d4rls_file_name_is_not_taken_for_d4rls_dataset(inputs, tmp
 def test_every_flag_of_export_has_help():
     command = geo_data.commands["export"]
     assert command.help and all(option.help for option in command.params if option.param_type_name == "option")
+
+
+def test_a_minari_copy_without_the_extra_says_what_to_install(inputs, tmp_path, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "minari", None)  # import minari → ImportError
+    data, table = inputs
+    one_error_line(export(data, "--penalties", table, "--format", "minari", "--out", tmp_path / "m-v0"), "pip install minari")
+    assert not (tmp_path / "m-v0").exists()
