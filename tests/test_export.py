@@ -284,3 +284,23 @@ def test_a_minari_copy_without_the_extra_says_what_to_install(inputs, tmp_path, 
     data, table = inputs
     one_error_line(export(data, "--penalties", table, "--format", "minari", "--out", tmp_path / "m-v0"), "pip install minari")
     assert not (tmp_path / "m-v0").exists()
+
+
+def test_a_discrete_dataset_keeps_its_action_kind_in_minaris_layout(tmp_path):
+    pytest.importorskip("minari", reason="the minari extra: pip install minari")
+    from geo_data.transitions import Transitions
+
+    rng = np.random.default_rng(2)
+    obs = rng.normal(size=(N + 1, 4)).astype(np.float32)
+    data = Transitions(observations=obs[:-1], actions=rng.integers(0, 5, N), rewards=rng.normal(size=N),
+                       next_observations=obs[1:], terminals=np.arange(N) % 20 == 19, episode_ends=np.arange(N) % 20 == 19,
+                       name="toy-discrete", action_kind="discrete", n_actions=5, action_encoding="index")  # fmt: skip
+    p = rng.exponential(0.1, N).astype(np.float32)
+    zeros = np.zeros(N, np.float32)
+    table = write_table(tmp_path / "d.parquet", {"knn_distance": zeros, "uncertainty": zeros, "density": zeros,
+                                                  "lambda_adapt": zeros, "penalty": p},
+                        {"dataset": "toy-discrete", "dataset_fingerprint": data.fingerprint, "params": {"lambda_base": 0.1},
+                         "stats": {"n": N}, "embedding": {}, "versions": {}})  # fmt: skip
+    copy = load_dataset(penalised_copy(data, table, tmp_path / "d-v0", format="minari"))
+    assert copy.action_kind == "discrete" and copy.n_actions == 5 and np.array_equal(copy.actions, data.actions)
+    assert np.array_equal(copy.rewards, (data.rewards - p).astype(np.float32))
