@@ -158,16 +158,17 @@ def publish(dataset: str, made_by: str) -> None:
 @click.argument("dataset")
 @click.option("--penalties", required=True, type=click.Path(dir_okay=False), metavar="TABLE",
               help="The penalty table (geo-build's .parquet) whose P is subtracted; it must be this DATASET's (fingerprint).")
-@click.option("--lambda-base", type=float, help="Rescale the table's P to this λ_base, P·λ/λ_table, as geo-train's "
-              "--lambda-base does (default: the table's own; geo-train's default is its task file's [geo-iql] "
-              "lambda_base: `geo-train --penalties TABLE --print-config` shows it).")
+@click.option("--lambda-base", type=float, required=True, help="Rescale the table's P to this λ_base, P·λ/λ_table, "
+              "as geo-train's --lambda-base does. Required: geo-train's own default is its task file's [geo-iql] "
+              "lambda_base, not the table's (hopper's 0.3 on a table built at 0.1); `geo-train --penalties TABLE "
+              "--print-config` shows it.")
 @click.option("--format", "format_", type=click.Choice(("d4rl", "minari")), default="d4rl",
               help="d4rl: one HDF5 file in D4RL's layout; minari: a Minari dataset folder named by its id (needs the "
                    "minari extra).")
 @click.option("--out", required=True, type=click.Path(), help="The copy to write: a new path, or a copy an earlier "
               "export wrote (nothing else is replaced).")
 @cli_errors
-def export(dataset: str, penalties: str, lambda_base: float | None, format_: str, out: str) -> None:
+def export(dataset: str, penalties: str, lambda_base: float, format_: str, out: str) -> None:
     """Write a copy of DATASET (a name or a path) whose rewards are r − P, for another offline-RL library.
 
     Rewards r − P in float32 (no reward scale c; the raw returns' range is in the metadata for a library's

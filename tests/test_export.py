@@ -77,18 +77,25 @@ def expected_rewards(data, table, lambda_base):
     return r, p, (r - p).astype(np.float32)
 
 
-@pytest.mark.parametrize("lambda_base", [None, 0.3, 0.0])
+def test_the_cli_asks_for_lambda_base_rather_than_take_the_tables(inputs, tmp_path):
+    """geo-train's default λ_base is its task file's, not the table's: a bare export would not be what it trains on."""
+    data, table = inputs
+    result = export(data, "--penalties", table, "--out", tmp_path / "copy.hdf5")
+    assert result.exit_code == 2 and "--lambda-base" in result.output and not (tmp_path / "copy.hdf5").exists()
+
+
+@pytest.mark.parametrize("lambda_base", [LAMBDA_TABLE, 0.3, 0.0])
 def test_the_rewards_are_r_minus_p_in_float32_at_the_lambda_base_asked(inputs, tmp_path, lambda_base):
     data, table = inputs
     out = tmp_path / "copy.hdf5"
-    result = export(data, "--penalties", table, "--out", out, *(["--lambda-base", lambda_base] if lambda_base is not None else []))
+    result = export(data, "--penalties", table, "--out", out, "--lambda-base", lambda_base)
     assert result.exit_code == 0, result.output
     r, p, expected = expected_rewards(data, table, lambda_base)
     with h5py.File(out) as f:
         assert f["rewards"].dtype == np.float32 and np.array_equal(f["rewards"][:], expected)
         assert np.array_equal(f["infos/raw_rewards"][:], r) and np.array_equal(f["infos/penalties"][:], p)
         meta = {key: f["metadata"][key][()] for key in f["metadata"]}
-    assert meta["geo.lambda_base"] == (LAMBDA_TABLE if lambda_base is None else lambda_base)
+    assert meta["geo.lambda_base"] == lambda_base
     footer = pq.read_schema(table).metadata
     assert meta["geo.dataset_fingerprint"].decode() == json.loads(footer[b"geo.dataset_fingerprint"])
     assert json.loads(meta["geo.params"]) == json.loads(footer[b"geo.params"])  # as built, λ_base the table's own
@@ -124,7 +131,7 @@ def test_the_copy_is_what_geo_train_trains_on_and_c_scales_the_whole_reward(inpu
 def test_a_table_of_another_dataset_is_refused_in_one_line_and_nothing_is_written(inputs, tmp_path):
     data, table = inputs
     other = dataset_file(tmp_path / "other.hdf5", seed=5)
-    line = one_error_line(export(other, "--penalties", table, "--out", tmp_path / "copy.hdf5"), "fingerprint")
+    line = one_error_line(export(other, "--penalties", table, "--lambda-base", "0.3", "--out", tmp_path / "copy.hdf5"), "fingerprint")
     assert "rebuild it with geo-build" in line and str(other) in line
     assert sorted(p.name for p in tmp_path.iterdir()) == ["other.hdf5", "toy.hdf5", "toy.parquet"]
 
@@ -196,7 +203,7 @@ def test_a_minari_copy_needs_each_next_observation_to_be_the_next_rows(tmp_path)
     with h5py.File(data, "a") as f:
         f["next_observations"][3] += 1.0  # row 3's successor is not row 4
     table = table_file(tmp_path / "toy.parquet", data)
-    line = one_error_line(export(data, "--penalties", table, "--format", "minari", "--out", tmp_path / "m-v0"), "row 3's next observation")
+    line = one_error_line(export(data, "--penalties", table, "--lambda-base", "0.3", "--format", "minari", "--out", tmp_path / "m-v0"), "row 3's next observation")
     assert "--format d4rl" in line and not (tmp_path / "m-v0").exists()
 
 
@@ -211,12 +218,12 @@ def test_an_export_replaces_only_its_own_copies(inputs, tmp_path):
     (tmp_path / "folder" / "x").write_text("mine\n")
     before = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
     for out, fmt in ((mine, "d4rl"), (tmp_path / "notes.txt", "d4rl"), (tmp_path / "folder", "minari")):
-        one_error_line(export(data, "--penalties", table, "--format", fmt, "--out", out), "geo-data export did not write")
+        one_error_line(export(data, "--penalties", table, "--lambda-base", "0.3", "--format", fmt, "--out", out), "geo-data export did not write")
     for out in (data, table):
-        one_error_line(export(data, "--penalties", table, "--out", out), "an input of this command")
+        one_error_line(export(data, "--penalties", table, "--lambda-base", "0.3", "--out", out), "an input of this command")
     assert {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()} == before
     out = tmp_path / "copy.hdf5"
-    assert export(data, "--penalties", table, "--out", out).exit_code == 0
+    assert export(data, "--penalties", table, "--lambda-base", "0.3", "--out", out).exit_code == 0
     assert export(data, "--penalties", table, "--lambda-base", "0.5", "--out", out).exit_code == 0  # its own: replaced
     with h5py.File(out) as f:
         assert np.array_equal(f["rewards"][:], expected_rewards(data, table, 0.5)[2])
@@ -282,7 +289,7 @@ def test_a_minari_copy_without_the_extra_says_what_to_install(inputs, tmp_path, 
 
     monkeypatch.setitem(sys.modules, "minari", None)  # import minari → ImportError
     data, table = inputs
-    one_error_line(export(data, "--penalties", table, "--format", "minari", "--out", tmp_path / "m-v0"), "pip install minari")
+    one_error_line(export(data, "--penalties", table, "--lambda-base", "0.3", "--format", "minari", "--out", tmp_path / "m-v0"), "pip install minari")
     assert not (tmp_path / "m-v0").exists()
 
 
