@@ -108,7 +108,16 @@ def make_executor(kind: str, jobs: int, resources: RunResources = RunResources(c
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
-    return ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"))
+    return ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_warnings)
+
+
+def _worker_warnings() -> None:
+    """A spawned run's warnings (its stderr is the plan's) in the plan's own form: one `warning: ...` line each."""
+    import warnings
+
+    from geo_common.errors import show_warning
+
+    warnings.showwarning = show_warning
 
 
 def execute_parallel(plan: Plan, training: list[TrainStage], rates: Rates, first: int, total: int, started: float,

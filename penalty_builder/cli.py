@@ -1,7 +1,6 @@
 """`geo-build`: a dataset in, a penalty table (+ its FAISS index) out, and a short summary."""
 from __future__ import annotations
 
-import warnings
 from pathlib import Path
 
 import click
@@ -9,7 +8,6 @@ import click
 from geo_common.errors import cli_errors, console_script
 from penalty_builder import build as B
 from penalty_builder import knn
-from penalty_builder.penalty import DegenerateSpreadWarning
 
 
 def _summary(result: B.BuildResult, table_path: Path) -> str:
@@ -54,19 +52,12 @@ def _summary(result: B.BuildResult, table_path: Path) -> str:
 @cli_errors
 def geo_build(dataset, k, alpha, lambda_base, epsilon, index, nlist, nprobe, out, quiet):
     """Build the Geo-IQL penalty table of a dataset: φ(s,a) → kNN → τ, σ_MAD → U, ρ, λ_adapt, P."""
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        table_path, result = B.build_and_write(dataset, out, k=k, alpha=alpha, lambda_base=lambda_base, epsilon=epsilon,
-                                               index=index, nlist=nlist, nprobe=nprobe, progress=not quiet)
-    for w in caught:
-        if issubclass(w.category, DegenerateSpreadWarning):
-            click.echo(f"warning: {w.message}", err=True)
-        else:
-            warnings.showwarning(w.message, w.category, w.filename, w.lineno)
+    table_path, result = B.build_and_write(dataset, out, k=k, alpha=alpha, lambda_base=lambda_base, epsilon=epsilon,
+                                           index=index, nlist=nlist, nprobe=nprobe, progress=not quiet)
     click.echo(table_path if quiet else _summary(result, table_path))
 
 
-main = console_script(geo_build, "geo-build")  # the console entry point
+main = console_script(geo_build, "geo-build")  # the console entry point: its warnings one `warning:` line each
 
 
 if __name__ == "__main__":

@@ -57,7 +57,9 @@ def test_degenerate_spread_prints_a_warning_line(tmp_path, capsys):
     data = d4rl_file(tmp_path / "dup.hdf5", n=n, observations=obs, next_observations=obs, actions=np.zeros((n, 1), np.float32))
     code, out, err = run(capsys, "--dataset", str(data), "--k", "3", "--out", str(tmp_path / "d.parquet"))
     assert code == 0
-    assert [line for line in err.splitlines() if line.startswith("warning:")] and "Traceback" not in err
+    said = [line for line in err.splitlines() if "warning" in line.lower()]
+    assert len(said) == 1 and said[0].startswith("warning: ") and "Traceback" not in err
+    assert "DegenerateSpreadWarning" not in err and ".py:" not in err  # words, not Python's file:line form
 
 
 def _truncated(path):
