@@ -33,14 +33,16 @@ def main() -> None:
 @main.command("list")
 @cli_errors
 def list_() -> None:
-    """Every known dataset name: its source, whether it is present locally (path, size), downloadable, generatable."""
+    """Every known dataset name: its source, whether it is present locally (path, size; committed: in the store's
+    manifest.json, the data committed results trained on), downloadable, generatable."""
+    from geo_data.manifest import committed
     from geo_data.registry import known
 
     rows = [("NAME", "SOURCE", "LOCAL", "DOWNLOADABLE", "GENERATABLE")]
     for name, info in sorted(known().items()):
         path = info.locate()
         if path is not None:
-            local = f"{path} ({size_text(path.stat().st_size)})"
+            local = f"{path} ({size_text(path.stat().st_size)}{', committed' if committed(path) else ''})"
         else:  # a regeneration under way, or killed (rerunning it continues), says how far it got
             progress = gen.unfinished(name) if info.source == "generated" else None
             local = f"- (unfinished: {progress})" if progress else "-"

@@ -164,13 +164,23 @@ def size_text(n_bytes: int) -> str:
 
 
 def _missing_message(name: str, reason: str) -> str:
+    """What to do without D4RL's file: first what is here (the committed D4RL-sized regeneration of the task), then
+    D4RL's own file, then making a regeneration (hours of SAC)."""
+    from geo_data.generate import default_path
+    from geo_data.manifest import committed
+
     family = name.rsplit("-", 1)[0]
     places = ", ".join(str(d) for d in search_dirs())
-    where = (f"{name}: D4RL file {d4rl_filename(name)} not found (looked in {places}) and {reason}. "
-             f"Put the file in one of those folders (D4RL_DATASET_DIR chooses one)")
-    if family in TASKS:
-        return where + f", or run `geo-data generate {family}` for a local regeneration, a different dataset named {family}-gen"
-    return where + f" (`geo-data generate` cannot make {family}: it regenerates only {', '.join(TASKS)})"
+    head = f"{name}: D4RL's file {d4rl_filename(name)} is not on this machine (looked in {places}) and {reason}"
+    fetch = (f"for D4RL's own file, `geo-data fetch {name}` where its server can be reached, or put the file in one of "
+             "those folders (D4RL_DATASET_DIR chooses one)")
+    if family not in TASKS:
+        return f"{head}; {fetch} (`geo-data generate` cannot make {family}: it regenerates only {', '.join(TASKS)})"
+    regenerated = default_path(family, "d4rl-size")
+    here = (f"; the D4RL-sized regeneration of {family} is committed here: --dataset {regenerated.stem} (a local SAC "
+            "regeneration recorded for D4RL's number of steps, not D4RL's file)" if committed(regenerated) else "")
+    return (f"{head}{here}; {fetch}; or regenerate one: `geo-data generate {family} --rule d4rl-size` "
+            f"(SAC, hours on a CPU; it registers as {regenerated.stem})")
 
 
 def load(name: str) -> Transitions:

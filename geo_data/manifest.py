@@ -40,6 +40,11 @@ def entry(path: str | Path) -> dict[str, Any] | None:
     return _read(path.parent / MANIFEST).get(path.name)
 
 
+def committed(path: str | Path) -> bool:
+    """Whether `path` is a dataset file the store's manifest lists (a committed dataset, checked on every load)."""
+    return Path(path).is_file() and entry(path) is not None
+
+
 def verify(path: str | Path) -> None:
     """A file with a manifest entry is the file the entry names (size, then sha256), else one UserError."""
     path = Path(path)

@@ -185,7 +185,8 @@ def test_missing_offline_says_where_to_put_it_and_how_to_regenerate(isolated_sto
         load_dataset("walker2d-medium-replay-v2")
     message = str(info.value)
     assert "walker2d_medium_replay-v2.hdf5" in message and str(isolated_store) in message
-    assert "offline" in message and "geo-data generate walker2d-medium-replay" in message and "walker2d-medium-replay-gen" in message
+    assert "offline" in message and "geo-data generate walker2d-medium-replay --rule d4rl-size" in message
+    assert "walker2d-medium-replay-d4rlsize-gen" in message and "geo-data fetch walker2d-medium-replay-v2" in message
 
 
 def test_download_from_a_file_url_checks_and_renames(tmp_path, monkeypatch):

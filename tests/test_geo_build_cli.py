@@ -134,7 +134,8 @@ def test_d4rl_name_offline_says_where_to_put_the_file(tmp_path, capsys, monkeypa
     monkeypatch.setattr(d4rl.urllib.request, "urlopen", offline)
     code, out, err = run(capsys, "--dataset", "hopper-medium-replay-v2", "--k", "10", "--alpha", "0.3")
     assert_one_error_line(code, out, err, tmp_path, "hopper_medium_replay-v2.hdf5")
-    for text in (str(tmp_path / ".d4rl" / "datasets"), "geo-data generate hopper-medium-replay", "hopper-medium-replay-gen"):
+    for text in (str(tmp_path / ".d4rl" / "datasets"), "geo-data fetch hopper-medium-replay-v2",
+                 "geo-data generate hopper-medium-replay --rule d4rl-size", "hopper-medium-replay-d4rlsize-gen"):
         assert text in err
 
 

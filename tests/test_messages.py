@@ -31,3 +31,81 @@ def test_geo_train_says_no_ood_signal_in_one_line(tmp_path, capsys):
     said = [line for line in err.splitlines() if "no OOD signal" in line]
     assert len(said) == 1 and said[0].startswith("warning: no OOD signal: "), err
     assert "UserWarning" not in err and ".py:" not in err and "warnings.warn(" not in err, err
+
+
+@pytest.fixture
+def offline(monkeypatch, tmp_path):
+    """No D4RL file anywhere and no network: the download fails at once."""
+    from geo_data import d4rl
+
+    monkeypatch.setenv("D4RL_DATASET_DIR", str(tmp_path / "d4rl"))
+    monkeypatch.setattr(d4rl, "download", lambda name, **_: (_ for _ in ()).throw(
+        d4rl.UserError("could not download it: no network")))
+
+
+def test_a_missing_d4rl_file_names_the_committed_regeneration_first(offline, capsys):
+    from penalty_builder.cli import main
+
+    with pytest.raises(SystemExit) as stop:
+        main(["--dataset", "hopper-medium-replay-v2", "--k", "10", "--alpha", "0.3"])
+    line, = capsys.readouterr().err.splitlines()
+    assert stop.value.code == 2 and line.startswith("error: hopper-medium-replay-v2: ")
+    committed = line.index("--dataset hopper-medium-replay-d4rlsize-gen")
+    assert committed < line.index("geo-data fetch hopper-medium-replay-v2") < line.index(
+        "geo-data generate hopper-medium-replay --rule d4rl-size"), line
+    assert "not D4RL's file" in line
+
+
+def test_geo_train_gives_the_same_advice(offline, capsys):
+    from trainer.cli import entry
+
+    with pytest.raises(SystemExit) as stop:
+        entry(["--dataset", "walker2d-medium-replay-v2", "--algo", "iql", "--steps", "1"])
+    line, = capsys.readouterr().err.splitlines()
+    assert stop.value.code == 2 and "--dataset walker2d-medium-replay-d4rlsize-gen" in line
+    assert line.index("d4rlsize-gen") < line.index("geo-data fetch walker2d-medium-replay-v2")
+
+
+def test_without_a_committed_regeneration_fetch_comes_first(offline, capsys, monkeypatch, tmp_path):
+    from penalty_builder.cli import main
+
+    monkeypatch.setenv("GEO_DATASETS_DIR", str(tmp_path / "store"))  # a store holding nothing (an installed copy)
+    with pytest.raises(SystemExit):
+        main(["--dataset", "hopper-medium-replay-v2"])
+    line, = capsys.readouterr().err.splitlines()
+    assert "--dataset hopper-medium-replay-d4rlsize-gen" not in line
+    assert line.index("geo-data fetch hopper-medium-replay-v2") < line.index(
+        "geo-data generate hopper-medium-replay --rule d4rl-size"), line
+
+
+def test_a_d4rl_name_no_regeneration_exists_for_says_so(offline, capsys):
+    from penalty_builder.cli import main
+
+    with pytest.raises(SystemExit):
+        main(["--dataset", "hopper-expert-v2"])
+    line, = capsys.readouterr().err.splitlines()
+    assert "geo-data fetch hopper-expert-v2" in line and "d4rlsize-gen" not in line and "cannot make" in line
+
+
+def test_geo_data_list_marks_the_committed_datasets(capsys, monkeypatch, tmp_path):
+    import json
+
+    from geo_data.cli import entry
+    from geo_data.manifest import MANIFEST
+    from geo_data.registry import store_dir
+
+    entry(["list"])
+    rows = {line.split()[0]: line for line in capsys.readouterr().out.splitlines()[1:]}
+    committed = json.loads((store_dir() / MANIFEST).read_text())["files"]
+    names = {entry["name"] for entry in committed.values()}
+    assert names and all("committed" in rows[name] for name in names)
+    assert all("committed" not in line for name, line in rows.items() if name not in names)
+
+    store = tmp_path / "store"  # the same file, without the manifest that commits it: present, not committed
+    store.mkdir()
+    name = sorted(names)[0]
+    (store / f"{name}.hdf5").symlink_to(store_dir() / f"{name}.hdf5")
+    monkeypatch.setenv("GEO_DATASETS_DIR", str(store))
+    entry(["list"])
+    row = next(line for line in capsys.readouterr().out.splitlines() if line.startswith(name + " "))
+    assert str(store / f"{name}.hdf5") in row and "committed" not in row
