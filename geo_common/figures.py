@@ -19,6 +19,28 @@ def pyplot():
     return plt
 
 
+# One look for every figure (the report's, geo-plot's): titles and legends at these sizes, a light grid.
+TITLE_SIZE, SMALLEST_TITLE_SIZE, LEGEND_SIZE = 9.0, 6.0, 8
+
+
+def panel_title(ax, *lines: str) -> None:
+    """A panel's title: one or two lines (what is plotted, then the data or budget it shows), shrunk until it is no
+    wider than its panel, so that side-by-side panels' titles never run into each other."""
+    assert 1 <= len(lines) <= 2, lines
+    title = ax.set_title("\n".join(lines), fontsize=TITLE_SIZE)
+    renderer = ax.figure.canvas.get_renderer()
+    width = ax.get_window_extent(renderer).width
+    while title.get_window_extent(renderer).width > width and title.get_fontsize() > SMALLEST_TITLE_SIZE:
+        title.set_fontsize(title.get_fontsize() - 0.5)
+
+
+def finish_axes(ax, legend: bool = True, **legend_options) -> None:
+    """The common look: a light grid, and the legend (where something is labelled) at the common size."""
+    ax.grid(alpha=0.3)
+    if legend and ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=LEGEND_SIZE, title_fontsize=LEGEND_SIZE, **legend_options)
+
+
 def steps_axis(ax) -> None:
     """Gradient steps on the x axis as 50k, 1.5M: full numbers (200000) run into each other under the ticks."""
     from matplotlib.ticker import FuncFormatter

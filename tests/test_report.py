@@ -453,3 +453,33 @@ def test_a_step_where_a_seed_has_no_evaluation_is_not_the_common_one(tmp_path):
     curve_run(tmp_path, "halfcheetah-medium-replay", "geo-iql", {10: [47, 48, 49], 20: [57, 58, 59]}, steps=100, done=22)
     runs = {(r.task, r.algo): r for r in find_runs([tmp_path])}
     assert comparisons_table(runs).csv_rows[0][2] == 10
+
+
+def test_figure_titles_fit_their_panels(tmp_path, monkeypatch):
+    """Fig. 6 on the longest names the report shows (D4RL-sized regenerations, two budgets on one panel): each panel's
+    title is at most two lines, names the dataset truly, and is no wider than its panel, so none runs into the next."""
+    from geo_reproduce.report import figures
+
+    root = tmp_path / "runs"
+    for task in ("halfcheetah-medium-replay", "hopper-medium-replay", "walker2d-medium-replay"):
+        for algo in ("bc", "iql", "geo-iql"):
+            write_run(root, f"{task}-d4rlsize-gen", algo, {"score": [1.0, 2.0, 3.0]},
+                      {"score": {s: [s / 100.0] * 3 for s in (100, 200)}}, steps=200,
+                      stamp={"budget": {"profile": "cpu", "steps": 200, "eval_episodes": 10}})
+    write_run(root, "hopper-medium-replay-d4rlsize-gen", "cql", {"score": [1.0, 2.0, 3.0]},
+              {"score": {100: [1.0] * 3}}, steps=100, stamp={"budget": {"profile": "cpu-cql", "steps": 100}})
+    drawn = []
+    monkeypatch.setattr(figures, "save_figure", lambda fig, path: drawn.append(fig) or path)
+    figures.fig_learning_curves({(r.task, r.algo): r for r in find_runs([root])}, tmp_path / "fig6.png")
+    (fig,) = drawn
+    renderer = fig.canvas.get_renderer()
+    spans = []
+    for ax in fig.axes:
+        title = ax.title
+        lines = title.get_text().split("\n")
+        assert len(lines) <= 2 and lines[0].endswith("-d4rlsize-gen (not D4RL: local regeneration)"), lines
+        box, panel = title.get_window_extent(renderer), ax.get_window_extent(renderer)
+        assert panel.x0 - 1 <= box.x0 and box.x1 <= panel.x1 + 1, (title.get_text(), box, panel)
+        spans.append((box.x0, box.x1))
+    assert all(left[1] < right[0] for left, right in zip(spans, spans[1:]))
+    assert "budgets differ: see the legend" in fig.axes[1].title.get_text()

@@ -70,7 +70,7 @@ def plot_runs(runs: list[str | Path], metric: str | None = None, out: str | Path
               kind: str = "std") -> Path:
     """Draw every run's mean ± band over seeds per step into one figure (PNG, PDF or SVG by --out's suffix); return its path. `metric` defaults to the
     first run's domain metric (score, or true_survival on sepsis)."""
-    from geo_common.figures import figure_format, pyplot, save_figure, steps_axis
+    from geo_common.figures import figure_format, finish_axes, panel_title, pyplot, save_figure, steps_axis
 
     if kind not in BANDS:
         raise UserError(f"--band {kind!r}: expected one of {', '.join(BANDS)}")
@@ -88,10 +88,10 @@ def plot_runs(runs: list[str | Path], metric: str | None = None, out: str | Path
         if kind != "none":
             ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.2, linewidth=0)
     what = {"std": "mean ± std over seeds", "minmax": "mean, min–max over seeds", "none": "mean over seeds"}[kind]
-    ax.set(xlabel="step", ylabel=metric, title=f"{metric} ({phase}): {what}")
+    ax.set(xlabel="step", ylabel=metric)
+    panel_title(ax, f"{metric} ({phase}): {what}")
     steps_axis(ax)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    finish_axes(ax)
     return save_figure(fig, target)
 
 

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import numpy as np
 
-from geo_common.figures import pyplot, save_figure, steps_axis
+from geo_common.figures import finish_axes, panel_title, pyplot, save_figure, steps_axis
 from geo_data.table import PenaltyTable
 from geo_reproduce import stats
 from geo_reproduce.plan import ALGOS
@@ -26,12 +26,13 @@ def _band(ax, steps: np.ndarray, values: np.ndarray, algo: str, label: str | Non
     ax.fill_between(steps, low, high, alpha=0.2, color=ALGO_COLORS[algo])
 
 
-def _panel_labels(runs: list[Run]) -> tuple[str, dict[str, str]]:
-    """(a panel's data and budget, {algo: legend name}): one budget in the title where its runs share it, else each
-    run's steps in the legend (an unfinished run, or CQL's shorter budget, stands at other steps)."""
+def _panel_labels(runs: list[Run]) -> tuple[tuple[str, str], dict[str, str]]:
+    """(a panel's title: its data by its true name and kind, then its budget; {algo: legend name}): one budget in the
+    title where its runs share it, else each run's steps in the legend (an unfinished run, or CQL's shorter budget,
+    stands at other steps)."""
     budgets = {budget_of(r) for r in runs}
     shared = len(budgets) == 1
-    title = f"{dataset_short(runs[0])}\n" + (budgets.pop() if shared else "budgets differ: see the legend")
+    title = (dataset_short(runs[0]), budgets.pop() if shared else "budgets differ: see the legend")
     return title, {r.algo: ALGO_NAMES[r.algo] if shared else progress(r) for r in runs}
 
 
@@ -41,11 +42,11 @@ def _task_panels(tasks: list[str]):
     return fig, axes[0]
 
 
-def _label(ax, title: str, xlabel: str, ylabel: str) -> None:
-    ax.set_title(title, fontsize=9)
+def _label(ax, title: tuple[str, ...], xlabel: str, ylabel: str) -> None:
+    panel_title(ax, *title)
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
-    ax.legend(fontsize=8)
+    finish_axes(ax)
 
 
 def fig_learning_curves(runs: dict[tuple[str, str], Run], path: Path) -> Path | None:
@@ -59,7 +60,7 @@ def fig_learning_curves(runs: dict[tuple[str, str], Run], path: Path) -> Path | 
         title, names = _panel_labels([runs[(task, a)] for a in ALGOS if (task, a) in curves])
         for algo, name in names.items():
             _band(ax, *curves[(task, algo)], algo, name)
-        _label(ax, f"{task}\n{title}", "gradient steps", "D4RL normalised score (IQM, 95% CI band)")
+        _label(ax, title, "gradient steps", "D4RL normalised score (IQM, 95% CI band)")
         steps_axis(ax)
     return save_figure(fig, path)
 
@@ -79,7 +80,7 @@ def fig_performance_profiles(runs: dict[tuple[str, str], Run], path: Path) -> Pa
             profile, low, high = stats.performance_profile(algo_scores, taus)
             ax.plot(taus, profile, label=names[algo], color=ALGO_COLORS[algo])
             ax.fill_between(taus, low, high, alpha=0.2, color=ALGO_COLORS[algo])
-        _label(ax, f"{task}\n{title}", "final D4RL normalised score τ", "fraction of runs with score > τ")
+        _label(ax, title, "final D4RL normalised score τ", "fraction of runs with score > τ")
     return save_figure(fig, path)
 
 
@@ -101,7 +102,7 @@ def fig_sepsis_curves(runs: dict[tuple[str, str], Run], metric: str, title: str,
         _band(ax, *curve, algo)
     if reference is not None:
         ax.axhline(reference, color="grey", lw=0.8)
-    _label(ax, f"{title} on {dataset_short(curves[0][1])}\n{budget_of(curves[0][1])}", "gradient steps", ylabel)
+    _label(ax, (f"{title} on {dataset_short(curves[0][1])}", budget_of(curves[0][1])), "gradient steps", ylabel)
     steps_axis(ax)
     return save_figure(fig, path)
 
@@ -130,9 +131,9 @@ def fig_embedding(table: PenaltyTable, embedding: np.ndarray, path: Path, policy
     fig.colorbar(dots, ax=ax, shrink=0.6, label="penalty P")
     if others:
         ax.scatter(*projected[1].T, c="red", s=6, marker="^", label="Geo-IQL's (s, π(s)) on dataset states")
-        ax.legend(fontsize=8)
-    ax.set_title(f"{labelled(table.meta['dataset'])}: φ(s, a), first 3 principal axes\n"
-                 f"{len(keep):,} of {len(embedding):,} points", fontsize=9)
+    panel_title(ax, f"φ(s, a) on its first 3 principal axes, {len(keep):,} of {len(embedding):,} points",
+                labelled(table.meta["dataset"]))
+    finish_axes(ax)
     return save_figure(fig, path)
 
 
@@ -147,8 +148,9 @@ def fig_penalty_by_quality(measured: Measured, path: Path) -> Path:
     ax.set_xlabel("episodes by return (percentile band)")
     ax.set_ylabel("mean penalty P of their transitions")
     whose = "" if measured.shuffle_seed is None else f", P {measured.label}"
-    ax.set_title(f"{labelled(measured.dataset)}{whose}\nρ(P, return-to-go) {quality.rho_return_to_go:+.3f}, "
-                 f"ρ(P, episode return) {quality.rho_episode_return:+.3f}", fontsize=9)
+    panel_title(ax, f"{labelled(measured.dataset)}{whose}", f"ρ(P, return-to-go) {quality.rho_return_to_go:+.3f}, "
+                f"ρ(P, episode return) {quality.rho_episode_return:+.3f}")
+    finish_axes(ax, legend=False)
     return save_figure(fig, path)
 
 
@@ -160,9 +162,11 @@ def fig_penalty_histogram(table: PenaltyTable, path: Path) -> Path:
     left.hist(table.columns["knn_distance"], bins=100, color="tab:blue")
     left.axvline(stats["tau"], color="red", label=f"τ = {stats['tau']:.3g} (α = {stats['alpha']})")
     left.set_xlabel("mean kNN distance Ũ")
-    left.legend(fontsize=8)
     penalised = table.penalty[table.penalty > 0]
     right.hist(penalised if len(penalised) else [0.0], bins=100, color="tab:orange", log=True)
     right.set_xlabel(f"penalty P > 0 ({100 * stats['share_penalised']:.1f} % of {stats['N']:,} rows)")
-    fig.suptitle(labelled(table.meta["dataset"]), fontsize=10)
+    panel_title(left, "kNN distance Ũ and the safe threshold τ", labelled(table.meta["dataset"]))
+    panel_title(right, "penalty P of the penalised rows (log scale)", labelled(table.meta["dataset"]))
+    finish_axes(left)
+    finish_axes(right, legend=False)
     return save_figure(fig, path)
