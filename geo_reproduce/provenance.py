@@ -37,7 +37,12 @@ def describe(prov: dict[str, Any]) -> str:
 
 def short(prov: dict[str, Any], name: str) -> str:
     """`name` with its kind in brackets: 'hopper-medium-replay-gen (not D4RL: local regeneration)'."""
-    return f"{name} ({_SHORT[prov['kind']]})" if prov["kind"] in _SHORT else name
+    return f"{name} ({kind})" if (kind := kind_words(prov)) else name
+
+
+def kind_words(prov: dict[str, Any]) -> str:
+    """The kind alone, as `short` brackets it ('not D4RL: local regeneration'); "" for data of no known kind."""
+    return _SHORT.get(prov["kind"], "")
 
 
 def from_words(words: str, dataset: str) -> dict[str, Any]:

@@ -457,7 +457,8 @@ def test_a_step_where_a_seed_has_no_evaluation_is_not_the_common_one(tmp_path):
 
 def test_figure_titles_fit_their_panels(tmp_path, monkeypatch):
     """Fig. 6 on the longest names the report shows (D4RL-sized regenerations, two budgets on one panel): each panel's
-    title is at most two lines, names the dataset truly, and is no wider than its panel, so none runs into the next."""
+    title is two lines, the dataset's true name and its kind, no wider than its panel, so none runs into the next; the
+    budget is the legend's title, or each run's steps in the legend where they differ."""
     from geo_reproduce.report import figures
 
     root = tmp_path / "runs"
@@ -477,9 +478,11 @@ def test_figure_titles_fit_their_panels(tmp_path, monkeypatch):
     for ax in fig.axes:
         title = ax.title
         lines = title.get_text().split("\n")
-        assert len(lines) <= 2 and lines[0].endswith("-d4rlsize-gen (not D4RL: local regeneration)"), lines
+        assert lines[0].endswith("-medium-replay-d4rlsize-gen") and lines[1:] == ["not D4RL: local regeneration"], lines
         box, panel = title.get_window_extent(renderer), ax.get_window_extent(renderer)
         assert panel.x0 - 1 <= box.x0 and box.x1 <= panel.x1 + 1, (title.get_text(), box, panel)
         spans.append((box.x0, box.x1))
     assert all(left[1] < right[0] for left, right in zip(spans, spans[1:]))
-    assert "budgets differ: see the legend" in fig.axes[1].title.get_text()
+    budgets = [ax.get_legend().get_title().get_text() for ax in fig.axes]  # the budget: the legend's title where shared
+    assert budgets == ["cpu: 200 steps × 3 seeds, 10 eval ep", "", "cpu: 200 steps × 3 seeds, 10 eval ep"], budgets
+    assert "CQL 100 steps" in [t.get_text() for t in fig.axes[1].get_legend().get_texts()]

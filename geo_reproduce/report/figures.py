@@ -5,13 +5,14 @@ from pathlib import Path
 
 import numpy as np
 
-from geo_common.figures import finish_axes, panel_title, pyplot, save_figure, steps_axis
+from geo_common.figures import LEGEND_SIZE, TITLE_SIZE, finish_axes, panel_title, pyplot, save_figure, steps_axis
 from geo_data.table import PenaltyTable
-from geo_reproduce import stats
+from geo_reproduce import provenance, stats
 from geo_reproduce.plan import ALGOS
 from geo_reproduce.report.pairs import progress
 from geo_reproduce.report.paper import ALGO_NAMES
-from geo_reproduce.report.runs import MUJOCO_TASKS, SEPSIS_TASK, Run, budget_of, dataset_short, final_scores, labelled
+from geo_reproduce.report.runs import (MUJOCO_TASKS, SEPSIS_TASK, Run, budget_of, dataset_short, display_name, final_scores,
+                                       labelled, provenance_of)
 from geo_reproduce.report.quality import Measured
 from geo_reproduce.report.tables import penalty_stats
 
@@ -26,14 +27,15 @@ def _band(ax, steps: np.ndarray, values: np.ndarray, algo: str, label: str | Non
     ax.fill_between(steps, low, high, alpha=0.2, color=ALGO_COLORS[algo])
 
 
-def _panel_labels(runs: list[Run]) -> tuple[tuple[str, str], dict[str, str]]:
-    """(a panel's title: its data by its true name and kind, then its budget; {algo: legend name}): one budget in the
-    title where its runs share it, else each run's steps in the legend (an unfinished run, or CQL's shorter budget,
+def _panel_labels(runs: list[Run]) -> tuple[tuple[str, ...], str | None, dict[str, str]]:
+    """(a panel's title: its data's true name, then its kind; the legend's title: the budget its runs share, else
+    None; {algo: legend name}, each run's steps where budgets differ: an unfinished run, or CQL's shorter budget,
     stands at other steps)."""
     budgets = {budget_of(r) for r in runs}
-    shared = len(budgets) == 1
-    title = (dataset_short(runs[0]), budgets.pop() if shared else "budgets differ: see the legend")
-    return title, {r.algo: ALGO_NAMES[r.algo] if shared else progress(r) for r in runs}
+    shared = budgets.pop() if len(budgets) == 1 else None
+    kind = provenance.kind_words(provenance_of(runs[0]))
+    title = (display_name(runs[0].dataset), *([kind] if kind else []))
+    return title, shared, {r.algo: ALGO_NAMES[r.algo] if shared else progress(r) for r in runs}
 
 
 def _task_panels(tasks: list[str]):
@@ -42,11 +44,12 @@ def _task_panels(tasks: list[str]):
     return fig, axes[0]
 
 
-def _label(ax, title: tuple[str, ...], xlabel: str, ylabel: str) -> None:
+def _label(ax, title: tuple[str, ...], xlabel: str, ylabel: str, budget: str | None) -> None:
+    """Every run figure alike: what and on which data in the title, the budget as the legend's title."""
     panel_title(ax, *title)
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
-    finish_axes(ax)
+    finish_axes(ax, title=budget)
 
 
 def fig_learning_curves(runs: dict[tuple[str, str], Run], path: Path) -> Path | None:
@@ -57,10 +60,10 @@ def fig_learning_curves(runs: dict[tuple[str, str], Run], path: Path) -> Path | 
         return None
     fig, axes = _task_panels(tasks)
     for ax, task in zip(axes, tasks):
-        title, names = _panel_labels([runs[(task, a)] for a in ALGOS if (task, a) in curves])
+        title, budget, names = _panel_labels([runs[(task, a)] for a in ALGOS if (task, a) in curves])
         for algo, name in names.items():
             _band(ax, *curves[(task, algo)], algo, name)
-        _label(ax, title, "gradient steps", "D4RL normalised score (IQM, 95% CI band)")
+        _label(ax, title, "gradient steps", "D4RL normalised score (IQM, 95% CI band)", budget)
         steps_axis(ax)
     return save_figure(fig, path)
 
@@ -75,12 +78,12 @@ def fig_performance_profiles(runs: dict[tuple[str, str], Run], path: Path) -> Pa
         scores = {a: v for a in ALGOS if (v := final_scores(runs.get((task, a)))) is not None}
         top = max(float(v.max()) for v in scores.values())
         taus = np.linspace(0.0, max(top * 1.05, 1.0), 101)
-        title, names = _panel_labels([runs[(task, a)] for a in scores])
+        title, budget, names = _panel_labels([runs[(task, a)] for a in scores])
         for algo, algo_scores in scores.items():
             profile, low, high = stats.performance_profile(algo_scores, taus)
             ax.plot(taus, profile, label=names[algo], color=ALGO_COLORS[algo])
             ax.fill_between(taus, low, high, alpha=0.2, color=ALGO_COLORS[algo])
-        _label(ax, title, "final D4RL normalised score τ", "fraction of runs with score > τ")
+        _label(ax, title, "final D4RL normalised score τ", "fraction of runs with score > τ", budget)
     return save_figure(fig, path)
 
 
@@ -102,7 +105,7 @@ def fig_sepsis_curves(runs: dict[tuple[str, str], Run], metric: str, title: str,
         _band(ax, *curve, algo)
     if reference is not None:
         ax.axhline(reference, color="grey", lw=0.8)
-    _label(ax, (f"{title} on {dataset_short(curves[0][1])}", budget_of(curves[0][1])), "gradient steps", ylabel)
+    _label(ax, (title, dataset_short(curves[0][1])), "gradient steps", ylabel, budget_of(curves[0][1]))
     steps_axis(ax)
     return save_figure(fig, path)
 
@@ -147,9 +150,10 @@ def fig_penalty_by_quality(measured: Measured, path: Path) -> Path:
     ax.set_xticks(x, [f"{b}\n({n:,} ep.)" for b, n in zip(quality.band_labels, quality.band_episodes)], fontsize=8)
     ax.set_xlabel("episodes by return (percentile band)")
     ax.set_ylabel("mean penalty P of their transitions")
-    whose = "" if measured.shuffle_seed is None else f", P {measured.label}"
-    panel_title(ax, f"{labelled(measured.dataset)}{whose}", f"ρ(P, return-to-go) {quality.rho_return_to_go:+.3f}, "
-                f"ρ(P, episode return) {quality.rho_episode_return:+.3f}")
+    panel_title(ax, labelled(measured.dataset), f"P: {measured.label}")
+    ax.text(0.98, 0.96, f"ρ(P, return-to-go) {quality.rho_return_to_go:+.3f}\nρ(P, episode return) "
+            f"{quality.rho_episode_return:+.3f}", transform=ax.transAxes, ha="right", va="top", fontsize=LEGEND_SIZE,
+            bbox={"facecolor": "white", "alpha": 0.8, "edgecolor": "none"})
     finish_axes(ax, legend=False)
     return save_figure(fig, path)
 
@@ -165,8 +169,7 @@ def fig_penalty_histogram(table: PenaltyTable, path: Path) -> Path:
     penalised = table.penalty[table.penalty > 0]
     right.hist(penalised if len(penalised) else [0.0], bins=100, color="tab:orange", log=True)
     right.set_xlabel(f"penalty P > 0 ({100 * stats['share_penalised']:.1f} % of {stats['N']:,} rows)")
-    panel_title(left, "kNN distance Ũ and the safe threshold τ", labelled(table.meta["dataset"]))
-    panel_title(right, "penalty P of the penalised rows (log scale)", labelled(table.meta["dataset"]))
+    fig.suptitle(labelled(table.meta["dataset"]), fontsize=TITLE_SIZE)  # one line over both panels
     finish_axes(left)
     finish_axes(right, legend=False)
     return save_figure(fig, path)
