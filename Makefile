@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 TORCH_VERSION ?= 2.13.0
 PROFILE ?= paper
 
-.PHONY: setup demo test sweep bench reproduce clean
+.PHONY: setup demo test sweep bench reproduce results clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -37,6 +37,9 @@ bench: setup
 
 reproduce: setup
 	$(PY) -m geo_reproduce --profile $(PROFILE)
+
+results: setup  ## README.md's results block from the committed runs (tests/test_readme.py checks it is current)
+	$(PY) -m geo_reproduce.report --readme README.md
 
 clean:
 	rm -rf $(VENV) artifacts/*

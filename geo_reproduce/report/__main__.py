@@ -1,4 +1,5 @@
-"""`python -m geo_reproduce.report`: the report of any run directories and penalty tables, outside a plan."""
+"""`python -m geo_reproduce.report`: the report of any run directories and penalty tables, outside a plan; with
+--readme, README.md's results block from the committed runs (geo_reproduce.report.readme)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -10,26 +11,35 @@ from geo_reproduce.report.render import build_report
 from geo_reproduce.report.runs import find_runs
 
 
-def main(argv: list[str] | None = None) -> None:
-    @click.command(help="Build artifacts/report/ from run directories and penalty tables.")
-    @click.option("--runs", "run_roots", multiple=True, default=["artifacts/reproduce"], show_default=True,
-                  type=click.Path(path_type=Path), help="A run directory or a folder of them (repeatable).")
-    @click.option("--tables", "table_root", default="artifacts", show_default=True, type=click.Path(path_type=Path),
-                  help="A penalty table or a folder whose *.parquet files are penalty tables.")
-    @click.option("--out", default="artifacts/report", show_default=True, type=click.Path(path_type=Path),
-                  help="Where REPORT.md, the CSVs and figures go.")
-    @click.option("--profile", help="Only the runs this reproduce profile planned (their reproduce.json), e.g. cpu; "
-                                    "default: every run, the newest per task and algorithm.")
-    @cli_errors
-    def cli(run_roots: tuple[Path, ...], table_root: Path, out: Path, profile: str | None) -> None:
-        tables = [table_root] if table_root.is_file() else sorted(table_root.glob("*.parquet"))
-        runs = find_runs(run_roots, profile)
-        if profile and not runs:  # a typo must not give an empty report
-            raise UserError(f"no runs of profile {profile} under {', '.join(map(str, run_roots))}")
-        context = {"commands": ["python -m geo_reproduce.report"], **({"profile": profile} if profile else {})}
-        path = build_report(runs, tables, out, context=context)
-        print(path)
+@click.command(help="Build artifacts/report/ from run directories and penalty tables.")
+@click.option("--runs", "run_roots", multiple=True, default=["artifacts/reproduce"], show_default=True,
+              type=click.Path(path_type=Path), help="A run directory or a folder of them (repeatable).")
+@click.option("--tables", "table_root", default="artifacts", show_default=True, type=click.Path(path_type=Path),
+              help="A penalty table or a folder whose *.parquet files are penalty tables.")
+@click.option("--out", default="artifacts/report", show_default=True, type=click.Path(path_type=Path),
+              help="Where REPORT.md, the CSVs and figures go.")
+@click.option("--profile", help="Only the runs this reproduce profile planned (their reproduce.json), e.g. cpu; "
+                                "default: every run, the newest per task and algorithm.")
+@click.option("--readme", type=click.Path(dir_okay=False, exists=True, path_type=Path),
+              help="Instead of a report: rewrite this file's results block (README.md's) from the committed runs under "
+                   "its folder's docs/results/ (geo_reproduce/report/readme.py names them); `make results`.")
+@cli_errors
+def cli(run_roots: tuple[Path, ...], table_root: Path, out: Path, profile: str | None, readme: Path | None) -> None:
+    if readme is not None:
+        from geo_reproduce.report.readme import rewrite
 
+        print(f"{readme}: results block {'rewritten' if rewrite(readme) else 'unchanged'}")
+        return
+    tables = [table_root] if table_root.is_file() else sorted(table_root.glob("*.parquet"))
+    runs = find_runs(run_roots, profile)
+    if profile and not runs:  # a typo must not give an empty report
+        raise UserError(f"no runs of profile {profile} under {', '.join(map(str, run_roots))}")
+    context = {"commands": ["python -m geo_reproduce.report"], **({"profile": profile} if profile else {})}
+    path = build_report(runs, tables, out, context=context)
+    print(path)
+
+
+def main(argv: list[str] | None = None) -> None:
     console_script(cli, "python -m geo_reproduce.report")(argv)  # a bad flag: one `error:` line, as every CLI here
 
 

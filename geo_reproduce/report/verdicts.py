@@ -19,6 +19,8 @@ class Verdict:
     status: str  # "held" | "not held" | "inconclusive at this budget" (CI of the difference spans 0) | "not tested"
     evidence: str
     ran_on: str = ""  # the datasets and budgets behind the numbers
+    at: str = ""  # where its pair was compared when not at both finals (pairs.Alignment.note), e.g. "at step 20,000, …"
+    tasks: tuple[str, ...] = ()  # the tasks of the runs it reads
 
 
 def _missing(claim: str, what: str) -> Verdict:
@@ -30,7 +32,8 @@ def _at(verdict: Verdict, at: Alignment) -> Verdict:
     decides nothing ('not tested', its interim numbers kept)."""
     if not at.note:
         return verdict
-    return Verdict(verdict.claim, "not tested" if at.interim else verdict.status, f"{at.note}: {verdict.evidence}")
+    return Verdict(verdict.claim, "not tested" if at.interim else verdict.status, f"{at.note}: {verdict.evidence}",
+                   at=at.note)
 
 
 def _status(ok: bool) -> str:
@@ -293,7 +296,7 @@ def verdicts(runs: dict[tuple[str, str], Run]) -> list[Verdict]:
              verdict_speed(runs)),
     ]
     for keys, verdict in found:
-        verdict.ran_on = ran_on(runs, keys)
+        verdict.ran_on, verdict.tasks = ran_on(runs, keys), tuple(dict.fromkeys(task for task, _ in keys))
     return [verdict for _, verdict in found]
 
 

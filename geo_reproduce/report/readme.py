@@ -1,0 +1,121 @@
+"""README.md's results block: Table 1 at the cpu budget, the verdict on each claim, Fig. 6 and the sepsis verdicts,
+written from the committed runs by the report's own reading, statistics and verdicts (so its numbers are those
+folders' REPORT.md's), never by hand.
+
+    python -m geo_reproduce.report --readme README.md      # make results
+
+The block between BEGIN and END is replaced whole; the rest of the file is left as it is. tests/test_readme.py fails
+when README.md's block differs from what the committed runs give.
+"""
+from __future__ import annotations
+
+from collections import Counter
+from pathlib import Path
+
+from geo_common.atomic import write_text_atomic
+from geo_common.errors import UserError
+from geo_reproduce.plan import ALGOS
+from geo_reproduce.report.paper import ALGO_NAMES, load_paper, paper_table1
+from geo_reproduce.report.runs import MUJOCO_TASKS, SEPSIS_TASK, Run, budget_of, dataset_short, dataset_source, find_runs
+from geo_reproduce.report.tables import fmt_stat, statistics_table
+from geo_reproduce.report.verdicts import Verdict, verdicts
+
+# The published folders the block reads, relative to the README's folder: Table 1's runs at the cpu budget, CQL's
+# (its own, shorter budget), sepsis's. Each (task, algorithm) comes from one of them.
+SOURCES = ("docs/results/cpu-2026-12-22", "docs/results/cpu-cql-2026-12-24", "docs/results/sepsis-2026-12-17")
+FIGURE = "docs/results/cpu-2026-12-22/figures/fig6_learning_curves.png"
+BEGIN = "<!-- results: written by `make results` from the committed runs (geo_reproduce/report/readme.py); do not edit -->"
+END = "<!-- /results -->"
+MARKS = "¹²³⁴⁵⁶⁷⁸⁹"
+
+
+def committed_runs(root: Path) -> dict[tuple[str, str], Run]:
+    """{(task, algo): run} of SOURCES' runs/ under `root` (the repository); a pair found twice is an error."""
+    runs: dict[tuple[str, str], Run] = {}
+    for source in SOURCES:
+        for run in find_runs([root / source / "runs"]):
+            if (older := runs.get((run.task, run.algo))) is not None:
+                raise UserError(f"{run.task} {run.algo}: runs in both {older.path} and {run.path}; SOURCES names one")
+            runs[(run.task, run.algo)] = run
+    return runs
+
+
+def _link(path: str) -> str:
+    return f"[{Path(path).name}]({path})"
+
+
+def table1_lines(runs: dict[tuple[str, str], Run]) -> list[str]:
+    """Per task, each algorithm's IQM [95% CI] (the report's statistics table's own cells) beside the paper's mean ±
+    std; a run of another budget than most is marked, its budget said under the table."""
+    paper = paper_table1(load_paper())
+    stats = statistics_table(runs, paper).md
+    cells = {(row[0], row[1]): dict(zip(stats.columns, row)) for row in stats.rows}
+    mujoco = [r for (task, _), r in sorted(runs.items()) if task in MUJOCO_TASKS]
+    if not mujoco:
+        return ["No Table 1 runs are committed."]
+    common = Counter(budget_of(r) for r in mujoco).most_common(1)[0][0]
+    others = list(dict.fromkeys(b for r in mujoco if (b := budget_of(r)) != common))
+    lines = [f"**Budget:** {common}, fp32 unless said; the paper's: 1M steps × 5 seeds on D4RL's own files. "
+             "D4RL normalised score, IQM [95% stratified-bootstrap CI] over seeds (final evaluation).", "",
+             "| Data | " + " | ".join(f"{ALGO_NAMES[a]} | paper" for a in ALGOS) + " |",
+             "|---|" + "---:|" * (2 * len(ALGOS))]
+    for task in MUJOCO_TASKS:
+        mine = [r for (t, _), r in runs.items() if t == task]
+        if not mine:
+            continue
+        row = [" / ".join(sorted({dataset_short(r) for r in mine}))]
+        for algo in ALGOS:
+            cell = cells.get((task, ALGO_NAMES[algo]))
+            if cell is None:
+                row.append("not run")
+            else:
+                mark = MARKS[others.index(cell["Budget"])] if cell["Budget"] in others else ""
+                row.append(cell["IQM [95% CI]"] + mark)
+            row.append(fmt_stat(paper.get((task, algo))))
+        lines.append("| " + " | ".join(row) + " |")
+    if others:
+        lines += ["", " ".join(f"{MARKS[i]} {budget}." for i, budget in enumerate(others))]
+    return lines
+
+
+def verdict_line(v: Verdict) -> str:
+    return f"- **{v.status}**: {v.claim}" + (f"; {v.at}" if v.at else "")
+
+
+def results_block(root: Path) -> str:
+    """The block's text (BEGIN … END) from the committed runs under `root`."""
+    runs = committed_runs(root)
+    found = verdicts(runs)
+    table1 = [v for v in found if v.tasks and all(t in MUJOCO_TASKS for t in v.tasks)]
+    sepsis = [v for v in found if v.tasks and all(t == SEPSIS_TASK for t in v.tasks)]
+    sepsis_runs = [runs[(SEPSIS_TASK, a)] for a in ALGOS if (SEPSIS_TASK, a) in runs]
+    lines = [BEGIN, "", "### Table 1 (D4RL MuJoCo), at the cpu budget", "",
+             f"From the committed runs in {', '.join(_link(s) for s in SOURCES[:-1])} (their REPORT.md has every "
+             "table). A claim is **held** or **not held** only where the 95% CI of its difference decides it, else "
+             "**inconclusive at this budget**; **not tested** where its runs are not committed.", "",
+             *table1_lines(runs), "", *map(verdict_line, table1), "",
+             f"![Fig. 6: score over training, IQM over seeds with a 95% bootstrap band]({FIGURE})", ""]
+    if sepsis_runs:
+        lines += ["### Sepsis (Tables 2–3)", "",
+                  f"**Data:** {dataset_source(sepsis_runs[0])}. **Budget:** "
+                  f"{'; '.join(sorted({budget_of(r) for r in sepsis_runs}))} "
+                  f"({', '.join(ALGO_NAMES[r.algo] for r in sepsis_runs)}); runs in {_link(SOURCES[-1])}.", "",
+                  *map(verdict_line, sepsis), ""]
+    return "\n".join([*lines, END])
+
+
+def splice(text: str, block: str, where: str = "README.md") -> str:
+    """`text` with its block (BEGIN … END, markers included) replaced by `block`."""
+    start, end = text.find(BEGIN), text.find(END)
+    if start < 0 or end < start:
+        raise UserError(f"{where}: no results block (a line {BEGIN!r}, later a line {END!r})")
+    return text[:start] + block + text[end + len(END):]
+
+
+def rewrite(readme: Path) -> bool:
+    """Rewrite `readme`'s block from the committed runs under its folder; whether it changed."""
+    text = readme.read_text()
+    new = splice(text, results_block(readme.parent), str(readme))
+    if new != text:
+        write_text_atomic(readme, new)
+    return new != text

@@ -1,0 +1,45 @@
+"""README.md's results block is what the committed runs give (geo_reproduce.report.readme), and `make results`
+rewrites that block alone."""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import pytest
+
+from geo_common.errors import UserError
+from geo_reproduce.report import readme
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def block() -> str:
+    started = time.perf_counter()
+    text = readme.results_block(ROOT)
+    assert time.perf_counter() - started < 20  # the committed runs' bootstrap, seeded: ≈ 3 s on these CPUs
+    return text
+
+
+def test_the_readmes_results_block_is_what_the_committed_runs_give(block):
+    text = (ROOT / "README.md").read_text()
+    assert readme.splice(text, block) == text, "README.md's results block is stale: run `make results`"
+
+
+def test_the_block_is_the_reports_own_numbers_and_says_what_it_ran_on(block):
+    import csv
+
+    with open(ROOT / readme.SOURCES[0] / "statistics.csv", newline="") as f:  # the published report's own CSV
+        rows = {(r["task"], r["algo"]): r for r in csv.DictReader(f)}
+    hopper = rows[("hopper-medium-replay", "geo-iql")]
+    assert f"{float(hopper['iqm']):.2f} [{float(hopper['iqm_low']):.2f}, {float(hopper['iqm_high']):.2f}]" in block
+    assert "medium-replay-d4rlsize-gen (not D4RL: local regeneration)" in block and "200,000 steps × 5 seeds" in block
+    assert "not run" in block and "20,000 steps × 5 seeds" in block  # CQL: absent on two tasks, a tenth of the budget on hopper
+    assert block == readme.results_block(ROOT)  # the bootstrap is seeded: the same text every time
+
+
+def test_rewriting_replaces_the_block_and_nothing_else(block, tmp_path):
+    stale = f"# Title\n\nbefore\n{readme.BEGIN}\nold numbers\n{readme.END}\nafter\n"
+    assert readme.splice(stale, block) == f"# Title\n\nbefore\n{block}\nafter\n"
+    with pytest.raises(UserError, match="no results block"):
+        readme.splice("# a README without the markers\n", block, "x.md")
