@@ -55,8 +55,10 @@ def table1_lines(runs: dict[tuple[str, str], Run]) -> list[str]:
         return ["No Table 1 runs are committed."]
     common = Counter(budget_of(r) for r in mujoco).most_common(1)[0][0]
     others = list(dict.fromkeys(b for r in mujoco if (b := budget_of(r)) != common))
+    data = "; ".join(sorted({dataset_source(r) for r in mujoco}))
     lines = [f"**Budget:** {common}, fp32 unless said; the paper's: 1M steps × 5 seeds on D4RL's own files. "
-             "D4RL normalised score, IQM [95% stratified-bootstrap CI] over seeds (final evaluation).", "",
+             f"**Data:** {data}. D4RL normalised score, IQM [95% stratified-bootstrap CI] over seeds (final "
+             "evaluation).", "",
              "| Data | " + " | ".join(f"{ALGO_NAMES[a]} | paper" for a in ALGOS) + " |",
              "|---|" + "---:|" * (2 * len(ALGOS))]
     for task in MUJOCO_TASKS:
