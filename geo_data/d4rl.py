@@ -31,8 +31,8 @@ from tqdm.auto import tqdm
 from geo_common.atomic import atomic_path, write_error
 from geo_common.errors import UserError
 from geo_data.hdf5 import check_file, read_file
-from geo_data.manifest import verify
-from geo_data.registry import TASKS, DatasetInfo, store_dir
+from geo_data.manifest import committed, verify
+from geo_data.registry import TASKS, DatasetInfo, regeneration_path, store_dir
 from geo_data.scores import evaluation_env
 from geo_data.transitions import Transitions, as_flags
 
@@ -166,8 +166,6 @@ def size_text(n_bytes: int) -> str:
 def _missing_message(name: str, reason: str) -> str:
     """What to do without D4RL's file: first what is here (the committed D4RL-sized regeneration of the task), then
     D4RL's own file, then making a regeneration (hours of SAC)."""
-    from geo_data.generate import default_path
-    from geo_data.manifest import committed
 
     family = name.rsplit("-", 1)[0]
     places = ", ".join(str(d) for d in search_dirs())
@@ -176,7 +174,7 @@ def _missing_message(name: str, reason: str) -> str:
              "those folders (D4RL_DATASET_DIR chooses one)")
     if family not in TASKS:
         return f"{head}; {fetch} (`geo-data generate` cannot make {family}: it regenerates only {', '.join(TASKS)})"
-    regenerated = default_path(family, "d4rl-size")
+    regenerated = regeneration_path(family, "d4rl-size")
     here = (f"; the D4RL-sized regeneration of {family} is committed here: --dataset {regenerated.stem} (a local SAC "
             "regeneration recorded for D4RL's number of steps, not D4RL's file)" if committed(regenerated) else "")
     return (f"{head}{here}; {fetch}; or regenerate one: `geo-data generate {family} --rule d4rl-size` "

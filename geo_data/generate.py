@@ -39,7 +39,7 @@ from geo_common.threads import torch_threads
 from geo_common.versions import versions
 from geo_data.d4rl import load_hdf5
 from geo_data.hdf5 import HDF5_MAGIC, write_file
-from geo_data.registry import TASKS, DatasetInfo, store_dir
+from geo_data.registry import REGENERATION_RULES, TASKS, DatasetInfo, regeneration_path
 from geo_data.scores import GYMNASIUM_ENV, normalized_score
 from geo_data.shape import D4RL
 
@@ -50,7 +50,7 @@ D4RL_SIZES = {family: known.transitions for family, known in D4RL.items()}  # D4
 # Where SAC stops, and the name each rule's file registers under (never D4RL's):
 #   medium     at the first evaluation reaching the medium score (D4RL's stated protocol) → <task>-gen
 #   d4rl-size  after D4RL's number of environment steps, whatever the score (its buffer's size) → <task>-d4rlsize-gen
-RULES = {"medium": "-gen", "d4rl-size": "-d4rlsize-gen"}
+RULES = REGENERATION_RULES
 SUFFIX = RULES["medium"]
 DEFAULT_MAX_STEPS = 1_000_000
 # Evaluation episodes start from fixed seeds (the same start states at every evaluation), drawn
@@ -112,7 +112,7 @@ def dataset_name(task: str, rule: str = "medium") -> str:
 
 
 def default_path(task: str, rule: str = "medium") -> Path:
-    return store_dir() / f"{dataset_name(task, rule)}.hdf5"
+    return regeneration_path(resolve_task(task), rule)
 
 
 def checkpoint_dir(out: Path) -> Path:

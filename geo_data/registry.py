@@ -15,6 +15,8 @@ from geo_data.transitions import Transitions
 PROVIDERS = ("geo_data.d4rl", "geo_data.sepsis", "geo_data.generate", "geo_data.minari_store")
 # The tasks `geo-data generate` regenerates (medium-replay by SAC, geo_data/generate.py: its protocol, keyed by family).
 TASKS = ("hopper-medium-replay", "walker2d-medium-replay", "halfcheetah-medium-replay")
+# The name each `geo-data generate` rule's file registers under, never D4RL's (geo_data/generate.py: where SAC stops).
+REGENERATION_RULES = {"medium": "-gen", "d4rl-size": "-d4rlsize-gen"}
 # File suffix → "module:function" that loads a file of that layout into Transitions.
 PATH_LOADERS = {
     ".hdf5": "geo_data.d4rl:load_hdf5",
@@ -69,6 +71,11 @@ def store_dir() -> Path:
     if checkout_dir() is not None:
         return _SOURCE_ROOT / "datasets"
     return user_data_dir() / "datasets"
+
+
+def regeneration_path(task: str, rule: str = "medium") -> Path:
+    """Where the store keeps the regeneration of `task` (one of TASKS) under `rule`."""
+    return store_dir() / f"{task}{REGENERATION_RULES[rule]}.hdf5"
 
 
 @dataclass(frozen=True)
