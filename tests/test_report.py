@@ -486,3 +486,18 @@ def test_figure_titles_fit_their_panels(tmp_path, monkeypatch):
     budgets = [ax.get_legend().get_title().get_text() for ax in fig.axes]  # the budget: the legend's title where shared
     assert budgets == ["cpu: 200 steps × 3 seeds, 10 eval ep", "", "cpu: 200 steps × 3 seeds, 10 eval ep"], budgets
     assert "CQL 100 steps" in [t.get_text() for t in fig.axes[1].get_legend().get_texts()]
+
+
+def test_geo_plot_titles_its_figure_as_the_report_does(tmp_path, monkeypatch):
+    """geo-plot's title: what is plotted, then the data the runs trained on by its true name, fitted to the panel."""
+    from geo_common import figures
+    from trainer.plot import plot_runs
+
+    runs = [write_run(tmp_path / "runs", "walker2d-medium-replay-d4rlsize-gen", algo, {"score": [1.0, 2.0, 3.0]},
+                      {"score": {100: [1.0, 2.0, 3.0], 200: [2.0, 3.0, 4.0]}}, steps=200) for algo in ("iql", "geo-iql")]
+    drawn = []
+    monkeypatch.setattr(figures, "save_figure", lambda fig, path: drawn.append(fig) or path)
+    plot_runs(runs, "score", tmp_path / "score.png")
+    (ax,) = drawn[0].axes
+    assert ax.get_title() == "score (eval): mean ± std over seeds\nwalker2d-medium-replay-d4rlsize-gen"
+    assert ax.title.get_fontsize() <= figures.TITLE_SIZE and ax.get_legend().get_texts()[0].get_fontsize() == figures.LEGEND_SIZE

@@ -47,12 +47,23 @@ def band(values: np.ndarray, kind: str) -> tuple[np.ndarray, np.ndarray, np.ndar
     return mean, mean, mean
 
 
-def _label(run: Path) -> str:
+def _recorded(run: Path, key: str) -> str | None:
+    """config.json's train.<key> (algo, dataset), or None where the run does not say."""
     try:
-        algo = RunDir(run).recorded_config()["train"]["algo"]
+        return str(RunDir(run).recorded_config()["train"][key])
     except (OSError, ValueError, KeyError, TypeError):
-        return run.name
-    return f"{algo} {run.name}"
+        return None
+
+
+def _label(run: Path) -> str:
+    algo = _recorded(run, "algo")
+    return run.name if algo is None else f"{algo} {run.name}"
+
+
+def _datasets(runs: list[Path]) -> str:
+    """The data the runs trained on, by the names their config.json records (a file by its own name)."""
+    names = list(dict.fromkeys(Path(name).name for run in runs if (name := _recorded(run, "dataset")) is not None))
+    return ", ".join(names) if len(names) <= 2 else f"{len(names)} datasets"
 
 
 # A run's own headline metric where none is asked for: MuJoCo's normalised score, sepsis's exact survival.
@@ -89,7 +100,7 @@ def plot_runs(runs: list[str | Path], metric: str | None = None, out: str | Path
             ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.2, linewidth=0)
     what = {"std": "mean ± std over seeds", "minmax": "mean, min–max over seeds", "none": "mean over seeds"}[kind]
     ax.set(xlabel="step", ylabel=metric)
-    panel_title(ax, f"{metric} ({phase}): {what}")
+    panel_title(ax, f"{metric} ({phase}): {what}", *([data] if (data := _datasets([c[0] for c in curves])) else []))
     steps_axis(ax)
     finish_axes(ax)
     return save_figure(fig, target)
