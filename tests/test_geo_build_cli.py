@@ -57,7 +57,9 @@ def test_degenerate_spread_prints_a_warning_line(tmp_path, capsys):
     data = d4rl_file(tmp_path / "dup.hdf5", n=n, observations=obs, next_observations=obs, actions=np.zeros((n, 1), np.float32))
     code, out, err = run(capsys, "--dataset", str(data), "--k", "3", "--out", str(tmp_path / "d.parquet"))
     assert code == 0
-    assert [line for line in err.splitlines() if line.startswith("warning:")] and "Traceback" not in err
+    said = [line for line in err.splitlines() if "warning" in line.lower()]
+    assert len(said) == 1 and said[0].startswith("warning: ") and "Traceback" not in err
+    assert "DegenerateSpreadWarning" not in err and ".py:" not in err  # words, not Python's file:line form
 
 
 def _truncated(path):
@@ -132,7 +134,8 @@ def test_d4rl_name_offline_says_where_to_put_the_file(tmp_path, capsys, monkeypa
     monkeypatch.setattr(d4rl.urllib.request, "urlopen", offline)
     code, out, err = run(capsys, "--dataset", "hopper-medium-replay-v2", "--k", "10", "--alpha", "0.3")
     assert_one_error_line(code, out, err, tmp_path, "hopper_medium_replay-v2.hdf5")
-    for text in (str(tmp_path / ".d4rl" / "datasets"), "geo-data generate hopper-medium-replay", "hopper-medium-replay-gen"):
+    for text in (str(tmp_path / ".d4rl" / "datasets"), "geo-data fetch hopper-medium-replay-v2",
+                 "geo-data generate hopper-medium-replay --rule d4rl-size", "hopper-medium-replay-d4rlsize-gen"):
         assert text in err
 
 

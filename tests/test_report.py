@@ -453,3 +453,51 @@ def test_a_step_where_a_seed_has_no_evaluation_is_not_the_common_one(tmp_path):
     curve_run(tmp_path, "halfcheetah-medium-replay", "geo-iql", {10: [47, 48, 49], 20: [57, 58, 59]}, steps=100, done=22)
     runs = {(r.task, r.algo): r for r in find_runs([tmp_path])}
     assert comparisons_table(runs).csv_rows[0][2] == 10
+
+
+def test_figure_titles_fit_their_panels(tmp_path, monkeypatch):
+    """Fig. 6 on the longest names the report shows (D4RL-sized regenerations, two budgets on one panel): each panel's
+    title is two lines, the dataset's true name and its kind, no wider than its panel, so none runs into the next; the
+    budget is the legend's title, or each run's steps in the legend where they differ."""
+    from geo_reproduce.report import figures
+
+    root = tmp_path / "runs"
+    for task in ("halfcheetah-medium-replay", "hopper-medium-replay", "walker2d-medium-replay"):
+        for algo in ("bc", "iql", "geo-iql"):
+            write_run(root, f"{task}-d4rlsize-gen", algo, {"score": [1.0, 2.0, 3.0]},
+                      {"score": {s: [s / 100.0] * 3 for s in (100, 200)}}, steps=200,
+                      stamp={"budget": {"profile": "cpu", "steps": 200, "eval_episodes": 10}})
+    write_run(root, "hopper-medium-replay-d4rlsize-gen", "cql", {"score": [1.0, 2.0, 3.0]},
+              {"score": {100: [1.0] * 3}}, steps=100, stamp={"budget": {"profile": "cpu-cql", "steps": 100}})
+    drawn = []
+    monkeypatch.setattr(figures, "save_figure", lambda fig, path: drawn.append(fig) or path)
+    figures.fig_learning_curves({(r.task, r.algo): r for r in find_runs([root])}, tmp_path / "fig6.png")
+    (fig,) = drawn
+    renderer = fig.canvas.get_renderer()
+    spans = []
+    for ax in fig.axes:
+        title = ax.title
+        lines = title.get_text().split("\n")
+        assert lines[0].endswith("-medium-replay-d4rlsize-gen") and lines[1:] == ["not D4RL: local regeneration"], lines
+        box, panel = title.get_window_extent(renderer), ax.get_window_extent(renderer)
+        assert panel.x0 - 1 <= box.x0 and box.x1 <= panel.x1 + 1, (title.get_text(), box, panel)
+        spans.append((box.x0, box.x1))
+    assert all(left[1] < right[0] for left, right in zip(spans, spans[1:]))
+    budgets = [ax.get_legend().get_title().get_text() for ax in fig.axes]  # the budget: the legend's title where shared
+    assert budgets == ["cpu: 200 steps × 3 seeds, 10 eval ep", "", "cpu: 200 steps × 3 seeds, 10 eval ep"], budgets
+    assert "CQL 100 steps" in [t.get_text() for t in fig.axes[1].get_legend().get_texts()]
+
+
+def test_geo_plot_titles_its_figure_as_the_report_does(tmp_path, monkeypatch):
+    """geo-plot's title: what is plotted, then the data the runs trained on by its true name, fitted to the panel."""
+    from geo_common import figures
+    from trainer.plot import plot_runs
+
+    runs = [write_run(tmp_path / "runs", "walker2d-medium-replay-d4rlsize-gen", algo, {"score": [1.0, 2.0, 3.0]},
+                      {"score": {100: [1.0, 2.0, 3.0], 200: [2.0, 3.0, 4.0]}}, steps=200) for algo in ("iql", "geo-iql")]
+    drawn = []
+    monkeypatch.setattr(figures, "save_figure", lambda fig, path: drawn.append(fig) or path)
+    plot_runs(runs, "score", tmp_path / "score.png")
+    (ax,) = drawn[0].axes
+    assert ax.get_title() == "score (eval): mean ± std over seeds\nwalker2d-medium-replay-d4rlsize-gen"
+    assert ax.title.get_fontsize() <= figures.TITLE_SIZE and ax.get_legend().get_texts()[0].get_fontsize() == figures.LEGEND_SIZE

@@ -5,13 +5,14 @@ from pathlib import Path
 
 import numpy as np
 
-from geo_common.figures import pyplot, save_figure, steps_axis
+from geo_common.figures import LEGEND_SIZE, TITLE_SIZE, finish_axes, panel_title, pyplot, save_figure, steps_axis
 from geo_data.table import PenaltyTable
-from geo_reproduce import stats
+from geo_reproduce import provenance, stats
 from geo_reproduce.plan import ALGOS
 from geo_reproduce.report.pairs import progress
 from geo_reproduce.report.paper import ALGO_NAMES
-from geo_reproduce.report.runs import MUJOCO_TASKS, SEPSIS_TASK, Run, budget_of, dataset_short, final_scores, labelled
+from geo_reproduce.report.runs import (MUJOCO_TASKS, SEPSIS_TASK, Run, budget_of, dataset_short, display_name, final_scores,
+                                       labelled, provenance_of)
 from geo_reproduce.report.quality import Measured
 from geo_reproduce.report.tables import penalty_stats
 
@@ -26,13 +27,15 @@ def _band(ax, steps: np.ndarray, values: np.ndarray, algo: str, label: str | Non
     ax.fill_between(steps, low, high, alpha=0.2, color=ALGO_COLORS[algo])
 
 
-def _panel_labels(runs: list[Run]) -> tuple[str, dict[str, str]]:
-    """(a panel's data and budget, {algo: legend name}): one budget in the title where its runs share it, else each
-    run's steps in the legend (an unfinished run, or CQL's shorter budget, stands at other steps)."""
+def _panel_labels(runs: list[Run]) -> tuple[tuple[str, ...], str | None, dict[str, str]]:
+    """(a panel's title: its data's true name, then its kind; the legend's title: the budget its runs share, else
+    None; {algo: legend name}, each run's steps where budgets differ: an unfinished run, or CQL's shorter budget,
+    stands at other steps)."""
     budgets = {budget_of(r) for r in runs}
-    shared = len(budgets) == 1
-    title = f"{dataset_short(runs[0])}\n" + (budgets.pop() if shared else "budgets differ: see the legend")
-    return title, {r.algo: ALGO_NAMES[r.algo] if shared else progress(r) for r in runs}
+    shared = budgets.pop() if len(budgets) == 1 else None
+    kind = provenance.kind_words(provenance_of(runs[0]))
+    title = (display_name(runs[0].dataset), *([kind] if kind else []))
+    return title, shared, {r.algo: ALGO_NAMES[r.algo] if shared else progress(r) for r in runs}
 
 
 def _task_panels(tasks: list[str]):
@@ -41,11 +44,12 @@ def _task_panels(tasks: list[str]):
     return fig, axes[0]
 
 
-def _label(ax, title: str, xlabel: str, ylabel: str) -> None:
-    ax.set_title(title, fontsize=9)
+def _label(ax, title: tuple[str, ...], xlabel: str, ylabel: str, budget: str | None) -> None:
+    """Every run figure alike: what and on which data in the title, the budget as the legend's title."""
+    panel_title(ax, *title)
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
-    ax.legend(fontsize=8)
+    finish_axes(ax, title=budget)
 
 
 def fig_learning_curves(runs: dict[tuple[str, str], Run], path: Path) -> Path | None:
@@ -56,10 +60,10 @@ def fig_learning_curves(runs: dict[tuple[str, str], Run], path: Path) -> Path | 
         return None
     fig, axes = _task_panels(tasks)
     for ax, task in zip(axes, tasks):
-        title, names = _panel_labels([runs[(task, a)] for a in ALGOS if (task, a) in curves])
+        title, budget, names = _panel_labels([runs[(task, a)] for a in ALGOS if (task, a) in curves])
         for algo, name in names.items():
             _band(ax, *curves[(task, algo)], algo, name)
-        _label(ax, f"{task}\n{title}", "gradient steps", "D4RL normalised score (IQM, 95% CI band)")
+        _label(ax, title, "gradient steps", "D4RL normalised score (IQM, 95% CI band)", budget)
         steps_axis(ax)
     return save_figure(fig, path)
 
@@ -74,12 +78,12 @@ def fig_performance_profiles(runs: dict[tuple[str, str], Run], path: Path) -> Pa
         scores = {a: v for a in ALGOS if (v := final_scores(runs.get((task, a)))) is not None}
         top = max(float(v.max()) for v in scores.values())
         taus = np.linspace(0.0, max(top * 1.05, 1.0), 101)
-        title, names = _panel_labels([runs[(task, a)] for a in scores])
+        title, budget, names = _panel_labels([runs[(task, a)] for a in scores])
         for algo, algo_scores in scores.items():
             profile, low, high = stats.performance_profile(algo_scores, taus)
             ax.plot(taus, profile, label=names[algo], color=ALGO_COLORS[algo])
             ax.fill_between(taus, low, high, alpha=0.2, color=ALGO_COLORS[algo])
-        _label(ax, f"{task}\n{title}", "final D4RL normalised score τ", "fraction of runs with score > τ")
+        _label(ax, title, "final D4RL normalised score τ", "fraction of runs with score > τ", budget)
     return save_figure(fig, path)
 
 
@@ -101,7 +105,7 @@ def fig_sepsis_curves(runs: dict[tuple[str, str], Run], metric: str, title: str,
         _band(ax, *curve, algo)
     if reference is not None:
         ax.axhline(reference, color="grey", lw=0.8)
-    _label(ax, f"{title} on {dataset_short(curves[0][1])}\n{budget_of(curves[0][1])}", "gradient steps", ylabel)
+    _label(ax, (title, dataset_short(curves[0][1])), "gradient steps", ylabel, budget_of(curves[0][1]))
     steps_axis(ax)
     return save_figure(fig, path)
 
@@ -130,9 +134,9 @@ def fig_embedding(table: PenaltyTable, embedding: np.ndarray, path: Path, policy
     fig.colorbar(dots, ax=ax, shrink=0.6, label="penalty P")
     if others:
         ax.scatter(*projected[1].T, c="red", s=6, marker="^", label="Geo-IQL's (s, π(s)) on dataset states")
-        ax.legend(fontsize=8)
-    ax.set_title(f"{labelled(table.meta['dataset'])}: φ(s, a), first 3 principal axes\n"
-                 f"{len(keep):,} of {len(embedding):,} points", fontsize=9)
+    panel_title(ax, f"φ(s, a) on its first 3 principal axes, {len(keep):,} of {len(embedding):,} points",
+                labelled(table.meta["dataset"]))
+    finish_axes(ax)
     return save_figure(fig, path)
 
 
@@ -146,9 +150,11 @@ def fig_penalty_by_quality(measured: Measured, path: Path) -> Path:
     ax.set_xticks(x, [f"{b}\n({n:,} ep.)" for b, n in zip(quality.band_labels, quality.band_episodes)], fontsize=8)
     ax.set_xlabel("episodes by return (percentile band)")
     ax.set_ylabel("mean penalty P of their transitions")
-    whose = "" if measured.shuffle_seed is None else f", P {measured.label}"
-    ax.set_title(f"{labelled(measured.dataset)}{whose}\nρ(P, return-to-go) {quality.rho_return_to_go:+.3f}, "
-                 f"ρ(P, episode return) {quality.rho_episode_return:+.3f}", fontsize=9)
+    panel_title(ax, labelled(measured.dataset), f"P: {measured.label}")
+    ax.text(0.98, 0.96, f"ρ(P, return-to-go) {quality.rho_return_to_go:+.3f}\nρ(P, episode return) "
+            f"{quality.rho_episode_return:+.3f}", transform=ax.transAxes, ha="right", va="top", fontsize=LEGEND_SIZE,
+            bbox={"facecolor": "white", "alpha": 0.8, "edgecolor": "none"})
+    finish_axes(ax, legend=False)
     return save_figure(fig, path)
 
 
@@ -160,9 +166,10 @@ def fig_penalty_histogram(table: PenaltyTable, path: Path) -> Path:
     left.hist(table.columns["knn_distance"], bins=100, color="tab:blue")
     left.axvline(stats["tau"], color="red", label=f"τ = {stats['tau']:.3g} (α = {stats['alpha']})")
     left.set_xlabel("mean kNN distance Ũ")
-    left.legend(fontsize=8)
     penalised = table.penalty[table.penalty > 0]
     right.hist(penalised if len(penalised) else [0.0], bins=100, color="tab:orange", log=True)
     right.set_xlabel(f"penalty P > 0 ({100 * stats['share_penalised']:.1f} % of {stats['N']:,} rows)")
-    fig.suptitle(labelled(table.meta["dataset"]), fontsize=10)
+    fig.suptitle(labelled(table.meta["dataset"]), fontsize=TITLE_SIZE)  # one line over both panels
+    finish_axes(left)
+    finish_axes(right, legend=False)
     return save_figure(fig, path)
