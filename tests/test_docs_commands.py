@@ -63,7 +63,7 @@ def makefile() -> tuple[set[str], set[str]]:
 def option_problems(command: click.Command, words: list[str], where: str) -> list[str]:
     """`words` (what follows the command) against its options: unknown flags, values outside a Choice."""
     if isinstance(command, click.Group) and words and not words[0].startswith("-"):
-        sub = command.commands.get(words[0])
+        sub = command.commands.get(words[0].rstrip(",.;:)"))  # prose in a code span: "(geo-data export, ...)"
         if sub is None:
             return [f"{where}: no subcommand {words[0]!r} (has {', '.join(command.commands)})"]
         command, words = sub, words[1:]
