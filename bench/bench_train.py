@@ -3,7 +3,8 @@
     python bench/bench_train.py [--quick] [--baseline-rev REV] [--algos iql,geo-iql,bc,cql] [--seeds 1,5,10]
                                 [--jax-corl DIR --jax-python PY]
 
-Rows: seed-steps/s of each algorithm × precision (fp32; bf16 where the bf16 mode rounds) × seeds per run × processes
+Rows: seed-steps/s of each algorithm × precision (fp32; what --precision bf16 computes here, where it is not fp32:
+oneDNN's bf16 mode on AMX, bf16 tensors on AVX512-BF16 without AMX) × seeds per run × processes
 side by side (1, or 2 each with one thread: `python -m geo_reproduce --jobs 2`). Every row runs in processes of
 its own with one torch thread, as real runs do; "2 procs" is the sum of two at once. The rows are timed in
 interleaved rounds (--rounds, default 5): each round times every row once, a block of steps each, one after
@@ -231,7 +232,7 @@ def matmul_peak() -> dict:
     x, w = torch.randn(10, 256, 256), torch.randn(10, 256, 256)
     flops = 2 * 10 * 256**3
 
-    from trainer.nets import _matmul_precision, bf16_support
+    from trainer.nets import _matmul_precision, effective_precision
 
     def seconds(a, b, mode: str) -> float:
         """Seconds per call over a block of ≥ 0.1 s in oneDNN's float32 matmul mode `mode`."""
@@ -253,7 +254,7 @@ def matmul_peak() -> dict:
     for _ in range(8):
         for kind, args in kinds.items():
             best[kind] = min(best[kind], seconds(*args))
-    return {**{kind: flops / t / 1e9 for kind, t in best.items()}, "bf16_support": bf16_support()}
+    return {**{kind: flops / t / 1e9 for kind, t in best.items()}, "bf16_precision": effective_precision("bf16", "cpu")[0]}
 
 
 # ----------------------------------------------------------------------------- the orchestrator
@@ -416,12 +417,12 @@ def bench(args: argparse.Namespace, tmp: Path) -> None:
     peak = run_json(["--peak"])
     print(f"matmul peak, one core (bmm 10×256×256): fp32 {peak['fp32']:.0f} GFLOP/s, fp32 in oneDNN bf16 mode "
           f"{peak['fp32_bf16_mode']:.0f}, native bf16 {peak['bf16']:.0f}")
-    # --precision bf16 is fp32 tensors in oneDNN's bf16 mode: its limit is that mode's peak. Where the mode computes
-    # fp32 (trainer.nets.bf16_support() "none": no bf16 units, or none it uses for the mode) geo-train trains in fp32,
-    # so no bf16 rows.
-    precisions = ("fp32", "bf16") if peak["bf16_support"] != "none" else ("fp32",)
+    # --precision bf16 computes in oneDNN's bf16 mode (fp32 tensors; its limit the mode's peak) or on bf16 tensors
+    # (its limit native bf16's), whichever geo-train resolves it to here; where it resolves to fp32, no bf16 rows.
+    precisions = ("fp32",) if peak["bf16_precision"] == "fp32" else ("fp32", peak["bf16_precision"])
     if len(precisions) == 1:
-        print("no bf16 rows: oneDNN's bf16 mode computes plain fp32 on this CPU (geo-train's --precision bf16 trains in fp32)")
+        print("no bf16 rows: this CPU has no bf16 units and oneDNN's bf16 mode computes plain fp32 (geo-train's "
+              "--precision bf16 trains in fp32)")
 
     # Every cell of one group is timed once per round, one after another, for `rounds` rounds: a slow spell of the
     # machine lands on every row of the round alike, and each ratio below is taken within rounds. A group is the
@@ -476,7 +477,7 @@ def report(cells: dict[tuple, Cell], algos: list[str], precisions: tuple[str, ..
     print(f"  {'':<16}" + "".join(f"{f'{S}s×{n}p':>16}" for S, n in cols))
     for algo in algos:
         for precision in precisions:
-            limit = peak["fp32"] if precision == "fp32" else peak["fp32_bf16_mode"]
+            limit = peak[{"fp32": "fp32", "bf16": "fp32_bf16_mode", "bf16-tensors": "bf16"}[precision]]
             line = ""
             for S, n in cols:
                 cell = cells[(algo, precision, S, n)]

@@ -56,16 +56,12 @@ class Profile:
 
     def computed_precision(self, device: str = "auto") -> str:
         """The precision every run computes in on the plan's training device (`auto`: this machine's, as geo-train's):
-        `auto` and `bf16` resolved here, before any stage runs, so a run's hash says what it computed, a bf16
-        run is never found as an fp32 one, and bf16 on CUDA stops the plan, not its first training stage."""
-        from geo_common.errors import UserError
+        `auto` and `bf16` resolved here, before any stage runs, so a run's hash says what it computed and a bf16
+        run is never found as an fp32 one."""
         from trainer.nets import effective_precision
         from trainer.setup import resolve_device
 
-        try:
-            return effective_precision(self.precision, resolve_device(device).type)[0]
-        except ValueError as exc:
-            raise UserError(f"profile {self.name}: {exc}; give --precision fp32 (or auto), or --device cpu") from None
+        return effective_precision(self.precision, resolve_device(device).type)[0]
 
 
 PROFILES = {

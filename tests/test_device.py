@@ -182,14 +182,11 @@ def test_a_resume_on_another_cpu_or_with_other_libraries_says_so_and_records_the
     assert run.read_config() == config
 
 
-def test_a_bf16_resume_on_cuda_is_told_to_resume_on_a_cpu():
-    from geo_common.errors import UserError
+def test_bf16_on_cuda_is_bf16_tensors_and_auto_stays_fp32_there():
     from trainer.setup import resolve_precision
 
-    with pytest.raises(UserError, match=r"resume runs/x on a CPU \(--device cpu\)"):
-        resolve_precision("bf16", torch.device("cuda"), resume="runs/x")
-    with pytest.raises(UserError, match=r"--precision fp32 \(or auto\), or --device cpu"):
-        resolve_precision("bf16", torch.device("cuda"))
+    assert resolve_precision("bf16", torch.device("cuda")) == "bf16-tensors"
+    assert resolve_precision("auto", torch.device("cuda")) == "fp32"  # bf16 tensors not validated: auto keeps fp32
 
 
 # --- reproduce: the device in a run's identity, checked at plan time, and what parallel runs ask for ---------------
@@ -239,15 +236,15 @@ def test_a_cuda_run_is_another_run_and_is_told_its_device(tmp_path, one_gpu, mon
     assert "--device cuda " in cuda_job.command(tmp_path) and "--device" not in cpu_job.command(tmp_path)
 
 
-def test_bf16_on_cuda_stops_the_plan_with_advice_for_reproduce(tmp_path, one_gpu):
+def test_a_plan_resolves_bf16_on_cuda_and_refuses_a_missing_device(tmp_path, one_gpu):
     import dataclasses
 
     from geo_common.errors import UserError
     from geo_reproduce import plan as plans
 
-    with pytest.raises(UserError, match=r"profile quick: .*oneDNN's CPU mode.*--precision fp32 \(or auto\), or --device cpu"):
-        plans.make_plan(dataclasses.replace(plans.PROFILES["quick"], precision="bf16"), tmp_path, ("hopper",),
-                        locate=lambda name: None, device="cuda")
+    plan = plans.make_plan(dataclasses.replace(plans.PROFILES["quick"], precision="bf16"), tmp_path, ("hopper",),
+                           locate=lambda name: None, device="cuda")
+    assert {job.budget["precision"] for job in plan.train} == {"bf16-tensors"}  # resolved before any stage, in the hash
     with pytest.raises(UserError, match="this machine has 1 CUDA device"):
         plans.make_plan(plans.PROFILES["quick"], tmp_path, ("hopper",), locate=lambda name: None, device="cuda:3")
 

@@ -28,9 +28,9 @@ def config(data, out, **extra) -> TrainConfig:
 
 
 def test_precision_is_recorded_and_kept_on_resume(data, tmp_path, monkeypatch):
-    from trainer.nets import bf16_support
+    from trainer.nets import effective_precision
 
-    computed = "fp32" if bf16_support() == "none" else "bf16"  # what --precision bf16 computes on this CPU
+    computed = effective_precision("bf16", "cpu")[0]  # what --precision bf16 computes on this CPU
     torch.set_num_threads(2)
     run = train(config(data, tmp_path / "bf16", precision="bf16", checkpoint_every=10))
     stored = json.loads((run / "config.json").read_text())
@@ -46,17 +46,18 @@ def test_precision_is_recorded_and_kept_on_resume(data, tmp_path, monkeypatch):
     train(TrainConfig(resume=str(run), progress=False))
     assert seen == [computed]
     fp32 = train(config(data, tmp_path / "fp32"))
-    assert (read_rows(fp32) != read_rows(run)) == (computed == "bf16")  # bf16 really ran where it can
+    assert (read_rows(fp32) != read_rows(run)) == (computed != "fp32")  # bf16 really ran where it can
     bad = CliRunner().invoke(main, ["--dataset", str(data[0]), "--precision", "fp16", "--env", "none"])
     assert bad.exit_code == 2 and "--precision" in bad.output
 
 
 @pytest.fixture
 def no_bf16_units(monkeypatch):
-    """This CPU as one where oneDNN's bf16 mode computes fp32 (no bf16 units), on any machine."""
+    """This CPU as one without bf16 units, where oneDNN's bf16 mode computes fp32, on any machine."""
     from trainer import nets
 
     monkeypatch.setattr(nets, "bf16_support", lambda: "none")
+    monkeypatch.setattr(nets, "bf16_tensor_units", lambda: False)
 
 
 def test_bf16_without_bf16_units_warns_computes_fp32_and_records_it(data, tmp_path, no_bf16_units):
@@ -68,18 +69,22 @@ def test_bf16_without_bf16_units_warns_computes_fp32_and_records_it(data, tmp_pa
     assert read_rows(run) == read_rows(fp32)  # the plain fp32 path: the same numbers
 
 
-@pytest.mark.parametrize("support, expected", [("none", "fp32"), ("emulated", "fp32"), ("native", "bf16")])
-def test_auto_is_bf16_only_on_bf16_units_and_never_on_cuda(monkeypatch, support, expected):
+# (oneDNN's mode, bf16 units) → what auto and bf16 compute: AMX; an AMD EPYC Zen 4/5 (AVX512-BF16, the mode computes
+# fp32); a CPU without bf16 units whose mode emulates bf16; one where it computes fp32.
+@pytest.mark.parametrize("support, units, auto, bf16, warns", [
+    ("native", True, "bf16", "bf16", False), ("none", True, "fp32", "bf16-tensors", False),
+    ("emulated", False, "fp32", "bf16", True), ("none", False, "fp32", "fp32", True)])
+def test_auto_is_bf16_only_where_onednns_mode_runs_on_bf16_units(monkeypatch, support, units, auto, bf16, warns):
     from trainer import nets
 
     monkeypatch.setattr(nets, "bf16_support", lambda: support)
-    assert nets.effective_precision("auto", "cpu") == (expected, None)
-    assert nets.effective_precision("auto", "cuda") == ("fp32", None)
+    monkeypatch.setattr(nets, "bf16_tensor_units", lambda: units)
+    assert nets.effective_precision("auto", "cpu") == (auto, None)
     assert nets.effective_precision("fp32", "cpu") == ("fp32", None)
-    bf16, warning = nets.effective_precision("bf16", "cpu")
-    assert bf16 == ("fp32" if support == "none" else "bf16") and (warning is None) == (support == "native")
-    with pytest.raises(ValueError, match="CUDA"):
-        nets.effective_precision("bf16", "cuda")
+    computed, warning = nets.effective_precision("bf16", "cpu")
+    assert computed == bf16 and (warning is not None) == warns
+    assert nets.effective_precision("auto", "cuda") == ("fp32", None)
+    assert nets.effective_precision("bf16", "cuda") == ("bf16-tensors", None)
     assert plans.PROFILES["cpu"].budget("mujoco", "iql")["precision"] == "fp32"  # Table 1: one precision on every machine
 
 
@@ -90,6 +95,7 @@ def test_a_bf16_run_resumed_where_bf16_computes_fp32_says_so_and_records_the_ste
     run = train(config(data, tmp_path / "run", precision="bf16", checkpoint_every=10))
     (run / "checkpoints" / "latest.pt").write_bytes((run / "checkpoints" / "step_20.pt").read_bytes())  # back to step 20
     monkeypatch.setattr(nets, "bf16_support", lambda: "none")
+    monkeypatch.setattr(nets, "bf16_tensor_units", lambda: False)
     with pytest.warns(UserWarning, match="continues in fp32"):
         train(TrainConfig(resume=str(run), progress=False))
     after = json.loads((run / "config.json").read_text())
@@ -190,6 +196,6 @@ def test_a_plan_resolves_precision_for_its_training_device_before_any_stage(monk
     monkeypatch.setattr(setup, "resolve_device", lambda device: torch.device("cuda"))  # a CUDA box, without one
     cpu_profile = plans.PROFILES["cpu"]
     assert cpu_profile.budget("mujoco", "iql")["precision"] == "fp32"  # auto: fp32 on CUDA
-    with pytest.raises(UserError, match="profile cpu: --precision bf16 is oneDNN's CPU mode"):
-        plans.make_plan(dataclasses.replace(cpu_profile, precision="bf16"), plans.PUBLISHED, ("hopper",),
-                        locate=lambda name: None)
+    plan = plans.make_plan(dataclasses.replace(cpu_profile, precision="bf16"), plans.PUBLISHED, ("hopper",),
+                           locate=lambda name: None)
+    assert {job.budget["precision"] for job in plan.train} == {"bf16-tensors"}

@@ -208,10 +208,14 @@ def test_the_bf16_probe_matches_what_the_bf16_mode_computes():
     assert (_rounding(reduced, torch.baddbmm(b, x, w)) > 1e-4) == _bf16_rounds()
 
 
-@needs_bf16
+# bf16 tensors round on every CPU (emulated where it has no bf16 units); oneDNN's mode only where it rounds.
+BF16_PRECISIONS = [pytest.param("bf16", marks=needs_bf16), "bf16-tensors"]
+
+
+@pytest.mark.parametrize("precision", BF16_PRECISIONS)
 @pytest.mark.parametrize("algo", ["iql", "bc", "cql"])
-def test_bf16_gives_the_fp32_losses_on_a_fixed_batch(algo):
-    """--precision bf16 (bf16 inputs, float32 accumulation in the hidden matmuls) stays within 1% of fp32."""
+def test_bf16_gives_the_fp32_losses_on_a_fixed_batch(algo, precision):
+    """Both bf16 precisions (bf16 inputs, float32 accumulation in the hidden matmuls) stay within 1% of fp32."""
     from trainer.nets import set_precision
 
     t = synthetic(n=2000)
@@ -219,14 +223,15 @@ def test_bf16_gives_the_fp32_losses_on_a_fixed_batch(algo):
     replay = DeviceReplay(t, "cpu", penalty=np.full(len(t), 0.2, np.float32))
     batch = replay.sample(256, sample_generators([0, 1], "cpu"))
     losses = {}
-    for precision in ("fp32", "bf16"):
+    for computed in ("fp32", precision):
         model = cls(cls.Config(), t.obs_dim, t.action_dim, [0, 1], "cpu", total_steps=100)
-        set_precision([m for m in vars(model).values() if isinstance(m, torch.nn.Module)], precision)
-        losses[precision] = [model.update(batch) for _ in range(3)]  # the same batch: updates compound any gap
-    for fp32, bf16 in zip(losses["fp32"], losses["bf16"]):
+        set_precision(model.networks().values(), computed)
+        losses[computed] = [model.update(batch) for _ in range(3)]  # the same batch: updates compound any gap
+    for fp32, bf16 in zip(losses["fp32"], losses[precision]):
         for name, value in fp32.items():
+            assert bf16[name].dtype == torch.float32
             torch.testing.assert_close(bf16[name], value, rtol=1e-2, atol=1e-3, msg=f"{algo} {name}")
-    assert any(not torch.equal(losses["bf16"][-1][k], losses["fp32"][-1][k]) for k in losses["fp32"][-1])  # bf16 ran
+    assert any(not torch.equal(losses[precision][-1][k], losses["fp32"][-1][k]) for k in losses["fp32"][-1])  # bf16 ran
 
 
 @pytest.mark.parametrize("out", [1, 3, 6])
@@ -277,6 +282,67 @@ def test_bf16_keeps_every_tensor_float32_and_the_output_layer_exact():
     torch.testing.assert_close(y, exact, rtol=2e-2, atol=2e-2)
     with pytest.raises(ValueError):
         set_precision([net], "fp16")
+
+
+def _bf16(t: torch.Tensor) -> torch.Tensor:
+    """t rounded to bfloat16, held in float64: the inputs a bf16 matmul sees."""
+    return t.detach().to(torch.bfloat16).double()
+
+
+def test_a_bf16_tensors_layer_is_the_float64_product_of_bf16_rounded_inputs():
+    """trainer.nets._Bf16Baddbmm against an independent float64 computation on the same bf16-rounded operands: the
+    output within bf16's own rounding (2⁻⁸ relative), ∂W and ∂b float32 for their float32 masters."""
+    from trainer.nets import _Bf16Baddbmm
+
+    g = torch.Generator().manual_seed(3)
+    b, x, w = (torch.randn(*shape, generator=g, requires_grad=True) for shape in ((2, 1, 48), (2, 40, 64), (2, 64, 48)))
+    y = _Bf16Baddbmm.apply(b, x, w)
+    assert y.dtype == torch.bfloat16
+    expected = torch.baddbmm(_bf16(b), _bf16(x), _bf16(w))
+    torch.testing.assert_close(y.double(), expected, rtol=2**-7, atol=1e-2)
+    grad = torch.randn(y.shape, generator=g).to(torch.bfloat16)
+    y.backward(grad)
+    assert b.grad.dtype == w.grad.dtype == x.grad.dtype == torch.float32
+    torch.testing.assert_close(w.grad.double(), _bf16(x).transpose(1, 2) @ grad.double(), rtol=2**-7, atol=1e-2)
+    torch.testing.assert_close(x.grad.double(), grad.double() @ _bf16(w).transpose(1, 2), rtol=2**-7, atol=1e-2)
+    torch.testing.assert_close(b.grad.double(), grad.double().sum(1, keepdim=True), rtol=1e-6, atol=1e-5)
+
+
+def test_bf16_tensors_round_only_between_hidden_layers():
+    """Hidden activations between the hidden matmuls are bfloat16; the input layer's output, the output and every
+    parameter and gradient float32; the result within bf16 rounding of fp32's."""
+    from trainer.nets import EnsembleMLP, member_generators, set_precision
+
+    net = EnsembleMLP(5, 1, member_generators([0, 1]), hidden=(64, 64, 64))
+    x = torch.randn(2, 32, 5)
+    exact = net(x)
+    seen = []
+    for layer in net.linears:
+        layer.register_forward_hook(lambda module, args, out: seen.append(out.dtype))
+    set_precision([net], "bf16-tensors")
+    y = net(x)
+    y.sum().backward()
+    assert seen == [torch.float32, torch.bfloat16, torch.bfloat16, torch.float32]
+    assert y.dtype == torch.float32 and all(p.dtype == p.grad.dtype == torch.float32 for p in net.parameters())
+    assert _rounding(y, exact) > 1e-4  # it rounded
+    torch.testing.assert_close(y, exact, rtol=3e-2, atol=3e-2)
+
+
+@pytest.mark.parametrize("algo", ["iql", "geo-iql", "cql"])
+def test_fp32_training_never_enters_a_bf16_path(algo, monkeypatch):
+    """fp32 runs (the long runs resumed across commits among them) compute as before the bf16 paths existed: neither
+    bf16 Function is called in an update."""
+    from trainer import nets
+
+    def refuse(*args):
+        raise AssertionError("a bf16 path in an fp32 update")
+
+    for fn in (nets._Bf16Baddbmm, nets._ReducedPrecisionBaddbmm):
+        monkeypatch.setattr(fn, "apply", refuse)
+    t = synthetic(n=500)
+    cls = algorithm_class("continuous", algo)
+    batch = DeviceReplay(t, "cpu", penalty=np.full(len(t), 0.2, np.float32)).sample(32, sample_generators([0], "cpu"))
+    cls(cls.Config(), t.obs_dim, t.action_dim, [0], "cpu", total_steps=10).update(batch)
 
 
 THP_MODE = Path("/sys/kernel/mm/transparent_hugepage/enabled")

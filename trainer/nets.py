@@ -5,12 +5,17 @@ the ensemble size, so member 0 of a 5-seed run starts exactly where a 1-seed run
 Losses are summed over members (each member's own mean), so each member's gradient is the
 gradient it would get alone.
 
-Precision (`set_precision`): "fp32" computes everything in float32. "bf16" computes the matmuls
-between hidden layers (forward and backward; ~95% of the FLOPs of a 256-wide MLP) on bfloat16
-inputs with float32 accumulation, oneDNN's implicit reduced precision (AMX on recent Xeons), like
-TF32 on GPUs. Every tensor stays float32: weights, gradients, Adam's state, activations, and the
-input and output layers are exact, so TD targets, advantages and losses are float32 sums of
-float32 outputs (a bf16 *stored* Q of ~300 would resolve only steps of ~2, too coarse for a TD error).
+Precision (`set_precision`): "fp32" computes everything in float32. The two bf16 precisions compute the
+matmuls between hidden layers (forward and backward; ~95% of the FLOPs of a 256-wide MLP) on bfloat16
+inputs with float32 accumulation; the input and output layers, weights, Adam's state, TD targets,
+advantages and losses stay float32 (a bf16 *stored* Q of ~300 would resolve only steps of ~2, too coarse
+for a TD error).
+- "bf16": oneDNN's implicit reduced precision on float32 tensors (AMX on recent Xeons, like TF32 on GPUs).
+  Every tensor stays float32. CPUs whose bf16 units oneDNN's mode does not use compute fp32 in it.
+- "bf16-tensors": the hidden matmuls take and give bfloat16 tensors (the weights cast per step from their
+  float32 masters; each weight gradient cast back to float32, each bias gradient summed in float32). It
+  runs on every bf16 unit torch has a kernel for: AVX512-BF16 without AMX (AMD EPYC Zen 4/5), and CUDA.
+  The hidden activations between those matmuls are bfloat16.
 """
 from __future__ import annotations
 
@@ -58,9 +63,13 @@ class EnsembleLinear(nn.Module):
                 self.weight[m].copy_(torch.rand(in_features, out_features, generator=g) * 2 * bound - bound)
                 self.bias[m].copy_(torch.rand(1, out_features, generator=g) * 2 * bound - bound)
 
-    def forward(self, x: torch.Tensor, reduced: bool = False) -> torch.Tensor:
-        if reduced:
+    def forward(self, x: torch.Tensor, precision: str = "fp32") -> torch.Tensor:
+        if precision == "bf16":
             return _ReducedPrecisionBaddbmm.apply(self.bias, x, self.weight)
+        if precision == "bf16-tensors":
+            return _Bf16Baddbmm.apply(self.bias, x, self.weight)
+        if x.dtype != self.weight.dtype:  # a bf16-tensors hidden layer's output entering a float32 layer
+            x = x.to(self.weight.dtype)
         if self.weight.shape[2] <= NARROW_OUT and x.device.type == "cpu" and torch.is_grad_enabled() and not torch.jit.is_tracing():
             return _NarrowBaddbmm.apply(self.bias, x, self.weight)  # training: its backward is the gain
         # Inference (evaluation, exports: a traced graph cannot hold a Python autograd.Function) takes plain baddbmm.
@@ -123,6 +132,25 @@ class _ReducedPrecisionBaddbmm(torch.autograd.Function):
         return grad.sum(1, keepdim=True) if need_bias else None, grad_x, grad_weight
 
 
+class _Bf16Baddbmm(torch.autograd.Function):
+    """b + x @ W on bfloat16 tensors (x and the float32 master W cast here); the gradients of W and b float32."""
+
+    @staticmethod
+    def forward(ctx, bias, x, weight):
+        x, weight = x.to(torch.bfloat16), weight.to(torch.bfloat16)
+        ctx.save_for_backward(x, weight)
+        return torch.baddbmm(bias.to(torch.bfloat16), x, weight)
+
+    @staticmethod
+    def backward(ctx, grad):
+        x, weight = ctx.saved_tensors
+        need_bias, need_x, need_weight = ctx.needs_input_grad
+        grad = grad.to(torch.bfloat16)
+        grad_x = torch.bmm(grad, weight.transpose(1, 2)) if need_x else None  # autograd casts it to x's dtype
+        grad_weight = torch.bmm(x.transpose(1, 2), grad).float() if need_weight else None
+        return grad.float().sum(1, keepdim=True) if need_bias else None, grad_x, grad_weight
+
+
 class EnsembleMLP(nn.Module):
     """in → hidden... → out, ReLU between layers; optional output activation (e.g. tanh)."""
 
@@ -149,9 +177,9 @@ class EnsembleMLP(nn.Module):
         self.precision = "fp32"
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        reduced = self.precision == "bf16"
+        last = len(self.linears) - 1
         for i, layer in enumerate(self.linears):
-            x = layer(x, reduced=reduced and 0 < i < len(self.linears) - 1)  # hidden → hidden only
+            x = layer(x, self.precision if 0 < i < last else "fp32")  # hidden → hidden only
             if i < len(self.linears) - 1:
                 x = torch.relu_(x)  # in place: a matmul's backward does not need its output
         return x if self.output_activation is None else self.output_activation(x)
@@ -170,43 +198,49 @@ def _bf16_mode_rounds() -> bool:
     return not torch.equal(reduced, torch.baddbmm(bias, x, weight))
 
 
+def bf16_tensor_units() -> bool:
+    """Whether this CPU has bf16 units (AMX-BF16, AVX512-BF16): torch's bf16 tensor kernels use both."""
+    return bool({"amx_bf16", "avx512_bf16"} & cpu.flags())
+
+
 @functools.cache
 def bf16_support() -> str:
-    """What `--precision bf16` computes on this CPU: "native" (bf16 units, faster than fp32), "emulated" (the
-    mode rounds without the units: bf16 numbers, slower than fp32) or "none" (the mode computes fp32)."""
+    """What oneDNN's bf16 mode computes on this CPU: "native" (on bf16 units, faster than fp32), "emulated" (it
+    rounds without the units: bf16 numbers, slower than fp32) or "none" (it computes fp32)."""
     if not _bf16_mode_rounds():
         return "none"
-    return "native" if {"amx_bf16", "avx512_bf16"} & cpu.flags() else "emulated"
+    return "native" if bf16_tensor_units() else "emulated"
 
 
 def effective_precision(requested: str, device_type: str) -> tuple[str, str | None]:
     """The precision a run computes in for `--precision requested` on this device, and a warning to give, if any.
 
-    auto: bf16 where the mode runs on bf16 units ("native"), else fp32. bf16 elsewhere: fp32 where oneDNN's mode
-    computes fp32 anyway (the plain fp32 path, faster than the mode's), bf16 where it emulates it. CUDA has no bf16
-    mode here (ValueError).
+    bf16: oneDNN's mode ("bf16") where it runs on bf16 units (AMX), else bf16 tensors ("bf16-tensors") where the CPU
+    has bf16 units the mode does not use (AVX512-BF16 without AMX) and on CUDA, else the mode where it emulates bf16,
+    else fp32 (the mode would compute fp32 anyway). auto: the mode where it runs on bf16 units, else fp32 — bf16
+    tensors are not picked by auto until their training is validated against fp32 (docs/training.md).
     """
     if requested not in REQUESTS:
         raise ValueError(f"precision {requested!r}: expected one of {', '.join(REQUESTS)}")
     if requested == "fp32":
         return "fp32", None
     if device_type != "cpu":
-        if requested == "auto":
-            return "fp32", None
-        raise ValueError("--precision bf16 is oneDNN's CPU mode, not CUDA's")
+        return ("fp32" if requested == "auto" else "bf16-tensors"), None
     support = bf16_support()
     if requested == "auto":
         return ("bf16" if support == "native" else "fp32"), None
+    if support == "native":
+        return "bf16", None
+    if bf16_tensor_units():
+        return "bf16-tensors", None
     if support == "none":
-        return "fp32", ("oneDNN's bf16 matmul mode computes fp32 on this CPU (no bf16 units, or none it uses for the "
-                        "mode): --precision bf16 computes fp32 (recorded as the run's precision)")
-    if support == "emulated":
-        return "bf16", "this CPU has neither AMX-BF16 nor AVX512-BF16: --precision bf16 is emulated, slower than fp32"
-    return "bf16", None
+        return "fp32", ("this CPU has neither AMX-BF16 nor AVX512-BF16 and oneDNN's bf16 matmul mode computes fp32 on "
+                        "it: --precision bf16 computes fp32 (recorded as the run's precision)")
+    return "bf16", "this CPU has neither AMX-BF16 nor AVX512-BF16: --precision bf16 is emulated, slower than fp32"
 
 
 def set_precision(modules: Iterable[nn.Module], precision: str) -> None:
-    """Every EnsembleMLP inside `modules` computes its hidden layers in `precision` (fp32 | bf16)."""
+    """Every EnsembleMLP inside `modules` computes its hidden layers in `precision` (PRECISIONS)."""
     if precision not in PRECISIONS:
         raise ValueError(f"precision {precision!r}: expected one of {', '.join(PRECISIONS)}")
     for module in modules:

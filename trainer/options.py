@@ -9,8 +9,8 @@ from geo_common.fields import checked_fields
 from geo_data.transitions import Transitions
 from trainer.settings import NAMES as SETTING_NAMES
 
-PRECISIONS = ("fp32", "bf16")  # what a network computes in (trainer/nets.py)
-REQUESTS = ("auto", *PRECISIONS)  # what --precision accepts: auto is bf16 where the bf16 mode runs on bf16 units
+PRECISIONS = ("fp32", "bf16", "bf16-tensors")  # what a network computes in (trainer/nets.py)
+REQUESTS = ("auto", "fp32", "bf16")  # what --precision accepts; bf16 resolves to one of the two bf16 PRECISIONS
 FORMATS = ("torchscript", "onnx")  # what geo-export writes (trainer/policy.py)
 
 

@@ -36,16 +36,12 @@ if TYPE_CHECKING:  # gymnasium loads only when a run evaluates
     from trainer.evaluation import Evaluator
 
 
-def resolve_precision(requested: str, device: torch.device, resume: str | None = None) -> str:
+def resolve_precision(requested: str, device: torch.device) -> str:
     """What the run computes in (trainer.nets.effective_precision), its warning given here."""
     try:
         precision, warning = effective_precision(requested, device.type)
     except ValueError as exc:
-        if str(exc).startswith("precision"):
-            raise UserError(f"--{exc}") from None
-        # A resume keeps its precision: the advice is where to run it, not another --precision.
-        advice = f"resume {resume} on a CPU (--device cpu)" if resume else "train with --precision fp32 (or auto), or --device cpu"
-        raise UserError(f"{exc}; {advice}") from None
+        raise UserError(f"--{exc}") from None
     if warning:
         warnings.warn(warning, stacklevel=3)
     return precision
@@ -117,7 +113,7 @@ def prepare(cfg: TrainConfig, stored: dict | None = None) -> Setup:
     device = resolve_device(cfg.device)
     if stored is not None:
         check_resume_kind(cfg.resume, stored, device)
-    precision = resolve_precision(cfg.precision, device, cfg.resume)
+    precision = resolve_precision(cfg.precision, device)
     table = None
     dataset = cfg.dataset
     if cfg.penalties:
