@@ -118,7 +118,7 @@ class Policy:
             raise UserError(f"--format {format!r}: expected one of {', '.join(FORMATS)}")
         if format == "onnx":
             _require_onnx()
-        if self.precision != "fp32":  # oneDNN's bf16 mode is a Python-side autograd Function: not scriptable
+        if self.precision != "fp32":  # both bf16 paths are Python-side autograd Functions: not scriptable
             warnings.warn(f"{self.run_dir} trained with --precision {self.precision}; the export computes in fp32, "
                           "so its actions may differ from the run's evaluation in the last bits", stacklevel=2)
         example = torch.as_tensor(np.tile(self.obs_mean, (2, 1)), device=self.device)  # M is not baked in: [M, ds] any M
