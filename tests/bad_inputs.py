@@ -401,6 +401,11 @@ def build_fixtures(fx: Path) -> None:
     r = ctx.cli("train", "--penalties", fx / "t.parquet", "--dataset", fx / "toy.hdf5", "--steps", 4, "--env", "none",
                 "--config", fx / "tiny.toml", "--no-progress", "--log-every", 1, "--checkpoint-every", 2, "--out", fx / "short")
     assert r.code == 0, r.err
+    # The short run as one stopped between its last checkpoint and its summary: what a resume continues (a finished
+    # run's resume changes nothing, issue 44), for the cases of a resume's faults.
+    shutil.copytree(fx / "short", fx / "stopped")
+    summary = json.loads((fx / "stopped" / "summary.json").read_text())
+    (fx / "stopped" / "summary.json").write_text(json.dumps({**summary, "finished": False}))
 
 
 def reference_args(fx: Path, steps: int) -> list:
@@ -639,9 +644,9 @@ def _damage(kind: str, path: Path, marker: Path) -> None:
 
 
 def damaged_run(kind: str, which: str):
-    """A copy of the short 4-step run with `which` checkpoints damaged: "all", or "latest" (+ step_4 truncated)."""
+    """A copy of the stopped 4-step run with `which` checkpoints damaged: "all", or "latest" (+ step_4 truncated)."""
     def body(ctx):
-        run = ctx.copy("short", "run")
+        run = ctx.copy("stopped", "run")
         ckpts = run / "checkpoints"
         targets = list(ckpts.iterdir()) if which == "all" else [ckpts / "latest.pt"]
         for p in targets:
@@ -762,7 +767,7 @@ def no_double_rows(ctx):
 
 
 def stale_lock_takeover(ctx):
-    run = ctx.copy("short", "run")
+    run = ctx.copy("stopped", "run")
     dead = subprocess.Popen(["true"])
     dead.wait()
     (run / ".lock").write_text(f"{dead.pid} {os.uname().nodename}\n")
@@ -1152,9 +1157,9 @@ def cases() -> list[Case]:
     add("--resume a missing folder", "train", 4, USAGE, cli("train", "--resume", D("nowhere"), "--no-progress"), "nowhere")
     add("--resume a file", "train", 4, USAGE, cli("train", "--resume", write("f.txt", "x"), "--no-progress"), "f.txt")
     add("--resume a run with no checkpoints", "train", 4, USAGE,
-        cli("train", "--resume", lambda c: (shutil.rmtree(c.copy("short", "run") / "checkpoints"), c.dir / "run")[1], "--no-progress"), "latest.pt")
+        cli("train", "--resume", lambda c: (shutil.rmtree(c.copy("stopped", "run") / "checkpoints"), c.dir / "run")[1], "--no-progress"), "latest.pt")
     add("--resume a run with metrics.csv missing", "train", 4, USAGE,
-        cli("train", "--resume", lambda c: ((c.copy("short", "run") / "metrics.csv").unlink(), c.dir / "run")[1], "--no-progress"), "metrics.csv")
+        cli("train", "--resume", lambda c: ((c.copy("stopped", "run") / "metrics.csv").unlink(), c.dir / "run")[1], "--no-progress"), "metrics.csv")
     for label, make in [("missing", lambda c: c.dir / "bad.hdf5"), ("not HDF5", write("bad.hdf5", "not hdf5\n")),
                         ("empty", write("bad.hdf5", b"")), ("truncated", truncated_hdf5),
                         ("without rewards", hdf5(rewards=None)), ("ragged", hdf5(terminals=np.zeros(N - 7, bool))),

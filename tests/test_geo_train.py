@@ -602,9 +602,14 @@ def short_run(hopper, tmp_path_factory):
 
 
 def _copy_run(short_run, tmp_path) -> Path:
+    """A copy of the short run as one stopped between its last checkpoint and its summary: a resume continues it
+    (a finished run's resume is read-only, issue 44)."""
     import shutil
 
-    return Path(shutil.copytree(short_run[0], tmp_path / "run"))
+    run = Path(shutil.copytree(short_run[0], tmp_path / "run"))
+    summary = run / "summary.json"
+    summary.write_text(json.dumps({**json.loads(summary.read_text()), "finished": False}))
+    return run
 
 
 class _Code:

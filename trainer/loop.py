@@ -42,7 +42,7 @@ from trainer.algos import Dims, build_algorithm
 from trainer.device import describe, label, pinned_fp32_matmuls
 from trainer.loggers import open_loggers
 from trainer.replay import DeviceReplay, sample_generators
-from trainer.run import RunDir, default_run_dir, non_finite
+from trainer.run import RunDir, default_run_dir, non_finite, run_state
 from trainer.setup import Setup, TrainConfig, with_stored, make_evaluator, prepare, resolve_device
 
 RUNS_ROOT = Path("artifacts/runs")
@@ -144,6 +144,9 @@ def train(config: TrainConfig) -> Path:
 
 def _train(config: TrainConfig, stored: dict | None, held: contextlib.ExitStack) -> Path:
     setup = prepare(config, stored)
+    if config.resume and run_state(Path(config.resume)) == "finished":  # checked as any resume, then read-only: no byte changes
+        print(f"{config.resume} finished already; nothing to resume", file=sys.stderr)
+        return Path(config.resume)
     cfg, settings = setup.cfg, setup.settings  # settings: the resolved, typed values a run reads
     t = setup.transitions
     # Locked before anything is written, until train() returns. default_run_dir makes a fresh folder; a new
@@ -231,6 +234,8 @@ def _train(config: TrainConfig, stored: dict | None, held: contextlib.ExitStack)
         )
 
     session_start = time.perf_counter()
+    if step == settings.steps:  # stopped between its last checkpoint and that step's summary: only the summary is missing
+        summary(finished=True)
     bar = tqdm(total=settings.steps, initial=step, unit="step", dynamic_ncols=True, mininterval=0.5, disable=not cfg.progress, desc=f"{setup.algo} S={len(seeds)}")
     window_start, window_steps = time.perf_counter(), 0
     first_bad = None  # first_non_finite's

@@ -266,7 +266,7 @@ class RunDir:
             record = portable_record(config, self.path)
             write_text_atomic(self.config_path, json.dumps(record, indent=2, default=_json_default) + "\n")
             with atomic_path(self.metrics_path) as tmp:
-                tmp.write_text(",".join(METRICS_HEADER) + "\n")
+                tmp.write_text(_csv_text([METRICS_HEADER]))
         except UserError:
             with contextlib.suppress(OSError):
                 self.config_path.unlink(missing_ok=True)
@@ -366,16 +366,13 @@ class RunDir:
     # -- metrics ----------------------------------------------------------------------------------
     def append_metrics(self, step: int, seeds: list[int], phase: str, values: dict[str, np.ndarray]) -> None:
         """Append whole rows or none: a failed write (disk full) is cut back to the rows before it."""
-        buffer = io.StringIO(newline="")
-        writer = csv.writer(buffer)
-        for name, per_seed in values.items():
-            for seed, value in zip(seeds, np.asarray(per_seed, dtype=np.float64).reshape(-1)):
-                writer.writerow((step, seed, phase, name, repr(float(value))))
+        text = _csv_text((step, seed, phase, name, repr(float(value))) for name, per_seed in values.items()
+                         for seed, value in zip(seeds, np.asarray(per_seed, dtype=np.float64).reshape(-1)))
         try:
             with self.metrics_path.open("a", newline="") as f:
                 size = f.tell()
                 try:
-                    f.write(buffer.getvalue())
+                    f.write(text)
                     f.flush()
                 except OSError:
                     with contextlib.suppress(OSError):
@@ -422,16 +419,16 @@ class RunDir:
         return {row["metric"] for row in self.read_metrics() if row["phase"] == phase}
 
     def truncate_metrics(self, last_step: int) -> None:
-        """Drop rows logged after the checkpoint a resume starts from (a hard kill can leave some)."""
+        """Drop rows logged after the checkpoint a resume starts from (a hard kill can leave some). The file is
+        rewritten only where that changes it (older versions ended rows in \\r\\n: those files get \\n throughout)."""
         try:
-            rows = [r for r in self.read_metrics() if int(r["step"]) <= last_step]
+            rows = [tuple(r.values()) for r in self.read_metrics() if int(r["step"]) <= last_step]
         except ValueError:
             raise UserError(f"{self.metrics_path}: a step is not a whole number") from None
-        with atomic_path(self.metrics_path) as tmp:
-            with tmp.open("w", newline="") as f:
-                writer = csv.DictWriter(f, fieldnames=METRICS_HEADER)
-                writer.writeheader()
-                writer.writerows(rows)
+        text = _csv_text([METRICS_HEADER, *rows])
+        if self.metrics_path.read_bytes() != text.encode():
+            with atomic_path(self.metrics_path) as tmp:
+                tmp.write_bytes(text.encode())
 
     # -- checkpoints ------------------------------------------------------------------------------
     def save_checkpoint(self, state: dict, step: int) -> Path:
@@ -510,6 +507,13 @@ class RunDir:
         except UserError as exc:
             raise UserError(f"{exc}; {self._stopped(base.get('steps_done'))}") from None
         return summary
+
+
+def _csv_text(rows: Iterable[Iterable]) -> str:
+    """metrics.csv's lines, each ended by \\n (csv's default is \\r\\n): every writer of the file goes through here."""
+    buffer = io.StringIO()
+    csv.writer(buffer, lineterminator="\n").writerows(rows)
+    return buffer.getvalue()
 
 
 def _stats(values: np.ndarray) -> dict:

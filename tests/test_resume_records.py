@@ -1,0 +1,85 @@
+"""Issue 44: a resume records what it ran under (or refuses what it may not change), a finished run is read-only, and
+every checkpoint load is checked against the run's config.json first."""
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+import torch
+from click.testing import CliRunner
+
+from geo_common.errors import UserError
+from test_geo_build_cli import d4rl_file
+from trainer.cli import main as geo_train
+from trainer.loop import TrainConfig, train
+from trainer.run import RunDir
+
+torch.set_num_threads(1)
+TINY = "[common]\nbatch_size = 16\n[iql]\nhidden = [8, 8]\n[bc]\nhidden = [8, 8]\n"
+
+
+def files(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory) -> tuple[Path, Path]:
+    root = tmp_path_factory.mktemp("resume-records")
+    (root / "tiny.toml").write_text(TINY)
+    return d4rl_file(root / "toy.hdf5"), root / "tiny.toml"
+
+
+def a_run(inputs, out: Path, steps: int = 6, **extra) -> Path:
+    data, tiny = inputs
+    return train(TrainConfig(dataset=str(data), algo="iql", steps=steps, env="none", config=str(tiny), out=str(out), seeds=(0, 1),
+                             checkpoint_every=2, log_every=1, progress=False, **extra))
+
+
+@pytest.fixture(scope="module")
+def finished(inputs, tmp_path_factory) -> Path:
+    return a_run(inputs, tmp_path_factory.mktemp("finished") / "run")
+
+
+def interrupted(finished: Path, where: Path, at: int = 4) -> Path:
+    """A copy of the finished run as it stood at step `at`: its checkpoint, metrics and summary of that step."""
+    run = shutil.copytree(finished, where)
+    (run / "checkpoints" / "latest.pt").write_bytes((run / "checkpoints" / f"step_{at}.pt").read_bytes())
+    RunDir(run).truncate_metrics(at)
+    summary = json.loads((run / "summary.json").read_text())
+    (run / "summary.json").write_text(json.dumps({**summary, "steps_done": at, "finished": False}))
+    return run
+
+
+# -- cause 2: a finished run is read-only to a resume ------------------------------------------------------------------
+
+def test_metrics_csv_ends_every_line_in_a_newline_whoever_wrote_it(finished, tmp_path):
+    raw = (finished / "metrics.csv").read_bytes()
+    assert b"\r" not in raw and raw.startswith(b"step,seed,phase,metric,value\n")
+    run = interrupted(finished, tmp_path / "run")
+    # A run of an older version ended its rows in \r\n: its first resume rewrites the file with \n throughout.
+    (run / "metrics.csv").write_bytes(raw.replace(b"\n", b"\r\n").replace(b"value\r\n", b"value\n", 1))
+    RunDir(run).truncate_metrics(4)
+    assert b"\r" not in (run / "metrics.csv").read_bytes()
+    kept = (run / "metrics.csv").read_bytes()
+    RunDir(run).truncate_metrics(4)  # nothing to drop: the file is not rewritten
+    assert (run / "metrics.csv").read_bytes() == kept
+
+
+def test_a_resume_of_a_finished_run_changes_no_byte(finished, tmp_path):
+    run = shutil.copytree(finished, tmp_path / "run")
+    before = files(run)
+    result = CliRunner().invoke(geo_train, ["--resume", str(run), "--no-progress", "--threads", "2"])
+    assert result.exit_code == 0 and "finished already" in result.output, result.output
+    assert files(run) == before and sorted(p.name for p in run.iterdir()) == sorted(p.name for p in finished.iterdir())
+    assert train(TrainConfig(resume=str(run), progress=True, device="cpu")) == run and files(run) == before
+
+
+def test_a_run_stopped_between_its_last_checkpoint_and_summary_is_finished_by_a_resume(finished, tmp_path):
+    run = shutil.copytree(finished, tmp_path / "run")
+    summary = json.loads((run / "summary.json").read_text())
+    (run / "summary.json").write_text(json.dumps({**summary, "steps_done": 4, "finished": False}))
+    train(TrainConfig(resume=str(run), progress=False))
+    assert json.loads((run / "summary.json").read_text())["finished"]
+    assert (run / "metrics.csv").read_bytes() == (finished / "metrics.csv").read_bytes()
