@@ -112,6 +112,8 @@ def tiny_run(tmp_path_factory):
     run = train(TrainConfig(dataset=str(dataset), algo="iql", env="none", steps=30, log_every=10, checkpoint_every=10,
                             config=str(tiny), out=str(root / "run"), progress=False, device="cpu"))
     (run / "checkpoints" / "latest.pt").write_bytes((run / "checkpoints" / "step_20.pt").read_bytes())
+    summary = json.loads((run / "summary.json").read_text())
+    (run / "summary.json").write_text(json.dumps({**summary, "steps_done": 20, "finished": False}))
     return run
 
 
@@ -137,8 +139,16 @@ def test_a_resume_trains_on_the_runs_device_not_this_machines_auto(tiny_run, one
     monkeypatch.undo()
     train(TrainConfig(resume=str(tiny_run), progress=False))
     stored = json.loads((tiny_run / "config.json").read_text())
-    assert "device_from_step" not in stored and json.loads((tiny_run / "summary.json").read_text())["finished"]
-    assert not {"cpu_from_step", "versions_from_step"} & set(stored)  # the same machine and libraries: nothing to say
+    assert json.loads((tiny_run / "summary.json").read_text())["finished"]
+    [record] = stored["resumes"]
+    assert record["step"] == 20 and record["changed"] == {}  # the same device, machine and libraries: nothing to say
+
+
+def _now(stored: dict, **changes) -> dict:
+    """What a resume runs under (RunDir.record_resume's `now`): the run's own start, but for `changes`."""
+    from trainer.run import STARTED
+
+    return {**{option: started(stored) for option, started in STARTED.items()}, **changes}
 
 
 def test_a_resume_on_another_device_of_its_kind_says_so_and_records_the_step(tiny_run, tmp_path):
@@ -148,38 +158,45 @@ def test_a_resume_on_another_device_of_its_kind_says_so_and_records_the_step(tin
 
     run = RunDir(tmp_path / "run")
     run.path.mkdir()
-    run.config_path.write_text(json.dumps({**json.loads((tiny_run / "config.json").read_text()), "device": "cuda:0 (NVIDIA A100)"}))
-    run.record_device(50, "cuda:0 (NVIDIA A100)")
-    assert "device_from_step" not in run.read_config()
+    stored = {**json.loads((tiny_run / "config.json").read_text()), "device": "cuda:0 (NVIDIA A100)", "resumes": []}
+    run.config_path.write_text(json.dumps(stored))
+    run.record_resume(50, _now(stored))
+    assert run.read_config()["resumes"][0]["changed"] == {}
     with pytest.warns(UserWarning, match=r"trained on cuda:0 \(NVIDIA A100\) up to step 50; it continues on cuda:0 \(NVIDIA H100\)"):
-        run.record_device(50, "cuda:0 (NVIDIA H100)")
-    assert run.read_config()["device_from_step"] == {"0": "cuda:0 (NVIDIA A100)", "50": "cuda:0 (NVIDIA H100)"}
+        run.record_resume(50, _now(stored, device="cuda:0 (NVIDIA H100)"))
+    assert run.read_config()["resumes"][1]["changed"] == {"device": ["cuda:0 (NVIDIA A100)", "cuda:0 (NVIDIA H100)"]}
     assert RunDir.device(run.read_config()) == "cuda:0 (NVIDIA H100)"
+    assert run.read_config()["device"] == "cuda:0 (NVIDIA A100)"  # config.json keeps what the run began under
 
 
 def test_a_resume_on_another_cpu_or_with_other_libraries_says_so_and_records_the_step(tiny_run, tmp_path):
     import json
 
     from geo_common import cpu
-    from trainer.run import RunDir
+    from trainer.run import RunDir, history
 
     stored = json.loads((tiny_run / "config.json").read_text())
     assert stored["device_info"]["cpu"] == cpu.describe() and stored["versions"]["mujoco"]
     run = RunDir(tmp_path / "run")
     run.path.mkdir()
-    old = {k: v for k, v in stored.items() if k != "device_info"}  # a run from before config.json named its CPU
+    old = {k: v for k, v in stored.items() if k not in ("device_info", "resumes")}  # a run from before config.json named its CPU
     run.config_path.write_text(json.dumps(old))
     newer = {**stored["versions"], "mujoco": "99.0.0"}
     with pytest.warns(UserWarning) as said:
-        run.record_machine(44_694, "AMD EPYC", newer)
+        run.record_resume(44_694, _now(old, cpu="AMD EPYC", versions=newer))
     messages = [str(w.message) for w in said]
     assert any("trained on (not recorded) up to step 44694; it continues on AMD EPYC" in m for m in messages)
     assert any(f"continues at step 44694 with mujoco {stored['versions']['mujoco']} → 99.0.0" in m for m in messages)
     config = run.read_config()
-    assert config["cpu_from_step"] == {"0": "(not recorded)", "44694": "AMD EPYC"}
-    assert config["versions_from_step"] == {"0": stored["versions"], "44694": newer}
-    run.record_machine(50_000, "AMD EPYC", newer)  # the same again: nothing new
-    assert run.read_config() == config
+    [record] = config["resumes"]
+    assert record["step"] == 44_694 and record["machine"] == "AMD EPYC" and record["when"].endswith("+00:00")
+    assert record["changed"] == {"cpu": ["(not recorded)", "AMD EPYC"], "versions": [stored["versions"], newer]}
+    run.record_resume(50_000, _now(old, cpu="AMD EPYC", versions=newer))  # the same again: nothing new
+    assert run.read_config()["resumes"][1]["changed"] == {}
+    assert history(run.read_config(), "cpu") == [(0, "(not recorded)"), (44_694, "AMD EPYC")]
+    # A run resumed by a version before issue 44 kept its changes as <option>_from_step: read the same way.
+    older = {**old, "cpu_from_step": {"0": "Xeon", "30": "AMD EPYC"}}
+    assert history(older, "cpu") == [(0, "Xeon"), (30, "AMD EPYC")]
 
 
 def test_a_bf16_resume_on_cuda_is_told_to_resume_on_a_cpu():

@@ -14,6 +14,7 @@ from geo_reproduce import cli, estimates, execution, identity, plan as plans, st
 from test_geo_train import collected_hopper, read_rows
 from trainer.cli import main
 from trainer.loop import TrainConfig, train
+from trainer.run import RunDir
 
 
 @pytest.fixture(scope="module")
@@ -25,6 +26,13 @@ def config(data, out, **extra) -> TrainConfig:
     dataset, tiny = data
     return TrainConfig(device="cpu", dataset=str(dataset), algo="iql", env="none", steps=30, log_every=10, config=str(tiny),
                        out=str(out), progress=False, **extra)
+
+
+def back_to_step_20(run) -> None:
+    """The finished run as it stood at its step-20 checkpoint: a resume continues it (a finished one's changes nothing)."""
+    (run / "checkpoints" / "latest.pt").write_bytes((run / "checkpoints" / "step_20.pt").read_bytes())
+    summary = json.loads((run / "summary.json").read_text())
+    (run / "summary.json").write_text(json.dumps({**summary, "steps_done": 20, "finished": False}))
 
 
 def test_precision_is_recorded_and_kept_on_resume(data, tmp_path, monkeypatch):
@@ -42,7 +50,7 @@ def test_precision_is_recorded_and_kept_on_resume(data, tmp_path, monkeypatch):
 
     original = nets_module.set_precision
     monkeypatch.setattr(nets_module, "set_precision", lambda modules, p: seen.append(p) or original(modules, p))
-    (run / "checkpoints" / "latest.pt").write_bytes((run / "checkpoints" / "step_20.pt").read_bytes())  # back to step 20
+    back_to_step_20(run)
     train(TrainConfig(resume=str(run), progress=False))
     assert seen == [computed]
     fp32 = train(config(data, tmp_path / "fp32"))
@@ -88,12 +96,13 @@ def test_a_bf16_run_resumed_where_bf16_computes_fp32_says_so_and_records_the_ste
 
     monkeypatch.setattr(nets, "bf16_support", lambda: "native")
     run = train(config(data, tmp_path / "run", precision="bf16", checkpoint_every=10))
-    (run / "checkpoints" / "latest.pt").write_bytes((run / "checkpoints" / "step_20.pt").read_bytes())  # back to step 20
+    back_to_step_20(run)
     monkeypatch.setattr(nets, "bf16_support", lambda: "none")
     with pytest.warns(UserWarning, match="continues in fp32"):
         train(TrainConfig(resume=str(run), progress=False))
     after = json.loads((run / "config.json").read_text())
-    assert after["precision"] == "bf16" and after["precision_from_step"] == {"0": "bf16", "20": "fp32"}
+    assert after["precision"] == "bf16" and after["resumes"][0]["changed"]["precision"] == ["bf16", "fp32"]
+    assert after["resumes"][0]["step"] == 20 and RunDir.precision(after) == "fp32"
 
 
 def test_parallel_runs_match_serial_runs(data, tmp_path):

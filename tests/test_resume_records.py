@@ -83,3 +83,36 @@ def test_a_run_stopped_between_its_last_checkpoint_and_summary_is_finished_by_a_
     train(TrainConfig(resume=str(run), progress=False))
     assert json.loads((run / "summary.json").read_text())["finished"]
     assert (run / "metrics.csv").read_bytes() == (finished / "metrics.csv").read_bytes()
+
+
+# -- cause 1: what a resume may change is recorded with its step; anything else is refused ----------------------------
+
+def test_a_resume_with_another_thread_count_records_it_from_the_step_it_changed_at(finished, tmp_path):
+    run = interrupted(finished, tmp_path / "run")
+    with pytest.warns(UserWarning, match=r"trained with 1 torch threads up to step 4; it continues with 2"):
+        train(TrainConfig(resume=str(run), threads=2, progress=False))
+    config = json.loads((run / "config.json").read_text())
+    assert config["torch_threads"] == 1 and config["train"]["threads"] is None  # what the run began under
+    [record] = config["resumes"]
+    assert record["step"] == 4 and record["changed"] == {"threads": [1, 2]} and record["machine"]
+    assert json.loads((run / "summary.json").read_text())["finished"]
+
+
+def test_a_resume_refuses_every_option_it_may_not_change_python_callers_too(finished, tmp_path):
+    run = interrupted(finished, tmp_path / "run")
+    before = files(run)
+    for options, named in (({"steps": 10}, "steps"), ({"eval_episodes": 3, "lambda_base": 0.5}, "eval_episodes, lambda_base"),
+                           ({"dataset": "other.hdf5"}, "dataset"), ({"config": "other.toml"}, "config")):
+        with pytest.raises(UserError, match=rf"changing only device, threads, progress .*; drop {named}$"):
+            train(TrainConfig(resume=str(run), progress=False, **options))
+    assert files(run) == before
+    line = CliRunner().invoke(geo_train, ["--resume", str(run), "--eval-episodes", "3"]).output
+    assert line.startswith("error: ") and "drop --eval-episodes" in line
+
+
+def test_a_hand_edited_resume_record_is_one_error_line(finished, tmp_path):
+    run = interrupted(finished, tmp_path / "run")
+    config = json.loads((run / "config.json").read_text())
+    (run / "config.json").write_text(json.dumps({**config, "resumes": [{"step": "four", "changed": {}}]}))
+    with pytest.raises(UserError, match=r"config.json: a damaged run config \(resumes missing or malformed\)"):
+        train(TrainConfig(resume=str(run), progress=False))

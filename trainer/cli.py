@@ -10,7 +10,7 @@ from geo_common.errors import UserError, cli_errors, console_script
 from geo_common.threads import threads_option
 from trainer.algos import NAMES
 from trainer.loggers import LOGGERS
-from trainer.options import FORMATS, REQUESTS, TrainConfig
+from trainer.options import FORMATS, REQUESTS, RESUME_OPTIONS, TrainConfig
 
 FROM_TASK = "(default: trainer/configs/<task>.toml, else CORL's)"
 
@@ -80,7 +80,7 @@ def main(ctx: click.Context, config_file, print_config, seed, **options) -> None
     if options["resume"]:
         given = [
             name for name in options
-            if name not in ("resume", "device", "progress", "threads")
+            if name not in ("resume", *RESUME_OPTIONS)
             and ctx.get_parameter_source(name) == click.core.ParameterSource.COMMANDLINE
         ] + (["seed"] if seed is not None else [])  # fmt: skip
         if given or config_file:

@@ -175,9 +175,8 @@ def _train(config: TrainConfig, stored: dict | None, held: contextlib.ExitStack)
             g.set_state(s.cpu())
         step, train_time, wall_time = state["step"], state["train_time_s"], state["wall_time_s"]
         run.truncate_metrics(step)
-        run.record_precision(step, setup.precision)
-        run.record_device(step, label(setup.device))
-        run.record_machine(step, cpu.describe(), run_versions())
+        run.record_resume(step, {"device": label(setup.device), "precision": setup.precision, "threads": torch.get_num_threads(),
+                                 "progress": cfg.progress, "cpu": cpu.describe(), "versions": run_versions()})
     else:
         run.create(run_config(setup, replay.obs_mean, replay.obs_std))
     loggers = open_loggers(cfg.logger, run.path, seeds, step if config.resume else None, run.read_config(),

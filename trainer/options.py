@@ -51,4 +51,7 @@ class TrainConfig:
             setattr(self, name, value)
 
 
+# What a resume may change (recorded with the step it changed at: config.json's "resumes", trainer/run.py); every other
+# option is the run's own, from its config.json, and giving one with a resume is refused.
+RESUME_OPTIONS = ("device", "threads", "progress")
 SETTING_FLAGS = tuple(f.name for f in dataclasses.fields(TrainConfig) if f.name in SETTING_NAMES)  # --steps, --lambda-base, ...

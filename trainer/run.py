@@ -133,14 +133,45 @@ def _portable_source(source: str, run_dir: Path) -> str:
 def _malformed_sections(config: Any) -> list[str]:
     """The sections of CONFIG_KEYS that a run config lacks or holds as another type (all of them: not a dict)."""
     if not isinstance(config, dict):
-        return list(CONFIG_KEYS)
-    return [key for key, kind in CONFIG_KEYS.items() if not isinstance(config.get(key), kind)]
+        return [*CONFIG_KEYS, RESUMES]
+    return [key for key, kind in CONFIG_KEYS.items() if not isinstance(config.get(key), kind)] + ([RESUMES] if _resumes_malformed(config) else [])
 
 
-def _latest(config: dict, history: str, first):
-    """The value now of what config.json's `history` ({step: value}) records changes of; `first` before any change."""
-    changes = config.get(history) or {}
-    return list(changes.values())[-1] if changes else first
+# What a resume may run under other than the run began with, each read from where config.json records its start. A resume
+# appends a record to config.json's "resumes" ({step, when, machine, changed: {option: [before, now]}}); config.json's own
+# values stay those the run began under.
+RESUMES = "resumes"
+STARTED = {
+    "device": lambda config: config.get("device", "cpu"),  # trainer.device.label
+    "precision": lambda config: config.get("precision", (config.get("train") or {}).get("precision", "fp32")),
+    "threads": lambda config: config.get("torch_threads"),
+    "progress": lambda config: (config.get("train") or {}).get("progress", True),
+    "cpu": lambda config: (config.get("device_info") or {}).get("cpu", "(not recorded)"),
+    "versions": lambda config: config.get("versions", {}),
+}
+# How a warning says each change (progress only draws a bar: recorded, not said).
+SAID = {
+    "device": "trained on {before} up to step {step}; it continues on {now}",
+    "cpu": "trained on {before} up to step {step}; it continues on {now}",
+    "precision": "computed in {before} up to step {step}; it continues in {now} on this machine",
+    "threads": "trained with {before} torch threads up to step {step}; it continues with {now} (results are exact per thread count)",
+    "versions": "continues at step {step} with {changes}",
+}
+
+
+def history(config: dict, option: str) -> list[tuple[int, Any]]:
+    """(step, value) of one of STARTED's options over a run: its start, then each resume's change. Versions before
+    issue 44 kept changes as "<option>_from_step", {step: value}, the first entry the run's own."""
+    older = config.get(f"{option}_from_step") or {}
+    found = [(int(step), value) for step, value in older.items()] or [(0, STARTED[option](config))]
+    return found + [(r["step"], r["changed"][option][1]) for r in config.get(RESUMES) or [] if option in r["changed"]]
+
+
+def _resumes_malformed(config: dict) -> bool:
+    records = config.get(RESUMES, [])
+    return not isinstance(records, list) or not all(
+        isinstance(r, dict) and isinstance(r.get("step"), int) and isinstance(r.get("changed"), dict)
+        and all(isinstance(v, list) and len(v) == 2 for v in r["changed"].values()) for r in records)
 
 
 def run_state(path: Path) -> str:
@@ -295,49 +326,28 @@ class RunDir:
     def precision(config: dict) -> str:
         """What the run computes in now: its last precision change, else config.json's "precision", else (a run from
         before both were recorded) what it was asked."""
-        return _latest(config, "precision_from_step", config.get("precision", config["train"].get("precision", "fp32")))
-
-    def record_precision(self, step: int, precision: str) -> None:
-        """A resume that computes in another precision than the run did (bf16 asked, a CPU where oneDNN's bf16 mode computes fp32):
-        said, and kept in config.json's "precision_from_step" ({step: precision}, the first entry the run's own)."""
-        config = self.read_config()
-        before = self.precision(config)
-        self._record_change(config, "precision_from_step", step, before, precision,
-                            f"computed in {before} up to step {step}; it continues in {precision} on this machine")
+        return history(config, "precision")[-1][1]
 
     @staticmethod
     def device(config: dict) -> str:
         """The device the run trains on now (trainer.device.label): its last device change, else config.json's."""
-        return _latest(config, "device_from_step", config.get("device", "cpu"))
+        return history(config, "device")[-1][1]
 
-    def record_device(self, step: int, device: str) -> None:
-        """A resume on another device of the same kind (another GPU model or index, asked with --device): said, and
-        kept in config.json's "device_from_step" ({step: device}, the first entry the run's own); its numbers from
-        that step on are that device's."""
+    def record_resume(self, step: int, now: dict[str, Any]) -> None:
+        """config.json gains this resume's record: the step it continues at, when, the machine (`now["cpu"]`), and
+        each of `now` (what it runs under, STARTED's options) that differs from what the run last ran under; each
+        change is said in a warning (SAID). Its numbers from `step` on are those of what it runs under now."""
         config = self.read_config()
-        before = self.device(config)
-        self._record_change(config, "device_from_step", step, before, device, f"trained on {before} up to step {step}; it continues on {device}")
-
-    def record_machine(self, step: int, cpu: str, versions: dict[str, str]) -> None:
-        """A resume on another CPU, or with other library versions (a MuJoCo release changes the evaluation's
-        dynamics): said, and kept in config.json's "cpu_from_step" and "versions_from_step" ({step: value}, the first
-        entry the run's own, its device_info's "cpu"; "(not recorded)" where config.json has none)."""
-        config = self.read_config()
-        before = _latest(config, "cpu_from_step", (config.get("device_info") or {}).get("cpu", "(not recorded)"))
-        self._record_change(config, "cpu_from_step", step, before, cpu, f"trained on {before} up to step {step}; it continues on {cpu}")
-        config = self.read_config()
-        before = _latest(config, "versions_from_step", config.get("versions", {}))
-        changed = ", ".join(f"{name} {before.get(name)} → {version}" for name, version in versions.items() if before.get(name) != version)
-        self._record_change(config, "versions_from_step", step, before, versions, f"continues at step {step} with {changed}")
-
-    def _record_change(self, config: dict, key: str, step: int, before, now, said: str) -> None:
-        """config.json's `key` ({step: value}) gains `now` where it differs from `before`, with a warning (`said`)."""
-        if before == now:
-            return
-        history = config.get(key) or {"0": before}
-        warnings.warn(f"{self.path} {said} (recorded in config.json)", stacklevel=3)
-        history[str(step)] = now
-        write_text_atomic(self.config_path, json.dumps({**config, key: history}, indent=2, default=_json_default) + "\n")
+        changed = {option: [before, value] for option, value in now.items() if (before := history(config, option)[-1][1]) != value}
+        for option, (before, value) in changed.items():
+            if option in SAID:
+                changes = ", ".join(f"{name} {before.get(name)} → {v}" for name, v in value.items() if before.get(name) != v) \
+                    if option == "versions" else ""
+                said = SAID[option].format(before=before, now=value, step=step, changes=changes)
+                warnings.warn(f"{self.path} {said} (recorded in config.json)", stacklevel=2)
+        record = {"step": step, "when": datetime.now(timezone.utc).isoformat(timespec="seconds"), "machine": now["cpu"], "changed": changed}
+        config[RESUMES] = [*config.get(RESUMES, []), record]
+        write_text_atomic(self.config_path, json.dumps(config, indent=2, default=_json_default) + "\n")
 
     def read_summary(self) -> dict:
         """summary.json, {} before the run has written one."""

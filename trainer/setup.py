@@ -28,7 +28,7 @@ from trainer.config import DEFAULT_SOURCE, Resolved, from_dict, resolve
 from trainer.device import check_resume_kind, resolve_device, resume_device
 from trainer.loggers import check_loggers
 from trainer.nets import effective_precision
-from trainer.options import SETTING_FLAGS, TrainConfig
+from trainer.options import RESUME_OPTIONS, SETTING_FLAGS, TrainConfig
 from trainer.run import RunDir
 from trainer.settings import CONFIG_JSON, Settings, check_hyperparameters, check_run_options, check_settings
 
@@ -264,11 +264,19 @@ def make_evaluator(setup: Setup, obs_mean: np.ndarray, obs_std: np.ndarray) -> E
         raise UserError(f"{where}: cannot make it ({type(exc).__name__}: {exc})") from None
 
 
+_DEFAULTS = TrainConfig()
+
+
 def with_stored(config: TrainConfig) -> tuple[TrainConfig, dict | None]:
     """A resume's TrainConfig is the run's own (config.json), but for progress, threads, dataset and an explicit
     device (`auto`: the kind the run trained on, trainer.device.resume_device)."""
     if not config.resume:
         return config, None
+    # geo-train refuses these flags itself (trainer/cli.py); a Python caller's would otherwise be dropped unsaid
+    if given := [f.name for f in dataclasses.fields(TrainConfig) if f.name not in ("resume", *RESUME_OPTIONS)
+                 and not (f.name == "dataset" and isinstance(config.dataset, Transitions)) and getattr(config, f.name) != getattr(_DEFAULTS, f.name)]:
+        raise UserError(f"a resume continues {config.resume} with its own config.json, changing only {', '.join(RESUME_OPTIONS)} "
+                        f"(and an in-memory dataset, given again); drop {', '.join(given)}")
     stored = RunDir(config.resume).read_config()
     saved = from_dict(TrainConfig, stored["train"])
     return dataclasses.replace(saved, resume=config.resume, device=resume_device(config.device, stored), progress=config.progress,

@@ -16,7 +16,7 @@ import numpy as np
 
 from geo_common.jsonfile import read_json
 from geo_reproduce import provenance
-from trainer.run import REPRODUCE_RECORD, RunDir
+from trainer.run import REPRODUCE_RECORD, RunDir, history
 
 MUJOCO_TASKS = ("halfcheetah-medium-replay", "hopper-medium-replay", "walker2d-medium-replay")
 SEPSIS_TASK = "icu-sepsis"
@@ -201,9 +201,8 @@ def budget_of(run: Run) -> str:
 
 
 def cpus_of(run: Run) -> list[str]:
-    """The CPUs a run computed on, in order (config.json's cpu_from_step: one entry per change, the first at its start)."""
-    history = run.config.get("cpu_from_step") or {}
-    return [str(history[k]) for k in sorted(history, key=int)]
+    """The CPUs a run computed on, in order (trainer.run.history: its start's, then each resume's change)."""
+    return [str(cpu) for _, cpu in history(run.config, "cpu")]
 
 
 def machine_of(run: Run) -> str:
