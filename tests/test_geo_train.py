@@ -653,7 +653,7 @@ def test_a_damaged_latest_checkpoint_falls_back_to_the_newest_intact_step(short_
     assert summary["finished"] and summary["steps_done"] == 4
     from trainer.run import RunDir
 
-    assert RunDir(run).load_latest("cpu")["step"] == 4  # rewritten intact
+    assert RunDir(run).load_latest("cpu")[1]["step"] == 4  # rewritten intact
 
 
 @pytest.mark.parametrize("content", ['{"train": {"steps": ', "", "[1, 2]", '{"train": {}}', b"\x80\x81\x00"])

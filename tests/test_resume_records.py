@@ -3,6 +3,7 @@ every checkpoint load is checked against the run's config.json first."""
 from __future__ import annotations
 
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -116,3 +117,69 @@ def test_a_hand_edited_resume_record_is_one_error_line(finished, tmp_path):
     (run / "config.json").write_text(json.dumps({**config, "resumes": [{"step": "four", "changed": {}}]}))
     with pytest.raises(UserError, match=r"config.json: a damaged run config \(resumes missing or malformed\)"):
         train(TrainConfig(resume=str(run), progress=False))
+
+
+# -- cause 4: every load of a checkpoint is checked against config.json first -------------------------------------------
+
+def edited(run: Path, section: str, key: str, value) -> Path:
+    config = json.loads((run / "config.json").read_text())
+    config[section][key] = value
+    (run / "config.json").write_text(json.dumps(config, indent=2))
+    return run
+
+
+def without_record(run: Path) -> Path:
+    """The run's checkpoints as a version before issue 44 wrote them: no trained_under."""
+    for path in (run / "checkpoints").glob("*.pt"):
+        state = torch.load(path, weights_only=True)
+        del state["trained_under"]
+        torch.save(state, path)
+    return run
+
+
+@pytest.mark.parametrize("older", [False, True], ids=["recorded", "older checkpoint"])
+def test_a_checkpoint_that_does_not_fit_config_json_is_one_error_line_for_a_resume_and_a_policy(finished, tmp_path, older):
+    from trainer.cli import export_main
+    from trainer.policy import load_policy
+
+    run = edited(interrupted(finished, tmp_path / "run"), "hyperparameters", "hidden", [16, 16])
+    if older:
+        without_record(run)
+    says = (r"qf\.net\.net\.0\.weight is \[4, 5, 8\] float32 in the checkpoint, \[4, 5, 16\] float32 by config.json" if older
+            else r"hyperparameters\.hidden is \[16, 16\] in config.json, \[8, 8\] in the checkpoint")
+    before = files(run)
+    result = CliRunner().invoke(geo_train, ["--resume", str(run), "--no-progress"])
+    lines = [line for line in result.output.splitlines() if line.strip()]
+    assert result.exit_code == 2 and len(lines) == 1 and "Traceback" not in result.output, result.output
+    assert lines[0].startswith(f"error: {run / 'checkpoints' / 'latest.pt'} does not fit {run / 'config.json'}: ")
+    assert re.search(says, lines[0]), lines[0]
+    with pytest.raises(UserError, match=says):
+        load_policy(run, 0)
+    result = CliRunner().invoke(export_main, [str(run), "--seed", "0", "--out", str(tmp_path / "p.pt")])
+    assert result.exit_code == 2 and result.output.startswith("error: ") and "does not fit" in result.output, result.output
+    assert files(run) == before and not (tmp_path / "p.pt").exists()
+
+
+def test_a_hand_edited_value_that_changes_no_shape_is_found_too(finished, tmp_path):
+    run = edited(interrupted(finished, tmp_path / "run"), "hyperparameters", "actor_lr", 1e-3)
+    with pytest.raises(UserError, match=r"hyperparameters\.actor_lr is 0\.001 in config.json, 0\.0003 in the checkpoint"):
+        train(TrainConfig(resume=str(run), progress=False))
+    run = edited(interrupted(finished, tmp_path / "run2"), "settings", "batch_size", 32)
+    with pytest.raises(UserError, match=r"settings\.batch_size is 32 in config.json, 16 in the checkpoint"):
+        train(TrainConfig(resume=str(run), progress=False))
+
+
+@pytest.mark.parametrize("algo", ["iql", "bc", "cql"])
+@pytest.mark.parametrize("kind", ["continuous", "discrete"])
+def test_every_algorithms_checkpoint_fits_its_own_config_json(tmp_path, algo, kind):
+    """No false alarm: each algorithm's checkpoint, and one as a version before issue 44 wrote it, loads."""
+    from geo_data.sepsis import sample_icu_sepsis
+    from trainer.policy import load_policy
+
+    data = str(d4rl_file(tmp_path / "toy.hdf5")) if kind == "continuous" else sample_icu_sepsis(n_patients=20, seed=0)
+    cql = "q_hidden = [8, 8]\nactor_hidden = [8, 8]" if kind == "continuous" else "hidden = [8, 8]"
+    (tmp_path / "tiny.toml").write_text(f"{TINY}[cql]\n{cql}\n")
+    run = train(TrainConfig(dataset=data, algo=algo, steps=3, env="none", config=str(tmp_path / "tiny.toml"), seeds=(0, 1),
+                            out=str(tmp_path / "run"), checkpoint_every=2, log_every=1, progress=False))
+    assert load_policy(run, 1).step == 3 and load_policy(without_record(run), 0).step == 3
+

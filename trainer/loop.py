@@ -44,6 +44,7 @@ from trainer.loggers import open_loggers
 from trainer.replay import DeviceReplay, sample_generators
 from trainer.run import RunDir, default_run_dir, non_finite, run_state
 from trainer.setup import Setup, TrainConfig, with_stored, make_evaluator, prepare, resolve_device
+from trainer.trained import load_checked, trained_under
 
 RUNS_ROOT = Path("artifacts/runs")
 
@@ -161,16 +162,17 @@ def _train(config: TrainConfig, stored: dict | None, held: contextlib.ExitStack)
     seeds = list(cfg.seeds)
     algo = build_algorithm(setup.algo, setup.algo_cfg, Dims(t.action_kind, t.obs_dim, t.algorithm_action_dim), seeds,
                            setup.device, setup.precision, settings.steps)
+    under = trained_under(setup.algo, seeds, setup.algo_cfg, settings)  # every checkpoint records it (trainer/trained.py)
     generators = sample_generators(seeds, setup.device)
     evaluator = make_evaluator(setup, replay.obs_mean, replay.obs_std)
     batch_size = settings.batch_size
 
     step, train_time, wall_time = 0, 0.0, 0.0
     if config.resume:
-        state = run.load_latest(setup.device)
+        path, state = run.load_latest(setup.device)
         if state["device_type"] != setup.device.type:  # CPU and CUDA random streams differ: not the same run
             raise UserError(f"{run.path} ran on {state['device_type']}; resume it there (--device {state['device_type']})")
-        algo.load_state_dict(state["algo"])
+        load_checked(algo, state, path, run.config_path, under)
         for g, s in zip(generators, state["sample_generators"]):
             g.set_state(s.cpu())
         step, train_time, wall_time = state["step"], state["train_time_s"], state["wall_time_s"]
@@ -228,6 +230,7 @@ def _train(config: TrainConfig, stored: dict | None, held: contextlib.ExitStack)
                 "device_type": setup.device.type,
                 "train_time_s": train_time,
                 "wall_time_s": wall_time + (time.perf_counter() - session_start),
+                "trained_under": under,
             },
             step,
         )

@@ -465,8 +465,9 @@ class RunDir:
         found = [(int(m.group(1)), p) for p in self.checkpoints.glob("step_*.pt") if (m := re.fullmatch(r"step_(\d+)\.pt", p.name))]
         return [p for _, p in sorted(found, reverse=True)]
 
-    def load_latest(self, map_location) -> dict:
-        """checkpoints/latest.pt; if it is damaged or missing, the newest intact step_<N>.pt (a warning on stderr)."""
+    def load_latest(self, map_location) -> tuple[Path, dict]:
+        """(path, state) of checkpoints/latest.pt; if it is damaged or missing, of the newest intact step_<N>.pt (a
+        warning on stderr). What loads it into an algorithm checks it first (trainer.trained.load_checked)."""
         latest = self.checkpoints / "latest.pt"
         steps = self.step_checkpoints()
         if not latest.is_file() and not steps:
@@ -487,7 +488,7 @@ class RunDir:
             if path != latest:
                 print(f"warning: {latest} {problem}; resuming from {path} (step {state['step']}), "
                       "the newest intact checkpoint", file=sys.stderr)
-            return state
+            return path, state
         raise UserError(f"{latest} {problem}, and no checkpoints/step_<N>.pt is intact to resume from; "
                         "the run cannot be resumed, start a new one")
 

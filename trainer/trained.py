@@ -2,17 +2,21 @@
 latest checkpoint, with the run's state normalisation; what trainer/policy.py acts with."""
 from __future__ import annotations
 
+import dataclasses
+import json
 from dataclasses import dataclass
-from typing import Any
+from pathlib import Path
+from typing import Any, Sequence
 
 import numpy as np
 import torch
 
 from geo_common.errors import UserError
 from trainer.algos import Dims, algorithm_class, build_algorithm
+from trainer.algos.common import state_mismatch
 from trainer.config import from_dict
 from trainer.run import RunDir
-from trainer.settings import check_hyperparameters
+from trainer.settings import Settings, check_hyperparameters
 
 
 @dataclass
@@ -40,10 +44,38 @@ def load_trained(run: RunDir, device: torch.device) -> Trained:
     check_hyperparameters(hyperparameters, {}, str(run.config_path))
     precision = run.precision(config)
     algo = build_algorithm(train["algo"], hyperparameters, dims, seeds, device, precision, int(train["steps"]))
-    state = run.load_latest(device)  # a non-finite one refused: its actions would be NaN
-    algo.load_state_dict(state["algo"])
+    path, state = run.load_latest(device)  # a non-finite one refused: its actions would be NaN
+    settings = Settings.from_record(config["settings"], f"{run.config_path} settings")
+    load_checked(algo, state, path, run.config_path, trained_under(train["algo"], seeds, hyperparameters, settings))
     mean, std = _state_normalisation(run, config)
     return Trained(algo, seeds, dims.action_kind, precision, int(state["step"]), mean, std)
+
+
+def trained_under(algo: str, seeds: Sequence[int], hyperparameters: Any, settings: Settings) -> dict:
+    """What a checkpoint records it was trained under (its "trained_under"), as config.json holds it."""
+    return json.loads(json.dumps({"algo": algo, "seeds": [int(s) for s in seeds], "hyperparameters": dataclasses.asdict(hyperparameters),
+                                  "settings": settings.to_dict()}))
+
+
+def load_checked(algo: Any, state: dict, path: Path, config_path: Path, under: dict) -> None:
+    """Checkpoint `state` (read from `path`) loaded into `algo`, the algorithm its config.json builds, once it is
+    checked to fit: what it records it was trained under against `under` (config.json's now: a hand edit of a
+    hyperparameter that changes no shape, a learning rate, is found too), and every tensor's shape and dtype
+    (a checkpoint from before it recorded that). A mismatch is one error naming both files, never torch's."""
+    if problem := _difference(state.get("trained_under"), under) or state_mismatch(algo.state_dict(), state["algo"]):
+        raise UserError(f"{path} does not fit {config_path}: {problem}; was config.json edited? A run resumes and acts with "
+                        "what it trained under: restore config.json (or start a new run)")
+    algo.load_state_dict(state["algo"])
+
+
+def _difference(recorded: Any, now: Any, where: str = "") -> str:
+    """The first value a checkpoint recorded (`recorded`; None: it recorded none) that config.json holds otherwise now.
+    Keys only one side has are not compared: a setting added since keeps its default, what the run did."""
+    if recorded is None:
+        return ""
+    if isinstance(recorded, dict) and isinstance(now, dict):
+        return next((d for key in recorded if key in now and (d := _difference(recorded[key], now[key], f"{where}.{key}".lstrip(".")))), "")
+    return "" if recorded == now else f"{where} is {now!r} in config.json, {recorded!r} in the checkpoint"
 
 
 def _state_normalisation(run: RunDir, config: dict) -> tuple[np.ndarray, np.ndarray]:

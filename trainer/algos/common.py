@@ -79,6 +79,32 @@ class Checkpointed:
                 setattr(self, name, state[name])
 
 
+def state_mismatch(expected: Any, found: Any, where: str = "") -> str:
+    """Where a checkpoint's state `found` does not fit `expected`, the state of the algorithm its config.json builds
+    ("" where it fits): tensors by shape and dtype, dicts by their keys, lists by their length. An empty dict fits
+    any (an optimiser's state before its first step); other values are the run's own (a step count, a rate)."""
+    if isinstance(expected, torch.Tensor):
+        if not isinstance(found, torch.Tensor):
+            return f"{where} is {type(found).__name__} in the checkpoint, a tensor by config.json"
+        if found.shape != expected.shape or found.dtype != expected.dtype:
+            return f"{where} is {_shape(found)} in the checkpoint, {_shape(expected)} by config.json"
+    elif isinstance(expected, dict) and expected:
+        if not isinstance(found, dict) or set(found) != set(expected):
+            keys = sorted(map(str, found)) if isinstance(found, dict) else type(found).__name__
+            return f"{where or 'the state'} holds {keys} in the checkpoint, {sorted(map(str, expected))} by config.json"
+        return next((m for key in expected if (m := state_mismatch(expected[key], found[key], f"{where}.{key}".lstrip(".")))), "")
+    elif isinstance(expected, (list, tuple)):
+        if not isinstance(found, (list, tuple)) or len(found) != len(expected):
+            size = len(found) if isinstance(found, (list, tuple)) else type(found).__name__
+            return f"{where} has {size} entries in the checkpoint, {len(expected)} by config.json"
+        return next((m for i, (e, f) in enumerate(zip(expected, found)) if (m := state_mismatch(e, f, f"{where}[{i}]"))), "")
+    return ""
+
+
+def _shape(tensor: torch.Tensor) -> str:
+    return f"{list(tensor.shape)} {str(tensor.dtype).removeprefix('torch.')}"
+
+
 def _generators(value) -> bool:
     return isinstance(value, list) and bool(value) and all(isinstance(g, torch.Generator) for g in value)
 
