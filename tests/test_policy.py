@@ -273,3 +273,51 @@ def test_sb3_evaluate_policy_runs_a_discrete_sepsis_policy(tmp_path):
     pytest.importorskip("onnx", reason="the onnx extra")
     session = onnxruntime.InferenceSession(str(policy.export(tmp_path / "p.onnx", format="onnx")))
     np.testing.assert_array_equal(session.run(None, {"observations": batch.astype(np.float32)})[0], actions)
+
+
+# -- issue 44, cause 3: a policy of an unfinished or failed run is never taken silently --------------------------------
+
+
+def test_a_policy_of_an_unfinished_or_failed_run_says_so_and_names_its_step(tmp_path, monkeypatch):
+    from test_geo_build_cli import d4rl_file
+    from trainer.policy import UnfinishedRunWarning
+
+    data = d4rl_file(tmp_path / "toy.hdf5")
+    (tmp_path / "tiny.toml").write_text("[common]\nbatch_size = 16\n[iql]\nhidden = [8, 8]\n")
+    common = dict(dataset=str(data), algo="iql", steps=10, env="none", config=str(tmp_path / "tiny.toml"), checkpoint_every=2,
+                  log_every=1, progress=False)
+    finished = train(TrainConfig(out=str(tmp_path / "finished"), **common))
+    original = DeviceReplay.sample
+
+    def nan_from_step_5(self, *args, calls=[0], **kwargs):  # noqa: B006  the calls so far
+        calls[0] += 1
+        batch = original(self, *args, **kwargs)
+        if calls[0] >= 5:
+            batch.rewards = torch.full_like(batch.rewards, float("nan"))
+        return batch
+
+    monkeypatch.setattr(DeviceReplay, "sample", nan_from_step_5)
+    with pytest.raises(UserError, match="non-finite loss"):
+        train(TrainConfig(out=str(tmp_path / "failed"), **common))
+    monkeypatch.undo()
+    failed = tmp_path / "failed"
+    unfinished = tmp_path / "unfinished"
+    import shutil
+
+    shutil.copytree(finished, unfinished)
+    (unfinished / "checkpoints" / "latest.pt").write_bytes((unfinished / "checkpoints" / "step_6.pt").read_bytes())
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UnfinishedRunWarning)
+        assert load_policy(finished).step == 10  # a finished run's: nothing to say
+    with pytest.warns(UnfinishedRunWarning, match=rf"{failed} failed: non-finite loss \w+ at step 5, and stopped unfinished "
+                                                   r"\(10 steps planned\); the policy is its last finite checkpoint's, step 4$"):
+        assert load_policy(failed).step == 4
+    with pytest.warns(UnfinishedRunWarning, match=rf"{unfinished} is unfinished \(interrupted, or still training\): step 6 of 10"):
+        assert load_policy(unfinished).step == 6
+    for run, says in ((failed, "failed: non-finite loss"), (unfinished, "is unfinished")):
+        result = CliRunner().invoke(export_main, [str(run), "--out", str(tmp_path / f"{run.name}.pt")])
+        assert result.exit_code == 0 and result.stdout.startswith("torchscript: "), result.output
+        lines = [line for line in result.stderr.splitlines() if line.strip()]
+        assert len(lines) == 1 and lines[0].startswith("warning: ") and says in lines[0], result.stderr

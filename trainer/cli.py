@@ -131,9 +131,18 @@ def export_main(run, seed, fmt, out) -> None:
       python -c "import torch; print(torch.jit.load('policy.pt')(torch.zeros(1, 11)))"
       geo-export RUN --seed 0 --format onnx --out policy.onnx
     """
+    import warnings
+
     from trainer.policy import export_policy
 
-    path = export_policy(run, seed, out, fmt)
+    with warnings.catch_warnings(record=True) as said:  # an unfinished or failed run, a bf16 one: one line each
+        warnings.simplefilter("always", UserWarning)
+        path = export_policy(run, seed, out, fmt)
+    for warning in said:
+        if issubclass(warning.category, UserWarning):
+            click.echo(f"warning: {warning.message}", err=True)
+        else:
+            warnings.showwarning(warning.message, warning.category, warning.filename, warning.lineno)
     click.echo(f"{fmt}: {path}")
 
 

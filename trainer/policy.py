@@ -244,8 +244,27 @@ def load_policy(run_dir: str | Path, seed: int | None = None, device: str = "cpu
     except RuntimeError:
         raise UserError(f"--device {device!r}: expected cpu or cuda[:i]") from None
     trained = load_trained(run, torch_device)
+    if unfinished := _unfinished(run, trained.step):
+        warnings.warn(UnfinishedRunWarning(unfinished), stacklevel=2)
     return Policy(trained.algo, trained.seeds, int(seed), trained.obs_mean, trained.obs_std, trained.action_kind,
                   trained.precision, trained.step, run.path, torch_device)
+
+
+class UnfinishedRunWarning(UserWarning):
+    """load_policy of a run that did not finish: one that failed (a non-finite loss) or is unfinished."""
+
+
+def _unfinished(run: RunDir, step: int) -> str:
+    """What a policy of checkpoint `step` must be told of its run ("" for a finished one): that it failed, on what
+    (summary.json's "stopped"), or is unfinished, and which step the policy is from."""
+    steps = int(run.read_config()["train"]["steps"])
+    if step >= steps:
+        return ""
+    stopped = run.read_summary().get("stopped")
+    if stopped:
+        return (f"{run.path} failed: {stopped}, and stopped unfinished ({steps:,} steps planned); "
+                f"the policy is its last finite checkpoint's, step {step:,}")
+    return f"{run.path} is unfinished (interrupted, or still training): step {step:,} of {steps:,}; the policy is that checkpoint's"
 
 
 def export_policy(run_dir: str | Path, seed: int | None, out: str | Path, format: str = "torchscript") -> Path:
