@@ -143,7 +143,10 @@ def test_a_checkpoint_holding_a_nan_weight_is_neither_loaded_nor_exported(hopper
     lines = [line for line in result.output.splitlines() if line.strip()]
     assert result.exit_code == 2 and len(lines) == 1 and lines[0].startswith("error: ") and "non-finite" in lines[0], result.output
     assert not out.exists()
-    # nor resumed (issue 20, found by the sweep): it would train on NaN and rewrite metrics.csv and summary.json
+    # nor resumed (issue 20, found by the sweep): it would train on NaN and rewrite metrics.csv and summary.json; as
+    # one stopped before its summary (a finished run's resume changes nothing, issue 44)
+    summary = json.loads((edited / "summary.json").read_text())
+    (edited / "summary.json").write_text(json.dumps({**summary, "finished": False}))
     before = {p: p.read_bytes() for p in edited.rglob("*") if p.is_file()}
     result = CliRunner().invoke(geo_train, ["--resume", str(edited), "--no-progress"])
     lines = [line for line in result.output.splitlines() if line.strip()]
@@ -321,3 +324,35 @@ def test_a_policy_of_an_unfinished_or_failed_run_says_so_and_names_its_step(tmp_
         assert result.exit_code == 0 and result.stdout.startswith("torchscript: "), result.output
         lines = [line for line in result.stderr.splitlines() if line.strip()]
         assert len(lines) == 1 and lines[0].startswith("warning: ") and says in lines[0], result.stderr
+
+
+# -- issue 44: each algorithm says what it holds per seed; a one-seed view cuts exactly that -------------------------------
+
+
+def _built(algo: str, kind: str, seeds=(0, 1, 2)):
+    from trainer.algos import Dims, algorithm_class, build_algorithm
+
+    cls = algorithm_class(kind, algo)
+    return build_algorithm(algo, cls.Config(), Dims(kind, 5, 2 if kind == "continuous" else 4), list(seeds), "cpu", "fp32", 10)
+
+
+@pytest.mark.parametrize("algo", ["iql", "bc", "cql"])
+@pytest.mark.parametrize("kind", ["continuous", "discrete"])
+def test_each_algorithm_declares_every_per_seed_attribute_it_has(algo, kind):
+    """What an algorithm holds per seed besides its networks is its PER_SEED, none left out (3 seeds: no other size is 3)."""
+    built = _built(algo, kind)
+    per_seed = {name for name, value in vars(built).items() if not isinstance(value, torch.nn.Module)
+                and ((isinstance(value, torch.Tensor) and value.ndim and value.shape[0] == 3) or (isinstance(value, list) and len(value) == 3))}
+    assert per_seed == set(type(built).PER_SEED)
+
+
+def test_a_one_seed_view_cuts_what_the_algorithm_declares_and_nothing_else():
+    from trainer.policy import seed_actor
+
+    built = _built("cql", "continuous", seeds=(0, 1))
+    built.action_scale = torch.tensor([0.5, 2.0])  # two values, as two seeds, yet not per seed: left whole
+    one, actor = seed_actor(built, 2, 1, 5)
+    assert torch.equal(one.action_scale, built.action_scale) and set(actor) == {"actor"}
+    assert one.log_alpha.shape == (1,) and one.log_std_offset.shape == (1, 1, 1) and one.noise == built.noise[1:]
+    assert torch.equal(one.log_std_multiplier, built.log_std_multiplier.detach()[1:])
+    assert one.actor.net[0].weight.shape[0] == 1 and built.actor.net[0].weight.shape[0] == 2  # the run's own untouched

@@ -155,9 +155,9 @@ def member_slice(module: nn.Module, members: int, member: int) -> nn.Module:
 
 
 def seed_actor(algo: Any, members: int, member: int, obs_dim: int) -> tuple[Any, dict[str, nn.Module]]:
-    """(a one-seed view of `algo`, the networks its `act` calls): the networks cut to the seed's members and its
-    per-seed tensors (a CQL actor's log-std scale) to the seed's row, found by running `act` once. The view is
-    a shallow copy: the run's algorithm is not changed."""
+    """(a one-seed view of `algo`, the networks its `act` calls, found by running `act` once): those networks cut
+    to the seed's members, and what the algorithm declares per seed besides them (its PER_SEED: a CQL actor's
+    log-std scale) to the seed's row. The view is a shallow copy: the run's algorithm is not changed."""
     networks = algo.networks()  # every network a checkpoint holds; act calls some of them
     called: set[str] = set()
     hooks = [m.register_forward_pre_hook(lambda *_, name=name: called.add(name)) for name, m in networks.items()]
@@ -169,11 +169,11 @@ def seed_actor(algo: Any, members: int, member: int, obs_dim: int) -> tuple[Any,
             hook.remove()
     one = copy.copy(algo)
     actor = {name: member_slice(networks[name], members, member) for name in sorted(called)}
-    for name, value in vars(algo).items():
-        if name in actor:
-            setattr(one, name, actor[name])
-        elif isinstance(value, torch.Tensor) and value.ndim and value.shape[0] == members:
-            setattr(one, name, value.detach()[member : member + 1].clone())
+    for name, network in actor.items():
+        setattr(one, name, network)
+    for name in algo.PER_SEED:
+        value = getattr(algo, name)
+        setattr(one, name, value.detach()[member : member + 1].clone() if isinstance(value, torch.Tensor) else value[member : member + 1])
     return one, actor
 
 

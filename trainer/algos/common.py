@@ -27,6 +27,7 @@ class Algorithm(Protocol):
     resumed by Checkpointed's methods, acted with by the evaluators and policies."""
 
     Config: ClassVar[type]  # its hyperparameters, a dataclass
+    PER_SEED: ClassVar[tuple[str, ...]]  # attributes besides its networks indexed by seed (first axis), as one seed's view slices them
 
     def __init__(self, cfg: Any, obs_dim: int, action_dim: int, seeds: list[int], device: Any, total_steps: int) -> None: ...
 
@@ -56,6 +57,9 @@ class Checkpointed:
     lists of generators by their states, anything else (a step count) as it is."""
 
     STATE: tuple[str, ...] = ()
+    # Tensors (or lists) besides the networks whose first axis is the seed's member: what a one-seed view of the
+    # algorithm (trainer/policy.py's seed_actor) cuts to that seed's row. Said, never guessed from a shape.
+    PER_SEED: tuple[str, ...] = ()
 
     def networks(self) -> dict[str, nn.Module]:
         """The networks among STATE, by name (targets included): what a precision applies to."""

@@ -83,6 +83,7 @@ class CQL(Checkpointed):
         "total_it",
     )
     SCALARS = ("log_std_multiplier", "log_std_offset", "log_alpha")  # saved together, under "scalars"
+    PER_SEED = (*SCALARS, "noise")  # [S, 1, 1], [S, 1, 1], [S]; a generator per seed
 
     def __init__(self, cfg: Config, obs_dim: int, action_dim: int, seeds: list[int], device, total_steps: int):
         self.cfg = cfg

@@ -142,6 +142,7 @@ class IQL(IQLSteps):
         "qf", "q_target", "vf", "actor", "log_std", "v_optimizer", "q_optimizer", "actor_optimizer",
         "actor_lr_schedule",
     )
+    PER_SEED = ("log_std",)  # [S, 1, da]
 
     def __init__(self, cfg: Config, obs_dim: int, action_dim: int, seeds: list[int], device, total_steps: int):
         self.cfg = cfg
