@@ -16,7 +16,7 @@ import re
 import tempfile
 import time
 from pathlib import Path
-from typing import Iterator
+from typing import Callable, Iterator
 
 from geo_common.errors import UserError
 
@@ -68,17 +68,24 @@ def refuse_input(target: str | os.PathLike, inputs, flag: str) -> None:
                             f"choose another {flag}")
 
 
-def refuse_foreign(target: str | os.PathLike, magics: tuple[bytes, ...], what: str, flag: str) -> None:
-    """A UserError now if `target` exists and does not begin like a file this command writes (`magics`, the
-    format's first bytes): an output replaces only what a tool of ours wrote, never a file of someone else's."""
+def refuse_foreign(target: str | os.PathLike, ours: Callable[[Path], bool], what: str, flag: str) -> None:
+    """A UserError now if `target` exists and is not a file this tool made (`ours`: told by its contents, the marker
+    or footer the tool writes, not its format alone; `what` names such a file): an output replaces only what a
+    tool of ours wrote, never someone else's file, even one of the same format."""
     path = Path(target).expanduser()
-    if not path.is_file():
-        return
-    with path.open("rb") as f:
-        head = f.read(max(map(len, magics)))
-    if not any(head.startswith(m) for m in magics):
+    if path.is_file() and not ours(path):
         raise UserError(f"cannot write {target}: it exists and is not {what} (nothing was written); "
                         f"move it or choose another {flag}")
+
+
+def begins_with(path: Path, *magics: bytes) -> bool:
+    """Whether the file begins with one of `magics` (a format's first bytes); False where it cannot be read."""
+    try:
+        with path.open("rb") as f:
+            head = f.read(max(map(len, magics)))
+    except OSError:
+        return False
+    return any(head.startswith(m) for m in magics)
 
 
 def pid_alive(pid: int) -> bool:

@@ -3,11 +3,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from geo_common.atomic import atomic_path, refuse_foreign
+from geo_common.atomic import atomic_path, begins_with, refuse_foreign
 from geo_common.errors import UserError
 
-# suffix → (matplotlib's format, the first bytes of such a file: an existing file is replaced only if it has them)
+# suffix → (matplotlib's format, the first bytes of such a file)
 FORMATS = {".png": ("png", b"\x89PNG"), ".pdf": ("pdf", b"%PDF"), ".svg": ("svg", b"<?xml")}
+# What matplotlib writes into every figure (PNG's Software, PDF's Producer, SVG's creator): every figure of these tools.
+MADE_BY = b"matplotlib"
 
 
 def pyplot():
@@ -29,12 +31,13 @@ def steps_axis(ax) -> None:
 
 def figure_format(path: str | Path, flag: str = "--out") -> str:
     """The format a figure at `path` is written in, from its suffix; a UserError for another suffix, or for an
-    existing file that is not a figure of that format (someone else's: never replaced)."""
+    existing file that is not a figure matplotlib wrote in that format (a photo, a scan, another program's
+    figure: someone else's, never replaced)."""
     suffix = Path(path).suffix.lower()
     if suffix not in FORMATS:
         raise UserError(f"{flag} {path}: a figure is written as {', '.join(FORMATS)} (by its suffix), not {suffix or 'no suffix'}")
     kind, magic = FORMATS[suffix]
-    refuse_foreign(path, (magic,), f"a {kind.upper()} figure", flag)
+    refuse_foreign(path, lambda p: begins_with(p, magic) and MADE_BY in p.read_bytes().lower(), f"a {kind.upper()} figure matplotlib wrote", flag)
     return kind
 
 

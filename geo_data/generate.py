@@ -38,7 +38,7 @@ from geo_common.signals import StopSignals
 from geo_common.threads import torch_threads
 from geo_common.versions import versions
 from geo_data.d4rl import load_hdf5
-from geo_data.hdf5 import HDF5_MAGIC, write_file
+from geo_data.hdf5 import is_generation, write_file
 from geo_data.registry import TASKS, DatasetInfo, store_dir
 from geo_data.scores import GYMNASIUM_ENV, normalized_score
 from geo_data.shape import D4RL
@@ -515,7 +515,7 @@ def generate(
         max_episode_steps=int(max_episode_steps),
     )
     out = Path(out).expanduser() if out is not None else default_path(task, settings.rule)
-    refuse_foreign(out, (HDF5_MAGIC,), "an HDF5 dataset", "--out")  # before hours of SAC; never someone else's file
+    refuse_foreign(out, is_generation, "a dataset geo-data generate made", "--out")  # before hours of SAC, or reading it as done
     ckpt = checkpoint_dir(out)
     if resume and _already_generated(out, progress):  # read only: a finished file in a read-only store is fine
         return out

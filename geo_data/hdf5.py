@@ -15,7 +15,6 @@ import numpy as np
 from geo_common.atomic import atomic_path
 from geo_common.errors import UserError
 
-HDF5_MAGIC = b"\x89HDF\r\n\x1a\n"  # an HDF5 file's first bytes (with no user block)
 REQUIRED_KEYS = ("observations", "actions", "rewards", "terminals")
 # metadata/* matrices (the behaviour policy's weights) and vectors longer than this are summarised, not
 # copied; a regeneration's learning curves (one value per evaluation) are kept.
@@ -32,6 +31,16 @@ def _open(path: Path, where: str | Path | None = None) -> h5py.File:
         return h5py.File(path, "r")
     except OSError as exc:
         raise UserError(f"{where}: cannot open the HDF5 file, it may be truncated or corrupt ({exc})") from None
+
+
+def is_generation(path: Path) -> bool:
+    """Whether `path` is a dataset geo-data generate made (its metadata/generated_locally, which every regeneration
+    records): a file of someone else's, in D4RL's layout or not, is not."""
+    try:
+        with h5py.File(path, "r") as f:
+            return "metadata/generated_locally" in f
+    except OSError:
+        return False
 
 
 def _missing_keys(f: h5py.File) -> list[str]:

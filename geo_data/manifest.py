@@ -16,6 +16,7 @@ from typing import Any
 from geo_common.atomic import atomic_path, write_text_atomic
 from geo_common.digest import file_sha256
 from geo_common.errors import UserError
+from geo_data.hdf5 import is_generation
 
 MANIFEST = "manifest.json"
 DROPPED = ("infos/qpos", "infos/qvel")  # simulator states: D4RL layout, read by no stage here
@@ -67,9 +68,10 @@ def publish(path: str | Path, made_by: str) -> dict[str, Any]:
     path = Path(path)
     if not path.is_file():
         raise UserError(f"{path}: no such file")
+    if not is_generation(path):  # rewritten in place, DROPPED dropped: only a file of ours (D4RL's own has metadata too)
+        raise UserError(f"{path}: not a dataset geo-data generate made (no metadata/generated_locally); nothing was "
+                        "written: publish puts regenerations in the committed form")
     with h5py.File(path, "r") as f:
-        if "observations" not in f or "metadata" not in f:
-            raise UserError(f"{path}: not a geo-data regeneration (no observations or metadata)")
         meta = {key: f["metadata"][key][()] for key in f["metadata"]}
         keys = []
         f.visit(lambda key: keys.append(key) if isinstance(f[key], h5py.Dataset) and not key.startswith("metadata/") else None)

@@ -15,7 +15,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from geo_common.atomic import atomic_path
+from geo_common.atomic import atomic_path, begins_with
 from geo_common.errors import UserError
 
 SCHEMA_VERSION = 1
@@ -30,6 +30,7 @@ COLUMNS: dict[str, pa.DataType] = {
 META_KEYS = ("schema_version", "dataset", "dataset_fingerprint", "params", "stats", "embedding", "versions")
 SCHEMA = pa.schema([pa.field(name, dtype, nullable=False) for name, dtype in COLUMNS.items()])
 PARQUET_MAGIC = b"PAR1"  # the first (and last) bytes of every Parquet file
+INDEX_MAGICS = (b"IxF2", b"IwFl")  # the first bytes of the FAISS indexes geo-build writes: IndexFlatL2, IndexIVFFlat
 
 
 def valid_lambda_base(value: Any) -> bool:
@@ -111,6 +112,15 @@ def write_table(path: str | Path, columns: dict[str, np.ndarray], meta: dict[str
     with atomic_path(path) as tmp:
         pq.write_table(table, tmp, write_page_checksum=True)  # read_table verifies each data page's CRC
     return path
+
+
+def is_table(path: Path) -> bool:
+    """Whether `path` is a penalty table geo-build wrote, of any schema version: a Parquet file whose footer holds
+    geo.schema_version (a Parquet file of someone else's does not)."""
+    try:
+        return begins_with(path, PARQUET_MAGIC) and b"geo.schema_version" in (pq.read_schema(path).metadata or {})
+    except (pa.ArrowException, OSError):
+        return False
 
 
 def read_meta(path: str | Path) -> dict[str, Any]:

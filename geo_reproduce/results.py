@@ -71,6 +71,9 @@ def dataset_loader(table):
 
 def publish(plan: Plan, fps: Fingerprints, out: Path, commands: list[str]) -> Path:
     """Commit-sized results under `out`: each finished run's small files (runs/<hash>/) and the report built from them."""
+    from geo_reproduce.report.render import check_report_folder
+
+    check_report_folder(out)  # before the runs are copied in
     targets = []
     for job in plan.train:
         key = fps.key(job)

@@ -33,12 +33,12 @@ from typing import Any
 import faiss
 import numpy as np
 
-from geo_common.atomic import atomic_path, check_writable, refuse_foreign
+from geo_common.atomic import atomic_path, begins_with, check_writable, refuse_foreign
 from geo_common.digest import file_sha256
 from geo_common.errors import UserError
 from geo_common.versions import versions
 from geo_data.registry import known, load_dataset
-from geo_data.table import PARQUET_MAGIC, index_path_for, valid_lambda_base, write_table
+from geo_data.table import INDEX_MAGICS, index_path_for, is_table, valid_lambda_base, write_table
 from geo_data.transitions import STATE_STD_EPS, Transitions
 from penalty_builder import knn
 from penalty_builder import penalty as pm
@@ -220,7 +220,8 @@ def check_outputs(table_path: Path, inputs: set[Path]) -> None:
     for what, path in (("table", table), ("FAISS index", index)):
         if path in inputs:
             raise UserError(f"{table_path}: the {what} would overwrite the input dataset {path}; choose another --out")
-    refuse_foreign(table_path, (PARQUET_MAGIC,), "a Parquet table", "--out")  # geo-build replaces only its own tables
+    refuse_foreign(table_path, is_table, "a penalty table geo-build wrote", "--out")  # geo-build replaces only its own files
+    refuse_foreign(index_path_for(table_path), lambda p: begins_with(p, *INDEX_MAGICS), "a FAISS index geo-build wrote", "--out")
     if index.exists() and (owner := _index_owner(index, table)) is not None:
         raise UserError(f"{table_path}: its FAISS index {index_path_for(table_path)} is the index of another table, "
                         f"{owner}; choose another --out")

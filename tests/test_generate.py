@@ -217,7 +217,8 @@ def test_one_generation_of_a_file_at_a_time_and_its_checkpoint_kept(tmp_path):
                 gen.generate("hopper-medium-replay", max_steps=CAP, out=out, resume=resume, **SMALL)
         assert (ckpt / "state.pkl").read_bytes() == b"the first generation's"
         shutil.rmtree(ckpt)
-        out.write_bytes(b"\x89HDF\r\n\x1a\n")  # finished: returned as it is, without the lock (a read-only store)
+        with h5py.File(out, "w") as f:  # a finished generation: returned as it is, without the lock (a read-only store)
+            f["metadata/generated_locally"] = True
         assert gen.generate("hopper-medium-replay", max_steps=CAP, out=out, **SMALL) == out
     assert not (tmp_path / ".locked.lock").exists()
     with gen.generation_lock(out):  # released: free to take again

@@ -67,7 +67,7 @@ def test_publish_refuses_what_is_not_a_regeneration(tmp_path):
         manifest.publish(tmp_path / "missing.hdf5", made_by="test")
     with h5py.File(tmp_path / "plain.hdf5", "w") as f:
         f.create_dataset("x", data=np.zeros(3))
-    with pytest.raises(UserError, match="not a geo-data regeneration"):
+    with pytest.raises(UserError, match="not a dataset geo-data generate made"):
         manifest.publish(tmp_path / "plain.hdf5", made_by="test")
 
 

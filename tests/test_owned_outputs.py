@@ -72,7 +72,7 @@ def test_build_does_not_replace_a_file_that_is_not_its_table(tmp_path):
     notes.write_text("my notes, not a table\n")
     before = files(tmp_path)
     result = CliRunner().invoke(build_cli.geo_build, ["--dataset", str(data), "--k", "5", "--quiet", "--out", str(notes)])
-    one_error_line(result, "not a Parquet table")
+    one_error_line(result, "not a penalty table geo-build wrote")
     assert files(tmp_path) == before
 
 
@@ -89,7 +89,7 @@ def test_plot_writes_the_format_its_suffix_names_and_refuses_others(tmp_path):
     one_error_line(CliRunner().invoke(plot.main, [str(run), "--out", str(tmp_path / "fig.jpg")]), "not .jpg")
     (tmp_path / "notes.png").write_text("my notes\n")
     before = files(tmp_path)
-    one_error_line(CliRunner().invoke(plot.main, [str(run), "--out", str(tmp_path / "notes.png")]), "is not a PNG figure")
+    one_error_line(CliRunner().invoke(plot.main, [str(run), "--out", str(tmp_path / "notes.png")]), "is not a PNG figure matplotlib wrote")
     assert files(tmp_path) == before
 
 
@@ -106,9 +106,9 @@ def test_export_and_generate_do_not_replace_a_file_of_another_kind(tmp_path):
     (tmp_path / "policy.pt").write_text("my own notes\n")
     (tmp_path / "mine.hdf5").write_text("not an HDF5 file\n")
     before = files(tmp_path)
-    one_error_line(CliRunner().invoke(export_main, [str(run), "--out", str(tmp_path / "policy.pt")]), "is not a TorchScript file")
+    one_error_line(CliRunner().invoke(export_main, [str(run), "--out", str(tmp_path / "policy.pt")]), "is not a policy geo-export wrote")
     one_error_line(CliRunner().invoke(geo_data, ["generate", "hopper", "--no-progress", "--out", str(tmp_path / "mine.hdf5")]),
-                   "is not an HDF5 dataset")
+                   "is not a dataset geo-data generate made")
     assert files(tmp_path) == before
     assert CliRunner().invoke(export_main, [str(run), "--out", str(tmp_path / "p.pt")]).exit_code == 0
     assert CliRunner().invoke(export_main, [str(run), "--out", str(tmp_path / "p.pt")]).exit_code == 0  # its own: replaced
@@ -124,3 +124,88 @@ def test_a_folder_holding_only_reproduces_record_takes_the_new_run(tmp_path):
     (tmp_path / "run" / "notes.txt").write_text("mine\n")
     with pytest.raises(UserError, match=r"not a geo-train run directory \(it holds notes.txt\)"):
         RunDir(tmp_path / "run").check_new()
+
+
+# -- issue 44, cause 5: a tool replaces only what it made, told by the file's contents, not by its format ----------------
+
+
+def test_generate_and_publish_leave_a_users_own_hdf5_in_d4rls_layout_untouched(tmp_path):
+    from geo_data.cli import main as geo_data
+
+    mine = d4rl_file(tmp_path / "mine.hdf5")  # an HDF5 file in D4RL's layout, as D4RL's own and a user's are
+    before = files(tmp_path)
+    for resume in ("--resume", "--no-resume"):
+        one_error_line(CliRunner().invoke(geo_data, ["generate", "hopper", "--no-progress", resume, "--out", str(mine)]),
+                       "is not a dataset geo-data generate made")
+    one_error_line(CliRunner().invoke(geo_data, ["publish", str(mine), "--made-by", "me"]), "not a dataset geo-data generate made")
+    assert files(tmp_path) == before
+
+
+def test_build_replaces_neither_a_users_parquet_nor_a_file_at_its_index_path(tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    data = d4rl_file(tmp_path / "toy.hdf5")
+    pq.write_table(pa.table({"penalty": [1.0, 2.0]}), tmp_path / "mine.parquet")  # a Parquet file, not a table of ours
+    (tmp_path / "other.faiss").write_text("my notes\n")
+    before = files(tmp_path)
+    build = lambda out: CliRunner().invoke(build_cli.geo_build, ["--dataset", str(data), "--k", "5", "--quiet", "--out", str(out)])  # noqa: E731
+    one_error_line(build(tmp_path / "mine.parquet"), "is not a penalty table geo-build wrote")
+    one_error_line(build(tmp_path / "other.parquet"), f"{tmp_path / 'other.faiss'}: it exists and is not a FAISS index geo-build wrote")
+    assert files(tmp_path) == before
+    assert build(tmp_path / "t.parquet").exit_code == 0 and build(tmp_path / "t.parquet").exit_code == 0  # its own: replaced
+
+
+def test_export_replaces_only_a_policy_it_wrote(tmp_path):
+    from trainer.cli import export_main
+    from trainer.loop import TrainConfig, train
+
+    data = d4rl_file(tmp_path / "toy.hdf5")
+    tiny = tmp_path / "tiny.toml"
+    tiny.write_text("[common]\nbatch_size = 16\n[bc]\nhidden = [8, 8]\n")
+    run = train(TrainConfig(dataset=str(data), algo="bc", steps=2, env="none", config=str(tiny), out=str(tmp_path / "run"),
+                            progress=False))
+    torch.jit.save(torch.jit.script(torch.nn.Linear(3, 2)), str(tmp_path / "theirs.pt"))  # a TorchScript file of someone else's
+    torch.save({"weights": torch.zeros(2)}, tmp_path / "checkpoint.pt")  # a zip archive too
+    before = files(tmp_path)
+    for name in ("theirs.pt", "checkpoint.pt"):
+        one_error_line(CliRunner().invoke(export_main, [str(run), "--out", str(tmp_path / name)]), "is not a policy geo-export wrote")
+    assert files(tmp_path) == before
+    assert CliRunner().invoke(export_main, [str(run), "--out", str(tmp_path / "p.pt")]).exit_code == 0
+    assert CliRunner().invoke(export_main, [str(run), "--out", str(tmp_path / "p.pt")]).exit_code == 0  # its own: replaced
+    onnx = pytest.importorskip("onnx", reason="the onnx extra: pip install onnx onnxruntime")
+    theirs = onnx.helper.make_model(onnx.helper.make_graph([], "theirs", [], []))
+    onnx.save(theirs, str(tmp_path / "theirs.onnx"))
+    before = files(tmp_path)
+    one_error_line(CliRunner().invoke(export_main, [str(run), "--format", "onnx", "--out", str(tmp_path / "theirs.onnx")]),
+                   "is not a policy geo-export wrote")
+    assert files(tmp_path) == before
+    for _ in range(2):
+        assert CliRunner().invoke(export_main, [str(run), "--format", "onnx", "--out", str(tmp_path / "p.onnx")]).exit_code == 0
+
+
+def test_a_figure_replaces_only_a_figure_matplotlib_wrote(tmp_path):
+    from trainer import plot
+
+    from test_cli_extras import _fake_run
+
+    run = _fake_run(tmp_path / "a", {0: [1.0, 2.0], 1: [2.0, 3.0]})
+    (tmp_path / "photo.png").write_bytes(b"\x89PNG\r\n\x1a\n" + b"\x00" * 64)  # a PNG, of another program's
+    before = files(tmp_path)
+    one_error_line(CliRunner().invoke(plot.main, [str(run), "--out", str(tmp_path / "photo.png")]), "is not a PNG figure matplotlib wrote")
+    assert files(tmp_path) == before
+
+
+def test_a_report_goes_only_into_a_new_folder_or_a_report_of_ours(tmp_path):
+    from geo_reproduce.report.render import build_report
+
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "table1.csv").write_text("my,own\n1,2\n")
+    before = files(tmp_path)
+    with pytest.raises(UserError, match=rf"cannot write a report into {mine}: it holds files but no report of ours"):
+        build_report([], [], mine)
+    assert files(tmp_path) == before
+    build_report([], [], tmp_path / "report")
+    (tmp_path / "report" / "notes.txt").write_text("beside the report\n")
+    build_report([], [], tmp_path / "report")  # a report of ours: written again

@@ -299,6 +299,12 @@ def test_publish_copies_finished_runs_and_reports_from_the_copies(d4rl_plan, tmp
     plan = dataclasses.replace(plan, published=tmp_path / "docs" / "results")
     assert any("its results kept in" in line for line in results.park(plan, fps))  # finished before the plan was
     parked = [plan.published / "in-progress" / "runs" / fps.key(job) for job in plan.train]
+    mine = tmp_path / "mine"  # a folder of someone else's files: no run is copied in (issue 44)
+    mine.mkdir()
+    (mine / "REPORT.md").write_text("# my own notes\n")
+    with pytest.raises(UserError, match="no report of ours"):
+        results.publish(plan, fps, mine, ["cmd"])
+    assert [p.name for p in mine.iterdir()] == ["REPORT.md"]
     out = tmp_path / "docs" / "results" / "cpu-test"
     results.publish(plan, fps, out, ["cmd"])
     assert seen["out"] == out and seen["runs"] == [out / "runs" / fps.key(job) for job in plan.train]

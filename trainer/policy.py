@@ -20,7 +20,9 @@ from __future__ import annotations
 import copy
 import functools
 import io
+import json
 import warnings
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -39,9 +41,9 @@ from trainer.runlock import run_files
 from trainer.trained import load_trained
 
 ONNX_OPSET = 17  # what onnxruntime ≥ 1.14 runs; the actor needs MatMul, Add, Relu, Tanh, Clip, ArgMax only
-# An existing --out is replaced only by a file of its own kind: a TorchScript file is a zip archive; an ONNX model a
-# protobuf whose first field is ir_version (field 1, varint: byte 0x08).
-MAGIC = {"torchscript": (b"PK\x03\x04", "a TorchScript file (a zip archive)"), "onnx": (b"\x08", "an ONNX model")}
+# What every export records of itself (TorchScript: an extra file of the archive; ONNX: a metadata_props entry): the
+# run, seed and step it is of, and the mark by which geo-export knows a file it may replace.
+MARK = "geo-export.json"
 
 
 class Policy:
@@ -121,20 +123,21 @@ class Policy:
         if self.precision != "fp32":  # oneDNN's bf16 mode is a Python-side autograd Function: not scriptable
             warnings.warn(f"{self.run_dir} trained with --precision {self.precision}; the export computes in fp32, "
                           "so its actions may differ from the run's evaluation in the last bits", stacklevel=2)
+        path = Path(path).expanduser()
+        refuse_foreign(path, _exported, "a policy geo-export wrote", "--out")  # before the work; never someone else's file
         example = torch.as_tensor(np.tile(self.obs_mean, (2, 1)), device=self.device)  # M is not baked in: [M, ds] any M
+        mark = json.dumps({"run": str(self.run_dir), "seed": self.seed, "step": self.step, "precision": self.precision})
         buffer = io.BytesIO()  # into memory, so the file is written (atomically) by Python: errors in words
         with torch.no_grad(), _precision(self, "fp32"), warnings.catch_warnings():
             module = self.module()
             if format == "onnx":
-                _write_onnx(module, example, buffer)
+                _write_onnx(module, example, buffer, mark)
             else:
                 # TorchScript on purpose (geo-export's format): torch.jit.load runs the traced graph with no code of ours.
                 warnings.filterwarnings("ignore", message=r".*torch\.jit\.trace.* is deprecated", category=DeprecationWarning)
                 traced = torch.jit.trace(module, example, check_trace=False)
                 warnings.filterwarnings("ignore", message=r".*torch\.jit\.save.* is deprecated", category=DeprecationWarning)
-                torch.jit.save(traced, buffer)
-        path = Path(path).expanduser()
-        refuse_foreign(path, (MAGIC[format][0],), MAGIC[format][1], "--out")
+                torch.jit.save(traced, buffer, _extra_files={MARK: mark})
         with atomic_path(path) as tmp:
             tmp.write_bytes(buffer.getvalue())
         return path
@@ -205,14 +208,38 @@ def _require_onnx() -> None:
                         "or wheel: pip install '.[onnx]' (geo-pessimism is not on PyPI)") from None
 
 
-def _write_onnx(module: nn.Module, example: torch.Tensor, buffer: io.BytesIO) -> None:
-    """The traced module as ONNX: input `observations` [M, ds] float32, output `actions`, M dynamic."""
+def _exported(path: Path) -> bool:
+    """Whether `path` is a policy geo-export wrote, by its MARK: a TorchScript archive holding it as an extra file, or
+    an ONNX model holding it in its metadata (a model or archive of someone else's does not)."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            return any(name.endswith(f"/extra/{MARK}") for name in archive.namelist())
+    except (zipfile.BadZipFile, OSError):
+        pass
+    try:
+        import onnx
+
+        return any(prop.key == MARK for prop in onnx.load(str(path), load_external_data=False).metadata_props)
+    except Exception:  # not an ONNX model (protobuf's DecodeError and others), or no onnx to read one: not ours
+        return False
+
+
+def _write_onnx(module: nn.Module, example: torch.Tensor, buffer: io.BytesIO, mark: str) -> None:
+    """The traced module as ONNX: input `observations` [M, ds] float32, output `actions`, M dynamic; `mark` in its
+    metadata (MARK)."""
+    import onnx
+
     # The TorchScript-based exporter: the traced graph above, no onnxscript needed (torch ≥ 2.9 calls it legacy).
     warnings.filterwarnings("ignore", category=DeprecationWarning, module=r"torch\.onnx.*")
     warnings.filterwarnings("ignore", message=r".*legacy TorchScript-based ONNX export", category=DeprecationWarning)
     torch.onnx.export(module, (example.to(torch.float32),), buffer, dynamo=False, opset_version=ONNX_OPSET,
                       input_names=["observations"], output_names=["actions"],
                       dynamic_axes={"observations": {0: "batch"}, "actions": {0: "batch"}})
+    model = onnx.load_from_string(buffer.getvalue())
+    onnx.helper.set_model_props(model, {MARK: mark})
+    buffer.seek(0)
+    buffer.truncate()
+    buffer.write(model.SerializeToString())
 
 
 class _precision:

@@ -9,6 +9,7 @@ from typing import Any, Callable, Iterable
 import numpy as np
 
 from geo_common.atomic import write_text_atomic
+from geo_common.errors import UserError
 from geo_common.versions import versions
 from geo_data.table import PenaltyTable, read_table
 from geo_reproduce.report.figures import (fig_delta_q, fig_embedding, fig_learning_curves, fig_penalty_by_quality,
@@ -21,6 +22,7 @@ from geo_reproduce.report.tables import (CONVERGENCE_RULE, TableSet, comparisons
 from geo_reproduce.report.quality import Measured, penalty_vs_quality
 from geo_reproduce.report.verdicts import verdicts, verdicts_table
 from trainer.algos.geo_iql import shuffled_penalty
+from trainer.run import RunDir
 
 
 PACKAGES = ("numpy", "torch", "faiss-cpu", "pyarrow", "gymnasium", "mujoco", "stable-baselines3", "icu-sepsis", "matplotlib")
@@ -28,6 +30,23 @@ PACKAGES = ("numpy", "torch", "faiss-cpu", "pyarrow", "gymnasium", "mujoco", "st
 
 EmbeddingFn = Callable[[PenaltyTable], tuple[np.ndarray, np.ndarray | None] | None]
 DatasetFn = Callable[[PenaltyTable], Any]  # table → its dataset (Transitions), or None where it is not at hand
+
+
+HEADING = "# Reproduction report: Geometric Pessimism"  # REPORT.md's first line: how a report folder of ours is known
+
+
+def check_report_folder(out: Path) -> None:
+    """A report goes only into a new or empty folder, one holding a report of ours (REPORT.md, HEADING first), or one
+    holding only the runs a publish copied in before its report (runs/, run directories each): its CSVs, figures and
+    runs would replace a folder of someone else's files of the same names. Before anything is written."""
+    if not out.is_dir() or not any(out.iterdir()):
+        return
+    report, runs = out / "REPORT.md", out / "runs"
+    ours = (report.is_file() and report.read_text(errors="replace").startswith(HEADING)) or (
+        [p.name for p in out.iterdir()] == ["runs"] and runs.is_dir() and all(RunDir(run).is_run() for run in runs.iterdir()))
+    if not ours:
+        raise UserError(f"cannot write a report into {out}: it holds files but no report of ours (REPORT.md); nothing was "
+                        "written: choose another folder")
 
 
 def slug(text: str) -> str:
@@ -46,6 +65,7 @@ def build_report(runs: Iterable[Run], tables: Iterable[Path], out: Path, *, pape
     datasets: table → its Transitions (or None), for penalty vs data quality; skipped if None.
     """
     out = Path(out)
+    check_report_folder(out)
     out.mkdir(parents=True, exist_ok=True)
     context = context or {}
     by_key = {(r.task, r.algo): r for r in runs}
@@ -140,7 +160,7 @@ def render(sections: dict[str, tuple[str, TableSet]], figures: list[Path], runs:
            context: dict[str, Any], out: Path) -> str:
     profile = context.get("profile", "unknown")
     lines = [
-        f"# Reproduction report: Geometric Pessimism (profile `{profile}`)",
+        f"{HEADING} (profile `{profile}`)",
         "",
         f"**Budget:** {budgets(runs)}. "
         f"**Data:** {'; '.join(sorted({dataset_source(r) for r in runs.values()})) or 'none'}.",
