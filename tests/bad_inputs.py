@@ -8,7 +8,8 @@ python -m geo_reproduce(.report), each case in its own temp dir, each CLI in a f
 
 The default test run has one test per root cause; this sweep is the wider evidence (counts), run on demand.
 Causes: issue 13's root causes 1..10 (0: a usual user mistake), and issue 20's, by name (20:concurrency,
-20:resume, 20:non-finite, 20:outputs, 20:save-faults, 20:typos, 20:shared-store, 20:hostile-files).
+20:resume, 20:non-finite, 20:outputs, 20:save-faults, 20:typos, 20:shared-store, 20:hostile-files), and issue 44's
+(44:resume-record, 44:finished-read-only, 44:failed-export, 44:checkpoint-config, 44:outputs).
 
 A case is "clean" when all of these hold:
   * the exit code is the expected one: 2 for a usage error (a bad flag, file or table: UserError or click's),
@@ -902,7 +903,7 @@ def mkdir(name):
 
 def interrupted(ctx: Ctx, steps: int = 8, config: Path | None = None) -> Path:
     """The 8-step reference command on copies of the toy table and dataset in the case dir, SIGINT-ed at step 5
-    (a checkpoint at step 4, unfinished): set up before the snapshot, so a refused resume must leave it as it is."""
+    (its checkpoint of step 5, unfinished): set up before the snapshot, so a refused resume must leave it as it is."""
     t, d = ctx.table()
     args = ["--penalties", t, "--dataset", d, "--steps", steps, "--seeds", "0,1", "--env", "none", "--config",
             config or ctx.fx / "tiny.toml", "--no-progress", "--log-every", 1, "--checkpoint-every", 2 if steps < 10 else 50,
@@ -1045,6 +1046,107 @@ def flags_hdf5(key: str, value: float, name="bad.hdf5"):
         flags[7] = value
         return d4rl_file(ctx.dir / name, **{key: flags})
     return make
+
+
+
+# issue 44's cases -------------------------------------------------------------------------------------------------
+
+def edit_json(name: str, edit: Callable[[dict], None], run: str = "run"):
+    """A change of a case's run: its `name` (config.json, summary.json) edited by `edit(dict)`."""
+    def change(ctx):
+        path = ctx.dir / run / name
+        record = json.loads(path.read_text())
+        edit(record)
+        path.write_text(json.dumps(record, indent=2))
+    return change
+
+
+def setting(section: str, key: str, value):
+    return edit_json("config.json", lambda c: c[section].__setitem__(key, value))
+
+
+def unrecorded(ctx):
+    """The run's checkpoints as versions before issue 44 wrote them: no trained_under."""
+    import torch
+
+    for path in (ctx.dir / "run" / "checkpoints").glob("*.pt"):
+        state = torch.load(path, weights_only=True)
+        state.pop("trained_under", None)
+        torch.save(state, path)
+
+
+def resumed_with(option: str, before, now, step: int = 5):
+    """Recovery: the resume finished and config.json's last resume record changed `option` from `before` to `now` at `step`."""
+    def check(ctx):
+        config = json.loads((ctx.dir / "run" / "config.json").read_text())
+        record = (config.get("resumes") or [{}])[-1]
+        if record.get("step") != step or record.get("changed", {}).get(option) != [before, now]:
+            return f"config.json's resume record is {record}, not {option} {before} -> {now} at step {step}"
+        return None if json.loads((ctx.dir / "run" / "summary.json").read_text())["finished"] else "the resumed run did not finish"
+    return check
+
+
+def finished_resume(*extra, change: Callable[[Ctx], None] | None = None):
+    """A resume of a copy of the finished short run (after `change`): a finished run is read-only."""
+    def body(ctx):
+        ctx.copy("short", "run")
+        if change:
+            change(ctx)
+        return ctx.cli("train", "--resume", ctx.dir / "run", "--no-progress", *extra)
+    return body
+
+
+def crlf_metrics(ctx):
+    """metrics.csv as versions before issue 44 wrote it: its rows ended in \\r\\n."""
+    path = ctx.dir / "run" / "metrics.csv"
+    path.write_bytes(path.read_bytes().replace(b"\n", b"\r\n").replace(b"value\r\n", b"value\n", 1))
+
+
+def failed_run(ctx):
+    """A run stopped by a non-finite loss at step 3 (its last finite checkpoint: step 2), set up before the snapshot."""
+    r = ctx.prepare("train", *ctx.train_args(steps=10), "--out", ctx.dir / "run", fault="nan_rewards:3")
+    if r.code != 2:
+        raise RuntimeError(f"the NaN run exited {r.code}: {r.err[-300:]}")
+    return ctx.dir / "run"
+
+
+def users_torchscript(ctx):
+    import torch
+
+    torch.jit.save(torch.jit.script(torch.nn.Linear(3, 2)), str(ctx.dir / "theirs.pt"))
+    return ctx.dir / "theirs.pt"
+
+
+def users_checkpoint(ctx):
+    import torch
+
+    torch.save({"weights": torch.zeros(2)}, ctx.dir / "model.pt")
+    return ctx.dir / "model.pt"
+
+
+def users_parquet(ctx):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    pq.write_table(pa.table({"penalty": [1.0, 2.0]}), ctx.dir / "mine.parquet")
+    return ctx.dir / "mine.parquet"
+
+
+def cql_run(ctx):
+    t, d = ctx.table()
+    r = ctx.prepare("train", "--dataset", d, "--algo", "cql", "--steps", 2, "--seeds", "0,1", "--env", "none", "--config",
+                    ctx.fx / "tiny.toml", "--no-progress", "--out", ctx.dir / "run")
+    if r.code != 0:
+        raise RuntimeError(f"the CQL run exited {r.code}: {r.err[-300:]}")
+    return ctx.dir / "run"
+
+
+def one_seed_export(ctx, r):
+    import torch
+
+    module = torch.jit.load(str(ctx.dir / "p.pt"))
+    rows = {name: tuple(t.shape) for name, t in module.state_dict().items()}
+    return None if all(shape[0] == 1 for name, shape in rows.items() if name.startswith("actor.")) else f"not one seed's actor: {rows}"
 
 
 
@@ -1365,7 +1467,7 @@ def cases() -> list[Case]:
         cli("build", "--dataset", C("toy2.hdf5"), "--k", 5, "--quiet", "--out", D("a"),
             pre=lambda c: (c.copy("t.parquet", "a.parquet"), c.copy("t.faiss", "a.faiss"), [])[2]), "index of another table")
     add("build --out the user's notes.parquet", "build", "20:outputs", USAGE,
-        build("--out", lambda c: write("notes.parquet", "my notes\n")(c)), "not a Parquet table")
+        build("--out", lambda c: write("notes.parquet", "my notes\n")(c)), "not a penalty table geo-build wrote")
     add("plot --out fig.pdf writes a PDF", "plot", "20:outputs", OK,
         cli("plot", C("ref8", "run"), "--metric", "actor_loss", "--phase", "train", "--out", D("fig.pdf")),
         recover=starts_with("fig.pdf", b"%PDF"), allow=("fig.pdf",))
@@ -1373,12 +1475,12 @@ def cases() -> list[Case]:
         cli("plot", C("ref8", "run"), "--metric", "actor_loss", "--phase", "train", "--out", D("fig.jpg")), ".jpg")
     add("plot --out over the user's own file named .png", "plot", "20:outputs", USAGE,
         cli("plot", C("ref8", "run"), "--metric", "actor_loss", "--phase", "train", "--out", lambda c: write("mine.png", "notes")(c)),
-        "not a PNG figure")
+        "not a PNG figure matplotlib wrote")
     add("export --out over the user's own file", "export", "20:outputs", USAGE,
-        cli("export", C("short", "run"), "--out", lambda c: write("mine.pt", "notes")(c)), "not a TorchScript file")
+        cli("export", C("short", "run"), "--out", lambda c: write("mine.pt", "notes")(c)), "not a policy geo-export wrote")
     add("generate --out over the user's own file", "data", "20:outputs", USAGE,
         cli("data", "generate", "hopper", "--no-progress", "--no-resume", "--out", lambda c: write("mine.hdf5", "notes")(c)),
-        "not an HDF5 dataset")
+        "not a dataset geo-data generate made")
     # issue 20: faults inside saves ---------------------------------------------------------------------------------------
     add("disk full writing summary.json at the end: resume finishes", "train", "20:save-faults", FAULT,
         lambda c: c.cli("train", *reference_args(c.fx, 8), "--out", c.dir / "run", fault="full_json:summary.json"), "no space",
@@ -1454,6 +1556,94 @@ def cases() -> list[Case]:
         cli("reproduce", "--profile", "quick", "--dry-run", "--tasks", "hopper", "--artifacts", D("art"),
             pre=lambda c: (write("art/reproduce/speed.json", '{"machine": ')(c), [])[1]), "speed.json")
     add("resume: config.json a JSON list", "train", "20:hostile-files", USAGE, config_json(b"[1, 2]"), "config.json")
+    # issue 44: a resume records what it may change, with its step, and refuses the rest --------------------------------
+    add("resume with --threads 2: recorded from step 5", "train", "44:resume-record", OK,
+        resume_after(lambda c: None, 8, None, "--threads", "2"), "it continues with 2",
+        recover=lambda c, r: resumed_with("threads", 1, 2)(c) or same_as("ref8")(c), allow=("run*",))
+    add("resume with --device cpu (its own): a record, nothing changed", "train", "44:resume-record", OK,
+        resume_after(lambda c: None, 8, None, "--device", "cpu"),
+        recover=lambda c, r: None if json.loads((c.dir / "run/config.json").read_text())["resumes"][-1]["changed"] == {}
+        else "a change recorded where there was none", allow=("run*",))
+    for flag, value in (("--eval-episodes", "3"), ("--lambda-base", "0.5"), ("--seed", "1"), ("--config", "tiny.toml"),
+                        ("--logger", "csv"), ("--precision", "fp32")):
+        add(f"resume with {flag}: refused", "train", "44:resume-record", USAGE, resume_after(lambda c: None, 8, None, flag, value),
+            f"drop {flag}")
+    add("resume: config.json's resumes a string", "train", "44:resume-record", USAGE,
+        resume_after(edit_json("config.json", lambda c: c.__setitem__("resumes", "junk"))), "resumes")
+    add("resume: a resume record without its step", "train", "44:resume-record", USAGE,
+        resume_after(edit_json("config.json", lambda c: c.__setitem__("resumes", [{"changed": {}}]))), "resumes")
+    # issue 44: a finished run is read-only ---------------------------------------------------------------------------
+    add("resume a finished run: no byte changes", "train", "44:finished-read-only", OK, finished_resume(), "finished already")
+    add("resume a finished run with --threads 2: no byte changes", "train", "44:finished-read-only", OK,
+        finished_resume("--threads", "2"), "finished already")
+    add("resume a finished run whose metrics.csv ends rows in CRLF", "train", "44:finished-read-only", OK,
+        finished_resume(change=crlf_metrics), "finished already")
+    add("resume a finished run whose checkpoints are gone", "train", "44:finished-read-only", OK,
+        finished_resume(change=lambda c: shutil.rmtree(c.dir / "run" / "checkpoints")), "finished already")
+    add("resume a finished run over a stale lock of a dead pid", "train", "44:finished-read-only", OK,
+        finished_resume(change=lambda c: (c.dir / "run" / ".lock").write_text("999999 elsewhere\n")), "finished already")
+    add("resume a run stopped before its final summary: finished", "train", "44:finished-read-only", OK,
+        cli("train", "--resume", C("stopped", "run"), "--no-progress"),
+        recover=lambda c, r: None if json.loads((c.dir / "run/summary.json").read_text())["finished"]
+        and (c.dir / "run/metrics.csv").read_bytes() == (c.fx / "short/metrics.csv").read_bytes() else "not finished as the short run",
+        allow=("run/summary.json", "run/config.json"))
+    # issue 44: a policy of an unfinished or failed run is never exported silently -----------------------------------------
+    add("export an interrupted run: warns, names its step", "export", "44:failed-export", OK,
+        lambda c: (interrupted(c), c.cli("export", c.dir / "run", "--seed", 0, "--out", c.dir / "p.pt"))[1],
+        "is unfinished (interrupted, or still training): step 5 of 8", allow=("p.pt",))
+    add("export a run stopped on a NaN loss: warns, names both steps", "export", "44:failed-export", OK,
+        lambda c: (failed_run(c), c.cli("export", c.dir / "run", "--out", c.dir / "p.pt"))[1],
+        "failed: non-finite loss", recover=lambda c, r: None if "last finite checkpoint's, step 2" in r.err else "no step named",
+        allow=("p.pt",))
+    add("export a finished run: no warning", "export", "44:failed-export", OK,
+        lambda c: c.cli("export", c.copy("short", "run"), "--out", c.dir / "p.pt"),
+        recover=lambda c, r: "a warning for a finished run" if "warning:" in r.err else None, allow=("p.pt",))
+    add("export seed 1 of a two-seed CQL run: one seed's actor", "export", "44:failed-export", OK,
+        lambda c: (cql_run(c), c.cli("export", c.dir / "run", "--seed", 1, "--out", c.dir / "p.pt"))[1],
+        recover=one_seed_export, allow=("p.pt",))
+    # issue 44: every checkpoint load is checked against config.json -----------------------------------------------------
+    for label, change, says in (
+        ("hidden sizes edited", setting("hyperparameters", "hidden", [32, 32]), "hyperparameters.hidden is [32, 32] in config.json"),
+        ("a learning rate edited", setting("hyperparameters", "actor_lr", 0.01), "hyperparameters.actor_lr is 0.01 in config.json"),
+        ("the batch size edited", setting("settings", "batch_size", 8), "settings.batch_size is 8 in config.json"),
+        ("the seeds edited", setting("train", "seeds", [0, 1, 2]), "does not fit"),
+        ("the algorithm edited", setting("train", "algo", "iql"), "algo is 'iql' in config.json"),
+        ("hidden sizes edited, an older checkpoint", lambda c: (unrecorded(c), setting("hyperparameters", "hidden", [32, 32])(c)),
+         "[4, 5, 16] float32 in the checkpoint, [4, 5, 32] float32 by config.json")):
+        add(f"resume: {label}", "train", "44:checkpoint-config", USAGE, resume_after(change), says)
+    add("export: hidden sizes edited", "export", "44:checkpoint-config", USAGE,
+        lambda c: (interrupted(c), setting("hyperparameters", "hidden", [32, 32])(c),
+                   c.cli("export", c.dir / "run", "--seed", 0, "--out", c.dir / "p.pt"))[2], "does not fit")
+    add("export: the dataset's obs_dim edited", "export", "44:checkpoint-config", USAGE,
+        lambda c: (c.copy("short", "run"), setting("dataset", "obs_dim", 4)(c),
+                   c.cli("export", c.dir / "run", "--out", c.dir / "p.pt"))[2], "does not fit")
+    # issue 44: a tool replaces only what it made -------------------------------------------------------------------------
+    add("generate --out over the user's D4RL-layout file", "data", "44:outputs", USAGE,
+        cli("data", "generate", "hopper", "--no-progress", "--out", C("toy.hdf5", "mine.hdf5")), "not a dataset geo-data generate made")
+    add("generate --no-resume --out over the user's D4RL-layout file", "data", "44:outputs", USAGE,
+        cli("data", "generate", "hopper", "--no-progress", "--no-resume", "--out", C("toy.hdf5", "mine.hdf5")),
+        "not a dataset geo-data generate made")
+    add("publish the user's D4RL-layout file", "data", "44:outputs", USAGE,
+        cli("data", "publish", C("toy.hdf5", "mine.hdf5"), "--made-by", "me"), "not a dataset geo-data generate made")
+    add("build --out over the user's own Parquet file", "build", "44:outputs", USAGE,
+        build("--out", users_parquet), "not a penalty table geo-build wrote")
+    add("build --out whose index path holds the user's file", "build", "44:outputs", USAGE,
+        build("--out", D("o.parquet"), pre=lambda c: (write("o.faiss", "my notes\n")(c), [])[1]), "not a FAISS index geo-build wrote")
+    add("build --out over a copy of a FAISS index of another table's name", "build", "44:outputs", OK,
+        build("--out", D("o.parquet"), "--quiet", pre=lambda c: (c.copy("t.faiss", "o.faiss"), [])[1]), allow=("o.parquet", "o.faiss"))
+    add("export --out over the user's TorchScript file", "export", "44:outputs", USAGE,
+        cli("export", C("short", "run"), "--out", users_torchscript), "not a policy geo-export wrote")
+    add("export --out over the user's torch checkpoint (a zip)", "export", "44:outputs", USAGE,
+        cli("export", C("short", "run"), "--out", users_checkpoint), "not a policy geo-export wrote")
+    add("export --out over its own export: replaced", "export", "44:outputs", OK,
+        lambda c: (c.prepare("export", c.copy("short", "run"), "--out", c.dir / "p.pt"),
+                   c.cli("export", c.dir / "run", "--out", c.dir / "p.pt"))[1], allow=("p.pt",))
+    add("plot --out over a PNG another program wrote", "plot", "44:outputs", USAGE,
+        cli("plot", C("ref8", "run"), "--metric", "actor_loss", "--phase", "train", "--out",
+            write("photo.png", b"\x89PNG\r\n\x1a\n" + b"\x00" * 64)), "not a PNG figure matplotlib wrote")
+    add("report --out a folder of the user's files", "report", "44:outputs", USAGE,
+        cli("report", "--runs", run_with("summary.json", b'{"finished": true}'), "--tables", D("none"), "--out",
+            lambda c: write("mine/table1.csv", "my,own\n")(c).parent), "no report of ours")
     return L
 
 
