@@ -136,7 +136,9 @@ def check_run(device: torch.device, sizes: Sizes, root: Path) -> dict:
                          out=str(root / "run"))
     run = train(config)
     straight, final = _rows(run), torch.load(run / "checkpoints" / "latest.pt", map_location="cpu", weights_only=False)
-    shutil.copy(run / "checkpoints" / f"step_{half}.pt", run / "checkpoints" / "latest.pt")
+    shutil.copy(run / "checkpoints" / f"step_{half}.pt", run / "checkpoints" / "latest.pt")  # back to mid-run: unfinished
+    summary = json.loads((run / "summary.json").read_text())  # (a finished run's resume changes nothing)
+    (run / "summary.json").write_text(json.dumps({**summary, "steps_done": half, "finished": False}))
     train(TrainConfig(resume=str(run), dataset=data, progress=False))
     resumed = torch.load(run / "checkpoints" / "latest.pt", map_location="cpu", weights_only=False)
     weights_equal = all(torch.equal(a, b) for a, b in zip(final["algo"]["actor"].values(), resumed["algo"]["actor"].values()))
