@@ -602,9 +602,14 @@ def short_run(hopper, tmp_path_factory):
 
 
 def _copy_run(short_run, tmp_path) -> Path:
+    """A copy of the short run as one stopped between its last checkpoint and its summary: a resume continues it
+    (a finished run's resume is read-only, issue 44)."""
     import shutil
 
-    return Path(shutil.copytree(short_run[0], tmp_path / "run"))
+    run = Path(shutil.copytree(short_run[0], tmp_path / "run"))
+    summary = run / "summary.json"
+    summary.write_text(json.dumps({**json.loads(summary.read_text()), "finished": False}))
+    return run
 
 
 class _Code:
@@ -648,7 +653,7 @@ def test_a_damaged_latest_checkpoint_falls_back_to_the_newest_intact_step(short_
     assert summary["finished"] and summary["steps_done"] == 4
     from trainer.run import RunDir
 
-    assert RunDir(run).load_latest("cpu")["step"] == 4  # rewritten intact
+    assert RunDir(run).load_latest("cpu")[1]["step"] == 4  # rewritten intact
 
 
 @pytest.mark.parametrize("content", ['{"train": {"steps": ', "", "[1, 2]", '{"train": {}}', b"\x80\x81\x00"])

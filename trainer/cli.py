@@ -10,7 +10,7 @@ from geo_common.errors import UserError, cli_errors, console_script
 from geo_common.threads import threads_option
 from trainer.algos import NAMES
 from trainer.loggers import LOGGERS
-from trainer.options import FORMATS, REQUESTS, TrainConfig
+from trainer.options import FORMATS, REQUESTS, RESUME_OPTIONS, TrainConfig
 
 FROM_TASK = "(default: trainer/configs/<task>.toml, else CORL's)"
 
@@ -80,7 +80,7 @@ def main(ctx: click.Context, config_file, print_config, seed, **options) -> None
     if options["resume"]:
         given = [
             name for name in options
-            if name not in ("resume", "device", "progress", "threads")
+            if name not in ("resume", *RESUME_OPTIONS)
             and ctx.get_parameter_source(name) == click.core.ParameterSource.COMMANDLINE
         ] + (["seed"] if seed is not None else [])  # fmt: skip
         if given or config_file:
@@ -131,9 +131,18 @@ def export_main(run, seed, fmt, out) -> None:
       python -c "import torch; print(torch.jit.load('policy.pt')(torch.zeros(1, 11)))"
       geo-export RUN --seed 0 --format onnx --out policy.onnx
     """
+    import warnings
+
     from trainer.policy import export_policy
 
-    path = export_policy(run, seed, out, fmt)
+    with warnings.catch_warnings(record=True) as said:  # an unfinished or failed run, a bf16 one: one line each
+        warnings.simplefilter("always", UserWarning)
+        path = export_policy(run, seed, out, fmt)
+    for warning in said:
+        if issubclass(warning.category, UserWarning):
+            click.echo(f"warning: {warning.message}", err=True)
+        else:
+            warnings.showwarning(warning.message, warning.category, warning.filename, warning.lineno)
     click.echo(f"{fmt}: {path}")
 
 

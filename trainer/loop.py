@@ -42,8 +42,9 @@ from trainer.algos import Dims, build_algorithm
 from trainer.device import describe, label, pinned_fp32_matmuls
 from trainer.loggers import open_loggers
 from trainer.replay import DeviceReplay, sample_generators
-from trainer.run import RunDir, default_run_dir, non_finite
+from trainer.run import RunDir, default_run_dir, non_finite, run_state
 from trainer.setup import Setup, TrainConfig, with_stored, make_evaluator, prepare, resolve_device
+from trainer.trained import load_checked, trained_under
 
 RUNS_ROOT = Path("artifacts/runs")
 
@@ -144,6 +145,9 @@ def train(config: TrainConfig) -> Path:
 
 def _train(config: TrainConfig, stored: dict | None, held: contextlib.ExitStack) -> Path:
     setup = prepare(config, stored)
+    if config.resume and run_state(Path(config.resume)) == "finished":  # checked as any resume, then read-only: no byte changes
+        print(f"{config.resume} finished already; nothing to resume", file=sys.stderr)
+        return Path(config.resume)
     cfg, settings = setup.cfg, setup.settings  # settings: the resolved, typed values a run reads
     t = setup.transitions
     # Locked before anything is written, until train() returns. default_run_dir makes a fresh folder; a new
@@ -158,23 +162,23 @@ def _train(config: TrainConfig, stored: dict | None, held: contextlib.ExitStack)
     seeds = list(cfg.seeds)
     algo = build_algorithm(setup.algo, setup.algo_cfg, Dims(t.action_kind, t.obs_dim, t.algorithm_action_dim), seeds,
                            setup.device, setup.precision, settings.steps)
+    under = trained_under(setup.algo, seeds, setup.algo_cfg, settings)  # every checkpoint records it (trainer/trained.py)
     generators = sample_generators(seeds, setup.device)
     evaluator = make_evaluator(setup, replay.obs_mean, replay.obs_std)
     batch_size = settings.batch_size
 
     step, train_time, wall_time = 0, 0.0, 0.0
     if config.resume:
-        state = run.load_latest(setup.device)
+        path, state = run.load_latest(setup.device)
         if state["device_type"] != setup.device.type:  # CPU and CUDA random streams differ: not the same run
             raise UserError(f"{run.path} ran on {state['device_type']}; resume it there (--device {state['device_type']})")
-        algo.load_state_dict(state["algo"])
+        load_checked(algo, state, path, run.config_path, under)
         for g, s in zip(generators, state["sample_generators"]):
             g.set_state(s.cpu())
         step, train_time, wall_time = state["step"], state["train_time_s"], state["wall_time_s"]
         run.truncate_metrics(step)
-        run.record_precision(step, setup.precision)
-        run.record_device(step, label(setup.device))
-        run.record_machine(step, cpu.describe(), run_versions())
+        run.record_resume(step, {"device": label(setup.device), "precision": setup.precision, "threads": torch.get_num_threads(),
+                                 "progress": cfg.progress, "cpu": cpu.describe(), "versions": run_versions()})
     else:
         run.create(run_config(setup, replay.obs_mean, replay.obs_std))
     loggers = open_loggers(cfg.logger, run.path, seeds, step if config.resume else None, run.read_config(),
@@ -226,11 +230,14 @@ def _train(config: TrainConfig, stored: dict | None, held: contextlib.ExitStack)
                 "device_type": setup.device.type,
                 "train_time_s": train_time,
                 "wall_time_s": wall_time + (time.perf_counter() - session_start),
+                "trained_under": under,
             },
             step,
         )
 
     session_start = time.perf_counter()
+    if step == settings.steps:  # stopped between its last checkpoint and that step's summary: only the summary is missing
+        summary(finished=True)
     bar = tqdm(total=settings.steps, initial=step, unit="step", dynamic_ncols=True, mininterval=0.5, disable=not cfg.progress, desc=f"{setup.algo} S={len(seeds)}")
     window_start, window_steps = time.perf_counter(), 0
     first_bad = None  # first_non_finite's

@@ -133,14 +133,45 @@ def _portable_source(source: str, run_dir: Path) -> str:
 def _malformed_sections(config: Any) -> list[str]:
     """The sections of CONFIG_KEYS that a run config lacks or holds as another type (all of them: not a dict)."""
     if not isinstance(config, dict):
-        return list(CONFIG_KEYS)
-    return [key for key, kind in CONFIG_KEYS.items() if not isinstance(config.get(key), kind)]
+        return [*CONFIG_KEYS, RESUMES]
+    return [key for key, kind in CONFIG_KEYS.items() if not isinstance(config.get(key), kind)] + ([RESUMES] if _resumes_malformed(config) else [])
 
 
-def _latest(config: dict, history: str, first):
-    """The value now of what config.json's `history` ({step: value}) records changes of; `first` before any change."""
-    changes = config.get(history) or {}
-    return list(changes.values())[-1] if changes else first
+# What a resume may run under other than the run began with, each read from where config.json records its start. A resume
+# appends a record to config.json's "resumes" ({step, when, machine, changed: {option: [before, now]}}); config.json's own
+# values stay those the run began under.
+RESUMES = "resumes"
+STARTED = {
+    "device": lambda config: config.get("device", "cpu"),  # trainer.device.label
+    "precision": lambda config: config.get("precision", (config.get("train") or {}).get("precision", "fp32")),
+    "threads": lambda config: config.get("torch_threads"),
+    "progress": lambda config: (config.get("train") or {}).get("progress", True),
+    "cpu": lambda config: (config.get("device_info") or {}).get("cpu", "(not recorded)"),
+    "versions": lambda config: config.get("versions", {}),
+}
+# How a warning says each change (progress only draws a bar: recorded, not said).
+SAID = {
+    "device": "trained on {before} up to step {step}; it continues on {now}",
+    "cpu": "trained on {before} up to step {step}; it continues on {now}",
+    "precision": "computed in {before} up to step {step}; it continues in {now} on this machine",
+    "threads": "trained with {before} torch threads up to step {step}; it continues with {now} (results are exact per thread count)",
+    "versions": "continues at step {step} with {changes}",
+}
+
+
+def history(config: dict, option: str) -> list[tuple[int, Any]]:
+    """(step, value) of one of STARTED's options over a run: its start, then each resume's change. Versions before
+    issue 44 kept changes as "<option>_from_step", {step: value}, the first entry the run's own."""
+    older = config.get(f"{option}_from_step") or {}
+    found = [(int(step), value) for step, value in older.items()] or [(0, STARTED[option](config))]
+    return found + [(r["step"], r["changed"][option][1]) for r in config.get(RESUMES) or [] if option in r["changed"]]
+
+
+def _resumes_malformed(config: dict) -> bool:
+    records = config.get(RESUMES, [])
+    return not isinstance(records, list) or not all(
+        isinstance(r, dict) and isinstance(r.get("step"), int) and isinstance(r.get("changed"), dict)
+        and all(isinstance(v, list) and len(v) == 2 for v in r["changed"].values()) for r in records)
 
 
 def run_state(path: Path) -> str:
@@ -266,7 +297,7 @@ class RunDir:
             record = portable_record(config, self.path)
             write_text_atomic(self.config_path, json.dumps(record, indent=2, default=_json_default) + "\n")
             with atomic_path(self.metrics_path) as tmp:
-                tmp.write_text(",".join(METRICS_HEADER) + "\n")
+                tmp.write_text(_csv_text([METRICS_HEADER]))
         except UserError:
             with contextlib.suppress(OSError):
                 self.config_path.unlink(missing_ok=True)
@@ -295,49 +326,28 @@ class RunDir:
     def precision(config: dict) -> str:
         """What the run computes in now: its last precision change, else config.json's "precision", else (a run from
         before both were recorded) what it was asked."""
-        return _latest(config, "precision_from_step", config.get("precision", config["train"].get("precision", "fp32")))
-
-    def record_precision(self, step: int, precision: str) -> None:
-        """A resume that computes in another precision than the run did (bf16 asked, a CPU where oneDNN's bf16 mode computes fp32):
-        said, and kept in config.json's "precision_from_step" ({step: precision}, the first entry the run's own)."""
-        config = self.read_config()
-        before = self.precision(config)
-        self._record_change(config, "precision_from_step", step, before, precision,
-                            f"computed in {before} up to step {step}; it continues in {precision} on this machine")
+        return history(config, "precision")[-1][1]
 
     @staticmethod
     def device(config: dict) -> str:
         """The device the run trains on now (trainer.device.label): its last device change, else config.json's."""
-        return _latest(config, "device_from_step", config.get("device", "cpu"))
+        return history(config, "device")[-1][1]
 
-    def record_device(self, step: int, device: str) -> None:
-        """A resume on another device of the same kind (another GPU model or index, asked with --device): said, and
-        kept in config.json's "device_from_step" ({step: device}, the first entry the run's own); its numbers from
-        that step on are that device's."""
+    def record_resume(self, step: int, now: dict[str, Any]) -> None:
+        """config.json gains this resume's record: the step it continues at, when, the machine (`now["cpu"]`), and
+        each of `now` (what it runs under, STARTED's options) that differs from what the run last ran under; each
+        change is said in a warning (SAID). Its numbers from `step` on are those of what it runs under now."""
         config = self.read_config()
-        before = self.device(config)
-        self._record_change(config, "device_from_step", step, before, device, f"trained on {before} up to step {step}; it continues on {device}")
-
-    def record_machine(self, step: int, cpu: str, versions: dict[str, str]) -> None:
-        """A resume on another CPU, or with other library versions (a MuJoCo release changes the evaluation's
-        dynamics): said, and kept in config.json's "cpu_from_step" and "versions_from_step" ({step: value}, the first
-        entry the run's own, its device_info's "cpu"; "(not recorded)" where config.json has none)."""
-        config = self.read_config()
-        before = _latest(config, "cpu_from_step", (config.get("device_info") or {}).get("cpu", "(not recorded)"))
-        self._record_change(config, "cpu_from_step", step, before, cpu, f"trained on {before} up to step {step}; it continues on {cpu}")
-        config = self.read_config()
-        before = _latest(config, "versions_from_step", config.get("versions", {}))
-        changed = ", ".join(f"{name} {before.get(name)} → {version}" for name, version in versions.items() if before.get(name) != version)
-        self._record_change(config, "versions_from_step", step, before, versions, f"continues at step {step} with {changed}")
-
-    def _record_change(self, config: dict, key: str, step: int, before, now, said: str) -> None:
-        """config.json's `key` ({step: value}) gains `now` where it differs from `before`, with a warning (`said`)."""
-        if before == now:
-            return
-        history = config.get(key) or {"0": before}
-        warnings.warn(f"{self.path} {said} (recorded in config.json)", stacklevel=3)
-        history[str(step)] = now
-        write_text_atomic(self.config_path, json.dumps({**config, key: history}, indent=2, default=_json_default) + "\n")
+        changed = {option: [before, value] for option, value in now.items() if (before := history(config, option)[-1][1]) != value}
+        for option, (before, value) in changed.items():
+            if option in SAID:
+                changes = ", ".join(f"{name} {before.get(name)} → {v}" for name, v in value.items() if before.get(name) != v) \
+                    if option == "versions" else ""
+                said = SAID[option].format(before=before, now=value, step=step, changes=changes)
+                warnings.warn(f"{self.path} {said} (recorded in config.json)", stacklevel=2)
+        record = {"step": step, "when": datetime.now(timezone.utc).isoformat(timespec="seconds"), "machine": now["cpu"], "changed": changed}
+        config[RESUMES] = [*config.get(RESUMES, []), record]
+        write_text_atomic(self.config_path, json.dumps(config, indent=2, default=_json_default) + "\n")
 
     def read_summary(self) -> dict:
         """summary.json, {} before the run has written one."""
@@ -366,16 +376,13 @@ class RunDir:
     # -- metrics ----------------------------------------------------------------------------------
     def append_metrics(self, step: int, seeds: list[int], phase: str, values: dict[str, np.ndarray]) -> None:
         """Append whole rows or none: a failed write (disk full) is cut back to the rows before it."""
-        buffer = io.StringIO(newline="")
-        writer = csv.writer(buffer)
-        for name, per_seed in values.items():
-            for seed, value in zip(seeds, np.asarray(per_seed, dtype=np.float64).reshape(-1)):
-                writer.writerow((step, seed, phase, name, repr(float(value))))
+        text = _csv_text((step, seed, phase, name, repr(float(value))) for name, per_seed in values.items()
+                         for seed, value in zip(seeds, np.asarray(per_seed, dtype=np.float64).reshape(-1)))
         try:
             with self.metrics_path.open("a", newline="") as f:
                 size = f.tell()
                 try:
-                    f.write(buffer.getvalue())
+                    f.write(text)
                     f.flush()
                 except OSError:
                     with contextlib.suppress(OSError):
@@ -422,16 +429,16 @@ class RunDir:
         return {row["metric"] for row in self.read_metrics() if row["phase"] == phase}
 
     def truncate_metrics(self, last_step: int) -> None:
-        """Drop rows logged after the checkpoint a resume starts from (a hard kill can leave some)."""
+        """Drop rows logged after the checkpoint a resume starts from (a hard kill can leave some). The file is
+        rewritten only where that changes it (older versions ended rows in \\r\\n: those files get \\n throughout)."""
         try:
-            rows = [r for r in self.read_metrics() if int(r["step"]) <= last_step]
+            rows = [tuple(r.values()) for r in self.read_metrics() if int(r["step"]) <= last_step]
         except ValueError:
             raise UserError(f"{self.metrics_path}: a step is not a whole number") from None
-        with atomic_path(self.metrics_path) as tmp:
-            with tmp.open("w", newline="") as f:
-                writer = csv.DictWriter(f, fieldnames=METRICS_HEADER)
-                writer.writeheader()
-                writer.writerows(rows)
+        text = _csv_text([METRICS_HEADER, *rows])
+        if self.metrics_path.read_bytes() != text.encode():
+            with atomic_path(self.metrics_path) as tmp:
+                tmp.write_bytes(text.encode())
 
     # -- checkpoints ------------------------------------------------------------------------------
     def save_checkpoint(self, state: dict, step: int) -> Path:
@@ -458,8 +465,9 @@ class RunDir:
         found = [(int(m.group(1)), p) for p in self.checkpoints.glob("step_*.pt") if (m := re.fullmatch(r"step_(\d+)\.pt", p.name))]
         return [p for _, p in sorted(found, reverse=True)]
 
-    def load_latest(self, map_location) -> dict:
-        """checkpoints/latest.pt; if it is damaged or missing, the newest intact step_<N>.pt (a warning on stderr)."""
+    def load_latest(self, map_location) -> tuple[Path, dict]:
+        """(path, state) of checkpoints/latest.pt; if it is damaged or missing, of the newest intact step_<N>.pt (a
+        warning on stderr). What loads it into an algorithm checks it first (trainer.trained.load_checked)."""
         latest = self.checkpoints / "latest.pt"
         steps = self.step_checkpoints()
         if not latest.is_file() and not steps:
@@ -480,7 +488,7 @@ class RunDir:
             if path != latest:
                 print(f"warning: {latest} {problem}; resuming from {path} (step {state['step']}), "
                       "the newest intact checkpoint", file=sys.stderr)
-            return state
+            return path, state
         raise UserError(f"{latest} {problem}, and no checkpoints/step_<N>.pt is intact to resume from; "
                         "the run cannot be resumed, start a new one")
 
@@ -510,6 +518,13 @@ class RunDir:
         except UserError as exc:
             raise UserError(f"{exc}; {self._stopped(base.get('steps_done'))}") from None
         return summary
+
+
+def _csv_text(rows: Iterable[Iterable]) -> str:
+    """metrics.csv's lines, each ended by \\n (csv's default is \\r\\n): every writer of the file goes through here."""
+    buffer = io.StringIO()
+    csv.writer(buffer, lineterminator="\n").writerows(rows)
+    return buffer.getvalue()
 
 
 def _stats(values: np.ndarray) -> dict:

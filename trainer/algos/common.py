@@ -27,6 +27,7 @@ class Algorithm(Protocol):
     resumed by Checkpointed's methods, acted with by the evaluators and policies."""
 
     Config: ClassVar[type]  # its hyperparameters, a dataclass
+    PER_SEED: ClassVar[tuple[str, ...]]  # attributes besides its networks indexed by seed (first axis), as one seed's view slices them
 
     def __init__(self, cfg: Any, obs_dim: int, action_dim: int, seeds: list[int], device: Any, total_steps: int) -> None: ...
 
@@ -56,6 +57,9 @@ class Checkpointed:
     lists of generators by their states, anything else (a step count) as it is."""
 
     STATE: tuple[str, ...] = ()
+    # Tensors (or lists) besides the networks whose first axis is the seed's member: what a one-seed view of the
+    # algorithm (trainer/policy.py's seed_actor) cuts to that seed's row. Said, never guessed from a shape.
+    PER_SEED: tuple[str, ...] = ()
 
     def networks(self) -> dict[str, nn.Module]:
         """The networks among STATE, by name (targets included): what a precision applies to."""
@@ -77,6 +81,32 @@ class Checkpointed:
                     g.set_state(s.cpu())
             else:
                 setattr(self, name, state[name])
+
+
+def state_mismatch(expected: Any, found: Any, where: str = "") -> str:
+    """Where a checkpoint's state `found` does not fit `expected`, the state of the algorithm its config.json builds
+    ("" where it fits): tensors by shape and dtype, dicts by their keys, lists by their length. An empty dict fits
+    any (an optimiser's state before its first step); other values are the run's own (a step count, a rate)."""
+    if isinstance(expected, torch.Tensor):
+        if not isinstance(found, torch.Tensor):
+            return f"{where} is {type(found).__name__} in the checkpoint, a tensor by config.json"
+        if found.shape != expected.shape or found.dtype != expected.dtype:
+            return f"{where} is {_shape(found)} in the checkpoint, {_shape(expected)} by config.json"
+    elif isinstance(expected, dict) and expected:
+        if not isinstance(found, dict) or set(found) != set(expected):
+            keys = sorted(map(str, found)) if isinstance(found, dict) else type(found).__name__
+            return f"{where or 'the state'} holds {keys} in the checkpoint, {sorted(map(str, expected))} by config.json"
+        return next((m for key in expected if (m := state_mismatch(expected[key], found[key], f"{where}.{key}".lstrip(".")))), "")
+    elif isinstance(expected, (list, tuple)):
+        if not isinstance(found, (list, tuple)) or len(found) != len(expected):
+            size = len(found) if isinstance(found, (list, tuple)) else type(found).__name__
+            return f"{where} has {size} entries in the checkpoint, {len(expected)} by config.json"
+        return next((m for i, (e, f) in enumerate(zip(expected, found)) if (m := state_mismatch(e, f, f"{where}[{i}]"))), "")
+    return ""
+
+
+def _shape(tensor: torch.Tensor) -> str:
+    return f"{list(tensor.shape)} {str(tensor.dtype).removeprefix('torch.')}"
 
 
 def _generators(value) -> bool:
