@@ -1644,6 +1644,30 @@ def cases() -> list[Case]:
     add("report --out a folder of the user's files", "report", "44:outputs", USAGE,
         cli("report", "--runs", run_with("summary.json", b'{"finished": true}'), "--tables", D("none"), "--out",
             lambda c: write("mine/table1.csv", "my,own\n")(c).parent), "no report of ours")
+    # issue 47: geo-data export, a penalised copy for another library ----------------------------------------------------
+    export_args = lambda *extra, data=TOY, table="t.parquet": cli(  # noqa: E731
+        "data", "export", data, "--penalties", C(table), *extra)
+    add("export --out is the dataset itself", "data", "47:export", USAGE,
+        export_args("--lambda-base", "0.3", "--out", D("toy.hdf5")), "an input of this command")
+    add("export --out is the table", "data", "47:export", USAGE,
+        export_args("--lambda-base", "0.3", "--out", D("t.parquet")), "an input of this command")
+    add("export with another dataset's table", "data", "47:export", USAGE,
+        export_args("--lambda-base", "0.3", "--out", D("c.hdf5"), data=C("toy2.hdf5")), "fingerprint")
+    add("export without --lambda-base", "data", "47:export", USAGE, export_args("--out", D("c.hdf5")), "--lambda-base")
+    for value in ("nan", "inf", "-1"):
+        add(f"export --lambda-base {value}", "data", "47:export", USAGE,
+            export_args("--lambda-base", value, "--out", D("c.hdf5")), "lambda")
+    add("export --out over the user's D4RL-layout file", "data", "47:export", USAGE,
+        export_args("--lambda-base", "0.3", "--out", C("toy2.hdf5", "mine.hdf5")), "geo-data export did not write")
+    add("export --penalties is the dataset, not a table", "data", "47:export", USAGE,
+        export_args("--lambda-base", "0.3", "--out", D("c.hdf5"), table="toy2.hdf5"), "not a Parquet penalty table")
+    add("export --format minari onto a file", "data", "47:export", USAGE,
+        export_args("--lambda-base", "0.3", "--format", "minari", "--out", write("m.hdf5", "notes")), "did not write")
+    add("export over its own copy: replaced", "data", "47:export", OK,
+        lambda c: (c.prepare("data", "export", c.copy("toy.hdf5"), "--penalties", c.copy("t.parquet"), "--lambda-base", 0.3,
+                             "--out", c.dir / "c.hdf5"),
+                   c.cli("data", "export", c.dir / "toy.hdf5", "--penalties", c.dir / "t.parquet", "--lambda-base", 0.5,
+                         "--out", c.dir / "c.hdf5"))[1], allow=("c.hdf5",))
     return L
 
 
