@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import csv
 import json
+import warnings
 import os
 import subprocess
 import sys
@@ -100,6 +101,14 @@ def test_load_policy_and_the_torchscript_export_reproduce_the_runs_evaluation(ho
     (old / "config.json").write_text(json.dumps(config))
     obs = np.random.default_rng(5).normal(size=(4, 11))
     np.testing.assert_array_equal(load_policy(old, 1)(obs), load_policy(run, 1)(obs))
+
+
+def test_exporting_a_finished_run_warns_of_nothing(hopper_run, tmp_path):
+    """A finished run's export is silent: torch's tracer is not asked to turn a traced shape into a bool."""
+    _, run = hopper_run
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        load_policy(run, SEEDS[0]).export(tmp_path / "p.pt")
 
 
 def test_the_export_runs_without_this_package(hopper_run, tmp_path):

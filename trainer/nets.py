@@ -70,7 +70,8 @@ class EnsembleLinear(nn.Module):
             return _Bf16Baddbmm.apply(self.bias, x, self.weight)
         if x.dtype != self.weight.dtype:  # a bf16-tensors hidden layer's output entering a float32 layer
             x = x.to(self.weight.dtype)
-        if self.weight.shape[2] <= NARROW_OUT and x.device.type == "cpu" and torch.is_grad_enabled() and not torch.jit.is_tracing():
+        # is_tracing first: a traced shape compared to NARROW_OUT is a tensor turned into a bool (a TracerWarning)
+        if not torch.jit.is_tracing() and torch.is_grad_enabled() and x.device.type == "cpu" and self.weight.shape[2] <= NARROW_OUT:
             return _NarrowBaddbmm.apply(self.bias, x, self.weight)  # training: its backward is the gain
         # Inference (evaluation, exports: a traced graph cannot hold a Python autograd.Function) takes plain baddbmm.
         return torch.baddbmm(self.bias, x, self.weight)
