@@ -183,10 +183,8 @@ def atomic_path(target: str | os.PathLike) -> Iterator[Path]:
     except OSError as exc:
         raise write_error(target, exc) from None
     tmp = Path(name)
-    umask = os.umask(0)
-    os.umask(umask)
     try:
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 would make every output private to its writer
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp's 0600 would make every output private to its writer
         yield tmp
         if target.is_dir():
             raise IsADirectoryError(errno.EISDIR, "Is a directory", str(target))
@@ -200,6 +198,13 @@ def atomic_path(target: str | os.PathLike) -> Iterator[Path]:
             tmp.unlink(missing_ok=True)
         except OSError:
             pass
+
+
+def _umask() -> int:
+    """The process's umask (reading it means setting it: set back at once)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return umask
 
 
 @contextlib.contextmanager
@@ -217,11 +222,9 @@ def atomic_folder(target: str | os.PathLike) -> Iterator[Path]:
         tmp = Path(tempfile.mkdtemp(prefix=prefix, suffix=".tmp", dir=target.parent))
     except OSError as exc:
         raise write_error(target, exc) from None
-    umask = os.umask(0)
-    os.umask(umask)
     old: Path | None = None
     try:
-        os.chmod(tmp, 0o777 & ~umask)  # mkdtemp's 0700 would make the output private to its writer
+        os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp's 0700 would make the output private to its writer
         yield tmp
         if target.is_file() or target.is_symlink():
             raise NotADirectoryError(errno.ENOTDIR, "Not a directory", str(target))
