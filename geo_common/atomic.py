@@ -189,9 +189,7 @@ def atomic_path(target: str | os.PathLike) -> Iterator[Path]:
         if target.is_dir():
             raise IsADirectoryError(errno.EISDIR, "Is a directory", str(target))
         os.replace(tmp, target)
-    except UserError:
-        raise
-    except OSError as exc:
+    except OSError as exc:  # a UserError from the block is no OSError: it passes as it is
         raise write_error(target, exc) from None
     finally:
         try:
@@ -234,9 +232,7 @@ def atomic_folder(target: str | os.PathLike) -> Iterator[Path]:
             old = Path(tempfile.mkdtemp(prefix=prefix, suffix=".tmp", dir=target.parent))
             os.replace(target, old)
         os.replace(tmp, target)
-    except UserError:
-        raise
-    except OSError as exc:
+    except OSError as exc:  # a UserError from the block is no OSError: it passes as it is
         raise write_error(target, exc) from None
     finally:
         for leftover in (tmp, old):
