@@ -33,10 +33,20 @@ def flags() -> frozenset[str]:
     return frozenset(_cpuinfo().get("flags", "").split())
 
 
+def generation() -> str | None:
+    """'family 26, model 2': the x86 family and model numbers, which tell CPUs of one model name apart (a KVM guest's
+    'AMD EPYC' is a Zen 4 at family 25 and a Zen 5 at family 26, whose bf16 speeds differ 2×); None where not given."""
+    info = _cpuinfo()
+    family, model = info.get("cpu family"), info.get("model")
+    return f"family {family}, model {model}" if family and model else None
+
+
 def describe() -> str:
-    """'Intel(R) Xeon(R) Processor @ 2.60GHz, AVX-512, no AMX' — the model and the matmul units that set its speed."""
+    """'AMD EPYC (family 26, model 2), AVX-512, AVX512-BF16, no AMX' — the model and the matmul units that set its
+    speed."""
     have = flags()
     units = [name for flag, name in (("avx512f", "AVX-512"), ("avx512_bf16", "AVX512-BF16"), ("amx_bf16", "AMX-BF16")) if flag in have]
     if "amx_bf16" not in have:
         units.append("no AMX")
-    return ", ".join([model_name(), *units])
+    name = model_name() + (f" ({numbers})" if (numbers := generation()) else "")
+    return ", ".join([name, *units])

@@ -96,19 +96,31 @@ def test_auto_is_bf16_only_where_onednns_mode_runs_on_bf16_units(monkeypatch, su
     assert plans.PROFILES["cpu"].budget("mujoco", "iql")["precision"] == "fp32"  # Table 1: one precision on every machine
 
 
-def test_a_bf16_run_resumed_where_bf16_computes_fp32_says_so_and_records_the_step(data, tmp_path, monkeypatch):
+def test_a_run_keeps_its_precision_and_a_bf16_run_its_machine(data, tmp_path, monkeypatch):
+    from geo_common import cpu
     from trainer import nets
 
     monkeypatch.setattr(nets, "bf16_support", lambda: "native")
     run = train(config(data, tmp_path / "run", precision="bf16", checkpoint_every=10))
     back_to_step_20(run)
+    before = (run / "config.json").read_bytes()
     monkeypatch.setattr(nets, "bf16_support", lambda: "none")
     monkeypatch.setattr(nets, "bf16_tensor_units", lambda: False)
-    with pytest.warns(UserWarning, match="continues in fp32"):
+    with pytest.raises(UserError, match=r"computes in bf16 \(its config.json\), but here its --precision computes fp32: "
+                                        r"a run keeps one precision"):
         train(TrainConfig(resume=str(run), progress=False))
-    after = json.loads((run / "config.json").read_text())
-    assert after["precision"] == "bf16" and after["resumes"][0]["changed"]["precision"] == ["bf16", "fp32"]
-    assert after["resumes"][0]["step"] == 20 and RunDir.precision(after) == "fp32"
+    monkeypatch.setattr(nets, "bf16_support", lambda: "native")
+    monkeypatch.setattr(cpu, "describe", lambda: "Another CPU, AMX-BF16")
+    with pytest.raises(UserError, match=r"computes in bf16 on .* \(its config.json\); this is Another CPU, AMX-BF16: a bf16 "
+                                        r"run finishes on the machine it began on"):
+        train(TrainConfig(resume=str(run), progress=False))
+    assert (run / "config.json").read_bytes() == before  # refused before anything was written
+    monkeypatch.undo()
+    fp32 = train(config(data, tmp_path / "fp32", checkpoint_every=10))
+    back_to_step_20(fp32)
+    monkeypatch.setattr(cpu, "describe", lambda: "Another CPU, AMX-BF16")
+    with pytest.warns(UserWarning, match="it continues on Another CPU"):  # fp32 carries across machines, recorded
+        train(TrainConfig(resume=str(fp32), progress=False))
 
 
 def test_parallel_runs_match_serial_runs(data, tmp_path):

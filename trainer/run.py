@@ -153,7 +153,6 @@ STARTED = {
 SAID = {
     "device": "trained on {before} up to step {step}; it continues on {now}",
     "cpu": "trained on {before} up to step {step}; it continues on {now}",
-    "precision": "computed in {before} up to step {step}; it continues in {now} on this machine",
     "threads": "trained with {before} torch threads up to step {step}; it continues with {now} (results are exact per thread count)",
     "versions": "continues at step {step} with {changes}",
 }

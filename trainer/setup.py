@@ -25,11 +25,12 @@ from geo_data.transitions import DISCRETE, Transitions
 from trainer.algos import NAMES, algorithm_class
 from trainer.algos.geo_iql import shuffled_penalty
 from trainer.config import DEFAULT_SOURCE, Resolved, from_dict, resolve
-from trainer.device import check_resume_kind, resolve_device, resume_device
+from geo_common import cpu
+from trainer.device import check_resume_kind, label, resolve_device, resume_device
 from trainer.loggers import check_loggers
 from trainer.nets import effective_precision
 from trainer.options import RESUME_OPTIONS, SETTING_FLAGS, TrainConfig
-from trainer.run import RunDir
+from trainer.run import RunDir, history
 from trainer.settings import CONFIG_JSON, Settings, check_hyperparameters, check_run_options, check_settings
 
 if TYPE_CHECKING:  # gymnasium loads only when a run evaluates
@@ -98,6 +99,25 @@ def resolve_hyperparameters(cfg: TrainConfig, algo: str, action_kind: str, datas
     return resolve(algo, config_cls, dataset_name, cfg.config, flags, tuple(cfg.overrides))
 
 
+def check_resume_precision(run: str, stored: dict, precision: str, device: torch.device) -> None:
+    """A run computes in one precision from start to end, and one in bf16 finishes on the machine it began on: a bf16
+    run's numbers are its kernels' (oneDNN's on one CPU kind, cuBLAS's on one GPU), which another machine need not
+    share, while fp32 carries across them (issue 46). The machine: the CPU as geo_common.cpu names it, or the GPU."""
+    before = history(stored, "precision")[-1][1]
+    if precision != before:
+        raise UserError(f"{run} computes in {before} (its config.json), but here its --precision computes {precision}: "
+                        f"a run keeps one precision from start to end; resume it where it computes {before}, or start "
+                        f"a new run")
+    if before == "fp32":
+        return
+    began, here = (history(stored, "cpu")[-1][1], cpu.describe()) if device.type == "cpu" else \
+        (history(stored, "device")[-1][1].partition(" ")[2], label(device).partition(" ")[2])
+    if here != began:
+        raise UserError(f"{run} computes in {before} on {began} (its config.json); this is {here}: a bf16 run finishes "
+                        f"on the machine it began on (its numbers are that machine's kernels'); resume it there, or "
+                        f"start a new run")
+
+
 def check_unchanged(run: str, where: str, recorded: dict | None, now: dict) -> None:
     """A resume trains on the inputs its config.json records (`recorded`: its "dataset" or "table"), or not at all:
     the first value of `now` that differs is one error naming both. A value a run never recorded is not checked."""
@@ -114,6 +134,8 @@ def prepare(cfg: TrainConfig, stored: dict | None = None) -> Setup:
     if stored is not None:
         check_resume_kind(cfg.resume, stored, device)
     precision = resolve_precision(cfg.precision, device)
+    if stored is not None:
+        check_resume_precision(cfg.resume, stored, precision, device)
     table = None
     dataset = cfg.dataset
     if cfg.penalties:
