@@ -118,6 +118,10 @@ def cli(profile: str, dry_run: bool, report_only: bool, publish_to: Path | None,
     chosen = tuple(_split(algos, ALGOS)) if algos else chosen_profile.algos
     n_jobs = parse_jobs(jobs)
     plan = make_plan(chosen_profile, artifacts, families, chosen, device=device)
+    if not precision and chosen_profile.precision == "bf16" and chosen_profile.computed_precision(plan.device) == "fp32":
+        raise UserError(f"--profile {profile} trains in bf16, which this machine computes in fp32 (it has no bf16 "
+                        "units): its runs would be fp32 runs under a bf16 profile's name; run it on a CPU with "
+                        "AVX512-BF16 or AMX-BF16, or on CUDA")
     rates, fps = Rates.load(plan.speeds), Fingerprints()
     measure = (profile == "paper" and not dry_run) if measure is None else measure
     prep, training = stages(plan, fps, rates, threads=threads)

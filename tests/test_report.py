@@ -447,6 +447,20 @@ def test_a_sensitivity_run_stands_beside_its_run_and_changes_no_verdict(tmp_path
     assert "## Sensitivity and control runs (nothing is chosen from them)" in (tmp_path / "out" / "REPORT.md").read_text()
 
 
+def test_a_variant_in_another_precision_is_labelled_by_it(tmp_path):
+    # bf16-check's report: each bf16 run beside its fp32 one, the precision named where no override differs.
+    runs = tmp_path / "runs"
+    curve_run(runs / "fp32", "walker2d-medium-replay", "iql", {10: [40, 41, 42]}, steps=10, config={"precision": "fp32"})
+    curve_run(runs / "bf16", "walker2d-medium-replay", "iql", {10: [41, 42, 43]}, steps=10,
+              config={"precision": "bf16-tensors"})
+    curve_run(runs / "same", "walker2d-medium-replay", "iql", {10: [30, 31, 32]}, steps=10,
+              config={"precision": "fp32", "overrides": ["iql.beta=1"]})
+    build_report(find_runs([runs / "fp32"]), [], tmp_path / "out", variants=[*find_runs([runs / "bf16"]), *find_runs([runs / "same"])])
+    rows = {r["variant"]: r for r in read_csv(tmp_path / "out" / "sensitivity.csv")}
+    assert set(rows) == {"precision bf16-tensors", "iql.beta=1"}
+    assert float(rows["precision bf16-tensors"]["delta"]) == pytest.approx(1.0)  # bf16 − fp32
+
+
 def test_a_step_where_a_seed_has_no_evaluation_is_not_the_common_one(tmp_path):
     # IQL's last evaluation lost a seed (a run killed while writing it): the pair compares at step 10.
     curve_run(tmp_path, "halfcheetah-medium-replay", "iql", {10: [40, 41, 42], 20: [50, 51, float("nan")]}, steps=100, done=21)

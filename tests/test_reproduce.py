@@ -87,6 +87,22 @@ def test_plan_prefers_d4rl_then_full_regeneration(tmp_path):
     assert (plan.data[0].kind, plan.data[0].dataset) == ("full-regeneration", "walker2d-medium-replay-d4rlsize-gen")
 
 
+def test_a_bf16_profile_refuses_a_machine_that_would_compute_it_in_fp32(tmp_path, monkeypatch, capsys):
+    from trainer import nets
+
+    monkeypatch.setattr(nets, "bf16_support", lambda: "none")
+    monkeypatch.setattr(nets, "bf16_tensor_units", lambda: False)
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(["--profile", "bf16-check-bf16", "--dry-run", "--artifacts", str(tmp_path)])
+    assert exit_.value.code != 0
+    assert "error: --profile bf16-check-bf16 trains in bf16, which this machine computes in fp32" in capsys.readouterr().err
+    monkeypatch.setattr(nets, "bf16_tensor_units", lambda: True)  # an AVX512-BF16 CPU: bf16 tensors
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(["--profile", "bf16-check-bf16", "--dry-run", "--artifacts", str(tmp_path)])
+    assert exit_.value.code == 0 and "precision: bf16-tensors (--precision bf16 on this CPU)" in capsys.readouterr().out
+    assert plans.PROFILES["bf16-check"].computed_precision() == "fp32"  # the fp32 side: fp32 on every machine
+
+
 def test_dry_run_prints_plan_and_estimate_and_runs_nothing(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(plans, "located", lambda name: None)
     monkeypatch.setattr(stages, "train_run", never_train)

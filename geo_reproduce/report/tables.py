@@ -18,6 +18,7 @@ from geo_reproduce.report.paper import ALGO_NAMES, METRIC_NAMES, WIS_METRIC
 from geo_reproduce.report.quality import BANDS, Measured
 from geo_reproduce.report.runs import (MUJOCO_TASKS, SEPSIS_TASK, Run, Stat, budget_of, cpus_of, dataset_short,
                                    dataset_source, final_scores, labelled, machine_of)
+from trainer.run import RunDir
 
 
 def fmt(value: float | None, digits: int = 2) -> str:
@@ -328,7 +329,7 @@ def variants_table(runs: dict[tuple[str, str], Run], variants: list[Run]) -> Tab
             iql_md = [f"{_ci(iql_delta)} ({_where(iql_at)})", _direction(iql_delta, "variant", "within seed noise")]
             iql_csv = ["" if iql_at.step is None else iql_at.step, _num(iql_delta.point), _num(iql_delta.low),
                        _num(iql_delta.high)]
-        differs = ", ".join(variant.config.get("overrides") or []) or "(no override)"
+        differs = ", ".join(_differences(variant, base)) or "(no override)"
         md_rows.append([variant.task, ALGO_NAMES.get(variant.algo, variant.algo), differs, fmt(lam(variant)), fmt(lam(base)),
                         _where(at), _ci(est["v"]["iqm"]), _ci(est["b"]["iqm"]), _ci(delta),
                         _direction(delta, "variant", "within seed noise"), *iql_md, budget_of(variant)])
@@ -342,6 +343,13 @@ def variants_table(runs: dict[tuple[str, str], Run], variants: list[Run]) -> Tab
     return TableSet(md, ["task", "algo", "variant", "lambda_base", "lambda_base_report", "step", "interim", "iqm",
                          "iqm_report", "delta", "delta_low", "delta_high", "step_iql", "delta_iql", "delta_iql_low",
                          "delta_iql_high", "budget"], csv_rows)
+
+
+def _differences(variant: Run, base: Run) -> list[str]:
+    """How a variant's run differs from the report's: its overrides, and its precision where that is another."""
+    precision = RunDir.precision(variant.config)
+    return [*(variant.config.get("overrides") or []),
+            *([f"precision {precision}"] if precision != RunDir.precision(base.config) else [])]
 
 
 def _set_beside(variant: Run, other: Run | None) -> tuple[Alignment, dict, stats.Estimate] | None:
