@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from geo_common.atomic import write_text_atomic
 from geo_common.figures import pyplot, save_figure, steps_axis
 from geo_reproduce import stats
 from geo_reproduce.report.pairs import evaluated_steps
@@ -135,7 +136,7 @@ def main(argv: list[str] | None = None) -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     columns = ["step", "quantity", "run", "iqm", "iqm_low", "iqm_high", "delta", "delta_low", "delta_high",
                "p_improvement", "p_low", "p_high", "within_noise"]
-    (args.out / "comparison.csv").write_text(csv_text(columns, rows))
+    write_text_atomic(args.out / "comparison.csv", csv_text(columns, rows))
 
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(6, 4))
@@ -151,7 +152,7 @@ def main(argv: list[str] | None = None) -> None:
     ax.set_ylabel("D4RL normalised score" if metric == "score" else metric)
     ax.legend(fontsize=8)
     save_figure(fig, args.out / "curves.png")
-    (args.out / "runs.json").write_text(json.dumps({label: str(r.path) for label, r in runs.items()}, indent=2) + "\n")
+    write_text_atomic(args.out / "runs.json", json.dumps({label: str(r.path) for label, r in runs.items()}, indent=2) + "\n")
     print(f"wrote {args.out / 'comparison.csv'} and {args.out / 'curves.png'}")
 
 

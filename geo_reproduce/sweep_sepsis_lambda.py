@@ -40,7 +40,6 @@ import concurrent.futures
 import dataclasses
 import json
 import multiprocessing
-import os
 import shutil
 import sys
 import time
@@ -48,6 +47,7 @@ from pathlib import Path
 
 import numpy as np
 
+from geo_common.atomic import write_text_atomic
 from geo_common.errors import UserError
 from geo_data.transitions import DISCRETE
 from trainer.sepsis_eval import TEST, VALIDATION, SepsisEvaluator
@@ -187,9 +187,7 @@ def validate(c: Candidate, budget: Budget) -> dict:
     metrics = validation_metrics(train_candidate(c, budget))
     row = {**_record(c, budget), "split": VALIDATION, "seconds": round(time.perf_counter() - t0, 1), "metrics": metrics}
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(row, indent=2) + "\n")
-    os.replace(tmp, path)
+    write_text_atomic(path, json.dumps(row, indent=2) + "\n")
     return row
 
 
@@ -257,7 +255,7 @@ def report_step(chosen: list[tuple[str, Candidate]], budget: Budget, report_seed
         metrics = report_metrics(train_candidate(c, budget, seeds))
         rows[label] = {**_record(c, budget), "seeds": list(seeds), "split": TEST, "metrics": metrics}
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(rows[label], indent=2) + "\n")
+        write_text_atomic(path, json.dumps(rows[label], indent=2) + "\n")
     return rows
 
 
@@ -293,7 +291,7 @@ def run_sweep(lambdas, betas, budget: Budget, jobs: int = 1, metric: str = SELEC
                  "base_beta": base_beta, "chosen": {"geo-iql": chosen_geo.name, "iql": chosen_iql.name},
                  "validation": rows}
     out.mkdir(parents=True, exist_ok=True)
-    (out / "selection.json").write_text(json.dumps(selection, indent=2) + "\n")
+    write_text_atomic(out / "selection.json", json.dumps(selection, indent=2) + "\n")
     validation_md = _table([(name, row) for name, row in rows.items()])
     print(f"\nsplit 1 (validation), {rule}:\n{validation_md}\nchosen: {chosen_geo.name}, {chosen_iql.name}\n", flush=True)
 
@@ -307,8 +305,8 @@ def run_sweep(lambdas, betas, budget: Budget, jobs: int = 1, metric: str = SELEC
           f"## The choices on split 2 (test), seeds {seeds}\n\n{test_md}\n")
     print(test_md)
     results = {**{k: v for k, v in selection.items() if k != "validation"}, "report_seeds": seeds, "test": report}
-    (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
-    (out / "results.md").write_text(md)
+    write_text_atomic(out / "results.json", json.dumps(results, indent=2) + "\n")
+    write_text_atomic(out / "results.md", md)
     return results
 
 
