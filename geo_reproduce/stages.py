@@ -197,7 +197,8 @@ class TrainStage(Stage):
         if self.state == "finished":
             return None
         if self.state == "restart":  # begun but killed before its first checkpoint: nothing to continue
-            shutil.rmtree(path)
+            with RunDir(path).lock():  # unless another process is training it now, before its first checkpoint too
+                shutil.rmtree(path)
         if self.state == "resume":
             return job.train_config(resume=path, progress=progress, threads=self.threads)
         path.mkdir(parents=True)

@@ -201,7 +201,12 @@ def test_run_killed_before_its_first_checkpoint_restarts(d4rl_plan):
     run_dir.mkdir(parents=True)
     (run_dir / "config.json").write_text("{}")
     assert run_state(run_dir) == "restart"
-    stages.TrainStage(job, plan, fps, estimates.Rates(), train_fn=fake_train(calls)).run()
+    stage = stages.TrainStage(job, plan, fps, estimates.Rates(), train_fn=fake_train(calls))
+    with RunDir(run_dir).lock():  # another process training it, before its first checkpoint: left alone
+        with pytest.raises(UserError, match="a run directory is written by one process at a time"):
+            stage.run()
+        assert (run_dir / "config.json").read_text() == "{}" and not calls
+    stage.run()
     assert Path(calls[0].out) == run_dir and not (run_dir / "config.json").exists()
 
 
