@@ -43,3 +43,27 @@ def test_rewriting_replaces_the_block_and_nothing_else(block, tmp_path):
     assert readme.splice(stale, block) == f"# Title\n\nbefore\n{block}\nafter\n"
     with pytest.raises(UserError, match="no results block"):
         readme.splice("# a README without the markers\n", block, "x.md")
+
+
+def test_the_paper_budget_pair_is_in_progress_while_parked_and_decided_once_published(tmp_path):
+    from test_report import curve_run
+
+    stamp = {"budget": {"profile": readme.PAPER_BUDGET, "steps": 30, "eval_episodes": 10}}
+    assert readme.paper_budget_lines(tmp_path) == []  # neither parked nor published: no section
+    parked = tmp_path / "docs" / "results" / "in-progress" / "runs"
+    for algo, scores in (("iql", [30, 31, 33]), ("geo-iql", [90, 95, 99])):
+        curve_run(parked, "hopper-medium-replay", algo, {10: [s - 5 for s in scores], 20: scores}, steps=30, done=21,
+                  stamp=stamp)
+    curve_run(parked, "walker2d-medium-replay", "iql", {10: [1, 2, 3]}, steps=30, done=11,
+              stamp={"budget": {**stamp["budget"], "profile": "cpu"}})  # another profile's parked run: not this pair's
+    text = "\n".join(readme.paper_budget_lines(tmp_path))
+    assert "1M steps: in progress" in text and "An unfinished pair decides nothing." in text
+    assert "walker2d" not in text and "BC" not in text  # the pair's own rows only
+    assert text.count("- **not tested**") == 3 and "interim, unfinished: at step 20" in text
+    published = tmp_path / "docs" / "results" / f"{readme.PAPER_BUDGET}-2027-01-02" / "runs"
+    for algo, scores in (("iql", [30, 31, 33]), ("geo-iql", [90, 95, 99])):
+        curve_run(published, "hopper-medium-replay", algo, {10: [s - 5 for s in scores], 30: scores}, steps=30,
+                  stamp=stamp)
+    text = "\n".join(readme.paper_budget_lines(tmp_path))
+    assert "1M steps: finished" in text and f"(docs/results/{readme.PAPER_BUDGET}-2027-01-02/REPORT.md)" in text
+    assert "- **held**: Geo-IQL beats IQL on hopper-medium-replay" in text and "interim" not in text

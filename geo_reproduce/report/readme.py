@@ -14,11 +14,12 @@ from pathlib import Path
 
 from geo_common.atomic import write_text_atomic
 from geo_common.errors import UserError
-from geo_reproduce.plan import ALGOS
+from geo_reproduce.plan import ALGOS, PARKED, PUBLISHED
 from geo_reproduce.report.paper import ALGO_NAMES, load_paper, paper_table1
 from geo_reproduce.report.runs import MUJOCO_TASKS, SEPSIS_TASK, Run, budget_of, dataset_short, dataset_source, find_runs
 from geo_reproduce.report.tables import fmt_stat, statistics_table
-from geo_reproduce.report.verdicts import Verdict, verdicts
+from geo_reproduce.report.verdicts import (Verdict, verdict_convergence, verdict_hopper_gain, verdict_hopper_spread,
+                                           verdicts)
 
 # The published folders the block reads, relative to the README's folder: Table 1's runs at the cpu budget, CQL's
 # (its own, shorter budget), sepsis's. Each (task, algorithm) comes from one of them.
@@ -27,6 +28,9 @@ FIGURE = "docs/results/cpu-2026-12-22/figures/fig6_learning_curves.png"
 BEGIN = "<!-- results: written by `make results` from the committed runs (geo_reproduce/report/readme.py); do not edit -->"
 END = "<!-- /results -->"
 MARKS = "¹²³⁴⁵⁶⁷⁸⁹"
+# Issue 43's hopper pair at the paper's 1M steps: its published folder (cpu-1m-<date>) once both runs finished, the
+# parked runs until then.
+PAPER_BUDGET = "cpu-1m"
 
 
 def committed_runs(root: Path) -> dict[tuple[str, str], Run]:
@@ -44,8 +48,8 @@ def _link(path: str) -> str:
     return f"[{Path(path).name}]({path})"
 
 
-def table1_lines(runs: dict[tuple[str, str], Run]) -> list[str]:
-    """Per task, each algorithm's IQM [95% CI] (the report's statistics table's own cells) beside the paper's mean ±
+def table1_lines(runs: dict[tuple[str, str], Run], algos: tuple[str, ...] = ALGOS) -> list[str]:
+    """Per task, each of `algos`' IQM [95% CI] (the report's statistics table's own cells) beside the paper's mean ±
     std; a run of another budget than most is marked, its budget said under the table."""
     paper = paper_table1(load_paper())
     stats = statistics_table(runs, paper).md
@@ -58,15 +62,15 @@ def table1_lines(runs: dict[tuple[str, str], Run]) -> list[str]:
     data = "; ".join(sorted({dataset_source(r) for r in mujoco}))
     lines = [f"**Budget:** {common}, fp32 unless said; the paper's: 1M steps × 5 seeds on D4RL's own files. "
              f"**Data:** {data}. D4RL normalised score, IQM [95% stratified-bootstrap CI] over seeds (final "
-             "evaluation).", "",
-             "| Data | " + " | ".join(f"{ALGO_NAMES[a]} | paper" for a in ALGOS) + " |",
-             "|---|" + "---:|" * (2 * len(ALGOS))]
+             f"evaluation{'' if all(r.finished for r in mujoco) else '; an unfinished run: its latest'}).", "",
+             "| Data | " + " | ".join(f"{ALGO_NAMES[a]} | paper" for a in algos) + " |",
+             "|---|" + "---:|" * (2 * len(algos))]
     for task in MUJOCO_TASKS:
         mine = [r for (t, _), r in runs.items() if t == task]
         if not mine:
             continue
         row = [" / ".join(sorted({dataset_short(r) for r in mine}))]
-        for algo in ALGOS:
+        for algo in algos:
             cell = cells.get((task, ALGO_NAMES[algo]))
             if cell is None:
                 row.append("not run")
@@ -84,6 +88,28 @@ def verdict_line(v: Verdict) -> str:
     return f"- **{v.status}**: {v.claim}" + (f"; {v.at}" if v.at else "")
 
 
+def paper_budget_lines(root: Path) -> list[str]:
+    """The hopper pair at the paper's budget (PAPER_BUDGET): its Table 1 row and its three claims with their numbers,
+    from the newest published folder, else from the parked runs (said as in progress: their interim numbers decide
+    nothing); no lines while neither holds its runs."""
+    published = sorted((root / PUBLISHED).glob(f"{PAPER_BUDGET}-*/runs"))
+    folder = published[-1].parent if published else root / PUBLISHED / PARKED
+    runs = {(r.task, r.algo): r for r in find_runs([folder / "runs"], profile=PAPER_BUDGET)} \
+        if (folder / "runs").is_dir() else {}
+    if not runs:
+        return []
+    done = all(r.finished for r in runs.values())
+    report = folder / "REPORT.md" if published else folder / PAPER_BUDGET / "REPORT.md"
+    claims = [verdict_hopper_gain(runs), verdict_hopper_spread(runs), verdict_convergence(runs)]
+    return [f"### Hopper at the paper's budget, 1M steps: {'finished' if done else 'in progress'}", "",
+            f"{'Runs and report' if done else 'Parked runs and their interim report'}: "
+            f"[{report.relative_to(root).parent}]({report.relative_to(root)}); predictions fixed before either run "
+            "reached 200k: [docs/notebook.md](docs/notebook.md). Each run's cosine schedule spans its own 1M steps, "
+            "so its step 200k is not the table's 200k run." + ("" if done else " An unfinished pair decides nothing."),
+            "", *table1_lines(runs, tuple(a for a in ALGOS if any(algo == a for _, algo in runs))), "",
+            *(f"- **{v.status}**: {v.claim}: {v.evidence}" for v in claims), ""]
+
+
 def results_block(root: Path) -> str:
     """The block's text (BEGIN … END) from the committed runs under `root`."""
     runs = committed_runs(root)
@@ -96,7 +122,8 @@ def results_block(root: Path) -> str:
              "table). A claim is **held** or **not held** only where the 95% CI of its difference decides it, else "
              "**inconclusive at this budget**; **not tested** where its runs are not committed.", "",
              *table1_lines(runs), "", *map(verdict_line, table1), "",
-             f"![Fig. 6: score over training, IQM over seeds with a 95% bootstrap band]({FIGURE})", ""]
+             f"![Fig. 6: score over training, IQM over seeds with a 95% bootstrap band]({FIGURE})", "",
+             *paper_budget_lines(root)]
     if sepsis_runs:
         lines += ["### Sepsis (Tables 2–3)", "",
                   f"**Data:** {dataset_source(sepsis_runs[0])}. **Budget:** "
