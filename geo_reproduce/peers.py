@@ -10,7 +10,12 @@ critics see c·r and c·(r − P) as geo-train's IQL and Geo-IQL do. What d3rlpy
 its actor is Gaussian (the hopper task file's is deterministic), and it learns from the rows with a successor (a
 time-limit row's is not the next row's state). Each run is scored by geo-train's own evaluator (the dataset's env,
 env seeds 1000·seed + e, D4RL-normalised) every --eval-every steps; a finished run's curve is kept in
-OUT/runs/<row>-seed<S>.csv and skipped on a rerun, so an interrupted command continues (unfinished runs restart).
+OUT/runs/<row>-seed<S>.csv (and what it ran under beside it, .json) and skipped on a rerun, so an interrupted
+command continues (unfinished runs restart).
+
+Each d3rlpy row also stands beside this project's own run of its algorithm in --ours (the committed cpu report's
+runs, same data and budget): "this project's IQL ≈ IQL (d3rlpy)" by the report's ≈ rule (issue 43: the baseline
+checked against an independent implementation). OUT/results.json holds the rows and claims the README reads.
 """
 from __future__ import annotations
 
@@ -26,14 +31,19 @@ from pathlib import Path
 
 import numpy as np
 
+from geo_common import cpu
 from geo_common.atomic import write_text_atomic
 from geo_common.errors import UserError
 from geo_data.export import penalised_copy, read_provenance
-from geo_reproduce.stats import difference, interval_estimates, probability_of_improvement, sample_std, verdict
+from geo_reproduce.stats import (EQUIVALENCE_MARGIN, Estimate, difference, equivalence_verdict, interval_estimates,
+                                 probability_of_improvement, sample_std, verdict)
 
 DATASET = "hopper-medium-replay-d4rlsize-gen"
 TABLE = f"docs/results/tables/{DATASET}-k10-a0.3.parquet"
-ROWS = {"IQL (d3rlpy)": "infos/raw_rewards", "Geo-IQL (d3rlpy: IQL on r − P)": "rewards"}  # row → the copy's rewards
+OURS = "docs/results/cpu-2026-12-22"  # this project's runs at the cpu budget on DATASET: IQL and Geo-IQL, 5 seeds × 200k
+# row → (the copy's rewards it trains on, this project's algorithm it stands beside)
+ROWS = {"IQL (d3rlpy)": ("infos/raw_rewards", "iql"), "Geo-IQL (d3rlpy: IQL on r − P)": ("rewards", "geo-iql")}
+OUR_NAMES = {"iql": "IQL (this project)", "geo-iql": "Geo-IQL (this project)"}
 CLAIM = "Geo-IQL (d3rlpy: IQL on r − P) beats IQL (d3rlpy)"
 
 
@@ -100,9 +110,11 @@ def train_one(dataset, table: str, copy: str, row: str, seed: int, steps: int, e
 
     from trainer.setup import make_evaluator
 
+    import time
+
     torch.set_num_threads(1)  # one core a run, as geo-train's runs
     setup = prepared(dataset, table, seed, episodes)
-    data, scaler = d3rlpy_inputs(copy, ROWS[row], setup.settings.max_episode_steps, setup.settings.normalize_reward)
+    data, scaler = d3rlpy_inputs(copy, ROWS[row][0], setup.settings.max_episode_steps, setup.settings.normalize_reward)
     d3rlpy.seed(seed)
     algo = d3rlpy_iql(setup, steps, scaler)
     dims = setup.transitions.obs_dim
@@ -112,10 +124,16 @@ def train_one(dataset, table: str, copy: str, row: str, seed: int, steps: int, e
     def evaluate(algo, epoch, step):
         curve.append((step, float(evaluator.evaluate(_Actor(algo), step)["score"][0])))
 
+    started = time.perf_counter()
     algo.fit(data, n_steps=steps, n_steps_per_epoch=eval_every, show_progress=False, epoch_callback=evaluate,
              logger_adapter=d3rlpy.logging.NoopAdapterFactory())  # fmt: skip
+    wall = time.perf_counter() - started
     evaluator.close()
-    write_text_atomic(out, "step,seed,score\n" + "".join(f"{s},{seed},{v!r}\n" for s, v in curve))
+    ran = {"row": row, "seed": seed, "steps": steps, "wall_time_s": round(wall, 1), "steps_per_s": round(steps / wall, 2),
+           "machine": cpu.describe(), "torch_threads": 1, "d3rlpy": d3rlpy.__version__, "torch": torch.__version__,
+           "config": json.loads(algo.config.serialize())}
+    write_text_atomic(Path(out).with_suffix(".json"), json.dumps(ran, indent=1) + "\n")
+    write_text_atomic(out, "step,seed,score\n" + "".join(f"{s},{seed},{v!r}\n" for s, v in curve))  # last: the run is done
     return out
 
 
@@ -124,14 +142,41 @@ def read_curve(path: Path) -> dict[int, float]:
         return {int(r["step"]): float(r["score"]) for r in csv.DictReader(f)}
 
 
-def report(curves: dict[str, list[dict[int, float]]], meta: dict) -> str:
-    """REPORT.md: each row's final score (IQM, mean, std over seeds) and the claim's Δ IQM with its CI and verdict."""
+def our_finals(folder: Path, dataset: str, steps: int) -> dict[str, np.ndarray]:
+    """{algo: final scores per seed} of this project's finished runs on `dataset` at `steps` steps in a published
+    results folder (its runs/): the rows a d3rlpy row stands beside; {} where it has none."""
+    from geo_reproduce.report.runs import final_scores, find_runs
+
+    runs = find_runs([folder / "runs"]) if (folder / "runs").is_dir() else []
+    return {r.algo: x for r in runs if r.dataset == dataset and r.finished and r.summary.get("steps") == steps
+            and (x := final_scores(r)) is not None}
+
+
+def claims(finals: dict[str, np.ndarray], ours: dict[str, np.ndarray]) -> list[tuple[str, str, Estimate]]:
+    """(claim, verdict, Δ IQM) of the comparison: Geo-IQL's penalty in d3rlpy (the CI of Δ above 0), and each d3rlpy
+    row against this project's run of its algorithm (the report's ≈ rule: the CI inside ±EQUIVALENCE_MARGIN)."""
+    (iql_row, geo_row), found = list(ROWS), []
+    delta = difference(finals[geo_row], finals[iql_row])
+    found.append((CLAIM, verdict(delta), delta))
+    for row, (_, algo) in ROWS.items():
+        if algo in ours:
+            delta = difference(ours[algo], finals[row])
+            found.append((f"{OUR_NAMES[algo]} ≈ {row}: the 95% CI of Δ IQM inside ±{EQUIVALENCE_MARGIN:g} points",
+                          equivalence_verdict(delta), delta))
+    return found
+
+
+def report(curves: dict[str, list[dict[int, float]]], meta: dict, ours: dict[str, np.ndarray] | None = None) -> tuple[str, dict]:
+    """(REPORT.md, results.json): each row's final score (IQM, mean, std over seeds), this project's runs beside them,
+    and each claim's Δ IQM with its CI and verdict."""
+    ours = ours or {}
     finals = {row: np.array([c[max(c)] for c in runs]) for row, runs in curves.items()}
-    estimates = interval_estimates(finals)
+    shown = {**finals, **{OUR_NAMES[a]: x for a, x in ours.items()}}
+    estimates = interval_estimates(shown)
     geo, iql = finals[list(ROWS)[1]], finals[list(ROWS)[0]]
-    delta = difference(geo, iql)
+    found = claims(finals, ours)
     lines = [f"# {CLAIM}?", "",
-             f"{meta['dataset']} (not D4RL's file), d3rlpy {meta['d3rlpy']} IQL, {len(geo)} seed(s) × {meta['steps']:,} steps, "
+             f"{meta['dataset']}, d3rlpy {meta['d3rlpy']} IQL, {len(geo)} seed(s) × {meta['steps']:,} steps, "
              f"evaluated every {meta['eval_every']:,} steps × {meta['episodes']} episode(s) in {meta['env']} "
              f"(geo-train's evaluator; D4RL-normalised). Rewards: the penalised copy's r − P at λ_base {meta['lambda_base']:g} "
              f"(geo-train's for the task; table {meta['table']}) and its raw r, both ×c = {meta['c']:.6g} by d3rlpy's "
@@ -139,13 +184,22 @@ def report(curves: dict[str, list[dict[int, float]]], meta: dict) -> str:
              f"(geo-train's task file: deterministic = {meta['deterministic']}), one critic learning rate for Q and V, "
              "and a time-limit row without its successor is not learned from.", "",
              "| row | final IQM [95% CI] | mean [95% CI] | std | per seed |", "| --- | --- | --- | --- | --- |"]
-    for row, x in finals.items():
+    for row, x in shown.items():
         lines.append(f"| {row} | {estimates[row]['iqm']} | {estimates[row]['mean']} | {sample_std(x):.2f} | "
                      + ", ".join(f"{v:.1f}" for v in x) + " |")
-    lines += ["", f"Δ IQM (Geo-IQL − IQL, both d3rlpy): {delta.point:+.2f} [{delta.low:+.2f}, {delta.high:+.2f}]",
-              f"P(Geo-IQL > IQL): {probability_of_improvement(geo, iql)}", "",
-              f"**{CLAIM}: {verdict(delta)}** (held only when the CI of Δ lies above 0).", ""]
-    return "\n".join(lines)
+    lines += ["", (f"This project's rows: its committed runs in {meta['ours']} (geo-train, the same data, seeds and "
+                   f"budget)." if ours else f"This project's rows: none in {meta['ours']} at this budget on this data."),
+              "", "| claim | Δ IQM [95% CI] | verdict |", "| --- | --- | --- |"]
+    lines += [f"| {claim} | {d.point:+.2f} [{d.low:+.2f}, {d.high:+.2f}] | **{v}** |" for claim, v, d in found]
+    lines += ["", f"P(Geo-IQL > IQL, both d3rlpy): {probability_of_improvement(geo, iql)}. \"Beats\" is held only when "
+                  f"the CI of Δ lies above 0; \"≈\" when it lies inside ±{EQUIVALENCE_MARGIN:g} points, not held when it "
+                  "excludes 0.", ""]
+    results = {"dataset": meta["dataset"], "d3rlpy": meta["d3rlpy"], "ours": meta["ours"],
+               "budget": f"{len(geo)} seeds × {meta['steps']:,} steps, {meta['episodes']} eval ep",
+               "rows": {row: {"iqm": [e.point, e.low, e.high], "per_seed": shown[row].tolist()}
+                        for row, e in ((r, estimates[r]["iqm"]) for r in shown)},
+               "claims": [{"claim": c, "status": v, "delta": [d.point, d.low, d.high]} for c, v, d in found]}
+    return "\n".join(lines), results
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -156,6 +210,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--steps", type=int, default=200_000, help="training steps a run (default: 200000, the cpu profile's budget)")
     parser.add_argument("--eval-every", type=int, default=10_000, help="steps between evaluations (default: 10000)")
     parser.add_argument("--eval-episodes", type=int, default=10, help="episodes an evaluation (default: 10)")
+    parser.add_argument("--ours", type=Path, default=Path(OURS), help=f"a published results folder with this project's "
+                        f"runs of the same data and budget, set beside the d3rlpy rows (default: {OURS})")
     parser.add_argument("--jobs", type=int, default=1, help="runs trained side by side, one process and one thread each (default: 1)")
     parser.add_argument("--out", type=Path, required=True, help="the results folder: settings.json, runs/*.csv, REPORT.md (the penalised copy is a temporary file)")
     args = parser.parse_args(argv)
@@ -194,10 +250,15 @@ def write_report(args) -> None:
     evaluator = make_evaluator(setup, np.zeros(dims, np.float32), np.ones(dims, np.float32))
     env = evaluator.reference()["env"]
     evaluator.close()
-    meta = {"dataset": setup.transitions.name, "d3rlpy": d3rlpy.__version__, "steps": args.steps, "eval_every": args.eval_every,
+    from geo_reproduce.report.runs import labelled
+
+    meta = {"dataset": labelled(setup.transitions.name), "d3rlpy": d3rlpy.__version__, "steps": args.steps, "eval_every": args.eval_every,
             "episodes": args.eval_episodes, "env": env, "lambda_base": found["geo.lambda_base"],
-            "table": os.path.basename(args.penalties), "c": setup.reward_scale, "deterministic": setup.algo_cfg.deterministic}
-    text = report({row: [read_curve(paths[row, s]) for s in seeds] for row in ROWS}, meta)
+            "table": os.path.basename(args.penalties), "c": setup.reward_scale, "deterministic": setup.algo_cfg.deterministic,
+            "ours": str(args.ours)}
+    ours = our_finals(args.ours, setup.transitions.name, args.steps)
+    text, results = report({row: [read_curve(paths[row, s]) for s in seeds] for row in ROWS}, meta, ours)
+    write_text_atomic(args.out / "results.json", json.dumps(results, indent=1) + "\n")
     write_text_atomic(args.out / "REPORT.md", text)
     print(text)
 
@@ -213,7 +274,7 @@ def train_all(args, seeds: list[int], copy: Path, found: dict) -> dict[tuple[str
         raise UserError(f"{args.out} holds runs of other settings ({recorded}); choose another --out")
     write_text_atomic(recorded, json.dumps(settings, indent=1) + "\n")
     (args.out / "runs").mkdir(parents=True, exist_ok=True)
-    paths = {(row, s): args.out / "runs" / f"{'geo-iql' if ROWS[row] == 'rewards' else 'iql'}-seed{s}.csv" for row in ROWS for s in seeds}
+    paths = {(row, s): args.out / "runs" / f"{ROWS[row][1]}-seed{s}.csv" for row in ROWS for s in seeds}
     jobs = [(args.dataset, args.penalties, str(copy), row, s, args.steps, args.eval_every, args.eval_episodes, str(path))
             for (row, s), path in paths.items() if not path.is_file()]
     if args.jobs == 1:

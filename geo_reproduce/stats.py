@@ -97,6 +97,19 @@ def verdict(delta: Estimate) -> str:
     return "inconclusive at this budget"
 
 
+EQUIVALENCE_MARGIN = 5.0  # points of normalised score: "≈" in the paper's sense; stated, not tuned
+
+
+def equivalence_verdict(delta: Estimate, margin: float = EQUIVALENCE_MARGIN) -> str:
+    """held | not held | inconclusive at this budget, from the CI of x − y for the claim x ≈ y: held when it lies
+    inside ±margin, not held when it excludes 0, else undecided."""
+    if -margin <= delta.low and delta.high <= margin:
+        return "held"
+    if delta.low > 0 or delta.high < 0:
+        return "not held"
+    return "inconclusive at this budget"
+
+
 def convergence_threshold(first: Iterable[float], final: Iterable[float], share: float) -> float:
     """start + share · (end − start): start the lowest IQM at the first evaluation, end the best final IQM.
 

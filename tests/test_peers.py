@@ -77,16 +77,32 @@ def test_the_recipes_scaler_gives_geo_trains_reward_and_iql_trains_on_it(hopper,
 
 
 def test_the_comparison_command_trains_both_rows_and_reports_the_claim(hopper, tmp_path, capsys):
+    import json
+
+    from test_report import write_run
+
     data, table = hopper
-    out = tmp_path / "results"
+    out, ours = tmp_path / "results", tmp_path / "ours"
+    name = peers.prepared(str(data), str(table), 0, 1).transitions.name
+    for algo, scores in (("iql", [1.0, 2.0, 3.0]), ("geo-iql", [4.0, 5.0, 6.0])):  # this project's runs, same data and budget
+        write_run(ours / "runs", name, algo, {"score": scores}, steps=20)
+    write_run(ours / "runs" / "longer", name, "bc", {"score": [9.0] * 3}, steps=40)  # another budget: not beside them
     args = ["--dataset", str(data), "--penalties", str(table), "--seeds", "0,1", "--steps", "20", "--eval-every", "10",
-            "--eval-episodes", "1", "--out", str(out)]
+            "--eval-episodes", "1", "--ours", str(ours), "--out", str(out)]
     peers.main(args)
     text = (out / "REPORT.md").read_text()
     assert "| IQL (d3rlpy) |" in text and "| Geo-IQL (d3rlpy: IQL on r − P) |" in text and "Hopper-v5" in text
-    assert f"**{peers.CLAIM}: " in text and "λ_base 0.3" in text
-    assert sorted(p.name for p in (out / "runs").iterdir()) == ["geo-iql-seed0.csv", "geo-iql-seed1.csv", "iql-seed0.csv", "iql-seed1.csv"]
+    assert f"| {peers.CLAIM} |" in text and "λ_base 0.3" in text and "| IQL (this project) | 2.00 [1.00, 3.00] |" in text
+    results = json.loads((out / "results.json").read_text())
+    assert [c["claim"].split(":")[0] for c in results["claims"]] == [
+        peers.CLAIM, "IQL (this project) ≈ IQL (d3rlpy)", "Geo-IQL (this project) ≈ Geo-IQL (d3rlpy: IQL on r − P)"]
+    assert all(c["status"] in ("held", "not held", "inconclusive at this budget") for c in results["claims"])
+    assert "local regeneration" in results["dataset"] and set(results["rows"]) >= {"IQL (d3rlpy)", "Geo-IQL (this project)"}
+    runs = sorted(p.name for p in (out / "runs").iterdir())
+    assert runs == sorted(f"{a}-seed{s}.{x}" for a in ("geo-iql", "iql") for s in (0, 1) for x in ("csv", "json"))
     assert list(peers.read_curve(out / "runs" / "geo-iql-seed1.csv")) == [10, 20]
+    ran = json.loads((out / "runs" / "iql-seed0.json").read_text())  # what the run ran under, beside its curve
+    assert ran["steps"] == 20 and ran["machine"] and ran["config"]["batch_size"] == 256 and ran["steps_per_s"] > 0
     assert not list(out.rglob("*.hdf5"))  # the copy was temporary: a results folder is committed
     capsys.readouterr()
     peers.main(args)  # a rerun trains nothing more

@@ -67,3 +67,22 @@ def test_the_paper_budget_pair_is_in_progress_while_parked_and_decided_once_publ
     text = "\n".join(readme.paper_budget_lines(tmp_path))
     assert "1M steps: finished" in text and f"(docs/results/{readme.PAPER_BUDGET}-2027-01-02/REPORT.md)" in text
     assert "- **held**: Geo-IQL beats IQL on hopper-medium-replay" in text and "interim" not in text
+
+
+def test_the_d3rlpy_rows_come_from_the_newest_committed_comparison(tmp_path):
+    assert readme.peer_lines(tmp_path) == []  # none committed: no section
+    import json
+
+    for date, status in (("2026-12-30", "inconclusive at this budget"), ("2027-01-03", "held")):
+        folder = tmp_path / "docs" / "results" / f"{readme.PEERS}-{date}"
+        folder.mkdir(parents=True)
+        (folder / "results.json").write_text(json.dumps({
+            "dataset": "hopper-medium-replay-d4rlsize-gen (local regeneration, not D4RL)", "d3rlpy": "2.8.1",
+            "ours": "docs/results/cpu-2026-12-22", "budget": "5 seeds × 200,000 steps, 10 eval ep",
+            "rows": {"IQL (d3rlpy)": {"iqm": [30.4, 28.0, 33.1], "per_seed": [30.0] * 5}},
+            "claims": [{"claim": "IQL (this project) ≈ IQL (d3rlpy)", "status": status, "delta": [0.7, -2.5, 3.9]}]}))
+    text = "\n".join(readme.peer_lines(tmp_path))
+    assert f"({readme.PEERS}-2027-01-03/REPORT.md)" in text.replace("docs/results/", "") and "2026-12-30" not in text
+    assert "| IQL (d3rlpy) | 30.40 [28.00, 33.10] |" in text
+    assert "- **held**: IQL (this project) ≈ IQL (d3rlpy): Δ IQM +0.70 [-2.50, +3.90]" in text
+    assert "local regeneration, not D4RL" in text

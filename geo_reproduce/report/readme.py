@@ -14,6 +14,7 @@ from pathlib import Path
 
 from geo_common.atomic import write_text_atomic
 from geo_common.errors import UserError
+from geo_common.jsonfile import read_json
 from geo_reproduce.plan import ALGOS, PARKED, PUBLISHED
 from geo_reproduce.report.paper import ALGO_NAMES, load_paper, paper_table1
 from geo_reproduce.report.runs import MUJOCO_TASKS, SEPSIS_TASK, Run, budget_of, dataset_short, dataset_source, find_runs
@@ -31,6 +32,9 @@ MARKS = "¹²³⁴⁵⁶⁷⁸⁹"
 # Issue 43's hopper pair at the paper's 1M steps: its published folder (cpu-1m-<date>) once both runs finished, the
 # parked runs until then.
 PAPER_BUDGET = "cpu-1m"
+# The d3rlpy rows (issues 43 and 47: IQL and IQL on r − P in another library, beside this project's runs):
+# docs/results/d3rlpy-hopper-<date>/results.json, written by python -m geo_reproduce.peers.
+PEERS = "d3rlpy-hopper"
 
 
 def committed_runs(root: Path) -> dict[tuple[str, str], Run]:
@@ -110,6 +114,24 @@ def paper_budget_lines(root: Path) -> list[str]:
             *(f"- **{v.status}**: {v.claim}: {v.evidence}" for v in claims), ""]
 
 
+def peer_lines(root: Path) -> list[str]:
+    """The newest committed d3rlpy comparison (PEERS): its rows' final IQMs and its claims' verdicts, as its REPORT.md
+    has them; no lines while none is committed."""
+    found = sorted((root / PUBLISHED).glob(f"{PEERS}-*/results.json"))
+    if not found:
+        return []
+    results, folder = read_json(found[-1], "d3rlpy comparison (geo_reproduce.peers)"), found[-1].parent.relative_to(root)
+    ci = lambda v: f"{v[0]:+.2f} [{v[1]:+.2f}, {v[2]:+.2f}]"  # noqa: E731
+    return ["### The penalty in another library's IQL: d3rlpy", "",
+            f"d3rlpy {results['d3rlpy']}'s IQL on {results['dataset']}, {results['budget']}, on the raw rewards and on "
+            f"r − P (a penalised copy: `geo-data export`), scored by this project's evaluator, beside this project's "
+            f"runs in {results['ours']}. Report: [{folder}]({folder}/REPORT.md). Final D4RL normalised score, IQM "
+            "[95% stratified-bootstrap CI] over seeds.", "",
+            "| Row | IQM [95% CI] |", "|---|---:|",
+            *(f"| {row} | {v['iqm'][0]:.2f} [{v['iqm'][1]:.2f}, {v['iqm'][2]:.2f}] |" for row, v in results["rows"].items()),
+            "", *(f"- **{c['status']}**: {c['claim']}: Δ IQM {ci(c['delta'])}" for c in results["claims"]), ""]
+
+
 def results_block(root: Path) -> str:
     """The block's text (BEGIN … END) from the committed runs under `root`."""
     runs = committed_runs(root)
@@ -123,7 +145,7 @@ def results_block(root: Path) -> str:
              "**inconclusive at this budget**; **not tested** where its runs are not committed.", "",
              *table1_lines(runs), "", *map(verdict_line, table1), "",
              f"![Fig. 6: score over training, IQM over seeds with a 95% bootstrap band]({FIGURE})", "",
-             *paper_budget_lines(root)]
+             *paper_budget_lines(root), *peer_lines(root)]
     if sepsis_runs:
         lines += ["### Sepsis (Tables 2–3)", "",
                   f"**Data:** {dataset_source(sepsis_runs[0])}. **Budget:** "

@@ -88,23 +88,15 @@ def verdict_convergence(runs: dict[tuple[str, str], Run], task: str = "hopper-me
                                                 "reaches it counts at its last evaluation)")
 
 
-EQUIVALENCE_MARGIN = 5.0  # points of normalised score: "≈" in the paper's sense; stated, not tuned
-
-
 def verdict_equivalent(runs: dict[tuple[str, str], Run], task: str) -> Verdict:
-    claim = f"Geo-IQL ≈ IQL on {task}: the 95% CI of Δ IQM inside ±{EQUIVALENCE_MARGIN:g} points (Table 1)"
+    claim = f"Geo-IQL ≈ IQL on {task}: the 95% CI of Δ IQM inside ±{stats.EQUIVALENCE_MARGIN:g} points (Table 1)"
     pair = paired(runs, task, "geo-iql", "iql")
     if pair is None:
         return _missing(claim, f"{task} IQL and Geo-IQL")
     g, i, at = pair
     delta = stats.difference(g, i)
-    if -EQUIVALENCE_MARGIN <= delta.low and delta.high <= EQUIVALENCE_MARGIN:
-        status = "held"
-    elif delta.low > 0 or delta.high < 0:
-        status = "not held"
-    else:
-        status = "inconclusive at this budget"
-    return _at(Verdict(claim, status, f"IQM Geo-IQL − IQL = {delta.point:+.2f} [{delta.low:+.2f}, {delta.high:+.2f}] (95% CI)"), at)
+    return _at(Verdict(claim, stats.equivalence_verdict(delta),
+                       f"IQM Geo-IQL − IQL = {delta.point:+.2f} [{delta.low:+.2f}, {delta.high:+.2f}] (95% CI)"), at)
 
 
 def verdict_beats(runs: dict[tuple[str, str], Run], task: str, winner: str, loser: str, claim: str) -> Verdict:
