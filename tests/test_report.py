@@ -515,3 +515,18 @@ def test_geo_plot_titles_its_figure_as_the_report_does(tmp_path, monkeypatch):
     (ax,) = drawn[0].axes
     assert ax.get_title() == "score (eval): mean ± std over seeds\nwalker2d-medium-replay-d4rlsize-gen"
     assert ax.title.get_fontsize() <= figures.TITLE_SIZE and ax.get_legend().get_texts()[0].get_fontsize() == figures.LEGEND_SIZE
+
+
+def test_a_report_holds_the_sections_of_the_domains_it_has_runs_of(tmp_path):
+    mujoco(tmp_path / "hopper", "hopper-medium-replay", "iql", 30, 3)
+    sepsis(tmp_path / "sepsis", "iql", -0.01)
+    for runs, kept, dropped in (("hopper", "table1", "table2"), ("sepsis", "table2", "table1")):
+        out = tmp_path / f"out-{runs}"
+        build_report(find_runs([tmp_path / runs]), [], out)
+        text = (out / "REPORT.md").read_text()
+        assert (out / f"{kept}.csv").is_file() and not (out / f"{dropped}.csv").exists()
+        assert ("## Table 2:" in text) == (runs == "sepsis") and ("## Table 1:" in text) == (runs == "hopper")
+        claims = [r["claim"] for r in read_csv(out / "verdicts.csv")]
+        assert any("sepsis" in c for c in claims) and any("hopper" in c for c in claims)  # every claim, each domain's
+    build_report([], [], tmp_path / "out-none")  # no runs at all: every section, each saying so
+    assert (tmp_path / "out-none" / "table1.csv").is_file() and (tmp_path / "out-none" / "table2.csv").is_file()

@@ -15,7 +15,7 @@ from geo_data.table import PenaltyTable, read_table
 from geo_reproduce.report.figures import (fig_delta_q, fig_embedding, fig_learning_curves, fig_penalty_by_quality,
                                       fig_penalty_histogram, fig_performance_profiles, fig_sepsis_curves)
 from geo_reproduce.report.paper import ALGO_NAMES, PAPER_RESULTS, TABLE2_METRICS, TABLE3_METRICS, load_paper, paper_sepsis, paper_table1
-from geo_reproduce.report.runs import Run, budget_of, dataset_source, display_name
+from geo_reproduce.report.runs import SEPSIS_TASK, Run, budget_of, dataset_source, display_name
 from geo_reproduce.report.tables import (CONVERGENCE_RULE, TableSet, comparisons_table, compute_table, convergence_table,
                                      penalties_table, quality_table, reward_scale_table, sepsis_statistics_table, sepsis_table,
                                      statistics_table, survival_table, table1, variants_table)
@@ -51,6 +51,11 @@ def check_report_folder(out: Path) -> None:
 
 def slug(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]+", "_", display_name(text))
+
+
+# Each domain's own sections: in a report only where it has a run of that domain (or no runs at all).
+DOMAIN_SECTIONS = {"mujoco": ("table1", "statistics", "comparisons", "convergence"),
+                   "sepsis": ("table2", "table3", "sepsis_statistics", "survival")}
 
 
 def build_report(runs: Iterable[Run], tables: Iterable[Path], out: Path, *, paper_path: Path = PAPER_RESULTS,
@@ -103,6 +108,11 @@ def build_report(runs: Iterable[Run], tables: Iterable[Path], out: Path, *, pape
                     "where these are dense: ρ < 0 and the best band's P lowest", quality_table(quality)),
         "verdicts": ("Verdicts on the paper's claims", verdicts_table(verdicts(by_key))),
     }
+    present = {"sepsis" if task == SEPSIS_TASK else "mujoco" for task, _ in by_key} or set(DOMAIN_SECTIONS)
+    for domain, names in DOMAIN_SECTIONS.items():
+        if domain not in present:  # a hopper-only report holds no sepsis tables of "not run"; its verdicts list all
+            for name in names:
+                del sections[name]
     if variants:
         sections["sensitivity"] = ("Sensitivity and control runs (nothing is chosen from them): each beside the report's run "
                                    "of its task and algorithm, and beside the task's IQL, at their common step",
