@@ -9,7 +9,8 @@ python -m geo_reproduce(.report), each case in its own temp dir, each CLI in a f
 The default test run has one test per root cause; this sweep is the wider evidence (counts), run on demand.
 Causes: issue 13's root causes 1..10 (0: a usual user mistake), and issue 20's, by name (20:concurrency,
 20:resume, 20:non-finite, 20:outputs, 20:save-faults, 20:typos, 20:shared-store, 20:hostile-files), and issue 44's
-(44:resume-record, 44:finished-read-only, 44:failed-export, 44:checkpoint-config, 44:outputs).
+(44:resume-record, 44:finished-read-only, 44:failed-export, 44:checkpoint-config, 44:outputs), and issue 46's
+(46:precision).
 
 A case is "clean" when all of these hold:
   * the exit code is the expected one: 2 for a usage error (a bad flag, file or table: UserError or click's),
@@ -1572,6 +1573,16 @@ def cases() -> list[Case]:
         resume_after(edit_json("config.json", lambda c: c.__setitem__("resumes", "junk"))), "resumes")
     add("resume: a resume record without its step", "train", "44:resume-record", USAGE,
         resume_after(edit_json("config.json", lambda c: c.__setitem__("resumes", [{"changed": {}}]))), "resumes")
+    # issue 46: a run keeps one precision (what this machine computes for its request is the one it recorded) -------
+    # (the run asked fp32, which every machine computes: the recorded bf16 is another precision wherever this runs)
+    asked_fp32 = lambda c: c["train"].__setitem__("precision", "fp32")  # noqa: E731
+    add("resume: config.json records bf16 where the run's --precision computes fp32", "train", "46:precision", USAGE,
+        resume_after(edit_json("config.json", lambda c: (asked_fp32(c), c.__setitem__("precision", "bf16")))),
+        "keeps one precision")
+    add("resume: config.json's resume record changed its precision to bf16-tensors", "train", "46:precision", USAGE,
+        resume_after(edit_json("config.json", lambda c: (asked_fp32(c), c.__setitem__("resumes", [
+            {"step": 2, "when": "2026-12-24T00:00:00+00:00", "machine": "x",
+             "changed": {"precision": ["fp32", "bf16-tensors"]}}])))), "keeps one precision")
     # issue 44: a finished run is read-only ---------------------------------------------------------------------------
     add("resume a finished run: no byte changes", "train", "44:finished-read-only", OK, finished_resume(), "finished already")
     add("resume a finished run with --threads 2: no byte changes", "train", "44:finished-read-only", OK,
