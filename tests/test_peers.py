@@ -94,7 +94,7 @@ def test_the_comparison_command_trains_both_rows_and_reports_the_claim(hopper, t
     assert "| IQL (d3rlpy) |" in text and "| Geo-IQL (d3rlpy: IQL on r − P) |" in text and "Hopper-v5" in text
     assert f"| {peers.CLAIM} |" in text and "λ_base 0.3" in text and "| IQL (this project) | 2.00 [1.00, 3.00] |" in text
     results = json.loads((out / "results.json").read_text())
-    assert [c["claim"].split(":")[0] for c in results["claims"]] == [
+    assert [c["claim"].partition(": the 95% CI")[0] for c in results["claims"]] == [
         peers.CLAIM, "IQL (this project) ≈ IQL (d3rlpy)", "Geo-IQL (this project) ≈ Geo-IQL (d3rlpy: IQL on r − P)"]
     assert all(c["status"] in ("held", "not held", "inconclusive at this budget") for c in results["claims"])
     assert "local regeneration" in results["dataset"] and set(results["rows"]) >= {"IQL (d3rlpy)", "Geo-IQL (this project)"}
