@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import functools
 import platform
+import re
 
 
 @functools.cache
@@ -50,3 +51,9 @@ def describe() -> str:
         units.append("no AMX")
     name = model_name() + (f" ({numbers})" if (numbers := generation()) else "")
     return ", ".join([name, *units])
+
+
+def same(recorded: str, now: str) -> bool:
+    """Whether `recorded` (a describe() a run or generation kept) names this CPU, `now`: equal, or equal to it without
+    the family and model numbers, which records written before they were named lack."""
+    return recorded == now or recorded == re.sub(r" \(family [^,]+, model [^)]+\)", "", now)

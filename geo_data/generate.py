@@ -682,11 +682,12 @@ def _with_this_session(sessions: list[dict], step: int) -> list[dict]:
     """`sessions` with this one appended where its CPU or versions differ from the last one's (warned: the run
     continues under them, so its data after `step` comes from other floating-point arithmetic or another MuJoCo)."""
     this = {"from_step": step, "cpu": cpu.describe(), "versions": _versions()}
-    if sessions and (sessions[-1]["cpu"], sessions[-1]["versions"]) == (this["cpu"], this["versions"]):
+    moved = bool(sessions) and not cpu.same(str(sessions[-1]["cpu"]), this["cpu"])
+    if sessions and not moved and sessions[-1]["versions"] == this["versions"]:
         return sessions
     if sessions:
         last = sessions[-1]
-        what = [f"on {this['cpu']}"] if last["cpu"] != this["cpu"] else []
+        what = [f"on {this['cpu']}"] if moved else []
         if last["versions"] is None:
             what.append("the versions it ran with before were not recorded")
         else:

@@ -95,7 +95,7 @@ def _split(value: str, allowed: tuple[str, ...]) -> list[str]:
               help="Time short probe runs before estimating (default: on for paper, off for quick and --dry-run).")
 @click.option("--tasks", help="Comma-separated subset of hopper, walker2d, halfcheetah, sepsis (default: the profile's).")
 @click.option("--algos", help="Comma-separated subset of bc, cql, iql, geo-iql (default: the profile's).")
-@click.option("--precision", type=click.Choice(REQUESTS), help="geo-train --precision of every run (default: the profile's): bf16 is oneDNN's bf16 mode on AMX, bf16 tensors on AVX512-BF16 CPUs without AMX and on CUDA; auto is bf16 where oneDNN's mode runs on bf16 units, else fp32. The precision computed is part of each run's hash.")
+@click.option("--precision", type=click.Choice(REQUESTS), help="geo-train --precision of every run (default: the profile's): bf16 is oneDNN's bf16 mode on AMX, bf16 tensors on AVX512-BF16 CPUs without AMX and on CUDA; bf16-tensors is bf16 tensors on every machine; auto is bf16 where oneDNN's mode runs on bf16 units, else fp32. The precision computed is part of each run's hash.")
 @click.option("--device", default="auto", help="Every run's geo-train --device: auto (CUDA when present) | cpu | "
               "cuda[:i]. A run's hash names the device kind when it is not the CPU, so a GPU run is never a CPU one.")
 @click.option("--jobs", default="1", help="Training runs side by side: a count, or 'auto' for the cores no other process is using now. Each run trains with one torch thread and gives the same results as alone.")
@@ -118,10 +118,6 @@ def cli(profile: str, dry_run: bool, report_only: bool, publish_to: Path | None,
     chosen = tuple(_split(algos, ALGOS)) if algos else chosen_profile.algos
     n_jobs = parse_jobs(jobs)
     plan = make_plan(chosen_profile, artifacts, families, chosen, device=device)
-    if not precision and chosen_profile.precision == "bf16" and chosen_profile.computed_precision(plan.device) == "fp32":
-        raise UserError(f"--profile {profile} trains in bf16, which this machine computes in fp32 (it has no bf16 "
-                        "units): its runs would be fp32 runs under a bf16 profile's name; run it on a CPU with "
-                        "AVX512-BF16 or AMX-BF16, or on CUDA")
     rates, fps = Rates.load(plan.speeds), Fingerprints()
     measure = (profile == "paper" and not dry_run) if measure is None else measure
     prep, training = stages(plan, fps, rates, threads=threads)

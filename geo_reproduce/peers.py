@@ -27,6 +27,7 @@ import multiprocessing
 import os
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -110,8 +111,6 @@ def train_one(dataset, table: str, copy: str, row: str, seed: int, steps: int, e
 
     from trainer.setup import make_evaluator
 
-    import time
-
     torch.set_num_threads(1)  # one core a run, as geo-train's runs
     setup = prepared(dataset, table, seed, episodes)
     data, scaler = d3rlpy_inputs(copy, ROWS[row][0], setup.settings.max_episode_steps, setup.settings.normalize_reward)
@@ -142,14 +141,17 @@ def read_curve(path: Path) -> dict[int, float]:
         return {int(r["step"]): float(r["score"]) for r in csv.DictReader(f)}
 
 
-def our_finals(folder: Path, dataset: str, steps: int) -> dict[str, np.ndarray]:
-    """{algo: final scores per seed} of this project's finished runs on `dataset` at `steps` steps in a published
-    results folder (its runs/): the rows a d3rlpy row stands beside; {} where it has none."""
+def our_finals(folder: Path, dataset: str, steps: int, seeds: list[int], episodes: int) -> dict[str, np.ndarray]:
+    """{algo: final scores per seed} of this project's finished IQL and Geo-IQL runs in a published results folder (its
+    runs/) that trained as the d3rlpy rows do: on `dataset`, `steps` steps, the same seeds and evaluation episodes,
+    the task file's settings (no --set override, P as built); {} where it has none."""
     from geo_reproduce.report.runs import final_scores, find_runs
 
     runs = find_runs([folder / "runs"]) if (folder / "runs").is_dir() else []
-    return {r.algo: x for r in runs if r.dataset == dataset and r.finished and r.summary.get("steps") == steps
-            and (x := final_scores(r)) is not None}
+    return {r.algo: x for r in runs if r.algo in OUR_NAMES and r.dataset == dataset and r.finished
+            and r.summary.get("steps") == steps and r.seeds == seeds
+            and (r.config.get("train") or {}).get("eval_episodes") == episodes
+            and not r.config.get("overrides") and r.shuffle_penalty_seed is None and (x := final_scores(r)) is not None}
 
 
 def claims(finals: dict[str, np.ndarray], ours: dict[str, np.ndarray]) -> list[tuple[str, str, Estimate]]:
@@ -187,10 +189,10 @@ def report(curves: dict[str, list[dict[int, float]]], meta: dict, ours: dict[str
     for row, x in shown.items():
         lines.append(f"| {row} | {estimates[row]['iqm']} | {estimates[row]['mean']} | {sample_std(x):.2f} | "
                      + ", ".join(f"{v:.1f}" for v in x) + " |")
-    lines += ["", (f"This project's rows: its committed runs in {meta['ours']} (geo-train, the same data, seeds and "
-                   f"budget)." if ours else f"This project's rows: none in {meta['ours']} at this budget on this data."),
+    lines += ["", (f"This project's rows: its committed runs in {meta['ours']} (geo-train; the same data, seeds, steps "
+                   f"and evaluation)." if ours else f"This project's rows: none in {meta['ours']} trained as these were."),
               "", "| claim | Δ IQM [95% CI] | verdict |", "| --- | --- | --- |"]
-    lines += [f"| {claim} | {d.point:+.2f} [{d.low:+.2f}, {d.high:+.2f}] | **{v}** |" for claim, v, d in found]
+    lines += [f"| {claim} | {d.signed()} | **{v}** |" for claim, v, d in found]
     lines += ["", f"P(Geo-IQL > IQL, both d3rlpy): {probability_of_improvement(geo, iql)}. \"Beats\" is held only when "
                   f"the CI of Δ lies above 0; \"≈\" when it lies inside ±{EQUIVALENCE_MARGIN:g} points, not held when it "
                   "excludes 0.", ""]
@@ -256,7 +258,7 @@ def write_report(args) -> None:
             "episodes": args.eval_episodes, "env": env, "lambda_base": found["geo.lambda_base"],
             "table": os.path.basename(args.penalties), "c": setup.reward_scale, "deterministic": setup.algo_cfg.deterministic,
             "ours": str(args.ours)}
-    ours = our_finals(args.ours, setup.transitions.name, args.steps)
+    ours = our_finals(args.ours, setup.transitions.name, args.steps, seeds, args.eval_episodes)
     text, results = report({row: [read_curve(paths[row, s]) for s in seeds] for row in ROWS}, meta, ours)
     write_text_atomic(args.out / "results.json", json.dumps(results, indent=1) + "\n")
     write_text_atomic(args.out / "REPORT.md", text)

@@ -116,15 +116,16 @@ PROFILES = {
                       note="The paper's 1M steps on hopper only, IQL and Geo-IQL: a 1M run's step 200k is not the cpu "
                            "profile's 200k run (each run's cosine actor schedule spans its own budget)."),
     # Issue 46's validation of bf16 tensors, fixed before either ran (docs/notebook.md, 2026-12-24 17:50): IQL and
-    # Geo-IQL × 5 seeds × 50,000 steps on hopper and walker2d in fp32 (this profile) and in bf16 (its companion, on one
-    # machine: a bf16 run finishes on the machine it began on). The report sets each bf16 run beside its fp32 one at
-    # their final (its sensitivity section); `auto` picks bf16 tensors only where all four are within seed noise.
+    # Geo-IQL × 5 seeds × 50,000 steps on hopper and walker2d in fp32 (this profile) and in bf16 tensors (its companion:
+    # that path on every machine, so its runs' hashes, and this report's finding them, do not depend on the machine;
+    # a bf16 run finishes on the machine it began on). The report sets each bf16 run beside its fp32 one at their
+    # final (its sensitivity section); `auto` picks bf16 tensors only where all four are within seed noise.
     "bf16-check": Profile("bf16-check", 50_000, 50_000, 5_000, 5_000, 10, checkpoint_every=5_000,
                           families=("hopper", "walker2d"), algos=("iql", "geo-iql"), companions=("bf16-check-bf16",),
                           note="A check of bf16 against fp32 at a quarter of the cpu profile's budget, not a result "
                                "about the paper: each run's cosine schedule spans its own 50,000 steps."),
     "bf16-check-bf16": Profile("bf16-check-bf16", 50_000, 50_000, 5_000, 5_000, 10, checkpoint_every=5_000,
-                               families=("hopper", "walker2d"), algos=("iql", "geo-iql"), precision="bf16",
+                               families=("hopper", "walker2d"), algos=("iql", "geo-iql"), precision="bf16-tensors",
                                note="bf16-check's runs in bf16: compare them in bf16-check's report."),
     # Tables 2-3 and Fig. 7: BC, CQL, IQL and Geo-IQL × 5 seeds on icu-sepsis-v2 at the task file's budget
     # (10,000 steps, where docs/sepsis.md saw its metrics settle; the curves every 500 steps show whether

@@ -45,9 +45,10 @@ def companion_runs(plan: Plan, fps: Fingerprints) -> list[Run]:
     here, committed finished, or parked unfinished."""
     from geo_reproduce.report.runs import load_run
 
-    found = []
+    own, found = {fps.key(job) for job in plan.train}, []
     for other in (companion_plan(plan, name) for name in plan.profile.companions):
-        found += [load_run(path) for job in other.train if (key := fps.key(job)) and (path := run_with_summary(other, key))]
+        found += [load_run(path) for job in other.train  # a companion run that is one of the plan's is no variant of it
+                  if (key := fps.key(job)) and key not in own and (path := run_with_summary(other, key))]
     return found
 
 

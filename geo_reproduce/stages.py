@@ -194,11 +194,13 @@ class TrainStage(Stage):
         if self.state == "new" and (parked := self.plan.parked(path.name)) is not None:
             shutil.copytree(parked, path)  # begun on another machine: continue from its committed checkpoint
             self.state = run_state(path)
-        if self.state == "finished":
-            return None
         if self.state == "restart":  # begun but killed before its first checkpoint: nothing to continue
             with RunDir(path).lock():  # unless another process is training it now, before its first checkpoint too
-                shutil.rmtree(path)
+                self.state = run_state(path)  # as it is under the lock (that process may have checkpointed meanwhile)
+                if self.state == "restart":
+                    shutil.rmtree(path)
+        if self.state == "finished":
+            return None
         if self.state == "resume":
             return job.train_config(resume=path, progress=progress, threads=self.threads)
         path.mkdir(parents=True)

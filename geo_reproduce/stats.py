@@ -31,6 +31,10 @@ class Estimate:
     def __str__(self) -> str:
         return f"{self.point:.2f} [{self.low:.2f}, {self.high:.2f}]"
 
+    def signed(self, digits: int = 2) -> str:
+        """'+1.23 [-0.45, +2.90]': a difference and its CI."""
+        return f"{self.point:+.{digits}f} [{self.low:+.{digits}f}, {self.high:+.{digits}f}]"
+
 
 # Aggregates over the last axis (runs), so a whole bootstrap sample [reps, runs] is one call.
 AGGREGATES = {"iqm": lambda a: trim_mean(a, 0.25, axis=-1), "mean": lambda a: np.mean(a, axis=-1),

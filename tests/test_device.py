@@ -369,3 +369,13 @@ def test_gpu_check_catches_a_loss_that_differs_between_devices(monkeypatch):
     monkeypatch.setattr(gpu_check, "build", skewed)
     results = gpu_check.check_losses(torch.device("cpu"), gpu_check.DRY)
     assert not any(r["ok"] for r in results.values()) and all(r["max_relative_gap_per_step"][0] == 0 for r in results.values())
+
+
+def test_a_cpu_recorded_before_its_family_and_model_were_named_is_the_same_cpu():
+    from geo_common import cpu
+
+    now = "AMD EPYC (family 26, model 2), AVX-512, AVX512-BF16, no AMX"
+    assert cpu.same(now, now) and cpu.same("AMD EPYC, AVX-512, AVX512-BF16, no AMX", now)
+    assert not cpu.same("AMD EPYC (family 25, model 17), AVX-512, AVX512-BF16, no AMX", now)  # a Zen 4 is not a Zen 5
+    assert not cpu.same("AMD EPYC, AVX-512, no AMX", now)  # other units
+

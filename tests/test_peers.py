@@ -84,10 +84,11 @@ def test_the_comparison_command_trains_both_rows_and_reports_the_claim(hopper, t
     data, table = hopper
     out, ours = tmp_path / "results", tmp_path / "ours"
     name = peers.prepared(str(data), str(table), 0, 1).transitions.name
-    for algo, scores in (("iql", [1.0, 2.0, 3.0]), ("geo-iql", [4.0, 5.0, 6.0])):  # this project's runs, same data and budget
-        write_run(ours / "runs", name, algo, {"score": scores}, steps=20)
-    write_run(ours / "runs" / "longer", name, "bc", {"score": [9.0] * 3}, steps=40)  # another budget: not beside them
-    args = ["--dataset", str(data), "--penalties", str(table), "--seeds", "0,1", "--steps", "20", "--eval-every", "10",
+    trained = {"train": {"dataset": name, "eval_episodes": 1}}  # as the d3rlpy rows: seeds 0-2, 20 steps, 1 episode
+    for algo, scores in (("iql", [1.0, 2.0, 3.0]), ("geo-iql", [4.0, 5.0, 6.0])):  # this project's runs beside them
+        write_run(ours / "runs", name, algo, {"score": scores}, steps=20, config=trained)
+    write_run(ours / "runs" / "bc", name, "bc", {"score": [9.0] * 3}, steps=20, config=trained)  # no d3rlpy row of BC
+    args = ["--dataset", str(data), "--penalties", str(table), "--seeds", "0,1,2", "--steps", "20", "--eval-every", "10",
             "--eval-episodes", "1", "--ours", str(ours), "--out", str(out)]
     peers.main(args)
     text = (out / "REPORT.md").read_text()
@@ -99,7 +100,10 @@ def test_the_comparison_command_trains_both_rows_and_reports_the_claim(hopper, t
     assert all(c["status"] in ("held", "not held", "inconclusive at this budget") for c in results["claims"])
     assert "local regeneration" in results["dataset"] and set(results["rows"]) >= {"IQL (d3rlpy)", "Geo-IQL (this project)"}
     runs = sorted(p.name for p in (out / "runs").iterdir())
-    assert runs == sorted(f"{a}-seed{s}.{x}" for a in ("geo-iql", "iql") for s in (0, 1) for x in ("csv", "json"))
+    assert runs == sorted(f"{a}-seed{s}.{x}" for a in ("geo-iql", "iql") for s in (0, 1, 2) for x in ("csv", "json"))
+    assert peers.our_finals(ours, name, 20, [0, 1], 1) == {}  # other seeds: not beside them
+    assert peers.our_finals(ours, name, 20, [0, 1, 2], 10) == {}  # another evaluation
+    assert set(peers.our_finals(ours, name, 20, [0, 1, 2], 1)) == {"iql", "geo-iql"}
     assert list(peers.read_curve(out / "runs" / "geo-iql-seed1.csv")) == [10, 20]
     ran = json.loads((out / "runs" / "iql-seed0.json").read_text())  # what the run ran under, beside its curve
     assert ran["steps"] == 20 and ran["machine"] and ran["config"]["batch_size"] == 256 and ran["steps_per_s"] > 0

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import os
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 
 import pytest
@@ -93,6 +94,8 @@ def test_auto_is_bf16_only_where_onednns_mode_runs_on_bf16_units(monkeypatch, su
     assert computed == bf16 and (warning is not None) == warns
     assert nets.effective_precision("auto", "cuda") == ("fp32", None)
     assert nets.effective_precision("bf16", "cuda") == ("bf16-tensors", None)
+    computed, warning = nets.effective_precision("bf16-tensors", "cpu")  # that path on every machine, slow without units
+    assert computed == "bf16-tensors" and (warning is None) == units and nets.effective_precision("bf16-tensors", "cuda") == (computed, None)
     assert plans.PROFILES["cpu"].budget("mujoco", "iql")["precision"] == "fp32"  # Table 1: one precision on every machine
 
 
@@ -115,6 +118,17 @@ def test_a_run_keeps_its_precision_and_a_bf16_run_its_machine(data, tmp_path, mo
                                         r"run finishes on the machine it began on"):
         train(TrainConfig(resume=str(run), progress=False))
     assert (run / "config.json").read_bytes() == before  # refused before anything was written
+    monkeypatch.undo()
+    monkeypatch.setattr(nets, "bf16_support", lambda: "native")
+    monkeypatch.setattr(cpu, "describe", lambda: "AMD EPYC (family 26, model 2), AVX-512, AVX512-BF16, no AMX")
+    stored = json.loads(before)  # begun where describe() did not name the family and model yet: the same CPU
+    stored["device_info"]["cpu"] = "AMD EPYC, AVX-512, AVX512-BF16, no AMX"
+    (run / "config.json").write_text(json.dumps(stored))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no "continues on another CPU"
+        train(TrainConfig(resume=str(run), progress=False))
+    after = json.loads((run / "config.json").read_text())
+    assert RunDir(run).read_summary()["finished"] and after["resumes"][-1]["changed"] == {}
     monkeypatch.undo()
     fp32 = train(config(data, tmp_path / "fp32", checkpoint_every=10))
     back_to_step_20(fp32)

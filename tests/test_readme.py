@@ -46,6 +46,8 @@ def test_rewriting_replaces_the_block_and_nothing_else(block, tmp_path):
 
 
 def test_the_paper_budget_pair_is_in_progress_while_parked_and_decided_once_published(tmp_path):
+    import json
+
     from test_report import curve_run
 
     stamp = {"budget": {"profile": readme.PAPER_BUDGET, "steps": 30, "eval_episodes": 10}}
@@ -60,6 +62,11 @@ def test_the_paper_budget_pair_is_in_progress_while_parked_and_decided_once_publ
     assert "1M steps: in progress" in text and "An unfinished pair decides nothing." in text
     assert "walker2d" not in text and "BC" not in text  # the pair's own rows only
     assert text.count("- **not tested**") == 3 and "interim, unfinished: at step 20" in text
+    for run in parked.glob("hopper-*"):  # both finished, not yet published: still in progress
+        summary = json.loads((run / "summary.json").read_text())
+        (run / "summary.json").write_text(json.dumps({**summary, "steps_done": 30, "finished": True}))
+    assert "1M steps: in progress" in "\n".join(readme.paper_budget_lines(tmp_path))
+    assert "not yet published" in "\n".join(readme.paper_budget_lines(tmp_path))
     published = tmp_path / "docs" / "results" / f"{readme.PAPER_BUDGET}-2027-01-02" / "runs"
     for algo, scores in (("iql", [30, 31, 33]), ("geo-iql", [90, 95, 99])):
         curve_run(published, "hopper-medium-replay", algo, {10: [s - 5 for s in scores], 30: scores}, steps=30,

@@ -522,6 +522,7 @@ def test_a_report_holds_the_sections_of_the_domains_it_has_runs_of(tmp_path):
     sepsis(tmp_path / "sepsis", "iql", -0.01)
     for runs, kept, dropped in (("hopper", "table1", "table2"), ("sepsis", "table2", "table1")):
         out = tmp_path / f"out-{runs}"
+        build_report([*find_runs([tmp_path / "hopper"]), *find_runs([tmp_path / "sepsis"])], [], out)  # both, then one
         build_report(find_runs([tmp_path / runs]), [], out)
         text = (out / "REPORT.md").read_text()
         assert (out / f"{kept}.csv").is_file() and not (out / f"{dropped}.csv").exists()

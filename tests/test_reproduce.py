@@ -2,6 +2,7 @@
 import dataclasses
 import json
 import shutil
+import warnings
 from pathlib import Path
 
 import h5py
@@ -87,20 +88,31 @@ def test_plan_prefers_d4rl_then_full_regeneration(tmp_path):
     assert (plan.data[0].kind, plan.data[0].dataset) == ("full-regeneration", "walker2d-medium-replay-d4rlsize-gen")
 
 
-def test_a_bf16_profile_refuses_a_machine_that_would_compute_it_in_fp32(tmp_path, monkeypatch, capsys):
+def test_the_bf16_checks_runs_are_bf16_tensors_on_every_machine_and_train_as_planned(tmp_path, monkeypatch):
+    """bf16-check-bf16's runs are the bf16-tensors path wherever they are planned (so bf16-check's report finds them
+    on any machine, and never takes an fp32 run for one), and the precision each passes to geo-train is a request it
+    accepts."""
+    import torch
+
     from trainer import nets
+    from trainer.setup import resolve_precision
+
+    def keys(name):
+        plan = plans.make_plan(plans.PROFILES[name], tmp_path, families=("hopper",), algos=("iql",), device="cpu")
+        return [identity.job_key(identity.job_identity(j, "fp-0", "sha-0")) for j in plan.train], plan.train
 
     monkeypatch.setattr(nets, "bf16_support", lambda: "none")
-    monkeypatch.setattr(nets, "bf16_tensor_units", lambda: False)
-    with pytest.raises(SystemExit) as exit_:
-        cli.main(["--profile", "bf16-check-bf16", "--dry-run", "--artifacts", str(tmp_path)])
-    assert exit_.value.code != 0
-    assert "error: --profile bf16-check-bf16 trains in bf16, which this machine computes in fp32" in capsys.readouterr().err
-    monkeypatch.setattr(nets, "bf16_tensor_units", lambda: True)  # an AVX512-BF16 CPU: bf16 tensors
-    with pytest.raises(SystemExit) as exit_:
-        cli.main(["--profile", "bf16-check-bf16", "--dry-run", "--artifacts", str(tmp_path)])
-    assert exit_.value.code == 0 and "precision: bf16-tensors (--precision bf16 on this CPU)" in capsys.readouterr().out
-    assert plans.PROFILES["bf16-check"].computed_precision() == "fp32"  # the fp32 side: fp32 on every machine
+    for units in (True, False):  # an AVX512-BF16 CPU, then one with no bf16 units at all
+        monkeypatch.setattr(nets, "bf16_tensor_units", lambda units=units: units)
+        bf16_keys, (job,) = keys("bf16-check-bf16")
+        assert job.budget["precision"] == "bf16-tensors" and "--precision bf16-tensors" in job.command(tmp_path)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # emulated without the units: slower, said by geo-train
+            assert resolve_precision(job.train_config(out=tmp_path).precision, torch.device("cpu")) == "bf16-tensors"
+        assert bf16_keys == keys("bf16-check-bf16")[0] != keys("bf16-check")[0]
+        if units:
+            first = bf16_keys
+    assert bf16_keys == first  # the same runs, found by the same hashes, on both machines
 
 
 def test_dry_run_prints_plan_and_estimate_and_runs_nothing(tmp_path, monkeypatch, capsys):
@@ -526,7 +538,9 @@ def test_a_profiles_report_shows_its_companions_runs_a_missing_algorithm_as_a_ro
     monkeypatch.setitem(plans.PROFILES, "t-cql", dataclasses.replace(QUICK, name="t-cql", algos=("cql",), families=("hopper",)))
     monkeypatch.setitem(plans.PROFILES, "t-lambda", dataclasses.replace(QUICK, name="t-lambda", algos=("geo-iql",),
                                                                         overrides=("geo-iql.lambda_base=0.1",)))
-    plan = dataclasses.replace(plan, profile=dataclasses.replace(QUICK, companions=("t-cql", "t-lambda")))
+    # A companion whose runs are the plan's own (a profile of another name, the same settings): no variant of them.
+    monkeypatch.setitem(plans.PROFILES, "t-same", dataclasses.replace(QUICK, name="t-same", algos=("geo-iql",)))
+    plan = dataclasses.replace(plan, profile=dataclasses.replace(QUICK, companions=("t-cql", "t-lambda", "t-same")))
     fps = identity.Fingerprints()
     cql, lam = (plans.companion_plan(plan, name).train for name in ("t-cql", "t-lambda"))
     assert [j.algo for j in cql] == ["cql"] and [j.algo for j in lam] == ["geo-iql"] and lam[0].data == plan.data[0]

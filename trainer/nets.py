@@ -218,13 +218,18 @@ def effective_precision(requested: str, device_type: str) -> tuple[str, str | No
 
     bf16: oneDNN's mode ("bf16") where it runs on bf16 units (AMX), else bf16 tensors ("bf16-tensors") where the CPU
     has bf16 units the mode does not use (AVX512-BF16 without AMX) and on CUDA, else the mode where it emulates bf16,
-    else fp32 (the mode would compute fp32 anyway). auto: the mode where it runs on bf16 units, else fp32 — bf16
-    tensors are not picked by auto until their training is validated against fp32 (docs/training.md).
+    else fp32 (the mode would compute fp32 anyway). bf16-tensors: bf16 tensors everywhere (torch emulates them, slowly,
+    on a CPU without bf16 units). auto: the mode where it runs on bf16 units, else fp32 — bf16 tensors are not picked
+    by auto until their training is validated against fp32 (docs/training.md).
     """
     if requested not in REQUESTS:
         raise ValueError(f"precision {requested!r}: expected one of {', '.join(REQUESTS)}")
     if requested == "fp32":
         return "fp32", None
+    if requested == "bf16-tensors":
+        slow = device_type == "cpu" and not bf16_tensor_units()
+        return "bf16-tensors", ("this CPU has neither AMX-BF16 nor AVX512-BF16: --precision bf16-tensors is emulated, "
+                                "slower than fp32") if slow else None
     if device_type != "cpu":
         return ("fp32" if requested == "auto" else "bf16-tensors"), None
     support = bf16_support()

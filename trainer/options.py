@@ -10,7 +10,9 @@ from geo_data.transitions import Transitions
 from trainer.settings import NAMES as SETTING_NAMES
 
 PRECISIONS = ("fp32", "bf16", "bf16-tensors")  # what a network computes in (trainer/nets.py)
-REQUESTS = ("auto", "fp32", "bf16")  # what --precision accepts; bf16 resolves to one of the two bf16 PRECISIONS
+# What --precision accepts: bf16 resolves to one of the two bf16 PRECISIONS per machine; bf16-tensors is that path on
+# every machine (a run's hash that names it is the same wherever it is computed).
+REQUESTS = ("auto", "fp32", "bf16", "bf16-tensors")
 FORMATS = ("torchscript", "onnx")  # what geo-export writes (trainer/policy.py)
 
 

@@ -29,6 +29,7 @@ from typing import Any, Iterable, NamedTuple
 
 import numpy as np
 
+from geo_common import cpu
 from geo_common.atomic import atomic_path, write_error, write_text_atomic
 from geo_common.errors import UserError
 from geo_common.jsonfile import read_json
@@ -164,6 +165,11 @@ def history(config: dict, option: str) -> list[tuple[int, Any]]:
     older = config.get(f"{option}_from_step") or {}
     found = [(int(step), value) for step, value in older.items()] or [(0, STARTED[option](config))]
     return found + [(r["step"], r["changed"][option][1]) for r in config.get(RESUMES) or [] if option in r["changed"]]
+
+
+def _same(option: str, before: Any, now: Any) -> bool:
+    """Whether a resume runs under what the run last ran under, for one of STARTED's options."""
+    return cpu.same(str(before), str(now)) if option == "cpu" else before == now
 
 
 def _resumes_malformed(config: dict) -> bool:
@@ -337,7 +343,8 @@ class RunDir:
         each of `now` (what it runs under, STARTED's options) that differs from what the run last ran under; each
         change is said in a warning (SAID). Its numbers from `step` on are those of what it runs under now."""
         config = self.read_config()
-        changed = {option: [before, value] for option, value in now.items() if (before := history(config, option)[-1][1]) != value}
+        changed = {option: [before, value] for option, value in now.items()
+                   if not _same(option, before := history(config, option)[-1][1], value)}
         for option, (before, value) in changed.items():
             if option in SAID:
                 changes = ", ".join(f"{name} {before.get(name)} → {v}" for name, v in value.items() if before.get(name) != v) \

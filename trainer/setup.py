@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
+from geo_common import cpu
 from geo_common.digest import file_sha256
 from geo_common.errors import UserError
 from geo_common.threads import torch_threads
@@ -25,11 +26,10 @@ from geo_data.transitions import DISCRETE, Transitions
 from trainer.algos import NAMES, algorithm_class
 from trainer.algos.geo_iql import shuffled_penalty
 from trainer.config import DEFAULT_SOURCE, Resolved, from_dict, resolve
-from geo_common import cpu
 from trainer.device import check_resume_kind, label, resolve_device, resume_device
 from trainer.loggers import check_loggers
 from trainer.nets import effective_precision
-from trainer.options import RESUME_OPTIONS, SETTING_FLAGS, TrainConfig
+from trainer.options import PRECISIONS, RESUME_OPTIONS, SETTING_FLAGS, TrainConfig
 from trainer.run import RunDir, history
 from trainer.settings import CONFIG_JSON, Settings, check_hyperparameters, check_run_options, check_settings
 
@@ -102,20 +102,26 @@ def resolve_hyperparameters(cfg: TrainConfig, algo: str, action_kind: str, datas
 def check_resume_precision(run: str, stored: dict, precision: str, device: torch.device) -> None:
     """A run computes in one precision from start to end, and one in bf16 finishes on the machine it began on: a bf16
     run's numbers are its kernels' (oneDNN's on one CPU kind, cuBLAS's on one GPU), which another machine need not
-    share, while fp32 carries across them (issue 46). The machine: the CPU as geo_common.cpu names it, or the GPU."""
-    before = history(stored, "precision")[-1][1]
-    if precision != before:
-        raise UserError(f"{run} computes in {before} (its config.json), but here its --precision computes {precision}: "
-                        f"a run keeps one precision from start to end; resume it where it computes {before}, or start "
-                        f"a new run")
-    if before == "fp32":
+    share, while fp32 carries across them (issue 46). The machine: the CPU as geo_common.cpu names it, or the GPU.
+    A run from before precisions were recorded (its request, e.g. auto, is all it kept) is not checked."""
+    recorded = history(stored, "precision")[-1][1]
+    if recorded not in PRECISIONS:
         return
-    began, here = (history(stored, "cpu")[-1][1], cpu.describe()) if device.type == "cpu" else \
-        (history(stored, "device")[-1][1].partition(" ")[2], label(device).partition(" ")[2])
-    if here != began:
-        raise UserError(f"{run} computes in {before} on {began} (its config.json); this is {here}: a bf16 run finishes "
-                        f"on the machine it began on (its numbers are that machine's kernels'); resume it there, or "
+    if precision != recorded:
+        raise UserError(f"{run} computes in {recorded} (its config.json), but here its --precision computes {precision}: "
+                        f"a run keeps one precision from start to end; resume it where it computes {recorded}, or "
                         f"start a new run")
+    if recorded == "fp32":
+        return
+    if device.type == "cpu":
+        there, here, same = history(stored, "cpu")[-1][1], cpu.describe(), cpu.same
+    else:  # the GPU's name, from "cuda:0 (NVIDIA H100 80GB HBM3)"
+        there, here = (name.partition(" (")[2].removesuffix(")") for name in (history(stored, "device")[-1][1], label(device)))
+        same = str.__eq__
+    if not same(str(there), here):
+        raise UserError(f"{run} computes in {recorded} on {there} (its config.json); this is {here}: a bf16 run "
+                        f"finishes on the machine it began on (its numbers are that machine's kernels'); resume it "
+                        f"there, or start a new run")
 
 
 def check_unchanged(run: str, where: str, recorded: dict | None, now: dict) -> None:

@@ -16,6 +16,7 @@ from geo_common.atomic import write_text_atomic
 from geo_common.errors import UserError
 from geo_common.jsonfile import read_json
 from geo_reproduce.plan import ALGOS, PARKED, PUBLISHED
+from geo_reproduce.stats import Estimate
 from geo_reproduce.report.paper import ALGO_NAMES, load_paper, paper_table1
 from geo_reproduce.report.runs import MUJOCO_TASKS, SEPSIS_TASK, Run, budget_of, dataset_short, dataset_source, find_runs
 from geo_reproduce.report.tables import fmt_stat, statistics_table
@@ -88,8 +89,9 @@ def table1_lines(runs: dict[tuple[str, str], Run], algos: tuple[str, ...] = ALGO
     return lines
 
 
-def verdict_line(v: Verdict) -> str:
-    return f"- **{v.status}**: {v.claim}" + (f"; {v.at}" if v.at else "")
+def verdict_line(v: Verdict, evidence: bool = False) -> str:
+    """'- **held**: claim', then where it was compared (or, `evidence`, its numbers)."""
+    return f"- **{v.status}**: {v.claim}" + (f": {v.evidence}" if evidence else f"; {v.at}" if v.at else "")
 
 
 def paper_budget_lines(root: Path) -> list[str]:
@@ -102,16 +104,18 @@ def paper_budget_lines(root: Path) -> list[str]:
         if (folder / "runs").is_dir() else {}
     if not runs:
         return []
-    done = all(r.finished for r in runs.values())
-    report = folder / "REPORT.md" if published else folder / PAPER_BUDGET / "REPORT.md"
+    done = bool(published) and {"iql", "geo-iql"} <= {algo for _, algo in runs} and all(r.finished for r in runs.values())
+    report = folder / "REPORT.md" if published else folder / PAPER_BUDGET / "REPORT.md"  # in-progress/cpu-1m/: --park's
     claims = [verdict_hopper_gain(runs), verdict_hopper_spread(runs), verdict_convergence(runs)]
     return [f"### Hopper at the paper's budget, 1M steps: {'finished' if done else 'in progress'}", "",
             f"{'Runs and report' if done else 'Parked runs and their interim report'}: "
             f"[{report.relative_to(root).parent}]({report.relative_to(root)}); predictions fixed before either run "
             "reached 200k: [docs/notebook.md](docs/notebook.md). Each run's cosine schedule spans its own 1M steps, "
-            "so its step 200k is not the table's 200k run." + ("" if done else " An unfinished pair decides nothing."),
+            "so its step 200k is not the table's 200k run." + (
+                "" if done else " Both runs finished; not yet published (`--publish`)." if all(r.finished for r in runs.values())
+                else " An unfinished pair decides nothing."),
             "", *table1_lines(runs, tuple(a for a in ALGOS if any(algo == a for _, algo in runs))), "",
-            *(f"- **{v.status}**: {v.claim}: {v.evidence}" for v in claims), ""]
+            *(verdict_line(v, evidence=True) for v in claims), ""]
 
 
 def peer_lines(root: Path) -> list[str]:
@@ -121,7 +125,6 @@ def peer_lines(root: Path) -> list[str]:
     if not found:
         return []
     results, folder = read_json(found[-1], "d3rlpy comparison (geo_reproduce.peers)"), found[-1].parent.relative_to(root)
-    ci = lambda v: f"{v[0]:+.2f} [{v[1]:+.2f}, {v[2]:+.2f}]"  # noqa: E731
     return ["### The penalty in another library's IQL: d3rlpy", "",
             f"d3rlpy {results['d3rlpy']}'s IQL on {results['dataset']}, {results['budget']}, on the raw rewards and on "
             f"r − P (a penalised copy: `geo-data export`), scored by this project's evaluator, beside this project's "
@@ -129,7 +132,7 @@ def peer_lines(root: Path) -> list[str]:
             "[95% stratified-bootstrap CI] over seeds.", "",
             "| Row | IQM [95% CI] |", "|---|---:|",
             *(f"| {row} | {v['iqm'][0]:.2f} [{v['iqm'][1]:.2f}, {v['iqm'][2]:.2f}] |" for row, v in results["rows"].items()),
-            "", *(f"- **{c['status']}**: {c['claim']}: Δ IQM {ci(c['delta'])}" for c in results["claims"]), ""]
+            "", *(f"- **{c['status']}**: {c['claim']}: Δ IQM {Estimate(*c['delta']).signed()}" for c in results["claims"]), ""]
 
 
 def results_block(root: Path) -> str:

@@ -113,6 +113,7 @@ def build_report(runs: Iterable[Run], tables: Iterable[Path], out: Path, *, pape
         if domain not in present:  # a hopper-only report holds no sepsis tables of "not run"; its verdicts list all
             for name in names:
                 del sections[name]
+                (out / f"{name}.csv").unlink(missing_ok=True)  # an earlier build's, into this folder
     if variants:
         sections["sensitivity"] = ("Sensitivity and control runs (nothing is chosen from them): each beside the report's run "
                                    "of its task and algorithm, and beside the task's IQL, at their common step",

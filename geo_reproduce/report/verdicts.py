@@ -43,8 +43,7 @@ def _status(ok: bool) -> str:
 def _greater(x: np.ndarray, y: np.ndarray, x_name: str, y_name: str, digits: int = 2) -> tuple[str, str]:
     """(verdict, evidence) for "x > y": the bootstrap CI of Δ IQM decides; P(x > y) and the means stand beside it."""
     delta, poi = stats.difference(x, y), stats.probability_of_improvement(x, y)
-    f = lambda e: f"{e.point:+.{digits}f} [{e.low:+.{digits}f}, {e.high:+.{digits}f}]"  # noqa: E731
-    return stats.verdict(delta), (f"IQM {x_name} − {y_name} = {f(delta)} (95% CI); P({x_name} > {y_name}) = "
+    return stats.verdict(delta), (f"IQM {x_name} − {y_name} = {delta.signed(digits)} (95% CI); P({x_name} > {y_name}) = "
                                   f"{poi.point:.2f} [{poi.low:.2f}, {poi.high:.2f}]; means {x.mean():.{digits}f} vs {y.mean():.{digits}f}")
 
 
@@ -69,8 +68,8 @@ def verdict_hopper_spread(runs: dict[tuple[str, str], Run]) -> Verdict:
     g, i, at = pair
     delta = stats.difference(i, g, statistic="std")
     ratio = stats.sample_std(i) / stats.sample_std(g) if stats.sample_std(g) > 0 else float("inf")
-    return _at(Verdict(claim, stats.verdict(delta), f"sample std IQL − Geo-IQL = {delta.point:+.2f} [{delta.low:+.2f}, "
-                                                    f"{delta.high:+.2f}] (95% CI); ratio {ratio:.2f}"), at)
+    return _at(Verdict(claim, stats.verdict(delta), f"sample std IQL − Geo-IQL = {delta.signed()} (95% CI); "
+                                                    f"ratio {ratio:.2f}"), at)
 
 
 def verdict_convergence(runs: dict[tuple[str, str], Run], task: str = "hopper-medium-replay") -> Verdict:
@@ -96,7 +95,7 @@ def verdict_equivalent(runs: dict[tuple[str, str], Run], task: str) -> Verdict:
     g, i, at = pair
     delta = stats.difference(g, i)
     return _at(Verdict(claim, stats.equivalence_verdict(delta),
-                       f"IQM Geo-IQL − IQL = {delta.point:+.2f} [{delta.low:+.2f}, {delta.high:+.2f}] (95% CI)"), at)
+                       f"IQM Geo-IQL − IQL = {delta.signed()} (95% CI)"), at)
 
 
 def verdict_beats(runs: dict[tuple[str, str], Run], task: str, winner: str, loser: str, claim: str) -> Verdict:
