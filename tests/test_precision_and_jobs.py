@@ -118,6 +118,9 @@ def test_a_run_keeps_its_precision_and_a_bf16_run_its_machine(data, tmp_path, mo
                                         r"run finishes on the machine it began on"):
         train(TrainConfig(resume=str(run), progress=False))
     assert (run / "config.json").read_bytes() == before  # refused before anything was written
+    from trainer.setup import describe_config
+
+    assert "precision" in describe_config(TrainConfig(resume=str(run)))  # inspecting it computes nothing: not refused
     monkeypatch.undo()
     monkeypatch.setattr(nets, "bf16_support", lambda: "native")
     monkeypatch.setattr(cpu, "describe", lambda: "AMD EPYC (family 26, model 2), AVX-512, AVX512-BF16, no AMX")

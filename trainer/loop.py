@@ -43,7 +43,7 @@ from trainer.device import describe, label, pinned_fp32_matmuls
 from trainer.loggers import open_loggers
 from trainer.replay import DeviceReplay, sample_generators
 from trainer.run import RunDir, default_run_dir, non_finite, run_state
-from trainer.setup import Setup, TrainConfig, with_stored, make_evaluator, prepare, resolve_device
+from trainer.setup import Setup, TrainConfig, check_resume_precision, make_evaluator, prepare, resolve_device, with_stored
 from trainer.trained import load_checked, trained_under
 
 RUNS_ROOT = Path("artifacts/runs")
@@ -148,6 +148,8 @@ def _train(config: TrainConfig, stored: dict | None, held: contextlib.ExitStack)
     if config.resume and run_state(Path(config.resume)) == "finished":  # checked as any resume, then read-only: no byte changes
         print(f"{config.resume} finished already; nothing to resume", file=sys.stderr)
         return Path(config.resume)
+    if stored is not None:  # here, not in prepare: --print-config and a finished run's resume compute nothing
+        check_resume_precision(config.resume, stored, setup.precision, setup.device)
     cfg, settings = setup.cfg, setup.settings  # settings: the resolved, typed values a run reads
     t = setup.transitions
     # Locked before anything is written, until train() returns. default_run_dir makes a fresh folder; a new

@@ -140,8 +140,6 @@ def prepare(cfg: TrainConfig, stored: dict | None = None) -> Setup:
     if stored is not None:
         check_resume_kind(cfg.resume, stored, device)
     precision = resolve_precision(cfg.precision, device)
-    if stored is not None:
-        check_resume_precision(cfg.resume, stored, precision, device)
     table = None
     dataset = cfg.dataset
     if cfg.penalties:
