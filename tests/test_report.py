@@ -531,3 +531,12 @@ def test_a_report_holds_the_sections_of_the_domains_it_has_runs_of(tmp_path):
         assert any("sepsis" in c for c in claims) and any("hopper" in c for c in claims)  # every claim, each domain's
     build_report([], [], tmp_path / "out-none")  # no runs at all: every section, each saying so
     assert (tmp_path / "out-none" / "table1.csv").is_file() and (tmp_path / "out-none" / "table2.csv").is_file()
+
+
+def test_a_run_whose_resume_records_are_damaged_is_one_error_naming_its_config(tmp_path):
+    from geo_common.errors import UserError
+
+    run = curve_run(tmp_path, "hopper-medium-replay", "iql", {10: [40, 41, 42]}, steps=10, config={"resumes": "junk"})
+    with pytest.raises(UserError, match=r"config.json: a damaged run config \(its resumes malformed\)"):
+        find_runs([tmp_path])
+    assert run.is_dir()  # read, not touched

@@ -324,8 +324,13 @@ class RunDir:
         return config
 
     def recorded_config(self) -> dict:
-        """config.json as written, {} where there is none: for readers that only report (a resume uses read_config)."""
-        return read_json(self.config_path, "run config", missing={})
+        """config.json as written, {} where there is none: for readers that only report (a resume uses read_config).
+        Its resume records are checked: every reader of what a run ran under walks them (history)."""
+        config = read_json(self.config_path, "run config", missing={})
+        if _resumes_malformed(config):
+            raise UserError(f"{self.config_path}: a damaged run config (its {RESUMES} malformed); the rest of the run "
+                            "(metrics.csv, summary.json) is intact")
+        return config
 
     @staticmethod
     def precision(config: dict) -> str:
