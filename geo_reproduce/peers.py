@@ -239,6 +239,15 @@ def write_report(args) -> None:
     setup = prepared(args.dataset, args.penalties, seeds[0], args.eval_episodes)
     if not setup.settings.scale_penalty:  # a reward scaler multiplies the whole reward: c·(r − P), never c·r − P
         raise UserError(f"{args.penalties}: the task trains c·r − P (scale_penalty = false); this comparison trains c·(r − P)")
+    # Before hours of training: this project's runs to set beside the rows, found now or said now.
+    if not args.ours.is_dir():
+        raise UserError(f"--ours {args.ours}: no such folder (a published results folder with runs/; the default is "
+                        f"relative to the repository root)")
+    ours = our_finals(args.ours, setup.transitions.name, args.steps, seeds, args.eval_episodes)
+    if not ours:
+        print(f"warning: {args.ours} has no IQL or Geo-IQL run trained as these will be ({setup.transitions.name}, "
+              f"seeds {args.seeds}, {args.steps:,} steps, {args.eval_episodes} evaluation episodes): the report compares "
+              "the d3rlpy rows with each other only", file=sys.stderr)
     # The copy lives while the runs do (≈ 50 MB for hopper: not for a results folder that is committed), made anew
     # each time from the same inputs, so a rerun trains on the same rewards.
     with tempfile.TemporaryDirectory(prefix="geo-peers-") as folder:
@@ -258,7 +267,6 @@ def write_report(args) -> None:
             "episodes": args.eval_episodes, "env": env, "lambda_base": found["geo.lambda_base"],
             "table": os.path.basename(args.penalties), "c": setup.reward_scale, "deterministic": setup.algo_cfg.deterministic,
             "ours": str(args.ours)}
-    ours = our_finals(args.ours, setup.transitions.name, args.steps, seeds, args.eval_episodes)
     text, results = report({row: [read_curve(paths[row, s]) for s in seeds] for row in ROWS}, meta, ours)
     write_text_atomic(args.out / "results.json", json.dumps(results, indent=1) + "\n")
     write_text_atomic(args.out / "REPORT.md", text)

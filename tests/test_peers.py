@@ -114,3 +114,7 @@ def test_the_comparison_command_trains_both_rows_and_reports_the_claim(hopper, t
     with pytest.raises(SystemExit) as stop:
         peers.main([*args[:-2], "--steps", "30", "--out", str(out)])  # other settings: never mixed in
     assert stop.value.code == 2 and "holds runs of other settings" in capsys.readouterr().err
+    elsewhere = [a if a != str(ours) else str(tmp_path / "typo") for a in args]
+    with pytest.raises(SystemExit) as stop:  # --ours mistyped: said before any training
+        peers.main([*elsewhere[:-1], str(tmp_path / "fresh")])
+    assert stop.value.code == 2 and "--ours" in capsys.readouterr().err and not (tmp_path / "fresh").exists()
