@@ -80,8 +80,9 @@ def test_the_d3rlpy_rows_come_from_the_newest_committed_comparison(tmp_path):
     assert readme.peer_lines(tmp_path) == []  # none committed: no section
     import json
 
-    for date, status in (("2026-12-30", "inconclusive at this budget"), ("2027-01-03", "held")):
-        folder = tmp_path / "docs" / "results" / f"{readme.PEERS}-{date}"
+    for task, date, status in (("hopper", "2026-12-30", "inconclusive at this budget"), ("hopper", "2027-01-03", "held"),
+                               ("walker2d", "2027-01-01", "not held")):
+        folder = tmp_path / "docs" / "results" / f"{readme.PEERS}-{task}-{date}"
         folder.mkdir(parents=True)
         (folder / "results.json").write_text(json.dumps({
             "dataset": "hopper-medium-replay-d4rlsize-gen (local regeneration, not D4RL)", "d3rlpy": "2.8.1",
@@ -89,7 +90,8 @@ def test_the_d3rlpy_rows_come_from_the_newest_committed_comparison(tmp_path):
             "rows": {"IQL (d3rlpy)": {"iqm": [30.4, 28.0, 33.1], "per_seed": [30.0] * 5}},
             "claims": [{"claim": "IQL (this project) ≈ IQL (d3rlpy)", "status": status, "delta": [0.7, -2.5, 3.9]}]}))
     text = "\n".join(readme.peer_lines(tmp_path))
-    assert f"({readme.PEERS}-2027-01-03/REPORT.md)" in text.replace("docs/results/", "") and "2026-12-30" not in text
+    assert f"({readme.PEERS}-hopper-2027-01-03/REPORT.md)" in text.replace("docs/results/", "") and "2026-12-30" not in text
+    assert text.index("hopper-2027-01-03") < text.index("walker2d-2027-01-01") and "- **not held**" in text  # per task
     assert "| IQL (d3rlpy) | 30.40 [28.00, 33.10] |" in text
     assert "- **held**: IQL (this project) ≈ IQL (d3rlpy): Δ IQM +0.70 [-2.50, +3.90]" in text
     assert "local regeneration, not D4RL" in text

@@ -9,6 +9,7 @@ when README.md's block differs from what the committed runs give.
 """
 from __future__ import annotations
 
+import re
 from collections import Counter
 from pathlib import Path
 
@@ -34,8 +35,8 @@ MARKS = "¹²³⁴⁵⁶⁷⁸⁹"
 # parked runs until then.
 PAPER_BUDGET = "cpu-1m"
 # The d3rlpy rows (issues 43 and 47: IQL and IQL on r − P in another library, beside this project's runs):
-# docs/results/d3rlpy-hopper-<date>/results.json, written by python -m geo_reproduce.peers.
-PEERS = "d3rlpy-hopper"
+# docs/results/d3rlpy-<task>-<date>/results.json (hopper first), written by python -m geo_reproduce.peers.
+PEERS = "d3rlpy"
 
 
 def committed_runs(root: Path) -> dict[tuple[str, str], Run]:
@@ -119,20 +120,26 @@ def paper_budget_lines(root: Path) -> list[str]:
 
 
 def peer_lines(root: Path) -> list[str]:
-    """The newest committed d3rlpy comparison (PEERS): its rows' final IQMs and its claims' verdicts, as its REPORT.md
-    has them; no lines while none is committed."""
-    found = sorted((root / PUBLISHED).glob(f"{PEERS}-*/results.json"))
-    if not found:
+    """Per task, the newest committed d3rlpy comparison (PEERS-<task>-<date>/): its rows' final IQMs and its claims'
+    verdicts, as its REPORT.md has them; no lines while none is committed."""
+    newest: dict[str, Path] = {}
+    for found in sorted((root / PUBLISHED).glob(f"{PEERS}-*-*/results.json")):  # by date within a task
+        if match := re.fullmatch(rf"{PEERS}-(.+)-\d{{4}}-\d{{2}}-\d{{2}}", found.parent.name):
+            newest[match[1]] = found
+    if not newest:
         return []
-    results, folder = read_json(found[-1], "d3rlpy comparison (geo_reproduce.peers)"), found[-1].parent.relative_to(root)
-    return ["### The penalty in another library's IQL: d3rlpy", "",
-            f"d3rlpy {results['d3rlpy']}'s IQL on {results['dataset']}, {results['budget']}, on the raw rewards and on "
-            f"r − P (a penalised copy: `geo-data export`), scored by this project's evaluator, beside this project's "
-            f"runs in {results['ours']}. Report: [{folder}]({folder}/REPORT.md). Final D4RL normalised score, IQM "
-            "[95% stratified-bootstrap CI] over seeds.", "",
-            "| Row | IQM [95% CI] |", "|---|---:|",
-            *(f"| {row} | {v['iqm'][0]:.2f} [{v['iqm'][1]:.2f}, {v['iqm'][2]:.2f}] |" for row, v in results["rows"].items()),
-            "", *(f"- **{c['status']}**: {c['claim']}: Δ IQM {Estimate(*c['delta']).signed()}" for c in results["claims"]), ""]
+    lines = ["### The penalty in another library's IQL: d3rlpy", ""]
+    for path in (newest[task] for task in sorted(newest)):
+        results, folder = read_json(path, "d3rlpy comparison (geo_reproduce.peers)"), path.parent.relative_to(root)
+        lines += [f"d3rlpy {results['d3rlpy']}'s IQL on {results['dataset']}, {results['budget']}, on the raw rewards "
+                  f"and on r − P (a penalised copy: `geo-data export`), scored by this project's evaluator, beside this "
+                  f"project's runs in {results['ours']}. Report: [{folder}]({folder}/REPORT.md). Final D4RL normalised "
+                  "score, IQM [95% stratified-bootstrap CI] over seeds.", "",
+                  "| Row | IQM [95% CI] |", "|---|---:|",
+                  *(f"| {row} | {v['iqm'][0]:.2f} [{v['iqm'][1]:.2f}, {v['iqm'][2]:.2f}] |" for row, v in results["rows"].items()),
+                  "", *(f"- **{c['status']}**: {c['claim']}: Δ IQM {Estimate(*c['delta']).signed()}" for c in results["claims"]),
+                  ""]
+    return lines
 
 
 def results_block(root: Path) -> str:
