@@ -379,3 +379,20 @@ def test_a_cpu_recorded_before_its_family_and_model_were_named_is_the_same_cpu()
     assert not cpu.same("AMD EPYC (family 25, model 17), AVX-512, AVX512-BF16, no AMX", now)  # a Zen 4 is not a Zen 5
     assert not cpu.same("AMD EPYC, AVX-512, no AMX", now)  # other units
 
+
+
+def test_a_bf16_run_on_cuda_resumes_on_another_gpu_of_its_model_only(monkeypatch):
+    import torch
+
+    from geo_common.errors import UserError
+    from trainer import setup
+
+    stored = {"precision": "bf16-tensors", "device": "cuda:0 (NVIDIA H100 80GB HBM3)", "train": {}}
+    cuda = torch.device("cuda")
+    monkeypatch.setattr(setup, "label", lambda device: "cuda:1 (NVIDIA H100 80GB HBM3)")
+    setup.check_resume_precision("run", stored, "bf16-tensors", cuda)  # another index, the same model: its kernels
+    monkeypatch.setattr(setup, "label", lambda device: "cuda:0 (NVIDIA A100-SXM4-40GB)")
+    with pytest.raises(UserError, match=r"computes in bf16-tensors on NVIDIA H100 80GB HBM3 \(its config.json\); this is "
+                                        r"NVIDIA A100-SXM4-40GB: a bf16 run finishes on the machine it began on"):
+        setup.check_resume_precision("run", stored, "bf16-tensors", cuda)
+    setup.check_resume_precision("run", {**stored, "precision": "fp32"}, "fp32", cuda)  # fp32 carries across GPUs
