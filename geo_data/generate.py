@@ -682,9 +682,11 @@ def _with_this_session(sessions: list[dict], step: int) -> list[dict]:
     """`sessions` with this one appended where its CPU or versions differ from the last one's (warned: the run
     continues under them, so its data after `step` comes from other floating-point arithmetic or another MuJoCo)."""
     this = {"from_step": step, "cpu": cpu.describe(), "versions": _versions()}
+    if sessions and (sessions[-1]["cpu"], sessions[-1]["versions"]) == (this["cpu"], this["versions"]):
+        return sessions
     moved = bool(sessions) and not cpu.same(str(sessions[-1]["cpu"]), this["cpu"])
     if sessions and not moved and sessions[-1]["versions"] == this["versions"]:
-        return sessions
+        return [*sessions, this]  # the same CPU, now named precisely (geo_common.cpu.same): recorded, nothing to say
     if sessions:
         last = sessions[-1]
         what = [f"on {this['cpu']}"] if moved else []
@@ -699,8 +701,15 @@ def _with_this_session(sessions: list[dict], step: int) -> list[dict]:
 
 
 def _cpus(sessions: list[dict]) -> list[str]:
-    """Each session's CPU, a CPU repeated by consecutive sessions once."""
-    return [s["cpu"] for i, s in enumerate(sessions) if i == 0 or sessions[i - 1]["cpu"] != s["cpu"]]
+    """Each session's CPU, a CPU repeated by consecutive sessions once (one named before its family and model were
+    too: the same CPU)."""
+    names: list[str] = []
+    for name in (str(s["cpu"]) for s in sessions):
+        if names and (cpu.same(names[-1], name) or cpu.same(name, names[-1])):
+            names[-1] = name
+        else:
+            names.append(name)
+    return names
 
 
 def _write_hdf5(out: Path, arrays: dict[str, np.ndarray], settings: Settings, curve: list[dict], finished: bool, wall: float, threads: int,

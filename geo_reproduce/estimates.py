@@ -23,7 +23,7 @@ from geo_common.errors import UserError
 from geo_common.jsonfile import read_json
 from geo_data.generate import D4RL_SIZES
 from geo_reproduce.plan import DataJob, TrainJob
-from trainer.run import RunDir, history
+from trainer.run import RunDir, cpu_history
 
 NOMINAL = json.loads(resources.files("geo_reproduce").joinpath("speeds.json").read_text())
 SEPSIS_ROWS = 17_083 * 13  # icu-sepsis-v2: patients × steps each
@@ -117,7 +117,7 @@ def window_rate(run: RunDir) -> float | None:
     curve = run.curve("steps_per_s", "train")
     if curve is None:
         return None
-    since = history(run.recorded_config(), "cpu")[-1][0]
+    since = cpu_history(run.recorded_config())[-1][0]
     rates = curve.values[curve.steps > since, 0]  # every seed logs the one rate of their shared steps
     rates = rates[np.isfinite(rates) & (rates > 0)]
     return float(np.median(rates)) if rates.size else None

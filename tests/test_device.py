@@ -378,6 +378,13 @@ def test_a_cpu_recorded_before_its_family_and_model_were_named_is_the_same_cpu()
     assert cpu.same(now, now) and cpu.same("AMD EPYC, AVX-512, AVX512-BF16, no AMX", now)
     assert not cpu.same("AMD EPYC (family 25, model 17), AVX-512, AVX512-BF16, no AMX", now)  # a Zen 4 is not a Zen 5
     assert not cpu.same("AMD EPYC, AVX-512, no AMX", now)  # other units
+    from trainer.run import cpu_history
+
+    zen4 = "AMD EPYC (family 25, model 17), AVX-512, AVX512-BF16, no AMX"
+    moves = {"device_info": {"cpu": "AMD EPYC, AVX-512, AVX512-BF16, no AMX"}, "resumes": [
+        {"step": 10, "changed": {"cpu": ["AMD EPYC, AVX-512, AVX512-BF16, no AMX", now]}},  # named precisely: one stretch
+        {"step": 20, "changed": {"cpu": [now, zen4]}}]}  # then a Zen 4: another
+    assert cpu_history(moves) == [(0, now), (20, zen4)]
 
 
 

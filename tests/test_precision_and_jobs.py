@@ -131,7 +131,12 @@ def test_a_run_keeps_its_precision_and_a_bf16_run_its_machine(data, tmp_path, mo
         warnings.simplefilter("error")  # no "continues on another CPU"
         train(TrainConfig(resume=str(run), progress=False))
     after = json.loads((run / "config.json").read_text())
-    assert RunDir(run).read_summary()["finished"] and after["resumes"][-1]["changed"] == {}
+    assert RunDir(run).read_summary()["finished"]  # the precise name recorded, silently: later moves are seen
+    assert after["resumes"][-1]["changed"] == {"cpu": ["AMD EPYC, AVX-512, AVX512-BF16, no AMX",
+                                                       "AMD EPYC (family 26, model 2), AVX-512, AVX512-BF16, no AMX"]}
+    from trainer.run import cpu_history
+
+    assert [name for _, name in cpu_history(after)] == ["AMD EPYC (family 26, model 2), AVX-512, AVX512-BF16, no AMX"]
     monkeypatch.undo()
     fp32 = train(config(data, tmp_path / "fp32", checkpoint_every=10))
     back_to_step_20(fp32)

@@ -167,9 +167,16 @@ def history(config: dict, option: str) -> list[tuple[int, Any]]:
     return found + [(r["step"], r["changed"][option][1]) for r in config.get(RESUMES) or [] if option in r["changed"]]
 
 
-def _same(option: str, before: Any, now: Any) -> bool:
-    """Whether a resume runs under what the run last ran under, for one of STARTED's options."""
-    return cpu.same(str(before), str(now)) if option == "cpu" else before == now
+def cpu_history(config: dict) -> list[tuple[int, str]]:
+    """(step, CPU) of each stretch of a run on one CPU: history's "cpu", neighbours that name one CPU (geo_common.cpu
+    .same: one recorded before family and model were named) merged, the later, precise name kept."""
+    merged: list[tuple[int, str]] = []
+    for step, name in history(config, "cpu"):
+        if merged and (cpu.same(merged[-1][1], str(name)) or cpu.same(str(name), merged[-1][1])):
+            merged[-1] = (merged[-1][0], str(name))
+        else:
+            merged.append((step, str(name)))
+    return merged
 
 
 def _resumes_malformed(config: dict) -> bool:
@@ -348,9 +355,10 @@ class RunDir:
         each of `now` (what it runs under, STARTED's options) that differs from what the run last ran under; each
         change is said in a warning (SAID). Its numbers from `step` on are those of what it runs under now."""
         config = self.read_config()
-        changed = {option: [before, value] for option, value in now.items()
-                   if not _same(option, before := history(config, option)[-1][1], value)}
+        changed = {option: [before, value] for option, value in now.items() if (before := history(config, option)[-1][1]) != value}
         for option, (before, value) in changed.items():
+            if option == "cpu" and cpu.same(str(before), str(value)):  # the same CPU, now named precisely: recorded only
+                continue
             if option in SAID:
                 changes = ", ".join(f"{name} {before.get(name)} → {v}" for name, v in value.items() if before.get(name) != v) \
                     if option == "versions" else ""

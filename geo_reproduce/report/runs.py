@@ -16,7 +16,7 @@ import numpy as np
 
 from geo_common.jsonfile import read_json
 from geo_reproduce import provenance
-from trainer.run import REPRODUCE_RECORD, RunDir, history
+from trainer.run import REPRODUCE_RECORD, RunDir, cpu_history
 
 MUJOCO_TASKS = ("halfcheetah-medium-replay", "hopper-medium-replay", "walker2d-medium-replay")
 SEPSIS_TASK = "icu-sepsis"
@@ -201,8 +201,8 @@ def budget_of(run: Run) -> str:
 
 
 def cpus_of(run: Run) -> list[str]:
-    """The CPUs a run computed on, in order (trainer.run.history: its start's, then each resume's change)."""
-    return [str(cpu) for _, cpu in history(run.config, "cpu")]
+    """The CPUs a run computed on, in order (trainer.run.cpu_history: its start's, then each resume's change)."""
+    return [cpu for _, cpu in cpu_history(run.config)]
 
 
 def machine_of(run: Run) -> str:
