@@ -34,10 +34,12 @@ import numpy as np
 
 from geo_common import cpu
 from geo_common.atomic import write_text_atomic
+from geo_common.digest import file_sha256
 from geo_common.errors import UserError
 from geo_data.export import penalised_copy, read_provenance
 from geo_reproduce.stats import (EQUIVALENCE_MARGIN, Estimate, difference, equivalence_verdict, interval_estimates,
                                  probability_of_improvement, sample_std, verdict)
+from trainer.run import RunDir
 
 DATASET = "hopper-medium-replay-d4rlsize-gen"
 TABLE = f"docs/results/tables/{DATASET}-k10-a0.3.parquet"
@@ -141,17 +143,30 @@ def read_curve(path: Path) -> dict[int, float]:
         return {int(r["step"]): float(r["score"]) for r in csv.DictReader(f)}
 
 
-def our_finals(folder: Path, dataset: str, steps: int, seeds: list[int], episodes: int) -> dict[str, np.ndarray]:
+def our_finals(folder: Path, setup, table_sha: str, steps: int, seeds: list[int], episodes: int) -> dict[str, np.ndarray]:
     """{algo: final scores per seed} of this project's finished IQL and Geo-IQL runs in a published results folder (its
-    runs/) that trained as the d3rlpy rows do: on `dataset`, `steps` steps, the same seeds and evaluation episodes,
-    the task file's settings (no --set override, P as built); {} where it has none."""
-    from geo_reproduce.report.runs import final_scores, find_runs
+    runs/) that trained as the d3rlpy rows do: the same data (by fingerprint), steps, seeds, evaluation episodes and
+    task settings, fp32, no --set override, P as built, Geo-IQL on the same table at the same λ_base; {} where it has
+    none, and one error where an algorithm has two (say which folder)."""
+    from geo_reproduce.report.runs import final_scores, load_run
 
-    runs = find_runs([folder / "runs"]) if (folder / "runs").is_dir() else []
-    return {r.algo: x for r in runs if r.algo in OUR_NAMES and r.dataset == dataset and r.finished
-            and r.summary.get("steps") == steps and r.seeds == seeds
-            and (r.config.get("train") or {}).get("eval_episodes") == episodes
-            and not r.config.get("overrides") and r.shuffle_penalty_seed is None and (x := final_scores(r)) is not None}
+    trained = {k: setup.settings.to_dict()[k] for k in ("batch_size", "normalize_reward", "max_episode_steps")}
+    found: dict[str, list] = {}
+    for path in sorted(p.parent for p in (folder / "runs").rglob("summary.json")) if (folder / "runs").is_dir() else []:
+        r = load_run(path)
+        settings, table = r.config.get("settings") or {}, r.config.get("table") or {}
+        if (r.algo in OUR_NAMES and r.finished and r.summary.get("steps") == steps and r.seeds == seeds
+                and (r.config.get("dataset") or {}).get("fingerprint") == setup.transitions.fingerprint
+                and (r.config.get("train") or {}).get("eval_episodes") == episodes and RunDir.precision(r.config) == "fp32"
+                and not r.config.get("overrides") and r.shuffle_penalty_seed is None
+                and all(settings.get(k) == v for k, v in trained.items())
+                and (r.algo != "geo-iql" or (table.get("sha256") == table_sha
+                                             and table.get("lambda_base_used") == setup.settings.lambda_base))):
+            found.setdefault(r.algo, []).append(r)
+    if twice := [f"{a}: {', '.join(str(r.path) for r in rs)}" for a, rs in found.items() if len(rs) > 1]:
+        raise UserError(f"--ours {folder}: more than one run trained as these will be ({'; '.join(twice)}); "
+                        "give a folder with one run per algorithm")
+    return {a: x for a, (r,) in found.items() if (x := final_scores(r)) is not None}
 
 
 def claims(finals: dict[str, np.ndarray], ours: dict[str, np.ndarray]) -> list[tuple[str, str, Estimate]]:
@@ -243,7 +258,7 @@ def write_report(args) -> None:
     if not args.ours.is_dir():
         raise UserError(f"--ours {args.ours}: no such folder (a published results folder with runs/; the default is "
                         f"relative to the repository root)")
-    ours = our_finals(args.ours, setup.transitions.name, args.steps, seeds, args.eval_episodes)
+    ours = our_finals(args.ours, setup, file_sha256(args.penalties), args.steps, seeds, args.eval_episodes)
     if not ours:
         print(f"warning: {args.ours} has no IQL or Geo-IQL run trained as these will be ({setup.transitions.name}, "
               f"seeds {args.seeds}, {args.steps:,} steps, {args.eval_episodes} evaluation episodes): the report compares "

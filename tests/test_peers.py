@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import inspect
 import re
+import shutil
 from pathlib import Path
 
 import h5py
@@ -83,11 +84,20 @@ def test_the_comparison_command_trains_both_rows_and_reports_the_claim(hopper, t
 
     data, table = hopper
     out, ours = tmp_path / "results", tmp_path / "ours"
-    name = peers.prepared(str(data), str(table), 0, 1).transitions.name
-    trained = {"train": {"dataset": name, "eval_episodes": 1}}  # as the d3rlpy rows: seeds 0-2, 20 steps, 1 episode
+    from geo_common.digest import file_sha256
+
+    setup = peers.prepared(str(data), str(table), 0, 1)
+    name, sha = setup.transitions.name, file_sha256(table)
+    # As the d3rlpy rows train: the data, seeds 0-2, 20 steps, 1 episode, the task's settings; Geo-IQL on the table.
+    trained = {"train": {"dataset": name, "eval_episodes": 1}, "dataset": {"fingerprint": setup.transitions.fingerprint},
+               "settings": setup.settings.to_dict(), "precision": "fp32",
+               "table": {"sha256": sha, "lambda_base_used": setup.settings.lambda_base}}
     for algo, scores in (("iql", [1.0, 2.0, 3.0]), ("geo-iql", [4.0, 5.0, 6.0])):  # this project's runs beside them
         write_run(ours / "runs", name, algo, {"score": scores}, steps=20, config=trained)
     write_run(ours / "runs" / "bc", name, "bc", {"score": [9.0] * 3}, steps=20, config=trained)  # no d3rlpy row of BC
+    for variant, change in (("lambda", {"table": {"sha256": sha, "lambda_base_used": 1.0}}),  # another λ: not beside them
+                            ("bf16", {"precision": "bf16-tensors"}), ("data", {"dataset": {"fingerprint": "0" * 64}})):
+        write_run(ours / "runs" / variant, name, "geo-iql", {"score": [50.0] * 3}, steps=20, config={**trained, **change})
     args = ["--dataset", str(data), "--penalties", str(table), "--seeds", "0,1,2", "--steps", "20", "--eval-every", "10",
             "--eval-episodes", "1", "--ours", str(ours), "--out", str(out)]
     peers.main(args)
@@ -101,9 +111,14 @@ def test_the_comparison_command_trains_both_rows_and_reports_the_claim(hopper, t
     assert "local regeneration" in results["dataset"] and set(results["rows"]) >= {"IQL (d3rlpy)", "Geo-IQL (this project)"}
     runs = sorted(p.name for p in (out / "runs").iterdir())
     assert runs == sorted(f"{a}-seed{s}.{x}" for a in ("geo-iql", "iql") for s in (0, 1, 2) for x in ("csv", "json"))
-    assert peers.our_finals(ours, name, 20, [0, 1], 1) == {}  # other seeds: not beside them
-    assert peers.our_finals(ours, name, 20, [0, 1, 2], 10) == {}  # another evaluation
-    assert set(peers.our_finals(ours, name, 20, [0, 1, 2], 1)) == {"iql", "geo-iql"}
+    assert peers.our_finals(ours, setup, sha, 20, [0, 1], 1) == {}  # other seeds: not beside them
+    assert peers.our_finals(ours, setup, sha, 20, [0, 1, 2], 10) == {}  # another evaluation
+    found = peers.our_finals(ours, setup, sha, 20, [0, 1, 2], 1)
+    assert set(found) == {"iql", "geo-iql"} and list(found["geo-iql"]) == [4.0, 5.0, 6.0]  # not a variant's 50s
+    write_run(ours / "runs" / "again", name, "iql", {"score": [7.0] * 3}, steps=20, config=trained)
+    with pytest.raises(peers.UserError, match="more than one run trained as these will be"):
+        peers.our_finals(ours, setup, sha, 20, [0, 1, 2], 1)
+    shutil.rmtree(ours / "runs" / "again")
     assert list(peers.read_curve(out / "runs" / "geo-iql-seed1.csv")) == [10, 20]
     ran = json.loads((out / "runs" / "iql-seed0.json").read_text())  # what the run ran under, beside its curve
     assert ran["steps"] == 20 and ran["machine"] and ran["config"]["batch_size"] == 256 and ran["steps_per_s"] > 0
