@@ -177,8 +177,22 @@ class TrainStage(Stage):
         if state == "resume":
             return f"resume from step {done:,}"
         if state == "parked":
-            return f"parked at step {done:,} in {path}: continues from there"
+            assert path is not None
+            refused = self._not_here(path)
+            return f"parked at step {done:,} in {path}: " + (f"cannot continue here ({refused})" if refused else "continues from there")
         return state
+
+    def _not_here(self, parked: Path) -> str | None:
+        """Why a parked run cannot continue on this machine (a bf16 run continues only on the one it began on, and in
+        the precision it began in: trainer.setup.check_resume_precision), None where it can."""
+        from trainer.setup import check_resume_precision, resolve_device
+
+        try:
+            check_resume_precision(str(parked), RunDir(parked).recorded_config(), self.job.budget["precision"],
+                                   resolve_device(self.job.device))
+        except UserError as refused:
+            return str(refused)
+        return None
 
     def estimate(self) -> float:
         state, _, done = self._continued()
@@ -192,6 +206,8 @@ class TrainStage(Stage):
             raise UserError(f"{job.data.dataset}: its data or penalty table is missing; the stages before this one failed")
         self.state = run_state(path)
         if self.state == "new" and (parked := self.plan.parked(path.name)) is not None:
+            if refused := self._not_here(parked):  # before anything is copied: the next try here would fail the same
+                raise UserError(f"{refused} (to start it anew here, remove {parked})")
             shutil.copytree(parked, path)  # begun on another machine: continue from its committed checkpoint
             self.state = run_state(path)
         if self.state == "restart":  # begun but killed before its first checkpoint: nothing to continue

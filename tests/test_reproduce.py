@@ -1,6 +1,7 @@
 """geo_reproduce's plan, run keys and skip / resume logic, without training anything."""
 import dataclasses
 import json
+import re
 import shutil
 import warnings
 from pathlib import Path
@@ -419,6 +420,12 @@ def test_a_dry_run_on_another_machine_names_the_parked_runs_and_what_is_left_of_
     assert train.run_dir() == plan.runs_root / key
     assert train.status() == f"parked at step {steps // 4:,} in {parked}: continues from there"
     assert train.estimate() == pytest.approx(0.75 * estimates.train_seconds(job, rates))
+    # A bf16 run parked by another machine: said at the dry run, refused before anything is copied.
+    (parked / "config.json").write_text(json.dumps({"precision": "bf16-tensors", "device_info": {"cpu": "Another CPU"}}))
+    assert "cannot continue here" in train.status() and "a run keeps one precision" in train.status()
+    with pytest.raises(UserError, match=f"to start it anew here, remove {re.escape(str(parked))}"):
+        train.prepare(False)
+    assert not train.run_dir().exists()
     shutil.rmtree(parked)
     assert train.status() == "new" and train.estimate() == pytest.approx(estimates.train_seconds(job, rates))
 
