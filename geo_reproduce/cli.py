@@ -23,9 +23,11 @@ from geo_reproduce.stages import Stage, TrainStage, stages
 def describe_plan(plan: Plan, prep: list[Stage], training: list[TrainStage], rates: Rates, fps: Fingerprints,
                   jobs: int = 1) -> str:
     precision = plan.profile.precision
-    computed = plan.profile.computed_precision(plan.device)
+    computed, warning = plan.profile.resolved_precision(plan.device)
+    where = "this GPU" if plan.device.startswith("cuda") else "this CPU"
     lines = [f"reproduce: profile {plan.profile.name} on {machine()}" + (f", training on {plan.device}" if plan.device != "cpu" else ""), f"estimates: {rates.source}",
-             f"precision: {computed}" + (f" (--precision {precision} on this CPU)" if computed != precision else ""), "datasets:"]
+             f"precision: {computed}" + (f" (--precision {precision} on {where})" if computed != precision else "")
+             + (f"; warning: {warning}" if warning else ""), "datasets:"]
     lines += [f"  - {d.describe()}" for d in plan.data]
     lines.append("stages:")
     for i, stage in enumerate([*prep, *training], 1):

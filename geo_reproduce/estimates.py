@@ -99,7 +99,10 @@ class Rates:
         return rates
 
     def learn_from_run(self, job: TrainJob, run: RunDir) -> None:
-        """A finished run's speed on this machine replaces the estimate for its (domain, algorithm)."""
+        """A finished fp32 run's speed on this machine replaces the estimate for its (domain, algorithm): the rates are
+        fp32's (a bf16 run's would misprice every fp32 plan; a bf16 plan is estimated at fp32's, an upper bound)."""
+        if job.budget.get("precision", "fp32") != "fp32":
+            return
         summary = run.read_summary()
         sps, wall, steps = summary.get("steps_per_s"), summary.get("wall_time_s"), summary.get("steps_done", 0)
         if not sps or not wall or not steps:

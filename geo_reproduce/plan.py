@@ -58,10 +58,14 @@ class Profile:
         """The precision every run computes in on the plan's training device (`auto`: this machine's, as geo-train's):
         `auto` and `bf16` resolved here, before any stage runs, so a run's hash says what it computed and a bf16
         run is never found as an fp32 one."""
+        return self.resolved_precision(device)[0]
+
+    def resolved_precision(self, device: str = "auto") -> tuple[str, str | None]:
+        """(computed_precision, the warning geo-train gives for it here, if any: e.g. bf16 tensors emulated)."""
         from trainer.nets import effective_precision
         from trainer.setup import resolve_device
 
-        return effective_precision(self.precision, resolve_device(device).type)[0]
+        return effective_precision(self.precision, resolve_device(device).type)
 
 
 PROFILES = {

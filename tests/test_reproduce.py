@@ -111,6 +111,8 @@ def test_the_bf16_checks_runs_are_bf16_tensors_on_every_machine_and_train_as_pla
             warnings.simplefilter("ignore")  # emulated without the units: slower, said by geo-train
             assert resolve_precision(job.train_config(out=tmp_path).precision, torch.device("cpu")) == "bf16-tensors"
         assert bf16_keys == keys("bf16-check-bf16")[0] != keys("bf16-check")[0]
+        warned = plans.PROFILES["bf16-check-bf16"].resolved_precision("cpu")[1]  # the dry run says it: emulated, slow
+        assert (warned is None) == units and (units or "slower than fp32" in warned)
         if units:
             first = bf16_keys
     assert bf16_keys == first  # the same runs, found by the same hashes, on both machines
@@ -257,6 +259,10 @@ def test_a_run_teaches_its_speed_on_this_machine_not_its_whole_run_average(tmp_p
     (run / "metrics.csv").write_text("step,seed,phase,metric,value\n")  # no window logged: the summary's rate
     rates.learn_from_run(plan.train[0], RunDir(run))
     assert rates.train_steps_per_s[("mujoco", "iql")] == 8.0
+    bf16 = dataclasses.replace(plan.train[0], budget={**plan.train[0].budget, "precision": "bf16-tensors"})
+    (run / "summary.json").write_text(json.dumps({"finished": True, "steps_done": 7000, "steps_per_s": 16.0, "wall_time_s": 450.0}))
+    rates.learn_from_run(bf16, RunDir(run))
+    assert rates.train_steps_per_s[("mujoco", "iql")] == 8.0  # the rates are fp32's: a bf16 run teaches nothing
 
 
 def test_measured_speeds_apply_whatever_the_thread_count_but_not_on_another_machine(tmp_path, monkeypatch):
