@@ -40,7 +40,7 @@ class TrainConfig:
     config: str | None = None  # a TOML file layered over trainer/configs/<task>.toml
     progress: bool = True
     threads: int | None = None  # torch CPU threads; None: one on a CPU (never oversubscribed). Results are exact per count.
-    precision: str = "fp32"  # fp32 | bf16 | auto: the hidden layers' matmuls in oneDNN's bf16 mode (trainer/nets.py);
+    precision: str = "fp32"  # a REQUESTS entry, resolved per machine by trainer.nets.effective_precision;
     # config.json's "precision" is what the run computed in on its machine
     overrides: tuple[str, ...] = ()  # --set SECTION.KEY=VALUE, layered over trainer/configs/<task>.toml and `config`
     logger: tuple[str, ...] = ("csv",)  # csv (metrics.csv, always), optionally tensorboard (DIR/tensorboard/seed_<s>/), wandb

@@ -105,15 +105,16 @@ def paper_budget_lines(root: Path) -> list[str]:
         if (folder / "runs").is_dir() else {}
     if not runs:
         return []
-    done = bool(published) and {"iql", "geo-iql"} <= {algo for _, algo in runs} and all(r.finished for r in runs.values())
+    finished = {"iql", "geo-iql"} <= {algo for _, algo in runs} and all(r.finished for r in runs.values())
+    done = bool(published) and finished
     report = folder / "REPORT.md" if published else folder / PAPER_BUDGET / "REPORT.md"  # in-progress/cpu-1m/: --park's
     claims = [verdict_hopper_gain(runs), verdict_hopper_spread(runs), verdict_convergence(runs)]
     return [f"### Hopper at the paper's budget, 1M steps: {'finished' if done else 'in progress'}", "",
-            f"{'Runs and report' if done else 'Parked runs and their interim report'}: "
+            f"{'Runs and report' if published else 'Parked runs and their interim report'}: "
             f"[{report.relative_to(root).parent}]({report.relative_to(root)}); predictions fixed before either run "
             "reached 200k: [docs/notebook.md](docs/notebook.md). Each run's cosine schedule spans its own 1M steps, "
             "so its step 200k is not the table's 200k run." + (
-                "" if done else " Both runs finished; not yet published (`--publish`)." if all(r.finished for r in runs.values())
+                "" if done else " Both runs finished; not yet published (`--publish`)." if finished
                 else " An unfinished pair decides nothing."),
             "", *table1_lines(runs, tuple(a for a in ALGOS if any(algo == a for _, algo in runs))), "",
             *(verdict_line(v, evidence=True) for v in claims), ""]
