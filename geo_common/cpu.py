@@ -8,6 +8,7 @@ from __future__ import annotations
 import functools
 import platform
 import re
+from typing import Iterable
 
 
 @functools.cache
@@ -57,3 +58,15 @@ def same(recorded: str, now: str) -> bool:
     """Whether `recorded` (a describe() a run or generation kept) names this CPU, `now`: equal, or equal to it without
     the family and model numbers, which records written before they were named lack."""
     return recorded == now or recorded == re.sub(r" \(family [^,]+, model [^)]+\)", "", now)
+
+
+def stretches(names: Iterable[str]) -> list[tuple[int, str]]:
+    """(index of its first entry, its latest name) of each stretch of consecutive records naming one CPU (`same`,
+    either way round: a CPU named vaguely, then precisely, is one stretch)."""
+    found: list[tuple[int, str]] = []
+    for i, name in enumerate(names):
+        if found and (same(found[-1][1], name) or same(name, found[-1][1])):
+            found[-1] = (found[-1][0], name)
+        else:
+            found.append((i, name))
+    return found

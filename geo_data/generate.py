@@ -703,13 +703,7 @@ def _with_this_session(sessions: list[dict], step: int) -> list[dict]:
 def _cpus(sessions: list[dict]) -> list[str]:
     """Each session's CPU, a CPU repeated by consecutive sessions once (one named before its family and model were
     too: the same CPU)."""
-    names: list[str] = []
-    for name in (str(s["cpu"]) for s in sessions):
-        if names and (cpu.same(names[-1], name) or cpu.same(name, names[-1])):
-            names[-1] = name
-        else:
-            names.append(name)
-    return names
+    return [name for _, name in cpu.stretches(str(s["cpu"]) for s in sessions)]
 
 
 def _write_hdf5(out: Path, arrays: dict[str, np.ndarray], settings: Settings, curve: list[dict], finished: bool, wall: float, threads: int,

@@ -150,7 +150,7 @@ def our_finals(folder: Path, setup, table_sha: str, steps: int, seeds: list[int]
     none, and one error where an algorithm has two (say which folder)."""
     from geo_reproduce.report.runs import final_scores, load_run
 
-    trained = {k: setup.settings.to_dict()[k] for k in ("batch_size", "normalize_reward", "max_episode_steps")}
+    trained = {k: v for k, v in setup.settings.to_dict().items() if k in ("batch_size", "normalize_reward", "max_episode_steps")}
     found: dict[str, list] = {}
     for path in sorted(p.parent for p in (folder / "runs").rglob("summary.json")) if (folder / "runs").is_dir() else []:
         r = load_run(path)

@@ -170,13 +170,8 @@ def history(config: dict, option: str) -> list[tuple[int, Any]]:
 def cpu_history(config: dict) -> list[tuple[int, str]]:
     """(step, CPU) of each stretch of a run on one CPU: history's "cpu", neighbours that name one CPU (geo_common.cpu
     .same: one recorded before family and model were named) merged, the later, precise name kept."""
-    merged: list[tuple[int, str]] = []
-    for step, name in history(config, "cpu"):
-        if merged and (cpu.same(merged[-1][1], str(name)) or cpu.same(str(name), merged[-1][1])):
-            merged[-1] = (merged[-1][0], str(name))
-        else:
-            merged.append((step, str(name)))
-    return merged
+    records = history(config, "cpu")
+    return [(records[i][0], name) for i, name in cpu.stretches(str(name) for _, name in records)]
 
 
 def _resumes_malformed(config: dict) -> bool:

@@ -105,7 +105,8 @@ def paper_budget_lines(root: Path) -> list[str]:
         if (folder / "runs").is_dir() else {}
     if not runs:
         return []
-    finished = {"iql", "geo-iql"} <= {algo for _, algo in runs} and all(r.finished for r in runs.values())
+    algos = {algo for _, algo in runs}
+    finished = {"iql", "geo-iql"} <= algos and all(r.finished for r in runs.values())
     done = bool(published) and finished
     report = folder / "REPORT.md" if published else folder / PAPER_BUDGET / "REPORT.md"  # in-progress/cpu-1m/: --park's
     claims = [verdict_hopper_gain(runs), verdict_hopper_spread(runs), verdict_convergence(runs)]
@@ -116,7 +117,7 @@ def paper_budget_lines(root: Path) -> list[str]:
             "so its step 200k is not the table's 200k run." + (
                 "" if done else " Both runs finished; not yet published (`--publish`)." if finished
                 else " An unfinished pair decides nothing."),
-            "", *table1_lines(runs, tuple(a for a in ALGOS if any(algo == a for _, algo in runs))), "",
+            "", *table1_lines(runs, tuple(a for a in ALGOS if a in algos)), "",
             *(verdict_line(v, evidence=True) for v in claims), ""]
 
 
@@ -137,7 +138,7 @@ def peer_lines(root: Path) -> list[str]:
                   f"project's runs in {results['ours']}. Report: [{folder}]({folder}/REPORT.md). Final D4RL normalised "
                   "score, IQM [95% stratified-bootstrap CI] over seeds.", "",
                   "| Row | IQM [95% CI] |", "|---|---:|",
-                  *(f"| {row} | {v['iqm'][0]:.2f} [{v['iqm'][1]:.2f}, {v['iqm'][2]:.2f}] |" for row, v in results["rows"].items()),
+                  *(f"| {row} | {Estimate(*v['iqm'])} |" for row, v in results["rows"].items()),
                   "", *(f"- **{c['status']}**: {c['claim']}: Δ IQM {Estimate(*c['delta']).signed()}" for c in results["claims"]),
                   ""]
     return lines
