@@ -112,12 +112,17 @@ def _split(value: str, allowed: tuple[str, ...]) -> list[str]:
 def cli(profile: str, dry_run: bool, report_only: bool, publish_to: Path | None, park_runs: bool, measure: bool | None, tasks: str | None,
         algos: str | None, precision: str | None, device: str, jobs: str, executor_kind: str, artifacts: Path,
         threads: int | None) -> None:
+    modes = [flag for flag, on in (("--dry-run", dry_run), ("--report-only", report_only),
+                                   ("--publish", publish_to is not None), ("--park", park_runs)) if on]
+    if len(modes) > 1:  # one would win silently and the others' work never happen
+        raise UserError(f"{' and '.join(modes)}: each is a mode of its own; give one")
     set_threads(threads)
     chosen_profile = PROFILES[profile]
     if precision:
         chosen_profile = dataclasses.replace(chosen_profile, precision=precision)
-    families = tuple(_split(tasks, (*MUJOCO, "sepsis"))) if tasks else chosen_profile.families
-    chosen = tuple(_split(algos, ALGOS)) if algos else chosen_profile.algos
+    # An empty --tasks/--algos is a mistake (a shell variable unset), not "the profile's": _split refuses it.
+    families = tuple(_split(tasks, (*MUJOCO, "sepsis"))) if tasks is not None else chosen_profile.families
+    chosen = tuple(_split(algos, ALGOS)) if algos is not None else chosen_profile.algos
     n_jobs = parse_jobs(jobs)
     plan = make_plan(chosen_profile, artifacts, families, chosen, device=device)
     rates, fps = Rates.load(plan.speeds), Fingerprints()

@@ -17,21 +17,24 @@ and runs.json under --out.
 """
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
+import click
 import numpy as np
 
 from geo_common.atomic import write_text_atomic
+from geo_common.errors import UserError, cli_errors, console_script
 from geo_common.figures import pyplot, save_figure, steps_axis
 from geo_reproduce import stats
 from geo_reproduce.report.pairs import evaluated_steps
-from geo_reproduce.report.runs import load_run
+from geo_reproduce.report.runs import Run, load_run
 from geo_reproduce.report.tables import csv_text
 
 SHARED = ("dataset", "seeds", "steps")  # a schedule: runs that differ here are not comparable step by step
-DIFFERING = ("algo", "precision", "lambda_base")
+COLUMNS = ["step", "quantity", "run", "iqm", "iqm_low", "iqm_high", "delta", "delta_low", "delta_high",
+           "p_improvement", "p_low", "p_high", "within_noise"]
+OUTPUTS = ("comparison.csv", "curves.png", "runs.json")
 
 
 def at_step(curve, step: int) -> np.ndarray:
@@ -42,15 +45,15 @@ def at_step(curve, step: int) -> np.ndarray:
 
 def evaluated_at(evals: dict, step: int | None) -> int:
     """The evaluation step to compare at: `step` if every run evaluated there (another step's score must not stand
-    in for it), else the last step every run evaluated; SystemExit when there is none."""
+    in for it), else the last step every run evaluated; a UserError when there is none."""
     common = set.intersection(*(evaluated_steps(curve) for curve in evals.values()))
     if step is None:
         if not common:
-            raise SystemExit("no evaluation step every run has (each run's every seed evaluated there)")
+            raise UserError("no evaluation step every run has (each run's every seed evaluated there)")
         return max(common)
     if step not in common:
-        raise SystemExit(f"--step {step}: not an evaluation step of every run (all of them evaluated at: "
-                         f"{', '.join(f'{s:,}' for s in sorted(common)) or 'no common step'})")
+        raise UserError(f"--step {step}: not an evaluation step of every run (all of them evaluated at: "
+                        f"{', '.join(f'{s:,}' for s in sorted(common)) or 'no common step'})")
     return step
 
 
@@ -59,14 +62,23 @@ def best_until(curve, step: int) -> np.ndarray:
     return values[steps <= step].max(axis=0)
 
 
-def labelled(spec: str) -> tuple[str, Path]:
-    label, sep, path = spec.partition("=")
-    if not sep or not label:
-        raise argparse.ArgumentTypeError(f"{spec!r}: expected LABEL=RUN_DIR")
-    return label, Path(path)
+def labelled(specs: tuple[str, ...]) -> dict[str, Path]:
+    """{label: run directory} of LABEL=RUN arguments; a malformed one, a label given twice or a path that is no run
+    is an error (a second run of one label would silently replace the first)."""
+    runs: dict[str, Path] = {}
+    for spec in specs:
+        label, sep, path = spec.partition("=")
+        if not sep or not label or not path:
+            raise UserError(f"{spec!r}: expected LABEL=RUN_DIR")
+        if label in runs:
+            raise UserError(f"label {label!r} given twice ({runs[label]} and {path}): one label per run")
+        runs[label] = Path(path)
+    if strays := [f"{label}={path}" for label, path in runs.items() if not (path / "config.json").is_file()]:
+        raise UserError(f"not a run directory (no config.json): {', '.join(strays)}")
+    return runs
 
 
-def setting(run, key: str):
+def setting(run: Run, key: str):
     """From config.json, which a run writes first: the dataset by its fingerprint, the rest as resolved (a
     value from a task file is in "settings"; what no setting covers, e.g. the algorithm, as flagged)."""
     if key == "dataset":
@@ -74,41 +86,58 @@ def setting(run, key: str):
     return run.config["settings"].get(key, run.config["train"].get(key))
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("runs", nargs="+", type=labelled, metavar="LABEL=RUN", help="a label and a run directory")
-    parser.add_argument("--baseline", help="the label every other run is compared with (default: the first)")
-    parser.add_argument("--metric", default="score", help="the evaluation metric compared (default: score)")
-    parser.add_argument("--step", type=int, help="the evaluation step to compare at (default: the last every run evaluated)")
-    parser.add_argument("--out", type=Path, default=Path("artifacts/comparison"), help="where the CSV, figure and runs.json go")
-    parser.add_argument("--any-budget", action="store_true",
-                        help="compare runs of different step budgets, each at the step of its own schedule "
-                             "(e.g. CQL's 20,000-step run with IQL's 200,000-step run at step 20,000)")
-    args = parser.parse_args(argv)
-    if strays := [f"{label}={path}" for label, path in args.runs if not (path / "config.json").is_file()]:
-        raise SystemExit(f"not a run directory (no config.json): {', '.join(strays)}")
-    runs = {label: load_run(path) for label, path in args.runs}
-    baseline = args.baseline or next(iter(runs))
+def described(run: Run) -> str:
+    """What may differ between compared runs, as each ran: the precision computed, the λ_base its penalty used."""
+    return f"algo {run.algo}, precision {run.precision}, lambda_base {run.lambda_base if run.lambda_base is not None else '— (no penalty)'}"
+
+
+def check_out(out: Path) -> None:
+    """A comparison replaces only a comparison's files: where --out holds one of OUTPUTS, its comparison.csv must be
+    ours (COLUMNS its first line). Before anything is written."""
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out}: not a folder (nothing was written)")
+    found = [name for name in OUTPUTS if (out / name).exists()]
+    csv = out / "comparison.csv"
+    ours = csv.is_file() and csv.read_text(errors="replace").partition("\n")[0] == ",".join(COLUMNS)
+    if found and not ours:
+        raise UserError(f"cannot write a comparison into {out}: it holds {', '.join(found)} but no comparison of ours "
+                        "(comparison.csv); nothing was written: choose another --out")
+
+
+@click.command(help=__doc__.splitlines()[0], context_settings={"show_default": True})
+@click.argument("specs", nargs=-1, required=True, metavar="LABEL=RUN...")
+@click.option("--baseline", help="The label every other run is compared with (default: the first).")
+@click.option("--metric", default="score", help="The evaluation metric compared.")
+@click.option("--step", type=click.IntRange(min=0), help="The evaluation step to compare at (default: the last every run evaluated).")
+@click.option("--out", type=click.Path(path_type=Path), default=Path("artifacts/comparison"),
+              help="Where comparison.csv, curves.png and runs.json go.")
+@click.option("--any-budget", is_flag=True, help="Compare runs of different step budgets, each at the step of its own "
+              "schedule (e.g. CQL's 20,000-step run with IQL's 200,000-step run at step 20,000).")
+@cli_errors
+def cli(specs: tuple[str, ...], baseline: str | None, metric: str, step: int | None, out: Path, any_budget: bool) -> None:
+    paths = labelled(specs)
+    check_out(out)
+    runs = {label: load_run(path) for label, path in paths.items()}
+    baseline = baseline or next(iter(runs))
     if baseline not in runs:
-        raise SystemExit(f"--baseline {baseline}: not one of {', '.join(runs)}")
-    for key in SHARED[:2] if args.any_budget else SHARED:
+        raise UserError(f"--baseline {baseline}: not one of {', '.join(runs)}")
+    for key in SHARED[:2] if any_budget else SHARED:
         if len({json.dumps(setting(r, key)) for r in runs.values()}) > 1:
             hint = " (--any-budget compares them at one step of their own schedules)" if key == "steps" else ""
-            raise SystemExit(f"the runs differ in {key}: {({label: setting(r, key) for label, r in runs.items()})}{hint}")
+            raise UserError(f"the runs differ in {key}: {({label: setting(r, key) for label, r in runs.items()})}{hint}")
 
-    metric = args.metric
     evals = {label: r.curve(metric) for label, r in runs.items()}  # each metrics.csv read twice: eval, train
     q_means = {label: r.curve("q_mean", phase="train") for label, r in runs.items()}
     if missing := [label for label, curve in evals.items() if curve is None]:
-        raise SystemExit(f"no {metric} evaluations in {', '.join(missing)}")
-    step = evaluated_at(evals, args.step)
+        raise UserError(f"no {metric} evaluations in {', '.join(missing)}")
+    step = evaluated_at(evals, step)
     dataset, seeds, budget = runs[baseline].config["train"]["dataset"], setting(runs[baseline], "seeds"), setting(runs[baseline], "steps")
     budgets = {label: setting(r, "steps") for label, r in runs.items()}
     schedule = (f"a {budget:,}-step schedule" if len(set(budgets.values())) == 1 else
                 "each run's own schedule (" + ", ".join(f"{label} {b:,} steps" for label, b in budgets.items()) + ")")
     print(f"{dataset}, {len(seeds)} seeds, at step {step:,} of {schedule}; baseline {baseline}")
     for label, run in runs.items():
-        print(f"  {label}: {run.path} ({', '.join(f'{k} {setting(run, k)}' for k in DIFFERING)})")
+        print(f"  {label}: {run.path} ({described(run)})")
     quantities = {
         metric: {label: at_step(curve, step) for label, curve in evals.items()},
         f"best {metric}": {label: best_until(curve, step) for label, curve in evals.items()},
@@ -133,10 +162,6 @@ def main(argv: list[str] | None = None) -> None:
                 line += f"  − {baseline} {delta}  P(>) {better}  {'within seed noise' if within else 'BEYOND seed noise'}"
             rows.append(row)
             print(line)
-    args.out.mkdir(parents=True, exist_ok=True)
-    columns = ["step", "quantity", "run", "iqm", "iqm_low", "iqm_high", "delta", "delta_low", "delta_high",
-               "p_improvement", "p_low", "p_high", "within_noise"]
-    write_text_atomic(args.out / "comparison.csv", csv_text(columns, rows))
 
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(6, 4))
@@ -144,17 +169,22 @@ def main(argv: list[str] | None = None) -> None:
         iqm, low, high = stats.curve_bands(per_seed)
         ax.plot(steps, iqm, color=color, label=label, marker="o", markersize=3)
         ax.fill_between(steps, low, high, color=color, alpha=0.2)
-    algos = "/".join(dict.fromkeys(setting(r, "algo") for r in runs.values()))
+    algos = "/".join(dict.fromkeys(r.algo for r in runs.values()))
     steps_text = f"{budget:,} steps" if len(set(budgets.values())) == 1 else "budgets " + "/".join(f"{b:,}" for b in budgets.values())
     ax.set_title(f"{algos} on {dataset}, {len(seeds)} seeds, {steps_text}: {metric} IQM, 95% bootstrap band", fontsize=8)
     ax.set_xlabel("gradient steps")
     steps_axis(ax)
     ax.set_ylabel("D4RL normalised score" if metric == "score" else metric)
     ax.legend(fontsize=8)
-    save_figure(fig, args.out / "curves.png")
-    write_text_atomic(args.out / "runs.json", json.dumps({label: str(r.path) for label, r in runs.items()}, indent=2) + "\n")
-    print(f"wrote {args.out / 'comparison.csv'} and {args.out / 'curves.png'}")
+    out.mkdir(parents=True, exist_ok=True)
+    # The figure first: it is the one write that can still refuse (a PNG of someone else's), before the CSV changes.
+    save_figure(fig, out / "curves.png")
+    write_text_atomic(out / "comparison.csv", csv_text(COLUMNS, rows))
+    write_text_atomic(out / "runs.json", json.dumps({label: str(r.path) for label, r in runs.items()}, indent=2) + "\n")
+    print(f"wrote {out / 'comparison.csv'} and {out / 'curves.png'}")
 
+
+main = console_script(cli, "python -m geo_reproduce.compare_runs")  # a bad flag: one `error:` line, as every CLI here
 
 if __name__ == "__main__":
     main()

@@ -19,27 +19,28 @@ checked against an independent implementation). OUT/results.json holds the rows 
 """
 from __future__ import annotations
 
-import argparse
 import concurrent.futures
 import csv
 import json
 import multiprocessing
 import os
-import sys
 import tempfile
 import time
+import warnings
+from dataclasses import dataclass
 from pathlib import Path
 
+import click
 import numpy as np
 
 from geo_common import cpu
 from geo_common.atomic import write_text_atomic
 from geo_common.digest import file_sha256
-from geo_common.errors import UserError
+from geo_common.errors import UserError, cli_errors, console_script
+from geo_common.jsonfile import read_json
 from geo_data.export import penalised_copy, read_provenance
 from geo_reproduce.stats import (EQUIVALENCE_MARGIN, Estimate, difference, equivalence_verdict, interval_estimates,
                                  probability_of_improvement, sample_std, verdict)
-from trainer.run import RunDir
 
 DATASET = "hopper-medium-replay-d4rlsize-gen"
 TABLE = f"docs/results/tables/{DATASET}-k10-a0.3.parquet"
@@ -154,14 +155,14 @@ def our_finals(folder: Path, setup, table_sha: str, steps: int, seeds: list[int]
     found: dict[str, list] = {}
     for path in sorted(p.parent for p in (folder / "runs").rglob("summary.json")) if (folder / "runs").is_dir() else []:
         r = load_run(path)
-        settings, table = r.config.get("settings") or {}, r.config.get("table") or {}
+        settings = r.config.get("settings") or {}
         if (r.algo in OUR_NAMES and r.finished and r.summary.get("steps") == steps and r.seeds == seeds
                 and (r.config.get("dataset") or {}).get("fingerprint") == setup.transitions.fingerprint
-                and (r.config.get("train") or {}).get("eval_episodes") == episodes and RunDir.precision(r.config) == "fp32"
+                and (r.config.get("train") or {}).get("eval_episodes") == episodes and r.precision == "fp32"
                 and not r.config.get("overrides") and r.shuffle_penalty_seed is None
                 and all(settings.get(k) == v for k, v in trained.items())
-                and (r.algo != "geo-iql" or (table.get("sha256") == table_sha
-                                             and table.get("lambda_base_used") == setup.settings.lambda_base))):
+                and (r.algo != "geo-iql" or ((r.config.get("table") or {}).get("sha256") == table_sha
+                                             and r.lambda_base == setup.settings.lambda_base))):
             found.setdefault(r.algo, []).append(r)
     if twice := [f"{a}: {', '.join(str(r.path) for r in rs)}" for a, rs in found.items() if len(rs) > 1]:
         raise UserError(f"--ours {folder}: more than one run trained as these will be ({'; '.join(twice)}); "
@@ -219,57 +220,86 @@ def report(curves: dict[str, list[dict[int, float]]], meta: dict, ours: dict[str
     return "\n".join(lines), results
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--dataset", default=DATASET, help=f"the dataset, a name or a path (default: {DATASET})")
-    parser.add_argument("--penalties", default=TABLE, help=f"its penalty table (default: the committed {TABLE})")
-    parser.add_argument("--seeds", default="0,1,2,3,4", help="comma-separated seeds, each row trains all (default: 0,1,2,3,4)")
-    parser.add_argument("--steps", type=int, default=200_000, help="training steps a run (default: 200000, the cpu profile's budget)")
-    parser.add_argument("--eval-every", type=int, default=10_000, help="steps between evaluations (default: 10000)")
-    parser.add_argument("--eval-episodes", type=int, default=10, help="episodes an evaluation (default: 10)")
-    parser.add_argument("--ours", type=Path, default=Path(OURS), help=f"a published results folder with this project's "
-                        f"runs of the same data and budget, set beside the d3rlpy rows (default: {OURS})")
-    parser.add_argument("--jobs", type=int, default=1, help="runs trained side by side, one process and one thread each (default: 1)")
-    parser.add_argument("--out", type=Path, required=True, help="the results folder: settings.json, runs/*.csv, REPORT.md (the penalised copy is a temporary file)")
-    args = parser.parse_args(argv)
-    try:
-        write_report(args)
-    except UserError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        sys.exit(2)
+@dataclass(frozen=True)
+class Request:
+    """What the comparison trains and where it goes: the CLI's options, checked."""
+
+    dataset: str
+    penalties: str
+    seeds: tuple[int, ...]
+    steps: int
+    eval_every: int
+    eval_episodes: int
+    ours: Path
+    jobs: int
+    out: Path
 
 
-def write_report(args) -> None:
+def _seeds(ctx, param, value: str) -> tuple[int, ...]:
     try:
-        seeds = [int(s) for s in args.seeds.split(",")]
+        seeds = tuple(int(s) for s in value.split(","))
     except ValueError:
-        raise UserError(f"--seeds {args.seeds!r}: expected comma-separated whole numbers, e.g. 0,1,2") from None
-    for flag in ("steps", "eval_every", "eval_episodes", "jobs"):
-        if getattr(args, flag) < 1:
-            raise UserError(f"--{flag.replace('_', '-')} {getattr(args, flag)}: must be >= 1")
+        raise click.BadParameter(f"{value!r}: expected comma-separated whole numbers, e.g. 0,1,2") from None
+    if len(set(seeds)) < len(seeds):
+        raise click.BadParameter(f"{value!r}: a seed given twice")
+    return seeds
+
+
+@click.command(help=__doc__.splitlines()[0], context_settings={"show_default": True})
+@click.option("--dataset", default=DATASET, help="The dataset, a name or a path.")
+@click.option("--penalties", default=TABLE, help="Its penalty table (the default: the committed one).")
+@click.option("--seeds", default="0,1,2,3,4", callback=_seeds, help="Comma-separated seeds; each row trains all.")
+@click.option("--steps", type=click.IntRange(min=1), default=200_000, help="Training steps a run (the cpu profile's budget).")
+@click.option("--eval-every", type=click.IntRange(min=1), default=10_000, help="Steps between evaluations.")
+@click.option("--eval-episodes", type=click.IntRange(min=1), default=10, help="Episodes an evaluation.")
+@click.option("--ours", type=click.Path(path_type=Path), default=Path(OURS), help="A published results folder with this "
+              "project's runs of the same data and budget, set beside the d3rlpy rows (relative to the repository root).")
+@click.option("--jobs", type=click.IntRange(min=1), default=1, help="Runs trained side by side, one process and one thread each.")
+@click.option("--out", type=click.Path(path_type=Path), required=True,
+              help="The results folder: settings.json, runs/*.csv, REPORT.md (the penalised copy is a temporary file).")
+@cli_errors
+def cli(**options) -> None:
+    write_report(Request(**options))
+
+
+main = console_script(cli, "python -m geo_reproduce.peers")  # a bad flag: one `error:` line, as every CLI here
+
+
+def check_out(out: Path) -> None:
+    """A rerun continues its own folder (settings.json first); any other folder must be new or empty: its REPORT.md and
+    results.json would be replaced. Before hours of training."""
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out}: not a folder")
+    if out.is_dir() and any(out.iterdir()) and not (out / "settings.json").is_file():
+        raise UserError(f"--out {out}: it holds files but no comparison of ours (settings.json); nothing was written: "
+                        "choose another folder")
+
+
+def write_report(req: Request) -> None:
+    check_out(req.out)
+    if not req.ours.is_dir():
+        raise UserError(f"--ours {req.ours}: no such folder (a published results folder with runs/; the default is "
+                        f"relative to the repository root)")
     try:
         import d3rlpy
     except ImportError:
         raise UserError("d3rlpy is not installed here: run this in the peers environment (docs/other-libraries.md)") from None
-    setup = prepared(args.dataset, args.penalties, seeds[0], args.eval_episodes)
+    setup = prepared(req.dataset, req.penalties, req.seeds[0], req.eval_episodes)
     if not setup.settings.scale_penalty:  # a reward scaler multiplies the whole reward: c·(r − P), never c·r − P
-        raise UserError(f"{args.penalties}: the task trains c·r − P (scale_penalty = false); this comparison trains c·(r − P)")
+        raise UserError(f"{req.penalties}: the task trains c·r − P (scale_penalty = false); this comparison trains c·(r − P)")
     # Before hours of training: this project's runs to set beside the rows, found now or said now.
-    if not args.ours.is_dir():
-        raise UserError(f"--ours {args.ours}: no such folder (a published results folder with runs/; the default is "
-                        f"relative to the repository root)")
-    ours = our_finals(args.ours, setup, file_sha256(args.penalties), args.steps, seeds, args.eval_episodes)
+    ours = our_finals(req.ours, setup, file_sha256(req.penalties), req.steps, list(req.seeds), req.eval_episodes)
     if not ours:
-        print(f"warning: {args.ours} has no IQL or Geo-IQL run trained as these will be ({setup.transitions.name}, "
-              f"seeds {args.seeds}, {args.steps:,} steps, {args.eval_episodes} evaluation episodes): the report compares "
-              "the d3rlpy rows with each other only", file=sys.stderr)
+        warnings.warn(f"{req.ours} has no IQL or Geo-IQL run trained as these will be ({setup.transitions.name}, seeds "
+                      f"{','.join(map(str, req.seeds))}, {req.steps:,} steps, {req.eval_episodes} evaluation episodes): "
+                      "the report compares the d3rlpy rows with each other only", stacklevel=2)
     # The copy lives while the runs do (≈ 50 MB for hopper: not for a results folder that is committed), made anew
     # each time from the same inputs, so a rerun trains on the same rewards.
     with tempfile.TemporaryDirectory(prefix="geo-peers-") as folder:
-        copy = penalised_copy(setup.transitions, args.penalties, Path(folder) / "penalised.hdf5",
+        copy = penalised_copy(setup.transitions, req.penalties, Path(folder) / "penalised.hdf5",
                               lambda_base=setup.settings.lambda_base)
         found = read_provenance(copy)
-        paths = train_all(args, seeds, copy, found)
+        paths = train_all(req, copy, found)
     from trainer.setup import make_evaluator
 
     dims = setup.transitions.obs_dim
@@ -278,36 +308,36 @@ def write_report(args) -> None:
     evaluator.close()
     from geo_reproduce.report.runs import labelled
 
-    meta = {"dataset": labelled(setup.transitions.name), "d3rlpy": d3rlpy.__version__, "steps": args.steps, "eval_every": args.eval_every,
-            "episodes": args.eval_episodes, "env": env, "lambda_base": found["geo.lambda_base"],
-            "table": os.path.basename(args.penalties), "c": setup.reward_scale, "deterministic": setup.algo_cfg.deterministic,
-            "ours": str(args.ours)}
-    text, results = report({row: [read_curve(paths[row, s]) for s in seeds] for row in ROWS}, meta, ours)
-    write_text_atomic(args.out / "results.json", json.dumps(results, indent=1) + "\n")
-    write_text_atomic(args.out / "REPORT.md", text)
+    meta = {"dataset": labelled(setup.transitions.name), "d3rlpy": d3rlpy.__version__, "steps": req.steps, "eval_every": req.eval_every,
+            "episodes": req.eval_episodes, "env": env, "lambda_base": found["geo.lambda_base"],
+            "table": os.path.basename(req.penalties), "c": setup.reward_scale, "deterministic": setup.algo_cfg.deterministic,
+            "ours": str(req.ours)}
+    text, results = report({row: [read_curve(paths[row, s]) for s in req.seeds] for row in ROWS}, meta, ours)
+    write_text_atomic(req.out / "results.json", json.dumps(results, indent=1) + "\n")
+    write_text_atomic(req.out / "REPORT.md", text)
     print(text)
 
 
-def train_all(args, seeds: list[int], copy: Path, found: dict) -> dict[tuple[str, int], Path]:
-    """Every (row, seed) run not finished in args.out yet, --jobs at a time; each run's curve file, by (row, seed)."""
+def train_all(req: Request, copy: Path, found: dict) -> dict[tuple[str, int], Path]:
+    """Every (row, seed) run not finished in req.out yet, --jobs at a time; each run's curve file, by (row, seed)."""
     # A rerun continues only the runs of the same settings: finished runs of others are never mixed in.
     settings = {"dataset_fingerprint": found["geo.dataset_fingerprint"], "table_sha256": found["geo.table_sha256"],
-                "lambda_base": found["geo.lambda_base"], "steps": args.steps, "eval_every": args.eval_every,
-                "eval_episodes": args.eval_episodes}
-    recorded = args.out / "settings.json"
-    if recorded.is_file() and json.loads(recorded.read_text()) != settings:
-        raise UserError(f"{args.out} holds runs of other settings ({recorded}); choose another --out")
+                "lambda_base": found["geo.lambda_base"], "steps": req.steps, "eval_every": req.eval_every,
+                "eval_episodes": req.eval_episodes}
+    recorded = req.out / "settings.json"
+    if read_json(recorded, "comparison's settings") not in (None, settings):
+        raise UserError(f"{req.out} holds runs of other settings ({recorded}); choose another --out")
     write_text_atomic(recorded, json.dumps(settings, indent=1) + "\n")
-    (args.out / "runs").mkdir(parents=True, exist_ok=True)
-    paths = {(row, s): args.out / "runs" / f"{ROWS[row][1]}-seed{s}.csv" for row in ROWS for s in seeds}
-    jobs = [(args.dataset, args.penalties, str(copy), row, s, args.steps, args.eval_every, args.eval_episodes, str(path))
+    (req.out / "runs").mkdir(parents=True, exist_ok=True)
+    paths = {(row, s): req.out / "runs" / f"{ROWS[row][1]}-seed{s}.csv" for row in ROWS for s in req.seeds}
+    jobs = [(req.dataset, req.penalties, str(copy), row, s, req.steps, req.eval_every, req.eval_episodes, str(path))
             for (row, s), path in paths.items() if not path.is_file()]
-    if args.jobs == 1:
+    if req.jobs == 1:
         for job in jobs:
             print(f"trained {train_one(*job)}", flush=True)
     else:
         spawn = multiprocessing.get_context("spawn")  # torch and MuJoCo in fresh processes, not forked threads
-        with concurrent.futures.ProcessPoolExecutor(args.jobs, mp_context=spawn) as pool:
+        with concurrent.futures.ProcessPoolExecutor(req.jobs, mp_context=spawn) as pool:
             for done in concurrent.futures.as_completed([pool.submit(train_one, *job) for job in jobs]):
                 print(f"trained {done.result()}", flush=True)
     return paths

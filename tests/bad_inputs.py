@@ -10,7 +10,7 @@ The default test run has one test per root cause; this sweep is the wider eviden
 Causes: issue 13's root causes 1..10 (0: a usual user mistake), and issue 20's, by name (20:concurrency,
 20:resume, 20:non-finite, 20:outputs, 20:save-faults, 20:typos, 20:shared-store, 20:hostile-files), and issue 44's
 (44:resume-record, 44:finished-read-only, 44:failed-export, 44:checkpoint-config, 44:outputs), and issue 46's
-(46:precision).
+(46:precision), and an outside sweep's of 2026-12-24 (outside:cli: the CLIs it found outside the error rules).
 
 A case is "clean" when all of these hold:
   * the exit code is the expected one: 2 for a usage error (a bad flag, file or table: UserError or click's),
@@ -68,6 +68,8 @@ ENTRY = {
     "plot": ("trainer.plot", "entry"),
     "reproduce": ("geo_reproduce.cli", "main"),
     "report": ("geo_reproduce.report.__main__", "main"),
+    "compare": ("geo_reproduce.compare_runs", "main"),
+    "peers": ("geo_reproduce.peers", "main"),
 }
 
 
@@ -1679,6 +1681,34 @@ def cases() -> list[Case]:
                              "--out", c.dir / "c.hdf5"),
                    c.cli("data", "export", c.dir / "toy.hdf5", "--penalties", c.dir / "t.parquet", "--lambda-base", 0.5,
                          "--out", c.dir / "c.hdf5"))[1], allow=("c.hdf5",))
+    # An outside sweep (2026-12-24): compare_runs and peers followed argparse's rules, not the CLIs'; modes that
+    # silently lost to another; a README the block cannot be made for -------------------------------------------------
+    add("compare_runs: a damaged config.json", "compare", "outside:cli", USAGE,
+        cli("compare", lambda c: f"a={c.copy('ref8', 'run')}", lambda c: f"b={run_with('config.json', b'{')(c) / 'a'}",
+            "--out", D("cmp")), "config.json")
+    add("compare_runs: one label twice", "compare", "outside:cli", USAGE,
+        cli("compare", lambda c: f"a={c.copy('ref8', 'run')}", lambda c: f"a={c.copy('short', 'run2')}", "--out", D("cmp")),
+        "given twice")
+    add("compare_runs --out a folder of the user's files", "compare", "outside:cli", USAGE,
+        cli("compare", lambda c: f"a={c.copy('ref8', 'run')}", "--out", lambda c: write("mine/runs.json", "notes")(c).parent),
+        "no comparison of ours")
+    add("compare_runs --stepp (a typo)", "compare", "outside:cli", USAGE,
+        cli("compare", lambda c: f"a={c.copy('ref8', 'run')}", "--stepp", "3"), "--stepp")
+    add("peers --steps abc", "peers", "outside:cli", USAGE, cli("peers", "--steps", "abc", "--out", D("o")), "--steps")
+    add("peers --step (a prefix of --steps)", "peers", "outside:cli", USAGE, cli("peers", "--step", "5", "--out", D("o")), "--step")
+    add("peers --out a folder of the user's files", "peers", "outside:cli", USAGE,
+        cli("peers", "--out", lambda c: write("mine/REPORT.md", "notes")(c).parent), "no comparison of ours")
+    add("reproduce --report-only --park", "reproduce", "outside:cli", USAGE,
+        cli("reproduce", "--profile", "smoke", "--report-only", "--park", "--artifacts", D("art")), "--report-only and --park")
+    add("reproduce --tasks ''", "reproduce", "outside:cli", USAGE,
+        cli("reproduce", "--profile", "smoke", "--tasks", "", "--dry-run", "--artifacts", D("art")), "choose from")
+    readme = "# notes\n<!-- results: written by `make results` from the committed runs (geo_reproduce/report/readme.py); do not edit -->\nold\n<!-- /results -->\n"
+    add("report --readme outside the repository (no committed runs)", "report", "outside:cli", USAGE,
+        cli("report", "--readme", write("README.md", readme)), "no committed runs")
+    add("report --readme of a file that is not UTF-8", "report", "outside:cli", USAGE,
+        cli("report", "--readme", write("README.md", b"hello \xff\xfe\n")), "not UTF-8")
+    add("report --readme with --out", "report", "outside:cli", USAGE,
+        cli("report", "--readme", write("README.md", readme), "--out", D("r")), "would be ignored")
     return L
 
 

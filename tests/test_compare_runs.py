@@ -1,6 +1,7 @@
 """geo_reproduce.compare_runs on run directories written here: which runs compare, and at which step."""
 import csv
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -27,6 +28,16 @@ def run_dir(root: Path, name: str, algo: str, steps: int, evals: dict, *, q=True
     return path
 
 
+def refused(argv: list[str], capsys) -> str:
+    """The one `error:` line main prints for argv (exit status 2, as every CLI here), without its prefix."""
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as stop:
+        main(argv)
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and err.count("\n") == 1 and err.startswith("error: "), err
+    return err.removeprefix("error: ")
+
+
 def compared(out: Path) -> dict:
     with open(out / "comparison.csv", newline="") as f:
         return {(r["quantity"], r["run"]): r for r in csv.DictReader(f)}
@@ -39,10 +50,10 @@ def cql_and_iql(tmp_path):
     return cql, iql
 
 
-def test_runs_of_two_budgets_are_refused_without_any_budget(cql_and_iql, tmp_path):
+def test_runs_of_two_budgets_are_refused_without_any_budget(cql_and_iql, tmp_path, capsys):
     cql, iql = cql_and_iql
-    with pytest.raises(SystemExit, match="differ in steps.*--any-budget"):
-        main([f"cql={cql}", f"iql={iql}", "--out", str(tmp_path / "out")])
+    said = refused([f"cql={cql}", f"iql={iql}", "--out", str(tmp_path / "out")], capsys)
+    assert re.search("differ in steps.*--any-budget", said), said
 
 
 def test_any_budget_compares_each_run_at_the_last_step_both_evaluated(cql_and_iql, tmp_path, capsys):
@@ -55,17 +66,17 @@ def test_any_budget_compares_each_run_at_the_last_step_both_evaluated(cql_and_iq
     assert "each run's own schedule (cql 20 steps, iql 200 steps)" in capsys.readouterr().out
 
 
-def test_a_step_one_run_did_not_evaluate_is_refused(cql_and_iql, tmp_path):
+def test_a_step_one_run_did_not_evaluate_is_refused(cql_and_iql, tmp_path, capsys):
     cql, iql = cql_and_iql  # CQL evaluated at 15, IQL did not: IQL's step-10 score must not stand in for it
-    with pytest.raises(SystemExit, match="--step 15: not an evaluation step of every run .*10, 20"):
-        main([f"cql={cql}", f"iql={iql}", "--any-budget", "--step", "15", "--out", str(tmp_path / "out")])
+    said = refused([f"cql={cql}", f"iql={iql}", "--any-budget", "--step", "15", "--out", str(tmp_path / "out")], capsys)
+    assert re.search("--step 15: not an evaluation step of every run .*10, 20", said), said
 
 
-def test_runs_on_other_data_never_compare(tmp_path):
+def test_runs_on_other_data_never_compare(tmp_path, capsys):
     a = run_dir(tmp_path, "a", "iql", 20, {10: [1, 2, 3]})
     b = run_dir(tmp_path, "b", "iql", 20, {10: [1, 2, 3]}, fingerprint="e" * 8)
-    with pytest.raises(SystemExit, match="differ in dataset"):
-        main([f"a={a}", f"b={b}", "--any-budget", "--out", str(tmp_path / "out")])
+    said = refused([f"a={a}", f"b={b}", "--any-budget", "--out", str(tmp_path / "out")], capsys)
+    assert re.search("differ in dataset", said), said
 
 
 def test_a_run_without_q_compares_scores_only(tmp_path):
@@ -77,15 +88,55 @@ def test_a_run_without_q_compares_scores_only(tmp_path):
     assert (tmp_path / "out" / "curves.png").read_bytes().startswith(b"\x89PNG")
 
 
-def test_a_path_that_is_no_run_is_one_message(tmp_path):
+def test_a_path_that_is_no_run_is_one_message(tmp_path, capsys):
     a = run_dir(tmp_path, "a", "iql", 20, {10: [1, 2, 3]})
-    with pytest.raises(SystemExit, match=r"not a run directory \(no config.json\): b=.*typo"):
-        main([f"a={a}", f"b={tmp_path / 'typo'}", "--out", str(tmp_path / "out")])
+    said = refused([f"a={a}", f"b={tmp_path / 'typo'}", "--out", str(tmp_path / "out")], capsys)
+    assert re.search(r"not a run directory \(no config.json\): b=.*typo", said), said
 
 
-def test_runs_without_a_common_evaluation_step_are_one_message(tmp_path):
+def test_runs_without_a_common_evaluation_step_are_one_message(tmp_path, capsys):
     # b's step 10 lost a seed (nan): no step where every seed of both runs was evaluated
     a = run_dir(tmp_path, "a", "iql", 20, {10: [1, 2, 3]})
     b = run_dir(tmp_path, "b", "iql", 20, {10: [1, 2, float("nan")]})
-    with pytest.raises(SystemExit, match="no evaluation step every run has"):
-        main([f"a={a}", f"b={b}", "--out", str(tmp_path / "out")])
+    said = refused([f"a={a}", f"b={b}", "--out", str(tmp_path / "out")], capsys)
+    assert re.search("no evaluation step every run has", said), said
+
+
+def test_every_mistake_is_one_error_line_and_nothing_is_written(tmp_path, capsys):
+    a = run_dir(tmp_path, "a", "iql", 20, {10: [1, 2, 3]})
+    b = run_dir(tmp_path, "b", "iql", 20, {10: [4, 5, 6]})
+    out = tmp_path / "out"
+    assert "given twice" in refused([f"x={a}", f"x={b}", "--out", str(out)], capsys)  # not b silently in a's place
+    assert "expected LABEL=RUN_DIR" in refused([str(a), "--out", str(out)], capsys)
+    assert "--stepp" in refused([f"a={a}", "--stepp", "3"], capsys)  # click's usage error, one line
+    assert "--ste" in refused([f"a={a}", "--ste", "10"], capsys)  # no prefix of --step stands for it
+    damaged = run_dir(tmp_path, "damaged", "iql", 20, {10: [1, 2, 3]})
+    (damaged / "config.json").write_text("{")
+    assert "damaged/config.json" in refused([f"a={a}", f"d={damaged}", "--out", str(out)], capsys)
+    assert not out.exists()
+
+
+def test_a_folder_of_someone_elses_files_is_never_written_into(tmp_path, capsys):
+    a = run_dir(tmp_path, "a", "iql", 20, {10: [1, 2, 3]})
+    b = run_dir(tmp_path, "b", "iql", 20, {10: [4, 5, 6]})
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "runs.json").write_text("my notes\n")
+    assert "no comparison of ours" in refused([f"a={a}", f"b={b}", "--out", str(mine)], capsys)
+    assert [p.name for p in mine.iterdir()] == ["runs.json"] and (mine / "runs.json").read_text() == "my notes\n"
+    out = tmp_path / "out"
+    main([f"a={a}", f"b={b}", "--out", str(out)])
+    main([f"b={b}", f"a={a}", "--out", str(out)])  # its own comparison is replaced
+    assert json.loads((out / "runs.json").read_text()) == {"b": str(b), "a": str(a)}
+
+
+def test_each_run_is_described_by_what_it_computed_and_the_penalty_it_used(tmp_path, capsys):
+    a = run_dir(tmp_path, "a", "iql", 20, {10: [1, 2, 3]})
+    b = run_dir(tmp_path, "b", "geo-iql", 20, {10: [4, 5, 6]})
+    config = json.loads((b / "config.json").read_text())  # asked bf16 on a CPU where it computes bf16 tensors
+    config["train"]["precision"], config["precision"], config["table"] = "bf16", "bf16-tensors", {"lambda_base_used": 0.3}
+    (b / "config.json").write_text(json.dumps(config))
+    main([f"a={a}", f"b={b}", "--out", str(tmp_path / "out")])
+    said = capsys.readouterr().out
+    assert "a: " in said and "(algo iql, precision fp32, lambda_base — (no penalty))" in said
+    assert "(algo geo-iql, precision bf16-tensors, lambda_base 0.3)" in said

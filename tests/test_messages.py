@@ -109,3 +109,23 @@ def test_geo_data_list_marks_the_committed_datasets(capsys, monkeypatch, tmp_pat
     entry(["list"])
     row = next(line for line in capsys.readouterr().out.splitlines() if line.startswith(name + " "))
     assert str(store / f"{name}.hdf5") in row and "committed" not in row
+
+
+def test_peers_and_compare_runs_say_a_mistake_in_one_error_line_before_any_work(tmp_path, capsys):
+    from geo_reproduce import compare_runs, peers
+
+    foreign = tmp_path / "mine"
+    foreign.mkdir()
+    (foreign / "REPORT.md").write_text("my notes\n")
+    cases = [(peers.main, ["--steps", "abc", "--out", str(tmp_path / "o")], "'abc' is not a valid integer"),
+             (peers.main, ["--step", "0", "--out", str(tmp_path / "o")], "--step"),  # no prefix stands for --steps
+             (peers.main, ["--seeds", "1,1", "--out", str(tmp_path / "o")], "a seed given twice"),
+             (peers.main, [], "--out"),
+             (peers.main, ["--out", str(foreign)], "no comparison of ours"),  # its REPORT.md would be replaced
+             (compare_runs.main, ["--metric"], "--metric")]
+    for main, argv, said in cases:
+        with pytest.raises(SystemExit) as stop:
+            main(argv)
+        err = capsys.readouterr().err
+        assert stop.value.code == 2 and err.startswith("error: ") and err.count("\n") == 1 and said in err, (argv, err)
+    assert [p.name for p in tmp_path.iterdir()] == ["mine"] and (foreign / "REPORT.md").read_text() == "my notes\n"

@@ -95,3 +95,21 @@ def test_the_d3rlpy_rows_come_from_the_newest_committed_comparison(tmp_path):
     assert "| IQL (d3rlpy) | 30.40 [28.00, 33.10] |" in text
     assert "- **held**: IQL (this project) ≈ IQL (d3rlpy): Δ IQM +0.70 [-2.50, +3.90]" in text
     assert "local regeneration, not D4RL" in text
+
+
+def test_a_readme_that_cannot_be_rewritten_is_one_error_and_left_as_it_was(tmp_path, capsys):
+    from geo_reproduce.report.__main__ import main
+
+    copy = tmp_path / "README.md"  # outside the repository: none of the committed runs its block is made from
+    copy.write_bytes((ROOT / "README.md").read_bytes())
+    binary = tmp_path / "notes.md"
+    binary.write_bytes(b"hello \xff\xfe\n")
+    for argv, said in ((["--readme", str(copy)], "no committed runs in docs/results/"),
+                       (["--readme", str(binary)], "not UTF-8 text"),
+                       (["--readme", str(ROOT / "README.md"), "--out", str(tmp_path / "x")], "--out would be ignored")):
+        with pytest.raises(SystemExit) as stop:
+            main(argv)
+        err = capsys.readouterr().err
+        assert stop.value.code == 2 and err.startswith("error: ") and said in err and err.count("\n") == 1, err
+    assert copy.read_bytes() == (ROOT / "README.md").read_bytes() and binary.read_bytes() == b"hello \xff\xfe\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["README.md", "notes.md"]

@@ -131,6 +131,25 @@ def test_dry_run_prints_plan_and_estimate_and_runs_nothing(tmp_path, monkeypatch
     assert not (tmp_path / "reproduce").exists()
 
 
+def test_two_modes_at_once_and_an_empty_subset_are_refused_before_anything_runs(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(plans, "located", lambda name: None)
+    monkeypatch.setattr(stages, "train_run", never_train)
+    monkeypatch.setattr(cli, "park", lambda plan, fps: pytest.fail("parked"))
+    base = ["--profile", "quick", "--tasks", "hopper", "--artifacts", str(tmp_path)]
+    for flags, said in ((["--report-only", "--publish", str(tmp_path / "pub")], "--report-only and --publish"),
+                        (["--dry-run", "--park"], "--dry-run and --park"), (["--publish", str(tmp_path / "pub"), "--park"],
+                                                                            "--publish and --park")):
+        with pytest.raises(SystemExit) as done:  # one would win silently and the other's work never happen
+            cli.main([*base, *flags])
+        err = capsys.readouterr().err
+        assert done.value.code == 2 and err.startswith(f"error: {said}: ") and err.count("\n") == 1, err
+    for flag in ("--tasks", "--algos"):  # an unset shell variable, not "the profile's"
+        with pytest.raises(SystemExit) as done:
+            cli.main(["--profile", "quick", "--dry-run", "--artifacts", str(tmp_path), flag, ""])
+        assert done.value.code == 2 and "error: '': choose from" in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())
+
+
 def test_run_key_changes_with_the_configuration(d4rl_plan):
     plan, data = d4rl_plan
     iql, geo = plan.train

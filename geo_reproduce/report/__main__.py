@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import click
+from click.core import ParameterSource
 
 from geo_common.errors import UserError, cli_errors, console_script
 from geo_reproduce.report.render import build_report
@@ -26,6 +27,11 @@ from geo_reproduce.report.runs import find_runs
 @cli_errors
 def cli(run_roots: tuple[Path, ...], table_root: Path, out: Path, profile: str | None, readme: Path | None) -> None:
     if readme is not None:
+        ctx = click.get_current_context()
+        if given := [p.opts[0] for p in ctx.command.params
+                     if p.name != "readme" and ctx.get_parameter_source(p.name) is not ParameterSource.DEFAULT]:
+            raise UserError(f"--readme rewrites the results block from the committed runs it names; {', '.join(given)} "
+                            "would be ignored: give --readme alone")
         from geo_reproduce.report.readme import rewrite
 
         print(f"{readme}: results block {'rewritten' if rewrite(readme) else 'unchanged'}")

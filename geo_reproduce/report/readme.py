@@ -40,7 +40,11 @@ PEERS = "d3rlpy"
 
 
 def committed_runs(root: Path) -> dict[tuple[str, str], Run]:
-    """{(task, algo): run} of SOURCES' runs/ under `root` (the repository); a pair found twice is an error."""
+    """{(task, algo): run} of SOURCES' runs/ under `root` (the repository); a pair found twice is an error, and so is a
+    source that is not there (a README copied elsewhere, a sparse checkout): its block would say "not run"."""
+    if missing := [source for source in SOURCES if not (root / source / "runs").is_dir()]:
+        raise UserError(f"{root}: no committed runs in {', '.join(missing)} (the results block is made from them; a "
+                        "README outside its repository has none); nothing was rewritten")
     runs: dict[tuple[str, str], Run] = {}
     for source in SOURCES:
         for run in find_runs([root / source / "runs"]):
@@ -177,7 +181,12 @@ def splice(text: str, block: str, where: str = "README.md") -> str:
 
 def rewrite(readme: Path) -> bool:
     """Rewrite `readme`'s block from the committed runs under its folder; whether it changed."""
-    text = readme.read_text()
+    try:
+        text = readme.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise UserError(f"{readme}: not UTF-8 text (byte {exc.start}: {exc.reason}); nothing was rewritten") from None
+    except OSError as exc:
+        raise UserError(f"{readme}: cannot be read ({exc.strerror}); nothing was rewritten") from None
     new = splice(text, results_block(readme.parent), str(readme))
     if new != text:
         write_text_atomic(readme, new)

@@ -62,6 +62,16 @@ class Run:
     def seeds(self) -> list[int]:
         return list(self.summary.get("seeds") or [])
 
+    @property
+    def precision(self) -> str:
+        """What the networks computed in (RunDir.precision: its last change, else config.json's), not what was asked."""
+        return RunDir.precision(self.config)
+
+    @property
+    def lambda_base(self) -> float | None:
+        """The λ_base the penalty trained at (config.json's table.lambda_base_used); None for a run without a table."""
+        return (self.config.get("table") or {}).get("lambda_base_used")
+
     def stat(self, name: str) -> Stat | None:
         entry = self.summary.get("metrics", {}).get(name)
         if entry is None:

@@ -18,7 +18,6 @@ from geo_reproduce.report.paper import ALGO_NAMES, METRIC_NAMES, WIS_METRIC
 from geo_reproduce.report.quality import BANDS, Measured
 from geo_reproduce.report.runs import (MUJOCO_TASKS, SEPSIS_TASK, Run, Stat, budget_of, cpus_of, dataset_short,
                                    dataset_source, final_scores, labelled, machine_of)
-from trainer.run import RunDir
 
 
 def fmt(value: float | None, digits: int = 2) -> str:
@@ -204,7 +203,7 @@ def reward_scale_table(runs: dict[tuple[str, str], Run]) -> TableSet:
             continue
         c = run.config.get("reward_scale")
         inside = run.config.get("settings", {}).get("scale_penalty")
-        lam = run.config.get("table", {}).get("lambda_base_used")
+        lam = run.lambda_base
         if c is None or inside is None:
             continue
         form = "c·(r − P)" if inside else "c·r − P (the paper's Algorithm 1)"
@@ -315,7 +314,6 @@ def variants_table(runs: dict[tuple[str, str], Run], variants: list[Run]) -> Tab
     with its CI and what the CI says. No claim and no choice is made from these: a value picked from reported scores
     would be tuned on the test."""
     md_rows, csv_rows = [], []
-    lam = lambda r: (r.config.get("table") or {}).get("lambda_base_used")  # noqa: E731
     for variant in variants:
         base = runs.get((variant.task, variant.algo))
         if (beside := _set_beside(variant, base)) is None:
@@ -330,10 +328,10 @@ def variants_table(runs: dict[tuple[str, str], Run], variants: list[Run]) -> Tab
             iql_csv = ["" if iql_at.step is None else iql_at.step, _num(iql_delta.point), _num(iql_delta.low),
                        _num(iql_delta.high)]
         differs = ", ".join(_differences(variant, base)) or "(no override)"
-        md_rows.append([variant.task, ALGO_NAMES.get(variant.algo, variant.algo), differs, fmt(lam(variant)), fmt(lam(base)),
+        md_rows.append([variant.task, ALGO_NAMES.get(variant.algo, variant.algo), differs, fmt(variant.lambda_base), fmt(base.lambda_base),
                         _where(at), _ci(est["v"]["iqm"]), _ci(est["b"]["iqm"]), _ci(delta),
                         _direction(delta, "variant", "within seed noise"), *iql_md, budget_of(variant)])
-        csv_rows.append([variant.task, variant.algo, differs, _num(lam(variant)), _num(lam(base)),
+        csv_rows.append([variant.task, variant.algo, differs, _num(variant.lambda_base), _num(base.lambda_base),
                          "" if at.step is None else at.step, at.interim, _num(est["v"]["iqm"].point),
                          _num(est["b"]["iqm"].point), _num(delta.point), _num(delta.low), _num(delta.high), *iql_csv,
                          budget_of(variant)])
@@ -347,9 +345,8 @@ def variants_table(runs: dict[tuple[str, str], Run], variants: list[Run]) -> Tab
 
 def _differences(variant: Run, base: Run) -> list[str]:
     """How a variant's run differs from the report's: its overrides, and its precision where that is another."""
-    precision = RunDir.precision(variant.config)
     return [*(variant.config.get("overrides") or []),
-            *([f"precision {precision}"] if precision != RunDir.precision(base.config) else [])]
+            *([f"precision {variant.precision}"] if variant.precision != base.precision else [])]
 
 
 def _set_beside(variant: Run, other: Run | None) -> tuple[Alignment, dict, stats.Estimate] | None:
