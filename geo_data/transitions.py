@@ -4,6 +4,7 @@ from __future__ import annotations
 import hashlib
 from dataclasses import dataclass, field
 from functools import cached_property
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -105,6 +106,11 @@ class Transitions:
 
     def validate(self) -> None:
         """Raise UserError naming the dataset and the first problem found."""
+        # The name is a folder of the default outputs (artifacts/runs/<name>/, artifacts/<name>-k10-…): a relative path
+        # (a Minari id's "/" nests), never one that leaves them.
+        if not isinstance(self.name, str) or not self.name.strip() or Path(self.name).is_absolute() or ".." in Path(self.name).parts:
+            raise UserError(f"{self.where}: name {self.name!r} must be a relative name without '..' (it names the default "
+                            "output folders), e.g. hopper-medium-replay-v2")
         n = self.observations.shape[0] if self.observations.ndim >= 1 else 0
         if self.observations.ndim != 2 or n == 0 or self.observations.shape[1] == 0:
             raise UserError(f"{self.where}: observations must be a non-empty [N, obs_dim] array with obs_dim >= 1, "

@@ -23,9 +23,11 @@ transition; `stats["fit_rows"]` and `stats["n_fit"]` record the fit.
 """
 from __future__ import annotations
 
+import numbers
 import os
 import shutil
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -68,6 +70,15 @@ class BuildResult:
 def validate_params(n: int | None, k: int, alpha: float, lambda_base: float, epsilon: float,
                     index: str, nlist: int | None, nprobe: int | None) -> None:
     """A clear UserError for each parameter outside its domain (n: the number of transitions; None: not known yet)."""
+    for name, value, whole in (("k", k, True), ("alpha", alpha, False), ("lambda_base", lambda_base, False),
+                               ("epsilon", epsilon, False), ("nlist", nlist, True), ("nprobe", nprobe, True)):
+        if value is None and name in ("nlist", "nprobe"):
+            continue
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral if whole else numbers.Real):
+            # k=True would build with k = 1, nprobe=2.5 with 2, alpha="0.3" fail in a comparison that names nothing
+            raise UserError(f"{name} must be {'a whole number' if whole else 'a number'}, got {value!r}")
+    if index == "flat" and (nlist is not None or nprobe is not None):
+        raise UserError("nlist and nprobe set an IVF index's cells; index flat searches exactly: drop them, or index ivf")
     if k < 1 or (n is not None and k >= n):
         raise UserError(f"k must satisfy 1 <= k < N (the number of transitions{f', {n}' if n is not None else ''}), got k = {k}")
     if not 0.0 < alpha < 1.0:
@@ -109,6 +120,7 @@ def build_penalties(
     """
     n = len(transitions)
     validate_params(n, k, alpha, lambda_base, epsilon, index, nlist, nprobe)
+    k, alpha, lambda_base, epsilon = int(k), float(alpha), float(lambda_base), float(epsilon)  # numpy's: JSON's
     fit = transitions.training_rows()  # None: every row
     n_fit = n if fit is None else len(fit)
     if fit is not None and k >= n_fit:
@@ -123,6 +135,9 @@ def build_penalties(
     timings["embed"] = time.perf_counter() - t0
 
     spec = knn.choose_index(n_fit, index, nlist, nprobe)
+    if spec.kind == "flat" and (nlist is not None or nprobe is not None):
+        warnings.warn(f"index auto chose flat (exact) for {n_fit:,} points (IVF from {knn.AUTO_IVF_MIN_N:,}): nlist and "
+                      "nprobe are unused; index ivf to use them", stacklevel=2)
     found = knn.self_search(z, k, spec, progress=progress, fit_rows=fit)
     timings.update(found.timings)
     if (found.ids < 0).any():

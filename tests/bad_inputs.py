@@ -1709,6 +1709,20 @@ def cases() -> list[Case]:
         cli("report", "--readme", write("README.md", b"hello \xff\xfe\n")), "not UTF-8")
     add("report --readme with --out", "report", "outside:cli", USAGE,
         cli("report", "--readme", write("README.md", readme), "--out", D("r")), "would be ignored")
+    # The same day's second outside sweep (the Python API and flag combinations): what would silently be another run
+    add("train --penalties '' (an unset variable): not IQL without a table", "train", "outside:cli", USAGE,
+        cli("train", "--dataset", TOY, "--penalties", "", "--steps", 2, "--env", "none", "--no-progress", "--out", D("never")),
+        "--penalties is empty")
+    add("train --algo iql --lambda-base 0.7: a penalty setting without a penalty", "train", "outside:cli", USAGE,
+        train("--algo", "iql", "--lambda-base", "0.7", "--out", D("never")), "--lambda-base: sets Geo-IQL's penalty")
+    add("train --set iql.beta=-3", "train", "outside:cli", USAGE, train("--set", "iql.beta=-3", "--out", D("never")),
+        "beta must be a number >= 0")
+    add("train --set iql.log_std_min=5 (above log_std_max)", "train", "outside:cli", USAGE,
+        train("--set", "iql.log_std_min=5", "--out", D("never")), "log_std_min must be <= log_std_max")
+    add("build --index flat --nlist 50", "build", "outside:cli", USAGE,
+        build("--index", "flat", "--nlist", "50", "--out", D("o.parquet")), "index flat searches exactly")
+    add("export --out p.onnx in TorchScript", "export", "outside:cli", USAGE,
+        cli("export", C("short", "run"), "--out", D("p.onnx")), "a .onnx name for a torchscript file")
     return L
 
 

@@ -129,3 +129,34 @@ def test_a_discrete_policy_acts_with_indices(tmp_path):
     assert actions.shape == (10,) and actions.dtype == np.int64 and policy(obs[0]).shape == ()
     out = policy.export(tmp_path / "p.pt")
     np.testing.assert_array_equal(torch.jit.load(str(out))(torch.from_numpy(obs[:10])).numpy(), actions)
+
+
+def test_what_would_be_silently_another_run_is_refused(tmp_path, monkeypatch):
+    """An empty string is not "not given" (penalties='' trained IQL), threads 0 not the default, a penalty setting
+    not ignored by an algorithm without a penalty, and a dataset's name not a path out of the default folders."""
+    import dataclasses
+
+    from penalty_builder import build_table
+
+    monkeypatch.chdir(tmp_path)
+    for field in ("penalties", "dataset", "algo", "out", "resume", "config", "env"):
+        with pytest.raises(UserError, match=f"--{field} is empty"):
+            TrainConfig(**{field: ""})
+    for threads in (0, -2):
+        with pytest.raises(UserError, match="--threads must be >= 1"):
+            TrainConfig(threads=threads)
+    data = toy()
+    table = build_table(data, out=tmp_path / "t.parquet", k=5, index="flat", progress=False)
+    common = dict(device="cpu", dataset=data, penalties=str(table), algo="iql", env="none", steps=2, progress=False)
+    for extra, said in (({"lambda_base": 0.7}, "--lambda-base: sets Geo-IQL's penalty; a iql run"),
+                        ({"overrides": ("common.shuffle_penalty_seed=3",)}, "--set common.shuffle_penalty_seed=3: sets")):
+        with pytest.raises(UserError, match=said):
+            train(TrainConfig(**common, **extra, out=str(tmp_path / "never")))
+    assert not (tmp_path / "never").exists()
+    run = train(TrainConfig(**common, out=str(tmp_path / "iql")))  # beside a table, no penalty: no λ_base it used
+    recorded = json.loads((run / "config.json").read_text())["table"]
+    assert recorded["penalty_used"] is False and recorded["lambda_base_used"] is None
+    for name in ("/tmp/elsewhere", "../escape", "a/../../b", ""):
+        with pytest.raises(UserError, match="must be a relative name without"):
+            dataclasses.replace(data, name=name)
+    assert dataclasses.replace(data, name="mujoco/hopper/medium-v0").name == "mujoco/hopper/medium-v0"  # Minari's ids nest

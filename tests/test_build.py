@@ -108,10 +108,23 @@ def test_failed_write_leaves_no_file_and_no_temp(tmp_path, monkeypatch):
     ({"k": 0}, "k must satisfy"), ({"k": 600}, "k must satisfy"), ({"alpha": 0.0}, "alpha"), ({"alpha": 1.0}, "alpha"),
     ({"lambda_base": -0.1}, "lambda_base"), ({"epsilon": -1.0}, "epsilon"), ({"index": "hnsw"}, "index"),
     ({"index": "ivf", "nlist": 601}, "nlist"), ({"nprobe": 0}, "nprobe"),
+    ({"k": "5"}, "k must be a whole number, got '5'"), ({"k": True}, "k must be a whole number, got True"),
+    ({"alpha": "0.3"}, "alpha must be a number"), ({"index": "ivf", "nprobe": 2.5}, "nprobe must be a whole number"),
+    ({"index": "flat", "nlist": 50}, "index flat searches exactly"), ({"index": "flat", "nprobe": 3}, "index flat"),
 ])
 def test_bad_parameters_are_user_errors(params, message):
     with pytest.raises(UserError, match=message):
         B.build_penalties(toy(), progress=False, **params)
+
+
+def test_numpy_numbers_are_recorded_as_json_numbers_and_auto_says_what_it_did_not_use():
+    import json
+
+    result = B.build_penalties(toy(), k=np.int64(5), alpha=np.float32(0.25), progress=False)
+    params = json.loads(json.dumps(result.meta["params"]))  # the footer's own form
+    assert params["k"] == 5 and params["alpha"] == pytest.approx(0.25)
+    with pytest.warns(UserWarning, match="index auto chose flat .* nlist and nprobe are unused"):
+        B.build_penalties(toy(), nprobe=3, progress=False)
 
 
 def test_degenerate_spread_warns_and_records_its_rule():

@@ -136,6 +136,33 @@ def test_bad_seeds_and_runs_are_one_error_line(hopper_run, tmp_path):
     assert not (tmp_path / "p.pt").exists()
 
 
+def test_a_seed_device_observation_or_file_name_that_means_something_else_is_refused(hopper_run, tmp_path):
+    _, run = hopper_run
+    for seed in (0.5, 1.9, True):  # int() of each is a seed the run has: another seed than asked, silently
+        with pytest.raises(UserError, match=f"seed={seed!r}: expected a whole number"):
+            load_policy(run, seed)
+    assert load_policy(run, np.int64(1)).seed == 1
+    for device, words in (("meta", "expected auto, cpu or cuda"), ("tpu", "expected auto, cpu or cuda")):
+        with pytest.raises(UserError, match=words):
+            load_policy(run, 0, device=device)
+    if not torch.cuda.is_available():
+        with pytest.raises(UserError, match="CUDA is not available"):
+            load_policy(run, 0, device="cuda")
+    policy = load_policy(run, 0)
+    obs = policy.obs_mean.astype(np.float32)
+    for bad, words in ((np.array([1.0, None] + [0.0] * (len(obs) - 2), dtype=object), "must be numbers"),
+                       (np.array(["1"] * len(obs)), "must be numbers"), (np.where(np.arange(len(obs)) == 2, np.nan, obs), "NaN or inf \\(row 0\\)"),
+                       (np.stack([obs, np.full_like(obs, np.inf)]), "NaN or inf \\(row 1\\)")):
+        with pytest.raises(UserError, match=words):
+            policy(bad)
+    assert policy(obs.astype(np.float64)).shape == (policy.action_dim,) and policy(obs.astype(np.int32)).shape == (policy.action_dim,)
+    for name, fmt in (("p.onnx", "torchscript"), ("p.pt", "onnx")):  # the name says one format, the bytes another
+        with pytest.raises(UserError, match=f"a .{name.split('.')[1]} name for a {fmt} file"):
+            policy.export(tmp_path / name, fmt)
+    assert not list(tmp_path.iterdir())
+    assert policy.export(tmp_path / "p.ts").is_file()  # a name that says no format is any
+
+
 def test_a_checkpoint_holding_a_nan_weight_is_neither_loaded_nor_exported(hopper_run, tmp_path):
     import shutil
 

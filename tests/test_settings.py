@@ -16,7 +16,7 @@ from geo_data.table import PenaltyTable, valid_lambda_base
 from trainer.algos import algorithm_class
 from trainer.cli import main
 from trainer.settings import MAX_BATCH, Settings, check_hyperparameters, check_settings
-from trainer.setup import TrainConfig, prepare
+from trainer.setup import TrainConfig, prepare, resolve_hyperparameters
 
 torch.set_num_threads(1)
 TINY = "[common]\nbatch_size = 16\n[iql]\nhidden = [8, 8]\n"
@@ -100,9 +100,10 @@ def test_python_callers_get_a_flags_coercion(toy):
         prepare(TrainConfig(dataset=str(data), env="none", config=str(tiny), batch_size=16.5))
     with pytest.raises(UserError, match=r"TrainConfig\(steps=True\): expected int"):
         prepare(TrainConfig(dataset=str(data), env="none", config=str(tiny), steps=True))
-    setup = prepare(TrainConfig(dataset=str(data), env="none", config=str(tiny), batch_size=np.int64(8), lambda_base=1))
+    setup = prepare(TrainConfig(dataset=str(data), env="none", config=str(tiny), batch_size=np.int64(8)))
     assert type(setup.settings.batch_size) is int and setup.settings.batch_size == 8
-    assert type(setup.settings.lambda_base) is float and setup.settings.lambda_base == 1.0
+    settings = resolve_hyperparameters(TrainConfig(lambda_base=1), "geo-iql", "continuous", "toy").settings  # Geo-IQL's own
+    assert type(settings.lambda_base) is float and settings.lambda_base == 1.0
 
 
 @pytest.fixture
@@ -178,12 +179,21 @@ def test_lambda_base_in_range_passes(value):
     ("iql", "continuous", "qf_lr", 0.0), ("iql", "discrete", "hidden", (16, -1)), ("iql", "continuous", "iql_tau", 1.5),
     ("cql", "continuous", "cql_n_actions", 0), ("cql", "continuous", "target_update_period", 0),
     ("cql", "continuous", "cql_temp", 0.0), ("cql", "continuous", "q_hidden", (256, 0)), ("bc", "discrete", "actor_lr", -3e-4),
+    ("iql", "continuous", "beta", -3.0), ("cql", "continuous", "cql_alpha", -10.0), ("cql", "discrete", "cql_alpha", -1.0),
+    ("cql", "continuous", "alpha_multiplier", -1.0), ("iql", "continuous", "log_std_min", 5.0),  # above log_std_max's 2
 ])
 def test_every_algorithms_config_is_range_checked(algo, kind, field, value):
     cls = algorithm_class(kind, algo).Config
     check_hyperparameters(cls(), {})  # the defaults pass
     with pytest.raises(UserError, match=f"config.json: {field} must be"):
         check_hyperparameters(cls(**{field: value}), {})
+
+
+def test_a_clamps_bounds_are_in_order_or_named_with_the_other():
+    cls = algorithm_class("continuous", "cql").Config
+    check_hyperparameters(cls(cql_clip_diff_min=-1.0, cql_clip_diff_max=1.0), {})
+    with pytest.raises(UserError, match=r"--set cql.cql_clip_diff_min=2: cql_clip_diff_min must be <= cql_clip_diff_max \(1.0\)"):
+        check_hyperparameters(cls(cql_clip_diff_min=2.0, cql_clip_diff_max=1.0), {"cql_clip_diff_min": "--set cql.cql_clip_diff_min=2"})
 
 
 def _table(lam: float) -> PenaltyTable:

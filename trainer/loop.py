@@ -95,7 +95,9 @@ def run_config(setup: Setup, obs_mean: np.ndarray, obs_std: np.ndarray) -> dict:
         "table": None if table is None else {
             "path": str(table.path), "sha256": file_sha256(table.path), "dataset_fingerprint": table.meta["dataset_fingerprint"],
             "lambda_base_table": table.lambda_base,
-            "lambda_base_used": setup.settings.lambda_base if setup.settings.lambda_base is not None else table.lambda_base,
+            # None where no penalty trained (an IQL run given a table): a λ_base it did not use is not its record
+            "lambda_base_used": None if setup.penalty is None else setup.settings.lambda_base
+            if setup.settings.lambda_base is not None else table.lambda_base,
             "penalty_used": setup.penalty is not None, "params": table.meta["params"], "stats": table.meta["stats"],
         },  # fmt: skip
         "versions": run_versions(),

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
+from geo_common.errors import UserError
 from geo_common.fields import checked_fields
 from geo_data.transitions import Transitions
 from trainer.settings import NAMES as SETTING_NAMES
@@ -14,6 +15,7 @@ PRECISIONS = ("fp32", "bf16", "bf16-tensors")  # what a network computes in (tra
 # every machine (a run's hash that names it is the same wherever it is computed).
 REQUESTS = ("auto", "fp32", "bf16", "bf16-tensors")
 FORMATS = ("torchscript", "onnx")  # what geo-export writes (trainer/policy.py)
+EMPTY_REFUSED = ("penalties", "dataset", "env", "algo", "out", "resume", "config")  # run_name: refused by its own rule
 
 
 @dataclass
@@ -51,6 +53,11 @@ class TrainConfig:
         name, for a tuple option becomes the tuple."""
         for name, value in checked_fields(self).items():
             setattr(self, name, value)
+        # An empty string is an unset shell variable, never "not given": penalties="" would train IQL, not Geo-IQL.
+        if empty := [name for name in EMPTY_REFUSED if getattr(self, name) == ""]:
+            raise UserError(f"--{empty[0].replace('_', '-')} is empty (''): give a value, or leave it out")
+        if self.threads is not None and self.threads < 1:  # 0 would mean the default, -2 fail inside torch
+            raise UserError(f"--threads must be >= 1, got {self.threads}")
 
 
 # What a resume may change (recorded with the step it changed at: config.json's "resumes", trainer/run.py); every other

@@ -21,6 +21,7 @@ import copy
 import functools
 import io
 import json
+import numbers
 import warnings
 import zipfile
 from pathlib import Path
@@ -34,6 +35,7 @@ from torch import nn
 from geo_common.atomic import atomic_path, refuse_foreign, refuse_input
 from geo_common.errors import UserError
 from geo_data.transitions import DISCRETE
+from trainer.device import resolve_device
 from trainer.nets import EnsembleLinear, set_precision
 from trainer.options import FORMATS
 from trainer.run import RunDir
@@ -44,6 +46,7 @@ ONNX_OPSET = 17  # what onnxruntime ≥ 1.14 runs; the actor needs MatMul, Add, 
 # What every export records of itself (TorchScript: an extra file of the archive; ONNX: a metadata_props entry): the
 # run, seed and step it is of, and the mark by which geo-export knows a file it may replace.
 MARK = "geo-export.json"
+SUFFIXES = (".onnx", ".pt", ".pth")  # names that say a format: the export's must be the one named
 
 
 class Policy:
@@ -63,8 +66,14 @@ class Policy:
         obs = np.asarray(obs)
         if obs.ndim not in (1, 2) or obs.shape[-1] != self.obs_dim:
             raise UserError(f"observations must be [{self.obs_dim}] or [M, {self.obs_dim}], got shape {obs.shape}")
+        if obs.dtype.kind not in "biuf":  # numpy would read strings as numbers and None as NaN
+            raise UserError(f"observations must be numbers (bool, int or float), got dtype {obs.dtype}")
         if not np.issubdtype(obs.dtype, np.floating):
             obs = obs.astype(np.float64)
+        if not np.isfinite(obs).all():  # a discrete policy's NaN logits argmax to action 0: a plausible action, silently
+            rows = np.flatnonzero(~np.isfinite(obs.reshape(-1, self.obs_dim)).all(axis=1))
+            raise UserError(f"observations hold NaN or inf (row{'s' if len(rows) > 1 else ''} "
+                            f"{', '.join(map(str, rows[:5]))}{', …' if len(rows) > 5 else ''})")
         return ((obs - self.obs_mean) / self.obs_std).astype(np.float32)
 
     @torch.no_grad()
@@ -118,12 +127,16 @@ class Policy:
         TorchScript (torch.jit.load) or ONNX (onnxruntime; the `onnx` extra)."""
         if format not in FORMATS:
             raise UserError(f"--format {format!r}: expected one of {', '.join(FORMATS)}")
+        path = Path(path).expanduser()
+        if (path.suffix.lower() == ".onnx") != (format == "onnx") and path.suffix.lower() in SUFFIXES:
+            raise UserError(f"--out {path}: a {path.suffix} name for a {format} file (onnxruntime and torch.jit.load "
+                            f"tell them by their bytes, people by the name); give --format "
+                            f"{'onnx' if path.suffix.lower() == '.onnx' else 'torchscript'} or another name")
         if format == "onnx":
             _require_onnx()
         if self.precision != "fp32":  # both bf16 paths are Python-side autograd Functions: not scriptable
             warnings.warn(f"{self.run_dir} trained with --precision {self.precision}; the export computes in fp32, "
                           "so its actions may differ from the run's evaluation in the last bits", stacklevel=2)
-        path = Path(path).expanduser()
         refuse_foreign(path, _exported, "a policy geo-export wrote", "--out")  # before the work; never someone else's file
         example = torch.as_tensor(np.tile(self.obs_mean, (2, 1)), device=self.device)  # M is not baked in: [M, ds] any M
         mark = json.dumps({"run": str(self.run_dir), "seed": self.seed, "step": self.step, "precision": self.precision})
@@ -264,12 +277,11 @@ def load_policy(run_dir: str | Path, seed: int | None = None, device: str = "cpu
         if len(seeds) != 1:
             raise UserError(f"{run.path} trained seeds {','.join(map(str, seeds))}: pick one with seed=")
         seed = seeds[0]
+    if not isinstance(seed, numbers.Integral) or isinstance(seed, bool):  # int(0.5), int(True): another seed, silently
+        raise UserError(f"seed={seed!r}: expected a whole number, one of the run's seeds ({','.join(map(str, seeds))})")
     if int(seed) not in seeds:
         raise UserError(f"{run.path} has no seed {seed} (its seeds: {','.join(map(str, seeds))})")
-    try:
-        torch_device = torch.device(device)
-    except RuntimeError:
-        raise UserError(f"--device {device!r}: expected cpu or cuda[:i]") from None
+    torch_device = resolve_device(device)  # a device this machine lacks: one error before the checkpoint loads
     trained = load_trained(run, torch_device)
     if unfinished := _unfinished(run, trained.step):
         warnings.warn(UnfinishedRunWarning(unfinished), stacklevel=2)

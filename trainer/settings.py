@@ -124,16 +124,24 @@ _RANGES: tuple[tuple[Callable[[str], bool], Callable[[Any], bool], str], ...] = 
     (lambda name: name in ("discount", "tau", "iql_tau", "soft_target_update_rate"), lambda v: 0 <= v <= 1, "a number in [0, 1]"),
     (lambda name: name in ("target_update_period", "cql_n_actions"), lambda v: 1 <= v <= MAX_COUNT, "an integer >= 1"),
     (lambda name: name in ("cql_temp", "exp_adv_max"), lambda v: v > 0, "a number > 0"),
+    # a negative inverse temperature or CQL weight turns its term around: the actor toward the worst advantages,
+    # the conservative penalty into an optimistic one
+    (lambda name: name in ("beta", "cql_alpha", "alpha_multiplier"), lambda v: v >= 0, "a number >= 0"),
 )
+_ORDERED = (("log_std_min", "log_std_max"), ("cql_clip_diff_min", "cql_clip_diff_max"))  # a clamp's bounds, low <= high
 
 
 def check_hyperparameters(cfg: Any, sources: dict[str, str], where: str = CONFIG_JSON) -> None:
-    """An algorithm's Config in range: positive learning rates, hidden sizes whole and >= 1, rates in [0, 1], counts >= 1."""
+    """An algorithm's Config in range: positive learning rates, hidden sizes whole and >= 1, rates in [0, 1], counts >= 1,
+    weights >= 0, a clamp's low bound <= its high one."""
     for f in dataclasses.fields(cfg):
         value = getattr(cfg, f.name)
         for applies, ok, must in _RANGES:
             if applies(f.name) and not ok(value):
                 raise _fail(sources, f.name, value, must, where)
+    for low, high in _ORDERED:
+        if hasattr(cfg, low) and getattr(cfg, low) > getattr(cfg, high):
+            raise _fail(sources, low, getattr(cfg, low), f"<= {high} ({getattr(cfg, high)!r})", where)
 
 
 def check_run_options(options: Any, flag: Callable[[str], str]) -> None:

@@ -134,6 +134,9 @@ def check_unchanged(run: str, where: str, recorded: dict | None, now: dict) -> N
                             "a run resumes only on the inputs it started with: restore them, or start a new run")
 
 
+PENALTY_SETTINGS = ("lambda_base", "scale_penalty", "shuffle_penalty_seed")  # read by Geo-IQL alone
+
+
 def prepare(cfg: TrainConfig, stored: dict | None = None) -> Setup:
     # The device first: a device this machine lacks, or a precision it cannot compute in, stops before any data loads.
     device = resolve_device(cfg.device)
@@ -147,8 +150,8 @@ def prepare(cfg: TrainConfig, stored: dict | None = None) -> Setup:
         if stored is not None:
             check_unchanged(cfg.resume, cfg.penalties, stored.get("table"), {
                 "dataset_fingerprint": meta["dataset_fingerprint"], "params": meta["params"], "sha256": file_sha256(cfg.penalties)})
-        dataset = meta["dataset"] if dataset is None or dataset == "" else dataset
-    if dataset is None or dataset == "":
+        dataset = meta["dataset"] if dataset is None else dataset
+    if dataset is None:
         raise UserError("no dataset: give --dataset NAME|PATH, or --penalties TABLE (its metadata names the dataset)")
     algo = cfg.algo or ("geo-iql" if cfg.penalties else "iql")
     if algo not in NAMES:
@@ -165,6 +168,11 @@ def prepare(cfg: TrainConfig, stored: dict | None = None) -> Setup:
     if stored is None:
         r = resolve_hyperparameters(cfg, algo, transitions.action_kind, transitions.name)
         algo_cfg, settings, files, sources = r.algo_cfg, r.settings, r.files, r.sources
+        # A penalty's setting asked of a run without one would be recorded and do nothing (task files' values are
+        # every algorithm's defaults: only a flag or --set is refused).
+        if algo != "geo-iql" and (asked := [sources[k] for k in PENALTY_SETTINGS if sources.get(k, "").startswith("--")]):
+            raise UserError(f"{asked[0]}: sets Geo-IQL's penalty; a {algo} run trains on the raw rewards (drop it, or "
+                            "--algo geo-iql)")
     else:  # a resumed run keeps the hyperparameters it started with, whatever the files say now; checked as a flag's
         where = f"{cfg.resume}/{CONFIG_JSON}"
         algo_cfg = from_dict(cls.Config, stored["hyperparameters"], f"{where} hyperparameters")
