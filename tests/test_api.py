@@ -111,6 +111,9 @@ def test_an_in_memory_dataset_trains_is_recorded_and_resumes_with_the_same_data(
         train(TrainConfig(resume=str(run), progress=False))
     with pytest.raises(UserError, match="fingerprint"):
         train(TrainConfig(resume=str(run), dataset=toy(seed=1), progress=False))
+    for given in ({"seeds": (0,)}, {"checkpoint_every": 50_000}, {"precision": "fp32"}):  # each its default, given
+        with pytest.raises(UserError, match=f"drop {next(iter(given))}"):  # the run's own would win, unsaid
+            train(TrainConfig(resume=str(run), dataset=data, progress=False, **given))
     assert train(TrainConfig(resume=str(run), dataset=data, progress=False)) == run
     assert json.loads((run / "summary.json").read_text())["finished"]
 

@@ -83,6 +83,19 @@ def test_a_value_out_of_range_is_one_error_line_before_anything_is_written(toy, 
     assert not (tmp_path / "never").exists() and snapshot(data, tiny) == before
 
 
+@pytest.mark.parametrize("seeds", ["1_0", "0,,1", "0,1,", "0;1"])  # int() reads 1_0 as 10; an empty item hides a lost seed
+def test_seeds_are_plain_integers(toy, tmp_path, capsys, seeds):
+    from trainer.cli import entry
+
+    data, tiny = toy
+    with pytest.raises(SystemExit) as stop:
+        entry(["--dataset", str(data), "--algo", "iql", "--env", "none", "--config", str(tiny), "--seeds", seeds,
+               "--out", str(tmp_path / "never")])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and err.count("\n") == 1 and f"'{seeds}': expected comma-separated integers" in err, err
+    assert not (tmp_path / "never").exists()
+
+
 def test_a_task_file_value_out_of_range_names_the_file_and_section(toy, tmp_path):
     data, _ = toy
     bad = tmp_path / "bad.toml"

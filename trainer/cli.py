@@ -2,6 +2,7 @@
 `geo-export`: one seed's trained policy as a TorchScript or ONNX file (trainer/policy.py)."""
 from __future__ import annotations
 
+import re
 import sys
 
 import click
@@ -16,13 +17,12 @@ FROM_TASK = "(default: trainer/configs/<task>.toml, else CORL's)"
 
 
 def _seeds(ctx, param, value: str) -> tuple[int, ...]:
-    try:
-        seeds = tuple(int(s) for s in value.split(",") if s.strip())
-    except ValueError:
-        raise click.BadParameter(f"{value!r}: expected comma-separated integers, e.g. 0,1,2") from None
-    if not seeds:
+    parts = [s.strip() for s in value.split(",")]
+    if parts == [""]:
         raise click.BadParameter("give at least one seed")
-    return seeds
+    if not all(re.fullmatch(r"-?[0-9]+", s) for s in parts):  # int() would read 1_0 as 10, and 0,,1 hides a seed lost
+        raise click.BadParameter(f"{value!r}: expected comma-separated integers, e.g. 0,1,2")
+    return tuple(int(s) for s in parts)
 
 
 def _loggers(ctx, param, value: str) -> tuple[str, ...]:
@@ -91,11 +91,14 @@ def main(ctx: click.Context, config_file, print_config, seed, **options) -> None
     from trainer.loop import RunInterrupted, train
     from trainer.setup import describe_config
 
+    # A resume's TrainConfig names only what a resume may change (every other flag was refused above).
+    config = (TrainConfig(**{name: options[name] for name in ("resume", *RESUME_OPTIONS)}) if options["resume"]
+              else TrainConfig(config=config_file, **options))
     if print_config:
-        click.echo(describe_config(TrainConfig(config=config_file, **options)))
+        click.echo(describe_config(config))
         return
     try:
-        run_dir = train(TrainConfig(config=config_file, **options))
+        run_dir = train(config)
     except RunInterrupted as stop:  # train() raises it for Python callers; the command's contract is 128 + signal
         print(f"\n{stop}", file=sys.stderr)
         sys.exit(128 + stop.signum)

@@ -3,6 +3,7 @@ accept. Torch-free, like everything the commands' decorators read, so `--help` a
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass
 
 from geo_common.errors import UserError
@@ -59,6 +60,23 @@ class TrainConfig:
         if self.threads is not None and self.threads < 1:  # 0 would mean the default, -2 fail inside torch
             raise UserError(f"--threads must be >= 1, got {self.threads}")
 
+    def named(self) -> frozenset[str]:
+        """The fields its maker named, by keyword or position, whatever their value (every field of a dataclasses.replace
+        copy): a resume refuses a value given even where it is the default (seeds=(0,) of a run of seeds 0 and 1)."""
+        return getattr(self, "_named", frozenset(_FIELDS))
+
+
+_FIELDS = tuple(f.name for f in dataclasses.fields(TrainConfig))
+_generated_init = TrainConfig.__init__
+
+
+@functools.wraps(_generated_init)
+def _noting_init(self: TrainConfig, *args, **kwargs) -> None:
+    _generated_init(self, *args, **kwargs)
+    self._named = frozenset(_FIELDS[:len(args)]) | frozenset(kwargs)  # type: ignore[attr-defined]
+
+
+TrainConfig.__init__ = _noting_init  # type: ignore[method-assign]
 
 # What a resume may change (recorded with the step it changed at: config.json's "resumes", trainer/run.py); every other
 # option is the run's own, from its config.json, and giving one with a resume is refused.

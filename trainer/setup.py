@@ -304,7 +304,8 @@ def with_stored(config: TrainConfig) -> tuple[TrainConfig, dict | None]:
         return config, None
     # geo-train refuses these flags itself (trainer/cli.py); a Python caller's would otherwise be dropped unsaid
     if given := [f.name for f in dataclasses.fields(TrainConfig) if f.name not in ("resume", *RESUME_OPTIONS)
-                 and not (f.name == "dataset" and isinstance(config.dataset, Transitions)) and getattr(config, f.name) != getattr(_DEFAULTS, f.name)]:
+                 and not (f.name == "dataset" and isinstance(config.dataset, Transitions))
+                 and (f.name in config.named() or getattr(config, f.name) != getattr(_DEFAULTS, f.name))]:
         raise UserError(f"a resume continues {config.resume} with its own config.json, changing only {', '.join(RESUME_OPTIONS)} "
                         f"(and an in-memory dataset, given again); drop {', '.join(given)}")
     stored = RunDir(config.resume).read_config()
