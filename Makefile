@@ -5,6 +5,8 @@ PY := $(VENV)/bin/python
 # Pinned so pip takes a prebuilt wheel: the local CPU build on CPU machines, PyPI's CUDA build on GPU ones.
 TORCH_VERSION ?= 2.13.0
 PROFILE ?= paper
+# Training runs side by side (python -m geo_reproduce --jobs): a count, or auto for the idle cores.
+JOBS ?= 1
 
 .PHONY: setup demo test sweep bench reproduce results clean
 
@@ -36,7 +38,7 @@ bench: setup
 	$(PY) bench/bench_train.py
 
 reproduce: setup
-	$(PY) -m geo_reproduce --profile $(PROFILE)
+	$(PY) -m geo_reproduce --profile $(PROFILE) --jobs $(JOBS)
 
 results: setup  ## README.md's results block from the committed runs (tests/test_readme.py checks it is current)
 	$(PY) -m geo_reproduce.report --readme README.md

@@ -136,13 +136,26 @@ def glob_escape(name: str) -> str:
     return re.sub(r"([*?\[])", r"[\1]", name)
 
 
-def _ensure_folder(folder: Path, target: Path) -> None:
+def _ensure_folder(folder: Path, target: Path) -> list[Path]:
+    """Make `folder` (and its parents); the folders this made, innermost first, for a failed write to remove."""
+    made = [p for p in (folder, *folder.parents) if not p.exists() and not p.is_symlink()]
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
+        _remove_empty(made)
         raise write_error(target, exc) from None
     if not folder.is_dir():
         raise UserError(f"cannot write {target} ({folder} is a file, not a folder)")
+    return made
+
+
+def _remove_empty(folders: list[Path]) -> None:
+    """rmdir each (innermost first) while it is empty: what a failed write made, never what another writer filled."""
+    for folder in folders:
+        try:
+            folder.rmdir()
+        except OSError:
+            return
 
 
 def check_writable(target: str | os.PathLike, what: str = "", folder: bool = False) -> None:
@@ -175,20 +188,22 @@ def atomic_path(target: str | os.PathLike) -> Iterator[Path]:
     `target`; the temp file is removed and an earlier `target` is left as it was.
     """
     target = Path(target)
-    _ensure_folder(target.parent, target)
+    made = _ensure_folder(target.parent, target)  # removed again if nothing is written (a failed download's)
     clean_stale_temps(target)
     try:
         fd, name = tempfile.mkstemp(prefix=f".{target.name}.{os.getpid()}.", suffix=".tmp", dir=target.parent)
         os.close(fd)
     except OSError as exc:
+        _remove_empty(made)
         raise write_error(target, exc) from None
-    tmp = Path(name)
+    tmp, written = Path(name), False
     try:
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp's 0600 would make every output private to its writer
         yield tmp
         if target.is_dir():
             raise IsADirectoryError(errno.EISDIR, "Is a directory", str(target))
         os.replace(tmp, target)
+        written = True
     except OSError as exc:  # a UserError from the block is no OSError: it passes as it is
         raise write_error(target, exc) from None
     finally:
@@ -196,6 +211,8 @@ def atomic_path(target: str | os.PathLike) -> Iterator[Path]:
             tmp.unlink(missing_ok=True)
         except OSError:
             pass
+        if not written:
+            _remove_empty(made)
 
 
 def _umask() -> int:

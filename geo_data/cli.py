@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import sys
+import warnings
 
 import click
 import numpy as np
@@ -42,7 +43,9 @@ def list_() -> None:
     for name, info in sorted(known().items()):
         path = info.locate()
         if path is not None:
-            local = f"{path} ({size_text(path.stat().st_size)}{', committed' if committed(path) else ''})"
+            cut = info.source == "generated" and not gen.complete(path)  # --max-steps cut it short: not the rule's dataset
+            local = (f"{path} ({size_text(path.stat().st_size)}{', committed' if committed(path) else ''}"
+                     f"{', UNFINISHED: cut short by --max-steps; rerun geo-data generate to continue' if cut else ''})")
         else:  # a regeneration under way, or killed (rerunning it continues), says how far it got
             progress = gen.unfinished(name) if info.source == "generated" else None
             local = f"- (unfinished: {progress})" if progress else "-"
@@ -129,9 +132,13 @@ def shape(datasets: tuple[str, ...], steps: str | None, no_d4rl: bool) -> None:
         raise UserError(f"--steps {steps!r}: expected comma-separated step counts, e.g. 150000,250000") from None
     if any(n < 1 for n in prefixes):
         raise UserError(f"--steps {steps!r}: step counts must be positive")
+    prefixes = list(dict.fromkeys(prefixes))  # one row each
     rows, families = [], []
     for name in datasets:
         data = load_dataset(name)
+        if beyond := [n for n in prefixes if n >= len(data)]:  # its full buffer's row is the one above
+            warnings.warn(f"--steps {', '.join(f'{n:,}' for n in beyond)}: {data.name} has {len(data):,} transitions; "
+                          "no prefix row for that", stacklevel=2)
         rows += [shape_of(data)] + [shape_of(data, n) for n in prefixes if n < len(data)]
         family = task_family(data.name) or task_family(data.env_id)
         if family in D4RL and family not in families:

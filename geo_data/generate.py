@@ -14,6 +14,8 @@ SIGINT then raises GenerationInterrupted (a KeyboardInterrupt; geo-data exits 13
 """
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import math
 import os
@@ -53,6 +55,7 @@ D4RL_SIZES = {family: known.transitions for family, known in D4RL.items()}  # D4
 RULES = REGENERATION_RULES
 SUFFIX = RULES["medium"]
 DEFAULT_MAX_STEPS = 1_000_000
+MAX_GENERATE_STEPS = 20_000_000  # ≈ 4 GB of recorded steps (hopper's ≈ 200 B each)
 # Evaluation episodes start from fixed seeds (the same start states at every evaluation), drawn
 # from the env's own RNG so that evaluating never disturbs the training run's random streams.
 EVAL_SEED_OFFSET = 1_000_000
@@ -211,9 +214,19 @@ class _Recorder:
         self.episodes = bookkeeping["episodes"]
 
 
+def _mute_gyms_notice() -> None:
+    """Import the legacy gym (icu-sepsis depends on it; SB3 imports it where installed) with its stderr notice
+    muted, before SB3: three lines printed on import, that no user of this package can act on, where every CLI
+    here says a warning in one."""
+    with contextlib.redirect_stderr(io.StringIO()), contextlib.suppress(ImportError):
+        import gym  # noqa: F401
+
+
 def _recording_sac_class():
     """SB3's SAC, unchanged in what it learns, that records each step into `self.recorder`."""
     import torch
+
+    _mute_gyms_notice()
     from stable_baselines3 import SAC
 
     class RecordingSAC(SAC):
@@ -383,6 +396,7 @@ def compact_checkpoint(ckpt: Path) -> Path:
     the recorded steps over again: the record compressed, plus a patch of the buffer rows the record does not
     give back bit for bit. Small enough to commit, so a generation can continue on another machine. Checked:
     the buffer rebuilt from the compact files equals the pickled one exactly, else nothing is changed."""
+    _mute_gyms_notice()
     from stable_baselines3.common.save_util import load_from_pkl
 
     found = _find_checkpoint(ckpt)
@@ -434,6 +448,19 @@ def checkpoint_progress(out: Path) -> dict | None:
         return {"steps": int(progress["steps"]), "last_score": progress.get("last_score")}
     except (OSError, ValueError, KeyError, TypeError):  # a checkpoint from before progress.json, or a damaged one
         return {}
+
+
+def complete(path: Path) -> bool:
+    """Whether a dataset file is whole: not a generation cut short by --max-steps (its metadata's `complete`); a file
+    without that record (D4RL's, an older generation's) is."""
+    import h5py
+
+    try:
+        with h5py.File(path, "r") as f:
+            meta = f.get("metadata")
+            return meta is None or "complete" not in meta or bool(meta["complete"][()])
+    except OSError:  # not HDF5: its loader says what it is
+        return True
 
 
 def unfinished(name: str, out: Path | None = None) -> str | None:
@@ -503,6 +530,19 @@ def generate(
     max_steps = DEFAULT_MAX_STEPS if max_steps is None else int(max_steps)
     if max_steps < 1 or eval_every < 1 or eval_episodes < 1 or threads < 1:
         raise UserError("--max-steps, --eval-every, --eval-episodes and --threads must be positive")
+    # Before SAC starts: each of these would fail inside numpy or SB3, or be clamped, or never stop or checkpoint.
+    for wrong, message in ((max_steps > MAX_GENERATE_STEPS, f"--max-steps {max_steps:,}: at most {MAX_GENERATE_STEPS:,} (every "
+                            "step is held in memory until the file is written)"),
+                           (not 0 <= seed < 2**32, f"--seed {seed}: expected 0 to 2**32 - 1"),
+                           (learning_starts < 0, f"--learning-starts {learning_starts}: expected >= 0"),
+                           (buffer_size < 1, f"--buffer-size {buffer_size}: expected >= 1"),
+                           (max_episode_steps < 1, f"--max-episode-steps {max_episode_steps}: expected >= 1"),
+                           (target_score is not None and not (math.isfinite(target_score) or rule == "d4rl-size"),
+                            f"--target-score {target_score}: expected a finite score"),
+                           (not (math.isfinite(checkpoint_every_s) and checkpoint_every_s >= 0),
+                            f"--checkpoint-every {checkpoint_every_s}: expected a finite number of seconds >= 0")):
+        if wrong:
+            raise UserError(message)
     settings = Settings(
         task=task,
         env_id=GYMNASIUM_ENV[family],
@@ -515,6 +555,8 @@ def generate(
         max_episode_steps=int(max_episode_steps),
     )
     out = Path(out).expanduser() if out is not None else default_path(task, settings.rule)
+    if out.suffix.lower() not in (".hdf5", ".h5"):  # hours of SAC, then a name no loader reads as HDF5
+        raise UserError(f"--out {out}: the generated dataset is D4RL's HDF5 layout; name it .hdf5 or .h5")
     refuse_foreign(out, is_generation, "a dataset geo-data generate made", "--out")  # before hours of SAC, or reading it as done
     ckpt = checkpoint_dir(out)
     if resume and _already_generated(out, progress):  # read only: a finished file in a read-only store is fine
@@ -552,6 +594,7 @@ def generation_lock(out: Path) -> ProcessLock:
 def _run(settings: Settings, out: Path, found: Path | None, max_steps: int, progress: bool, threads: int,
          checkpoint_every_s: float) -> Path:
     """generate()'s run: a fresh SAC, or the one in checkpoint `found`, trained and recorded up to the stop."""
+    _mute_gyms_notice()
     from stable_baselines3.common.vec_env import DummyVecEnv
 
     family = settings.task.split("-")[0]

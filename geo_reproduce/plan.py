@@ -180,7 +180,12 @@ class DataJob:
 
     @property
     def needs_generation(self) -> bool:
-        return self.kind in ("capped-regeneration", "generate-full") and self.local_file() is None
+        """A generated dataset that is not there, or a full one there cut short (--max-steps): never the finished one."""
+        if self.kind not in ("capped-regeneration", "generate-full"):
+            return False
+        from geo_data.generate import complete
+
+        return (path := self.local_file()) is None or (self.kind == "generate-full" and not complete(path))
 
     @property
     def name(self) -> str:

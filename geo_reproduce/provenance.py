@@ -29,7 +29,7 @@ def describe(prov: dict[str, Any]) -> str:
     if kind == "sepsis":
         return f"{name}: patients sampled from the ICU-Sepsis MDP (estimated from MIMIC-III), not the paper's MIMIC-III cohort"
     if kind == "capped-regeneration":
-        return f"{name}: capped local regeneration ({prov['cap']:,} env steps){_stop_words(prov)} {_NOT_D4RL}"
+        return f"{name}: capped local regeneration ({prov['cap']:,} env steps){_stop_words(prov, capped=True)} {_NOT_D4RL}"
     if kind == "regeneration":
         return f"{name}: local regeneration{_stop_words(prov)} {_NOT_D4RL}"
     return name
@@ -52,10 +52,15 @@ def from_words(words: str, dataset: str) -> dict[str, Any]:
     return record(next((kind for phrase, kind in kinds if phrase in words), "other"), dataset)
 
 
-def _stop_words(prov: dict[str, Any]) -> str:
+def _stop_words(prov: dict[str, Any], capped: bool = False) -> str:
+    """Where SAC stopped; a full regeneration cut short by --max-steps said so (a capped one is cut short by design)."""
     stop = prov.get("sac_stop")
     if not stop:
         return ""
+    if not capped and stop.get("complete", True) is False:  # never the rule's dataset under its name
+        rule = "D4RL's size" if stop["target"] == float("inf") else f"medium's score {stop['target']:.1f}"
+        return (f"; SAC recorded for {stop.get('steps', 0):,} env steps, cut short by --max-steps before {rule} "
+                f"(UNFINISHED), score {stop['score']:.1f}")
     if stop["target"] == float("inf"):  # geo-data generate --rule d4rl-size
         return f"; SAC recorded for {stop.get('steps', 0):,} env steps (D4RL's size), final score {stop['score']:.1f}"
     return (f"; SAC stopped at score {stop['score']:.1f} (medium: {stop['target']:.1f}, "
@@ -72,5 +77,8 @@ def sac_stop(path: Path | None) -> dict[str, Any] | None:
         meta = f.get("metadata")
         if meta is None or "stop_score" not in meta:
             return None
-        return {"score": float(meta["stop_score"][()]), "target": float(meta["target_score"][()]),
+        stop = {"score": float(meta["stop_score"][()]), "target": float(meta["target_score"][()]),
                 "reached": bool(meta["reached_target"][()]), "steps": int(meta["steps"][()])}
+        if "complete" in meta and not bool(meta["complete"][()]):  # recorded only where false: older records stay as they were
+            stop["complete"] = False
+        return stop

@@ -75,12 +75,17 @@ def publish(plan: Plan, fps: Fingerprints, out: Path, commands: list[str]) -> Pa
     from geo_reproduce.report.render import check_report_folder
 
     check_report_folder(out)  # before the runs are copied in
-    targets = []
+    # Every run checked before one is copied: a refused plan half-published under docs/results/ would be found by
+    # later plans as committed runs.
+    ready = []
     for job in plan.train:
         key = fps.key(job)
         if key is None or run_state(source := plan.run_path(key)) != "finished":
             where = "data or table missing" if key is None else plan.run_path(key)
-            raise UserError(f"{job.data.label} {job.algo}: no finished run to publish ({where})")
+            raise UserError(f"{job.data.label} {job.algo}: no finished run to publish ({where}); nothing was published")
+        ready.append((job, key, source))
+    targets = []
+    for job, key, source in ready:
         target = out / "runs" / key
         target.mkdir(parents=True, exist_ok=True)
         for name in RUN_FILES:

@@ -1723,6 +1723,14 @@ def cases() -> list[Case]:
         build("--index", "flat", "--nlist", "50", "--out", D("o.parquet")), "index flat searches exactly")
     add("export --out p.onnx in TorchScript", "export", "outside:cli", USAGE,
         cli("export", C("short", "run"), "--out", D("p.onnx")), "a .onnx name for a torchscript file")
+    # A third (geo-data, geo-plot, reproduce's publish): arguments SAC would fail on, clamp or never stop with
+    add("generate --seed -1", "data", "outside:cli", USAGE,
+        cli("data", "generate", "hopper-medium-replay", "--seed", "-1", "--out", D("g.hdf5"), "--no-progress"), "--seed -1")
+    add("generate --target-score nan", "data", "outside:cli", USAGE,
+        cli("data", "generate", "hopper-medium-replay", "--target-score", "nan", "--out", D("g.hdf5"), "--no-progress"),
+        "--target-score nan")
+    add("generate --out x.csv (HDF5 under another loader's suffix)", "data", "outside:cli", USAGE,
+        cli("data", "generate", "hopper-medium-replay", "--out", D("x.csv"), "--no-progress"), "name it .hdf5 or .h5")
     return L
 
 

@@ -259,7 +259,7 @@ def test_a_trickling_server_hits_the_total_timeout(trickle_server, tmp_path, mon
     with pytest.raises(UserError, match=r"not complete within the 0.6 s timeout \(--timeout\), \d+ B of 9.8 KiB received"):
         d4rl.download("hopper-medium-v2", dest_dir=tmp_path / "dest", timeout=0.6, stall_timeout=5, progress=False)
     assert time.monotonic() - t0 < 3
-    assert list((tmp_path / "dest").iterdir()) == []  # no temp file, no file under D4RL's name
+    assert not (tmp_path / "dest").exists()  # no temp file, no file under D4RL's name, not the folder it made
 
 
 def test_a_silent_server_hits_the_stall_timeout(trickle_server, tmp_path, monkeypatch):
@@ -270,7 +270,7 @@ def test_a_silent_server_hits_the_stall_timeout(trickle_server, tmp_path, monkey
     with pytest.raises(UserError, match=r"no data for 0.4 s \(--stall-timeout\) after 100 B of 9.8 KiB"):
         d4rl.download("hopper-medium-v2", dest_dir=tmp_path / "dest", timeout=30, stall_timeout=0.4, progress=False)
     assert time.monotonic() - t0 < 3
-    assert list((tmp_path / "dest").iterdir()) == []
+    assert not (tmp_path / "dest").exists()
 
 
 def test_geo_data_fetch_takes_both_timeouts(trickle_server, tmp_path, monkeypatch):

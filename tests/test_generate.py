@@ -11,6 +11,7 @@ import os
 import pickle
 import shutil
 import signal
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -455,3 +456,56 @@ def test_the_registry_names_the_tasks_generate_has_a_protocol_for():
     from geo_data.registry import TASKS
 
     assert sorted(TASKS) == sorted(f"{family}-medium-replay" for family in MEDIUM_SCORE)
+
+
+def test_a_generation_cut_short_is_never_taken_for_the_finished_dataset(reference, tmp_path, monkeypatch):
+    """--max-steps cut the reference short of its rule's stop: geo-data list says so, a plan that wants the full
+    regeneration generates (continues) it, and its provenance says UNFINISHED, where a capped plan's own does not."""
+    from click.testing import CliRunner
+
+    from geo_data.cli import main
+    from geo_reproduce import plan as plans, provenance
+
+    assert gen.complete(reference) is False and gen.complete(tmp_path / "absent.hdf5") is True
+    monkeypatch.setenv("GEO_DATASETS_DIR", str(tmp_path))
+    shutil.copy(reference, tmp_path / "hopper-medium-replay-gen.hdf5")
+    listed = CliRunner().invoke(main, ["list"]).output.split("hopper-medium-replay-gen ", 1)[1].splitlines()[0]
+    assert "UNFINISHED: cut short by --max-steps" in listed
+    monkeypatch.setattr(plans, "located", lambda name: reference)
+    full = plans.DataJob("hopper-medium-replay", "generate-full", "hopper-medium-replay-d4rlsize-gen")
+    assert full.needs_generation and "cut short by --max-steps before medium's score" in full.describe()
+    assert "UNFINISHED" in full.describe()
+    capped = plans.DataJob("hopper-medium-replay", "capped-regeneration", str(reference), cap=CAP)
+    assert not capped.needs_generation and "UNFINISHED" not in capped.describe()  # cut at its cap by design
+    stop = provenance.sac_stop(reference)
+    assert stop["complete"] is False and "complete" not in (provenance.sac_stop(None) or {})
+
+
+@pytest.mark.parametrize("flags, said", [
+    (["--seed", "-1"], "--seed -1: expected 0 to 2**32 - 1"),
+    (["--max-steps", "1000000000000"], "at most 20,000,000"),
+    (["--buffer-size", "-5"], "--buffer-size -5"), (["--learning-starts", "-3"], "--learning-starts -3"),
+    (["--target-score", "nan"], "--target-score nan"), (["--checkpoint-every", "nan"], "--checkpoint-every nan"),
+    (["--out", "x.csv"], "name it .hdf5 or .h5"),
+])
+def test_generates_arguments_are_checked_before_sac_starts(tmp_path, monkeypatch, flags, said):
+    from click.testing import CliRunner
+
+    from geo_data.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("GEO_DATASETS_DIR", str(tmp_path / "store"))
+    result = CliRunner().invoke(main, ["generate", "hopper-medium-replay", "--no-progress", *flags])
+    assert result.exit_code == 2 and result.output.count("\n") == 1 and said in result.output, result.output
+    assert not list(tmp_path.iterdir())
+
+
+def test_sb3s_import_says_nothing_of_the_legacy_gym(tmp_path):
+    import subprocess
+    import sys
+
+    pytest.importorskip("gym", reason="the legacy gym (icu-sepsis's dependency) is what prints the notice")
+    code = "from geo_data.generate import _mute_gyms_notice; _mute_gyms_notice(); import stable_baselines3"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path,
+                          env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})
+    assert done.returncode == 0 and "Gym has been unmaintained" not in done.stderr, done.stderr

@@ -117,6 +117,9 @@ def test_shape_counts_episodes_time_limits_and_prefixes(generated):
     assert "[:100]" in result.output and "hopper-medium-replay-v2" in result.output
     bad = CliRunner().invoke(main, ["shape", str(generated), "--steps", "ten"])
     assert bad.exit_code != 0 and "--steps" in bad.output
+    with pytest.warns(UserWarning, match="--steps 300, 999: .* has 300 transitions"):  # said, not dropped
+        result = CliRunner().invoke(main, ["shape", str(generated), "--steps", "100,300,999,100"])
+    assert result.exit_code == 0 and result.output.count("[:100]") == 1  # one row per prefix
 
 
 def test_mismatch_to_d4rl_is_the_sum_of_absolute_log_ratios():

@@ -370,9 +370,11 @@ def test_publish_copies_finished_runs_and_reports_from_the_copies(d4rl_plan, tmp
     assert not any(p.exists() for p in parked)  # published: the in-progress copies go
     for run in seen["runs"]:
         assert sorted(p.name for p in run.iterdir()) == ["reproduce.json", "summary.json"]  # what the fake run wrote
-    with pytest.raises(UserError, match="no finished run"):
-        (plan.runs_root / fps.key(plan.train[0]) / "summary.json").write_text(json.dumps({"finished": False}))
+    assert len(plan.train) > 1
+    (plan.runs_root / fps.key(plan.train[-1]) / "summary.json").write_text(json.dumps({"finished": False}))
+    with pytest.raises(UserError, match="no finished run to publish .*nothing was published"):
         results.publish(plan, fps, tmp_path / "again", ["cmd"])
+    assert not (tmp_path / "again").exists()  # not the runs before the unfinished one: later plans would find them
 
 
 def test_run_identity_leaves_out_what_does_not_change_the_numbers(d4rl_plan):

@@ -111,3 +111,11 @@ def test_python_m_reproduce_bad_flags_are_one_error_line_and_help_still_works(tm
     p = subprocess.run([sys.executable, "-m", "geo_reproduce", "--help"], capture_output=True, text=True, cwd=tmp_path, env=env)
     assert p.returncode == 0 and "Usage:" in p.stdout and "--profile" in p.stdout
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_metrics_row_with_an_infinite_step_is_one_error_naming_the_file(tmp_path):
+    from trainer.run import RunDir
+
+    (tmp_path / "metrics.csv").write_text("step,seed,phase,metric,value\n10,0,eval,score,5.0\n1e400,0,eval,score,5.0\n")
+    with pytest.raises(UserError, match="metrics.csv: a score row is not numbers"):  # not OverflowError from int(inf)
+        RunDir(tmp_path).curve("score")

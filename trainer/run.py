@@ -430,7 +430,7 @@ class RunDir:
             if row["metric"] == metric and (phase is None or row["phase"] == phase):
                 try:
                     by_step.setdefault(int(float(row["step"])), {})[int(row["seed"])] = float(row["value"])
-                except ValueError:
+                except (ValueError, OverflowError):  # OverflowError: an infinite step (1e400, inf)
                     raise UserError(f"{self.metrics_path}: a {metric} row is not numbers: {row}") from None
         if not by_step:
             return None
