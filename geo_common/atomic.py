@@ -137,13 +137,18 @@ def glob_escape(name: str) -> str:
 
 
 def _ensure_folder(folder: Path, target: Path) -> list[Path]:
-    """Make `folder` (and its parents); the folders this made, innermost first, for a failed write to remove."""
-    made = [p for p in (folder, *folder.parents) if not p.exists() and not p.is_symlink()]
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        _remove_empty(made)
-        raise write_error(target, exc) from None
+    """Make `folder` (and its parents); the folders this call made, innermost first, for a failed write to remove
+    (one made meanwhile by another writer is theirs: made one at a time, outermost first, each kept only if ours)."""
+    made: list[Path] = []
+    for missing in reversed([p for p in (folder, *folder.parents) if not p.exists() and not p.is_symlink()]):
+        try:
+            missing.mkdir()
+            made.insert(0, missing)
+        except FileExistsError:
+            pass
+        except OSError as exc:
+            _remove_empty(made)
+            raise write_error(target, exc) from None
     if not folder.is_dir():
         raise UserError(f"cannot write {target} ({folder} is a file, not a folder)")
     return made
@@ -227,17 +232,20 @@ def atomic_folder(target: str | os.PathLike) -> Iterator[Path]:
     """Yield an empty temp folder beside `target`; on success it becomes `target`, and an earlier `target` folder
     (the caller has checked that it may be replaced) is moved aside and removed only once the new one is in place.
 
-    Errors as atomic_path's; on failure the temp folder is removed and an earlier `target` is left as it was.
+    Errors as atomic_path's; on failure the temp folder and the folders made for it are removed, and an earlier
+    `target` is left as it was.
     """
     target = Path(target)
-    _ensure_folder(target.parent, target)
+    made = _ensure_folder(target.parent, target)
     clean_stale_temps(target)
     prefix = f".{target.name}.{os.getpid()}."
     try:
         tmp = Path(tempfile.mkdtemp(prefix=prefix, suffix=".tmp", dir=target.parent))
     except OSError as exc:
+        _remove_empty(made)
         raise write_error(target, exc) from None
     old: Path | None = None
+    written = False
     try:
         os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp's 0700 would make the output private to its writer
         yield tmp
@@ -249,12 +257,15 @@ def atomic_folder(target: str | os.PathLike) -> Iterator[Path]:
             old = Path(tempfile.mkdtemp(prefix=prefix, suffix=".tmp", dir=target.parent))
             os.replace(target, old)
         os.replace(tmp, target)
+        written = True
     except OSError as exc:  # a UserError from the block is no OSError: it passes as it is
         raise write_error(target, exc) from None
     finally:
         for leftover in (tmp, old):
             if leftover is not None and leftover.is_dir():
                 shutil.rmtree(leftover, ignore_errors=True)
+        if not written:
+            _remove_empty(made)
 
 
 def write_text_atomic(target: str | os.PathLike, text: str) -> None:

@@ -45,7 +45,7 @@ def list_() -> None:
         if path is not None:
             cut = info.source == "generated" and not gen.complete(path)  # --max-steps cut it short: not the rule's dataset
             local = (f"{path} ({size_text(path.stat().st_size)}{', committed' if committed(path) else ''}"
-                     f"{', UNFINISHED: cut short by --max-steps; rerun geo-data generate to continue' if cut else ''})")
+                     f"{', UNFINISHED: cut short by --max-steps; geo-data generate with a larger --max-steps continues it' if cut else ''})")
         else:  # a regeneration under way, or killed (rerunning it continues), says how far it got
             progress = gen.unfinished(name) if info.source == "generated" else None
             local = f"- (unfinished: {progress})" if progress else "-"
@@ -196,10 +196,9 @@ def _print_summary(path) -> None:
 
     with h5py.File(path, "r") as f:
         meta = {key: f["metadata"][key][()] for key in ("steps", "stop_score", "reached_target", "target_score", "wall_time_s")}
-        complete = bool(f["metadata"]["complete"][()]) if "complete" in f["metadata"] else bool(meta["reached_target"])
         episodes = int(np.sum(f["terminals"][:] | f["timeouts"][:]))
     if np.isinf(meta["target_score"]):  # the d4rl-size rule
-        stop = f"D4RL's size {'reached' if complete else 'NOT reached (capped by --max-steps)'}"
+        stop = f"D4RL's size {'reached' if gen.complete(path) else 'NOT reached (capped by --max-steps)'}"
     else:
         stop = f"target {meta['target_score']:g}, {'reached' if meta['reached_target'] else 'NOT reached'}"
     click.echo(f"{path}: {meta['steps']} transitions, {episodes} episodes, stopping score {meta['stop_score']:.1f} "

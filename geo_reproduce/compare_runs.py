@@ -176,7 +176,6 @@ def cli(specs: tuple[str, ...], baseline: str | None, metric: str, step: int | N
     steps_axis(ax)
     ax.set_ylabel("D4RL normalised score" if metric == "score" else metric)
     ax.legend(fontsize=8)
-    out.mkdir(parents=True, exist_ok=True)
     # The figure first: it is the one write that can still refuse (a PNG of someone else's), before the CSV changes.
     save_figure(fig, out / "curves.png")
     write_text_atomic(out / "comparison.csv", csv_text(COLUMNS, rows))

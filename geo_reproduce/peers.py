@@ -38,6 +38,7 @@ from geo_common.atomic import write_text_atomic
 from geo_common.digest import file_sha256
 from geo_common.errors import UserError, cli_errors, console_script
 from geo_common.jsonfile import read_json
+from geo_common.seeds import parse_seeds
 from geo_data.export import penalised_copy, read_provenance
 from geo_reproduce.stats import (EQUIVALENCE_MARGIN, Estimate, difference, equivalence_verdict, interval_estimates,
                                  probability_of_improvement, sample_std, verdict)
@@ -236,10 +237,7 @@ class Request:
 
 
 def _seeds(ctx, param, value: str) -> tuple[int, ...]:
-    try:
-        seeds = tuple(int(s) for s in value.split(","))
-    except ValueError:
-        raise click.BadParameter(f"{value!r}: expected comma-separated whole numbers, e.g. 0,1,2") from None
+    seeds = parse_seeds(value)
     if len(set(seeds)) < len(seeds):
         raise click.BadParameter(f"{value!r}: a seed given twice")
     return seeds

@@ -311,13 +311,16 @@ def capped_path(task: str, cap: int) -> Path:
 
 
 def resolve_data(family: str, profile: Profile, locate: Callable[[str], Path | None] | None = None) -> DataJob:
+    from geo_data.generate import complete
+
     locate = locate or located
     task = f"{family}-medium-replay"
     if locate(f"{task}-v2"):
         return DataJob(task, "d4rl", f"{task}-v2")
-    if locate(f"{task}-d4rlsize-gen"):  # D4RL's size and shape (docs/datasets.md): the committed Table 1 data
-        return DataJob(task, "full-regeneration", f"{task}-d4rlsize-gen")
-    if locate(f"{task}-gen"):
+    if found := locate(f"{task}-d4rlsize-gen"):  # D4RL's size and shape (docs/datasets.md): the committed Table 1 data
+        # cut short by --max-steps: generated on (from its checkpoint), never trained on as the finished one
+        return DataJob(task, "full-regeneration" if complete(found) else "generate-full", f"{task}-d4rlsize-gen")
+    if (found := locate(f"{task}-gen")) and complete(found):
         return DataJob(task, "full-regeneration", f"{task}-gen")
     if profile.generation_cap is None:  # generated in full by the rule Table 1's data follows (docs/datasets.md)
         return DataJob(task, "generate-full", f"{task}-d4rlsize-gen")

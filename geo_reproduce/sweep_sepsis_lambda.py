@@ -35,20 +35,21 @@ OUT/results.{json,md}.
 """
 from __future__ import annotations
 
-import argparse
 import concurrent.futures
 import dataclasses
 import json
+import math
 import multiprocessing
 import shutil
-import sys
 import time
 from pathlib import Path
 
+import click
 import numpy as np
 
 from geo_common.atomic import write_text_atomic
-from geo_common.errors import UserError
+from geo_common.errors import UserError, cli_errors, console_script
+from geo_common.seeds import seeds_option
 from geo_data.transitions import DISCRETE
 from trainer.sepsis_eval import TEST, VALIDATION, SepsisEvaluator
 
@@ -310,38 +311,41 @@ def run_sweep(lambdas, betas, budget: Budget, jobs: int = 1, metric: str = SELEC
     return results
 
 
-def _floats(text: str) -> list[float]:
-    return [float(x) for x in text.split(",") if x.strip()]
-
-
-def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--lambdas", default="0.003,0.01,0.03,0.1,0.3", help="Geo-IQL's λ_base candidates")
-    p.add_argument("--betas", default="1,2,3,5,10", help="IQL's β candidates (as many as --lambdas)")
-    p.add_argument("--steps", type=int, default=3000)
-    p.add_argument("--seeds", default="0,1,2")
-    p.add_argument("--report-seeds", default=None, help="retrain the choices on these seeds for the split-2 report")
-    p.add_argument("--select-by", default=SELECT_BY, choices=SELECTABLE)
-    p.add_argument("--jobs", type=int, default=1, help="candidates at once, one single-thread process each")
-    p.add_argument("--threads", type=int, default=1, help="torch threads per process (1 is fastest on a shared box)")
-    p.add_argument("--table", default=None, help="geo-build table (default: artifacts/icu-sepsis-v2-k10-a0.3.parquet, built if missing)")
-    p.add_argument("--out", default="artifacts/sweeps/sepsis-select")
-    args = p.parse_args(argv)
+def _floats(ctx, param, value: str) -> list[float]:
+    """click callback: comma-separated finite numbers (float('nan') would train, and every comparison lose)."""
     try:
-        table = args.table
-        if table is None:
-            from penalty_builder.build import build_table, default_table_path
+        values = [float(x) for x in value.split(",")]
+    except ValueError:
+        raise click.BadParameter(f"{value!r}: expected comma-separated numbers, e.g. 0.01,0.1") from None
+    if not all(math.isfinite(v) for v in values):
+        raise click.BadParameter(f"{value!r}: expected finite numbers")
+    return values
 
-            table = default_table_path(DATASET, 10, 0.3)
-            if not table.exists():
-                build_table(DATASET)
-        seeds = tuple(int(s) for s in args.seeds.split(","))
-        report_seeds = tuple(int(s) for s in args.report_seeds.split(",")) if args.report_seeds else None
-        budget = Budget(table=str(table), steps=args.steps, seeds=seeds, out=args.out, threads=args.threads)
-        run_sweep(_floats(args.lambdas), _floats(args.betas), budget, args.jobs, args.select_by, report_seeds)
-    except UserError as exc:
-        sys.exit(f"error: {exc}")
 
+@click.command(help=__doc__.splitlines()[0], context_settings={"show_default": True})
+@click.option("--lambdas", default="0.003,0.01,0.03,0.1,0.3", callback=_floats, help="Geo-IQL's λ_base candidates.")
+@click.option("--betas", default="1,2,3,5,10", callback=_floats, help="IQL's β candidates (as many as --lambdas).")
+@click.option("--steps", type=click.IntRange(min=1), default=3000, help="Training steps of each candidate.")
+@click.option("--seeds", default="0,1,2", callback=seeds_option, help="Comma-separated seeds of the selection.")
+@click.option("--report-seeds", callback=seeds_option, help="Retrain the choices on these seeds for the split-2 report.")
+@click.option("--select-by", default=SELECT_BY, type=click.Choice(SELECTABLE), help="The split-1 metric that chooses.")
+@click.option("--jobs", type=click.IntRange(min=1), default=1, help="Candidates at once, one single-thread process each.")
+@click.option("--threads", type=click.IntRange(min=1), default=1, help="torch threads per process (1 is fastest on a shared box).")
+@click.option("--table", help="geo-build table (default: artifacts/icu-sepsis-v2-k10-a0.3.parquet, built if missing).")
+@click.option("--out", default="artifacts/sweeps/sepsis-select", help="Where the runs, results.json and results.md go.")
+@cli_errors
+def cli(lambdas, betas, steps, seeds, report_seeds, select_by, jobs, threads, table, out) -> None:
+    if table is None:
+        from penalty_builder.build import build_table, default_table_path
+
+        table = default_table_path(DATASET, 10, 0.3)
+        if not table.exists():
+            build_table(DATASET)
+    budget = Budget(table=str(table), steps=steps, seeds=seeds, out=out, threads=threads)
+    run_sweep(lambdas, betas, budget, jobs, select_by, report_seeds)
+
+
+main = console_script(cli, "python -m geo_reproduce.sweep_sepsis_lambda")  # one `error:` line, as every CLI here
 
 if __name__ == "__main__":
     main()

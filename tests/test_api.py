@@ -163,3 +163,13 @@ def test_what_would_be_silently_another_run_is_refused(tmp_path, monkeypatch):
         with pytest.raises(UserError, match="must be a relative name without"):
             dataclasses.replace(data, name=name)
     assert dataclasses.replace(data, name="mujoco/hopper/medium-v0").name == "mujoco/hopper/medium-v0"  # Minari's ids nest
+
+
+def test_a_copy_of_a_resumes_config_is_still_a_resume_config(tmp_path):
+    """geo_reproduce sets a resume's threads with dataclasses.replace: the copy names what differs from the defaults."""
+    import dataclasses
+
+    resume = TrainConfig(resume=str(tmp_path / "run"), device="cpu", progress=False)
+    assert resume.named() == {"resume", "device", "progress"}
+    assert dataclasses.replace(resume, threads=2).named() == {"resume", "device", "progress", "threads"}
+    assert TrainConfig(seeds=(0,)).named() == {"seeds"}  # given at its default: named all the same

@@ -28,3 +28,13 @@ def test_a_folder_another_writer_filled_meanwhile_stays(tmp_path):
             (tmp_path / "new" / "theirs.bin").write_bytes(b"another writer's")
             raise RuntimeError("stop")
     assert [p.name for p in (tmp_path / "new").iterdir()] == ["theirs.bin"]
+
+
+def test_a_failed_folder_write_removes_the_folders_it_made(tmp_path):
+    from geo_common.atomic import atomic_folder
+
+    with pytest.raises(UserError):
+        with atomic_folder(tmp_path / "new" / "copy") as tmp:
+            (tmp / "part").write_bytes(b"half")
+            raise UserError("the copy failed")
+    assert not any(tmp_path.iterdir())

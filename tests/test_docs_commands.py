@@ -19,7 +19,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = [ROOT / "README.md", ROOT / "ARCHITECTURE.md", *sorted((ROOT / "docs").rglob("*.md"))]
 CLICK_MODULES = {"geo_reproduce": "geo_reproduce.cli:cli", "geo_reproduce.report": "geo_reproduce.report.__main__:cli",
-                 "geo_reproduce.compare_runs": "geo_reproduce.compare_runs:cli", "geo_reproduce.peers": "geo_reproduce.peers:cli"}
+                 "geo_reproduce.compare_runs": "geo_reproduce.compare_runs:cli", "geo_reproduce.peers": "geo_reproduce.peers:cli",
+                 "geo_reproduce.sweep_sepsis_lambda": "geo_reproduce.sweep_sepsis_lambda:cli"}
 RENAMED = re.compile(r"`([^`]+)` is now `([^`]+)`")
 PYTHON_M = re.compile(r"(?:python3?|/python|\$\(PY\))\s+-m\s+([A-Za-z_][\w.]*)((?:\s+[^\s`]+)*)")
 GEO = re.compile(r"(?:^|(?<=[\s`(]))(geo-(?:build|train|data|export|plot))((?:\s+[^\s`]+)*)")

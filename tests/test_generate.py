@@ -475,6 +475,10 @@ def test_a_generation_cut_short_is_never_taken_for_the_finished_dataset(referenc
     full = plans.DataJob("hopper-medium-replay", "generate-full", "hopper-medium-replay-d4rlsize-gen")
     assert full.needs_generation and "cut short by --max-steps before medium's score" in full.describe()
     assert "UNFINISHED" in full.describe()
+    found = {"hopper-medium-replay-d4rlsize-gen": reference}  # the cut-short file where the plan looks for Table 1's
+    resolved = plans.resolve_data("hopper", plans.PROFILES["cpu"], found.get)
+    assert resolved.kind == "generate-full" and resolved.needs_generation
+    assert plans.resolve_data("hopper", plans.PROFILES["cpu"], {"hopper-medium-replay-gen": reference}.get).kind != "full-regeneration"
     capped = plans.DataJob("hopper-medium-replay", "capped-regeneration", str(reference), cap=CAP)
     assert not capped.needs_generation and "UNFINISHED" not in capped.describe()  # cut at its cap by design
     stop = provenance.sac_stop(reference)

@@ -113,6 +113,7 @@ def test_geo_data_list_marks_the_committed_datasets(capsys, monkeypatch, tmp_pat
 
 def test_peers_and_compare_runs_say_a_mistake_in_one_error_line_before_any_work(tmp_path, capsys):
     from geo_reproduce import compare_runs, peers
+    from geo_reproduce import sweep_sepsis_lambda as sweep
 
     foreign = tmp_path / "mine"
     foreign.mkdir()
@@ -122,7 +123,9 @@ def test_peers_and_compare_runs_say_a_mistake_in_one_error_line_before_any_work(
              (peers.main, ["--seeds", "1,1", "--out", str(tmp_path / "o")], "a seed given twice"),
              (peers.main, [], "--out"),
              (peers.main, ["--out", str(foreign)], "no comparison of ours"),  # its REPORT.md would be replaced
-             (compare_runs.main, ["--metric"], "--metric")]
+             (compare_runs.main, ["--metric"], "--metric"),
+             (sweep.main, ["--seeds", "0,,1"], "expected comma-separated integers"),
+             (sweep.main, ["--lambdas", "0.1,nan"], "expected finite numbers"), (sweep.main, ["--lambdas", "a"], "numbers")]
     for main, argv, said in cases:
         with pytest.raises(SystemExit) as stop:
             main(argv)

@@ -207,6 +207,9 @@ def test_a_clamps_bounds_are_in_order_or_named_with_the_other():
     check_hyperparameters(cls(cql_clip_diff_min=-1.0, cql_clip_diff_max=1.0), {})
     with pytest.raises(UserError, match=r"--set cql.cql_clip_diff_min=2: cql_clip_diff_min must be <= cql_clip_diff_max \(1.0\)"):
         check_hyperparameters(cls(cql_clip_diff_min=2.0, cql_clip_diff_max=1.0), {"cql_clip_diff_min": "--set cql.cql_clip_diff_min=2"})
+    iql = algorithm_class("continuous", "iql").Config  # the bound given is the one named, not its default partner
+    with pytest.raises(UserError, match=r"--set iql.log_std_max=-30: log_std_max must be >= log_std_min \(-20.0\)"):
+        check_hyperparameters(iql(log_std_max=-30.0), {"log_std_max": "--set iql.log_std_max=-30", "log_std_min": "default"})
 
 
 def _table(lam: float) -> PenaltyTable:

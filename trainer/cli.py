@@ -2,27 +2,18 @@
 `geo-export`: one seed's trained policy as a TorchScript or ONNX file (trainer/policy.py)."""
 from __future__ import annotations
 
-import re
 import sys
 
 import click
 
 from geo_common.errors import UserError, cli_errors, console_script
+from geo_common.seeds import seeds_option
 from geo_common.threads import threads_option
 from trainer.algos import NAMES
 from trainer.loggers import LOGGERS
 from trainer.options import FORMATS, REQUESTS, RESUME_OPTIONS, TrainConfig
 
 FROM_TASK = "(default: trainer/configs/<task>.toml, else CORL's)"
-
-
-def _seeds(ctx, param, value: str) -> tuple[int, ...]:
-    parts = [s.strip() for s in value.split(",")]
-    if parts == [""]:
-        raise click.BadParameter("give at least one seed")
-    if not all(re.fullmatch(r"-?[0-9]+", s) for s in parts):  # int() would read 1_0 as 10, and 0,,1 hides a seed lost
-        raise click.BadParameter(f"{value!r}: expected comma-separated integers, e.g. 0,1,2")
-    return tuple(int(s) for s in parts)
 
 
 def _loggers(ctx, param, value: str) -> tuple[str, ...]:
@@ -39,7 +30,7 @@ def _loggers(ctx, param, value: str) -> tuple[str, ...]:
 @click.option("--env", help="Evaluation env id, or 'none' to train without evaluation (default: the dataset file's metadata/env_id, e.g. Walker2d-v5 for a -gen regeneration; for D4RL's -v2 files the v4 env of the model they were collected on, e.g. Walker2d-v4; see docs/datasets.md).")
 @click.option("--algo", type=click.Choice(NAMES), help="Algorithm (default: geo-iql with --penalties, else iql).")
 @click.option("--steps", type=int, help="Gradient steps, every seed takes each (default: trainer/configs/<task>.toml's, else 1000000).")
-@click.option("--seeds", default="0", callback=_seeds, help="Comma-separated seeds, trained at once as a batched ensemble.")
+@click.option("--seeds", default="0", callback=seeds_option, help="Comma-separated seeds, trained at once as a batched ensemble.")
 @click.option("--seed", type=int, help="One seed: the same as --seeds N (the singular geo-export takes).")
 @click.option("--eval-every", type=int, help="Evaluate every N steps and at the end (default: trainer/configs/<task>.toml's, else 5000).")
 @click.option("--eval-episodes", type=int, default=TrainConfig.eval_episodes, help="Evaluation episodes per seed.")

@@ -31,7 +31,7 @@ from typing import Any
 
 from geo_common.errors import UserError
 from trainer.algos import CONFIG_SECTIONS, all_hyperparameters
-from trainer.settings import NAMES as SETTINGS, Settings, check_hyperparameters, check_settings, coerce, example, matches
+from trainer.settings import DEFAULT_SOURCE, NAMES as SETTINGS, Settings, check_hyperparameters, check_settings, coerce, example, matches
 from trainer.task_files import DEFAULT, ENV
 from trainer.task_files import configs_dir as _configs_dir
 
@@ -65,7 +65,6 @@ def _read(path: Path | Traversable) -> dict[str, dict[str, Any]]:
     return data
 
 
-DEFAULT_SOURCE = "default"
 SECTIONS = ("common", *dict.fromkeys(s for sections in CONFIG_SECTIONS.values() for s in sections))  # any run's
 
 
@@ -151,7 +150,7 @@ def resolve(algo: str, algo_config: type, dataset: str, extra: str | Path | None
         sources[key] = overridden[key] = where
     for key, value in (flags or {}).items():
         if value is not None:
-            flag = "--" + key.replace("_", "-")
+            flag = ("--no-" if value is False else "--") + key.replace("_", "-")  # as typed: --no-scale-penalty
             if key in overridden:
                 raise UserError(f"{flag} and {overridden[key]} both set {key}; give one of them")
             put(flag, key, value)

@@ -61,9 +61,11 @@ class TrainConfig:
             raise UserError(f"--threads must be >= 1, got {self.threads}")
 
     def named(self) -> frozenset[str]:
-        """The fields its maker named, by keyword or position, whatever their value (every field of a dataclasses.replace
-        copy): a resume refuses a value given even where it is the default (seeds=(0,) of a run of seeds 0 and 1)."""
-        return getattr(self, "_named", frozenset(_FIELDS))
+        """The fields its maker named, by keyword or position, whatever their value: a resume refuses a value given
+        even where it is the default (seeds=(0,) of a run of seeds 0 and 1). A copy made with every field given
+        (dataclasses.replace) names those that differ from the defaults."""
+        named = getattr(self, "_named", None)
+        return named if named is not None else frozenset(n for n in _FIELDS if getattr(self, n) != getattr(_DEFAULT, n))
 
 
 _FIELDS = tuple(f.name for f in dataclasses.fields(TrainConfig))
@@ -73,9 +75,11 @@ _generated_init = TrainConfig.__init__
 @functools.wraps(_generated_init)
 def _noting_init(self: TrainConfig, *args, **kwargs) -> None:
     _generated_init(self, *args, **kwargs)
-    self._named = frozenset(_FIELDS[:len(args)]) | frozenset(kwargs)  # type: ignore[attr-defined]
+    given = frozenset(_FIELDS[:len(args)]) | frozenset(kwargs)
+    self._named = given if len(given) < len(_FIELDS) else None  # type: ignore[attr-defined]  # None: a copy
 
 
+_DEFAULT = TrainConfig()
 TrainConfig.__init__ = _noting_init  # type: ignore[method-assign]
 
 # What a resume may change (recorded with the step it changed at: config.json's "resumes", trainer/run.py); every other

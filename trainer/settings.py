@@ -24,6 +24,8 @@ from typing import Any, Callable
 from geo_common.errors import UserError
 from geo_data.table import valid_lambda_base
 
+DEFAULT_SOURCE = "default"  # where a value no file or flag set comes from (trainer.config.resolve's sources)
+
 MAX_COUNT = 2**63 - 1  # step counts live in int64 (checkpoints, torch's schedulers); more is a typo, not a budget
 MAX_SEED = 2**64 - 1  # torch.Generator.manual_seed's range (numpy's SeedSequence takes any integer >= 0)
 MAX_BATCH = 2**24  # per seed; beyond it the batch alone outgrows any device's memory
@@ -140,8 +142,10 @@ def check_hyperparameters(cfg: Any, sources: dict[str, str], where: str = CONFIG
             if applies(f.name) and not ok(value):
                 raise _fail(sources, f.name, value, must, where)
     for low, high in _ORDERED:
-        if hasattr(cfg, low) and getattr(cfg, low) > getattr(cfg, high):
-            raise _fail(sources, low, getattr(cfg, low), f"<= {high} ({getattr(cfg, high)!r})", where)
+        if hasattr(cfg, low) and (lo := getattr(cfg, low)) > (hi := getattr(cfg, high)):
+            if sources.get(low, DEFAULT_SOURCE) == DEFAULT_SOURCE != sources.get(high, DEFAULT_SOURCE):  # the one given
+                raise _fail(sources, high, hi, f">= {low} ({lo!r})", where)
+            raise _fail(sources, low, lo, f"<= {high} ({hi!r})", where)
 
 
 def check_run_options(options: Any, flag: Callable[[str], str]) -> None:

@@ -69,8 +69,10 @@ class Run:
 
     @property
     def lambda_base(self) -> float | None:
-        """The λ_base the penalty trained at (config.json's table.lambda_base_used); None for a run without a table."""
-        return (self.config.get("table") or {}).get("lambda_base_used")
+        """The λ_base the penalty trained at (config.json's table.lambda_base_used); None for a run that trained on no
+        penalty, a table beside it or not (runs from before recorded the table's λ_base for an IQL run too)."""
+        table = self.config.get("table") or {}
+        return None if table.get("penalty_used") is False else table.get("lambda_base_used")
 
     def stat(self, name: str) -> Stat | None:
         entry = self.summary.get("metrics", {}).get(name)
