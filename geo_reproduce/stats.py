@@ -105,11 +105,13 @@ EQUIVALENCE_MARGIN = 5.0  # points of normalised score: "≈" in the paper's sen
 
 
 def equivalence_verdict(delta: Estimate, margin: float = EQUIVALENCE_MARGIN) -> str:
-    """held | not held | inconclusive at this budget, from the CI of x − y for the claim x ≈ y: held when it lies
-    inside ±margin, not held when it excludes 0, else undecided."""
+    """held | not held | inconclusive at this budget, from the CI of x − y for the claim x ≈ y, as an equivalence
+    test reads it: held when the CI lies inside ±margin, not held when it lies wholly beyond it (the difference is
+    shown to exceed the margin), else undecided. (Until 2026-12-24 "not held" was a CI excluding 0, which tests a
+    difference, not its size: a CI of [−41, −4] was "not held" though it reaches inside the margin; docs/notebook.md.)"""
     if -margin <= delta.low and delta.high <= margin:
         return "held"
-    if delta.low > 0 or delta.high < 0:
+    if delta.low > margin or delta.high < -margin:
         return "not held"
     return "inconclusive at this budget"
 

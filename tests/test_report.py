@@ -169,7 +169,8 @@ def test_verdicts_on_crafted_numbers(built):
     assert "threshold 62.5" in converge["evidence"] and converge["status"] == "inconclusive at this budget"
     assert find("IQL on walker2d")["status"] == "not held"
     assert find("IQL on halfcheetah")["status"] == "not tested"
-    assert find("BC is the floor")["status"] == "held"
+    floor = find("BC is the floor")  # walker2d has neither BC nor CQL: "on every task" is untested there
+    assert floor["status"] == "not tested" and "held on 3 of 6 pairs" in floor["evidence"] and "BC not run" in floor["evidence"]
     assert find("the paper's ΔQ")["status"] == "held"
     assert find("one common critic")["status"] == "not tested"  # the crafted runs hold no delta_q_common
     # IQL agrees more (0.7 vs 0.6) but survives more than the clinicians (0.81 vs 0.78): not over-regularised.
@@ -374,7 +375,12 @@ def test_the_bc_floor_is_not_held_while_one_of_its_algorithms_has_no_step_in_com
     assert v.status == "not tested" and "IQL − BC on hopper-medium-replay" in v.evidence
     assert "CQL − BC on hopper-medium-replay: no step both evaluated yet (CQL at 7/200 steps, BC 20 steps)" in v.evidence
     del runs[("hopper-medium-replay", "cql")]
-    assert verdict_bc_floor(runs).status == "held"  # where CQL was not run, the claim is over the algorithms that were
+    v = verdict_bc_floor(runs)  # "each ... on every task": an algorithm not run is a pair untested, not left out
+    assert v.status == "not tested" and "held on 1 of 3 pairs" in v.evidence and "CQL − BC on hopper-medium-replay: CQL not run" in v.evidence
+    curve_run(tmp_path / "more", "hopper-medium-replay", "cql", {10: [30, 31, 32], 20: [50, 51, 52]}, steps=20)
+    curve_run(tmp_path / "more", "hopper-medium-replay", "geo-iql", {10: [30, 31, 32], 20: [70, 71, 72]}, steps=20)
+    runs.update({(r.task, r.algo): r for r in find_runs([tmp_path / "more"])})
+    assert verdict_bc_floor(runs).status == "held"  # every pair of the one task run, at one budget
 
 
 def test_finished_runs_of_two_budgets_compare_at_the_shorter_one(tmp_path):
@@ -383,9 +389,11 @@ def test_finished_runs_of_two_budgets_compare_at_the_shorter_one(tmp_path):
     curve_run(tmp_path, "hopper-medium-replay", "geo-iql", {10: [20, 21, 22], 20: [40, 41, 42], 100: [90, 91, 92]}, steps=100)
     runs = {(r.task, r.algo): r for r in find_runs([tmp_path])}
     v = verdict_beats(runs, "hopper-medium-replay", "geo-iql", "cql", "Geo-IQL surpasses CQL")
-    assert v.status == "not held" and "at step 20, the shorter budget" in v.evidence and "= -10.00" in v.evidence
+    # Geo-IQL at step 20 is mid-schedule (its learning rate still high): the numbers are kept, the claim undecided
+    assert v.status == "not tested" and "at step 20, the shorter budget, the longer run mid-schedule" in v.evidence
+    assert "= -10.00" in v.evidence
     geo_vs_cql = {r[1]: r for r in comparisons_table(runs).csv_rows}["cql"]
-    assert geo_vs_cql[2:4] == [20, False] and geo_vs_cql[-1] == "not held"
+    assert geo_vs_cql[2:4] == [20, False] and geo_vs_cql[-1] == "none (other budgets: Geo-IQL lower)"
 
 
 def test_finished_runs_of_one_budget_compare_their_finals(tmp_path):

@@ -119,11 +119,14 @@ def test_convergence_threshold_is_a_share_of_the_way_from_the_lowest_start_to_th
     assert stats.convergence_threshold([0.0], [40.0], 0.5) == pytest.approx(0.5 * 40.0)  # from 0: a share of the end
 
 
-def test_equivalence_is_a_ci_inside_the_margin_and_its_opposite_a_ci_that_excludes_zero():
+def test_equivalence_is_a_ci_inside_the_margin_and_its_opposite_a_ci_beyond_it():
     E = stats.Estimate
     assert stats.equivalence_verdict(E(0.5, -4.9, 4.9)) == "held"
     assert stats.equivalence_verdict(E(0.5, -5.1, 4.9)) == "inconclusive at this budget"  # too wide to say ≈
     assert stats.equivalence_verdict(E(2.0, 0.5, 4.0)) == "held"  # a small, real difference is still ≈
-    assert stats.equivalence_verdict(E(8.0, 0.5, 12.0)) == "not held"
-    assert stats.equivalence_verdict(E(-8.0, -12.0, -0.5)) == "not held"
+    assert stats.equivalence_verdict(E(8.0, 5.5, 12.0)) == "not held"  # shown to exceed the margin
+    assert stats.equivalence_verdict(E(-16.5, -41.2, -5.5)) == "not held"
+    # A difference that excludes 0 but reaches inside the margin is not shown to exceed it (walker2d's at 200k)
+    assert stats.equivalence_verdict(E(-16.5, -41.2, -3.7)) == "inconclusive at this budget"
+    assert stats.equivalence_verdict(E(8.0, 0.5, 12.0)) == "inconclusive at this budget"
     assert stats.equivalence_verdict(E(1.0, -1.5, 1.5), margin=1.0) == "inconclusive at this budget"

@@ -23,6 +23,12 @@ class Alignment:
     interim: bool  # one run is unfinished: the numbers describe `step`, not the budget, and decide nothing
     note: str  # "" for finals at one budget; else the step and why
 
+    @property
+    def decides(self) -> bool:
+        """Whether a claim about final scores can be decided here: both finals at one budget. At the shorter budget's
+        step the longer run is mid-schedule (its cosine learning rate still high), so that decides nothing either."""
+        return self.step is None
+
     def scores(self, run: Run, metric: str = "score") -> np.ndarray | None:
         """`run`'s `metric` per seed at the aligned step; None where it was not evaluated there."""
         if self.step is None:
@@ -59,7 +65,7 @@ def align(a: Run | None, b: Run | None, metric: str = "score") -> Alignment | No
     if not common:
         return None
     step, interim = int(max(common)), not (a.finished and b.finished)
-    why = "the last step both evaluated" if interim else "the shorter budget"
+    why = "the last step both evaluated" if interim else "the shorter budget, the longer run mid-schedule"
     note = f"at step {step:,}, {why} ({progress(a)}, {progress(b)})"
     return Alignment(step, interim, ("interim, unfinished: " if interim else "") + note)
 

@@ -28,11 +28,12 @@ def _missing(claim: str, what: str) -> Verdict:
 
 
 def _at(verdict: Verdict, at: Alignment) -> Verdict:
-    """`verdict` as the step of its numbers allows: said where they stand, and a pair with an unfinished run
-    decides nothing ('not tested', its interim numbers kept)."""
+    """`verdict` as the step of its numbers allows: said where they stand, and a pair that is not at both finals
+    of one budget (one run unfinished, or budgets of different length) decides nothing ('not tested', its numbers
+    kept)."""
     if not at.note:
         return verdict
-    return Verdict(verdict.claim, "not tested" if at.interim else verdict.status, f"{at.note}: {verdict.evidence}",
+    return Verdict(verdict.claim, verdict.status if at.decides else "not tested", f"{at.note}: {verdict.evidence}",
                    at=at.note)
 
 
@@ -108,23 +109,30 @@ def verdict_beats(runs: dict[tuple[str, str], Run], task: str, winner: str, lose
 
 def verdict_bc_floor(runs: dict[tuple[str, str], Run]) -> Verdict:
     claim = "BC is the floor: CQL, IQL and Geo-IQL each score above BC on every task (Table 1)"
-    found = []
+    found = []  # (status, the pair, its evidence)
     for task in MUJOCO_TASKS:
         for algo in ("cql", "iql", "geo-iql"):
+            name = f"{ALGO_NAMES[algo]} − BC on {task}"
             if (pair := paired(runs, task, algo, "bc")) is not None:
                 other, bc, at = pair
                 delta = stats.difference(other, bc)
-                verdict = _at(Verdict(claim, stats.verdict(delta), f"{ALGO_NAMES[algo]} − BC on {task}: {delta}"), at)
-                found.append((verdict.status, verdict.evidence))
+                verdict = _at(Verdict(claim, stats.verdict(delta), f"{name}: {delta}"), at)
+                found.append((verdict.status, name + ("" if at.decides else " (other budgets)"), verdict.evidence))
             elif (task, algo) in runs and (task, "bc") in runs:  # both ran, but were never evaluated at one step
-                found.append(("not tested", f"{ALGO_NAMES[algo]} − BC on {task}: no step both evaluated yet "
-                                            f"({progress(runs[(task, algo)])}, {progress(runs[(task, 'bc')])})"))
+                found.append(("not tested", name, f"{name}: no step both evaluated yet "
+                                                  f"({progress(runs[(task, algo)])}, {progress(runs[(task, 'bc')])})"))
+            elif any(key[0] == task for key in runs):  # "on every task": a pair never run is a pair untested
+                missing = " and ".join(ALGO_NAMES[a] for a in (algo, "bc") if (task, a) not in runs)
+                found.append(("not tested", f"{name} ({missing} not run)", f"{name}: {missing} not run"))
     if not found:
         return _missing(claim, "BC and an offline RL algorithm on one task")
-    statuses = {v for v, _ in found}
-    status = ("not held" if "not held" in statuses else "not tested" if "not tested" in statuses
-              else "held" if statuses == {"held"} else "inconclusive at this budget")
-    return Verdict(claim, status, "; ".join(text for _, text in found) + " (IQM differences, 95% CIs)")
+    statuses = [status for status, _, _ in found]
+    status = ("not held" if "not held" in statuses else "held" if set(statuses) == {"held"}
+              else "not tested" if "not tested" in statuses else "inconclusive at this budget")
+    partly = "" if status != "not tested" else (f"held on {statuses.count('held')} of {len(found)} pairs; untested: "
+                                               + ", ".join(name for s, name, _ in found if s == "not tested"))
+    evidence = "; ".join([*([partly] if partly else []), *(text for _, _, text in found)]) + " (IQM differences, 95% CIs)"
+    return Verdict(claim, status, evidence, at=partly)
 
 
 def verdict_delta_q_signs(runs: dict[tuple[str, str], Run], metric: str = "delta_q") -> Verdict:
