@@ -158,7 +158,10 @@ def results_block(root: Path) -> str:
     lines = [BEGIN, "", "### Table 1 (D4RL MuJoCo), at the cpu budget", "",
              f"From the committed runs in {', '.join(_link(s) for s in SOURCES[:-1])} (their REPORT.md has every "
              "table). A claim is **held** or **not held** only where the 95% CI of its difference decides it, else "
-             "**inconclusive at this budget**; **not tested** where its runs are not committed.", "",
+             "**inconclusive at this budget**; **not tested** where its runs are not committed or not at one budget. "
+             "Each verdict is of this budget's runs (a 200k-step cosine schedule), not of the paper's 1M-step claim "
+             "quoted in it: the 1M pair is the next section. IQM: the mean of the middle half of the seeds' scores "
+             "(scipy's trim_mean(·, 0.25), as rliable; with 5 seeds the middle 3).", "",
              *table1_lines(runs), "", *map(verdict_line, table1), "",
              f"![Fig. 6: score over training, IQM over seeds with a 95% bootstrap band]({FIGURE})", "",
              *paper_budget_lines(root), *peer_lines(root)]

@@ -177,7 +177,9 @@ def render(sections: dict[str, tuple[str, TableSet]], figures: list[Path], runs:
         f"**Data:** {'; '.join(sorted({dataset_source(r) for r in runs.values()})) or 'none'}.",
         "",
         f"Written {datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}. Every number below carries the budget it "
-        "ran on; the paper's numbers are from 5 seeds × 1M steps on D4RL's files and the MIMIC-III cohort.",
+        "ran on; the paper's MuJoCo numbers are from 5 seeds × 1M steps on D4RL's files, its sepsis numbers from the "
+        "MIMIC-III cohort (it states no step count there). IQM: the interquartile mean over seeds, the mean of the middle "
+        "half of their scores (scipy's trim_mean(·, 0.25), as rliable computes it; with 5 seeds the middle 3).",
         "",
         *([context["note"], ""] if context.get("note") else []),
         "## Datasets used",
