@@ -202,13 +202,13 @@ def budget_of(run: Run) -> str:
     text = f"{int(done):,}" + (f"/{int(steps):,}" if steps is not None and done != steps else "") + f" steps × {seeds} seeds"
     if budget.get("eval_episodes"):
         text += f", {budget['eval_episodes']} eval ep"
-    precision = run.config.get("precision", run.config.get("train", {}).get("precision"))  # computed, else asked
-    if precision and precision != "fp32":
-        text += f", {precision}"
+    if run.precision != "fp32":  # computed, else asked
+        text += f", {run.precision}"
     if profile := profile_of(run):
         text = f"{profile}: {text}"
-    if not run.finished:
-        text += " (unfinished)"
+    if not run.finished:  # its numbers are its last evaluation's, which may lie before the steps trained
+        curve = run.curve("score")
+        text += f" (unfinished, last evaluated at step {int(curve[0][-1]):,})" if curve is not None else " (unfinished)"
     return text
 
 
