@@ -548,3 +548,12 @@ def test_a_run_whose_resume_records_are_damaged_is_one_error_naming_its_config(t
     with pytest.raises(UserError, match=r"config.json: a damaged run config \(its resumes malformed\)"):
         find_runs([tmp_path])
     assert run.is_dir()  # read, not touched
+
+
+def test_a_runs_thread_count_is_its_own_not_the_orchestrators(tmp_path):
+    from geo_reproduce.report.runs import machine_of
+
+    stamp = {"machine": "vm (AMD EPYC × 2 cores, 2 torch threads, torch 2.13.0+cpu)"}  # the parent process's count
+    curve_run(tmp_path, "hopper-medium-replay", "iql", {10: [1, 2, 3]}, steps=10, stamp=stamp, config={"torch_threads": 1})
+    (run,) = find_runs([tmp_path])
+    assert machine_of(run) == "vm (AMD EPYC × 2 cores, 1 torch threads, torch 2.13.0+cpu)"

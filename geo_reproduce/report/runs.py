@@ -218,5 +218,8 @@ def cpus_of(run: Run) -> list[str]:
 
 
 def machine_of(run: Run) -> str:
-    """Machine, device and thread count a run's speed was measured on."""
-    return str(run.stamp.get("machine") or run.summary.get("device", ""))
+    """Machine, device and thread count a run's speed was measured on. The thread count is the run's own (config.json's
+    torch_threads): reproduce.json's stamp names the orchestrating process's, which may be another (2 for 1)."""
+    stamp = str(run.stamp.get("machine") or run.summary.get("device", ""))
+    threads = run.config.get("torch_threads")
+    return stamp if threads is None else re.sub(r"\d+ torch threads", f"{threads} torch threads", stamp)
