@@ -75,7 +75,7 @@ def verdict_hopper_spread(runs: dict[tuple[str, str], Run]) -> Verdict:
 
 def verdict_convergence(runs: dict[tuple[str, str], Run], task: str = "hopper-medium-replay") -> Verdict:
     claim = (f"Geo-IQL reaches {CONVERGENCE_RULE} in fewer gradient steps than IQL "
-             f"on {task} (Fig. 6)")
+             f"on {task} (Fig. 6; the paper says than both baselines: CQL's runs here are of another budget)")
     threshold, steps, _ = steps_to_threshold(runs, task)
     if "geo-iql" not in steps or "iql" not in steps:
         return _missing(claim, f"{task} IQL and Geo-IQL learning curves")
