@@ -72,6 +72,8 @@ def _plain(value: Any) -> Any:
 def _check_out(out: Path, format: str, inputs: list[str]) -> None:
     """Before any data loads: --out is writable, never an input, and either new or a copy of ours."""
     refuse_input(out, inputs, "--out")
+    if format == "d4rl" and out.suffix.lower() not in (".hdf5", ".h5"):  # another name is another loader's (.csv)
+        raise UserError(f"--out {out}: a D4RL-layout copy is HDF5; name it .hdf5 or .h5")
     if out.exists() and not read_provenance(out):
         what = "a file" if out.is_file() else "a folder"
         raise UserError(f"cannot write {out}: it is {what} that geo-data export did not write (nothing was written); "

@@ -47,7 +47,12 @@ def rescaled_penalty(penalty: np.ndarray, lambda_table: float, lambda_base: floa
         return penalty
     if lambda_table == 0:
         raise ValueError("a table built with lambda_base = 0 holds no penalty to rescale; rebuild it")
-    return (penalty * np.float32(lambda_base / lambda_table)).astype(np.float32)
+    with np.errstate(over="ignore", invalid="ignore"):  # said below, in words
+        scaled = (penalty * np.float32(lambda_base / lambda_table)).astype(np.float32)
+    if not np.isfinite(scaled).all():  # float32 overflows past ≈ 3.4e38: r − P would be −inf or NaN
+        raise ValueError(f"lambda_base {lambda_base:g} makes the penalty overflow float32 (its largest P "
+                         f"{float(penalty.max()):g} at lambda_base {lambda_table:g}); give a smaller one")
+    return scaled
 
 
 @dataclass

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import hashlib
+import numbers
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -62,17 +63,45 @@ class Transitions:
     def __post_init__(self) -> None:
         self.observations = np.ascontiguousarray(self.observations, dtype=np.float32)
         self.next_observations = np.ascontiguousarray(self.next_observations, dtype=np.float32)
-        action_dtype = np.int64 if self.action_kind == DISCRETE else np.float32
-        self.actions = np.ascontiguousarray(self.actions, dtype=action_dtype)
-        self.rewards = np.ascontiguousarray(self.rewards, dtype=np.float32).reshape(-1)
-        self.terminals = np.ascontiguousarray(as_flags(self.terminals, self.where, "terminals")).reshape(-1)
-        self.episode_ends = np.ascontiguousarray(as_flags(self.episode_ends, self.where, "episode_ends")).reshape(-1)
+        if self.action_kind == DISCRETE:
+            self.actions = self._indices(self.actions)
+        else:
+            self.actions = np.ascontiguousarray(self.actions, dtype=np.float32)
+        self.rewards = np.ascontiguousarray(self._per_row(self.rewards, "rewards"), dtype=np.float32)
+        self.terminals = np.ascontiguousarray(as_flags(self._per_row(self.terminals, "terminals"), self.where, "terminals"))
+        self.episode_ends = np.ascontiguousarray(as_flags(self._per_row(self.episode_ends, "episode_ends"), self.where,
+                                                          "episode_ends"))
         if self.action_kind == CONTINUOUS and self.actions.ndim == 1:
             self.actions = self.actions[:, None]
         self.validate()
 
     def __len__(self) -> int:
         return self.observations.shape[0]
+
+    def _per_row(self, values: Any, key: str) -> np.ndarray:
+        """One value per row, [N] or [N, 1]; another shape ([N/2, 2]) flattened would pass the length check."""
+        if values is None:
+            raise UserError(f"{self.where}: {key} missing (one value per row)")
+        values = np.asarray(values)
+        if values.ndim == 2 and values.shape[1] == 1:
+            values = values[:, 0]
+        if values.ndim != 1:
+            raise UserError(f"{self.where}: {key} must hold one value per row ([N] or [N, 1]), got shape {values.shape}")
+        return values
+
+    def _indices(self, actions: Any) -> np.ndarray:
+        """Discrete actions as int64 indices; a value that is no whole number (1.7, −0.5, NaN) would be cast to
+        another action. n_actions a whole number too."""
+        if self.n_actions is not None and (isinstance(self.n_actions, bool) or not isinstance(self.n_actions, numbers.Integral)):
+            raise UserError(f"{self.where}: n_actions must be a whole number, got {self.n_actions!r}")
+        values = np.asarray(actions)
+        if values.dtype.kind == "f" and not (np.isfinite(values).all() and (values == np.round(values)).all()):
+            bad = values[~(np.isfinite(values) & (values == np.round(values)))]
+            raise UserError(f"{self.where}: discrete actions must be whole numbers (indices), got {bad.flat[0]!r} "
+                            f"({bad.size} such values)")
+        if values.dtype.kind not in "biuf":
+            raise UserError(f"{self.where}: discrete actions must be whole numbers (indices), got dtype {values.dtype}")
+        return np.ascontiguousarray(values, dtype=np.int64)
 
     @property
     def obs_dim(self) -> int:

@@ -94,11 +94,27 @@ class ManifoldScorer:
 
     def knn_distance(self, observations: np.ndarray, action_features: np.ndarray) -> np.ndarray:
         """Ũ of new points: mean Euclidean distance to the k nearest data points (float64 [M])."""
-        obs = np.asarray(observations, dtype=np.float64).reshape(-1, len(self.state_mean))
-        acts = np.asarray(action_features, dtype=np.float64).reshape(len(obs), -1)
+        obs, acts = self._pairs(observations, action_features)
         z = pm.embed(obs, acts, self.state_mean, self.state_std)
-        sq, _ = knn.search(self.index, z, self.k, progress=False)
-        return np.sqrt(np.maximum(sq.astype(np.float64), 0.0)).mean(axis=1)
+        sq, ids = knn.search(self.index, z, self.k, progress=False)
+        distance = np.sqrt(np.maximum(sq.astype(np.float64), 0.0)).mean(axis=1)
+        return np.where((ids < 0).any(axis=1), np.inf, distance)  # fewer than k found in the probed cells: far
+
+    def _pairs(self, observations: np.ndarray, action_features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """[M, ds] and [M, da] float64 of one pair ([ds], [da]) or M; a shape the index was not built for (another
+        dataset's pairs, transposed observations) or a non-finite value is a UserError, never a score."""
+        ds, da = len(self.state_mean), self.index.d - len(self.state_mean)
+        obs, acts = np.asarray(observations, dtype=np.float64), np.asarray(action_features, dtype=np.float64)
+        if obs.ndim == 1 and obs.shape == (ds,):
+            obs = obs[None]
+        if acts.ndim == 1 and len(obs) * da == acts.size:  # one pair's action, or M one-wide ones
+            acts = acts.reshape(len(obs), da)
+        if obs.ndim != 2 or obs.shape[1] != ds or acts.shape != (len(obs), da):
+            raise UserError(f"the scorer's pairs are observations [M, {ds}] and action features [M, {da}] (its table's "
+                            f"dataset), got {obs.shape} and {acts.shape}")
+        if not (np.isfinite(obs).all() and np.isfinite(acts).all()):
+            raise UserError("observations or action features hold NaN or inf: no distance to score")
+        return obs, acts
 
     def uncertainty(self, observations: np.ndarray, action_features: np.ndarray) -> np.ndarray:
         """U = (Ũ − τ)/σ_MAD of new (s, a) pairs, with the table's τ and σ_MAD (float64 [M])."""

@@ -162,6 +162,14 @@ def test_manifold_scorer_far_point_is_uncertain_data_point_is_familiar(tmp_path)
     u = scorer.uncertainty(t.observations[rows], t.actions[rows])
     np.testing.assert_allclose(u, (u_tilde - table.meta["stats"]["tau"]) / table.meta["stats"]["sigma_mad"], rtol=1e-6)
     assert np.all(u <= table.columns["uncertainty"][rows] + 1e-4)  # ≈ its own U, a little less (self counted)
+    one = scorer.uncertainty(t.observations[0], t.actions[0])  # one pair, unbatched
+    np.testing.assert_allclose(one, scorer.uncertainty(t.observations[:1], t.actions[:1]))
+    for obs, act, said in ((t.observations[:8].T, t.actions[:4], "observations \\[M, 4\\]"),  # transposed: no score
+                           (np.zeros((4, 2)), np.zeros((4, 1)), "got \\(4, 2\\)"),  # another dataset's pairs
+                           (t.observations[:4], np.zeros((4, 3)), "action features \\[M, 2\\]"),
+                           (np.full((2, 4), np.nan), t.actions[:2], "NaN or inf")):
+        with pytest.raises(UserError, match=said):
+            scorer.uncertainty(obs, act)
 
 
 def test_manifold_scorer_needs_its_index(tmp_path):

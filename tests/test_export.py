@@ -143,6 +143,15 @@ def test_a_bad_lambda_base_is_one_error_line(inputs, tmp_path, value):
     assert not (tmp_path / "c.hdf5").exists()
 
 
+def test_a_lambda_base_that_overflows_float32_or_a_name_of_another_format_is_one_error_line(inputs, tmp_path):
+    data, table = inputs
+    one_error_line(export(data, "--penalties", table, "--lambda-base", "1e38", "--out", tmp_path / "c.hdf5"),
+                   "makes the penalty overflow float32")  # r − P would be −inf and NaN, written and exit 0
+    one_error_line(export(data, "--penalties", table, "--lambda-base", "0.3", "--out", tmp_path / "c.csv"),
+                   "name it .hdf5 or .h5")
+    assert not list(tmp_path.glob("c.*"))
+
+
 def test_the_d4rl_copy_reads_as_d4rls_keys_and_in_this_projects_loader(inputs, tmp_path):
     data, table = inputs
     out = penalised_copy(data, table, tmp_path / "copy.hdf5")
@@ -217,8 +226,9 @@ def test_an_export_replaces_only_its_own_copies(inputs, tmp_path):
     (tmp_path / "folder").mkdir()
     (tmp_path / "folder" / "x").write_text("mine\n")
     before = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
-    for out, fmt in ((mine, "d4rl"), (tmp_path / "notes.txt", "d4rl"), (tmp_path / "folder", "minari")):
-        one_error_line(export(data, "--penalties", table, "--lambda-base", "0.3", "--format", fmt, "--out", out), "geo-data export did not write")
+    for out, fmt, said in ((mine, "d4rl", "geo-data export did not write"), (tmp_path / "notes.txt", "d4rl", "name it .hdf5"),
+                           (tmp_path / "folder", "minari", "geo-data export did not write")):
+        one_error_line(export(data, "--penalties", table, "--lambda-base", "0.3", "--format", fmt, "--out", out), said)
     for out in (data, table):
         one_error_line(export(data, "--penalties", table, "--lambda-base", "0.3", "--out", out), "an input of this command")
     assert {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()} == before

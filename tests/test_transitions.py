@@ -49,6 +49,10 @@ def test_fingerprint_tracks_content_not_name_or_input_dtype():
         ({"next_observations": np.zeros((20, 4))}, "next_observations shape"),
         ({"observations": np.zeros((0, 3)), "next_observations": np.zeros((0, 3))}, "non-empty"),
         ({"actions": np.zeros((20, 2, 2))}, "actions must be 2-D"),
+        # a [10, 2] array has 20 values: flattened it would pass the length check as 20 rows of something else
+        ({"rewards": np.zeros((10, 2))}, r"rewards must hold one value per row \(\[N\] or \[N, 1\]\), got shape \(10, 2\)"),
+        ({"episode_ends": np.zeros((4, 5), bool)}, "episode_ends must hold one value per row"),
+        ({"terminals": None}, "terminals missing"),
     ],
 )
 def test_bad_shapes_raise_user_errors(overrides, message):
@@ -61,6 +65,16 @@ def test_nan_is_reported_with_its_row():
     obs[7, 1] = np.nan
     with pytest.raises(UserError, match="observations has NaN or inf values \\(first at row 7\\)"):
         make(observations=obs)
+
+
+def test_discrete_actions_are_whole_numbers_and_a_reward_column_is_read_as_one():
+    for bad in (np.r_[0.0, 1.7, np.zeros(18)], np.r_[-0.5, np.zeros(19)], np.r_[np.nan, np.zeros(19)]):
+        with pytest.raises(UserError, match="discrete actions must be whole numbers"):  # int() would pick another action
+            make(actions=bad, action_kind="discrete", n_actions=25)
+    with pytest.raises(UserError, match="n_actions must be a whole number, got 2.5"):
+        make(actions=np.zeros(20), action_kind="discrete", n_actions=2.5)
+    assert make(actions=np.arange(20.0), action_kind="discrete", n_actions=25).actions.dtype == np.int64  # 3.0 is 3
+    np.testing.assert_array_equal(make(rewards=make().rewards[:, None]).rewards, make().rewards)  # [N, 1] is [N]
 
 
 def test_discrete_actions_are_range_checked():

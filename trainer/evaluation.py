@@ -113,6 +113,7 @@ class MujocoEvaluator:
                 for rows in (np.flatnonzero(seed == m) for m in range(len(self.seeds)))
             ]
         )
+        keep = keep[np.isfinite(obs[keep]).all(axis=1) & np.isfinite(actions[keep]).all(axis=1)]  # the scorer refuses NaN
         u = np.asarray(self.scorer.uncertainty(obs[keep], actions[keep].astype(np.float32)), dtype=np.float64)
         return np.bincount(seed[keep], weights=u, minlength=len(self.seeds)) / np.bincount(
             seed[keep], minlength=len(self.seeds)
