@@ -53,8 +53,9 @@ def _numeric(table, column: str, path: Path) -> np.ndarray:
 def load_csv(path: str | Path, split_seed: int = 0) -> Transitions:
     path = Path(path)
     table = _read_table(path)
-    if twice := sorted({c for c in table.column_names if table.column_names.count(c) > 1}):  # arrow cannot pick one
-        raise UserError(f"{path}: column(s) {', '.join(twice)} appear more than once; each must be named once")
+    read = [c for c in table.column_names if c in REQUIRED or c.startswith("o:")]  # the columns the loader takes
+    if twice := sorted({c for c in read if table.column_names.count(c) > 1}):  # arrow cannot pick one of them
+        raise UserError(f"{path}: column(s) {', '.join(map(repr, twice))} appear more than once; each must be named once")
     missing = [c for c in REQUIRED if c not in table.column_names]
     features = [c for c in table.column_names if c.startswith("o:")]
     if missing:

@@ -93,7 +93,7 @@ class Transitions:
         """Discrete actions as int64 indices; a value that is no whole number (1.7, −0.5, NaN) would be cast to
         another action. n_actions a whole number too."""
         if self.n_actions is not None and (isinstance(self.n_actions, bool) or not isinstance(self.n_actions, numbers.Integral)):
-            raise UserError(f"{self.where}: n_actions must be a whole number, got {self.n_actions!r}")
+            raise UserError(f"{self.where}: n_actions must be an int, got {self.n_actions!r}")
         values = np.asarray(actions)
         if values.dtype.kind == "f" and not (np.isfinite(values).all() and (values == np.round(values)).all()):
             bad = values[~(np.isfinite(values) & (values == np.round(values)))]

@@ -212,7 +212,7 @@ def report(curves: dict[str, list[dict[int, float]]], meta: dict, ours: dict[str
     lines += [f"| {claim} | {d.signed()} | **{v}** |" for claim, v, d in found]
     lines += ["", f"P(Geo-IQL > IQL, both d3rlpy): {probability_of_improvement(geo, iql)}. \"Beats\" is held only when "
                   f"the CI of Δ lies above 0; \"≈\" when it lies inside ±{EQUIVALENCE_MARGIN:g} points, not held when it "
-                  "excludes 0.", ""]
+                  f"lies wholly beyond ±{EQUIVALENCE_MARGIN:g}, else inconclusive.", ""]
     results = {"dataset": meta["dataset"], "d3rlpy": meta["d3rlpy"], "ours": meta["ours"],
                "budget": f"{len(geo)} seeds × {meta['steps']:,} steps, {meta['episodes']} eval ep",
                "rows": {row: {"iqm": [e.point, e.low, e.high], "per_seed": shown[row].tolist()}

@@ -107,8 +107,8 @@ class ManifoldScorer:
         obs, acts = np.asarray(observations, dtype=np.float64), np.asarray(action_features, dtype=np.float64)
         if obs.ndim == 1 and obs.shape == (ds,):
             obs = obs[None]
-        if acts.ndim == 1 and len(obs) * da == acts.size:  # one pair's action, or M one-wide ones
-            acts = acts.reshape(len(obs), da)
+        if acts.ndim == 1 and ((len(obs) == 1 and acts.size == da) or (da == 1 and acts.size == len(obs))):
+            acts = acts.reshape(len(obs), da)  # one pair's action, or M one-wide ones
         if obs.ndim != 2 or obs.shape[1] != ds or acts.shape != (len(obs), da):
             raise UserError(f"the scorer's pairs are observations [M, {ds}] and action features [M, {da}] (its table's "
                             f"dataset), got {obs.shape} and {acts.shape}")

@@ -67,7 +67,7 @@ def test_split_is_a_seeded_permutation_of_stays(tmp_path):
         (HEADER + "\n1,0,0,t,0,50,80,25,1\n", "a:action must be integers 0..24"),
         (HEADER + "\n1,0,0,t,0,50,80,2.5,1\n", "a:action must be integers"),
         (HEADER + "\n1,0,0,t,0,50,80,2,0\n1,0,0,t,0,50,81,2,1\n", "traj 1 has step 0 twice"),
-        ("traj,step,o:hr,o:hr,a:action,r:reward\n1,0,5,7,0,0\n", "o:hr appear more than once"),
+        ("traj,step,o:hr,o:hr,a:action,r:reward\n1,0,5,7,0,0\n", "'o:hr' appear more than once"),
     ],
 )
 def test_bad_files_name_the_file_and_the_problem(tmp_path, text, problem):
@@ -81,3 +81,9 @@ def test_bad_files_name_the_file_and_the_problem(tmp_path, text, problem):
 def test_missing_file(tmp_path):
     with pytest.raises(UserError, match="no such file"):
         load_csv(tmp_path / "absent.csv")
+
+
+def test_a_column_the_loader_does_not_read_may_repeat(tmp_path):
+    path = tmp_path / "extra.csv"  # trailing empty headers and a repeated bookkeeping column: nothing the loader takes
+    path.write_text("traj,step,o:hr,a:action,r:reward,m:x,m:x,,\n1,0,5,0,0,1,1,,\n1,1,6,1,1,1,1,,\n")
+    assert len(load_dataset(path)) >= 1

@@ -71,7 +71,7 @@ def test_discrete_actions_are_whole_numbers_and_a_reward_column_is_read_as_one()
     for bad in (np.r_[0.0, 1.7, np.zeros(18)], np.r_[-0.5, np.zeros(19)], np.r_[np.nan, np.zeros(19)]):
         with pytest.raises(UserError, match="discrete actions must be whole numbers"):  # int() would pick another action
             make(actions=bad, action_kind="discrete", n_actions=25)
-    with pytest.raises(UserError, match="n_actions must be a whole number, got 2.5"):
+    with pytest.raises(UserError, match="n_actions must be an int, got 2.5"):
         make(actions=np.zeros(20), action_kind="discrete", n_actions=2.5)
     assert make(actions=np.arange(20.0), action_kind="discrete", n_actions=25).actions.dtype == np.int64  # 3.0 is 3
     np.testing.assert_array_equal(make(rewards=make().rewards[:, None]).rewards, make().rewards)  # [N, 1] is [N]

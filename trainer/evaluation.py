@@ -115,9 +115,10 @@ class MujocoEvaluator:
         )
         keep = keep[np.isfinite(obs[keep]).all(axis=1) & np.isfinite(actions[keep]).all(axis=1)]  # the scorer refuses NaN
         u = np.asarray(self.scorer.uncertainty(obs[keep], actions[keep].astype(np.float32)), dtype=np.float64)
-        return np.bincount(seed[keep], weights=u, minlength=len(self.seeds)) / np.bincount(
-            seed[keep], minlength=len(self.seeds)
-        )
+        finite = np.isfinite(u)  # inf: a pair with fewer than k neighbours in the probed cells
+        total = np.bincount(seed[keep][finite], weights=u[finite], minlength=len(self.seeds))
+        count = np.bincount(seed[keep][finite], minlength=len(self.seeds))
+        return np.divide(total, count, out=np.full(len(self.seeds), np.nan), where=count > 0)  # NaN: nothing to score
 
     def close(self) -> None:
         self.envs.close()

@@ -2,8 +2,8 @@
 
 A run's final score is its score at its own last evaluation, so two runs at different steps (one
 unfinished, or a shorter budget) compare different amounts of training. Every comparison of the
-report goes through `align`: it names the step it compares at, and a pair with an unfinished run
-gives interim numbers that decide no claim.
+report goes through `align`: it names the step it compares at, and a pair with an unfinished run, or
+of two budgets (the longer run mid-schedule at the shorter's step), gives numbers that decide no claim.
 """
 from __future__ import annotations
 

@@ -86,7 +86,7 @@ def build_report(runs: Iterable[Run], tables: Iterable[Path], out: Path, *, pape
                        "(rliable); the paper prints mean ± std (its ddof is not stated)", statistics_table(by_key, paper_table1(paper))),
         "comparisons": ("Geo-IQL against each baseline at the step both runs reached (their finals when both finished "
                         "one budget): the CI of the IQM difference decides (held / not held / inconclusive at this "
-                        "budget); a pair with an unfinished run decides nothing", comparisons_table(by_key)),
+                        "budget); a pair with an unfinished run, or runs of different budgets (the longer one mid-schedule), decides nothing", comparisons_table(by_key)),
         "convergence": (f"Convergence: steps until the score first reaches {CONVERGENCE_RULE}",
                         convergence_table(by_key)),
         "table2": ("Table 2: clinician agreement and policy quality (sepsis)",

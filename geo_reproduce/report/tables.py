@@ -290,7 +290,8 @@ def statistics_table(runs: dict[tuple[str, str], Run], paper: dict[tuple[str, st
 
 def comparisons_table(runs: dict[tuple[str, str], Run]) -> TableSet:
     """Geo-IQL against each baseline per task, at the step the pair shares (pairs.align): Δ IQM with its CI,
-    P(Geo-IQL > baseline), the verdict it gives; a pair with an unfinished run gives its direction, no verdict."""
+    P(Geo-IQL > baseline), the verdict it gives; a pair with an unfinished run, or of two budgets, gives its
+    direction, no verdict."""
     md_rows, csv_rows = [], []
     for task in MUJOCO_TASKS:
         for algo in ("iql", "cql", "bc"):

@@ -19,7 +19,8 @@ class Verdict:
     status: str  # "held" | "not held" | "inconclusive at this budget" (CI of the difference spans 0) | "not tested"
     evidence: str
     ran_on: str = ""  # the datasets and budgets behind the numbers
-    at: str = ""  # where its pair was compared when not at both finals (pairs.Alignment.note), e.g. "at step 20,000, …"
+    at: str = ""  # what a reader needs beside the claim: where its pair was compared when not at both finals
+    # (pairs.Alignment.note, e.g. "at step 20,000, …"), or for a claim over many pairs which of them decided
     tasks: tuple[str, ...] = ()  # the tasks of the runs it reads
 
 
@@ -74,8 +75,11 @@ def verdict_hopper_spread(runs: dict[tuple[str, str], Run]) -> Verdict:
 
 
 def verdict_convergence(runs: dict[tuple[str, str], Run], task: str = "hopper-medium-replay") -> Verdict:
+    cql, geo_run = runs.get((task, "cql")), runs.get((task, "geo-iql"))
+    why = ("no CQL run here" if cql is None else "CQL's run here is of another budget"
+           if geo_run is None or cql.summary.get("steps") != geo_run.summary.get("steps") else "CQL not tested here")
     claim = (f"Geo-IQL reaches {CONVERGENCE_RULE} in fewer gradient steps than IQL "
-             f"on {task} (Fig. 6; the paper says than both baselines: CQL's runs here are of another budget)")
+             f"on {task} (Fig. 6; the paper says than both baselines: {why})")
     threshold, steps, _ = steps_to_threshold(runs, task)
     if "geo-iql" not in steps or "iql" not in steps:
         return _missing(claim, f"{task} IQL and Geo-IQL learning curves")
@@ -117,7 +121,8 @@ def verdict_bc_floor(runs: dict[tuple[str, str], Run]) -> Verdict:
                 other, bc, at = pair
                 delta = stats.difference(other, bc)
                 verdict = _at(Verdict(claim, stats.verdict(delta), f"{name}: {delta}"), at)
-                found.append((verdict.status, name + ("" if at.decides else " (other budgets)"), verdict.evidence))
+                found.append((verdict.status, name + ("" if at.decides else " (interim)" if at.interim else " (other budgets)"),
+                              verdict.evidence))
             elif (task, algo) in runs and (task, "bc") in runs:  # both ran, but were never evaluated at one step
                 found.append(("not tested", name, f"{name}: no step both evaluated yet "
                                                   f"({progress(runs[(task, algo)])}, {progress(runs[(task, 'bc')])})"))
@@ -131,7 +136,8 @@ def verdict_bc_floor(runs: dict[tuple[str, str], Run]) -> Verdict:
               else "not tested" if "not tested" in statuses else "inconclusive at this budget")
     partly = "" if status != "not tested" else (f"held on {statuses.count('held')} of {len(found)} pairs; untested: "
                                                + ", ".join(name for s, name, _ in found if s == "not tested"))
-    evidence = "; ".join([*([partly] if partly else []), *(text for _, _, text in found)]) + " (IQM differences, 95% CIs)"
+    numbers = " (IQM differences, 95% CIs)" if any(s != "not tested" for s, _, _ in found) else ""
+    evidence = "; ".join([*([partly] if partly else []), *(text for _, _, text in found)]) + numbers
     return Verdict(claim, status, evidence, at=partly)
 
 
