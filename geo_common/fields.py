@@ -33,6 +33,16 @@ def checked_fields(instance: Any) -> dict[str, Any]:
 _WRONG = object()
 
 
+def is_int(value: Any) -> bool:
+    """An integer (numpy's too) and not a bool: True is no count, no seed."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
+def is_real(value: Any) -> bool:
+    """A real number (an int counts, numpy's too) and not a bool."""
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
 def _check(value: Any, annotation: Any) -> Any:
     """`value` itself when it fits, a normalised copy (a tuple) when it fits after that, else _WRONG."""
     origin = typing.get_origin(annotation)
@@ -52,9 +62,9 @@ def _check(value: Any, annotation: Any) -> Any:
     if annotation is bool:
         return value if isinstance(value, bool) else _WRONG
     if annotation is int:
-        return value if isinstance(value, numbers.Integral) and not isinstance(value, bool) else _WRONG
+        return value if is_int(value) else _WRONG
     if annotation is float:
-        return value if isinstance(value, numbers.Real) and not isinstance(value, bool) else _WRONG
+        return value if is_real(value) else _WRONG
     return value if isinstance(value, annotation) else _WRONG
 
 

@@ -29,7 +29,7 @@ from geo_common.errors import UserError
 from geo_common.versions import versions
 from geo_data import minari_store
 from geo_data.hdf5 import write_file
-from geo_data.registry import load_dataset
+from geo_data.registry import HDF5_SUFFIXES, load_dataset
 from geo_data.table import PenaltyTable, read_meta, read_table, valid_lambda_base
 from geo_data.transitions import DISCRETE, Transitions
 
@@ -72,7 +72,7 @@ def _plain(value: Any) -> Any:
 def _check_out(out: Path, format: str, inputs: list[str]) -> None:
     """Before any data loads: --out is writable, never an input, and either new or a copy of ours."""
     refuse_input(out, inputs, "--out")
-    if format == "d4rl" and out.suffix.lower() not in (".hdf5", ".h5"):  # another name is another loader's (.csv)
+    if format == "d4rl" and out.suffix.lower() not in HDF5_SUFFIXES:  # another name is another loader's (.csv)
         raise UserError(f"--out {out}: a D4RL-layout copy is HDF5; name it .hdf5 or .h5")
     if out.exists() and not read_provenance(out):
         what = "a file" if out.is_file() else "a folder"

@@ -41,7 +41,7 @@ from geo_common.threads import torch_threads
 from geo_common.versions import versions
 from geo_data.d4rl import load_hdf5
 from geo_data.hdf5 import is_generation, write_file
-from geo_data.registry import REGENERATION_RULES, TASKS, DatasetInfo, regeneration_path
+from geo_data.registry import HDF5_SUFFIXES, REGENERATION_RULES, TASKS, DatasetInfo, regeneration_path
 from geo_data.scores import GYMNASIUM_ENV, normalized_score
 from geo_data.shape import D4RL
 
@@ -555,7 +555,7 @@ def generate(
         max_episode_steps=int(max_episode_steps),
     )
     out = Path(out).expanduser() if out is not None else default_path(task, settings.rule)
-    if out.suffix.lower() not in (".hdf5", ".h5"):  # hours of SAC, then a name no loader reads as HDF5
+    if out.suffix.lower() not in HDF5_SUFFIXES:  # hours of SAC, then a name no loader reads as HDF5
         raise UserError(f"--out {out}: the generated dataset is D4RL's HDF5 layout; name it .hdf5 or .h5")
     refuse_foreign(out, is_generation, "a dataset geo-data generate made", "--out")  # before hours of SAC, or reading it as done
     ckpt = checkpoint_dir(out)

@@ -18,9 +18,9 @@ TASKS = ("hopper-medium-replay", "walker2d-medium-replay", "halfcheetah-medium-r
 # The name each `geo-data generate` rule's file registers under, never D4RL's (geo_data/generate.py: where SAC stops).
 REGENERATION_RULES = {"medium": "-gen", "d4rl-size": "-d4rlsize-gen"}
 # File suffix → "module:function" that loads a file of that layout into Transitions.
+HDF5_SUFFIXES = (".hdf5", ".h5")  # D4RL's layout; what a file written in it must be named to load as one
 PATH_LOADERS = {
-    ".hdf5": "geo_data.d4rl:load_hdf5",
-    ".h5": "geo_data.d4rl:load_hdf5",
+    **{suffix: "geo_data.d4rl:load_hdf5" for suffix in HDF5_SUFFIXES},
     ".csv": "geo_data.mimic_csv:load_csv",
 }
 

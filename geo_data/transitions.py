@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import hashlib
-import numbers
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -11,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from geo_common.errors import UserError
+from geo_common.fields import is_int
 
 STATE_STD_EPS = 1e-3  # state normalisation's σ + 1e-3 (CORL's), for the trainer's inputs and the embedding φ alike
 CONTINUOUS = "continuous"
@@ -92,7 +92,7 @@ class Transitions:
     def _indices(self, actions: Any) -> np.ndarray:
         """Discrete actions as int64 indices; a value that is no whole number (1.7, −0.5, NaN) would be cast to
         another action. n_actions a whole number too."""
-        if self.n_actions is not None and (isinstance(self.n_actions, bool) or not isinstance(self.n_actions, numbers.Integral)):
+        if self.n_actions is not None and not is_int(self.n_actions):
             raise UserError(f"{self.where}: n_actions must be an int, got {self.n_actions!r}")
         values = np.asarray(actions)
         if values.dtype.kind == "f" and not (np.isfinite(values).all() and (values == np.round(values)).all()):

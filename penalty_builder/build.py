@@ -23,7 +23,6 @@ transition; `stats["fit_rows"]` and `stats["n_fit"]` record the fit.
 """
 from __future__ import annotations
 
-import numbers
 import os
 import shutil
 import time
@@ -38,6 +37,7 @@ import numpy as np
 from geo_common.atomic import atomic_path, begins_with, check_writable, refuse_foreign
 from geo_common.digest import file_sha256
 from geo_common.errors import UserError
+from geo_common.fields import is_int, is_real
 from geo_common.versions import versions
 from geo_data.registry import known, load_dataset
 from geo_data.table import INDEX_MAGICS, index_path_for, is_table, valid_lambda_base, write_table
@@ -74,7 +74,7 @@ def validate_params(n: int | None, k: int, alpha: float, lambda_base: float, eps
                                ("epsilon", epsilon, False), ("nlist", nlist, True), ("nprobe", nprobe, True)):
         if value is None and name in ("nlist", "nprobe"):
             continue
-        if isinstance(value, bool) or not isinstance(value, numbers.Integral if whole else numbers.Real):
+        if not (is_int(value) if whole else is_real(value)):
             # k=True would build with k = 1, nprobe=2.5 with 2, alpha="0.3" fail in a comparison that names nothing
             raise UserError(f"{name} must be {'a whole number' if whole else 'a number'}, got {value!r}")
     if index == "flat" and (nlist is not None or nprobe is not None):

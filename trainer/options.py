@@ -65,7 +65,7 @@ class TrainConfig:
         even where it is the default (seeds=(0,) of a run of seeds 0 and 1). A copy made with every field given
         (dataclasses.replace) names those that differ from the defaults."""
         named = getattr(self, "_named", None)
-        return named if named is not None else frozenset(n for n in _FIELDS if getattr(self, n) != getattr(_DEFAULT, n))
+        return named if named is not None else frozenset(n for n in _FIELDS if getattr(self, n) != getattr(DEFAULTS, n))
 
 
 _FIELDS = tuple(f.name for f in dataclasses.fields(TrainConfig))
@@ -79,7 +79,7 @@ def _noting_init(self: TrainConfig, *args, **kwargs) -> None:
     self._named = given if len(given) < len(_FIELDS) else None  # type: ignore[attr-defined]  # None: a copy
 
 
-_DEFAULT = TrainConfig()
+DEFAULTS = TrainConfig()  # every option's default, one instance for what compares with them
 TrainConfig.__init__ = _noting_init  # type: ignore[method-assign]
 
 # What a resume may change (recorded with the step it changed at: config.json's "resumes", trainer/run.py); every other

@@ -21,7 +21,6 @@ import copy
 import functools
 import io
 import json
-import numbers
 import warnings
 import zipfile
 from pathlib import Path
@@ -34,6 +33,7 @@ from torch import nn
 
 from geo_common.atomic import atomic_path, refuse_foreign, refuse_input
 from geo_common.errors import UserError
+from geo_common.fields import is_int
 from geo_data.transitions import DISCRETE
 from trainer.device import resolve_device
 from trainer.nets import EnsembleLinear, set_precision
@@ -277,7 +277,7 @@ def load_policy(run_dir: str | Path, seed: int | None = None, device: str = "cpu
         if len(seeds) != 1:
             raise UserError(f"{run.path} trained seeds {','.join(map(str, seeds))}: pick one with seed=")
         seed = seeds[0]
-    if not isinstance(seed, numbers.Integral) or isinstance(seed, bool):  # int(0.5), int(True): another seed, silently
+    if not is_int(seed):  # int(0.5), int(True): another seed, silently
         raise UserError(f"seed={seed!r}: expected a whole number, one of the run's seeds ({','.join(map(str, seeds))})")
     if int(seed) not in seeds:
         raise UserError(f"{run.path} has no seed {seed} (its seeds: {','.join(map(str, seeds))})")

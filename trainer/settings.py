@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from typing import Any, Callable
 
 from geo_common.errors import UserError
+from geo_common.fields import is_int
 from geo_data.table import valid_lambda_base
 
 DEFAULT_SOURCE = "default"  # where a value no file or flag set comes from (trainer.config.resolve's sources)
@@ -105,7 +106,7 @@ def _shown(value: Any) -> str:
 
 
 def _whole(value: Any, low: int, high: int) -> bool:
-    return isinstance(value, numbers.Integral) and not isinstance(value, bool) and low <= value <= high
+    return is_int(value) and low <= value <= high
 
 
 def check_settings(settings: Settings, sources: dict[str, str], where: str = CONFIG_JSON) -> None:

@@ -29,7 +29,7 @@ from trainer.config import DEFAULT_SOURCE, Resolved, from_dict, resolve
 from trainer.device import check_resume_kind, label, resolve_device, resume_device
 from trainer.loggers import check_loggers
 from trainer.nets import effective_precision
-from trainer.options import PRECISIONS, RESUME_OPTIONS, SETTING_FLAGS, TrainConfig
+from trainer.options import DEFAULTS, PRECISIONS, RESUME_OPTIONS, SETTING_FLAGS, TrainConfig
 from trainer.run import RunDir, history
 from trainer.settings import CONFIG_JSON, Settings, check_hyperparameters, check_run_options, check_settings
 
@@ -294,7 +294,6 @@ def make_evaluator(setup: Setup, obs_mean: np.ndarray, obs_std: np.ndarray) -> E
         raise UserError(f"{where}: cannot make it ({type(exc).__name__}: {exc})") from None
 
 
-_DEFAULTS = TrainConfig()
 
 
 def with_stored(config: TrainConfig) -> tuple[TrainConfig, dict | None]:
@@ -305,7 +304,7 @@ def with_stored(config: TrainConfig) -> tuple[TrainConfig, dict | None]:
     # geo-train refuses these flags itself (trainer/cli.py); a Python caller's would otherwise be dropped unsaid
     if given := [f.name for f in dataclasses.fields(TrainConfig) if f.name not in ("resume", *RESUME_OPTIONS)
                  and not (f.name == "dataset" and isinstance(config.dataset, Transitions))
-                 and (f.name in config.named() or getattr(config, f.name) != getattr(_DEFAULTS, f.name))]:
+                 and (f.name in config.named() or getattr(config, f.name) != getattr(DEFAULTS, f.name))]:
         raise UserError(f"a resume continues {config.resume} with its own config.json, changing only {', '.join(RESUME_OPTIONS)} "
                         f"(and an in-memory dataset, given again); drop {', '.join(given)}")
     stored = RunDir(config.resume).read_config()

@@ -6,6 +6,7 @@ contract can be reported.
 """
 from __future__ import annotations
 
+import functools
 import re
 import warnings
 from dataclasses import dataclass, field
@@ -66,6 +67,12 @@ class Run:
     def precision(self) -> str:
         """What the networks computed in (RunDir.precision: its last change, else config.json's), not what was asked."""
         return RunDir.precision(self.config)
+
+    @functools.cached_property
+    def last_evaluated(self) -> int | None:
+        """The step of its last score evaluation (None: none), read once: every budget line of a report names it."""
+        curve = self.curve("score")
+        return None if curve is None else int(curve[0][-1])
 
     @property
     def lambda_base(self) -> float | None:
@@ -207,8 +214,8 @@ def budget_of(run: Run) -> str:
     if profile := profile_of(run):
         text = f"{profile}: {text}"
     if not run.finished:  # its numbers are its last evaluation's, which may lie before the steps trained
-        curve = run.curve("score")
-        text += f" (unfinished, last evaluated at step {int(curve[0][-1]):,})" if curve is not None else " (unfinished)"
+        at = run.last_evaluated
+        text += f" (unfinished, last evaluated at step {at:,})" if at is not None else " (unfinished)"
     return text
 
 
