@@ -557,3 +557,39 @@ def test_a_runs_thread_count_is_its_own_not_the_orchestrators(tmp_path):
     curve_run(tmp_path, "hopper-medium-replay", "iql", {10: [1, 2, 3]}, steps=10, stamp=stamp, config={"torch_threads": 1})
     (run,) = find_runs([tmp_path])
     assert machine_of(run) == "vm (AMD EPYC × 2 cores, 1 torch threads, torch 2.13.0+cpu)"
+
+
+def test_a_rebuilt_penalty_table_is_said_to_be_one(tmp_path):
+    """A table rebuilt on another CPU differs in its last bits: the report must not present its statistics as those
+    of the file the runs trained on, and must say nothing where the file is that one."""
+    from geo_common.digest import file_sha256
+
+    table = tiny_table(tmp_path / "hopper.parquet")
+    for name, sha in (("other", "0" * 64), ("same", file_sha256(table))):
+        mujoco(tmp_path / name, "hopper-medium-replay", "iql", 80.0, 5.0,
+               config={"table": {"sha256": sha, "dataset_fingerprint": "f" * 64}})
+    other = build_report(find_runs([tmp_path / "other"]), [table], tmp_path / "out-other").read_text()
+    assert "**Penalty table:** hopper.parquet" in other and "is not the table these runs trained on (000000000000…)" in other
+    same = build_report(find_runs([tmp_path / "same"]), [table], tmp_path / "out-same").read_text()
+    assert "**Penalty table:**" not in same
+
+
+def test_the_report_cli_builds_what_a_plan_report_builds(tmp_path, monkeypatch, capsys):
+    """Rebuilding a published folder from its runs (python -m geo_reproduce.report) keeps the sections a plan's report
+    has: penalty vs quality from the table's dataset, and the profile's note."""
+    import geo_data.registry
+    from geo_reproduce.plan import PROFILES
+    from geo_reproduce.report.__main__ import main
+    from test_reproduce import tiny_transitions, write_tiny_table
+
+    t = tiny_transitions()
+    table = write_tiny_table(tmp_path / "t.parquet", t)
+    monkeypatch.setattr(geo_data.registry, "load_dataset", lambda name: t)
+    mujoco(tmp_path / "runs", "hopper-medium-replay", "iql", 80.0, 5.0,
+           stamp={"budget": {"profile": "cpu-cql"}, "command": "geo-train --algo iql --steps 1000"})
+    main(["--runs", str(tmp_path / "runs"), "--tables", str(table), "--out", str(tmp_path / "out"), "--profile", "cpu-cql"])
+    md = (tmp_path / "out" / "REPORT.md").read_text()
+    assert "## Penalty vs data quality" in md and (tmp_path / "out" / "quality.csv").is_file()
+    assert PROFILES["cpu-cql"].note in md
+    commands = md.split("## Commands")[1].split("##")[0]  # how the run was made, then how the report was
+    assert commands.index("    geo-train --algo iql --steps 1000\n") < commands.index(f"--tables {table} --out {tmp_path / 'out'} --profile cpu-cql")

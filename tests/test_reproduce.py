@@ -39,7 +39,8 @@ def write_tiny_table(path: Path, transitions: Transitions, penalty_scale=1.0) ->
     zeros = np.zeros(n, np.float32)
     meta = {"dataset": transitions.name, "dataset_fingerprint": transitions.fingerprint,
             "params": {"k": 10, "alpha": 0.3, "lambda_base": 0.1}, "stats": {"n": n, "tau": 0.0, "sigma_mad": 1.0},
-            "embedding": {}, "versions": {}}
+            "embedding": {"state_mean": transitions.observations.mean(0).tolist(),
+                          "state_std": transitions.observations.std(0).tolist()}, "versions": {}}
     return write_table(path, {"knn_distance": p, "uncertainty": p, "density": zeros + 1, "lambda_adapt": zeros + 0.1,
                               "penalty": p}, meta)
 

@@ -2,13 +2,16 @@
 --readme, README.md's results block from the committed runs (geo_reproduce.report.readme)."""
 from __future__ import annotations
 
+import shlex
 from pathlib import Path
 
 import click
 from click.core import ParameterSource
 
 from geo_common.errors import UserError, cli_errors, console_script
+from geo_reproduce.plan import PROFILES
 from geo_reproduce.report.render import build_report
+from geo_reproduce.results import dataset_loader, embedding_loader
 from geo_reproduce.report.runs import find_runs
 
 
@@ -40,8 +43,14 @@ def cli(run_roots: tuple[Path, ...], table_root: Path, out: Path, profile: str |
     runs = find_runs(run_roots, profile)
     if profile and not runs:  # a typo must not give an empty report
         raise UserError(f"no runs of profile {profile} under {', '.join(map(str, run_roots))}")
-    context = {"commands": ["python -m geo_reproduce.report"], **({"profile": profile} if profile else {})}
-    path = build_report(runs, tables, out, context=context)
+    command = ["python", "-m", "geo_reproduce.report", *(a for r in run_roots for a in ("--runs", str(r))),
+               "--tables", str(table_root), "--out", str(out), *(["--profile", profile] if profile else [])]
+    # How each run was made (its reproduce stamp), then how this report was: a rebuild keeps the runs' own commands.
+    made = dict.fromkeys(c for r in runs if (c := r.stamp.get("command")))
+    context = {"commands": [*made, shlex.join(command)]}
+    if profile:  # a plan's profile: the note its own reports carry (what it cannot tell)
+        context |= {"profile": profile, "note": PROFILES[profile].note if profile in PROFILES else ""}
+    path = build_report(runs, tables, out, context=context, embeddings=embedding_loader(runs), datasets=dataset_loader)
     print(path)
 
 

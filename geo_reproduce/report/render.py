@@ -9,6 +9,7 @@ from typing import Any, Callable, Iterable
 import numpy as np
 
 from geo_common.atomic import write_text_atomic
+from geo_common.digest import file_sha256
 from geo_common.errors import UserError
 from geo_common.versions import versions
 from geo_data.table import PenaltyTable, read_table
@@ -123,9 +124,25 @@ def build_report(runs: Iterable[Run], tables: Iterable[Path], out: Path, *, pape
     figures = write_figures(by_key, penalty_tables, out / "figures", embeddings)
     figures += [fig_penalty_by_quality(m, out / "figures" / f"penalty_by_return_{slug(m.dataset)}{m.file_suffix}.png")
                 for m in quality]
-    text = render(sections, figures, by_key, context, out)
+    notes = table_notes(penalty_tables, [*by_key.values(), *variants])
+    text = render(sections, figures, by_key, {**context, "table_notes": notes}, out)
     write_text_atomic(out / "REPORT.md", text)
     return out / "REPORT.md"
+
+
+def table_notes(tables: list[PenaltyTable], runs: list[Run]) -> list[str]:
+    """A line for each table that is not the file the runs of its dataset trained on (their config.json's table.sha256):
+    a rebuild, e.g. on another CPU, whose floating-point sums differ in the last bits. Its statistics and figures are
+    then of the rebuild, which the report must say."""
+    notes = []
+    for table in tables:
+        trained = {sha for r in runs if (sha := (r.config.get("table") or {}).get("sha256"))
+                   and r.config["table"].get("dataset_fingerprint") == table.meta.get("dataset_fingerprint")}
+        if table.path is not None and trained and (sha := file_sha256(table.path)) not in trained:
+            notes.append(f"{table.path.name} (sha256 {sha[:12]}…) is not the table these runs trained on "
+                         f"({', '.join(sorted(s[:12] + '…' for s in trained))}): a rebuild of it, so the penalty "
+                         "statistics and figures below are of the rebuild, the runs' scores of the original.")
+    return notes
 
 
 def _quality(table: PenaltyTable, datasets: DatasetFn | None, runs: list[Run]) -> list[Measured]:
@@ -186,6 +203,7 @@ def render(sections: dict[str, tuple[str, TableSet]], figures: list[Path], runs:
         "",
         *sorted({f"- {dataset_source(r)}" for r in runs.values()}),
         "",
+        *[f"**Penalty table:** {note}\n" for note in context.get("table_notes", [])],
     ]
     for name, (title, table) in sections.items():
         lines += [f"## {title}", "", table.md.markdown(), "", f"CSV: `{name}.csv`", ""]
