@@ -557,6 +557,12 @@ def test_a_runs_thread_count_is_its_own_not_the_orchestrators(tmp_path):
     curve_run(tmp_path, "hopper-medium-replay", "iql", {10: [1, 2, 3]}, steps=10, stamp=stamp, config={"torch_threads": 1})
     (run,) = find_runs([tmp_path])
     assert machine_of(run) == "vm (AMD EPYC × 2 cores, 1 torch threads, torch 2.13.0+cpu)"
+    # A resume under another count: the speed is of both, which the report must say (and set beside neither).
+    resumed = {"torch_threads": 1, "resumes": [{"step": 5, "when": "", "machine": "", "changed": {"threads": [1, 2]}},
+                                               {"step": 8, "when": "", "machine": "", "changed": {}}]}
+    curve_run(tmp_path / "resumed", "hopper-medium-replay", "iql", {10: [1, 2, 3]}, steps=10, stamp=stamp, config=resumed)
+    (run,) = find_runs([tmp_path / "resumed"])
+    assert machine_of(run) == "vm (AMD EPYC × 2 cores, 1 → 2 torch threads, torch 2.13.0+cpu)"
 
 
 def test_a_rebuilt_penalty_table_is_said_to_be_one(tmp_path):

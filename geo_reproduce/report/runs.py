@@ -17,7 +17,7 @@ import numpy as np
 
 from geo_common.jsonfile import read_json
 from geo_reproduce import provenance
-from trainer.run import REPRODUCE_RECORD, RunDir, cpu_history
+from trainer.run import REPRODUCE_RECORD, RunDir, cpu_history, history
 
 MUJOCO_TASKS = ("halfcheetah-medium-replay", "hopper-medium-replay", "walker2d-medium-replay")
 SEPSIS_TASK = "icu-sepsis"
@@ -226,7 +226,9 @@ def cpus_of(run: Run) -> list[str]:
 
 def machine_of(run: Run) -> str:
     """Machine, device and thread count a run's speed was measured on. The thread count is the run's own (config.json's
-    torch_threads): reproduce.json's stamp names the orchestrating process's, which may be another (2 for 1)."""
+    torch_threads, and each resume's change of it: "1 → 2"): reproduce.json's stamp names the orchestrating process's,
+    which may be another (2 for 1)."""
     stamp = str(run.stamp.get("machine") or run.summary.get("device", ""))
-    threads = run.config.get("torch_threads")
-    return stamp if threads is None else re.sub(r"\d+ torch threads", f"{threads} torch threads", stamp)
+    counts = [n for _, n in history(run.config, "threads") if n is not None]
+    counts = [n for i, n in enumerate(counts) if i == 0 or n != counts[i - 1]]  # a resume at the same count is no change
+    return stamp if not counts else re.sub(r"\d+ torch threads", f"{' → '.join(map(str, counts))} torch threads", stamp)
