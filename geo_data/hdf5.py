@@ -6,6 +6,7 @@ importing each other.
 """
 from __future__ import annotations
 
+import difflib
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +17,7 @@ from geo_common.atomic import atomic_path
 from geo_common.errors import UserError
 
 REQUIRED_KEYS = ("observations", "actions", "rewards", "terminals")
+OPTIONAL_KEYS = ("timeouts", "next_observations")
 # metadata/* matrices (the behaviour policy's weights) and vectors longer than this are summarised, not
 # copied; a regeneration's learning curves (one value per evaluation) are kept.
 METADATA_MAX_ELEMENTS = 10_000
@@ -47,13 +49,31 @@ def _missing_keys(f: h5py.File) -> list[str]:
     return [key for key in REQUIRED_KEYS if not isinstance(f.get(key), h5py.Dataset)]
 
 
+def _misspelt(f: h5py.File) -> dict[str, str]:
+    """{key the loader reads but the file lacks: the file's own key that looks like a misspelling of it}. D4RL's files
+    carry keys the loader ignores (infos/*, metadata/*), so an unknown key is no error; but `timeout` for `timeouts`
+    would load every time-limit cut-off as the middle of one episode, and `next_observation` would be ignored."""
+    known = {*REQUIRED_KEYS, *OPTIONAL_KEYS, "infos", "metadata"}
+    others = [key for key in f.keys() if key not in known]
+    return {key: close[0] for key in (*REQUIRED_KEYS, *OPTIONAL_KEYS)
+            if key not in f and (close := difflib.get_close_matches(key, others, n=1, cutoff=0.85))}
+
+
+def _check_keys(f: h5py.File, where: str | Path) -> None:
+    missing, misspelt = _missing_keys(f), _misspelt(f)
+    said = [f"{key} (the file has {misspelt[key]!r}: a misspelling?)" if key in misspelt else key for key in missing]
+    if missing:
+        raise UserError(f"{where}: not a D4RL dataset, missing {', '.join(said)}")
+    if misspelt:
+        raise UserError(f"{where}: {'; '.join(f'{v!r} is no key the loader reads ({k} misspelt?)' for k, v in misspelt.items())}"
+                        ": rename it, or the file loads without it (no timeouts: episodes end at terminals only)")
+
+
 def check_file(path: str | Path, where: str | None = None) -> None:
     """Cheap check that a file opens as HDF5 and has D4RL's required arrays (no data read)."""
     path = Path(path)
     with _open(path, where) as f:
-        missing = _missing_keys(f)
-    if missing:
-        raise UserError(f"{where or path}: not a D4RL dataset, missing {', '.join(missing)}")
+        _check_keys(f, where or path)
 
 
 def _to_plain(value: Any) -> Any:
@@ -80,10 +100,8 @@ def _read_metadata(f: h5py.File) -> dict[str, Any]:
 
 def _read_arrays(f: h5py.File, path: Path) -> dict[str, np.ndarray]:
     """Every array the loader uses, read whole, with the file-level checks (shapes, lengths, types)."""
-    missing = _missing_keys(f)
-    if missing:
-        raise UserError(f"{path}: not a D4RL dataset, missing {', '.join(missing)}")
-    keys = [*REQUIRED_KEYS, *(key for key in ("timeouts", "next_observations") if key in f)]
+    _check_keys(f, path)
+    keys = [*REQUIRED_KEYS, *(key for key in OPTIONAL_KEYS if key in f)]
     infos = f.get("infos")
     if isinstance(infos, h5py.Group):
         keys += [f"infos/{key}" for key, obj in infos.items() if isinstance(obj, h5py.Dataset)]

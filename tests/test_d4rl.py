@@ -54,6 +54,12 @@ def test_load_with_next_observations_and_timeouts(tmp_path):
                           "learning_curve_steps": list(range(5000, 1_000_001, 5000))}  # 200 evaluations, all kept
 
 
+def test_keys_the_loader_does_not_read_are_no_error_unless_they_look_like_its_own(tmp_path):
+    data = {**arrays(), "timeout_steps": np.arange(N), "rewards_raw": np.zeros(N, np.float32), "time": np.zeros(N)}
+    t = d4rl.load_hdf5(write(tmp_path / "extra.hdf5", data), name="extra")
+    np.testing.assert_array_equal(t.episode_ends, data["terminals"] | data["timeouts"])
+
+
 def test_load_without_next_observations_drops_rows_without_a_successor(tmp_path):
     data = arrays()
     del data["next_observations"]
@@ -106,6 +112,14 @@ def _with(**changes):
     return make
 
 
+def _renamed(key, to):
+    def make(tmp_path):
+        data = arrays()
+        data[to] = data.pop(key)
+        return write(tmp_path / "bad.hdf5", data)
+    return make
+
+
 def _not_hdf5(tmp_path):
     path = tmp_path / "bad.hdf5"
     path.write_text("observations,actions\n1,2\n")
@@ -117,6 +131,10 @@ def _not_hdf5(tmp_path):
     (_not_hdf5, "not an HDF5 file"),
     (_truncated, "truncated or corrupt"),
     (_with(rewards=None), "missing rewards"),
+    (_renamed("rewards", "reward"), r"missing rewards \(the file has 'reward': a misspelling\?\)"),
+    # An optional key misspelt would load silently wrong: every time-limit cut-off inside one long episode.
+    (_renamed("timeouts", "timeout"), r"'timeout' is no key the loader reads \(timeouts misspelt\?\): rename it"),
+    (_renamed("next_observations", "next_observation"), r"'next_observation' is no key the loader reads \(next_observations"),
     (_with(rewards=np.zeros(N - 1, np.float32)), "ragged lengths: rewards"),
     (_with(timeouts=np.zeros(N + 3, bool)), "ragged lengths: timeouts"),
     (_with(observations=np.full((N, 3), np.nan, np.float32)), "NaN or inf"),
