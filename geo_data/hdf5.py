@@ -66,7 +66,7 @@ def _check_keys(f: h5py.File, where: str | Path) -> None:
         raise UserError(f"{where}: not a D4RL dataset, missing {', '.join(said)}")
     if misspelt:
         raise UserError(f"{where}: {'; '.join(f'{v!r} is no key the loader reads ({k} misspelt?)' for k, v in misspelt.items())}"
-                        ": rename it, or the file loads without it (no timeouts: episodes end at terminals only)")
+                        ": rename it (or delete it: without timeouts, episodes end at terminals only)")
 
 
 def check_file(path: str | Path, where: str | None = None) -> None:

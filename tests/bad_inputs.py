@@ -1270,7 +1270,8 @@ def cases() -> list[Case]:
                         ("without rewards", hdf5(rewards=None)), ("ragged", hdf5(terminals=np.zeros(N - 7, bool))),
                         ("inf observations", hdf5(observations=np.full((N, 3), np.inf, np.float32))),
                         ("3-D actions", hdf5(actions=np.zeros((N, 2, 2), np.float32))),
-                        ("string actions", hdf5(actions=np.array([b"a"] * N)))]:
+                        ("string actions", hdf5(actions=np.array([b"a"] * N))),
+                        ("timeouts misspelt", hdf5(timeouts=None, timeout=np.arange(N) % 100 == 99))]:
         add(f"dataset {label} (build)", "build", 4 if label != "missing" else 0, USAGE, cli("build", "--dataset", make, "--out", D("o.parquet")),
             "big.hdf5" if label == "truncated" else "bad.hdf5")
     add("dataset truncated (train)", "train", 4, USAGE,
