@@ -49,6 +49,9 @@ DEFAULT_K = 10
 DEFAULT_ALPHA = 0.3
 DEFAULT_LAMBDA_BASE = 0.1  # for rewards of order 1 per step; see the module docstring
 DEFAULT_EPSILON = pm.DEFAULT_EPSILON
+# An approximate (IVF) search is checked on this many seeded rows against an exact one over the same points, and the
+# result recorded (stats["index_check"]): ≈ 0.2 s at 400k rows.
+INDEX_CHECK_ROWS = 2_000
 ARTIFACTS = Path("artifacts")
 PENALTY_QUANTILES = (0.5, 0.9, 0.99, 1.0)
 METRIC = "euclidean"  # FAISS searches squared L2; Ũ takes the root
@@ -160,6 +163,8 @@ def build_penalties(
     p = pm.penalty(u, lam)  # eq. 8
     timings["penalty"] = time.perf_counter() - t0
     p_fit, u_fit = (p, u) if fit is None else (p[fit], u[fit])
+    check = ({} if spec.kind == "flat" else
+             {"index_check": index_check(z, fit, u_tilde, p, k, standard, lambda_base, rows=min(INDEX_CHECK_ROWS, n))})
 
     columns = {
         "knn_distance": u_tilde.astype(np.float32),
@@ -183,6 +188,7 @@ def build_penalties(
             "uncertainty_quantiles": _quantiles(u_fit),
             "penalty_mean": float(p_fit.mean()),
             "timings_s": {key: round(v, 4) for key, v in timings.items()},
+            **check,
             # With a split: the rows every statistic (μ, σ, index, τ, σ_MAD, the summaries) was fitted on.
             **({} if fit is None else {"fit_rows": "split == 0", "n_fit": n_fit}),
         },
@@ -200,6 +206,26 @@ def build_penalties(
         "versions": versions({"numpy": "numpy", "faiss": "faiss-cpu", "pyarrow": "pyarrow", "geo-pessimism": "geo-pessimism"}),
     }
     return BuildResult(columns, meta, found.index, timings, found)
+
+
+def index_check(z: np.ndarray, fit: np.ndarray | None, u_tilde: np.ndarray, p: np.ndarray, k: int,
+                standard: pm.Standardised, lambda_base: float, rows: int, seed: int = 0) -> dict[str, float]:
+    """How far an approximate search's Ũ and P are from the exact ones, on `rows` seeded rows: each searched again
+    against an exact index over the same points, scored with the same τ and σ_MAD. A missed neighbour is replaced by a
+    farther one, so the error is one-sided: Ũ and P can only come out higher than exact (the paper's kNN is exact)."""
+    fitted = z if fit is None else z[fit]
+    sample = np.sort(np.random.default_rng(seed).choice(len(z), size=rows, replace=False))
+    sq, ids = knn.search(knn.build_index(fitted, knn.IndexSpec("flat")), z[sample], k + 1, progress=False)
+    if fit is not None:
+        ids = fit[ids]  # index positions → rows of z, as self_search gives them
+    exact = pm.mean_knn_distance(sq, ids, knn.query_ids(len(z), fit)[sample])
+    p_exact = pm.penalty(u := (exact - standard.tau) / standard.sigma_mad, pm.lambda_adapt(pm.density(u), lambda_base))
+    if standard.rule == "constant":  # every Ũ equal: nothing penalised, whatever the search found
+        p_exact = np.zeros_like(p_exact)
+    excess = (u_tilde[sample] - exact) / np.maximum(exact, np.finfo(np.float32).tiny)
+    return {"rows": rows, "rows_exact": float(np.mean(excess <= 1e-5)), "knn_distance_excess_max": float(excess.max()),
+            "penalty_error_max": float(np.abs(p[sample] - p_exact).max()),
+            "penalty_error_mean": float(np.abs(p[sample] - p_exact).mean())}
 
 
 def default_table_path(dataset_name: str, k: int, alpha: float) -> Path:

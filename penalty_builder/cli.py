@@ -15,6 +15,10 @@ def _summary(result: B.BuildResult, table_path: Path) -> str:
     index = pa["index"] + (f" (nlist {pa['nlist']}, nprobe {pa['nprobe']})" if pa["index"] == "ivf" else " (exact)")
     q = st["penalty_quantiles"]
     seconds = "  ".join(f"{stage} {s:.2f}" for stage, s in result.timings.items())
+    check = st.get("index_check")
+    checked = ([f"  vs exact  {check['rows']:,} rows searched again exactly: Ũ the same on {100 * check['rows_exact']:.1f} %, "
+                f"at most {100 * check['knn_distance_excess_max']:.1f} % above; P off by ≤ {check['penalty_error_max']:.3g} "
+                f"(mean {check['penalty_error_mean']:.2g}; the approximation only raises P)"] if check else [])
     fit = ([f"  fitted on {st['fit_rows']}: {st['n_fit']:,} of {st['n']:,} rows (μ, σ, index, τ, σ_MAD); "
             "the others scored against them"] if "fit_rows" in st else [])
     return "\n".join([
@@ -24,6 +28,7 @@ def _summary(result: B.BuildResult, table_path: Path) -> str:
         f"  tau {st['tau']:.4g}   sigma_MAD {st['sigma_mad']:.4g}   (rule: {st['standardisation']})",
         f"  penalised {100 * st['fraction_penalised']:.1f} % of {'split-0 ' if fit else ''}transitions",
         f"  penalty   p50 {q['0.5']:.4g}   p90 {q['0.9']:.4g}   p99 {q['0.99']:.4g}   max {q['1']:.4g}",
+        *checked,
         f"  seconds   {seconds}",
         f"  wrote     {table_path}",
         f"            {B.index_path_for(table_path)}",

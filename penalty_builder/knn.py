@@ -4,7 +4,9 @@
 cells and scans the `nprobe` cells nearest to each query: approximate, but on the locally
 low-dimensional manifolds of RL datasets it finds >99.5% of the exact neighbours at a small
 fraction of the cost (bench/bench_build.py measures both). `auto` picks flat up to
-AUTO_IVF_MIN_N points (exact and still only seconds) and IVF above it.
+AUTO_IVF_MIN_N points (exact and still only seconds) and IVF above it. A row whose neighbours are not all found gets
+a larger Ũ, never a smaller one: on the D4RL-sized buffers 2–15% of rows (docs/penalties.md), which every IVF table
+records (penalty_builder.build.index_check).
 
 FAISS returns *squared* L2 distances; `penalty.mean_knn_distance` takes the root and drops self.
 With a training split only its rows are indexed (`fit_rows`) and every row is searched against them.

@@ -58,6 +58,28 @@ def test_every_column_matches_an_independent_computation(index, nlist, nprobe):
     assert result.meta["params"]["index"] == index and result.index.ntotal == len(t)
 
 
+def test_an_approximate_search_records_how_far_it_is_from_exact():
+    """nprobe 1 of 12 cells misses neighbours: the table must say on how many rows, and by how much P is off, as an
+    independent exact computation finds; an exact build records no such check."""
+    t = toy()
+    k, alpha, lam = 7, 0.3, 0.25
+    result = B.build_penalties(t, k=k, alpha=alpha, lambda_base=lam, index="ivf", nlist=12, nprobe=1, progress=False)
+    check, st = result.stats["index_check"], result.stats
+    ref = reference_columns(t, k, alpha, lam, 1e-6)
+    u_ivf = result.columns["knn_distance"].astype(np.float64)
+    excess = (u_ivf - ref["knn_distance"]) / ref["knn_distance"]
+    assert excess.min() > -1e-5  # a missed neighbour is replaced by a farther one: never nearer than exact
+    assert check["rows"] == len(t)  # fewer rows than INDEX_CHECK_ROWS: every row checked
+    assert check["rows_exact"] == pytest.approx(np.mean(excess <= 1e-5)) and 0.05 < check["rows_exact"] < 0.95
+    assert check["knn_distance_excess_max"] == pytest.approx(excess.max(), rel=1e-4)
+    u = (ref["knn_distance"] - st["tau"]) / st["sigma_mad"]  # exact Ũ, scored with the table's own τ and σ_MAD
+    p_exact = lam * (2 - 1.5 / (1 + np.clip(u, 0, None))) * np.clip(u, 0, None)
+    error = np.abs(result.columns["penalty"] - p_exact)
+    assert check["penalty_error_max"] == pytest.approx(error.max(), rel=1e-3) and check["penalty_error_max"] > 0
+    assert check["penalty_error_mean"] == pytest.approx(error.mean(), rel=1e-3)
+    assert "index_check" not in B.build_penalties(t, k=k, index="flat", progress=False).stats
+
+
 def test_table_contract_and_round_trip(tmp_path):
     t = toy()
     path, result = B.build_and_write(t, tmp_path / "toy.parquet", k=5, progress=False)

@@ -48,6 +48,12 @@ def test_build_prints_a_summary_and_writes_table_and_index(tmp_path, capsys):
     assert code == 0
     for text in (f"N = {N}", "tau", "sigma_MAD", "penalised 70.0 %", "p50", "p99", "seconds", "search", "s.parquet", "s.faiss"):
         assert text in out, text
+    assert "vs exact" not in out  # an exact search has nothing to check
+
+    code, out, err = run(capsys, "--dataset", str(data), "--index", "ivf", "--nlist", "4", "--nprobe", "1",
+                         "--out", str(tmp_path / "ivf.parquet"))
+    check = read_table(tmp_path / "ivf.parquet").meta["stats"]["index_check"]
+    assert code == 0 and f"vs exact  {N:,} rows searched again exactly: Ũ the same on {100 * check['rows_exact']:.1f} %" in out
 
 
 def test_degenerate_spread_prints_a_warning_line(tmp_path, capsys):
