@@ -22,9 +22,13 @@ import numpy as np
 from geo_common.digest import file_sha256
 from geo_common.errors import UserError
 from geo_data.table import index_path_for, read_meta
-from geo_data.transitions import encode_actions
+from geo_data.transitions import Transitions, encode_actions
 from penalty_builder import knn
 from penalty_builder import penalty as pm
+
+
+class MissingIndex(UserError):
+    """No FAISS index file where a table names one (a copied or committed table travels without its index)."""
 
 
 def find_index(table_path: Path, params: dict) -> Path:
@@ -42,7 +46,7 @@ def find_index(table_path: Path, params: dict) -> Path:
     found = list(dict.fromkeys(p for p in candidates if p.is_file()))
     if not found:
         named = " or ".join(dict.fromkeys(str(p) for p in candidates))
-        raise UserError(f"{named}: the FAISS index of {table_path} is missing; rebuild the table with geo-build")
+        raise MissingIndex(f"{named}: the FAISS index of {table_path} is missing; rebuild the table with geo-build")
     expected = params.get("index_sha256")
     if not expected:
         return found[0]
@@ -53,6 +57,14 @@ def find_index(table_path: Path, params: dict) -> Path:
     got = "; ".join(f"{path} has sha256 {digest[:16]}…" for path, digest in sums.items())
     raise UserError(f"{table_path}: no FAISS index with the sha256 {expected[:16]}… it records ({got}): "
                     "an index of another build; rebuild the table with geo-build")
+
+
+def flat_index(dataset: Transitions, embedding: dict) -> faiss.Index:
+    """The exact index geo-build fitted, from the data and the table's embedding (μ, σ): φ of the fitted rows."""
+    mean, std = (np.asarray(embedding[key], dtype=np.float64) for key in ("state_mean", "state_std"))
+    z = pm.embed(dataset.observations, dataset.action_features(), mean, std)
+    fit = dataset.training_rows()
+    return knn.build_index(z if fit is None else z[fit], knn.IndexSpec("flat"))
 
 
 @dataclass
@@ -67,18 +79,26 @@ class ManifoldScorer:
     action_encoding: str = "raw"
 
     @classmethod
-    def from_table(cls, table_path: str | Path, meta: dict | None = None) -> "ManifoldScorer":
+    def from_table(cls, table_path: str | Path, meta: dict | None = None, dataset: Transitions | None = None) -> "ManifoldScorer":
         """Load the table's FAISS index (find_index: checked against its recorded sha256) and its statistics.
-        meta: the table's footer (read_meta), where the caller has read it already."""
+        meta: the table's footer (read_meta), where the caller has read it already. dataset: the table's own data
+        (its fingerprint), from which an exact (flat) table's missing index is rebuilt: a flat index is the embedded
+        points themselves, so the rebuild is the same index (an IVF one is not rebuilt: its cells are a k-means')."""
         table_path = Path(table_path)
         meta = read_meta(table_path) if meta is None else meta
         params, stats, emb = meta["params"], meta["stats"], meta["embedding"]
-        index_path = find_index(table_path, params)
-        try:
-            index = faiss.read_index(str(index_path))
-        except RuntimeError as exc:
-            raise UserError(f"{index_path}: not a readable FAISS index ({str(exc).splitlines()[0]})") from None
         fitted = stats.get("n_fit", stats["n"])  # a split table's index holds its training rows only
+        try:
+            index_path = find_index(table_path, params)
+        except MissingIndex:
+            if dataset is None or params.get("index") != "flat" or dataset.fingerprint != meta.get("dataset_fingerprint"):
+                raise
+            index_path, index = table_path, flat_index(dataset, emb)
+        else:
+            try:
+                index = faiss.read_index(str(index_path))
+            except RuntimeError as exc:
+                raise UserError(f"{index_path}: not a readable FAISS index ({str(exc).splitlines()[0]})") from None
         if index.ntotal != fitted or index.d != emb["dim"]:
             raise UserError(f"{index_path}: index holds {index.ntotal} points of dimension {index.d}, "
                             f"but {table_path} was fitted on {fitted} points of dimension {emb['dim']}; rebuild it")

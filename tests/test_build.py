@@ -476,6 +476,32 @@ def test_a_copied_table_reads_its_own_index_first_then_the_recorded_one(tmp_path
         ManifoldScorer.from_table(a)
 
 
+def test_an_exact_tables_missing_index_is_rebuilt_from_its_own_data_only(tmp_path):
+    """A committed table travels without its .faiss: the flat index is the embedded data, so the scorer rebuilds it
+    from the table's own dataset and scores exactly as with the file; never from another dataset, never for IVF."""
+    import warnings as w
+
+    from trainer.setup import _manifold_scorer
+
+    a, b = _two_tables(tmp_path)
+    rng = np.random.default_rng(5)
+    obs, acts = rng.normal(size=(50, 4)) * 3 + 5, rng.uniform(-1, 1, (50, 2))
+    with_file = ManifoldScorer.from_table(a).uncertainty(obs, acts)
+    (tmp_path / "a.faiss").unlink()
+    with pytest.raises(UserError, match="the FAISS index of .* is missing"):
+        ManifoldScorer.from_table(a)
+    np.testing.assert_array_equal(ManifoldScorer.from_table(a, dataset=toy(seed=0)).uncertainty(obs, acts), with_file)
+    with pytest.raises(UserError, match="missing"):
+        ManifoldScorer.from_table(a, dataset=toy(seed=1))  # another dataset's points are not this table's index
+    with w.catch_warnings():
+        w.simplefilter("error")  # the trainer's "no OOD signal" warning would fail here
+        assert _manifold_scorer(str(a), None, toy(seed=0)) is not None
+    ivf = B.build_table(toy(seed=0), out=tmp_path / "ivf.parquet", k=5, index="ivf", nlist=8, nprobe=8, progress=False)
+    (tmp_path / "ivf.faiss").unlink()
+    with pytest.raises(UserError, match="missing"):
+        ManifoldScorer.from_table(ivf, dataset=toy(seed=0))  # k-means cells are not rebuilt from the data
+
+
 def test_a_table_without_an_index_checksum_still_loads_unchecked(tmp_path):
     from penalty_builder.scoring import find_index
 

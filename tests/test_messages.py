@@ -23,8 +23,8 @@ def test_geo_train_says_no_ood_signal_in_one_line(tmp_path, capsys):
     from trainer.cli import entry
 
     data, tiny = collected_hopper(tmp_path, 300)
-    table = build_table(str(data), out=tmp_path / "t.parquet", index="flat", progress=False)
-    (tmp_path / "t.faiss").unlink()  # the index the OOD signal scores against
+    table = build_table(str(data), out=tmp_path / "t.parquet", index="ivf", progress=False)
+    (tmp_path / "t.faiss").unlink()  # the index the OOD signal scores against (an IVF one: a flat one is rebuilt)
     entry(["--penalties", str(table), "--dataset", str(data), "--config", str(tiny), "--steps", "2", "--eval-every", "2",
            "--eval-episodes", "1", "--eval-max-steps", "5", "--out", str(tmp_path / "run"), "--no-progress"])
     err = capsys.readouterr().err

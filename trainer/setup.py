@@ -238,8 +238,9 @@ def describe_config(config: TrainConfig) -> str:
                       "settings:", *rows(settings), f"hyperparameters ({type(setup.algo_cfg).__module__}):", *rows(hyper)])
 
 
-def _manifold_scorer(table_path: str | None, meta: dict | None = None):
-    """penalty_builder's ManifoldScorer for the OOD signal, when the builder and the saved index exist."""
+def _manifold_scorer(table_path: str | None, meta: dict | None = None, dataset: Transitions | None = None):
+    """penalty_builder's ManifoldScorer for the OOD signal, when the builder exists and the saved index does (or, for
+    an exact table, can be rebuilt from the dataset: a committed table travels without its index)."""
     if table_path is None:
         return None
     try:
@@ -248,7 +249,7 @@ def _manifold_scorer(table_path: str | None, meta: dict | None = None):
         return None
     with torch_threads(None):  # FAISS sets OpenMP's thread count, which torch shares: keep the trainer's own
         try:
-            return scoring.ManifoldScorer.from_table(table_path, meta)
+            return scoring.ManifoldScorer.from_table(table_path, meta, dataset)
         except (UserError, FileNotFoundError, OSError) as exc:
             warnings.warn(f"no OOD signal: {exc}", stacklevel=2)
             return None
@@ -284,7 +285,7 @@ def make_evaluator(setup: Setup, obs_mean: np.ndarray, obs_std: np.ndarray) -> E
             warnings.filterwarnings("ignore", message=r".*is out of date", category=DeprecationWarning)
             return MujocoEvaluator(
                 env_id, obs_mean, obs_std, list(cfg.seeds), cfg.eval_episodes, setup.device,
-                scorer=_manifold_scorer(cfg.penalties, setup.table.meta if setup.table else None), max_episode_steps=cfg.eval_max_steps,
+                scorer=_manifold_scorer(cfg.penalties, setup.table.meta if setup.table else None, t), max_episode_steps=cfg.eval_max_steps,
                 reference_scores=dataset_reference_scores(t.metadata),
             )  # fmt: skip
     except Exception as exc:  # gymnasium's errors for unknown ids / missing extras have no common base
