@@ -222,8 +222,9 @@ def index_check(z: np.ndarray, fit: np.ndarray | None, u_tilde: np.ndarray, p: n
     p_exact = pm.penalty(u := (exact - standard.tau) / standard.sigma_mad, pm.lambda_adapt(pm.density(u), lambda_base))
     if standard.rule == "constant":  # every Ũ equal: nothing penalised, whatever the search found
         p_exact = np.zeros_like(p_exact)
-    excess = (u_tilde[sample] - exact) / np.maximum(exact, np.finfo(np.float32).tiny)
-    return {"rows": rows, "rows_exact": float(np.mean(excess <= 1e-5)), "knn_distance_excess_max": float(excess.max()),
+    excess = u_tilde[sample] - exact  # in Ũ's units: duplicated points have an exact Ũ of 0, so no ratio
+    return {"rows": rows, "rows_exact": float(np.mean(excess <= 1e-6 + 1e-5 * exact)),
+            "knn_distance_excess_max": float(excess.max()),
             "penalty_error_max": float(np.abs(p[sample] - p_exact).max()),
             "penalty_error_mean": float(np.abs(p[sample] - p_exact).mean())}
 

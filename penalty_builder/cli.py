@@ -17,7 +17,7 @@ def _summary(result: B.BuildResult, table_path: Path) -> str:
     seconds = "  ".join(f"{stage} {s:.2f}" for stage, s in result.timings.items())
     check = st.get("index_check")
     checked = ([f"  vs exact  {check['rows']:,} rows searched again exactly: Ũ the same on {100 * check['rows_exact']:.1f} %, "
-                f"at most {100 * check['knn_distance_excess_max']:.1f} % above; P off by ≤ {check['penalty_error_max']:.3g} "
+                f"at most {check['knn_distance_excess_max']:.3g} above (τ {st['tau']:.4g}); P off by ≤ {check['penalty_error_max']:.3g} "
                 f"(mean {check['penalty_error_mean']:.2g}; the approximation only raises P)"] if check else [])
     fit = ([f"  fitted on {st['fit_rows']}: {st['n_fit']:,} of {st['n']:,} rows (μ, σ, index, τ, σ_MAD); "
             "the others scored against them"] if "fit_rows" in st else [])

@@ -67,10 +67,10 @@ def test_an_approximate_search_records_how_far_it_is_from_exact():
     check, st = result.stats["index_check"], result.stats
     ref = reference_columns(t, k, alpha, lam, 1e-6)
     u_ivf = result.columns["knn_distance"].astype(np.float64)
-    excess = (u_ivf - ref["knn_distance"]) / ref["knn_distance"]
+    excess = u_ivf - ref["knn_distance"]
     assert excess.min() > -1e-5  # a missed neighbour is replaced by a farther one: never nearer than exact
     assert check["rows"] == len(t)  # fewer rows than INDEX_CHECK_ROWS: every row checked
-    assert check["rows_exact"] == pytest.approx(np.mean(excess <= 1e-5)) and 0.05 < check["rows_exact"] < 0.95
+    assert check["rows_exact"] == pytest.approx(np.mean(excess <= 1e-5 * ref["knn_distance"])) and 0.05 < check["rows_exact"] < 0.95
     assert check["knn_distance_excess_max"] == pytest.approx(excess.max(), rel=1e-4)
     u = (ref["knn_distance"] - st["tau"]) / st["sigma_mad"]  # exact Ũ, scored with the table's own τ and σ_MAD
     p_exact = lam * (2 - 1.5 / (1 + np.clip(u, 0, None))) * np.clip(u, 0, None)
