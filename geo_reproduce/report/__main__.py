@@ -11,8 +11,8 @@ from click.core import ParameterSource
 from geo_common.errors import UserError, cli_errors, console_script
 from geo_reproduce.plan import PROFILES
 from geo_reproduce.report.render import build_report
-from geo_reproduce.results import dataset_loader, embedding_loader
 from geo_reproduce.report.runs import find_runs
+from geo_reproduce.results import dataset_loader, embedding_loader
 
 
 @click.command(help="Build artifacts/report/ from run directories and penalty tables.")
