@@ -3,12 +3,16 @@
 Scores are one number per run (seed): a final or best evaluation score. Every estimate comes with a
 stratified-bootstrap 95% confidence interval over seeds (percentile method), computed as rliable does
 but vectorised (tests/test_stats.py checks it against rliable itself):
-  IQM        interquartile mean (the middle 50% of runs; with 5 seeds, the mean of the middle 3)
+  IQM        interquartile mean: scipy's trim_mean(·, 0.25), as rliable's aggregate_iqm, a quarter of the runs cut
+             from each end, rounded down (with 5 seeds the mean of the middle 3, with 4 the middle 2, with 3 or
+             fewer none: the mean)
   mean       with its CI, and the sample std (ddof 1) that papers mean by "± over 5 seeds"
   Δ IQM      IQM(x) − IQM(y), each algorithm's seeds resampled on their own (runs are independent)
   P(x > y)   probability of improvement (Mann-Whitney U / n_x n_y) with its CI
 A claim "x beats y" is **held** when the CI of Δ lies above 0, **not held** when it lies below 0, and
-**inconclusive at this budget** when it spans 0: overlapping noise is never a verdict.
+**inconclusive at this budget** when it spans 0: overlapping noise is never a verdict. Every function takes one
+task's runs, 1-D: rliable's stratification over tasks is not done here (one task is one stratum), so several tasks'
+scores are refused rather than pooled.
 """
 from __future__ import annotations
 
@@ -41,6 +45,15 @@ AGGREGATES = {"iqm": lambda a: trim_mean(a, 0.25, axis=-1), "mean": lambda a: np
               "std": lambda a: np.std(a, axis=-1, ddof=1)}
 
 
+def _runs(x) -> np.ndarray:
+    """One task's per-run scores as float64 [runs]; a 2-D array (tasks × runs) is refused: pooling its runs would
+    bootstrap across tasks, which is not rliable's stratified bootstrap."""
+    x = np.asarray(x, dtype=np.float64)
+    if x.ndim > 1:
+        raise ValueError(f"one task's runs, a 1-D array: got shape {x.shape}")
+    return x.reshape(-1)
+
+
 def _resample(x: np.ndarray, reps: int, rng: np.random.Generator) -> np.ndarray:
     """[reps, runs]: the runs drawn with replacement, one bootstrap sample a row (one task: one stratum)."""
     return x[rng.integers(len(x), size=(reps, len(x)))]
@@ -58,7 +71,7 @@ def interval_estimates(scores: dict[str, np.ndarray], reps: int = REPS, seed: in
     """
     rng, out = np.random.default_rng(seed), {}
     for key, x in scores.items():
-        x = np.asarray(x, dtype=np.float64).ravel()
+        x = _runs(x)
         boot = _resample(x, reps, rng)
         out[key] = {name: Estimate(float(AGGREGATES[name](x)), *_percentile_ci(AGGREGATES[name](boot))) for name in ("iqm", "mean")}
     return out
@@ -66,7 +79,7 @@ def interval_estimates(scores: dict[str, np.ndarray], reps: int = REPS, seed: in
 
 def difference(x: np.ndarray, y: np.ndarray, statistic: str = "iqm", reps: int = REPS, seed: int = SEED) -> Estimate:
     """statistic(x) − statistic(y) with a percentile-bootstrap 95% CI, x's and y's runs resampled independently."""
-    x, y = np.asarray(x, dtype=np.float64).ravel(), np.asarray(y, dtype=np.float64).ravel()
+    x, y = _runs(x), _runs(y)
     aggregate, rng = AGGREGATES[statistic], np.random.default_rng(seed)
     boot = aggregate(_resample(x, reps, rng)) - aggregate(_resample(y, reps, rng))
     return Estimate(float(aggregate(x) - aggregate(y)), *_percentile_ci(boot))
@@ -80,7 +93,7 @@ def _p_improvement(x: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 def probability_of_improvement(x: np.ndarray, y: np.ndarray, reps: int = REPS, seed: int = SEED) -> Estimate:
     """P(X > Y) over runs (rliable's probability_of_improvement) with a bootstrap CI, x's and y's runs resampled apart."""
-    x, y = np.asarray(x, dtype=np.float64).ravel(), np.asarray(y, dtype=np.float64).ravel()
+    x, y = _runs(x), _runs(y)
     rng = np.random.default_rng(seed)
     boot = _p_improvement(_resample(x, reps, rng), _resample(y, reps, rng))
     return Estimate(float(_p_improvement(x, y)), *_percentile_ci(boot))
@@ -88,7 +101,7 @@ def probability_of_improvement(x: np.ndarray, y: np.ndarray, reps: int = REPS, s
 
 def sample_std(scores: np.ndarray) -> float:
     """The std papers mean by "± over seeds": ddof 1."""
-    scores = np.asarray(scores, dtype=np.float64).ravel()
+    scores = _runs(scores)
     return float(scores.std(ddof=1)) if len(scores) > 1 else float("nan")
 
 
@@ -140,7 +153,7 @@ def performance_profile(scores: np.ndarray, taus: np.ndarray, reps: int = 2_000,
 
     (rliable evaluates each τ of each replication in a Python loop: a minute per report on a slow CPU.)
     """
-    x = np.asarray(scores, dtype=np.float64).ravel()
+    x = _runs(scores)
     above = x[:, None] > np.asarray(taus, dtype=np.float64)  # [runs, τ]
     boot = _resample(above, reps, np.random.default_rng(seed)).mean(axis=1)  # [reps, runs, τ] → [reps, τ]
     low, high = np.percentile(boot, [2.5, 97.5], axis=0)

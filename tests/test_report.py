@@ -23,9 +23,13 @@ def summary_metric(values):
     return {"per_seed": values, "mean": float(np.mean(values)), "std": float(np.std(values, ddof=1))}
 
 
-def seeds_around(mean, std, n=3):
-    """n values with exactly this mean and sample (ddof 1) std."""
-    z = np.array([-1.0, 0.0, 1.0])[:n]
+SEEDS = 5  # the profiles' seed count; a verdict needs geo_reproduce.report.pairs.MIN_SEEDS
+
+
+def seeds_around(mean, std, n=SEEDS):
+    """n values with exactly this mean and sample (ddof 1) std, symmetric (their IQM is the mean too), at three
+    values at most: the outer ones repeated (5 seeds: −, −, 0, +, +)."""
+    z = np.sign(np.linspace(-1.0, 1.0, n))
     return mean + std * z / z.std(ddof=1)
 
 
@@ -34,7 +38,7 @@ def write_run(root: Path, dataset: str, algo: str, metrics: dict, curves: dict |
     """A run directory; `done` < `steps`: unfinished at step `done`."""
     path = root / f"{dataset}-{algo}"
     path.mkdir(parents=True)
-    seeds, done = [0, 1, 2], steps if done is None else done
+    seeds, done = list(range(len(next(iter(metrics.values()))))), steps if done is None else done
     summary = {"algo": algo, "dataset": dataset, "seeds": seeds, "steps": steps, "steps_done": done, "finished": done == steps,
                "wall_time_s": steps / steps_per_s, "steps_per_s": steps_per_s,
                "metrics": {k: summary_metric(v) for k, v in metrics.items()}, "reference": reference or {}}
@@ -57,12 +61,13 @@ def mujoco(root, task, algo, mean, std, **kw):
     return write_run(root, f"{task}-gen", algo, {"score": scores, "score_best": scores + 1, "return": scores * 30}, curves, **kw)
 
 
-def sepsis(root, algo, delta_q, agreement=0.6, terminal=0.8, entropy=0.7, vaso=0.5, dq_curve=None, survival=(0.80, 0.81, 0.82), **kw):
-    metrics = {"agreement": [agreement] * 3, "p_clinician_action": [0.55] * 3, "kl_divergence": [0.005] * 3,
-               "delta_q": seeds_around(delta_q, 0.001), "entropy": [entropy] * 3, "terminal_agreement": [terminal] * 3,
-               "vaso_deviation": [vaso] * 3, "fluid_deviation": [0.03] * 3, "extreme_agreement": [0.98] * 3,
-               "true_survival": list(survival), WIS_METRIC: [0.79, 0.8, 0.81]}
-    curve = {"delta_q": {s: [v] * 3 for s, v in zip((100, 200, 300), dq_curve or [delta_q] * 3)}}
+def sepsis(root, algo, delta_q, agreement=0.6, terminal=0.8, entropy=0.7, vaso=0.5, dq_curve=None, survival=(0.80, 0.82), **kw):
+    n = SEEDS
+    metrics = {"agreement": [agreement] * n, "p_clinician_action": [0.55] * n, "kl_divergence": [0.005] * n,
+               "delta_q": seeds_around(delta_q, 0.001), "entropy": [entropy] * n, "terminal_agreement": [terminal] * n,
+               "vaso_deviation": [vaso] * n, "fluid_deviation": [0.03] * n, "extreme_agreement": [0.98] * n,
+               "true_survival": list(np.linspace(*survival, n)), WIS_METRIC: list(np.linspace(0.79, 0.81, n))}
+    curve = {"delta_q": {s: seeds_around(v, 0.001) for s, v in zip((100, 200, 300), dq_curve or [delta_q] * 3)}}
     return write_run(root, "icu-sepsis-v2", algo, metrics, curve,
                      reference={"clinician_survival": 0.78, "optimal_survival": 0.9}, **kw)
 
@@ -95,7 +100,7 @@ def built(tmp_path_factory):
     mujoco(runs, "hopper-medium-replay", "geo-iql", 100.0, 5.0, steps_per_s=99.0,
            stamp={"budget": {"profile": "quick", "steps": 1000}},
            config={"reward_scale": 0.25, "settings": {"scale_penalty": True}, "table": {"lambda_base_used": 0.3}})
-    mujoco(runs, "hopper-medium-replay", "iql", 80.0, 21.0)
+    mujoco(runs, "hopper-medium-replay", "iql", 80.0, 10.5)  # 69.5, 69.5, 80, 90.5, 90.5: below Geo-IQL's 95–105
     mujoco(runs, "hopper-medium-replay", "cql", 85.0, 10.0, steps_per_s=40.0)
     mujoco(runs, "hopper-medium-replay", "bc", 50.0, 10.0)
     mujoco(runs, "walker2d-medium-replay", "geo-iql", 70.0, 5.0,
@@ -103,7 +108,7 @@ def built(tmp_path_factory):
     mujoco(runs, "walker2d-medium-replay", "iql", 90.0, 5.0)  # gap 20 > std sum 10: not equivalent
     sepsis(runs, "iql", -0.02, agreement=0.7, terminal=0.75, entropy=0.8, vaso=0.4, dq_curve=[-0.01, -0.02, -0.02])
     sepsis(runs, "geo-iql", 0.01, agreement=0.6, terminal=0.86, entropy=0.7, vaso=0.6, dq_curve=[-0.01, 0.01, 0.01],
-           survival=(0.84, 0.85, 0.86))
+           survival=(0.84, 0.86))
     table = tiny_table(tmp_path / "hopper.parquet")
     phi = np.random.default_rng(1).normal(size=(200, 5)).astype(np.float32)
     out = tmp_path / "report"
@@ -114,8 +119,8 @@ def built(tmp_path_factory):
 
 def test_the_budget_line_names_the_runs_of_each_budget(built):
     line = next(line for line in built[1].splitlines() if line.startswith("**Budget:**"))
-    assert "quick: 1,000 steps × 3 seeds (hopper-medium-replay Geo-IQL)" in line  # the one run stamped with a profile
-    assert "1,000 steps × 3 seeds (hopper-medium-replay BC, hopper-medium-replay CQL, hopper-medium-replay IQL, " in line
+    assert "quick: 1,000 steps × 5 seeds (hopper-medium-replay Geo-IQL)" in line  # the one run stamped with a profile
+    assert "1,000 steps × 5 seeds (hopper-medium-replay BC, hopper-medium-replay CQL, hopper-medium-replay IQL, " in line
 
 
 def test_table1_values_paper_columns_and_differences(built):
@@ -129,7 +134,7 @@ def test_table1_values_paper_columns_and_differences(built):
     assert float(geo["paper_mean"]) == 98.94 and float(geo["paper_std"]) == 5.33
     assert float(geo["diff_last"]) == pytest.approx(100.0 - 98.94)
     assert "local regeneration" in geo["dataset_source"] and "not D4RL" in geo["dataset_source"]
-    assert geo["budget"].startswith("quick: 1,000 steps × 3 seeds")
+    assert geo["budget"].startswith("quick: 1,000 steps × 5 seeds")
     missing = rows[("halfcheetah-medium-replay", "cql")]
     assert missing["score_mean"] == "" and float(missing["paper_mean"]) == 45.41
 
@@ -160,10 +165,10 @@ def test_verdicts_on_crafted_numbers(built):
         return hit
 
     hopper = find("Geo-IQL beats IQL on hopper")
-    assert hopper["status"] == "held" and "IQM Geo-IQL − IQL = +20.00 [" in hopper["evidence"] and "4.20" in hopper["evidence"]
+    assert hopper["status"] == "held" and "IQM Geo-IQL − IQL = +20.00 [" in hopper["evidence"] and "2.10" in hopper["evidence"]
     assert find("surpasses CQL")["status"] == "held"
     spread = find("spread across seeds")
-    assert "ratio 4.20" in spread["evidence"] and spread["status"] in ("held", "inconclusive at this budget")
+    assert "ratio 2.10" in spread["evidence"] and spread["status"] in ("held", "inconclusive at this budget")
     converge = find("fewer gradient steps")
     # Threshold 62.5 (see the convergence table's test): every IQL and Geo-IQL seed that reaches it does so at 1000.
     assert "threshold 62.5" in converge["evidence"] and converge["status"] == "inconclusive at this budget"
@@ -213,7 +218,7 @@ def test_statistics_comparisons_and_convergence_tables(built):
     # Geo-IQL's seeds are at 47.5, 50, 52.5 by step 500 and 95, 100, 105 at 1000: all three reach it at 1000.
     assert float(conv[("hopper-medium-replay", "geo-iql")]["steps_iqm"]) == pytest.approx(1000.0)
     assert int(conv[("hopper-medium-replay", "bc")]["reached"]) == 0  # BC ends at 40, 50, 60: below 62.5
-    assert int(conv[("hopper-medium-replay", "iql")]["reached"]) == 2  # IQL ends at 80 ∓ 21: two of three seeds
+    assert int(conv[("hopper-medium-replay", "iql")]["reached"]) == 5  # IQL ends at 69.5–90.5: every seed
     assert (out / "figures" / "performance_profiles.png").read_bytes().startswith(PNG)
 
 
@@ -266,7 +271,7 @@ def test_penalty_statistics_from_the_table(built):
 def test_learning_curves_use_eval_rows_only(built):
     run = load_run(built[0].parent / "runs" / "hopper-medium-replay-gen-geo-iql")
     steps, values = run.curve("score")
-    assert steps.tolist() == [500, 1000] and values.shape == (2, 3)
+    assert steps.tolist() == [500, 1000] and values.shape == (2, SEEDS)
     np.testing.assert_allclose(values[1], seeds_around(100.0, 5.0))
 
 
@@ -345,7 +350,10 @@ def test_sepsis_statistics_give_iqm_cis_and_the_difference(built):
 
 
 def curve_run(root, task, algo, curve, *, steps, done=None, **kw):
-    """A MuJoCo run whose eval curve is {step: per-seed scores}; its final scores are the last step's."""
+    """A MuJoCo run whose eval curve is {step: per-seed scores}; its final scores are the last step's. Three ascending
+    scores a, b, c stand for five seeds a, a, b, c, c (SEEDS): the same IQM and range (and mean, where symmetric),
+    enough seeds for a verdict (pairs.MIN_SEEDS)."""
+    curve = {step: [v[0], v[0], v[1], v[2], v[2]] if len(v) == 3 else v for step, v in curve.items()}
     final = curve[max(curve)]
     return write_run(root, f"{task}-gen", algo, {"score": final}, {"score": curve}, steps=steps, done=done, **kw)
 
@@ -599,3 +607,42 @@ def test_the_report_cli_builds_what_a_plan_report_builds(tmp_path, monkeypatch, 
     assert PROFILES["cpu-cql"].note in md
     commands = md.split("## Commands")[1].split("##")[0]  # how the run was made, then how the report was
     assert commands.index("    geo-train --algo iql --steps 1000\n") < commands.index(f"--tables {table} --out {tmp_path / 'out'} --profile cpu-cql")
+
+
+def test_too_few_seeds_or_a_missing_score_decide_nothing(tmp_path):
+    """With 3 seeds a 95% bootstrap CI decided 19% of pairs with no true difference (bench/verdict_calibration.py):
+    a pair of fewer than pairs.MIN_SEEDS, or with a seed's score missing, is 'not tested', its numbers kept."""
+    from geo_reproduce.report.pairs import MIN_SEEDS
+
+    assert MIN_SEEDS == 4
+    for name, n in (("three", 3), ("four", 4)):
+        mujoco(tmp_path / name, "hopper-medium-replay", "geo-iql", 100.0, 5.0, config={"table": {"lambda_base_used": 0.3}})
+        write_run(tmp_path / name, "hopper-medium-replay-gen", "iql", {"score": seeds_around(50.0, 5.0, n)},
+                  {"score": {1000: seeds_around(50.0, 5.0, n)}})
+    few = {(r.task, r.algo): r for r in find_runs([tmp_path / "three"])}
+    v = verdict_hopper_gain(few)
+    assert v.status == "not tested" and "5 and 3 seeds, fewer than 4" in v.evidence and "+50.00" in v.evidence
+    assert comparisons_table(few).csv_rows[0][-1].startswith("none (5 and 3 seeds, fewer than 4")
+    assert verdict_hopper_gain({(r.task, r.algo): r for r in find_runs([tmp_path / "four"])}).status == "held"
+    nan = np.array([49.0, 50.0, np.nan, 51.0, 50.0])
+    write_run(tmp_path / "nan", "hopper-medium-replay-gen", "iql", {"score": nan}, {"score": {1000: nan}})
+    mujoco(tmp_path / "nan", "hopper-medium-replay", "geo-iql", 100.0, 5.0)
+    v = verdict_hopper_gain({(r.task, r.algo): r for r in find_runs([tmp_path / "nan"])})
+    assert v.status == "not tested" and "1 seed score missing (NaN)" in v.evidence
+
+
+def test_the_delta_q_curve_claim_is_decided_by_cis_not_seed_means(tmp_path):
+    """IQL's ΔQ 'negative at every evaluation' needs its CI below 0 at each one; a mean just below 0 with seeds on
+    both sides is inconclusive (the seed-mean rule called it held or not held by the sign of noise)."""
+    from geo_reproduce.report.verdicts import verdict_delta_q_curves
+
+    def case(name, iql_curve, spread):
+        sepsis(tmp_path / name, "geo-iql", 0.05, dq_curve=[0.01, 0.03, 0.05])
+        write_run(tmp_path / name, "icu-sepsis-v2", "iql", {"delta_q": seeds_around(iql_curve[-1], spread)},
+                  {"delta_q": {s: seeds_around(v, spread) for s, v in zip((100, 200, 300), iql_curve)}})
+        return verdict_delta_q_curves({(r.task, r.algo): r for r in find_runs([tmp_path / name])})
+
+    assert case("clear", [-0.02, -0.03, -0.03], 0.001).status == "held"
+    noisy = case("noisy", [-0.002, -0.003, -0.003], 0.01)
+    assert noisy.status == "inconclusive at this budget" and "below 0 at 0/3 evaluations, above 0 at 0" in noisy.evidence
+    assert case("positive once", [-0.02, 0.02, -0.03], 0.001).status == "not held"

@@ -130,3 +130,13 @@ def test_equivalence_is_a_ci_inside_the_margin_and_its_opposite_a_ci_beyond_it()
     assert stats.equivalence_verdict(E(-16.5, -41.2, -3.7)) == "inconclusive at this budget"
     assert stats.equivalence_verdict(E(8.0, 0.5, 12.0)) == "inconclusive at this budget"
     assert stats.equivalence_verdict(E(1.0, -1.5, 1.5), margin=1.0) == "inconclusive at this budget"
+
+
+def test_several_tasks_runs_are_refused_not_pooled():
+    """rliable stratifies over tasks; pooling a tasks × seeds array would bootstrap across tasks: refused."""
+    scores = np.arange(15.0).reshape(3, 5)
+    for call in (lambda: stats.interval_estimates({"a": scores}), lambda: stats.difference(scores, scores[0]),
+                 lambda: stats.probability_of_improvement(scores[0], scores), lambda: stats.sample_std(scores)):
+        with pytest.raises(ValueError, match=r"one task's runs, a 1-D array: got shape \(3, 5\)"):
+            call()
+    assert stats.difference(scores[0], scores[1]).point == -5.0  # one task's seeds, as every caller passes

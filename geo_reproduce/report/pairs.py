@@ -7,12 +7,18 @@ of two budgets (the longer run mid-schedule at the shorter's step), gives number
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from geo_reproduce.report.paper import ALGO_NAMES
 from geo_reproduce.report.runs import Run, cpus_of, final_scores, machine_of
+
+
+# The fewest seeds per algorithm whose 95% bootstrap CI may decide a claim. With fewer, the resampled seeds show too
+# little spread: on pairs with no true difference the rule decided 19% of them at 3 seeds, 33% at 2 (one seed: a CI
+# of no width, every pair), against 7% at 4 and 5 and 4% at 8–10 (bench/verdict_calibration.py, 2,000 pairs each).
+MIN_SEEDS = 4
 
 
 @dataclass(frozen=True)
@@ -21,13 +27,20 @@ class Alignment:
 
     step: int | None
     interim: bool  # one run is unfinished: the numbers describe `step`, not the budget, and decide nothing
-    note: str  # "" for finals at one budget; else the step and why
+    note: str  # "" for finals at one budget, with scores that can decide; else where, and why not
+    unfit: str = ""  # why these scores cannot decide whatever the step: too few seeds, or a seed without a score
 
     @property
     def decides(self) -> bool:
-        """Whether a claim about final scores can be decided here: both finals at one budget. At the shorter budget's
-        step the longer run is mid-schedule (its cosine learning rate still high), so that decides nothing either."""
-        return self.step is None
+        """Whether a claim about final scores can be decided here: both finals at one budget, of enough seeds with a
+        score each. At the shorter budget's step the longer run is mid-schedule (its cosine learning rate still
+        high), so that decides nothing either."""
+        return self.step is None and not self.unfit
+
+    @property
+    def undecided(self) -> str:
+        """Why not, in a word or three: 'interim', 'other budgets', or the scores' own reason."""
+        return "interim" if self.interim else "other budgets" if self.step is not None else self.unfit
 
     def scores(self, run: Run, metric: str = "score") -> np.ndarray | None:
         """`run`'s `metric` per seed at the aligned step; None where it was not evaluated there."""
@@ -78,7 +91,23 @@ def paired(runs: dict[tuple[str, str], Run], task: str, a: str, b: str,
     if ra is None or rb is None or at is None:
         return None
     x, y = at.scores(ra, metric), at.scores(rb, metric)
-    return None if x is None or y is None else (x, y, at)
+    if x is None or y is None:
+        return None
+    if unfit := scores_unfit(x, y):
+        at = replace(at, unfit=unfit, note="; ".join(filter(None, (at.note, unfit))))
+    return x, y, at
+
+
+def scores_unfit(*scores: np.ndarray) -> str:
+    """Why these per-seed scores (seeds on the last axis: [seeds], or a curve's [evaluations, seeds]) cannot decide a
+    claim ('' when they can): fewer than MIN_SEEDS of one algorithm, or a seed without a score (NaN: summary.json
+    keeps a non-finite value as null), which a CI would hide or spread."""
+    if missing := [int(np.isnan(x).sum()) for x in scores if np.isnan(x).any()]:  # inf is a value: never reached
+        return f"{sum(missing)} seed score{'s' if sum(missing) > 1 else ''} missing (NaN)"
+    if min(x.shape[-1] for x in scores) < MIN_SEEDS:
+        return (f"{' and '.join(str(x.shape[-1]) for x in scores)} seeds, fewer than {MIN_SEEDS} "
+                "(too few for a 95% bootstrap CI to decide)")
+    return ""
 
 
 def speeds_incomparable(a: Run, b: Run) -> str | None:

@@ -300,7 +300,7 @@ def comparisons_table(runs: dict[tuple[str, str], Run]) -> TableSet:
             geo, other, at = pair
             delta, poi = stats.difference(geo, other), stats.probability_of_improvement(geo, other)
             verdict = (stats.verdict(delta) if at.decides else  # a mid-schedule or unfinished pair: its direction only
-                       f"none ({'interim' if at.interim else 'other budgets'}: {_direction(delta, undecided='inconclusive')})")
+                       f"none ({at.undecided}: {_direction(delta, undecided='inconclusive')})")
             md_rows.append([task, f"Geo-IQL vs {ALGO_NAMES[algo]}", _where(at), _ci(delta), _ci(poi), f"**{verdict}**"])
             csv_rows.append([task, algo, "" if at.step is None else at.step, at.interim,
                              *(_num(getattr(e, a)) for e in (delta, poi) for a in ("point", "low", "high")), verdict])

@@ -7,7 +7,7 @@ from typing import Iterable
 import numpy as np
 
 from geo_reproduce import stats
-from geo_reproduce.report.pairs import Alignment, paired, progress, speeds_incomparable
+from geo_reproduce.report.pairs import Alignment, paired, progress, scores_unfit, speeds_incomparable
 from geo_reproduce.report.paper import ALGO_NAMES
 from geo_reproduce.report.runs import MUJOCO_TASKS, SEPSIS_TASK, Run, budget_of, dataset_short
 from geo_reproduce.report.tables import CONVERGENCE_RULE, Table, TableSet, steps_to_threshold
@@ -65,8 +65,8 @@ def verdict_hopper_gain(runs: dict[tuple[str, str], Run]) -> Verdict:
 def verdict_hopper_spread(runs: dict[tuple[str, str], Run]) -> Verdict:
     claim = "Geo-IQL's spread across seeds is lower than IQL's on hopper-medium-replay (paper: ≈ 4× lower std) (Table 1)"
     pair = paired(runs, "hopper-medium-replay", "geo-iql", "iql")
-    if pair is None or len(pair[0]) < 3 or len(pair[1]) < 3:
-        return _missing(claim, "hopper-medium-replay IQL and Geo-IQL with 3 or more seeds")
+    if pair is None:
+        return _missing(claim, "hopper-medium-replay IQL and Geo-IQL")
     g, i, at = pair
     delta = stats.difference(i, g, statistic="std")
     ratio = stats.sample_std(i) / stats.sample_std(g) if stats.sample_std(g) > 0 else float("inf")
@@ -86,6 +86,8 @@ def verdict_convergence(runs: dict[tuple[str, str], Run], task: str = "hopper-me
     geo, iql = runs[(task, "geo-iql")], runs[(task, "iql")]
     if not (geo.finished and iql.finished and geo.steps_done == iql.steps_done):  # a curve cut short counts less
         return Verdict(claim, "not tested", f"the curves must end at one finished budget: {progress(geo)}, {progress(iql)}")
+    if unfit := scores_unfit(steps["iql"], steps["geo-iql"]):
+        return Verdict(claim, "not tested", unfit)
     delta = stats.difference(steps["iql"], steps["geo-iql"])
     return Verdict(claim, stats.verdict(delta), f"threshold {threshold:.1f}; IQM steps IQL − Geo-IQL = {delta.point:+,.0f} "
                                                 f"[{delta.low:+,.0f}, {delta.high:+,.0f}] (95% CI; a seed that never "
@@ -121,7 +123,7 @@ def verdict_bc_floor(runs: dict[tuple[str, str], Run]) -> Verdict:
                 other, bc, at = pair
                 delta = stats.difference(other, bc)
                 verdict = _at(Verdict(claim, stats.verdict(delta), f"{name}: {delta}"), at)
-                found.append((verdict.status, name + ("" if at.decides else " (interim)" if at.interim else " (other budgets)"),
+                found.append((verdict.status, name + ("" if at.decides else f" ({at.undecided})"),
                               verdict.evidence))
             elif (task, algo) in runs and (task, "bc") in runs:  # both ran, but were never evaluated at one step
                 found.append(("not tested", name, f"{name}: no step both evaluated yet "
@@ -203,11 +205,16 @@ def verdict_delta_q_curves(runs: dict[tuple[str, str], Run]) -> Verdict:
         return _missing(claim, "sepsis IQL and Geo-IQL ΔQ curves")
     if not (geo.finished and iql.finished):
         return Verdict(claim, "not tested", f"a curve is unfinished: {progress(geo)}, {progress(iql)}")
-    (_, g), (_, i) = geo_curve, iql_curve
-    i_mean, g_mean = np.nanmean(i, axis=1), np.nanmean(g, axis=1)
-    negative = int(np.sum(i_mean < 0))
-    return Verdict(claim, _status(negative == len(i_mean) and g_mean[-1] > 0),
-                   f"IQL's seed-mean ΔQ < 0 at {negative}/{len(i_mean)} evaluations; Geo-IQL's final {g_mean[-1]:.4f}")
+    (_, g), (_, i) = geo_curve, iql_curve  # [evaluations, seeds]
+    if unfit := scores_unfit(i, g):
+        return Verdict(claim, "not tested", unfit)
+    _, low, high = stats.curve_bands(i, reps=stats.REPS)  # IQL's IQM ΔQ and its 95% CI at each evaluation
+    final = stats.interval_estimates({"geo": g[-1]})["geo"]["iqm"]
+    below, above = int(np.sum(high < 0)), int(np.sum(low > 0))
+    status = ("held" if below == len(high) and final.low > 0 else "not held" if above or final.high < 0
+              else "inconclusive at this budget")
+    return Verdict(claim, status, f"IQL's IQM ΔQ: 95% CI below 0 at {below}/{len(high)} evaluations, above 0 at "
+                                  f"{above}; Geo-IQL's final IQM ΔQ {final.point:.4f} [{final.low:.4f}, {final.high:.4f}]")
 
 
 def verdict_survival(runs: dict[tuple[str, str], Run]) -> Verdict:
