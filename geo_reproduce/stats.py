@@ -33,11 +33,19 @@ class Estimate:
     high: float
 
     def __str__(self) -> str:
-        return f"{self.point:.2f} [{self.low:.2f}, {self.high:.2f}]"
+        d = self._digits(2)
+        return f"{self.point:.{d}f} [{self.low:.{d}f}, {self.high:.{d}f}]"
 
     def signed(self, digits: int = 2) -> str:
         """'+1.23 [-0.45, +2.90]': a difference and its CI."""
-        return f"{self.point:+.{digits}f} [{self.low:+.{digits}f}, {self.high:+.{digits}f}]"
+        d = self._digits(digits)
+        return f"{self.point:+.{d}f} [{self.low:+.{d}f}, {self.high:+.{d}f}]"
+
+    def _digits(self, digits: int) -> int:
+        """`digits`, or more where a non-zero value would print as 0 (a CI of [+0.00, +0.00] that decides "held"
+        must show why): two significant figures of the smallest such value, at most 8 decimals."""
+        tiny = [abs(v) for v in (self.point, self.low, self.high) if v and abs(v) < 0.5 * 10.0 ** -digits]
+        return min(8, max(digits, 1 - int(np.floor(np.log10(min(tiny)))))) if tiny else digits
 
 
 # Aggregates over the last axis (runs), so a whole bootstrap sample [reps, runs] is one call.

@@ -140,3 +140,11 @@ def test_several_tasks_runs_are_refused_not_pooled():
         with pytest.raises(ValueError, match=r"one task's runs, a 1-D array: got shape \(3, 5\)"):
             call()
     assert stats.difference(scores[0], scores[1]).point == -5.0  # one task's seeds, as every caller passes
+
+
+def test_a_tiny_difference_shows_its_digits():
+    """7.000001 against 7: a CI of one sign that would print as +0.00 [+0.00, +0.00] shows enough digits to be read."""
+    delta = stats.difference(np.full(5, 7.000001), np.full(5, 7.0))
+    assert stats.verdict(delta) == "held" and delta.signed() == "+0.0000010 [+0.0000010, +0.0000010]"
+    assert stats.Estimate(1.5, -0.25, 3.0).signed() == "+1.50 [-0.25, +3.00]"  # ordinary numbers as before
+    assert str(stats.Estimate(0.0, 0.0, 0.0)) == "0.00 [0.00, 0.00]"
