@@ -232,6 +232,9 @@ def info(dataset: str, plot: str | None) -> None:
     lengths = np.array([s.stop - s.start for s in data.episode_slices()])
     qs = (0, 25, 50, 75, 100)
     click.echo(f"dataset: {data.name} ({data.where})")
+    if data.penalised_copy:  # its returns are of r − P: never read as the dataset's own
+        click.echo(f"penalised copy (geo-data export) of {_text(data.metadata.get('geo.dataset'))} at λ_base "
+                   f"{_text(data.metadata.get('geo.lambda_base'))}: the returns and scores below are of r − P")
     click.echo(f"transitions: {len(data)}  episodes: {len(returns)}  terminals: {int(data.terminals.sum())}  "
                f"obs dim: {data.obs_dim}  action dim: {data.action_dim}")
     click.echo("episode length  min/25/50/75/max: " + " / ".join(f"{v:.0f}" for v in np.percentile(lengths, qs)))

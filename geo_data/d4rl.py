@@ -34,7 +34,7 @@ from geo_data.hdf5 import check_file, read_file
 from geo_data.manifest import committed, verify
 from geo_data.registry import TASKS, DatasetInfo, regeneration_path, store_dir
 from geo_data.scores import evaluation_env
-from geo_data.transitions import Transitions, as_flags
+from geo_data.transitions import PENALISED_COPY, Transitions, as_flags
 
 AGENTS = ("hopper", "walker2d", "halfcheetah", "ant")
 KINDS = ("random", "medium", "expert", "medium-replay", "medium-expert", "full-replay")
@@ -215,7 +215,8 @@ def load_hdf5(path: str | Path, name: str | None = None) -> Transitions:
     path = Path(path).expanduser()
     verify(path)
     arrays, metadata = read_file(path)
-    name = name or _BY_FILENAME.get(path.name) or path.stem
+    # A penalised copy under D4RL's file name is still no D4RL dataset: named by its file, never by D4RL's name.
+    name = name or (None if PENALISED_COPY in metadata else _BY_FILENAME.get(path.name)) or path.stem
     obs = arrays["observations"]
     terminals = as_flags(arrays["terminals"].reshape(-1), str(path), "terminals")
     timeouts = as_flags(arrays["timeouts"].reshape(-1), str(path), "timeouts") if "timeouts" in arrays else np.zeros_like(terminals)

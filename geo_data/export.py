@@ -31,11 +31,11 @@ from geo_data import minari_store
 from geo_data.hdf5 import write_file
 from geo_data.registry import HDF5_SUFFIXES, load_dataset
 from geo_data.table import PenaltyTable, read_meta, read_table, valid_lambda_base
-from geo_data.transitions import DISCRETE, Transitions
+from geo_data.transitions import DISCRETE, PENALISED_COPY, Transitions
 
 FORMATS = ("d4rl", "minari")
 JSON_KEYS = ("geo.params", "geo.versions")  # dicts, kept as JSON text in HDF5
-MARK = "geo.penalised_copy"  # the metadata key (its value: this layout's version) of every copy written here
+MARK = PENALISED_COPY  # the metadata key (its value: this layout's version) of every copy written here
 LAYOUT_VERSION = 1
 REWARDS = ("r - P: the dataset's reward minus the table's penalty at geo.lambda_base, float32, no reward scale "
            "applied; infos/raw_rewards holds r, infos/penalties P")
@@ -129,6 +129,7 @@ def penalised_copy(dataset: str | os.PathLike | Transitions | None, penalties: s
     _check_out(out, format, [str(penalties), source])
     transitions = named if isinstance(named, Transitions) else load_dataset(named)
     refuse_input(out, [transitions.source], "--out")  # a name resolves to a file only now
+    transitions.refuse_penalised_copy("exporting it with a penalty table")
     table = read_table(penalties, fingerprint=transitions.fingerprint, dataset_where=transitions.where,
                        n=len(transitions), meta=meta)
     lam = table.lambda_base if lambda_base is None else lambda_base

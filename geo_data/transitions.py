@@ -12,6 +12,7 @@ import numpy as np
 from geo_common.errors import UserError
 from geo_common.fields import is_int
 
+PENALISED_COPY = "geo.penalised_copy"  # the metadata key of a copy geo-data export wrote (rewards r − P): geo_data.export
 STATE_STD_EPS = 1e-3  # state normalisation's σ + 1e-3 (CORL's), for the trainer's inputs and the embedding φ alike
 CONTINUOUS = "continuous"
 DISCRETE = "discrete"
@@ -132,6 +133,19 @@ class Transitions:
     @property
     def where(self) -> str:
         return self.source or self.name
+
+    @property
+    def penalised_copy(self) -> bool:
+        """Whether this is a copy geo-data export wrote, its rewards already r − P: a table built from it, or one
+        subtracted from it, would count the penalty twice."""
+        return PENALISED_COPY in self.metadata
+
+    def refuse_penalised_copy(self, doing: str) -> None:
+        """UserError when this is a penalised copy: `doing` (e.g. "a penalty table") would subtract P a second time."""
+        if self.penalised_copy:
+            raise UserError(f"{self.where} is a penalised copy (geo-data export: its rewards are already r − P of "
+                            f"{self.metadata.get('geo.dataset', 'its dataset')}); {doing} would subtract the penalty "
+                            "twice: use the dataset it was made from")
 
     def validate(self) -> None:
         """Raise UserError naming the dataset and the first problem found."""

@@ -122,6 +122,7 @@ def build_penalties(
     the summaries in `stats` (fraction penalised, quantiles, mean) are then over those rows too.
     """
     n = len(transitions)
+    transitions.refuse_penalised_copy("a penalty table of it")
     validate_params(n, k, alpha, lambda_base, epsilon, index, nlist, nprobe)
     k, alpha, lambda_base, epsilon = int(k), float(alpha), float(lambda_base), float(epsilon)  # numpy's: JSON's
     fit = transitions.training_rows()  # None: every row

@@ -286,7 +286,8 @@ def test_a_copy_under_d4rls_file_name_is_not_taken_for_d4rls_dataset(inputs, tmp
     penalised_copy(data, table, tmp_path / "d4rl" / "hopper_medium_replay-v2.hdf5")
     with pytest.raises(UserError, match="is a penalised copy .*not D4RL's hopper-medium-replay-v2"):
         load_dataset("hopper-medium-replay-v2")
-    assert len(load_dataset(tmp_path / "d4rl" / "hopper_medium_replay-v2.hdf5")) == N  # by its path it loads
+    by_path = load_dataset(tmp_path / "d4rl" / "hopper_medium_replay-v2.hdf5")  # by its path it loads,
+    assert len(by_path) == N and by_path.name == "hopper_medium_replay-v2"  # named by its file, not as D4RL's
 
 
 def test_every_flag_of_export_has_help():
@@ -321,3 +322,27 @@ def test_a_discrete_dataset_keeps_its_action_kind_in_minaris_layout(tmp_path):
     copy = load_dataset(penalised_copy(data, table, tmp_path / "d-v0", format="minari"))
     assert copy.action_kind == "discrete" and copy.n_actions == 5 and np.array_equal(copy.actions, data.actions)
     assert np.array_equal(copy.rewards, (data.rewards - p).astype(np.float32))
+
+
+def test_a_penalised_copy_never_takes_a_second_penalty(inputs, tmp_path):
+    """The copy's rewards are r − P: a table built from it, a table subtracted from it, or a re-export would count P
+    twice; each is refused in one line. IQL on the copy itself (other libraries' use) trains, its config.json saying
+    what the data is, and geo-data info says its returns are of r − P."""
+    from penalty_builder import build_table
+    from trainer import TrainConfig, train
+
+    data, table = inputs
+    copy = penalised_copy(data, table, tmp_path / "copy.hdf5", lambda_base=0.3)
+    for attempt, doing in ((lambda: build_table(str(copy), out=tmp_path / "c.parquet", progress=False), "a penalty table of it"),
+                           (lambda: train(TrainConfig(dataset=str(copy), penalties=str(table), env="none", steps=2,
+                                                      out=str(tmp_path / "run0"), progress=False)), "--penalties"),
+                           (lambda: penalised_copy(str(copy), table, tmp_path / "re.hdf5"), "exporting it")):
+        with pytest.raises(UserError, match=f"is a penalised copy .*; {doing}.* would subtract the penalty twice"):
+            attempt()
+    assert not any((tmp_path / name).exists() for name in ("c.parquet", "run0", "re.hdf5"))
+    run = train(TrainConfig(dataset=str(copy), algo="iql", env="none", steps=2, seeds=(0,), out=str(tmp_path / "iql"),
+                            progress=False))
+    recorded = json.loads((run / "config.json").read_text())["dataset"]["penalised_copy"]
+    assert recorded["lambda_base"] == 0.3 and recorded["dataset"] == load_dataset(data).name
+    info = CliRunner().invoke(geo_data, ["info", str(copy)])
+    assert info.exit_code == 0 and "penalised copy (geo-data export) of" in info.output and "of r − P" in info.output

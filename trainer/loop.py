@@ -86,6 +86,9 @@ def run_config(setup: Setup, obs_mean: np.ndarray, obs_std: np.ndarray) -> dict:
             "obs_dim": t.obs_dim, "action_kind": t.action_kind,
             "action_dim": t.algorithm_action_dim, "env_id": t.env_id,
             "in_memory": in_memory,
+            # A copy with rewards r − P (geo-data export): an IQL run on it is Geo-IQL trained outside a table.
+            **({"penalised_copy": {k: t.metadata.get(f"geo.{k}") for k in ("dataset", "lambda_base", "table_sha256")}}
+               if t.penalised_copy else {}),
         },  # fmt: skip
         # What a policy needs besides its weights (trainer/policy.py): x = (s − mean) / std, std already σ + 1e-3.
         "state_normalisation": {

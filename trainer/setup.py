@@ -162,6 +162,7 @@ def prepare(cfg: TrainConfig, stored: dict | None = None) -> Setup:
     if stored is not None:
         check_unchanged(cfg.resume, transitions.where, stored.get("dataset"), {"fingerprint": transitions.fingerprint})
     if cfg.penalties:
+        transitions.refuse_penalised_copy("--penalties")
         table = read_table(cfg.penalties, fingerprint=transitions.fingerprint, dataset_where=transitions.where,
                            n=len(transitions), meta=meta)  # the footer read once per run
     cls = algorithm_class(transitions.action_kind, algo)
