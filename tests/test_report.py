@@ -646,3 +646,14 @@ def test_the_delta_q_curve_claim_is_decided_by_cis_not_seed_means(tmp_path):
     noisy = case("noisy", [-0.002, -0.003, -0.003], 0.01)
     assert noisy.status == "inconclusive at this budget" and "below 0 at 0/3 evaluations, above 0 at 0" in noisy.evidence
     assert case("positive once", [-0.02, 0.02, -0.03], 0.001).status == "not held"
+
+
+def test_runs_of_one_task_on_different_datasets_decide_nothing(tmp_path):
+    """Two buffers of hopper (another regeneration, or a penalised copy) are one task by name, not one experiment:
+    a pair of them is compared for the record and decides no claim."""
+    mujoco(tmp_path, "hopper-medium-replay", "geo-iql", 100.0, 5.0, config={"dataset": {"fingerprint": "a" * 64}})
+    mujoco(tmp_path, "hopper-medium-replay", "iql", 50.0, 5.0, config={"dataset": {"fingerprint": "b" * 64}})
+    runs = {(r.task, r.algo): r for r in find_runs([tmp_path])}
+    v = verdict_hopper_gain(runs)
+    assert v.status == "not tested" and "trained on different datasets" in v.evidence and "aaaaaaaa…" in v.evidence
+    assert comparisons_table(runs).csv_rows[0][-1].startswith("none (trained on different datasets")

@@ -93,9 +93,18 @@ def paired(runs: dict[tuple[str, str], Run], task: str, a: str, b: str,
     x, y = at.scores(ra, metric), at.scores(rb, metric)
     if x is None or y is None:
         return None
-    if unfit := scores_unfit(x, y):
+    if unfit := other_data(ra, rb) or scores_unfit(x, y):
         at = replace(at, unfit=unfit, note="; ".join(filter(None, (at.note, unfit))))
     return x, y, at
+
+
+def other_data(a: Run, b: Run) -> str:
+    """'' when both runs trained on one dataset (config.json's fingerprint; a run that records none is taken at its
+    task's name), else why the pair compares nothing: another buffer of the same task, or a penalised copy of it."""
+    fa, fb = (str((r.config.get("dataset") or {}).get("fingerprint") or "") for r in (a, b))
+    if fa and fb and fa != fb:
+        return f"trained on different datasets ({a.dataset} {fa[:8]}…, {b.dataset} {fb[:8]}…)"
+    return ""
 
 
 def scores_unfit(*scores: np.ndarray) -> str:
