@@ -183,3 +183,21 @@ def test_every_algorithms_checkpoint_fits_its_own_config_json(tmp_path, algo, ki
                             out=str(tmp_path / "run"), checkpoint_every=2, log_every=1, progress=False))
     assert load_policy(run, 1).step == 3 and load_policy(without_record(run), 0).step == 3
 
+
+
+def test_another_runs_checkpoint_of_the_same_settings_is_refused(finished, tmp_path):
+    """A checkpoint records the data it trained on: one of another dataset (or table), copied in with the same
+    settings, would act with that data's policy under this run's normalisation. Refused for a policy and a resume."""
+    from trainer.policy import load_policy
+
+    run = shutil.copytree(finished, tmp_path / "run")
+    recorded = json.loads((run / "config.json").read_text())
+    for path in (run / "checkpoints").glob("*.pt"):
+        state = torch.load(path, weights_only=True)
+        assert state["trained_under"]["dataset_fingerprint"] == recorded["dataset"]["fingerprint"]
+        assert state["trained_under"]["table_sha256"] == (recorded.get("table") or {}).get("sha256")
+        state["trained_under"]["dataset_fingerprint"] = "f" * 64  # as another dataset's run wrote it
+        torch.save(state, path)
+    with pytest.raises(UserError, match=r"dataset_fingerprint is '[0-9a-f]{64}' in config.json, 'f{64}' in the checkpoint; "
+                                        r"was config.json edited, or is the checkpoint another run's\?"):
+        load_policy(run, 0)

@@ -169,7 +169,8 @@ def _train(config: TrainConfig, stored: dict | None, held: contextlib.ExitStack)
     seeds = list(cfg.seeds)
     algo = build_algorithm(setup.algo, setup.algo_cfg, Dims(t.action_kind, t.obs_dim, t.algorithm_action_dim), seeds,
                            setup.device, setup.precision, settings.steps)
-    under = trained_under(setup.algo, seeds, setup.algo_cfg, settings)  # every checkpoint records it (trainer/trained.py)
+    under = trained_under(setup.algo, seeds, setup.algo_cfg, settings, t.fingerprint,  # every checkpoint records it
+                          None if setup.table is None else file_sha256(setup.table.path))  # (trainer/trained.py)
     generators = sample_generators(seeds, setup.device)
     evaluator = make_evaluator(setup, replay.obs_mean, replay.obs_std)
     batch_size = settings.batch_size

@@ -46,15 +46,19 @@ def load_trained(run: RunDir, device: torch.device) -> Trained:
     algo = build_algorithm(train["algo"], hyperparameters, dims, seeds, device, precision, int(train["steps"]))
     path, state = run.load_latest(device)  # a non-finite one refused: its actions would be NaN
     settings = Settings.from_record(config["settings"], f"{run.config_path} settings")
-    load_checked(algo, state, path, run.config_path, trained_under(train["algo"], seeds, hyperparameters, settings))
+    load_checked(algo, state, path, run.config_path, trained_under(train["algo"], seeds, hyperparameters, settings,
+                                                                   dataset.get("fingerprint"), (config.get("table") or {}).get("sha256")))
     mean, std = _state_normalisation(run, config)
     return Trained(algo, seeds, dims.action_kind, precision, int(state["step"]), mean, std)
 
 
-def trained_under(algo: str, seeds: Sequence[int], hyperparameters: Any, settings: Settings) -> dict:
-    """What a checkpoint records it was trained under (its "trained_under"), as config.json holds it."""
+def trained_under(algo: str, seeds: Sequence[int], hyperparameters: Any, settings: Settings,
+                  dataset_fingerprint: str | None, table_sha256: str | None) -> dict:
+    """What a checkpoint records it was trained under (its "trained_under"), as config.json holds it: the data too,
+    so another run's checkpoint of the same settings (another dataset, another table) is never taken for this one's."""
     return json.loads(json.dumps({"algo": algo, "seeds": [int(s) for s in seeds], "hyperparameters": dataclasses.asdict(hyperparameters),
-                                  "settings": settings.to_dict()}))
+                                  "settings": settings.to_dict(), "dataset_fingerprint": dataset_fingerprint,
+                                  "table_sha256": table_sha256}))
 
 
 def load_checked(algo: Any, state: dict, path: Path, config_path: Path, under: dict) -> None:
@@ -63,7 +67,7 @@ def load_checked(algo: Any, state: dict, path: Path, config_path: Path, under: d
     hyperparameter that changes no shape, a learning rate, is found too), and every tensor's shape and dtype
     (a checkpoint from before it recorded that). A mismatch is one error naming both files, never torch's."""
     if problem := _difference(state.get("trained_under"), under) or state_mismatch(algo.state_dict(), state["algo"]):
-        raise UserError(f"{path} does not fit {config_path}: {problem}; was config.json edited? A run resumes and acts with "
+        raise UserError(f"{path} does not fit {config_path}: {problem}; was config.json edited, or is the checkpoint another run's? A run resumes and acts with "
                         "what it trained under: restore config.json (or start a new run)")
     algo.load_state_dict(state["algo"])
 
