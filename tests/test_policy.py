@@ -142,7 +142,8 @@ def test_a_seed_device_observation_or_file_name_that_means_something_else_is_ref
         with pytest.raises(UserError, match=f"seed={seed!r}: expected a whole number"):
             load_policy(run, seed)
     assert load_policy(run, np.int64(1)).seed == 1
-    for device, words in (("meta", "expected auto, cpu or cuda"), ("tpu", "expected auto, cpu or cuda")):
+    for device, words in (("meta", "expected auto, cpu or cuda"), ("tpu", "expected auto, cpu or cuda"),
+                          ("cpu:1", "cpu takes no index")):
         with pytest.raises(UserError, match=words):
             load_policy(run, 0, device=device)
     if not torch.cuda.is_available():
@@ -152,7 +153,9 @@ def test_a_seed_device_observation_or_file_name_that_means_something_else_is_ref
     obs = policy.obs_mean.astype(np.float32)
     for bad, words in ((np.array([1.0, None] + [0.0] * (len(obs) - 2), dtype=object), "must be numbers"),
                        (np.array(["1"] * len(obs)), "must be numbers"), (np.where(np.arange(len(obs)) == 2, np.nan, obs), "NaN or inf \\(row 0\\)"),
-                       (np.stack([obs, np.full_like(obs, np.inf)]), "NaN or inf \\(row 1\\)")):
+                       (np.stack([obs, np.full_like(obs, np.inf)]), "NaN or inf \\(row 1\\)"),
+                       # finite in float64, inf in the float32 the networks take: NaN actions (or action 0), silently
+                       (np.stack([obs, np.where(np.arange(len(obs)) == 0, np.float64(1e39), obs.astype(np.float64))]), "beyond float32's range once normalised \\(row 1\\)")):
         with pytest.raises(UserError, match=words):
             policy(bad)
     assert policy(obs.astype(np.float64)).shape == (policy.action_dim,) and policy(obs.astype(np.int32)).shape == (policy.action_dim,)

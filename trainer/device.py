@@ -25,6 +25,8 @@ def resolve_device(device: str) -> torch.device:
         raise UserError(f"--device {device!r}: expected auto, cpu or cuda[:i]") from None
     if resolved.type not in ("cpu", "cuda"):
         raise UserError(f"--device {device!r}: expected auto, cpu or cuda[:i]")
+    if resolved.type == "cpu" and resolved.index is not None:  # torch's cpu:1 is the CPU, recorded as another device
+        raise UserError(f"--device {device!r}: cpu takes no index (it is every core; --threads sets how many)")
     if resolved.type == "cuda":
         if not torch.cuda.is_available():
             raise UserError(f"--device {device}: CUDA is not available on this machine")

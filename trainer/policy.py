@@ -70,11 +70,15 @@ class Policy:
             raise UserError(f"observations must be numbers (bool, int or float), got dtype {obs.dtype}")
         if not np.issubdtype(obs.dtype, np.floating):
             obs = obs.astype(np.float64)
-        if not np.isfinite(obs).all():  # a discrete policy's NaN logits argmax to action 0: a plausible action, silently
-            rows = np.flatnonzero(~np.isfinite(obs.reshape(-1, self.obs_dim)).all(axis=1))
-            raise UserError(f"observations hold NaN or inf (row{'s' if len(rows) > 1 else ''} "
-                            f"{', '.join(map(str, rows[:5]))}{', …' if len(rows) > 5 else ''})")
-        return ((obs - self.obs_mean) / self.obs_std).astype(np.float32)
+        with np.errstate(over="ignore", invalid="ignore"):  # a finite float64 beyond float32's range becomes inf here
+            x = ((obs - self.obs_mean) / self.obs_std).astype(np.float32)
+        # A discrete policy's NaN logits argmax to action 0, a continuous one's give NaN: a plausible action, silently.
+        for values, what in ((obs, "hold NaN or inf"), (x, "hold values beyond float32's range once normalised")):
+            if not np.isfinite(values).all():
+                rows = np.flatnonzero(~np.isfinite(values.reshape(-1, self.obs_dim)).all(axis=1))
+                raise UserError(f"observations {what} (row{'s' if len(rows) > 1 else ''} "
+                                f"{', '.join(map(str, rows[:5]))}{', …' if len(rows) > 5 else ''})")
+        return x
 
     @torch.no_grad()
     def __call__(self, obs: ArrayLike) -> np.ndarray:
