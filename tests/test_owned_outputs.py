@@ -209,3 +209,34 @@ def test_a_report_goes_only_into_a_new_folder_or_a_report_of_ours(tmp_path):
     build_report([], [], tmp_path / "report")
     (tmp_path / "report" / "notes.txt").write_text("beside the report\n")
     build_report([], [], tmp_path / "report")  # a report of ours: written again
+
+
+def test_a_report_into_a_file_or_with_a_bad_table_writes_nothing(tmp_path):
+    from geo_reproduce.report.__main__ import main as report_main
+
+    notes = tmp_path / "notes.txt"
+    notes.write_text("mine\n")
+    for out, words in ((notes, "it is a file"), (notes / "rep", f"{notes} is a file")):
+        with pytest.raises(SystemExit) as exit_:
+            report_main(["--runs", str(tmp_path / "none"), "--out", str(out)])
+        assert exit_.value.code == 2
+    bad = tmp_path / "bad.parquet"
+    bad.write_text("not a table")
+    with pytest.raises(SystemExit):
+        report_main(["--runs", str(tmp_path / "none"), "--tables", str(bad), "--out", str(tmp_path / "out")])
+    assert not (tmp_path / "out").exists() and notes.read_text() == "mine\n"
+
+
+def test_a_rebuilt_report_keeps_no_figure_of_an_earlier_builds_data(tmp_path):
+    """Rebuilt into its own folder from other tables, a report's figures are only its own: an earlier build's
+    penalty histogram of a dataset this one lacks would stand beside it, unnamed."""
+    from geo_reproduce.report.render import build_report
+    from test_report import tiny_table
+
+    build_report([], [tiny_table(tmp_path / "hopper.parquet")], tmp_path / "report")
+    old = sorted(p.name for p in (tmp_path / "report" / "figures").glob("penalty_hist_*.png"))
+    assert old == ["penalty_hist_hopper-medium-replay-gen.png"]
+    (tmp_path / "report" / "figures" / "mine.txt").write_text("not a figure of a report\n")
+    build_report([], [], tmp_path / "report")
+    assert not list((tmp_path / "report" / "figures").glob("penalty_hist_*.png"))
+    assert (tmp_path / "report" / "figures" / "mine.txt").is_file()  # only the report's own kind of file goes

@@ -40,6 +40,10 @@ def check_report_folder(out: Path) -> None:
     """A report goes only into a new or empty folder, one holding a report of ours (REPORT.md, HEADING first), or one
     holding only the runs a publish copied in before its report (runs/, run directories each): its CSVs, figures and
     runs would replace a folder of someone else's files of the same names. Before anything is written."""
+    if out.exists() and not out.is_dir():
+        raise UserError(f"cannot write a report into {out}: it is a file; nothing was written: choose a folder")
+    if blocked := next((p for p in out.parents if p.exists() and not p.is_dir()), None):
+        raise UserError(f"cannot write a report into {out}: {blocked} is a file; nothing was written: choose a folder")
     if not out.is_dir() or not any(out.iterdir()):
         return
     report, runs = out / "REPORT.md", out / "runs"
@@ -72,11 +76,11 @@ def build_report(runs: Iterable[Run], tables: Iterable[Path], out: Path, *, pape
     """
     out = Path(out)
     check_report_folder(out)
+    penalty_tables = [read_table(p) for p in tables]  # a bad table stops here, before the folder is made
     out.mkdir(parents=True, exist_ok=True)
     context = context or {}
     by_key = {(r.task, r.algo): r for r in runs}
     paper = load_paper(paper_path)
-    penalty_tables = [read_table(p) for p in tables]
     variants = list(variants)
     quality = [m for t in penalty_tables for m in _quality(t, datasets, [*by_key.values(), *variants])]
     t2_paper, t2_units = paper_sepsis(paper, "table2")
@@ -124,6 +128,8 @@ def build_report(runs: Iterable[Run], tables: Iterable[Path], out: Path, *, pape
     figures = write_figures(by_key, penalty_tables, out / "figures", embeddings)
     figures += [fig_penalty_by_quality(m, out / "figures" / f"penalty_by_return_{slug(m.dataset)}{m.file_suffix}.png")
                 for m in quality]
+    for stale in set((out / "figures").glob("*.png")) - set(figures):  # an earlier build's, of data this one lacks
+        stale.unlink()
     notes = table_notes(penalty_tables, [*by_key.values(), *variants])
     text = render(sections, figures, by_key, {**context, "table_notes": notes}, out)
     write_text_atomic(out / "REPORT.md", text)
