@@ -47,6 +47,8 @@ def rescaled_penalty(penalty: np.ndarray, lambda_table: float, lambda_base: floa
         return penalty
     if lambda_table == 0:
         raise ValueError("a table built with lambda_base = 0 holds no penalty to rescale; rebuild it")
+    if not penalty.any():  # no penalty at all (nothing penalised): zeros at any λ, never 0 × an overflowed ratio's NaN
+        return penalty
     with np.errstate(over="ignore", invalid="ignore"):  # said below, in words
         scaled = (penalty * np.float32(lambda_base / lambda_table)).astype(np.float32)
     if not np.isfinite(scaled).all():  # float32 overflows past ≈ 3.4e38: r − P would be −inf or NaN

@@ -162,6 +162,9 @@ def build_penalties(
     rho = pm.density(u)  # eq. 5
     lam = pm.lambda_adapt(rho, lambda_base)  # eq. 6
     p = pm.penalty(u, lam)  # eq. 8
+    if p.max() > 0 and not p.astype(np.float32).max() > 0:  # the table's float32 column would hold no penalty at all
+        raise UserError(f"lambda_base {lambda_base:g} is too small for float32: every penalty rounds to 0 "
+                        f"(the largest is {p.max():.3g}); give a larger one")
     timings["penalty"] = time.perf_counter() - t0
     p_fit, u_fit = (p, u) if fit is None else (p[fit], u[fit])
     check = ({} if spec.kind == "flat" else

@@ -228,3 +228,15 @@ def test_a_table_rescales_itself_to_another_lambda_base():
     assert other.lambda_base == 0.6 and other.meta["params"]["k"] == 10 and table.lambda_base == 0.2  # the original kept
     with pytest.raises(UserError, match="t.parquet: a table built with lambda_base = 0 holds no penalty"):
         _table(0.0).rescaled(0.1)
+
+
+def test_a_table_of_zeros_rescales_to_zeros_and_geo_build_refuses_a_lambda_base_float32_cannot_hold():
+    """λ_base 1e-300 built a float32 column of zeros, whose rescale then said 'overflow' (0 × an inf ratio): the
+    build is refused in one line now, and zeros rescale to zeros."""
+    from penalty_builder import build_penalties
+    from test_build import toy
+
+    zeros = PenaltyTable({"penalty": np.zeros(3, np.float32)}, {"params": {"lambda_base": 1e-300}}, Path("t.parquet"))
+    assert not zeros.rescaled(0.3).penalty.any()
+    with pytest.raises(UserError, match=r"lambda_base 1e-300 is too small for float32: every penalty rounds to 0"):
+        build_penalties(toy(), k=5, lambda_base=1e-300, progress=False)
