@@ -893,3 +893,20 @@ def test_a_full_disk_while_appending_metrics_keeps_whole_rows(hopper, tmp_path, 
     monkeypatch.setattr(run_mod.Path, "open", real_open)
     text = (run / "metrics.csv").read_text()
     assert text.endswith("\n") and {int(r[0]) for r in read_rows(run)} == {1, 2}  # rows of steps 1-2 whole, none of 3
+
+
+def test_a_run_started_with_relative_paths_resumes_from_any_directory(hopper, tmp_path, monkeypatch):
+    """--penalties and --dataset typed relative to where geo-train ran: a resume from another directory finds them by
+    what config.json recorded (the table's absolute path, the dataset's where), their contents checked as ever."""
+    data, table, tiny = hopper
+    monkeypatch.chdir(table.parent)
+    relative = dict(penalties=table.name, dataset=os.path.relpath(data), config=os.path.relpath(tiny), steps=30,
+                    seeds=(0,), env="none", log_every=5, checkpoint_every=1000, progress=False)
+    _interrupt_at(monkeypatch, 12)
+    with pytest.raises(KeyboardInterrupt):
+        train(TrainConfig(out=str(tmp_path / "cut"), **relative))
+    monkeypatch.undo()
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    assert train(TrainConfig(resume=str(tmp_path / "cut"), progress=False)) == tmp_path / "cut"
+    assert json.loads((tmp_path / "cut" / "summary.json").read_text())["finished"]

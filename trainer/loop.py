@@ -20,6 +20,7 @@ a non-finite state is written.
 from __future__ import annotations
 
 import contextlib
+import os
 import dataclasses
 import signal
 import sys
@@ -82,7 +83,8 @@ def run_config(setup: Setup, obs_mean: np.ndarray, obs_std: np.ndarray) -> dict:
         "config_sources": setup.sources,  # each setting and hyperparameter → the file or flag it came from
         "reward_scale": setup.reward_scale,
         "dataset": {
-            "name": t.name, "where": t.where, "fingerprint": t.fingerprint, "transitions": len(t),
+            "name": t.name, "where": os.path.abspath(t.where) if os.path.isfile(t.where) else t.where,  # as the table's
+            "fingerprint": t.fingerprint, "transitions": len(t),
             "obs_dim": t.obs_dim, "action_kind": t.action_kind,
             "action_dim": t.algorithm_action_dim, "env_id": t.env_id,
             "in_memory": in_memory,
@@ -96,7 +98,8 @@ def run_config(setup: Setup, obs_mean: np.ndarray, obs_std: np.ndarray) -> dict:
             "std_eps": STATE_STD_EPS, "fitted_on": "all rows" if t.training_rows() is None else "split 0",
         },  # fmt: skip
         "table": None if table is None else {
-            "path": str(table.path), "sha256": file_sha256(table.path), "dataset_fingerprint": table.meta["dataset_fingerprint"],
+            # absolute (made portable on write): a resume from another directory finds it
+            "path": os.path.abspath(table.path), "sha256": file_sha256(table.path), "dataset_fingerprint": table.meta["dataset_fingerprint"],
             "lambda_base_table": table.lambda_base,
             # None where no penalty trained (an IQL run given a table): a λ_base it did not use is not its record
             "lambda_base_used": None if setup.penalty is None else setup.settings.lambda_base

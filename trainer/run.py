@@ -506,6 +506,12 @@ class RunDir:
         raise UserError(f"{latest} {problem}, and no checkpoints/step_<N>.pt is intact to resume from; "
                         "the run cannot be resumed, start a new one")
 
+    def table_where(self, config: dict) -> str | None:
+        """Where the run's penalty table is on this machine: config.json's table `path` (portable_path's form, or
+        as recorded); None for a run without a table."""
+        path = (config.get("table") or {}).get("path")
+        return None if not path else resolved_path(str(path), self.path)
+
     def dataset_where(self, config: dict) -> str:
         """Where the run's dataset is on this machine: config.json's dataset `where` (portable_path's form, or an
         older run's absolute path, or a name)."""

@@ -10,6 +10,7 @@ import dataclasses
 import importlib
 import warnings
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -19,7 +20,7 @@ from geo_common import cpu
 from geo_common.digest import file_sha256
 from geo_common.errors import UserError
 from geo_common.threads import torch_threads
-from geo_data.registry import load_dataset
+from geo_data.registry import known, load_dataset
 from geo_data.scores import dataset_reference_scores, evaluation_env
 from geo_data.table import PenaltyTable, read_meta, read_table
 from geo_data.transitions import DISCRETE, Transitions
@@ -309,20 +310,31 @@ def with_stored(config: TrainConfig) -> tuple[TrainConfig, dict | None]:
                  and (f.name in config.named() or getattr(config, f.name) != getattr(DEFAULTS, f.name))]:
         raise UserError(f"a resume continues {config.resume} with its own config.json, changing only {', '.join(RESUME_OPTIONS)} "
                         f"(and an in-memory dataset, given again); drop {', '.join(given)}")
-    stored = RunDir(config.resume).read_config()
+    run = RunDir(config.resume)
+    stored = run.read_config()
     saved = from_dict(TrainConfig, stored["train"])
     return dataclasses.replace(saved, resume=config.resume, device=resume_device(config.device, stored), progress=config.progress,
-                               threads=config.threads or saved.threads,
-                               dataset=_resumed_dataset(config, stored, saved.dataset)), stored
+                               threads=config.threads or saved.threads, penalties=_where_now(saved.penalties,
+                               run.table_where(stored)), dataset=_resumed_dataset(config, stored, saved.dataset, run)), stored
 
 
-def _resumed_dataset(config: TrainConfig, stored: dict, saved: str | None):
-    """The dataset a resume trains on: the run's own, or, for a run trained on a Transitions in memory,
-    the same Transitions given again (its fingerprint checked by prepare, as a file's is)."""
+def _where_now(typed: str | None, recorded: str | None) -> str | None:
+    """A path as the run was started with it, or, where it does not resolve from here (typed relative to another
+    directory), the file config.json recorded (absolute or portable): a resume runs from any directory. The
+    content is checked either way (prepare: the table's sha256, the dataset's fingerprint)."""
+    if typed is None or Path(typed).expanduser().exists() or recorded is None or not Path(recorded).exists():
+        return typed
+    return recorded
+
+
+def _resumed_dataset(config: TrainConfig, stored: dict, saved: str | None, run: RunDir):
+    """The dataset a resume trains on: the run's own (a registered name as it is, a path as _where_now finds it), or,
+    for a run trained on a Transitions in memory, the same Transitions given again (its fingerprint checked by
+    prepare, as a file's is)."""
     recorded = stored.get("dataset") or {}
     if not isinstance(config.dataset, Transitions):
         if recorded.get("in_memory"):
             raise UserError(f"{config.resume} trained on a dataset in memory ({recorded.get('where')}); resume it from "
                             "Python with TrainConfig(resume=DIR, dataset=<the same Transitions>)")
-        return saved
+        return saved if saved is None or saved in known() else _where_now(saved, run.dataset_where(stored))
     return config.dataset
