@@ -240,3 +240,23 @@ def test_a_rebuilt_report_keeps_no_figure_of_an_earlier_builds_data(tmp_path):
     build_report([], [], tmp_path / "report")
     assert not list((tmp_path / "report" / "figures").glob("penalty_hist_*.png"))
     assert (tmp_path / "report" / "figures" / "mine.txt").is_file()  # only the report's own kind of file goes
+
+
+def test_nothing_is_written_inside_a_run_directory(tmp_path):
+    """A finished run is read-only: a policy exported into its checkpoints/ would be read as a checkpoint, a new run
+    under it would nest in its files. geo-plot's documented default (RUN/<metric>.png) is the one exception."""
+    from trainer.cli import export_main
+    from test_geo_build_cli import d4rl_file as make_data
+
+    data = make_data(tmp_path / "toy.hdf5")
+    run = tmp_path / "run"
+    result = CliRunner().invoke(geo_train, ["--dataset", str(data), "--algo", "bc", "--steps", "2", "--env", "none",
+                                            "--out", str(run), "--no-progress"])
+    assert result.exit_code == 0, result.output
+    before = files(run)
+    one_error_line(CliRunner().invoke(export_main, [str(run), "--out", str(run / "checkpoints" / "step_9.pt")]),
+                   "is inside the run directory")
+    one_error_line(CliRunner().invoke(geo_train, ["--dataset", str(data), "--algo", "bc", "--steps", "2", "--env", "none",
+                                                  "--out", str(run / "checkpoints" / "sub"), "--no-progress"]),
+                   "is inside the run directory")
+    assert files(run) == before

@@ -38,7 +38,7 @@ from geo_data.transitions import DISCRETE
 from trainer.device import resolve_device
 from trainer.nets import EnsembleLinear, set_precision
 from trainer.options import FORMATS
-from trainer.run import RunDir
+from trainer.run import RunDir, refuse_inside_run
 from trainer.runlock import run_files
 from trainer.trained import load_trained
 
@@ -315,4 +315,5 @@ def export_policy(run_dir: str | Path, seed: int | None, out: str | Path, format
     if format not in FORMATS:
         raise UserError(f"--format {format!r}: expected one of {', '.join(FORMATS)}")
     refuse_input(out, run_files(run_dir), "--out")  # e.g. --out RUN/checkpoints/latest.pt
+    refuse_inside_run(out, "--out")  # any run's folder: a .pt in its checkpoints/ would be read as a checkpoint
     return load_policy(run_dir, seed).export(out, format)

@@ -101,6 +101,15 @@ def resolved_path(text: str, run_dir: Path) -> str:
     return text
 
 
+def refuse_inside_run(path: str | os.PathLike, flag: str) -> None:
+    """UserError when `path` lies inside a run directory (a folder above it holds a run's config.json): a run's files
+    are its own, and a file in its checkpoints/ would be read as one of them (a finished run is read-only)."""
+    path = Path(os.path.abspath(Path(path).expanduser()))
+    if run := next((p for p in path.parents if RunDir(p).is_run()), None):
+        raise UserError(f"{flag} {path} is inside the run directory {run}: a run's folder holds its own files only; "
+                        "choose a path outside it")
+
+
 def _program(argv0: str) -> str:
     """The command's program as typed on any machine: `geo-train`, or `python -m geo_reproduce` for a package's __main__.py."""
     path = Path(argv0)
@@ -279,7 +288,8 @@ class RunDir:
 
     def check_new(self) -> None:
         """Before a new run writes anything (its lock included): the folder is new, empty, or a run of geo-train's
-        (then create() refuses it); a folder of someone else's files is never written into."""
+        (then create() refuses it); a folder of someone else's files is never written into, nor one inside a run."""
+        refuse_inside_run(self.path, "--out")
         if not self.path.is_dir() or self.is_run():
             return
         theirs = sorted(p.name for p in self.path.iterdir() if not self._ours(p))
