@@ -495,7 +495,7 @@ class RunDir:
         latest = self.checkpoints / "latest.pt"
         steps = self.step_checkpoints()
         if not latest.is_file() and not steps:
-            raise UserError(f"{self.path}: no checkpoints/latest.pt to resume from")
+            raise UserError(f"{self.path}: no checkpoints/latest.pt to resume or act from")
         problem = "is missing"
         for path in ([latest] if latest.is_file() else []) + steps:
             try:
@@ -510,11 +510,11 @@ class RunDir:
                 raise UserError(f"{self.checkpoints}: the step {state['step']} checkpoint holds non-finite values ({bad}); "
                                 "this run has no usable state to resume or act from")
             if path != latest:
-                print(f"warning: {latest} {problem}; resuming from {path} (step {state['step']}), "
+                print(f"warning: {latest} {problem}; resuming from (or acting with) {path} (step {state['step']}), "
                       "the newest intact checkpoint", file=sys.stderr)
             return path, state
-        raise UserError(f"{latest} {problem}, and no checkpoints/step_<N>.pt is intact to resume from; "
-                        "the run cannot be resumed, start a new one")
+        raise UserError(f"{latest} {problem}, and no checkpoints/step_<N>.pt is intact to resume or act from; "
+                        "the run cannot be resumed nor its policy loaded: start a new one")
 
     def table_where(self, config: dict) -> str | None:
         """Where the run's penalty table is on this machine: config.json's table `path` (portable_path's form, or
