@@ -10,7 +10,8 @@ The default test run has one test per root cause; this sweep is the wider eviden
 Causes: issue 13's root causes 1..10 (0: a usual user mistake), and issue 20's, by name (20:concurrency,
 20:resume, 20:non-finite, 20:outputs, 20:save-faults, 20:typos, 20:shared-store, 20:hostile-files), and issue 44's
 (44:resume-record, 44:finished-read-only, 44:failed-export, 44:checkpoint-config, 44:outputs), and issue 46's
-(46:precision), and an outside sweep's of 2026-12-24 (outside:cli: the CLIs it found outside the error rules).
+(46:precision), an outside sweep's of 2026-12-24 (outside:cli: the CLIs it found outside the error rules) and a
+second one's of 2026-12-25 (outside:runs: a penalty counted twice, writes into a run, devices, report outputs).
 
 A case is "clean" when all of these hold:
   * the exit code is the expected one: 2 for a usage error (a bad flag, file or table: UserError or click's),
@@ -1732,6 +1733,22 @@ def cases() -> list[Case]:
         "--target-score nan")
     add("generate --out x.csv (HDF5 under another loader's suffix)", "data", "outside:cli", USAGE,
         cli("data", "generate", "hopper-medium-replay", "--out", D("x.csv"), "--no-progress"), "name it .hdf5 or .h5")
+    # A second outside sweep (2026-12-25): a penalty counted twice, writes into a run, paths and devices ---------------
+    add("build on a penalised copy (P twice)", "data", "outside:runs", USAGE,
+        lambda c: (c.prepare("data", "export", c.copy("toy.hdf5"), "--penalties", c.copy("t.parquet"), "--lambda-base", 0.3,
+                             "--out", c.dir / "c.hdf5"),
+                   c.cli("build", "--dataset", c.dir / "c.hdf5", "--out", c.dir / "o.parquet"))[1],
+        "is a penalised copy", allow=("c.hdf5",))
+    add("export --out a new file in a run's checkpoints/", "export", "outside:runs", USAGE,
+        cli("export", C("short", "run"), "--out", D("run/checkpoints/step_99.pt")), "is inside the run directory")
+    add("train --out under another run", "train", "outside:runs", USAGE,
+        cli("train", "--dataset", TOY, "--algo", "bc", "--steps", 2, "--env", "none", "--no-progress",
+            "--out", lambda c: c.copy("short", "run") / "checkpoints" / "sub"), "is inside the run directory")
+    add("train --device cpu:1", "train", "outside:runs", USAGE,
+        cli("train", "--dataset", TOY, "--algo", "bc", "--steps", 2, "--env", "none", "--no-progress", "--device", "cpu:1",
+            "--out", D("never")), "cpu takes no index")
+    add("report --out an existing file", "report", "outside:runs", USAGE,
+        cli("report", "--runs", D("none"), "--out", write("notes.txt", "mine\n")), "it is a file")
     return L
 
 
