@@ -657,3 +657,14 @@ def test_runs_of_one_task_on_different_datasets_decide_nothing(tmp_path):
     v = verdict_hopper_gain(runs)
     assert v.status == "not tested" and "trained on different datasets" in v.evidence and "aaaaaaaa…" in v.evidence
     assert comparisons_table(runs).csv_rows[0][-1].startswith("none (trained on different datasets")
+
+
+def test_a_run_on_a_penalised_copy_is_labelled_one(tmp_path):
+    from geo_reproduce.report.runs import dataset_short
+
+    copied = {"dataset": {"fingerprint": "c" * 64, "penalised_copy": {"dataset": "hopper-medium-replay-v2", "lambda_base": 0.3}}}
+    mujoco(tmp_path, "hopper-medium-replay", "iql", 80.0, 5.0, config=copied)
+    (run,) = find_runs([tmp_path])
+    assert dataset_source(run).endswith("a penalised copy (geo-data export, rewards r − P at λ_base 0.3) of "
+                                        "hopper-medium-replay-v2, not that dataset")
+    assert dataset_short(run).endswith("(penalised copy, r − P)")

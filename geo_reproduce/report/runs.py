@@ -174,10 +174,22 @@ def guessed_provenance(name: str, capped_steps: int | None = None) -> dict[str, 
 
 
 def dataset_source(run: Run) -> str:
-    """Where the data came from, in words; a local regeneration is never passed off as D4RL's file."""
+    """Where the data came from, in words; a local regeneration is never passed off as D4RL's file, nor a penalised
+    copy (geo-data export: rewards r − P) as the dataset it was made from."""
+    if copied := penalised_copy(run):
+        return copied
     if not run.stamp.get("provenance") and run.stamp.get("dataset_source"):  # stamped before records: its own words
         return str(run.stamp["dataset_source"])
     return provenance.describe(provenance_of(run))
+
+
+def penalised_copy(run: Run) -> str:
+    """'' unless the run trained on a penalised copy (config.json's dataset.penalised_copy): then what it is."""
+    copied = (run.config.get("dataset") or {}).get("penalised_copy")
+    if not isinstance(copied, dict):
+        return ""
+    return (f"{display_name(run.dataset)}: a penalised copy (geo-data export, rewards r − P at λ_base "
+            f"{copied.get('lambda_base')}) of {copied.get('dataset')}, not that dataset")
 
 
 def describe_dataset(name: str, capped_steps: int | None = None) -> str:
@@ -197,7 +209,8 @@ def labelled(dataset: str) -> str:
 
 def dataset_short(run: Run) -> str:
     """The dataset's name with its kind, for table cells and figure titles."""
-    return provenance.short(provenance_of(run), Path(run.dataset).name)
+    short = provenance.short(provenance_of(run), Path(run.dataset).name)
+    return f"{short} (penalised copy, r − P)" if penalised_copy(run) else short
 
 
 def budget_of(run: Run) -> str:
