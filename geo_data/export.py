@@ -97,7 +97,7 @@ def provenance(transitions: Transitions, table: PenaltyTable, lambda_base: float
         "geo.table": table.path.name,
         "geo.table_sha256": file_sha256(table.path),
         "geo.params": table.meta["params"],  # as built: its lambda_base is the table's own
-        "geo.lambda_base": float(lambda_base),
+        "geo.lambda_base": float(lambda_base) + 0.0,  # −0 → 0
         "geo.raw_return_min": float(returns.min()),
         "geo.raw_return_max": float(returns.max()),
         "geo.versions": versions(["geo-pessimism", "numpy", "h5py"]),

@@ -124,7 +124,7 @@ def build_penalties(
     n = len(transitions)
     transitions.refuse_penalised_copy("a penalty table of it")
     validate_params(n, k, alpha, lambda_base, epsilon, index, nlist, nprobe)
-    k, alpha, lambda_base, epsilon = int(k), float(alpha), float(lambda_base), float(epsilon)  # numpy's: JSON's
+    k, alpha, lambda_base, epsilon = int(k), float(alpha), float(lambda_base) + 0.0, float(epsilon)  # numpy's: JSON's; −0 → 0
     fit = transitions.training_rows()  # None: every row
     n_fit = n if fit is None else len(fit)
     if fit is not None and k >= n_fit:

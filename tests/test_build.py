@@ -527,3 +527,10 @@ def test_a_string_schema_version_is_named_as_a_string(tmp_path):
         read_table(tmp_path / "bad.parquet")
     message = str(info.value)
     assert "is the string '1', not the number 1" in message and "this reader knows 1" not in message
+
+
+def test_a_negative_zero_lambda_base_is_recorded_as_zero():
+    import math
+
+    lam = B.build_penalties(toy(), k=5, lambda_base=-0.0, progress=False).meta["params"]["lambda_base"]
+    assert lam == 0.0 and math.copysign(1.0, lam) == 1.0  # "-0" in a footer reads as a sign that means nothing
