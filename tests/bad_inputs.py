@@ -144,7 +144,7 @@ def _apply_fault(spec: str) -> None:
     elif kind == "full_metrics":  # metrics.csv's third append: 7 bytes, then ENOSPC
         import trainer.run as run_mod
 
-        real_append, calls = run_mod.RunDir.append_metrics, {"n": 0}
+        calls = {"n": 0}
         real_open = run_mod.Path.open
 
         def open_(self, mode="r", *args, **kwargs):
