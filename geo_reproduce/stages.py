@@ -82,6 +82,7 @@ class PenaltyStage(Stage):
         self.name = f"penalties {data.label}"
         self.command = f"geo-build --dataset {data.dataset} --k {K} --alpha {ALPHA} --index flat --out {self.table}"
         self._meta: dict | None = None
+        self._said = False  # the warning below, once per plan
 
     def _table_meta(self) -> dict | None:
         """The table's metadata, read once (estimates are asked for again and again) and again after a rebuild."""
@@ -98,7 +99,13 @@ class PenaltyStage(Stage):
             meta["params"].get("k") == K and meta["params"].get("alpha") == ALPHA
 
     def _table_matches(self) -> bool:
-        return self._matches(self._table_meta())
+        meta = self._table_meta()
+        if self._matches(meta) and (other := _other_build(meta)) and not self._said:  # e.g. `make demo`'s geo-build
+            self._said = True
+            print(f"warning: {self.table} is a table of this data built otherwise ({other}) than this plan builds it "
+                  f"(`{self.command}`): its runs are not the committed ones (every hash names its table); move it "
+                  "away to train on the plan's own", file=sys.stderr)
+        return self._matches(meta)
 
     @functools.cached_property
     def committed(self) -> Path | None:
@@ -131,6 +138,15 @@ class PenaltyStage(Stage):
         self._meta = None
         self.rates.build_s_per_row = (time.perf_counter() - started) / int(self._table_meta()["stats"]["n"])
         return "built"
+
+
+def _other_build(meta: dict) -> str:
+    """How a table's build differs from the plan's own (exact neighbours, geo-build's default λ_base and ε); '' if not."""
+    from penalty_builder.build import DEFAULT_EPSILON, DEFAULT_LAMBDA_BASE
+
+    params = meta["params"]
+    wanted = {"index": "flat", "lambda_base": DEFAULT_LAMBDA_BASE, "epsilon": DEFAULT_EPSILON}
+    return ", ".join(f"{key} {params.get(key)!r}, not {value!r}" for key, value in wanted.items() if params.get(key) != value)
 
 
 def train_run(config) -> Path:
