@@ -146,7 +146,8 @@ def _other_build(meta: dict) -> str:
 
     params = meta["params"]
     wanted = {"index": "flat", "lambda_base": DEFAULT_LAMBDA_BASE, "epsilon": DEFAULT_EPSILON}
-    return ", ".join(f"{key} {params.get(key)!r}, not {value!r}" for key, value in wanted.items() if params.get(key) != value)
+    return ", ".join(f"{key} {params[key]!r}, not {value!r}" for key, value in wanted.items()
+                     if key in params and params[key] != value)  # a key an older table lacks is not compared
 
 
 def train_run(config) -> Path:

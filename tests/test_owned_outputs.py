@@ -260,3 +260,27 @@ def test_nothing_is_written_inside_a_run_directory(tmp_path):
                                                   "--out", str(run / "checkpoints" / "sub"), "--no-progress"]),
                    "is inside the run directory")
     assert files(run) == before
+
+
+def test_an_interrupted_report_can_be_built_again(tmp_path, monkeypatch):
+    """A --publish or --park stopped midway left CSVs and no REPORT.md, and every later build refused the folder as
+    not ours: the folder is marked first now."""
+    import geo_reproduce.report.render as render
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(render, "write_figures", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        render.build_report([], [], tmp_path / "report")
+    assert (tmp_path / "report" / "verdicts.csv").is_file()  # half a report
+    monkeypatch.undo()
+    assert render.build_report([], [], tmp_path / "report").read_text().startswith(render.HEADING)
+
+
+def test_a_plan_names_a_table_of_another_build_at_its_path():
+    from geo_reproduce.stages import _other_build
+
+    assert _other_build({"params": {"index": "flat", "lambda_base": 0.1, "epsilon": 1e-6}}) == ""
+    assert _other_build({"params": {"index": "ivf", "lambda_base": 0.3, "epsilon": 1e-6}}) == \
+        "index 'ivf', not 'flat', lambda_base 0.3, not 0.1"
