@@ -175,6 +175,10 @@ def park(plan: Plan, fps: Fingerprints) -> list[str]:
             continue
         parked, source = plan.published / PARKED / "runs" / key, plan.run_path(key)
         state, same = run_state(source), source.resolve() == parked.resolve()
+        if not same and parked.exists() and _progress(parked) > _progress(source):  # another machine's, further along
+            done.append(f"{job.data.label} {job.algo}: the parked copy in {parked} ({_said(parked)}) is further along than "
+                        f"{source} ({_said(source)}): kept; continue from it (move {source} away)")
+            continue
         if state == "finished" and (published := published_elsewhere(plan, key)) is not None:
             if parked.exists():
                 shutil.rmtree(parked)
@@ -188,6 +192,17 @@ def park(plan: Plan, fps: Fingerprints) -> list[str]:
             at = f" ({newest[0].stem.replace('_', ' ')})" if newest else ""
             done.append(f"{job.data.label} {job.algo}: parked{at} in {parked}")
     return done
+
+
+def _progress(path: Path) -> tuple[bool, int]:
+    """(finished, steps done) of a run directory: the order in which two copies of one run are further along."""
+    summary = RunDir(path).read_summary()
+    return bool(summary.get("finished")), int(summary.get("steps_done") or 0)
+
+
+def _said(path: Path) -> str:
+    finished, steps = _progress(path)
+    return "finished" if finished else f"step {steps:,}"
 
 
 def embedding_loader(runs: list) -> Callable:

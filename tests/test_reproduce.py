@@ -651,3 +651,26 @@ def test_park_leaves_an_interim_report_beside_the_parked_runs(tmp_path, monkeypa
         cli.main(["--profile", "quick", "--park", "--tasks", "hopper", "--artifacts", str(tmp_path)])
     assert seen["out"] == plans.PUBLISHED / "in-progress" / "quick"
     assert f"interim report: {seen['out'] / 'REPORT.md'}" in capsys.readouterr().out
+
+
+def test_park_never_replaces_a_parked_copy_further_along(d4rl_plan, tmp_path):
+    """Machine A parked the run at step 10 (or finished); machine B, holding an older copy at step 5, parks: B's copy
+    must not replace A's (its work would be lost). Kept, and said."""
+    import json
+    import shutil
+
+    plan, _ = d4rl_plan
+    plan = dataclasses.replace(plan, published=tmp_path / "results")
+    job, fps = plan.train[0], identity.Fingerprints()
+    key = fps.key(job)
+    local = unfinished_run(plan.runs_root / key)
+    (local / "summary.json").write_text(json.dumps({"steps_done": 10, "finished": False}))
+    results.park(plan, fps)
+    parked = plan.published / "in-progress" / "runs" / key
+    before = {p.name: p.read_bytes() for p in parked.rglob("*") if p.is_file()}
+    shutil.rmtree(plan.runs_root)
+    older = unfinished_run(plan.runs_root / key, step=5)  # machine B's stale copy
+    (older / "summary.json").write_text(json.dumps({"steps_done": 5, "finished": False}))
+    lines = results.park(plan, fps)
+    assert any("(step 10) is further along than" in line and "(step 5): kept" in line for line in lines), lines
+    assert {p.name: p.read_bytes() for p in parked.rglob("*") if p.is_file()} == before
