@@ -1,6 +1,7 @@
 """What `make reproduce` leaves behind: the report of the plan's runs, and commit-sized copies of them."""
 from __future__ import annotations
 
+import re
 import shutil
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable
@@ -33,6 +34,13 @@ def report(plan: Plan, fps: Fingerprints, timings: dict[str, str], commands: lis
                "note": plan.profile.note}
     return build_report(runs, tables, out or plan.artifacts / "report", context=context, embeddings=embedding_loader(runs),
                         datasets=dataset_loader, variants=[r for r in companions if (r.task, r.algo) in own])
+
+
+def report_profile(report: Path) -> str | None:
+    """The profile a REPORT.md of ours names on its first line ("… (profile `cpu`)"), None if it names none."""
+    first = report.read_text(errors="replace").partition("\n")[0]
+    found = re.search(r"\(profile `([^`]+)`\)", first)
+    return found.group(1) if found else None
 
 
 def table_at_hand(plan: Plan, local: Path) -> Path | None:
@@ -75,6 +83,9 @@ def publish(plan: Plan, fps: Fingerprints, out: Path, commands: list[str]) -> Pa
     from geo_reproduce.report.render import check_report_folder
 
     check_report_folder(out)  # before the runs are copied in
+    if (existing := out / "REPORT.md").is_file() and (named := report_profile(existing)) not in (None, plan.profile.name):
+        raise UserError(f"{out} holds the report of profile {named}; publishing profile {plan.profile.name} there would "
+                        "mix two profiles' runs under one report: nothing was published, choose another folder")
     # Every run checked before one is copied: a refused plan half-published under docs/results/ would be found by
     # later plans as committed runs.
     ready = []

@@ -365,6 +365,12 @@ def test_publish_copies_finished_runs_and_reports_from_the_copies(d4rl_plan, tmp
     with pytest.raises(UserError, match="no report of ours"):
         results.publish(plan, fps, mine, ["cmd"])
     assert [p.name for p in mine.iterdir()] == ["REPORT.md"]
+    theirs = tmp_path / "other-profile"  # another profile's published report: never mixed with this plan's runs
+    theirs.mkdir()
+    (theirs / "REPORT.md").write_text("# Reproduction report: Geometric Pessimism (profile `cpu-cql`)\n")
+    with pytest.raises(UserError, match=f"holds the report of profile cpu-cql; publishing profile {plan.profile.name}"):
+        results.publish(plan, fps, theirs, ["cmd"])
+    assert [p.name for p in theirs.iterdir()] == ["REPORT.md"]
     out = tmp_path / "docs" / "results" / "cpu-test"
     results.publish(plan, fps, out, ["cmd"])
     assert seen["out"] == out and seen["runs"] == [out / "runs" / fps.key(job) for job in plan.train]
