@@ -77,7 +77,7 @@ def publish(path: str | Path, made_by: str) -> dict[str, Any]:
         raise UserError(f"{path}: not a dataset geo-data generate made (no metadata/generated_locally); nothing was "
                         "written: publish puts regenerations in the committed form")
     with h5py.File(path, "r") as f:
-        meta = {key: f["metadata"][key][()] for key in f["metadata"]}
+        meta = {key: f["metadata"][key][()] for key in f["metadata"] if key != "dropped"}  # published before: said again
         keys = []
         f.visit(lambda key: keys.append(key) if isinstance(f[key], h5py.Dataset) and not key.startswith("metadata/") else None)
         arrays = {key: f[key][()] for key in keys if key not in DROPPED}

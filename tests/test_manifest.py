@@ -41,6 +41,10 @@ def test_publish_keeps_the_dataset_and_records_its_sha256(generated, tmp_path):
     assert record["generator_settings"]["target_score"] == math.inf and record["generated_on"]
     assert [s["cpu"] for s in record["sessions"]] == [record["generated_on"]]
     manifest.verify(path)  # unchanged: loads
+    # Published again (to correct --made-by): the same data, the new record, no traceback.
+    again = manifest.publish(path, made_by="corrected")
+    assert again["made_by"] == "corrected" and load_hdf5(path).fingerprint == before.fingerprint
+    manifest.verify(path)
 
 
 def test_a_changed_committed_file_is_refused_with_both_hashes(generated, tmp_path):
