@@ -41,6 +41,7 @@ from geo_common.threads import torch_threads
 from geo_common.versions import versions
 from geo_data.d4rl import load_hdf5
 from geo_data.hdf5 import is_generation, write_file
+from geo_data.manifest import committed
 from geo_data.registry import HDF5_SUFFIXES, REGENERATION_RULES, TASKS, DatasetInfo, regeneration_path
 from geo_data.scores import GYMNASIUM_ENV, normalized_score
 from geo_data.shape import D4RL
@@ -559,14 +560,17 @@ def generate(
         raise UserError(f"--out {out}: the generated dataset is D4RL's HDF5 layout; name it .hdf5 or .h5")
     refuse_foreign(out, is_generation, "a dataset geo-data generate made", "--out")  # before hours of SAC, or reading it as done
     ckpt = checkpoint_dir(out)
-    if resume and _already_generated(out, progress):  # read only: a finished file in a read-only store is fine
+    if resume and _already_generated(out, progress, settings):  # read only: a finished file in a read-only store is fine
         return out
+    if committed(out):  # what generate would do next replaces the file: never a committed one (hours of SAC)
+        raise UserError(f"{out} is a committed dataset (its store's manifest.json lists it): generate never replaces or "
+                        "extends it; give another --out")
     check_writable(out, "no SAC run started")  # now, not at its first checkpoint minutes later
     out.parent.mkdir(parents=True, exist_ok=True)  # the lock and the checkpoint lie beside `out`
     # One process at a time: a second one would resume the same checkpoint and swap checkpoints under the first.
     with generation_lock(out):
         found = _find_checkpoint(ckpt) if resume else None
-        if resume and _already_generated(out, progress):
+        if resume and _already_generated(out, progress, settings):
             return out
         if not resume:
             shutil.rmtree(ckpt, ignore_errors=True)
@@ -576,12 +580,29 @@ def generate(
             return _run(settings, out, found, max_steps, progress, threads, checkpoint_every_s)
 
 
-def _already_generated(out: Path, progress: bool) -> bool:
-    """Whether `out` is a finished generation (the file, no checkpoint to continue), said on stderr with `progress`."""
+def _already_generated(out: Path, progress: bool, settings: Settings) -> bool:
+    """Whether `out` is a finished generation (the file, no checkpoint to continue), said on stderr with `progress`;
+    one made with other settings (another seed, task, warm-up) is refused, never presented as the one asked for."""
     done = out.is_file() and _find_checkpoint(checkpoint_dir(out)) is None
+    now = json.loads(json.dumps(asdict(settings)))  # as the file records them (tuples as lists)
+    if done and (recorded := _recorded_settings(out)) is not None and (other := {
+            key: value for key, value in now.items() if key in recorded and recorded[key] != value}):
+        said = ", ".join(f"{key} {recorded[key]!r}, not {value!r}" for key, value in other.items())
+        raise UserError(f"{out} was generated with other settings ({said}); give another --out, or --no-resume to "
+                        "generate it again")
     if done and progress:
         print(f"{out} is already generated; pass --no-resume to generate it again", file=sys.stderr)
     return done
+
+
+def _recorded_settings(out: Path) -> dict | None:
+    """The generator settings a finished file records (metadata/generator_settings), None if it records none."""
+    import h5py
+
+    with contextlib.suppress(OSError, ValueError, KeyError), h5py.File(out, "r") as f:
+        value = f["metadata/generator_settings"][()]
+        return json.loads(value.decode() if isinstance(value, bytes) else value)
+    return None
 
 
 def generation_lock(out: Path) -> ProcessLock:

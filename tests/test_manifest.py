@@ -155,3 +155,19 @@ def test_listing_a_store_never_unpickles_a_checkpoint_left_there(tmp_path, monke
     assert "hopper-medium-replay-d4rlsize-gen" in result.output and "unfinished: checkpoint present" in result.output
     (ckpt / "progress.json").write_text(json.dumps({"steps": 1234, "last_score": 5.0}))
     assert "checkpoint at 1,234 steps, last score 5.0" in CliRunner().invoke(main, ["list"]).output
+
+
+def test_generate_never_replaces_a_committed_dataset_nor_passes_off_another_settings_file(generated, tmp_path):
+    """--no-resume (which a checkpoint mismatch advises) replaced the committed 402,000-row file with 300 rows, and a
+    finished file of other settings (another seed) was answered as the one asked for."""
+    path = tmp_path / generated.name
+    path.write_bytes(generated.read_bytes())
+    asked = dict(max_steps=300, out=path, rule="d4rl-size", **TINY)
+    assert gen.generate("hopper-medium-replay", **asked) == path  # the same settings: already generated
+    with pytest.raises(UserError, match=r"was generated with other settings \(seed 1, not 2\)"):
+        gen.generate("hopper-medium-replay", **{**asked, "seed": 2})
+    manifest.publish(path, made_by="test")
+    before = path.read_bytes()
+    with pytest.raises(UserError, match="is a committed dataset .*generate never replaces or extends it"):
+        gen.generate("hopper-medium-replay", **{**asked, "resume": False})
+    assert path.read_bytes() == before
