@@ -51,7 +51,7 @@ def d4rl_filename(name: str) -> str:
 
 NAMES = tuple(f"{agent}-{kind}-v2" for agent in AGENTS for kind in KINDS)
 DATASET_URLS = {name: BASE_URL + d4rl_filename(name) for name in NAMES}
-_BY_FILENAME = {d4rl_filename(name): name for name in NAMES}
+BY_FILENAME = {d4rl_filename(name): name for name in NAMES}  # D4RL's file name → its dataset
 
 
 def env_id_for(name: str, metadata: dict[str, Any] | None = None) -> str | None:
@@ -216,7 +216,7 @@ def load_hdf5(path: str | Path, name: str | None = None) -> Transitions:
     verify(path)
     arrays, metadata = read_file(path)
     # A penalised copy under D4RL's file name is still no D4RL dataset: named by its file, never by D4RL's name.
-    name = name or (None if PENALISED_COPY in metadata else _BY_FILENAME.get(path.name)) or path.stem
+    name = name or (None if PENALISED_COPY in metadata else BY_FILENAME.get(path.name)) or path.stem
     obs = arrays["observations"]
     terminals = as_flags(arrays["terminals"].reshape(-1), str(path), "terminals")
     timeouts = as_flags(arrays["timeouts"].reshape(-1), str(path), "timeouts") if "timeouts" in arrays else np.zeros_like(terminals)

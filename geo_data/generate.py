@@ -39,7 +39,7 @@ from geo_common.lock import ProcessLock
 from geo_common.signals import StopSignals
 from geo_common.threads import torch_threads
 from geo_common.versions import versions
-from geo_data.d4rl import load_hdf5
+from geo_data.d4rl import BY_FILENAME as D4RL_FILENAMES, load_hdf5
 from geo_data.hdf5 import is_generation, write_file
 from geo_data.manifest import committed
 from geo_data.registry import HDF5_SUFFIXES, REGENERATION_RULES, TASKS, DatasetInfo, regeneration_path
@@ -558,6 +558,9 @@ def generate(
     out = Path(out).expanduser() if out is not None else default_path(task, settings.rule)
     if out.suffix.lower() not in HDF5_SUFFIXES:  # hours of SAC, then a name no loader reads as HDF5
         raise UserError(f"--out {out}: the generated dataset is D4RL's HDF5 layout; name it .hdf5 or .h5")
+    if out.name in D4RL_FILENAMES:  # `geo-data list` would show a regeneration as D4RL's own file
+        raise UserError(f"--out {out}: {out.name} is D4RL's file name for {D4RL_FILENAMES[out.name]}; a regeneration is "
+                        "never named as D4RL's data: give another name")
     refuse_foreign(out, is_generation, "a dataset geo-data generate made", "--out")  # before hours of SAC, or reading it as done
     ckpt = checkpoint_dir(out)
     if resume and _already_generated(out, progress, settings):  # read only: a finished file in a read-only store is fine

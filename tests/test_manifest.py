@@ -171,3 +171,9 @@ def test_generate_never_replaces_a_committed_dataset_nor_passes_off_another_sett
     with pytest.raises(UserError, match="is a committed dataset .*generate never replaces or extends it"):
         gen.generate("hopper-medium-replay", **{**asked, "resume": False})
     assert path.read_bytes() == before
+
+
+def test_a_regeneration_is_never_named_as_d4rls_file(tmp_path):
+    with pytest.raises(UserError, match="hopper_medium_replay-v2.hdf5 is D4RL's file name for hopper-medium-replay-v2"):
+        gen.generate("hopper-medium-replay", max_steps=300, out=tmp_path / "hopper_medium_replay-v2.hdf5", **TINY)
+    assert not list(tmp_path.iterdir())
