@@ -29,7 +29,7 @@ def report(plan: Plan, fps: Fingerprints, timings: dict[str, str], commands: lis
     runs = [load_run(path) for path in run_dirs if (path / "summary.json").is_file()]
     own, companions = {(r.task, r.algo) for r in runs}, companion_runs(plan, fps)
     runs += [r for r in companions if (r.task, r.algo) not in own]
-    tables = [path for d in plan.data if (path := table_at_hand(plan, d.table_path(plan.artifacts))) is not None]
+    tables = [path for d in plan.data if (path := table_at_hand(plan, d.table_path(plan.artifacts), fps.dataset(d))) is not None]
     context = {"profile": plan.profile.name, "commands": commands, "timings": timings, "machine": machine(),
                "note": plan.profile.note}
     return build_report(runs, tables, out or plan.artifacts / "report", context=context, embeddings=embedding_loader(runs),
@@ -43,9 +43,14 @@ def report_profile(report: Path) -> str | None:
     return found.group(1) if found else None
 
 
-def table_at_hand(plan: Plan, local: Path) -> Path | None:
-    """A plan's penalty table: built here, else its committed copy (so a fresh clone's report has the tables' sections)."""
-    return local if local.is_file() else plan.committed_table(local)
+def table_at_hand(plan: Plan, local: Path, fingerprint: str | None) -> Path | None:
+    """A plan's penalty table: built here, else its committed copy (so a fresh clone's report has the tables' sections);
+    a local file of other data at the path (its fingerprint not the data's) is not this plan's table."""
+    from geo_data.table import read_meta
+
+    if local.is_file() and (fingerprint is None or read_meta(local).get("dataset_fingerprint") == fingerprint):
+        return local
+    return plan.committed_table(local)
 
 
 def companion_runs(plan: Plan, fps: Fingerprints) -> list[Run]:

@@ -680,3 +680,16 @@ def test_park_never_replaces_a_parked_copy_further_along(d4rl_plan, tmp_path):
     lines = results.park(plan, fps)
     assert any("(step 10) is further along than" in line and "(step 5): kept" in line for line in lines), lines
     assert {p.name: p.read_bytes() for p in parked.rglob("*") if p.is_file()} == before
+
+
+def test_a_report_never_takes_a_table_of_other_data_at_the_plans_path(d4rl_plan, tmp_path):
+    """--report-only read whatever table lay at the plan's path: walker2d's at hopper's gave hopper's report walker2d's
+    penalty statistics. A table of other data there is not the plan's: its committed copy is, or none."""
+    from test_report import tiny_table
+
+    plan, _ = d4rl_plan
+    local = plan.train[0].table
+    other = tiny_table(tmp_path / "other.parquet")  # fingerprint "f" * 64: no dataset of this plan
+    assert results.table_at_hand(plan, local, identity.Fingerprints().dataset(plan.data[0])) == local
+    local.write_bytes(other.read_bytes())
+    assert results.table_at_hand(dataclasses.replace(plan, published=None), local, "a" * 64) is None
