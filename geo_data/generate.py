@@ -591,10 +591,11 @@ def _already_generated(out: Path, progress: bool, settings: Settings) -> bool:
     if done and (recorded := _recorded_settings(out)) is not None and (other := {
             key: value for key, value in now.items() if key in recorded and recorded[key] != value}):
         said = ", ".join(f"{key} {recorded[key]!r}, not {value!r}" for key, value in other.items())
-        raise UserError(f"{out} was generated with other settings ({said}); give another --out, or --no-resume to "
-                        "generate it again")
+        again = "" if committed(out) else ", or --no-resume to generate it again"  # a committed file is never replaced
+        raise UserError(f"{out} was generated with other settings ({said}); give another --out{again}")
     if done and progress:
-        print(f"{out} is already generated; pass --no-resume to generate it again", file=sys.stderr)
+        print(f"{out} is already generated" + ("" if committed(out) else "; pass --no-resume to generate it again"),
+              file=sys.stderr)
     return done
 
 

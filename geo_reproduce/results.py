@@ -40,7 +40,7 @@ def report_profile(report: Path) -> str | None:
     """The profile a REPORT.md of ours names on its first line ("… (profile `cpu`)"), None if it names none."""
     first = report.read_text(errors="replace").partition("\n")[0]
     found = re.search(r"\(profile `([^`]+)`\)", first)
-    return found.group(1) if found else None
+    return found.group(1) if found and found.group(1) != "unknown" else None  # "unknown": a report outside a plan
 
 
 def table_at_hand(plan: Plan, local: Path, fingerprint: str | None) -> Path | None:
@@ -191,7 +191,7 @@ def park(plan: Plan, fps: Fingerprints) -> list[str]:
             continue
         parked, source = plan.published / PARKED / "runs" / key, plan.run_path(key)
         state, same = run_state(source), source.resolve() == parked.resolve()
-        if not same and parked.exists() and _progress(parked) > _progress(source):  # another machine's, further along
+        if not same and source.exists() and parked.exists() and _progress(parked) > _progress(source):  # another machine's
             done.append(f"{job.data.label} {job.algo}: the parked copy in {parked} ({_said(parked)}) is further along than "
                         f"{source} ({_said(source)}): kept; continue from it (move {source} away)")
             continue
@@ -224,17 +224,24 @@ def _said(path: Path) -> str:
 def embedding_loader(runs: list) -> Callable:
     """table → (dataset φ, φ of the Geo-IQL policy's (s, π(s)) on dataset states, or None)."""
 
-    def load(table) -> tuple[np.ndarray, np.ndarray | None]:
-        from geo_data.registry import load_dataset
-        from penalty_builder.penalty import embed
-
-        t = load_dataset(table.meta["dataset"])
-        mean, std = (np.asarray(table.meta["embedding"][k], dtype=np.float64) for k in ("state_mean", "state_std"))
-        phi = embed(t.observations, t.action_features(), mean, std)
-        geo = [r for r in runs if r.algo == "geo-iql" and r.config.get("dataset", {}).get("fingerprint") == t.fingerprint]
-        return phi, (policy_embedding(geo[0].path, t, mean, std) if geo else None)
+    def load(table) -> tuple[np.ndarray, np.ndarray | None] | None:
+        try:
+            return _embeddings(table, runs)
+        except UserError:  # a committed report may name data this machine lacks, or a run whose checkpoint won't load
+            return None
 
     return load
+
+
+def _embeddings(table, runs: list) -> tuple[np.ndarray, np.ndarray | None]:
+    from geo_data.registry import load_dataset
+    from penalty_builder.penalty import embed
+
+    t = load_dataset(table.meta["dataset"])
+    mean, std = (np.asarray(table.meta["embedding"][k], dtype=np.float64) for k in ("state_mean", "state_std"))
+    phi = embed(t.observations, t.action_features(), mean, std)
+    geo = [r for r in runs if r.algo == "geo-iql" and r.config.get("dataset", {}).get("fingerprint") == t.fingerprint]
+    return phi, (policy_embedding(geo[0].path, t, mean, std) if geo else None)
 
 
 def policy_embedding(run_dir: Path, t, mean: np.ndarray, std: np.ndarray, n: int = 2_000) -> np.ndarray | None:

@@ -668,3 +668,25 @@ def test_a_run_on_a_penalised_copy_is_labelled_one(tmp_path):
     assert dataset_source(run).endswith("a penalised copy (geo-data export, rewards r − P at λ_base 0.3) of "
                                         "hopper-medium-replay-v2, not that dataset")
     assert dataset_short(run).endswith("(penalised copy, r − P)")
+
+
+def test_a_report_without_the_tables_dataset_is_built_without_fig_1(tmp_path):
+    """A committed report may name data this machine lacks: the report CLI builds it, Fig. 1 left out."""
+    from geo_reproduce.report.__main__ import main
+
+    table = tiny_table(tmp_path / "t.parquet")  # hopper-medium-replay-gen: not in this machine's store
+    main(["--runs", str(tmp_path / "none"), "--tables", str(table), "--out", str(tmp_path / "rep")])
+    assert (tmp_path / "rep" / "REPORT.md").is_file() and not list((tmp_path / "rep" / "figures").glob("fig1_*"))
+
+
+def test_the_curve_verdicts_also_need_one_dataset(tmp_path):
+    from geo_reproduce.report.verdicts import verdict_convergence, verdict_delta_q_curves
+
+    mujoco(tmp_path / "m", "hopper-medium-replay", "geo-iql", 100.0, 5.0, config={"dataset": {"fingerprint": "a" * 64}})
+    mujoco(tmp_path / "m", "hopper-medium-replay", "iql", 50.0, 5.0, config={"dataset": {"fingerprint": "b" * 64}})
+    v = verdict_convergence({(r.task, r.algo): r for r in find_runs([tmp_path / "m"])})
+    assert v.status == "not tested" and "trained on different datasets" in v.evidence
+    sepsis(tmp_path / "s", "geo-iql", 0.05, config={"dataset": {"fingerprint": "a" * 64}})
+    sepsis(tmp_path / "s", "iql", -0.05, config={"dataset": {"fingerprint": "b" * 64}})
+    v = verdict_delta_q_curves({(r.task, r.algo): r for r in find_runs([tmp_path / "s"])})
+    assert v.status == "not tested" and "trained on different datasets" in v.evidence

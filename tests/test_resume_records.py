@@ -195,9 +195,13 @@ def test_another_runs_checkpoint_of_the_same_settings_is_refused(finished, tmp_p
     for path in (run / "checkpoints").glob("*.pt"):
         state = torch.load(path, weights_only=True)
         assert state["trained_under"]["dataset_fingerprint"] == recorded["dataset"]["fingerprint"]
-        assert state["trained_under"]["table_sha256"] == (recorded.get("table") or {}).get("sha256")
+        assert state["trained_under"].get("table_sha256") == (recorded.get("table") or {}).get("sha256")
         state["trained_under"]["dataset_fingerprint"] = "f" * 64  # as another dataset's run wrote it
         torch.save(state, path)
     with pytest.raises(UserError, match=r"dataset_fingerprint is '[0-9a-f]{64}' in config.json, 'f{64}' in the checkpoint; "
                                         r"was config.json edited, or is the checkpoint another run's\?"):
         load_policy(run, 0)
+    older = json.loads((run / "config.json").read_text())  # a config.json from before it recorded the fingerprint
+    del older["dataset"]["fingerprint"]
+    (run / "config.json").write_text(json.dumps(older))
+    load_policy(run, 0)  # not recorded on one side: not compared

@@ -319,10 +319,10 @@ def with_stored(config: TrainConfig) -> tuple[TrainConfig, dict | None]:
 
 
 def _where_now(typed: str | None, recorded: str | None) -> str | None:
-    """A path as the run was started with it, or, where it does not resolve from here (typed relative to another
-    directory), the file config.json recorded (absolute or portable): a resume runs from any directory. The
-    content is checked either way (prepare: the table's sha256, the dataset's fingerprint)."""
-    if typed is None or Path(typed).expanduser().exists() or recorded is None or not Path(recorded).exists():
+    """The file config.json recorded (absolute, or portable) where it is on this machine, else the path as the run
+    was started with it: a resume runs from any directory, and never takes another checkout's file of the typed
+    name. The content is checked either way (prepare: the table's sha256, the dataset's fingerprint)."""
+    if typed is None or recorded is None or not Path(recorded).exists():
         return typed
     return recorded
 

@@ -56,9 +56,10 @@ def trained_under(algo: str, seeds: Sequence[int], hyperparameters: Any, setting
                   dataset_fingerprint: str | None, table_sha256: str | None) -> dict:
     """What a checkpoint records it was trained under (its "trained_under"), as config.json holds it: the data too,
     so another run's checkpoint of the same settings (another dataset, another table) is never taken for this one's."""
+    data = {key: value for key, value in (("dataset_fingerprint", dataset_fingerprint), ("table_sha256", table_sha256))
+            if value is not None}  # a config.json from before it recorded one: not compared (keys one side lacks)
     return json.loads(json.dumps({"algo": algo, "seeds": [int(s) for s in seeds], "hyperparameters": dataclasses.asdict(hyperparameters),
-                                  "settings": settings.to_dict(), "dataset_fingerprint": dataset_fingerprint,
-                                  "table_sha256": table_sha256}))
+                                  "settings": settings.to_dict(), **data}))
 
 
 def load_checked(algo: Any, state: dict, path: Path, config_path: Path, under: dict) -> None:

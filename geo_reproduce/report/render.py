@@ -78,9 +78,10 @@ def build_report(runs: Iterable[Run], tables: Iterable[Path], out: Path, *, pape
     check_report_folder(out)
     penalty_tables = [read_table(p) for p in tables]  # a bad table stops here, before the folder is made
     out.mkdir(parents=True, exist_ok=True)
-    if not (out / "REPORT.md").is_file():  # marks the folder ours first: a build interrupted midway can be run again
-        write_text_atomic(out / "REPORT.md", f"{HEADING}\n\n(being written: an interrupted build; run it again)\n")
     context = context or {}
+    if not (out / "REPORT.md").is_file():  # marks the folder ours (and its profile) first: an interrupted build runs again
+        write_text_atomic(out / "REPORT.md", f"{HEADING} (profile `{context.get('profile', 'unknown')}`)\n\n"
+                                             "(being written: an interrupted build; run it again)\n")
     by_key = {(r.task, r.algo): r for r in runs}
     paper = load_paper(paper_path)
     variants = list(variants)

@@ -7,7 +7,7 @@ from typing import Iterable
 import numpy as np
 
 from geo_reproduce import stats
-from geo_reproduce.report.pairs import Alignment, paired, progress, scores_unfit, speeds_incomparable
+from geo_reproduce.report.pairs import Alignment, other_data, paired, progress, scores_unfit, speeds_incomparable
 from geo_reproduce.report.paper import ALGO_NAMES
 from geo_reproduce.report.runs import MUJOCO_TASKS, SEPSIS_TASK, Run, budget_of, dataset_short
 from geo_reproduce.report.tables import CONVERGENCE_RULE, Table, TableSet, steps_to_threshold
@@ -84,6 +84,8 @@ def verdict_convergence(runs: dict[tuple[str, str], Run], task: str = "hopper-me
     if "geo-iql" not in steps or "iql" not in steps:
         return _missing(claim, f"{task} IQL and Geo-IQL learning curves")
     geo, iql = runs[(task, "geo-iql")], runs[(task, "iql")]
+    if unfit := other_data(geo, iql):
+        return Verdict(claim, "not tested", unfit)
     if not (geo.finished and iql.finished and geo.steps_done == iql.steps_done):  # a curve cut short counts less
         return Verdict(claim, "not tested", f"the curves must end at one finished budget: {progress(geo)}, {progress(iql)}")
     if unfit := scores_unfit(steps["iql"], steps["geo-iql"]):
@@ -203,8 +205,10 @@ def verdict_delta_q_curves(runs: dict[tuple[str, str], Run]) -> Verdict:
     geo_curve, iql_curve = (r.curve("delta_q") if r else None for r in (geo, iql))
     if geo is None or iql is None or geo_curve is None or iql_curve is None:
         return _missing(claim, "sepsis IQL and Geo-IQL ΔQ curves")
-    if not (geo.finished and iql.finished):
-        return Verdict(claim, "not tested", f"a curve is unfinished: {progress(geo)}, {progress(iql)}")
+    if unfit := other_data(geo, iql):
+        return Verdict(claim, "not tested", unfit)
+    if not (geo.finished and iql.finished and geo.steps_done == iql.steps_done):
+        return Verdict(claim, "not tested", f"the curves must end at one finished budget: {progress(geo)}, {progress(iql)}")
     (_, g), (_, i) = geo_curve, iql_curve  # [evaluations, seeds]
     if unfit := scores_unfit(i, g):
         return Verdict(claim, "not tested", unfit)
