@@ -1351,7 +1351,9 @@ def cases() -> list[Case]:
         recover=lambda c, r: no_ood(c))
     add("eval: another build's index of another dim", "train", 7, OK, with_eval(other_index), "sha256", recover=lambda c, r: no_ood(c))
     add("eval: junk index", "train", 7, OK, with_eval(junk_index), "sha256", recover=lambda c, r: no_ood(c))
-    add("eval: missing index", "train", 7, OK, with_eval(missing_index), "missing", recover=lambda c, r: no_ood(c))
+    # An exact (flat) table's index is the embedded data itself: rebuilt from the dataset, the OOD signal is the same.
+    add("eval: an exact table's missing index, rebuilt from its data", "train", 7, OK, with_eval(missing_index), "",
+        recover=lambda c, r: has_ood(c))
 
     # 8. geo-data fetch deadlines ------------------------------------------------------------------------------------------
     add("fetch: a trickling server hits --timeout", "data", 8, USAGE, fetch("trickle", "--timeout", "1", "--stall-timeout", "5"), "timeout")
