@@ -193,10 +193,8 @@ def load(name: str) -> Transitions:
     if t.metadata.get("generated_locally"):
         raise UserError(f"{path} is a local regeneration (metadata/generated_locally), not D4RL's {name}; "
                         f"load it by its path or its own name instead")
-    from geo_data.export import MARK  # here: listing datasets needs no pyarrow
-
-    if MARK in t.metadata:  # rewards r − P under D4RL's name would train every algorithm on the penalty
-        raise UserError(f"{path} is a penalised copy (geo-data export; metadata/{MARK}), not D4RL's {name}; "
+    if t.penalised_copy:  # rewards r − P under D4RL's name would train every algorithm on the penalty
+        raise UserError(f"{path} is a penalised copy (geo-data export; metadata/{PENALISED_COPY}), not D4RL's {name}; "
                         f"load it by its path instead")
     return t
 

@@ -235,11 +235,11 @@ def embedding_loader(runs: list) -> Callable:
 
 def _embeddings(table, runs: list) -> tuple[np.ndarray, np.ndarray | None]:
     from geo_data.registry import load_dataset
-    from penalty_builder.penalty import embed
+    from penalty_builder.scoring import embed_dataset, embedding_stats
 
     t = load_dataset(table.meta["dataset"])
-    mean, std = (np.asarray(table.meta["embedding"][k], dtype=np.float64) for k in ("state_mean", "state_std"))
-    phi = embed(t.observations, t.action_features(), mean, std)
+    mean, std = embedding_stats(table.meta["embedding"])
+    phi = embed_dataset(t, table.meta["embedding"])
     geo = [r for r in runs if r.algo == "geo-iql" and r.config.get("dataset", {}).get("fingerprint") == t.fingerprint]
     return phi, (policy_embedding(geo[0].path, t, mean, std) if geo else None)
 

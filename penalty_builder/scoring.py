@@ -59,10 +59,20 @@ def find_index(table_path: Path, params: dict) -> Path:
                     "an index of another build; rebuild the table with geo-build")
 
 
+def embedding_stats(embedding: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The μ and σ a table's φ was built with (its footer's embedding section)."""
+    mean, std = (np.asarray(embedding[key], dtype=np.float64) for key in ("state_mean", "state_std"))
+    return mean, std
+
+
+def embed_dataset(dataset: Transitions, embedding: dict) -> np.ndarray:
+    """φ of every row of the table's own dataset, as geo-build embedded it."""
+    return pm.embed(dataset.observations, dataset.action_features(), *embedding_stats(embedding))
+
+
 def flat_index(dataset: Transitions, embedding: dict) -> faiss.Index:
     """The exact index geo-build fitted, from the data and the table's embedding (μ, σ): φ of the fitted rows."""
-    mean, std = (np.asarray(embedding[key], dtype=np.float64) for key in ("state_mean", "state_std"))
-    z = pm.embed(dataset.observations, dataset.action_features(), mean, std)
+    z = embed_dataset(dataset, embedding)
     fit = dataset.training_rows()
     return knn.build_index(z if fit is None else z[fit], knn.IndexSpec("flat"))
 
