@@ -4,6 +4,7 @@ Stage 1 writes it, stage 2 reads it; neither looks at the other's internals.
 """
 from __future__ import annotations
 
+import functools
 import json
 import math
 import numbers
@@ -16,6 +17,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from geo_common.atomic import atomic_path, begins_with
+from geo_common.digest import file_sha256
 from geo_common.errors import UserError
 
 SCHEMA_VERSION = 1
@@ -65,6 +67,12 @@ class PenaltyTable:
 
     def __len__(self) -> int:
         return len(self.columns["penalty"])
+
+    @functools.cached_property
+    def sha256(self) -> str:
+        """The file's sha256, hashed once: what config.json and every checkpoint of a run record of its table."""
+        assert self.path is not None, "a table in memory has no file to hash"
+        return file_sha256(self.path)
 
     @property
     def penalty(self) -> np.ndarray:

@@ -33,7 +33,6 @@ import torch
 from tqdm import tqdm
 
 from geo_common import cpu
-from geo_common.digest import file_sha256
 from geo_common.errors import UserError
 from geo_common.signals import StopSignals
 from geo_common.threads import oversubscription, torch_threads
@@ -99,7 +98,7 @@ def run_config(setup: Setup, obs_mean: np.ndarray, obs_std: np.ndarray) -> dict:
         },  # fmt: skip
         "table": None if table is None else {
             # absolute (made portable on write): a resume from another directory finds it
-            "path": os.path.abspath(table.path), "sha256": file_sha256(table.path), "dataset_fingerprint": table.meta["dataset_fingerprint"],
+            "path": os.path.abspath(table.path), "sha256": table.sha256, "dataset_fingerprint": table.meta["dataset_fingerprint"],
             "lambda_base_table": table.lambda_base,
             # None where no penalty trained (an IQL run given a table): a λ_base it did not use is not its record
             "lambda_base_used": None if setup.penalty is None else setup.settings.lambda_base
@@ -173,7 +172,7 @@ def _train(config: TrainConfig, stored: dict | None, held: contextlib.ExitStack)
     algo = build_algorithm(setup.algo, setup.algo_cfg, Dims(t.action_kind, t.obs_dim, t.algorithm_action_dim), seeds,
                            setup.device, setup.precision, settings.steps)
     under = trained_under(setup.algo, seeds, setup.algo_cfg, settings, t.fingerprint,  # every checkpoint records it
-                          None if setup.table is None else file_sha256(setup.table.path))  # (trainer/trained.py)
+                          None if setup.table is None else setup.table.sha256)  # (trainer/trained.py)
     generators = sample_generators(seeds, setup.device)
     evaluator = make_evaluator(setup, replay.obs_mean, replay.obs_std)
     batch_size = settings.batch_size
