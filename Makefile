@@ -24,7 +24,7 @@ setup: $(VENV)/.installed
 DEMO_STEPS ?= 2000
 
 # Its table in artifacts/demo/: geo-build's default (IVF from 100k rows) is not the exact one `make reproduce` builds,
-# and must not lie at the path the plan reads its table from (artifacts/<name>-k10-a0.3.parquet).
+# and is kept apart from the plan's own (artifacts/reproduce-tables/) and from a user's default --out.
 demo: setup  ## penalties and a short Geo-IQL run on the embedded ICU-Sepsis dataset
 	$(VENV)/bin/geo-build --dataset icu-sepsis-v2 --out artifacts/demo/icu-sepsis-v2-k10-a0.3.parquet
 	$(VENV)/bin/geo-train --penalties artifacts/demo/icu-sepsis-v2-k10-a0.3.parquet --seeds 0,1,2 --steps $(DEMO_STEPS) --eval-every 1000 --threads auto

@@ -20,6 +20,7 @@ RUN_FILES = ("config.json", "summary.json", "metrics.csv", "reproduce.json")  # 
 # tables/ the penalty tables committed runs trained on (a run's hash covers its table's penalties, and FAISS on another
 # CPU need not give the same bits).
 PARKED, TABLES = "in-progress", "tables"
+PLAN_TABLES = "reproduce-tables"  # under --artifacts: the tables a plan builds or copies in (DataJob.table_path)
 
 
 @dataclass(frozen=True)
@@ -197,7 +198,9 @@ class DataJob:
         return f"{self.name}-cap{self.cap}" if self.kind == "capped-regeneration" else self.name
 
     def table_path(self, artifacts: Path) -> Path:
-        return artifacts / f"{self.label}-k{K}-a{ALPHA}.parquet"
+        """The plan's own table, apart from geo-build's default --out (artifacts/<name>-k10-a0.3.parquet): a user's
+        build there (IVF above 100k rows, other λ_base) is never taken for the plan's exact one."""
+        return artifacts / PLAN_TABLES / f"{self.label}-k{K}-a{ALPHA}.parquet"
 
     def provenance(self) -> dict[str, Any]:
         """Where the data came from, as data (reproduce.json's `provenance`)."""
@@ -229,8 +232,9 @@ class TrainJob:
         """The run's TrainConfig; `threads` (not part of its identity) None: geo-train's own choice, one on a CPU."""
         from trainer.setup import TrainConfig
 
-        if resume is not None:
-            return TrainConfig(resume=str(resume), progress=progress, device=self.device, threads=threads)
+        if resume is not None:  # the plan's table where it is now (config.json may name an earlier place): same sha256
+            return TrainConfig(resume=str(resume), progress=progress, device=self.device, threads=threads,
+                               penalties=str(self.table))
         return TrainConfig(
             penalties=str(self.table),  # every algorithm: the table's index gives all of them the OOD signal
             dataset=self.data.dataset, algo=self.algo, steps=self.budget["steps"], seeds=tuple(self.budget["seeds"]),

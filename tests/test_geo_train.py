@@ -910,3 +910,36 @@ def test_a_run_started_with_relative_paths_resumes_from_any_directory(hopper, tm
     monkeypatch.chdir(tmp_path / "elsewhere")
     assert train(TrainConfig(resume=str(tmp_path / "cut"), progress=False)) == tmp_path / "cut"
     assert json.loads((tmp_path / "cut" / "summary.json").read_text())["finished"]
+
+
+def test_a_resume_is_told_where_its_table_is_now_and_takes_only_the_same_file(hopper, tmp_path, monkeypatch):
+    """--resume DIR --penalties PATH: the run's own table moved (a reproduce plan's copy of it, another checkout's
+    file) continues the run; another table, or a table for a run trained without one, is one error line."""
+    import shutil
+
+    from penalty_builder.build import build_table
+
+    data, table, tiny = hopper
+    _interrupt_at(monkeypatch, 12)
+    with pytest.raises(KeyboardInterrupt):
+        train(TrainConfig(penalties=str(table), config=str(tiny), steps=30, seeds=(0,), env="none", log_every=5,
+                          checkpoint_every=1000, out=str(tmp_path / "cut"), progress=False))
+    monkeypatch.undo()
+    moved = tmp_path / "elsewhere" / "table.parquet"
+    moved.parent.mkdir()
+    shutil.copy2(table, moved)
+    other = build_table(str(data), out=tmp_path / "other.parquet", alpha=0.5, index="flat")
+    line = one_error_line(invoke("--resume", tmp_path / "cut", "--penalties", other, "--no-progress"))
+    assert "a run resumes only on the inputs it started with" in line  # prepare's check of the run's table
+    assert json.loads((tmp_path / "cut" / "summary.json").read_text())["steps_done"] < 30  # nothing trained
+    done = invoke("--resume", tmp_path / "cut", "--penalties", moved, "--no-progress")
+    assert done.exit_code == 0, done.output
+    assert json.loads((tmp_path / "cut" / "summary.json").read_text())["finished"]
+
+    _interrupt_at(monkeypatch, 12)
+    with pytest.raises(KeyboardInterrupt):
+        train(TrainConfig(dataset=str(data), algo="iql", config=str(tiny), steps=30, seeds=(0,), env="none",
+                          checkpoint_every=1000, out=str(tmp_path / "plain"), progress=False))
+    monkeypatch.undo()
+    line = one_error_line(invoke("--resume", tmp_path / "plain", "--penalties", moved, "--no-progress"))
+    assert "trained without a penalty table" in line

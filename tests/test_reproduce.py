@@ -70,6 +70,12 @@ def test_plan_without_d4rl_uses_stamped_capped_regenerations(tmp_path):
     hopper = plan.data[0]
     assert hopper.dataset.endswith(f"capped-{QUICK.generation_cap}/hopper-medium-replay-gen.hdf5")
     assert hopper.table_path(tmp_path).name == f"hopper-medium-replay-gen-cap{QUICK.generation_cap}-k10-a0.3.parquet"
+    # never geo-build's default --out, where a user's own build (IVF, another λ_base) of the same data would lie
+    from penalty_builder.build import default_table_path
+
+    sepsis = plan.data[-1]
+    assert sepsis.table_path(Path("artifacts")) == Path("artifacts/reproduce-tables/icu-sepsis-v2-k10-a0.3.parquet")
+    assert sepsis.table_path(Path("artifacts")) != default_table_path(sepsis.name, 10, 0.3)
     assert f"capped local regeneration ({QUICK.generation_cap:,} env steps)" in hopper.describe()
     assert "not D4RL" in hopper.describe()
     assert len(plan.train) == 4 * 4  # BC, CQL, IQL, Geo-IQL × 3 MuJoCo tasks + sepsis
@@ -226,6 +232,7 @@ def test_interrupted_run_is_resumed(d4rl_plan):
     assert stages.TrainStage(job, plan, fps, estimates.Rates(), train_fn=fake_train(calls)).run() == "resumed and finished"
     (config,) = calls
     assert Path(config.resume) == run_dir
+    assert config.penalties == str(job.table)  # the plan's table where it is now, whatever config.json recorded
 
 
 def test_run_killed_before_its_first_checkpoint_restarts(d4rl_plan):

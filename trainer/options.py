@@ -82,7 +82,8 @@ def _noting_init(self: TrainConfig, *args, **kwargs) -> None:
 DEFAULTS = TrainConfig()  # every option's default, one instance for what compares with them
 TrainConfig.__init__ = _noting_init  # type: ignore[method-assign]
 
-# What a resume may change (recorded with the step it changed at: config.json's "resumes", trainer/run.py); every other
+# What a resume may change (recorded with the step it changed at: config.json's "resumes", trainer/run.py), and where
+# its table is now (`penalties`: the same file moved, its sha256 checked, so nothing it computes changes); every other
 # option is the run's own, from its config.json, and giving one with a resume is refused.
-RESUME_OPTIONS = ("device", "threads", "progress")
+RESUME_OPTIONS = ("device", "threads", "progress", "penalties")
 SETTING_FLAGS = tuple(f.name for f in dataclasses.fields(TrainConfig) if f.name in SETTING_NAMES)  # --steps, --lambda-base, ...

@@ -314,8 +314,22 @@ def with_stored(config: TrainConfig) -> tuple[TrainConfig, dict | None]:
     stored = run.read_config()
     saved = from_dict(TrainConfig, stored["train"])
     return dataclasses.replace(saved, resume=config.resume, device=resume_device(config.device, stored), progress=config.progress,
-                               threads=config.threads or saved.threads, penalties=_where_now(saved.penalties,
-                               run.table_where(stored)), dataset=_resumed_dataset(config, stored, saved.dataset, run)), stored
+                               threads=config.threads or saved.threads, penalties=_resumed_table(config, stored, saved.penalties, run),
+                               dataset=_resumed_dataset(config, stored, saved.dataset, run)), stored
+
+
+def _resumed_table(config: TrainConfig, stored: dict, saved: str | None, run: RunDir) -> str | None:
+    """The table a resume trains on: where the caller says it is now (a reproduce plan's own copy, a moved file), else
+    where config.json recorded it (_where_now). A table named anew must be the run's by sha256 (prepare checks it), so
+    a run that recorded none, or trained without a table, is refused one."""
+    if config.penalties is None:
+        return _where_now(saved, run.table_where(stored))
+    if saved is None:
+        raise UserError(f"--penalties {config.penalties}: {config.resume} trained without a penalty table; resume it without one")
+    if not (stored.get("table") or {}).get("sha256"):
+        raise UserError(f"--penalties {config.penalties}: {config.resume}'s config.json records no sha256 of its table to "
+                        "check this file against; resume it where its table was recorded")
+    return config.penalties
 
 
 def _where_now(typed: str | None, recorded: str | None) -> str | None:
