@@ -920,14 +920,19 @@ def test_a_resume_is_told_where_its_table_is_now_and_takes_only_the_same_file(ho
     from penalty_builder.build import build_table
 
     data, table, tiny = hopper
+    first = tmp_path / "first" / "hopper.parquet"
+    first.parent.mkdir()
+    for path in (table, table.with_suffix(".faiss")):
+        shutil.copy2(path, first.parent)
     _interrupt_at(monkeypatch, 12)
     with pytest.raises(KeyboardInterrupt):
-        train(TrainConfig(penalties=str(table), config=str(tiny), steps=30, seeds=(0,), env="none", log_every=5,
+        train(TrainConfig(penalties=str(first), config=str(tiny), steps=30, seeds=(0,), env="none", log_every=5,
                           checkpoint_every=1000, out=str(tmp_path / "cut"), progress=False))
     monkeypatch.undo()
-    moved = tmp_path / "elsewhere" / "table.parquet"
-    moved.parent.mkdir()
-    shutil.copy2(table, moved)
+    moved = tmp_path / "elsewhere" / "hopper.parquet"
+    first.parent.rename(moved.parent)
+    line = one_error_line(invoke("--resume", tmp_path / "cut", "--no-progress"))
+    assert f"{first}: no such penalty table" in line and "--penalties PATH" in line
     other = build_table(str(data), out=tmp_path / "other.parquet", alpha=0.5, index="flat")
     line = one_error_line(invoke("--resume", tmp_path / "cut", "--penalties", other, "--no-progress"))
     assert "a run resumes only on the inputs it started with" in line  # prepare's check of the run's table

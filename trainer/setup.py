@@ -323,7 +323,11 @@ def _resumed_table(config: TrainConfig, stored: dict, saved: str | None, run: Ru
     where config.json recorded it (_where_now). A table named anew must be the run's by sha256 (prepare checks it), so
     a run that recorded none, or trained without a table, is refused one."""
     if config.penalties is None:
-        return _where_now(saved, run.table_where(stored))
+        where = _where_now(saved, run.table_where(stored))
+        if where is not None and not Path(where).exists():
+            raise UserError(f"{where}: no such penalty table ({config.resume} trained on it); if it moved, say where it "
+                            f"is now: geo-train --resume {config.resume} --penalties PATH")
+        return where
     if saved is None:
         raise UserError(f"--penalties {config.penalties}: {config.resume} trained without a penalty table; resume it without one")
     if not (stored.get("table") or {}).get("sha256"):
