@@ -116,19 +116,37 @@ class PenaltyStage(Stage):
         path = self.plan.committed_table(self.table)
         return path if path is not None and self._matches(read_meta(path)) else None
 
+    @functools.cached_property
+    def earlier(self) -> Path | None:
+        """The plan's own build of this data where plans kept their tables until 2026-12-25 (geo-build's default --out,
+        artifacts/<name>-k10-a0.3.parquet), if one lies there: a plan under way goes on with it rather than building
+        anew (its runs' hashes name its bits). Another build there (a user's IVF, another λ_base) is not taken."""
+        from geo_data.table import read_meta
+
+        path = self.plan.artifacts / self.table.name
+        try:
+            meta = read_meta(path) if path.is_file() else None
+        except UserError:  # not a table: not the plan's
+            return None
+        return path if self._matches(meta) and not _other_build(meta) else None
+
+    def source(self) -> Path | None:
+        """Where a missing table is copied from: the committed one (the committed runs' hashes name it), else earlier."""
+        return self.committed or self.earlier
+
     def estimate(self) -> float:
-        return 0.0 if self._table_matches() or self.committed else build_seconds(self.data, self.rates)
+        return 0.0 if self._table_matches() or self.source() else build_seconds(self.data, self.rates)
 
     def run(self) -> str:
         if self._table_matches():
             return "skipped (table for this data exists)"
-        if (committed := self.committed) is not None:
+        if (source := self.source()) is not None:
             # Renamed into place whole: another process planning the same data must never read half a table.
             with atomic_path(self.table) as tmp:
-                shutil.copy2(committed, tmp)
+                shutil.copy2(source, tmp)
             self.fps.forget(self.table)
             self._meta = None
-            return f"copied (committed table {committed})"
+            return f"copied ({'committed' if source == self.committed else 'earlier'} table {source})"
         from penalty_builder.build import build_table
 
         started = time.perf_counter()
@@ -264,6 +282,6 @@ def stages(plan: Plan, fps: Fingerprints, rates: Rates, train_fn: Callable | Non
     prep: list[Stage] = [GenerationStage(d, rates) for d in plan.data if d.kind != "sepsis"]
     penalties = [PenaltyStage(d, plan, fps, rates) for d in plan.data]
     for stage in penalties:
-        fps.expect_copy(stage.table, lambda stage=stage: stage.committed)
+        fps.expect_copy(stage.table, stage.source)
     prep += penalties
     return prep, [TrainStage(job, plan, fps, rates, train_fn, threads) for job in plan.train]

@@ -33,12 +33,12 @@ def tiny_transitions(seed=0, n=50):
                        name="hopper-medium-replay-v2")
 
 
-def write_tiny_table(path: Path, transitions: Transitions, penalty_scale=1.0) -> Path:
+def write_tiny_table(path: Path, transitions: Transitions, penalty_scale=1.0, **params) -> Path:
     n = len(transitions)
     p = np.linspace(0, penalty_scale, n, dtype=np.float32)
     zeros = np.zeros(n, np.float32)
     meta = {"dataset": transitions.name, "dataset_fingerprint": transitions.fingerprint,
-            "params": {"k": 10, "alpha": 0.3, "lambda_base": 0.1}, "stats": {"n": n, "tau": 0.0, "sigma_mad": 1.0},
+            "params": {"k": 10, "alpha": 0.3, "lambda_base": 0.1, **params}, "stats": {"n": n, "tau": 0.0, "sigma_mad": 1.0},
             "embedding": {"state_mean": transitions.observations.mean(0).tolist(),
                           "state_std": transitions.observations.std(0).tolist()}, "versions": {}}
     return write_table(path, {"knn_distance": p, "uncertainty": p, "density": zeros + 1, "lambda_adapt": zeros + 0.1,
@@ -522,6 +522,28 @@ def test_a_committed_table_is_used_instead_of_a_rebuild(d4rl_plan, monkeypatch):
     built = []
     monkeypatch.setattr("penalty_builder.build.build_table", lambda *a, **k: built.append(k) or write_tiny_table(table, data["hopper-medium-replay-v2"]))
     assert stages.PenaltyStage(stage_data, plan, identity.Fingerprints(), estimates.Rates()).run() == "built" and built
+
+
+def test_a_plan_under_way_keeps_its_table_from_where_plans_kept_it_and_never_a_users_other_build(d4rl_plan, monkeypatch):
+    """Until 2026-12-25 a plan's table lay at geo-build's default --out (artifacts/<name>-k10-a0.3.parquet): the plan's
+    own build there is copied to reproduce-tables/ (its runs' hashes name its bits), another build there is not."""
+    plan, data = d4rl_plan
+    stage_data, table = plan.data[0], plan.train[0].table
+    earlier = plan.artifacts / table.name
+    table.rename(earlier)
+    monkeypatch.setattr("penalty_builder.build.build_table", lambda *a, **k: pytest.fail("rebuilt the plan's own table"))
+    stage = stages.PenaltyStage(stage_data, plan, identity.Fingerprints(), estimates.Rates())
+    assert stage.estimate() == 0.0 and stage.run() == f"copied (earlier table {earlier})"
+    assert table.read_bytes() == earlier.read_bytes()
+
+    table.unlink()
+    write_tiny_table(earlier, data["hopper-medium-replay-v2"], index="ivf")  # a user's own geo-build of the same data
+    built = []
+    monkeypatch.setattr("penalty_builder.build.build_table", lambda *a, **k: built.append(k) or write_tiny_table(table, data["hopper-medium-replay-v2"]))
+    assert stages.PenaltyStage(stage_data, plan, identity.Fingerprints(), estimates.Rates()).run() == "built" and built
+    earlier.write_text("not a table")
+    table.unlink()
+    assert stages.PenaltyStage(stage_data, plan, identity.Fingerprints(), estimates.Rates()).run() == "built"
 
 
 def test_a_stage_planning_beside_a_copy_never_reads_half_a_table(d4rl_plan, monkeypatch):
