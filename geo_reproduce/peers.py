@@ -40,12 +40,13 @@ from geo_common.errors import UserError, cli_errors, console_script
 from geo_common.jsonfile import read_json
 from geo_common.seeds import parse_seeds
 from geo_data.export import penalised_copy, read_provenance
+from geo_reproduce.plan import ALPHA, K, TABLES, checkout_results
+from geo_reproduce.report.pairs import scores_unfit
 from geo_reproduce.stats import (EQUIVALENCE_MARGIN, Estimate, difference, equivalence_verdict, interval_estimates,
                                  probability_of_improvement, sample_std, verdict)
 
 DATASET = "hopper-medium-replay-d4rlsize-gen"
-TABLE = f"docs/results/tables/{DATASET}-k10-a0.3.parquet"
-OURS = "docs/results/cpu-2026-12-22"  # this project's runs at the cpu budget on DATASET: IQL and Geo-IQL, 5 seeds × 200k
+OURS = "cpu-2026-12-22"  # under the committed results: this project's runs at the cpu budget, IQL and Geo-IQL, 5 seeds × 200k
 # row → (the copy's rewards it trains on, this project's algorithm it stands beside)
 ROWS = {"IQL (d3rlpy)": ("infos/raw_rewards", "iql"), "Geo-IQL (d3rlpy: IQL on r − P)": ("rewards", "geo-iql")}
 OUR_NAMES = {"iql": "IQL (this project)", "geo-iql": "Geo-IQL (this project)"}
@@ -175,13 +176,12 @@ def claims(finals: dict[str, np.ndarray], ours: dict[str, np.ndarray]) -> list[t
     """(claim, verdict, Δ IQM) of the comparison: Geo-IQL's penalty in d3rlpy (the CI of Δ above 0), and each d3rlpy
     row against this project's run of its algorithm (the report's ≈ rule: the CI inside ±EQUIVALENCE_MARGIN)."""
     (iql_row, geo_row), found = list(ROWS), []
-    delta = difference(finals[geo_row], finals[iql_row])
-    found.append((CLAIM, verdict(delta), delta))
+    decide = lambda rule, x, y: "not tested" if scores_unfit(x, y) else rule(difference(x, y))  # noqa: E731  as the report
+    found.append((CLAIM, decide(verdict, finals[geo_row], finals[iql_row]), difference(finals[geo_row], finals[iql_row])))
     for row, (_, algo) in ROWS.items():
         if algo in ours:
-            delta = difference(ours[algo], finals[row])
             found.append((f"{OUR_NAMES[algo]} ≈ {row}: the 95% CI of Δ IQM inside ±{EQUIVALENCE_MARGIN:g} points",
-                          equivalence_verdict(delta), delta))
+                          decide(equivalence_verdict, ours[algo], finals[row]), difference(ours[algo], finals[row])))
     return found
 
 
@@ -240,24 +240,32 @@ def _seeds(ctx, param, value: str) -> tuple[int, ...]:
     seeds = parse_seeds(value)
     if len(set(seeds)) < len(seeds):
         raise click.BadParameter(f"{value!r}: a seed given twice")
+    if negative := [s for s in seeds if s < 0]:
+        raise click.BadParameter(f"{value!r}: seed {negative[0]} is negative")
     return seeds
 
 
-@click.command(help=__doc__.splitlines()[0], context_settings={"show_default": True})
+@click.command(help=" ".join(__doc__.split("\n\n")[0].split()), context_settings={"show_default": True})
 @click.option("--dataset", default=DATASET, help="The dataset, a name or a path.")
-@click.option("--penalties", default=TABLE, help="Its penalty table (the default: the committed one).")
+@click.option("--penalties", help="Its penalty table (default: the committed one of a registered dataset, "
+              f"docs/results/{TABLES}/<name>-k{K}-a{ALPHA}.parquet).")
 @click.option("--seeds", default="0,1,2,3,4", callback=_seeds, help="Comma-separated seeds; each row trains all.")
 @click.option("--steps", type=click.IntRange(min=1), default=200_000, help="Training steps a run (the cpu profile's budget).")
 @click.option("--eval-every", type=click.IntRange(min=1), default=10_000, help="Steps between evaluations.")
 @click.option("--eval-episodes", type=click.IntRange(min=1), default=10, help="Episodes an evaluation.")
-@click.option("--ours", type=click.Path(path_type=Path), default=Path(OURS), help="A published results folder with this "
-              "project's runs of the same data and budget, set beside the d3rlpy rows (relative to the repository root).")
+@click.option("--ours", type=click.Path(path_type=Path), help="A published results folder with this project's runs of "
+              f"the same data and budget, set beside the d3rlpy rows (default: the checkout's docs/results/{OURS}).")
 @click.option("--jobs", type=click.IntRange(min=1), default=1, help="Runs trained side by side, one process and one thread each.")
 @click.option("--out", type=click.Path(path_type=Path), required=True,
               help="The results folder: settings.json, runs/*.csv, REPORT.md (the penalised copy is a temporary file).")
 @cli_errors
-def cli(**options) -> None:
-    write_report(Request(**options))
+def cli(penalties: str | None, ours: Path | None, **options) -> None:
+    committed = checkout_results()
+    if penalties is None:
+        penalties = str(committed / TABLES / f"{Path(options['dataset']).stem}-k{K}-a{ALPHA}.parquet")
+        if not Path(penalties).is_file():
+            raise UserError(f"--dataset {options['dataset']}: no committed penalty table ({penalties}); give --penalties TABLE")
+    write_report(Request(penalties=penalties, ours=committed / OURS if ours is None else ours, **options))
 
 
 main = console_script(cli, "python -m geo_reproduce.peers")  # a bad flag: one `error:` line, as every CLI here
@@ -275,14 +283,19 @@ def check_out(out: Path) -> None:
 
 def write_report(req: Request) -> None:
     check_out(req.out)
+    if req.steps % req.eval_every:  # d3rlpy trains whole epochs: the rest would go untrained and its final unscored
+        raise UserError(f"--steps {req.steps:,} is not a multiple of --eval-every {req.eval_every:,} (d3rlpy trains whole "
+                        "epochs of --eval-every steps, each scored at its end: the last one is the final score)")
     if not req.ours.is_dir():
-        raise UserError(f"--ours {req.ours}: no such folder (a published results folder with runs/; the default is "
-                        f"relative to the repository root)")
+        raise UserError(f"--ours {req.ours}: no such folder (a published results folder with runs/)")
     try:
         import d3rlpy
     except ImportError:
         raise UserError("d3rlpy is not installed here: run this in the peers environment (docs/other-libraries.md)") from None
     setup = prepared(req.dataset, req.penalties, req.seeds[0], req.eval_episodes)
+    if setup.transitions.action_kind != "continuous":  # before anything is written: d3rlpy's IQL is continuous only
+        raise UserError(f"--dataset {req.dataset}: its actions are {setup.transitions.action_kind}; this comparison trains "
+                        "d3rlpy's IQL, continuous actions only")
     if not setup.settings.scale_penalty:  # a reward scaler multiplies the whole reward: c·(r − P), never c·r − P
         raise UserError(f"{req.penalties}: the task trains c·r − P (scale_penalty = false); this comparison trains c·(r − P)")
     # Before hours of training: this project's runs to set beside the rows, found now or said now.
@@ -329,7 +342,7 @@ def train_all(req: Request, copy: Path, found: dict) -> dict[tuple[str, int], Pa
     (req.out / "runs").mkdir(parents=True, exist_ok=True)
     paths = {(row, s): req.out / "runs" / f"{ROWS[row][1]}-seed{s}.csv" for row in ROWS for s in req.seeds}
     jobs = [(req.dataset, req.penalties, str(copy), row, s, req.steps, req.eval_every, req.eval_episodes, str(path))
-            for (row, s), path in paths.items() if not path.is_file()]
+            for (row, s), path in paths.items() if not (path.is_file() and max(read_curve(path), default=0) == req.steps)]
     if req.jobs == 1:
         for job in jobs:
             print(f"trained {train_one(*job)}", flush=True)

@@ -23,6 +23,14 @@ PARKED, TABLES = "in-progress", "tables"
 PLAN_TABLES = "reproduce-tables"  # under --artifacts: the tables a plan builds or copies in (DataJob.table_path)
 
 
+def checkout_results() -> Path:
+    """The committed results of the checkout this code runs from (its docs/results/, wherever the command runs: a plan
+    started elsewhere must still find the committed tables and runs, or it rebuilds and retrains them), else
+    PUBLISHED under the working directory (an installed package ships none)."""
+    anchored = Path(__file__).resolve().parents[1] / PUBLISHED
+    return anchored if anchored.is_dir() else PUBLISHED
+
+
 @dataclass(frozen=True)
 class Profile:
     name: str
@@ -260,7 +268,7 @@ class Plan:
     data: list[DataJob]
     train: list[TrainJob]
     artifacts: Path
-    published: Path | None = PUBLISHED
+    published: Path | None = dataclasses.field(default_factory=checkout_results)
     device: str = "cpu"  # every run's training device (make_plan resolves --device)
 
     @property

@@ -88,17 +88,17 @@ def test_the_comparison_command_trains_both_rows_and_reports_the_claim(hopper, t
 
     setup = peers.prepared(str(data), str(table), 0, 1)
     name, sha = setup.transitions.name, file_sha256(table)
-    # As the d3rlpy rows train: the data, seeds 0-2, 20 steps, 1 episode, the task's settings; Geo-IQL on the table.
+    # As the d3rlpy rows train: the data, seeds 0-3, 20 steps, 1 episode, the task's settings; Geo-IQL on the table.
     trained = {"train": {"dataset": name, "eval_episodes": 1}, "dataset": {"fingerprint": setup.transitions.fingerprint},
                "settings": setup.settings.to_dict(), "precision": "fp32",
                "table": {"sha256": sha, "lambda_base_used": setup.settings.lambda_base}}
-    for algo, scores in (("iql", [1.0, 2.0, 3.0]), ("geo-iql", [4.0, 5.0, 6.0])):  # this project's runs beside them
+    for algo, scores in (("iql", [1.0, 2.0, 3.0, 2.0]), ("geo-iql", [4.0, 5.0, 6.0, 5.0])):  # this project's runs beside them
         write_run(ours / "runs", name, algo, {"score": scores}, steps=20, config=trained)
-    write_run(ours / "runs" / "bc", name, "bc", {"score": [9.0] * 3}, steps=20, config=trained)  # no d3rlpy row of BC
+    write_run(ours / "runs" / "bc", name, "bc", {"score": [9.0] * 4}, steps=20, config=trained)  # no d3rlpy row of BC
     for variant, change in (("lambda", {"table": {"sha256": sha, "lambda_base_used": 1.0}}),  # another λ: not beside them
                             ("bf16", {"precision": "bf16-tensors"}), ("data", {"dataset": {"fingerprint": "0" * 64}})):
-        write_run(ours / "runs" / variant, name, "geo-iql", {"score": [50.0] * 3}, steps=20, config={**trained, **change})
-    args = ["--dataset", str(data), "--penalties", str(table), "--seeds", "0,1,2", "--steps", "20", "--eval-every", "10",
+        write_run(ours / "runs" / variant, name, "geo-iql", {"score": [50.0] * 4}, steps=20, config={**trained, **change})
+    args = ["--dataset", str(data), "--penalties", str(table), "--seeds", "0,1,2,3", "--steps", "20", "--eval-every", "10",
             "--eval-episodes", "1", "--ours", str(ours), "--out", str(out)]
     peers.main(args)
     text = (out / "REPORT.md").read_text()
@@ -110,14 +110,14 @@ def test_the_comparison_command_trains_both_rows_and_reports_the_claim(hopper, t
     assert all(c["status"] in ("held", "not held", "inconclusive at this budget") for c in results["claims"])
     assert "local regeneration" in results["dataset"] and set(results["rows"]) >= {"IQL (d3rlpy)", "Geo-IQL (this project)"}
     runs = sorted(p.name for p in (out / "runs").iterdir())
-    assert runs == sorted(f"{a}-seed{s}.{x}" for a in ("geo-iql", "iql") for s in (0, 1, 2) for x in ("csv", "json"))
+    assert runs == sorted(f"{a}-seed{s}.{x}" for a in ("geo-iql", "iql") for s in (0, 1, 2, 3) for x in ("csv", "json"))
     assert peers.our_finals(ours, setup, sha, 20, [0, 1], 1) == {}  # other seeds: not beside them
-    assert peers.our_finals(ours, setup, sha, 20, [0, 1, 2], 10) == {}  # another evaluation
-    found = peers.our_finals(ours, setup, sha, 20, [0, 1, 2], 1)
-    assert set(found) == {"iql", "geo-iql"} and list(found["geo-iql"]) == [4.0, 5.0, 6.0]  # not a variant's 50s
-    write_run(ours / "runs" / "again", name, "iql", {"score": [7.0] * 3}, steps=20, config=trained)
+    assert peers.our_finals(ours, setup, sha, 20, [0, 1, 2, 3], 10) == {}  # another evaluation
+    found = peers.our_finals(ours, setup, sha, 20, [0, 1, 2, 3], 1)
+    assert set(found) == {"iql", "geo-iql"} and list(found["geo-iql"]) == [4.0, 5.0, 6.0, 5.0]  # not a variant's 50s
+    write_run(ours / "runs" / "again", name, "iql", {"score": [7.0] * 4}, steps=20, config=trained)
     with pytest.raises(peers.UserError, match="more than one run trained as these will be"):
-        peers.our_finals(ours, setup, sha, 20, [0, 1, 2], 1)
+        peers.our_finals(ours, setup, sha, 20, [0, 1, 2, 3], 1)
     shutil.rmtree(ours / "runs" / "again")
     assert list(peers.read_curve(out / "runs" / "geo-iql-seed1.csv")) == [10, 20]
     ran = json.loads((out / "runs" / "iql-seed0.json").read_text())  # what the run ran under, beside its curve
@@ -133,3 +133,28 @@ def test_the_comparison_command_trains_both_rows_and_reports_the_claim(hopper, t
     with pytest.raises(SystemExit) as stop:  # --ours mistyped: said before any training
         peers.main([*elsewhere[:-1], str(tmp_path / "fresh")])
     assert stop.value.code == 2 and "--ours" in capsys.readouterr().err and not (tmp_path / "fresh").exists()
+    (out / "runs" / "iql-seed3.csv").write_text("step,seed,score\n")  # a run cut before its first evaluation
+    peers.main(args)  # is trained again, not read as finished
+    assert list(peers.read_curve(out / "runs" / "iql-seed3.csv")) == [10, 20]
+    for wrong, said in ((["--steps", "25"], "not a multiple of --eval-every 10"), (["--seeds", "0,-1"], "negative")):
+        with pytest.raises(SystemExit) as stop:
+            peers.main([*args[:-2], "--out", str(tmp_path / "wrong"), *wrong])
+        assert stop.value.code == 2 and said in capsys.readouterr().err and not (tmp_path / "wrong").exists()
+
+
+def test_fewer_than_four_seeds_decide_no_claim():
+    """As the report: with 3 seeds a 95% bootstrap CI decides null pairs far too often (pairs.MIN_SEEDS)."""
+    three, four = np.array([1.0, 2.0, 3.0]), np.array([1.0, 2.0, 3.0, 2.0])
+    rows = list(peers.ROWS)
+    assert [v for _, v, _ in peers.claims({rows[0]: three, rows[1]: three + 50}, {"iql": three})] == ["not tested"] * 2
+    assert [v for _, v, _ in peers.claims({rows[0]: four, rows[1]: four + 50}, {"iql": four})] == ["held", "held"]
+
+
+def test_a_discrete_dataset_is_refused_before_anything_is_written(tmp_path, capsys):
+    from penalty_builder.build import build_table
+
+    table = build_table("icu-sepsis-v2", out=tmp_path / "sepsis.parquet", progress=False)  # IVF: seconds
+    with pytest.raises(SystemExit) as stop:
+        peers.main(["--dataset", "icu-sepsis-v2", "--penalties", str(table), "--ours", str(tmp_path), "--steps", "20",
+                    "--eval-every", "10", "--out", str(tmp_path / "out")])
+    assert stop.value.code == 2 and "continuous actions only" in capsys.readouterr().err and not (tmp_path / "out").exists()

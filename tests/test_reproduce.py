@@ -684,8 +684,17 @@ def test_park_leaves_an_interim_report_beside_the_parked_runs(tmp_path, monkeypa
     monkeypatch.setattr(cli, "report", lambda plan, fps, timings, commands, out: seen.update(out=out) or out / "REPORT.md")
     with pytest.raises(SystemExit):
         cli.main(["--profile", "quick", "--park", "--tasks", "hopper", "--artifacts", str(tmp_path)])
-    assert seen["out"] == plans.PUBLISHED / "in-progress" / "quick"
+    assert seen["out"] == plans.checkout_results() / "in-progress" / "quick"
     assert f"interim report: {seen['out'] / 'REPORT.md'}" in capsys.readouterr().out
+
+
+def test_a_plan_started_outside_the_checkout_finds_its_committed_results(tmp_path, monkeypatch):
+    """`python -m geo_reproduce` from another folder: the committed tables and runs are the checkout's, not a
+    docs/results/ under the working directory (it planned a rebuild and retrained the parked runs from step 0)."""
+    monkeypatch.chdir(tmp_path)
+    plan = plans.make_plan(QUICK, tmp_path / "artifacts", ("hopper",), ("iql",), locate=lambda name: None)
+    assert plan.published == Path(plans.__file__).resolve().parents[1] / "docs" / "results"
+    assert (plan.published / "tables").is_dir()
 
 
 def test_park_never_replaces_a_parked_copy_further_along(d4rl_plan, tmp_path):
