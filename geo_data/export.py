@@ -70,8 +70,12 @@ def _plain(value: Any) -> Any:
 
 
 def _check_out(out: Path, format: str, inputs: list[str]) -> None:
-    """Before any data loads: --out is writable, never an input, and either new or a copy of ours."""
+    """Before any data loads: --out is writable, never an input, outside every run directory, and either new or a copy
+    of ours."""
+    from trainer.run import refuse_inside_run  # torch-free: a run's folder holds its own files only
+
     refuse_input(out, inputs, "--out")
+    refuse_inside_run(out, "--out")
     if format == "d4rl" and out.suffix.lower() not in HDF5_SUFFIXES:  # another name is another loader's (.csv)
         raise UserError(f"--out {out}: a D4RL-layout copy is HDF5; name it .hdf5 or .h5")
     if out.exists() and not read_provenance(out):

@@ -348,6 +348,9 @@ def build_and_write(dataset: str | Path | Transitions, out: str | Path | None = 
     load_s = time.perf_counter() - t0
     default = default_table_path(transitions.name, checked["k"], checked["alpha"])
     table_path = default if out_path is None else out_path / default.name if folder else out_path
+    from trainer.run import refuse_inside_run  # torch-free: a run's folder holds its own files only
+
+    refuse_inside_run(table_path, "--out")
     check_outputs(table_path, inputs | _input_files(transitions))  # before the build
     check_writable_outputs(table_path)
     check_free_space(table_path, transitions)

@@ -259,6 +259,16 @@ def test_nothing_is_written_inside_a_run_directory(tmp_path):
     one_error_line(CliRunner().invoke(geo_train, ["--dataset", str(data), "--algo", "bc", "--steps", "2", "--env", "none",
                                                   "--out", str(run / "checkpoints" / "sub"), "--no-progress"]),
                    "is inside the run directory")
+    # geo-build's table and geo-data export's penalised copy: another command's files in a run's folder too
+    one_error_line(CliRunner().invoke(build_cli.geo_build, ["--dataset", str(data), "--k", "5", "--out", str(run / "t.parquet")]),
+                   "is inside the run directory")
+    from geo_data.cli import main as geo_data
+    from test_export import table_file
+
+    table = table_file(tmp_path / "toy.parquet", data)
+    one_error_line(CliRunner().invoke(geo_data, ["export", str(data), "--penalties", str(table), "--lambda-base", "0.1",
+                                                 "--out", str(run / "checkpoints" / "copy.hdf5")]),
+                   "is inside the run directory")
     assert files(run) == before
 
 
