@@ -152,7 +152,8 @@ def _write_d4rl(out: Path, t: Transitions, rewards: np.ndarray, penalty: np.ndar
     stored; terminals true terminations, timeouts the other episode ends; the dataset's own side arrays under infos/."""
     infos = {(key if key.startswith("infos/") else f"infos/{key}"): value for key, value in t.extras.items()}
     arrays = {
-        "observations": t.observations, "actions": t.actions, "rewards": rewards,
+        # [N, da]: a discrete dataset's [N] integer actions as one column, the 2-D array D4RL's layout (and its loader here) has
+        "observations": t.observations, "actions": t.actions.reshape(len(t), -1), "rewards": rewards,
         "next_observations": t.next_observations, "terminals": t.terminals, "timeouts": t.episode_ends & ~t.terminals,
         **infos, "infos/raw_rewards": t.rewards, "infos/penalties": penalty,
     }  # fmt: skip

@@ -304,8 +304,8 @@ def test_a_minari_copy_without_the_extra_says_what_to_install(inputs, tmp_path, 
     assert not (tmp_path / "m-v0").exists()
 
 
-def test_a_discrete_dataset_keeps_its_action_kind_in_minaris_layout(tmp_path):
-    pytest.importorskip("minari", reason="the minari extra: pip install minari")
+def discrete_inputs(tmp_path):
+    """A 5-action discrete dataset of N rows (an index per row, as icu-sepsis-v2's) and a table of it."""
     from geo_data.transitions import Transitions
 
     rng = np.random.default_rng(2)
@@ -319,8 +319,24 @@ def test_a_discrete_dataset_keeps_its_action_kind_in_minaris_layout(tmp_path):
                                                   "lambda_adapt": zeros, "penalty": p},
                         {"dataset": "toy-discrete", "dataset_fingerprint": data.fingerprint, "params": {"lambda_base": 0.1},
                          "stats": {"n": N}, "embedding": {}, "versions": {}})  # fmt: skip
+    return data, table, p
+
+
+def test_a_discrete_dataset_keeps_its_action_kind_in_minaris_layout(tmp_path):
+    pytest.importorskip("minari", reason="the minari extra: pip install minari")
+    data, table, p = discrete_inputs(tmp_path)
     copy = load_dataset(penalised_copy(data, table, tmp_path / "d-v0", format="minari"))
     assert copy.action_kind == "discrete" and copy.n_actions == 5 and np.array_equal(copy.actions, data.actions)
+    assert np.array_equal(copy.rewards, (data.rewards - p).astype(np.float32))
+
+
+def test_a_discrete_datasets_d4rl_layout_copy_loads_as_one_continuous_dimension(tmp_path):
+    """D4RL's layout has no place for an action kind: the [N] indices go as one [N, 1] column, which loads here (it
+    failed: "actions must be 2-D"), is known for a penalised copy, and keeps every index."""
+    data, table, p = discrete_inputs(tmp_path)
+    copy = load_dataset(penalised_copy(data, table, tmp_path / "d.hdf5"))
+    assert copy.action_kind == "continuous" and copy.actions.shape == (N, 1)
+    assert np.array_equal(copy.actions[:, 0], data.actions) and copy.penalised_copy
     assert np.array_equal(copy.rewards, (data.rewards - p).astype(np.float32))
 
 
