@@ -229,6 +229,18 @@ class TrainStage(Stage):
             return str(refused)
         return None
 
+    def _check_own_table(self, path: Path) -> None:
+        """The run resumes on the very file it began on (geo-train checks its sha256). Its hash names the table's
+        penalties only, so a table rebuilt since (the same penalties, other bytes: its timings) finds the run but
+        cannot continue it: said here with what can be done, where geo-train's refusal would say 'start a new run'."""
+        from geo_common.digest import file_sha256
+
+        recorded = (RunDir(path).recorded_config().get("table") or {}).get("sha256")
+        if recorded and recorded != file_sha256(self.job.table):
+            raise UserError(f"{path} began on another build of {self.job.table} (sha256 {recorded[:12]}…; the same "
+                            "penalties, rebuilt since): put that file back at this path to continue the run, or remove "
+                            f"{path} to train it anew")
+
     def estimate(self) -> float:
         state, _, done = self._continued()
         if state == "finished":
@@ -253,6 +265,7 @@ class TrainStage(Stage):
         if self.state == "finished":
             return None
         if self.state == "resume":
+            self._check_own_table(path)
             return job.train_config(resume=path, progress=progress, threads=self.threads)
         path.mkdir(parents=True)
         prov = job.data.provenance()

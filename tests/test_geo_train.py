@@ -937,7 +937,12 @@ def test_a_resume_is_told_where_its_table_is_now_and_takes_only_the_same_file(ho
     line = one_error_line(invoke("--resume", tmp_path / "cut", "--penalties", other, "--no-progress"))
     assert "a run resumes only on the inputs it started with" in line  # prepare's check of the run's table
     assert json.loads((tmp_path / "cut" / "summary.json").read_text())["steps_done"] < 30  # nothing trained
-    done = invoke("--resume", tmp_path / "cut", "--penalties", moved, "--no-progress")
+    _interrupt_at(monkeypatch, 5)  # told where it is now, the run records it: the next resume needs no --penalties
+    with pytest.raises(KeyboardInterrupt):
+        train(TrainConfig(resume=str(tmp_path / "cut"), penalties=str(moved), progress=False))
+    monkeypatch.undo()
+    assert json.loads((tmp_path / "cut" / "config.json").read_text())["table"]["path"] == str(moved)
+    done = invoke("--resume", tmp_path / "cut", "--no-progress")
     assert done.exit_code == 0, done.output
     assert json.loads((tmp_path / "cut" / "summary.json").read_text())["finished"]
 

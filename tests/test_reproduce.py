@@ -235,6 +235,26 @@ def test_interrupted_run_is_resumed(d4rl_plan):
     assert config.penalties == str(job.table)  # the plan's table where it is now, whatever config.json recorded
 
 
+def test_a_run_begun_on_another_build_of_the_plans_table_says_what_can_be_done(d4rl_plan):
+    """A table rebuilt since the run began: the same penalties (so the same hash, the same run), other bytes; the
+    resume is refused with its two ways on, not geo-train's 'start a new run' (a plan always finds the same hash)."""
+    from geo_common.digest import file_sha256
+
+    plan, _ = d4rl_plan
+    job, fps = plan.train[0], identity.Fingerprints()
+    run_dir = plan.runs_root / fps.key(job)
+    (run_dir / "checkpoints").mkdir(parents=True)
+    (run_dir / "checkpoints" / "latest.pt").write_bytes(b"")
+    (run_dir / "summary.json").write_text(json.dumps({"finished": False}))
+    (run_dir / "config.json").write_text(json.dumps({"table": {"sha256": "ab" * 32}}))
+    stage = stages.TrainStage(job, plan, fps, estimates.Rates(), train_fn=never_train)
+    with pytest.raises(UserError, match=r"began on another build of .*put that file back at this path .* or remove"):
+        stage.run()
+    (run_dir / "config.json").write_text(json.dumps({"table": {"sha256": file_sha256(job.table)}}))
+    calls = []
+    assert stages.TrainStage(job, plan, fps, estimates.Rates(), train_fn=fake_train(calls)).run() == "resumed and finished"
+
+
 def test_run_killed_before_its_first_checkpoint_restarts(d4rl_plan):
     plan, _ = d4rl_plan
     job = plan.train[0]
