@@ -953,3 +953,29 @@ def test_a_resume_is_told_where_its_table_is_now_and_takes_only_the_same_file(ho
     monkeypatch.undo()
     line = one_error_line(invoke("--resume", tmp_path / "plain", "--penalties", moved, "--no-progress"))
     assert "trained without a penalty table" in line
+
+
+def test_a_resume_is_told_where_its_dataset_file_is_now_and_takes_only_the_same_data(hopper, tmp_path, monkeypatch):
+    import shutil
+
+    data, _, tiny = hopper
+    first = tmp_path / "first" / data.name
+    first.parent.mkdir()
+    shutil.copy2(data, first)
+    _interrupt_at(monkeypatch, 12)
+    with pytest.raises(KeyboardInterrupt):
+        train(TrainConfig(dataset=str(first), algo="iql", config=str(tiny), steps=30, seeds=(0,), env="none",
+                          checkpoint_every=1000, out=str(tmp_path / "cut"), progress=False))
+    monkeypatch.undo()
+    moved = tmp_path / "elsewhere" / data.name
+    first.parent.rename(moved.parent)
+    line = one_error_line(invoke("--resume", tmp_path / "cut", "--no-progress"))
+    assert f"{first}: no such dataset file" in line and "--dataset PATH" in line
+    (tmp_path / "other").mkdir()
+    other, _ = collected_hopper(tmp_path / "other", 400)  # another dataset of the same shape
+    line = one_error_line(invoke("--resume", tmp_path / "cut", "--dataset", other, "--no-progress"))
+    assert "has fingerprint" in line and "a run resumes only on the inputs it started with" in line
+    done = invoke("--resume", tmp_path / "cut", "--dataset", moved, "--no-progress")
+    assert done.exit_code == 0, done.output
+    assert json.loads((tmp_path / "cut" / "config.json").read_text())["dataset"]["where"] == str(moved)
+    assert json.loads((tmp_path / "cut" / "summary.json").read_text())["finished"]

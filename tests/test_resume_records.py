@@ -103,8 +103,8 @@ def test_a_resume_refuses_every_option_it_may_not_change_python_callers_too(fini
     run = interrupted(finished, tmp_path / "run")
     before = files(run)
     for options, named in (({"steps": 10}, "steps"), ({"eval_episodes": 3, "lambda_base": 0.5}, "eval_episodes, lambda_base"),
-                           ({"dataset": "other.hdf5"}, "dataset"), ({"config": "other.toml"}, "config")):
-        with pytest.raises(UserError, match=rf"changing only device, threads, progress, penalties .*; drop {named}$"):
+                           ({"algo": "bc"}, "algo"), ({"config": "other.toml"}, "config")):
+        with pytest.raises(UserError, match=rf"changing only device, threads, progress, penalties, dataset .*; drop {named}$"):
             train(TrainConfig(resume=str(run), progress=False, **options))
     assert files(run) == before
     line = CliRunner().invoke(geo_train, ["--resume", str(run), "--eval-episodes", "3"]).output

@@ -26,7 +26,7 @@ def _loggers(ctx, param, value: str) -> tuple[str, ...]:
 @click.command(context_settings={"help_option_names": ["-h", "--help"], "show_default": True})
 @click.version_option(package_name="geo-pessimism", prog_name="geo-train")  # importlib.metadata's version
 @click.option("--penalties", type=click.Path(dir_okay=False), help="Penalty table from geo-build; its metadata names the dataset. With another --algo it only scores the policy's OOD distance. With --resume: where the run's own table is now, if it moved (its sha256 must be the one config.json recorded).")
-@click.option("--dataset", help="Dataset name or path (default: the table's geo.dataset).")
+@click.option("--dataset", help="Dataset name or path (default: the table's geo.dataset). With --resume: where the run's own dataset file is now, if it moved (its fingerprint must be the one config.json recorded).")
 @click.option("--env", help="Evaluation env id, or 'none' to train without evaluation (default: the dataset file's metadata/env_id, e.g. Walker2d-v5 for a -gen regeneration; for D4RL's -v2 files the v4 env of the model they were collected on, e.g. Walker2d-v4; see docs/datasets.md).")
 @click.option("--algo", type=click.Choice(NAMES), help="Algorithm (default: geo-iql with --penalties, else iql).")
 @click.option("--steps", type=int, help="Gradient steps, every seed takes each (default: trainer/configs/<task>.toml's, else 1000000).")

@@ -188,7 +188,8 @@ def _train(config: TrainConfig, stored: dict | None, held: contextlib.ExitStack)
         step, train_time, wall_time = state["step"], state["train_time_s"], state["wall_time_s"]
         run.truncate_metrics(step)
         run.record_resume(step, {"device": label(setup.device), "precision": setup.precision, "threads": torch.get_num_threads(),
-                                 "progress": cfg.progress, "cpu": cpu.describe(), "versions": run_versions()}, cfg.penalties)
+                                 "progress": cfg.progress, "cpu": cpu.describe(), "versions": run_versions()},
+                          cfg.penalties, None if isinstance(cfg.dataset, Transitions) else setup.transitions.where)
     else:
         run.create(run_config(setup, replay.obs_mean, replay.obs_std))
     loggers = open_loggers(cfg.logger, run.path, seeds, step if config.resume else None, run.read_config(),

@@ -83,7 +83,8 @@ DEFAULTS = TrainConfig()  # every option's default, one instance for what compar
 TrainConfig.__init__ = _noting_init  # type: ignore[method-assign]
 
 # What a resume may change (recorded with the step it changed at: config.json's "resumes", trainer/run.py), and where
-# its table is now (`penalties`: the same file moved, its sha256 checked, so nothing it computes changes); every other
-# option is the run's own, from its config.json, and giving one with a resume is refused.
-RESUME_OPTIONS = ("device", "threads", "progress", "penalties")
+# its own inputs are now (`penalties`, `dataset`: the same files moved, checked by sha256 and fingerprint, so nothing it
+# computes changes; recorded as where they are); every other option is the run's own, from its config.json, and giving
+# one with a resume is refused.
+RESUME_OPTIONS = ("device", "threads", "progress", "penalties", "dataset")
 SETTING_FLAGS = tuple(f.name for f in dataclasses.fields(TrainConfig) if f.name in SETTING_NAMES)  # --steps, --lambda-base, ...

@@ -355,15 +355,16 @@ class RunDir:
         """The device the run trains on now (trainer.device.label): its last device change, else config.json's."""
         return history(config, "device")[-1][1]
 
-    def record_resume(self, step: int, now: dict[str, Any], table: str | None = None) -> None:
+    def record_resume(self, step: int, now: dict[str, Any], table: str | None = None, dataset: str | None = None) -> None:
         """config.json gains this resume's record: the step it continues at, when, the machine (`now["cpu"]`), and
         each of `now` (what it runs under, STARTED's options) that differs from what the run last ran under; each
         change is said in a warning (SAID). Its numbers from `step` on are those of what it runs under now.
-        `table`: where the run's table is now (the same file by sha256, prepare checked it), so the next resume finds
-        it there without being told (geo-train --resume DIR --penalties PATH)."""
+        `table`, `dataset`: the files of the run's inputs where they are now (the same by sha256 and fingerprint:
+        prepare checked them), so the next resume finds them there untold (geo-train --resume DIR --penalties PATH)."""
         config = self.read_config()
-        if table is not None and isinstance(config.get("table"), dict):
-            config["table"]["path"] = portable_path(os.path.abspath(table), self.path)
+        for section, key, path in (("table", "path", table), ("dataset", "where", dataset)):
+            if path is not None and os.path.isfile(path) and isinstance(config.get(section), dict):
+                config[section][key] = portable_path(os.path.abspath(path), self.path)
         changed = {option: [before, value] for option, value in now.items() if (before := history(config, option)[-1][1]) != value}
         for option, (before, value) in changed.items():
             if option == "cpu" and cpu.same(str(before), str(value)):  # the same CPU, now named precisely: recorded only

@@ -306,10 +306,9 @@ def with_stored(config: TrainConfig) -> tuple[TrainConfig, dict | None]:
         return config, None
     # geo-train refuses these flags itself (trainer/cli.py); a Python caller's would otherwise be dropped unsaid
     if given := [f.name for f in dataclasses.fields(TrainConfig) if f.name not in ("resume", *RESUME_OPTIONS)
-                 and not (f.name == "dataset" and isinstance(config.dataset, Transitions))
                  and (f.name in config.named() or getattr(config, f.name) != getattr(DEFAULTS, f.name))]:
         raise UserError(f"a resume continues {config.resume} with its own config.json, changing only {', '.join(RESUME_OPTIONS)} "
-                        f"(and an in-memory dataset, given again); drop {', '.join(given)}")
+                        f"(the last two: where its own inputs are now); drop {', '.join(given)}")
     run = RunDir(config.resume)
     stored = run.read_config()
     saved = from_dict(TrainConfig, stored["train"])
@@ -350,9 +349,20 @@ def _resumed_dataset(config: TrainConfig, stored: dict, saved: str | None, run: 
     for a run trained on a Transitions in memory, the same Transitions given again (its fingerprint checked by
     prepare, as a file's is)."""
     recorded = stored.get("dataset") or {}
-    if not isinstance(config.dataset, Transitions):
-        if recorded.get("in_memory"):
-            raise UserError(f"{config.resume} trained on a dataset in memory ({recorded.get('where')}); resume it from "
-                            "Python with TrainConfig(resume=DIR, dataset=<the same Transitions>)")
-        return saved if saved is None or saved in known() else _where_now(saved, run.dataset_where(stored))
-    return config.dataset
+    if isinstance(config.dataset, Transitions):
+        return config.dataset
+    if recorded.get("in_memory"):
+        raise UserError(f"{config.resume} trained on a dataset in memory ({recorded.get('where')}); resume it from "
+                        "Python with TrainConfig(resume=DIR, dataset=<the same Transitions>)")
+    if config.dataset is not None:  # where its file is now: the same data by fingerprint (prepare checks it)
+        if not recorded.get("fingerprint"):
+            raise UserError(f"--dataset {config.dataset}: {config.resume}'s config.json records no fingerprint of its "
+                            "dataset to check this one against; resume it where its dataset was recorded")
+        return config.dataset
+    if saved is None or saved in known():
+        return saved
+    where = _where_now(saved, run.dataset_where(stored))
+    if not Path(where).exists():
+        raise UserError(f"{where}: no such dataset file ({config.resume} trained on it); if it moved, say where it is "
+                        f"now: geo-train --resume {config.resume} --dataset PATH")
+    return where
