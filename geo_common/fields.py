@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import numbers
+import os
 import types
 import typing
 from typing import Any
@@ -16,7 +17,8 @@ def checked_fields(instance: Any) -> dict[str, Any]:
     field), after checking every field against its annotation; raises UserError for the first wrong one.
 
     Understood annotations: int, float, bool, str, classes, `X | None` unions and `tuple[X, ...]`. An int is
-    not a bool and a bool not an int (`steps=True` is a mistake); an int is a float; numpy integers and floats count."""
+    not a bool and a bool not an int (`steps=True` is a mistake); an int is a float; numpy integers and floats count;
+    a path (os.PathLike) is its str."""
     hints = typing.get_type_hints(type(instance))
     normalised = {}
     for field in dataclasses.fields(instance):
@@ -65,6 +67,8 @@ def _check(value: Any, annotation: Any) -> Any:
         return value if is_int(value) else _WRONG
     if annotation is float:
         return value if is_real(value) else _WRONG
+    if annotation is str and isinstance(value, os.PathLike):  # build_table's Path as penalties=, a run's as resume=
+        return os.fspath(value)
     return value if isinstance(value, annotation) else _WRONG
 
 

@@ -26,6 +26,7 @@ import numpy as np
 from geo_common.atomic import atomic_folder, check_writable, refuse_input
 from geo_common.digest import file_sha256
 from geo_common.errors import UserError
+from geo_common.run_dirs import refuse_inside_run
 from geo_common.versions import versions
 from geo_data import minari_store
 from geo_data.hdf5 import write_file
@@ -72,8 +73,6 @@ def _plain(value: Any) -> Any:
 def _check_out(out: Path, format: str, inputs: list[str]) -> None:
     """Before any data loads: --out is writable, never an input, outside every run directory, and either new or a copy
     of ours."""
-    from trainer.run import refuse_inside_run  # torch-free: a run's folder holds its own files only
-
     refuse_input(out, inputs, "--out")
     refuse_inside_run(out, "--out")
     if format == "d4rl" and out.suffix.lower() not in HDF5_SUFFIXES:  # another name is another loader's (.csv)

@@ -37,6 +37,7 @@ import numpy as np
 from geo_common.atomic import atomic_path, begins_with, check_writable, refuse_foreign
 from geo_common.digest import file_sha256
 from geo_common.errors import UserError
+from geo_common.run_dirs import refuse_inside_run
 from geo_common.fields import is_int, is_real
 from geo_common.versions import versions
 from geo_data.registry import known, load_dataset
@@ -348,8 +349,6 @@ def build_and_write(dataset: str | Path | Transitions, out: str | Path | None = 
     load_s = time.perf_counter() - t0
     default = default_table_path(transitions.name, checked["k"], checked["alpha"])
     table_path = default if out_path is None else out_path / default.name if folder else out_path
-    from trainer.run import refuse_inside_run  # torch-free: a run's folder holds its own files only
-
     refuse_inside_run(table_path, "--out")
     check_outputs(table_path, inputs | _input_files(transitions))  # before the build
     check_writable_outputs(table_path)

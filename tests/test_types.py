@@ -64,6 +64,9 @@ def test_train_config_rejects_wrong_types_in_one_line_naming_the_option():
     config = TrainConfig(seeds=[0, 1], steps=np.int64(300), lambda_base=1, logger="tensorboard", overrides=["iql.beta=5"])
     assert (config.seeds, config.steps, config.logger, config.overrides) == ((0, 1), 300, ("tensorboard",), ("iql.beta=5",))
     assert TrainConfig(seeds=3).seeds == (3,)
+    from pathlib import Path  # build_table returns a Path: a path option takes it, as its str
+
+    assert TrainConfig(penalties=Path("t/a.parquet"), out=Path("runs/x")).penalties == str(Path("t/a.parquet"))
 
 
 @pytest.mark.slow  # mypy reads torch's annotations: about a minute the first time, seconds from its cache

@@ -34,11 +34,12 @@ from torch import nn
 from geo_common.atomic import atomic_path, refuse_foreign, refuse_input
 from geo_common.errors import UserError
 from geo_common.fields import is_int
+from geo_common.run_dirs import refuse_inside_run
 from geo_data.transitions import DISCRETE
 from trainer.device import resolve_device
 from trainer.nets import EnsembleLinear, set_precision
 from trainer.options import FORMATS
-from trainer.run import RunDir, refuse_inside_run
+from trainer.run import RunDir
 from trainer.runlock import run_files
 from trainer.trained import load_trained
 

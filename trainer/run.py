@@ -33,13 +33,13 @@ from geo_common import cpu
 from geo_common.atomic import atomic_path, write_error, write_text_atomic
 from geo_common.errors import UserError
 from geo_common.jsonfile import read_json
+from geo_common.run_dirs import RESUMES, is_run_dir, malformed_sections, refuse_inside_run, resumes_malformed
 from trainer.runlock import RunLock
 
 METRICS_HEADER = ("step", "seed", "phase", "metric", "value")
 CHECKPOINT_FORMAT = 1
 
 
-CONFIG_KEYS = {"train": dict, "hyperparameters": dict, "settings": dict, "config_files": list}  # what a resume reads
 REPRODUCE_RECORD = "reproduce.json"  # python -m geo_reproduce's record of a run, written before the run (geo_reproduce/stages.py)
 CHECKPOINT_KEYS = ("format", "step", "algo", "sample_generators", "device_type", "train_time_s", "wall_time_s")
 
@@ -101,15 +101,6 @@ def resolved_path(text: str, run_dir: Path) -> str:
     return text
 
 
-def refuse_inside_run(path: str | os.PathLike, flag: str) -> None:
-    """UserError when `path` lies inside a run directory (a folder above it holds a run's config.json): a run's files
-    are its own, and a file in its checkpoints/ would be read as one of them (a finished run is read-only)."""
-    path = Path(os.path.abspath(Path(path).expanduser()))
-    if run := next((p for p in path.parents if RunDir(p).is_run()), None):
-        raise UserError(f"{flag} {path} is inside the run directory {run}: a run's folder holds its own files only; "
-                        "choose a path outside it")
-
-
 def _program(argv0: str) -> str:
     """The command's program as typed on any machine: `geo-train`, or `python -m geo_reproduce` for a package's __main__.py."""
     path = Path(argv0)
@@ -140,17 +131,9 @@ def _portable_source(source: str, run_dir: Path) -> str:
     return portable_path(path, run_dir) + sep + section
 
 
-def _malformed_sections(config: Any) -> list[str]:
-    """The sections of CONFIG_KEYS that a run config lacks or holds as another type (all of them: not a dict)."""
-    if not isinstance(config, dict):
-        return [*CONFIG_KEYS, RESUMES]
-    return [key for key, kind in CONFIG_KEYS.items() if not isinstance(config.get(key), kind)] + ([RESUMES] if _resumes_malformed(config) else [])
-
-
 # What a resume may run under other than the run began with, each read from where config.json records its start. A resume
 # appends a record to config.json's "resumes" ({step, when, machine, changed: {option: [before, now]}}); config.json's own
 # values stay those the run began under.
-RESUMES = "resumes"
 STARTED = {
     "device": lambda config: config.get("device", "cpu"),  # trainer.device.label
     "precision": lambda config: config.get("precision", (config.get("train") or {}).get("precision", "fp32")),
@@ -181,13 +164,6 @@ def cpu_history(config: dict) -> list[tuple[int, str]]:
     .same: one recorded before family and model were named) merged, the later, precise name kept."""
     records = history(config, "cpu")
     return [(records[i][0], name) for i, name in cpu.stretches(str(name) for _, name in records)]
-
-
-def _resumes_malformed(config: dict) -> bool:
-    records = config.get(RESUMES, [])
-    return not isinstance(records, list) or not all(
-        isinstance(r, dict) and isinstance(r.get("step"), int) and isinstance(r.get("changed"), dict)
-        and all(isinstance(v, list) and len(v) == 2 for v in r["changed"].values()) for r in records)
 
 
 def run_state(path: Path) -> str:
@@ -279,12 +255,8 @@ class RunDir:
 
     # -- creation and config ------------------------------------------------------------------
     def is_run(self) -> bool:
-        """A run directory geo-train made: its config.json is a dict with the sections every run records
-        (CONFIG_KEYS), as every version has written them. A user's folder with files of the same names is not."""
-        try:
-            return not _malformed_sections(json.loads(self.config_path.read_text()))
-        except (OSError, ValueError):
-            return False
+        """A run directory geo-train made (geo_common.run_dirs.is_run_dir)."""
+        return is_run_dir(self.path)
 
     def check_new(self) -> None:
         """Before a new run writes anything (its lock included): the folder is new, empty, or a run of geo-train's
@@ -330,7 +302,7 @@ class RunDir:
         except (OSError, ValueError) as exc:  # ValueError: JSONDecodeError, UnicodeDecodeError
             raise UserError(f"{self.config_path}: not a readable run config ({exc}); "
                             "the run cannot be resumed, start a new one") from None
-        if bad := _malformed_sections(config):
+        if bad := malformed_sections(config):
             raise UserError(f"{self.config_path}: a damaged run config ({', '.join(bad)} missing or malformed); "
                             "the run cannot be resumed, start a new one")
         return config
@@ -339,7 +311,7 @@ class RunDir:
         """config.json as written, {} where there is none: for readers that only report (a resume uses read_config).
         Its resume records are checked: every reader of what a run ran under walks them (history)."""
         config = read_json(self.config_path, "run config", missing={})
-        if _resumes_malformed(config):
+        if resumes_malformed(config):
             raise UserError(f"{self.config_path}: a damaged run config (its {RESUMES} malformed); the rest of the run "
                             "(metrics.csv, summary.json) is intact")
         return config

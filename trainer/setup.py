@@ -131,8 +131,9 @@ def check_unchanged(run: str, where: str, recorded: dict | None, now: dict) -> N
     for key, value in now.items():
         before = (recorded or {}).get(key)
         if before is not None and before != value:
-            raise UserError(f"{where} has {key} {value} now, but {run} trained on {key} {before} (its config.json); "
-                            "a run resumes only on the inputs it started with: restore them, or start a new run")
+            raise UserError(f"{where} has {key} {value} where {run} trained on {key} {before} (its config.json): not the "
+                            "run's own file; a run resumes only on the inputs it started with: give its own (moved? "
+                            "--resume DIR --penalties/--dataset PATH), or start a new run")
 
 
 PENALTY_SETTINGS = ("lambda_base", "scale_penalty", "shuffle_penalty_seed")  # read by Geo-IQL alone
