@@ -11,7 +11,8 @@ Causes: issue 13's root causes 1..10 (0: a usual user mistake), and issue 20's, 
 20:resume, 20:non-finite, 20:outputs, 20:save-faults, 20:typos, 20:shared-store, 20:hostile-files), and issue 44's
 (44:resume-record, 44:finished-read-only, 44:failed-export, 44:checkpoint-config, 44:outputs), and issue 46's
 (46:precision), an outside sweep's of 2026-12-24 (outside:cli: the CLIs it found outside the error rules) and a
-second one's of 2026-12-25 (outside:runs: a penalty counted twice, writes into a run, devices, report outputs).
+second one's of 2026-12-25 (outside:runs: a penalty counted twice, writes into a run, devices, report outputs) and a
+third's (outside:resume: a moved input given to a resume, other commands' writes into a run).
 
 A case is "clean" when all of these hold:
   * the exit code is the expected one: 2 for a usage error (a bad flag, file or table: UserError or click's),
@@ -1751,6 +1752,18 @@ def cases() -> list[Case]:
             "--out", D("never")), "cpu takes no index")
     add("report --out an existing file", "report", "outside:runs", USAGE,
         cli("report", "--runs", D("none"), "--out", write("notes.txt", "mine\n")), "it is a file")
+    # A third (2026-12-25, later): a moved input given to a resume, and the other commands' writes into a run ---------
+    add("build --out inside a run", "build", "outside:resume", USAGE,
+        build("--k", 5, "--out", lambda c: c.copy("short", "run") / "t.parquet"), "is inside the run directory")
+    add("data export --out inside a run", "data", "outside:resume", USAGE,
+        cli("data", "export", TOY, "--penalties", C("t.parquet"), "--lambda-base", 0.3,
+            "--out", lambda c: c.copy("short", "run") / "checkpoints" / "c.hdf5"), "is inside the run directory")
+    add("resume --penalties another dataset's table", "train", "outside:resume", USAGE,
+        cli("train", "--resume", C("stopped", "run"), "--penalties", C("t2.parquet"), "--no-progress"),
+        "not the run's own file")
+    add("resume --penalties a rebuild with another k", "train", "outside:resume", USAGE,
+        cli("train", "--resume", C("stopped", "run"), "--penalties", C("t_k3.parquet"), "--no-progress"),
+        "not the run's own file")
     return L
 
 
