@@ -149,6 +149,7 @@ def test_print_config_names_each_source_and_trains_nothing(data, tmp_path, monke
     assert result.exit_code == 0, result.output
     lines = result.output.splitlines()
     assert lines[0] == "iql on hopper-collected"
+    assert lines[1] == f"dataset: {data[0]}"  # the file it trains on (a resume's: where it found it)
     line = {ln.split("=")[0].strip(): ln for ln in lines if " = " in ln}
     assert line["beta"].split("#")[1].strip() == "--set iql.beta=5" and "= 5.0" in line["beta"]
     assert line["hidden"].endswith(f"# {data[1]} [iql]") and "[32, 32]" in line["hidden"]

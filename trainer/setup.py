@@ -236,8 +236,9 @@ def describe_config(config: TrainConfig) -> str:
         return [f"  {k:<{width}} = {_value(v):<{vwidth}}  # {setup.sources.get(k, DEFAULT_SOURCE)}" for k, v in values.items()]
 
     head = f"{setup.algo} on {t.name}" + (f" (resumed: {config.resume})" if config.resume else "")
+    inputs = [f"dataset: {t.where}"] + ([f"penalty table: {cfg.penalties}"] if cfg.penalties else [])  # a resume's, where found
     files = [f"  {f}" for f in setup.config_files] or ["  (none: the algorithm's defaults)"]
-    return "\n".join([head, "config files:", *files, *(["overrides:", *(f"  --set {o}" for o in cfg.overrides)] if cfg.overrides else []),
+    return "\n".join([head, *inputs, "config files:", *files, *(["overrides:", *(f"  --set {o}" for o in cfg.overrides)] if cfg.overrides else []),
                       "settings:", *rows(settings), f"hyperparameters ({type(setup.algo_cfg).__module__}):", *rows(hyper)])
 
 
