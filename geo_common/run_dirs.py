@@ -38,8 +38,9 @@ def is_run_dir(path: Path) -> bool:
 
 
 def refuse_inside_run(path: str | os.PathLike, flag: str) -> None:
-    """UserError when `path` lies inside a run directory (a folder above it holds a run's config.json)."""
-    path = Path(os.path.abspath(Path(path).expanduser()))
+    """UserError when `path` lies inside a run directory (a folder above it holds a run's config.json), through a
+    symlink too (resolved: a link to a run's checkpoints/ is that folder)."""
+    path = Path(path).expanduser().resolve()
     if run := next((p for p in path.parents if is_run_dir(p)), None):
         raise UserError(f"{flag} {path} is inside the run directory {run}: a run's folder holds its own files only; "
                         "choose a path outside it")

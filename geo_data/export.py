@@ -133,6 +133,9 @@ def penalised_copy(dataset: str | os.PathLike | Transitions | None, penalties: s
     transitions = named if isinstance(named, Transitions) else load_dataset(named)
     refuse_input(out, [transitions.source], "--out")  # a name resolves to a file only now
     transitions.refuse_penalised_copy("exporting it with a penalty table")
+    if format == "d4rl" and transitions.action_kind == "discrete":  # its indices would load as one continuous dimension,
+        raise UserError(f"{transitions.name}: its actions are discrete, and D4RL's layout holds continuous ones (a "  # out
+                        "of a tanh actor's reach, its split lost); nothing was written: use --format minari")
     table = read_table(penalties, fingerprint=transitions.fingerprint, dataset_where=transitions.where,
                        n=len(transitions), meta=meta)
     lam = table.lambda_base if lambda_base is None else lambda_base
@@ -151,8 +154,7 @@ def _write_d4rl(out: Path, t: Transitions, rewards: np.ndarray, penalty: np.ndar
     stored; terminals true terminations, timeouts the other episode ends; the dataset's own side arrays under infos/."""
     infos = {(key if key.startswith("infos/") else f"infos/{key}"): value for key, value in t.extras.items()}
     arrays = {
-        # [N, da]: a discrete dataset's [N] integer actions as one column, the 2-D array D4RL's layout (and its loader here) has
-        "observations": t.observations, "actions": t.actions.reshape(len(t), -1), "rewards": rewards,
+        "observations": t.observations, "actions": t.actions, "rewards": rewards,
         "next_observations": t.next_observations, "terminals": t.terminals, "timeouts": t.episode_ends & ~t.terminals,
         **infos, "infos/raw_rewards": t.rewards, "infos/penalties": penalty,
     }  # fmt: skip

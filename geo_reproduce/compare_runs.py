@@ -26,8 +26,9 @@ import numpy as np
 from geo_common.atomic import write_text_atomic
 from geo_common.errors import UserError, cli_errors, console_script
 from geo_common.figures import pyplot, save_figure, steps_axis
+from geo_common.run_dirs import refuse_inside_run
 from geo_reproduce import stats
-from geo_reproduce.report.pairs import evaluated_steps
+from geo_reproduce.report.pairs import evaluated_steps, scores_unfit
 from geo_reproduce.report.runs import Run, load_run
 from geo_reproduce.report.tables import csv_text
 
@@ -96,6 +97,7 @@ def check_out(out: Path) -> None:
     ours (COLUMNS its first line). Before anything is written."""
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out}: not a folder (nothing was written)")
+    refuse_inside_run(out / "comparison.csv", "--out")  # a run's folder (the compared runs' own too) holds its files only
     found = [name for name in OUTPUTS if (out / name).exists()]
     csv = out / "comparison.csv"
     ours = csv.is_file() and csv.read_text(errors="replace").partition("\n")[0] == ",".join(COLUMNS)
@@ -156,10 +158,13 @@ def cli(specs: tuple[str, ...], baseline: str | None, metric: str, step: int | N
             else:
                 delta = stats.difference(values[label], values[baseline])
                 better = stats.probability_of_improvement(values[label], values[baseline])
-                within = delta.low <= 0 <= delta.high
+                # As the report: below MIN_SEEDS a bootstrap CI decides null pairs far too often (one seed: zero width)
+                unfit = scores_unfit(values[label], values[baseline])
+                within = "" if unfit else delta.low <= 0 <= delta.high
                 row += [round(delta.point, 4), round(delta.low, 4), round(delta.high, 4),
                         round(better.point, 3), round(better.low, 3), round(better.high, 3), within]
-                line += f"  − {baseline} {delta}  P(>) {better}  {'within seed noise' if within else 'BEYOND seed noise'}"
+                said = f"not tested: {unfit}" if unfit else "within seed noise" if within else "BEYOND seed noise"
+                line += f"  − {baseline} {delta}  P(>) {better}  {said}"
             rows.append(row)
             print(line)
 

@@ -281,7 +281,8 @@ def test_wandb_offline_gets_the_metrics_and_hyperparameters_of_each_seed(data, t
 
 def _fake_run(path: Path, curves: dict[int, list[float]], algo="iql", metric="score") -> Path:
     path.mkdir(parents=True)
-    (path / "config.json").write_text(json.dumps({"train": {"algo": algo}}))
+    (path / "config.json").write_text(json.dumps({"train": {"algo": algo}, "hyperparameters": {}, "settings": {},
+                                                  "config_files": []}))  # every section geo-train writes: a run directory
     with (path / "metrics.csv").open("w") as f:
         f.write("step,seed,phase,metric,value\n")
         for seed, values in curves.items():
@@ -304,6 +305,9 @@ def test_geo_plot_draws_mean_and_band_over_seeds(tmp_path):
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     result = CliRunner().invoke(plot.main, [str(a)])  # default: <first RUN>/score.png
     assert result.exit_code == 0 and (a / "score.png").is_file()
+    for inside in (b / "a.png", a / "checkpoints" / "a.png"):  # another run's folder, a run's checkpoints/: never
+        result = CliRunner().invoke(plot.main, [str(a), "--out", str(inside)])
+        assert result.exit_code == 2 and "is inside the run directory" in result.output and not inside.exists()
     result = CliRunner().invoke(plot.main, [str(a), "--metric", "scor"])
     assert result.exit_code == 2 and "error: " in result.output and "score" in result.output
     assert "not a geo-train run" in CliRunner().invoke(plot.main, [str(tmp_path / "nope")]).output

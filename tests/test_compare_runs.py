@@ -140,3 +140,17 @@ def test_each_run_is_described_by_what_it_computed_and_the_penalty_it_used(tmp_p
     said = capsys.readouterr().out
     assert "a: " in said and "(algo iql, precision fp32, lambda_base — (no penalty))" in said
     assert "(algo geo-iql, precision bf16-tensors, lambda_base 0.3)" in said
+
+
+def test_fewer_than_four_seeds_decide_nothing_and_no_comparison_goes_inside_a_run(tmp_path, capsys):
+    """As the report (pairs.MIN_SEEDS): 3 seeds a run give a difference with its CI, not a verdict; one seed gave a
+    zero-width CI and 'BEYOND seed noise' for any difference. A run's folder holds its own files only."""
+    a = run_dir(tmp_path, "a", "iql", 20, {10: [1, 2, 3], 20: [4, 5, 6]})
+    b = run_dir(tmp_path, "b", "iql", 20, {10: [1, 2, 3], 20: [40, 50, 60]})
+    main([f"a={a}", f"b={b}", "--out", str(tmp_path / "out")])
+    assert "not tested: 3 and 3 seeds, fewer than 4" in capsys.readouterr().out
+    assert compared(tmp_path / "out")[("score", "b")]["within_noise"] == ""
+    config = json.loads((a / "config.json").read_text())  # as geo-train writes it: every section a resume reads
+    (a / "config.json").write_text(json.dumps({**config, "hyperparameters": {}, "config_files": []}))
+    assert "is inside the run directory" in refused([f"a={a}", f"b={b}", "--out", str(a)], capsys)
+    assert not (a / "comparison.csv").exists()

@@ -330,14 +330,14 @@ def test_a_discrete_dataset_keeps_its_action_kind_in_minaris_layout(tmp_path):
     assert np.array_equal(copy.rewards, (data.rewards - p).astype(np.float32))
 
 
-def test_a_discrete_datasets_d4rl_layout_copy_loads_as_one_continuous_dimension(tmp_path):
-    """D4RL's layout has no place for an action kind: the [N] indices go as one [N, 1] column, which loads here (it
-    failed: "actions must be 2-D"), is known for a penalised copy, and keeps every index."""
-    data, table, p = discrete_inputs(tmp_path)
-    copy = load_dataset(penalised_copy(data, table, tmp_path / "d.hdf5"))
-    assert copy.action_kind == "continuous" and copy.actions.shape == (N, 1)
-    assert np.array_equal(copy.actions[:, 0], data.actions) and copy.penalised_copy
-    assert np.array_equal(copy.rewards, (data.rewards - p).astype(np.float32))
+def test_a_discrete_dataset_has_no_d4rl_layout_copy(tmp_path):
+    """D4RL's layout has no place for an action kind: written [N], no loader read it back ("actions must be 2-D");
+    as one continuous column, a tanh actor could not reach its indices and its split was lost. Refused, nothing
+    written, naming the layout that keeps them."""
+    data, table, _ = discrete_inputs(tmp_path)
+    with pytest.raises(UserError, match="its actions are discrete.*use --format minari"):
+        penalised_copy(data, table, tmp_path / "d.hdf5")
+    assert not (tmp_path / "d.hdf5").exists()
 
 
 def test_a_penalised_copy_never_takes_a_second_penalty(inputs, tmp_path):

@@ -269,6 +269,9 @@ def test_nothing_is_written_inside_a_run_directory(tmp_path):
     one_error_line(CliRunner().invoke(geo_data, ["export", str(data), "--penalties", str(table), "--lambda-base", "0.1",
                                                  "--out", str(run / "checkpoints" / "copy.hdf5")]),
                    "is inside the run directory")
+    (tmp_path / "ck").symlink_to(run / "checkpoints")  # a link into the run is the run's folder
+    one_error_line(CliRunner().invoke(export_main, [str(run), "--out", str(tmp_path / "ck" / "p.pt")]),
+                   "is inside the run directory")
     assert files(run) == before
 
 

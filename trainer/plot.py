@@ -15,6 +15,7 @@ import numpy as np
 
 from geo_common.atomic import refuse_input
 from geo_common.errors import UserError, cli_errors, console_script
+from geo_common.run_dirs import refuse_inside_run
 from trainer.run import RunDir
 from trainer.runlock import run_files
 
@@ -89,6 +90,8 @@ def plot_runs(runs: list[str | Path], metric: str | None = None, out: str | Path
     curves = [(Path(run), *curve(run, metric, phase)) for run in runs]  # every run checked before drawing
     target = Path(out) if out else Path(runs[0]) / f"{metric}.png"
     refuse_input(target, [f for run in runs for f in run_files(run)], "--out")  # e.g. --out RUN/metrics.csv
+    if target.resolve().parent not in {Path(run).resolve() for run in runs}:  # the one exception: a plotted run's own top
+        refuse_inside_run(target, "--out")  # folder, as the default RUN/<metric>.png; never another run's, nor checkpoints/
     figure_format(target)  # before drawing: a known suffix, and no file of someone else's replaced
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.5))
