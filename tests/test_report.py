@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from geo_data.table import write_table
+from geo_data.table import read_meta, write_table
 from geo_reproduce import provenance
 from geo_reproduce.report.paper import WIS_METRIC
 from geo_reproduce.report.render import build_report
@@ -584,8 +584,20 @@ def test_a_rebuilt_penalty_table_is_said_to_be_one(tmp_path):
                config={"table": {"sha256": sha, "dataset_fingerprint": "f" * 64}})
     other = build_report(find_runs([tmp_path / "other"]), [table], tmp_path / "out-other").read_text()
     assert "**Penalty table:** hopper.parquet" in other and "is not the table these runs trained on (000000000000…)" in other
+    assert "a rebuild of it" in other  # no parameter differs from the runs' table's (they recorded none)
     same = build_report(find_runs([tmp_path / "same"]), [table], tmp_path / "out-same").read_text()
     assert "**Penalty table:**" not in same
+    # Another build of the data (the runs trained on k 5, this is k 10) is not called a rebuild; nor is a table of data
+    # no run trained on passed over in silence.
+    params = {**read_meta(table)["params"], "k": 5}
+    mujoco(tmp_path / "k5", "hopper-medium-replay", "iql", 80.0, 5.0,
+           config={"table": {"sha256": "0" * 64, "dataset_fingerprint": "f" * 64, "params": params}})
+    k5 = build_report(find_runs([tmp_path / "k5"]), [table], tmp_path / "out-k5").read_text()
+    assert "another build of the same data (k 10, not 5)" in k5
+    mujoco(tmp_path / "elsewhere", "hopper-medium-replay", "iql", 80.0, 5.0,
+           config={"table": {"sha256": "0" * 64, "dataset_fingerprint": "e" * 64}})
+    alien = build_report(find_runs([tmp_path / "elsewhere"]), [table], tmp_path / "out-alien").read_text()
+    assert "which no run here trained on" in alien
 
 
 def test_the_report_cli_builds_what_a_plan_report_builds(tmp_path, monkeypatch, capsys):

@@ -141,16 +141,27 @@ def build_report(runs: Iterable[Run], tables: Iterable[Path], out: Path, *, pape
 
 def table_notes(tables: list[PenaltyTable], runs: list[Run]) -> list[str]:
     """A line for each table that is not the file the runs of its dataset trained on (their config.json's table.sha256):
-    a rebuild, e.g. on another CPU, whose floating-point sums differ in the last bits. Its statistics and figures are
-    then of the rebuild, which the report must say."""
+    a rebuild with the same parameters (e.g. on another CPU, whose floating-point sums differ in the last bits),
+    another build of the data (other k, α, index, λ_base), or a table of data no run here trained on. Its statistics
+    and figures are then not those of the runs' table, which the report must say."""
     notes = []
     for table in tables:
-        trained = {sha for r in runs if (sha := (r.config.get("table") or {}).get("sha256"))
-                   and r.config["table"].get("dataset_fingerprint") == table.meta.get("dataset_fingerprint")}
-        if table.path is not None and trained and (sha := file_sha256(table.path)) not in trained:
+        if table.path is None:
+            continue
+        own = [r.config["table"] for r in runs if (r.config.get("table") or {}).get("sha256")
+               and r.config["table"].get("dataset_fingerprint") == table.meta.get("dataset_fingerprint")]
+        trained = {t["sha256"] for t in own}
+        if not own and runs:
+            notes.append(f"{table.path.name} is a table of {table.meta.get('dataset')}, which no run here trained on: "
+                         "its penalty statistics and figures below stand beside runs of other data.")
+        elif own and (sha := file_sha256(table.path)) not in trained:
+            params = table.meta.get("params") or {}
+            other = sorted({f"{k} {params.get(k)!r}, not {t['params'][k]!r}" for t in own for k in t.get("params") or {}
+                            if k in params and k not in ("index_file", "index_sha256") and params[k] != t["params"][k]})
+            what = f"another build of the same data ({'; '.join(other)})" if other else "a rebuild of it"
             notes.append(f"{table.path.name} (sha256 {sha[:12]}…) is not the table these runs trained on "
-                         f"({', '.join(sorted(s[:12] + '…' for s in trained))}): a rebuild of it, so the penalty "
-                         "statistics and figures below are of the rebuild, the runs' scores of the original.")
+                         f"({', '.join(sorted(s[:12] + '…' for s in trained))}): {what}, so the penalty statistics "
+                         "and figures below are of this table, the runs' scores of theirs.")
     return notes
 
 
