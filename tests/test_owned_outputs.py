@@ -237,9 +237,11 @@ def test_a_rebuilt_report_keeps_no_figure_of_an_earlier_builds_data(tmp_path):
     old = sorted(p.name for p in (tmp_path / "report" / "figures").glob("penalty_hist_*.png"))
     assert old == ["penalty_hist_hopper-medium-replay-gen.png"]
     (tmp_path / "report" / "figures" / "mine.txt").write_text("not a figure of a report\n")
+    (tmp_path / "report" / "figures" / "mine.png").write_bytes(b"\x89PNG\r\n\x1a\n a figure of the user's own")
     build_report([], [], tmp_path / "report")
     assert not list((tmp_path / "report" / "figures").glob("penalty_hist_*.png"))
-    assert (tmp_path / "report" / "figures" / "mine.txt").is_file()  # only the report's own kind of file goes
+    for mine in ("mine.txt", "mine.png"):  # only the report's own figures go
+        assert (tmp_path / "report" / "figures" / mine).is_file()
 
 
 def test_nothing_is_written_inside_a_run_directory(tmp_path):

@@ -131,12 +131,17 @@ def build_report(runs: Iterable[Run], tables: Iterable[Path], out: Path, *, pape
     figures = write_figures(by_key, penalty_tables, out / "figures", embeddings)
     figures += [fig_penalty_by_quality(m, out / "figures" / f"penalty_by_return_{slug(m.dataset)}{m.file_suffix}.png")
                 for m in quality]
-    for stale in set((out / "figures").glob("*.png")) - set(figures):  # an earlier build's, of data this one lacks
-        stale.unlink()
+    for stale in {p for p in (out / "figures").glob("*.png") if p.name.startswith(FIGURE_NAMES)} - set(figures):
+        stale.unlink()  # an earlier build's, of data this one lacks (a figure of the user's own stays)
     notes = table_notes(penalty_tables, [*by_key.values(), *variants])
     text = render(sections, figures, by_key, {**context, "table_notes": notes}, out)
     write_text_atomic(out / "REPORT.md", text)
     return out / "REPORT.md"
+
+
+# What every figure the report draws is named (write_figures, penalty_by_return_*): the ones a rebuild may remove.
+FIGURE_NAMES = ("fig6_learning_curves", "fig7_delta_q", "sepsis_true_survival", "sepsis_delta_q_common",
+                "performance_profiles", "penalty_hist_", "fig1_embedding_", "penalty_by_return_")
 
 
 def table_notes(tables: list[PenaltyTable], runs: list[Run]) -> list[str]:
