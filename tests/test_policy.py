@@ -127,7 +127,7 @@ def test_bad_seeds_and_runs_are_one_error_line(hopper_run, tmp_path):
     _, run = hopper_run
     with pytest.raises(UserError, match="no seed 7"):
         load_policy(run, 7)
-    with pytest.raises(UserError, match="pick one with seed="):
+    with pytest.raises(UserError, match=r"pick one \(--seed N; from Python, seed=N\)"):
         load_policy(run)
     for args in ([str(run), "--seed", "7", "--out", str(tmp_path / "p.pt")], [str(tmp_path), "--out", str(tmp_path / "p.pt")]):
         result = CliRunner().invoke(export_main, args)

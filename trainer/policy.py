@@ -280,7 +280,7 @@ def load_policy(run_dir: str | Path, seed: int | None = None, device: str = "cpu
     seeds = [int(s) for s in run.read_config()["train"]["seeds"]]
     if seed is None:
         if len(seeds) != 1:
-            raise UserError(f"{run.path} trained seeds {','.join(map(str, seeds))}: pick one with seed=")
+            raise UserError(f"{run.path} trained seeds {','.join(map(str, seeds))}: pick one (--seed N; from Python, seed=N)")
         seed = seeds[0]
     if not is_int(seed):  # int(0.5), int(True): another seed, silently
         raise UserError(f"seed={seed!r}: expected a whole number, one of the run's seeds ({','.join(map(str, seeds))})")
