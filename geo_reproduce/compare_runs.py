@@ -73,7 +73,11 @@ def labelled(specs: tuple[str, ...]) -> dict[str, Path]:
             raise UserError(f"{spec!r}: expected LABEL=RUN_DIR")
         if label in runs:
             raise UserError(f"label {label!r} given twice ({runs[label]} and {path}): one label per run")
+        if twice := next((other for other, seen in runs.items() if seen.resolve() == Path(path).resolve()), None):
+            raise UserError(f"{path} is given twice ({twice} and {label}): a run compared with itself says nothing")
         runs[label] = Path(path)
+    if missing := [f"{label}={path}" for label, path in runs.items() if not path.exists()]:
+        raise UserError(f"no such folder: {', '.join(missing)}")
     if strays := [f"{label}={path}" for label, path in runs.items() if not (path / "config.json").is_file()]:
         raise UserError(f"not a run directory (no config.json): {', '.join(strays)}")
     return runs
@@ -139,7 +143,8 @@ def cli(specs: tuple[str, ...], baseline: str | None, metric: str, step: int | N
                 "each run's own schedule (" + ", ".join(f"{label} {b:,} steps" for label, b in budgets.items()) + ")")
     print(f"{dataset}, {len(seeds)} seeds, at step {step:,} of {schedule}; baseline {baseline}")
     for label, run in runs.items():
-        print(f"  {label}: {run.path} ({described(run)})")
+        unfinished = "" if run.finished else f"; unfinished: {run.summary.get('steps_done') or 0:,} of {setting(run, 'steps'):,} steps"
+        print(f"  {label}: {run.path} ({described(run)}{unfinished})")
     quantities = {
         metric: {label: at_step(curve, step) for label, curve in evals.items()},
         f"best {metric}": {label: best_until(curve, step) for label, curve in evals.items()},

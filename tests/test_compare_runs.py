@@ -91,7 +91,10 @@ def test_a_run_without_q_compares_scores_only(tmp_path):
 def test_a_path_that_is_no_run_is_one_message(tmp_path, capsys):
     a = run_dir(tmp_path, "a", "iql", 20, {10: [1, 2, 3]})
     said = refused([f"a={a}", f"b={tmp_path / 'typo'}", "--out", str(tmp_path / "out")], capsys)
-    assert re.search(r"not a run directory \(no config.json\): b=.*typo", said), said
+    assert re.search(r"no such folder: b=.*typo", said), said
+    (tmp_path / "mine").mkdir()
+    said = refused([f"a={a}", f"b={tmp_path / 'mine'}", "--out", str(tmp_path / "out")], capsys)
+    assert re.search(r"not a run directory \(no config.json\): b=.*mine", said), said
 
 
 def test_runs_without_a_common_evaluation_step_are_one_message(tmp_path, capsys):
@@ -131,8 +134,8 @@ def test_a_folder_of_someone_elses_files_is_never_written_into(tmp_path, capsys)
 
 
 def test_each_run_is_described_by_what_it_computed_and_the_penalty_it_used(tmp_path, capsys):
-    a = run_dir(tmp_path, "a", "iql", 20, {10: [1, 2, 3]})
-    b = run_dir(tmp_path, "b", "geo-iql", 20, {10: [4, 5, 6]})
+    a = run_dir(tmp_path, "a", "iql", 10, {10: [1, 2, 3]})
+    b = run_dir(tmp_path, "b", "geo-iql", 10, {10: [4, 5, 6]})
     config = json.loads((b / "config.json").read_text())  # asked bf16 on a CPU where it computes bf16 tensors
     config["train"]["precision"], config["precision"], config["table"] = "bf16", "bf16-tensors", {"lambda_base_used": 0.3}
     (b / "config.json").write_text(json.dumps(config))
@@ -154,3 +157,12 @@ def test_fewer_than_four_seeds_decide_nothing_and_no_comparison_goes_inside_a_ru
     (a / "config.json").write_text(json.dumps({**config, "hyperparameters": {}, "config_files": []}))
     assert "is inside the run directory" in refused([f"a={a}", f"b={b}", "--out", str(a)], capsys)
     assert not (a / "comparison.csv").exists()
+
+
+def test_a_run_given_twice_or_missing_is_refused_and_an_unfinished_one_is_said(tmp_path, capsys):
+    a = run_dir(tmp_path, "a", "iql", 20, {10: [1, 2, 3], 20: [4, 5, 6]})
+    b = run_dir(tmp_path, "b", "iql", 20, {10: [1, 2, 3]})  # cut at step 10 of 20
+    assert "given twice (x and y)" in refused([f"x={a}", f"y={tmp_path / 'a' / '.'}"], capsys)
+    assert "no such folder: z=" in refused([f"x={a}", f"z={tmp_path / 'nope'}"], capsys)
+    main([f"a={a}", f"b={b}", "--out", str(tmp_path / "out")])
+    assert "unfinished: 10 of 20 steps" in capsys.readouterr().out
