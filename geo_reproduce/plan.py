@@ -26,9 +26,11 @@ PLAN_TABLES = "reproduce-tables"  # under --artifacts: the tables a plan builds 
 def checkout_results() -> Path:
     """The committed results of the checkout this code runs from (its docs/results/, wherever the command runs: a plan
     started elsewhere must still find the committed tables and runs, or it rebuilds and retrains them), else
-    PUBLISHED under the working directory (an installed package ships none)."""
-    anchored = Path(__file__).resolve().parents[1] / PUBLISHED
-    return anchored if anchored.is_dir() else PUBLISHED
+    PUBLISHED under the working directory (a wheel ships none)."""
+    from geo_data.registry import checkout_dir
+
+    checkout = checkout_dir()
+    return PUBLISHED if checkout is None else checkout / PUBLISHED
 
 
 @dataclass(frozen=True)
