@@ -979,3 +979,26 @@ def test_a_resume_is_told_where_its_dataset_file_is_now_and_takes_only_the_same_
     assert done.exit_code == 0, done.output
     assert json.loads((tmp_path / "cut" / "config.json").read_text())["dataset"]["where"] == str(moved)
     assert json.loads((tmp_path / "cut" / "summary.json").read_text())["finished"]
+
+
+def test_actions_beyond_a_tanh_actors_reach_are_warned(tmp_path):
+    """Every continuous policy here ends in tanh: a dataset whose actions leave [-1, 1] (a pendulum's ±2 torques, a
+    discrete index as a number) trains, but not towards those actions: said once, before training."""
+    from trainer.setup import warn_out_of_reach
+    from geo_data.transitions import Transitions
+
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(51, 3)).astype(np.float32)
+    ends = np.arange(50) % 10 == 9
+
+    def data(actions):
+        return Transitions(observations=obs[:-1], actions=actions.astype(np.float32), rewards=np.zeros(50, np.float32),
+                           next_observations=obs[1:], terminals=ends, episode_ends=ends, name="box")
+
+    with pytest.warns(UserWarning, match=r"actions range over \[-2, 2\].*tanh-bounded to \[-1, 1\]"):
+        warn_out_of_reach(data(np.linspace(-2, 2, 50)[:, None]))
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        warn_out_of_reach(data(np.linspace(-1, 1, 50)[:, None]))  # D4RL's box: nothing to say

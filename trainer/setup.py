@@ -137,6 +137,19 @@ def check_unchanged(run: str, where: str, recorded: dict | None, now: dict) -> N
 
 
 PENALTY_SETTINGS = ("lambda_base", "scale_penalty", "shuffle_penalty_seed")  # read by Geo-IQL alone
+ACTION_BOUND = 1.0 + 1e-3  # every continuous policy here ends in tanh: actions in [−1, 1], as D4RL's and CORL's
+
+
+def warn_out_of_reach(transitions: Transitions) -> None:
+    """A warning where a continuous dataset's actions leave [−1, 1]: no tanh-bounded actor reaches them, so BC and
+    IQL's advantage-weighted regression fit what they can and say nothing (the data's own box needs rescaling)."""
+    if transitions.action_kind != "continuous" or not len(transitions):
+        return
+    low, high = float(transitions.actions.min()), float(transitions.actions.max())
+    if low < -ACTION_BOUND or high > ACTION_BOUND:
+        warnings.warn(f"{transitions.where}: actions range over [{low:.4g}, {high:.4g}], and every policy here is "
+                      "tanh-bounded to [-1, 1]: actions beyond it are out of its reach; rescale them to [-1, 1] "
+                      "(as the env's own box maps to it)", stacklevel=3)
 
 
 def prepare(cfg: TrainConfig, stored: dict | None = None) -> Setup:
@@ -163,6 +176,7 @@ def prepare(cfg: TrainConfig, stored: dict | None = None) -> Setup:
     transitions = dataset if isinstance(dataset, Transitions) else load_dataset(dataset)
     if stored is not None:
         check_unchanged(cfg.resume, transitions.where, stored.get("dataset"), {"fingerprint": transitions.fingerprint})
+    warn_out_of_reach(transitions)
     if cfg.penalties:
         transitions.refuse_penalised_copy("--penalties")
         table = read_table(cfg.penalties, fingerprint=transitions.fingerprint, dataset_where=transitions.where,
