@@ -172,8 +172,8 @@ def publish(dataset: str, made_by: str) -> None:
               "lambda_base, not the table's (hopper's 0.3 on a table built at 0.1); `geo-train --penalties TABLE "
               "--print-config` shows it.")
 @click.option("--format", "format_", type=click.Choice(("d4rl", "minari")), default="d4rl",
-              help="d4rl: one HDF5 file in D4RL's layout; minari: a Minari dataset folder named by its id (needs the "
-                   "minari extra).")
+              help="d4rl: one HDF5 file in D4RL's layout (continuous actions only: a discrete dataset, e.g. "
+                   "icu-sepsis-v2, needs minari); minari: a Minari dataset folder named by its id (needs the minari extra).")
 @click.option("--out", required=True, type=click.Path(), help="The copy to write: a new path, or a copy an earlier "
               "export wrote (nothing else is replaced).")
 @cli_errors

@@ -12,8 +12,10 @@ reports per run the evaluation metric (--metric: score for MuJoCo, e.g. true_sur
 best up to N and the mean Q logged at N, each as an IQM with a
 95% stratified-bootstrap CI over seeds, and for every other run the CI of its difference from the
 baseline (the first run unless --baseline) with P(run > baseline). "Within seed noise": the CI of the
-difference contains 0. Writes comparison.csv, curves.png (IQM learning curves with bootstrap bands)
-and runs.json under --out.
+difference contains 0; with fewer than 4 seeds a run (or a NaN score) nothing is decided ("not tested", as the
+report's rule: pairs.MIN_SEEDS). A run given twice, or a folder that is no run, is refused; an unfinished run is
+said so. Writes comparison.csv, curves.png (IQM learning curves with bootstrap bands) and runs.json under --out,
+never inside a run directory.
 """
 from __future__ import annotations
 

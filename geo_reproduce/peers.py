@@ -322,11 +322,20 @@ def write_report(req: Request) -> None:
     meta = {"dataset": labelled(setup.transitions.name), "d3rlpy": d3rlpy.__version__, "steps": req.steps, "eval_every": req.eval_every,
             "episodes": req.eval_episodes, "env": env, "lambda_base": found["geo.lambda_base"],
             "table": os.path.basename(req.penalties), "c": setup.reward_scale, "deterministic": setup.algo_cfg.deterministic,
-            "ours": str(req.ours)}
+            "ours": _shown(req.ours)}
     text, results = report({row: [read_curve(paths[row, s]) for s in req.seeds] for row in ROWS}, meta, ours)
     write_text_atomic(req.out / "results.json", json.dumps(results, indent=1) + "\n")
     write_text_atomic(req.out / "REPORT.md", text)
     print(text)
+
+
+def _shown(path: Path) -> str:
+    """A path as the committed report and README show it: relative to the checkout where it lies inside it (the same
+    on every machine), else as given."""
+    from geo_data.registry import checkout_dir
+
+    checkout, resolved = checkout_dir(), path.resolve()
+    return str(resolved.relative_to(checkout)) if checkout is not None and resolved.is_relative_to(checkout) else str(path)
 
 
 def train_all(req: Request, copy: Path, found: dict) -> dict[tuple[str, int], Path]:

@@ -6,6 +6,7 @@ already done is skipped, so the plan can be run again and again.
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import os
@@ -131,8 +132,10 @@ class PenaltyStage(Stage):
         return path if self._matches(meta) and not _other_build(meta) else None
 
     def source(self) -> Path | None:
-        """Where a missing table is copied from: the committed one (the committed runs' hashes name it), else earlier."""
-        return self.committed or self.earlier
+        """Where a missing table is copied from: this machine's own earlier build first (its runs under way name its
+        bits, and until now it was the plan's table whatever was committed), else the committed one (the committed
+        runs' hashes name it)."""
+        return self.earlier or self.committed
 
     def estimate(self) -> float:
         return 0.0 if self._table_matches() or self.source() else build_seconds(self.data, self.rates)
@@ -146,7 +149,7 @@ class PenaltyStage(Stage):
                 shutil.copy2(source, tmp)
             self.fps.forget(self.table)
             self._meta = None
-            return f"copied ({'committed' if source == self.committed else 'earlier'} table {source})"
+            return f"copied ({'earlier' if source == self.earlier else 'committed'} table {source})"
         from penalty_builder.build import build_table
 
         started = time.perf_counter()
@@ -229,10 +232,11 @@ class TrainStage(Stage):
             return str(refused)
         return None
 
-    def _check_own_table(self, path: Path) -> None:
+    def _check_own_table(self, path: Path) -> bool:
         """The run resumes on the very file it began on (geo-train checks its sha256). Its hash names the table's
         penalties only, so a table rebuilt since (the same penalties, other bytes: its timings) finds the run but
-        cannot continue it: said here with what can be done, where geo-train's refusal would say 'start a new run'."""
+        cannot continue it: said here with what can be done, where geo-train's refusal would say 'start a new run'.
+        False for a run that recorded no sha256 (begun before 2026-12-13)."""
         from geo_common.digest import file_sha256
 
         recorded = (RunDir(path).recorded_config().get("table") or {}).get("sha256")
@@ -240,6 +244,7 @@ class TrainStage(Stage):
             raise UserError(f"{path} began on another build of {self.job.table} (sha256 {recorded[:12]}…; the same "
                             "penalties, rebuilt since): put that file back at this path to continue the run, or remove "
                             f"{path} to train it anew")
+        return bool(recorded)
 
     def estimate(self) -> float:
         state, _, done = self._continued()
@@ -265,8 +270,9 @@ class TrainStage(Stage):
         if self.state == "finished":
             return None
         if self.state == "resume":
-            self._check_own_table(path)
-            return job.train_config(resume=path, progress=progress, threads=self.threads)
+            config = job.train_config(resume=path, progress=progress, threads=self.threads)
+            # A run from before table.sha256 was recorded cannot be told where its table is (nothing to check it by)
+            return config if self._check_own_table(path) else dataclasses.replace(config, penalties=None)
         path.mkdir(parents=True)
         prov = job.data.provenance()
         stamp = {"budget": job.budget, "dataset_source": job.data.describe(), "provenance": prov, "machine": machine(),

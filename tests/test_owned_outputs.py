@@ -238,9 +238,10 @@ def test_a_rebuilt_report_keeps_no_figure_of_an_earlier_builds_data(tmp_path):
     assert old == ["penalty_hist_hopper-medium-replay-gen.png"]
     (tmp_path / "report" / "figures" / "mine.txt").write_text("not a figure of a report\n")
     (tmp_path / "report" / "figures" / "mine.png").write_bytes(b"\x89PNG\r\n\x1a\n a figure of the user's own")
+    (tmp_path / "report" / "figures" / "fig6_learning_curves_old.png").write_bytes(b"\x89PNG\r\n\x1a\n a user's copy")
     build_report([], [], tmp_path / "report")
     assert not list((tmp_path / "report" / "figures").glob("penalty_hist_*.png"))
-    for mine in ("mine.txt", "mine.png"):  # only the report's own figures go
+    for mine in ("mine.txt", "mine.png", "fig6_learning_curves_old.png"):  # only the report's own figures go
         assert (tmp_path / "report" / "figures" / mine).is_file()
 
 

@@ -598,6 +598,9 @@ def test_a_rebuilt_penalty_table_is_said_to_be_one(tmp_path):
            config={"table": {"sha256": "0" * 64, "dataset_fingerprint": "e" * 64}})
     alien = build_report(find_runs([tmp_path / "elsewhere"]), [table], tmp_path / "out-alien").read_text()
     assert "which no run here trained on" in alien
+    mujoco(tmp_path / "plain", "hopper-medium-replay", "iql", 80.0, 5.0, config={"dataset": {"fingerprint": "f" * 64}})
+    plain = build_report(find_runs([tmp_path / "plain"]), [table], tmp_path / "out-plain").read_text()
+    assert "**Penalty table:**" not in plain  # its data's run, trained without a table: nothing to say
 
 
 def test_the_report_cli_builds_what_a_plan_report_builds(tmp_path, monkeypatch, capsys):

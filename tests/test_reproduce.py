@@ -229,10 +229,17 @@ def test_interrupted_run_is_resumed(d4rl_plan):
     (run_dir / "checkpoints" / "latest.pt").write_bytes(b"")
     (run_dir / "summary.json").write_text(json.dumps({"finished": False}))
     assert run_state(run_dir) == "resume"
+    from geo_common.digest import file_sha256
+
+    (run_dir / "config.json").write_text(json.dumps({"table": {"sha256": file_sha256(job.table)}}))
     assert stages.TrainStage(job, plan, fps, estimates.Rates(), train_fn=fake_train(calls)).run() == "resumed and finished"
     (config,) = calls
     assert Path(config.resume) == run_dir
     assert config.penalties == str(job.table)  # the plan's table where it is now, whatever config.json recorded
+    (run_dir / "config.json").write_text(json.dumps({"table": {}}))  # a run from before the sha was recorded
+    (run_dir / "summary.json").write_text(json.dumps({"finished": False}))
+    stages.TrainStage(job, plan, fps, estimates.Rates(), train_fn=fake_train(calls)).run()
+    assert calls[-1].penalties is None  # where config.json says, as before: nothing to check a new place by
 
 
 def test_a_run_begun_on_another_build_of_the_plans_table_says_what_can_be_done(d4rl_plan):
@@ -553,8 +560,11 @@ def test_a_plan_under_way_keeps_its_table_from_where_plans_kept_it_and_never_a_u
     table.rename(earlier)
     monkeypatch.setattr("penalty_builder.build.build_table", lambda *a, **k: pytest.fail("rebuilt the plan's own table"))
     stage = stages.PenaltyStage(stage_data, plan, identity.Fingerprints(), estimates.Rates())
-    assert stage.estimate() == 0.0 and stage.run() == f"copied (earlier table {earlier})"
+    committed = plan.published / "tables" / table.name  # committed meanwhile, from another CPU's build: other bits
+    write_tiny_table(committed, data["hopper-medium-replay-v2"], penalty_scale=2.0)
+    assert stage.estimate() == 0.0 and stage.run() == f"copied (earlier table {earlier})"  # this machine's runs' own
     assert table.read_bytes() == earlier.read_bytes()
+    committed.unlink()
 
     table.unlink()
     write_tiny_table(earlier, data["hopper-medium-replay-v2"], index="ivf")  # a user's own geo-build of the same data

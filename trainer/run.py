@@ -133,7 +133,7 @@ def _portable_source(source: str, run_dir: Path) -> str:
 
 # What a resume may run under other than the run began with, each read from where config.json records its start. A resume
 # appends a record to config.json's "resumes" ({step, when, machine, changed: {option: [before, now]}}); config.json's own
-# values stay those the run began under.
+# values stay those the run began under, but for where its inputs are now (table.path, dataset.where: record_resume).
 STARTED = {
     "device": lambda config: config.get("device", "cpu"),  # trainer.device.label
     "precision": lambda config: config.get("precision", (config.get("train") or {}).get("precision", "fp32")),

@@ -355,7 +355,7 @@ def _where_now(typed: str | None, recorded: str | None) -> str | None:
     """The file config.json recorded (absolute, or portable) where it is on this machine, else the path as the run
     was started with it: a resume runs from any directory, and never takes another checkout's file of the typed
     name. The content is checked either way (prepare: the table's sha256, the dataset's fingerprint)."""
-    if typed is None or recorded is None or not Path(recorded).exists():
+    if typed is None or not recorded or not Path(recorded).exists():  # "" (an older record's) is no place: not "."
         return typed
     return recorded
 

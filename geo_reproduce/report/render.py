@@ -131,7 +131,7 @@ def build_report(runs: Iterable[Run], tables: Iterable[Path], out: Path, *, pape
     figures = write_figures(by_key, penalty_tables, out / "figures", embeddings)
     figures += [fig_penalty_by_quality(m, out / "figures" / f"penalty_by_return_{slug(m.dataset)}{m.file_suffix}.png")
                 for m in quality]
-    for stale in {p for p in (out / "figures").glob("*.png") if p.name.startswith(FIGURE_NAMES)} - set(figures):
+    for stale in {p for p in (out / "figures").glob("*.png") if p.stem in FIGURES or p.name.startswith(FIGURE_FAMILIES)} - set(figures):
         stale.unlink()  # an earlier build's, of data this one lacks (a figure of the user's own stays)
     notes = table_notes(penalty_tables, [*by_key.values(), *variants])
     text = render(sections, figures, by_key, {**context, "table_notes": notes}, out)
@@ -140,8 +140,8 @@ def build_report(runs: Iterable[Run], tables: Iterable[Path], out: Path, *, pape
 
 
 # What every figure the report draws is named (write_figures, penalty_by_return_*): the ones a rebuild may remove.
-FIGURE_NAMES = ("fig6_learning_curves", "fig7_delta_q", "sepsis_true_survival", "sepsis_delta_q_common",
-                "performance_profiles", "penalty_hist_", "fig1_embedding_", "penalty_by_return_")
+FIGURES = ("fig6_learning_curves", "fig7_delta_q", "sepsis_true_survival", "sepsis_delta_q_common", "performance_profiles")
+FIGURE_FAMILIES = ("penalty_hist_", "fig1_embedding_", "penalty_by_return_")  # one per dataset
 
 
 def table_notes(tables: list[PenaltyTable], runs: list[Run]) -> list[str]:
@@ -156,7 +156,9 @@ def table_notes(tables: list[PenaltyTable], runs: list[Run]) -> list[str]:
         own = [r.config["table"] for r in runs if (r.config.get("table") or {}).get("sha256")
                and r.config["table"].get("dataset_fingerprint") == table.meta.get("dataset_fingerprint")]
         trained = {t["sha256"] for t in own}
-        if not own and runs:
+        if runs and not any((r.config.get("dataset") or {}).get("fingerprint") == table.meta.get("dataset_fingerprint")
+                            or (r.config.get("table") or {}).get("dataset_fingerprint") == table.meta.get("dataset_fingerprint")
+                            for r in runs):
             notes.append(f"{table.path.name} is a table of {table.meta.get('dataset')}, which no run here trained on: "
                          "its penalty statistics and figures below stand beside runs of other data.")
         elif own and (sha := file_sha256(table.path)) not in trained:
