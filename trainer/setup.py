@@ -337,18 +337,12 @@ def _resumed_table(config: TrainConfig, stored: dict, saved: str | None, run: Ru
     """The table a resume trains on: where the caller says it is now (a reproduce plan's own copy, a moved file), else
     where config.json recorded it (_where_now). A table named anew must be the run's by sha256 (prepare checks it), so
     a run that recorded none, or trained without a table, is refused one."""
-    if config.penalties is None:
-        where = _where_now(saved, run.table_where(stored))
-        if where is not None and not Path(where).exists():
-            raise UserError(f"{where}: no such penalty table ({config.resume} trained on it); if it moved, say where it "
-                            f"is now: geo-train --resume {config.resume} --penalties PATH")
-        return where
-    if saved is None:
+    if config.penalties is not None and saved is None:
         raise UserError(f"--penalties {config.penalties}: {config.resume} trained without a penalty table; resume it without one")
-    if not (stored.get("table") or {}).get("sha256"):
-        raise UserError(f"--penalties {config.penalties}: {config.resume}'s config.json records no sha256 of its table to "
-                        "check this file against; resume it where its table was recorded")
-    return config.penalties
+    if saved is None:
+        return None
+    return _moved_input(config, config.penalties, "penalties", "penalty table",
+                        (stored.get("table") or {}).get("sha256"), "sha256", _where_now(saved, run.table_where(stored)))
 
 
 def _where_now(typed: str | None, recorded: str | None) -> str | None:
@@ -370,15 +364,22 @@ def _resumed_dataset(config: TrainConfig, stored: dict, saved: str | None, run: 
     if recorded.get("in_memory"):
         raise UserError(f"{config.resume} trained on a dataset in memory ({recorded.get('where')}); resume it from "
                         "Python with TrainConfig(resume=DIR, dataset=<the same Transitions>)")
-    if config.dataset is not None:  # where its file is now: the same data by fingerprint (prepare checks it)
-        if not recorded.get("fingerprint"):
-            raise UserError(f"--dataset {config.dataset}: {config.resume}'s config.json records no fingerprint of its "
-                            "dataset to check this one against; resume it where its dataset was recorded")
-        return config.dataset
-    if saved is None or saved in known():
+    if config.dataset is None and (saved is None or saved in known()):
         return saved
-    where = _where_now(saved, run.dataset_where(stored))
-    if not Path(where).exists():
-        raise UserError(f"{where}: no such dataset file ({config.resume} trained on it); if it moved, say where it is "
-                        f"now: geo-train --resume {config.resume} --dataset PATH")
+    return _moved_input(config, config.dataset, "dataset", "dataset file", recorded.get("fingerprint"), "fingerprint",
+                        None if saved is None else _where_now(saved, run.dataset_where(stored)))
+
+
+def _moved_input(config: TrainConfig, given: str | None, flag: str, what: str, check: str | None, by: str,
+                 where: str | None) -> str | None:
+    """A resume's input file: `given` (--penalties / --dataset: where it is now, the same by `by`, which config.json
+    must have recorded to check it: prepare does), else `where` (config.json's place, _where_now), which must exist."""
+    if given is not None:
+        if not check:
+            raise UserError(f"--{flag} {given}: {config.resume}'s config.json records no {by} of its {what} to check "
+                            f"this one against; resume it where its {what} was recorded")
+        return given
+    if where is not None and not Path(where).exists():
+        raise UserError(f"{where}: no such {what} ({config.resume} trained on it); if it moved, say where it is now: "
+                        f"geo-train --resume {config.resume} --{flag} PATH")
     return where
