@@ -242,9 +242,8 @@ class TrainJob:
         """The run's TrainConfig; `threads` (not part of its identity) None: geo-train's own choice, one on a CPU."""
         from trainer.setup import TrainConfig
 
-        if resume is not None:  # the plan's table where it is now (config.json may name an earlier place): same sha256
-            return TrainConfig(resume=str(resume), progress=progress, device=self.device, threads=threads,
-                               penalties=str(self.table))
+        if resume is not None:
+            return TrainConfig(resume=str(resume), progress=progress, device=self.device, threads=threads)
         return TrainConfig(
             penalties=str(self.table),  # every algorithm: the table's index gives all of them the OOD signal
             dataset=self.data.dataset, algo=self.algo, steps=self.budget["steps"], seeds=tuple(self.budget["seeds"]),

@@ -271,8 +271,9 @@ class TrainStage(Stage):
             return None
         if self.state == "resume":
             config = job.train_config(resume=path, progress=progress, threads=self.threads)
-            # A run from before table.sha256 was recorded cannot be told where its table is (nothing to check it by)
-            return config if self._check_own_table(path) else dataclasses.replace(config, penalties=None)
+            # The plan's table where it is now (config.json may name an earlier place), for a run whose recorded sha256
+            # checks it (one from before that was recorded resumes where config.json says, as ever)
+            return dataclasses.replace(config, penalties=str(job.table)) if self._check_own_table(path) else config
         path.mkdir(parents=True)
         prov = job.data.provenance()
         stamp = {"budget": job.budget, "dataset_source": job.data.describe(), "provenance": prov, "machine": machine(),

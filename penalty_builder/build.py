@@ -37,8 +37,8 @@ import numpy as np
 from geo_common.atomic import atomic_path, begins_with, check_writable, refuse_foreign
 from geo_common.digest import file_sha256
 from geo_common.errors import UserError
-from geo_common.run_dirs import refuse_inside_run
 from geo_common.fields import is_int, is_real
+from geo_common.run_dirs import refuse_inside_run
 from geo_common.versions import versions
 from geo_data.registry import known, load_dataset
 from geo_data.table import INDEX_MAGICS, index_path_for, is_table, valid_lambda_base, write_table
