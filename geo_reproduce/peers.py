@@ -175,13 +175,14 @@ def our_finals(folder: Path, setup, table_sha: str, steps: int, seeds: list[int]
 def claims(finals: dict[str, np.ndarray], ours: dict[str, np.ndarray]) -> list[tuple[str, str, Estimate]]:
     """(claim, verdict, Δ IQM) of the comparison: Geo-IQL's penalty in d3rlpy (the CI of Δ above 0), and each d3rlpy
     row against this project's run of its algorithm (the report's ≈ rule: the CI inside ±EQUIVALENCE_MARGIN)."""
-    (iql_row, geo_row), found = list(ROWS), []
-    decide = lambda rule, x, y: "not tested" if scores_unfit(x, y) else rule(difference(x, y))  # noqa: E731  as the report
-    found.append((CLAIM, decide(verdict, finals[geo_row], finals[iql_row]), difference(finals[geo_row], finals[iql_row])))
-    for row, (_, algo) in ROWS.items():
-        if algo in ours:
-            found.append((f"{OUR_NAMES[algo]} ≈ {row}: the 95% CI of Δ IQM inside ±{EQUIVALENCE_MARGIN:g} points",
-                          decide(equivalence_verdict, ours[algo], finals[row]), difference(ours[algo], finals[row])))
+    def decided(claim: str, rule, x: np.ndarray, y: np.ndarray) -> tuple[str, str, Estimate]:
+        delta = difference(x, y)  # as the report: below MIN_SEEDS (or a NaN score) no CI decides
+        return claim, "not tested" if scores_unfit(x, y) else rule(delta), delta
+
+    (iql_row, geo_row) = list(ROWS)
+    found = [decided(CLAIM, verdict, finals[geo_row], finals[iql_row])]
+    found += [decided(f"{OUR_NAMES[algo]} ≈ {row}: the 95% CI of Δ IQM inside ±{EQUIVALENCE_MARGIN:g} points",
+                      equivalence_verdict, ours[algo], finals[row]) for row, (_, algo) in ROWS.items() if algo in ours]
     return found
 
 
