@@ -9,9 +9,10 @@ take geo-train's own settings for the task: λ_base, the reward scale c, batch s
 critics see c·r and c·(r − P) as geo-train's IQL and Geo-IQL do. What d3rlpy cannot take is said in the report:
 its actor is Gaussian (the hopper task file's is deterministic), and it learns from the rows with a successor (a
 time-limit row's is not the next row's state). Each run is scored by geo-train's own evaluator (the dataset's env,
-env seeds 1000·seed + e, D4RL-normalised) every --eval-every steps; a finished run's curve is kept in
-OUT/runs/<row>-seed<S>.csv (and what it ran under beside it, .json) and skipped on a rerun, so an interrupted
-command continues (unfinished runs restart).
+env seeds 1000·seed + e, D4RL-normalised) every --eval-every steps and checkpointed there; a finished run's curve is
+kept in OUT/runs/<row>-seed<S>.csv (and what it ran under beside it, .json) and skipped on a rerun, so an interrupted
+command continues: an unfinished run from its checkpoint (OUT/runs/<row>-seed<S>.ckpt, removed when it finishes), as
+if never stopped, on this machine or another (each segment's CPU recorded).
 
 Each d3rlpy row also stands beside this project's own run of its algorithm in --ours (the committed cpu report's
 runs, same data and budget): "this project's IQL ≈ IQL (d3rlpy)" by the report's ≈ rule (issue 43: the baseline
@@ -34,7 +35,7 @@ import click
 import numpy as np
 
 from geo_common import cpu
-from geo_common.atomic import write_text_atomic
+from geo_common.atomic import atomic_path, write_text_atomic
 from geo_common.digest import file_sha256
 from geo_common.errors import UserError, cli_errors, console_script
 from geo_common.jsonfile import read_json
@@ -109,8 +110,84 @@ def prepared(dataset, table: str, seed: int, episodes: int):
     return prepare(TrainConfig(penalties=table, dataset=dataset, seeds=(seed,), eval_episodes=episodes, progress=False))
 
 
+def _rng_state() -> dict:
+    """The global generators d3rlpy draws from (d3rlpy.seed sets all three; its replay buffer samples with numpy's), in
+    types torch.load(weights_only=True) reads back."""
+    import random
+
+    import torch
+
+    version, state, gauss = random.getstate()
+    np_state = np.random.get_state(legacy=False)
+    return {"python": [version, list(state), gauss], "torch": torch.get_rng_state(),
+            "numpy": {"key": torch.from_numpy(np_state["state"]["key"].astype(np.int64)), "pos": np_state["state"]["pos"],
+                      "has_gauss": np_state["has_gauss"], "gauss": np_state["gauss"]}}
+
+
+def _set_rng_state(state: dict) -> None:
+    import random
+
+    import torch
+
+    version, values, gauss = state["python"]
+    random.setstate((version, tuple(values), gauss))
+    torch.set_rng_state(state["torch"])
+    np_state = state["numpy"]
+    np.random.set_state({"bit_generator": "MT19937", "state": {"key": np_state["key"].numpy().astype(np.uint32),
+                                                               "pos": np_state["pos"]},
+                         "has_gauss": np_state["has_gauss"], "gauss": np_state["gauss"]})
+
+
+def _save_checkpoint(path: Path, algo, done: int, curve: list, segments: list) -> None:
+    """The run at step `done`, all a continuation needs to go on as if never stopped: d3rlpy's own model file (networks,
+    optimisers, the actor's learning-rate schedule), the generators, the curve so far and the segments run."""
+    import io
+
+    import d3rlpy
+    import torch
+
+    model = io.BytesIO()
+    algo.impl.save_model(model)  # d3rlpy's Checkpointer: {module: state_dict}
+    model.seek(0)
+    state = {"d3rlpy": d3rlpy.__version__, "step": done, "model": torch.load(model, weights_only=True),
+             "rng": _rng_state(), "curve": curve, "segments": segments}
+    with atomic_path(path) as tmp:
+        torch.save(state, tmp)
+
+
+def _load_checkpoint(path: Path, algo, data) -> dict:
+    """A run's checkpoint (_save_checkpoint's) loaded into `algo`, built as d3rlpy's fit builds it (scalers, then its
+    networks); the generators restored. A damaged one, or one another d3rlpy wrote, is one error: nothing is mixed."""
+    import io
+
+    import d3rlpy
+    import torch
+    from d3rlpy.algos.utility import build_scalers_with_transition_picker
+
+    try:
+        state = torch.load(path, weights_only=True)
+        model = state["model"]
+    except Exception as e:  # a cut file or not ours: torch raises several kinds
+        raise UserError(f"{path}: not a readable checkpoint of this comparison ({e}); remove it to train the run "
+                        "from step 0") from None
+    if state["d3rlpy"] != d3rlpy.__version__:
+        raise UserError(f"{path}: trained by d3rlpy {state['d3rlpy']} up to step {state['step']:,}; this is d3rlpy "
+                        f"{d3rlpy.__version__}: install {state['d3rlpy']} to continue it, or remove it to start again")
+    build_scalers_with_transition_picker(algo, data)
+    algo.build_with_dataset(data)
+    buffer = io.BytesIO()
+    torch.save(model, buffer)
+    buffer.seek(0)
+    algo.impl.load_model(buffer)
+    algo.set_grad_step(state["step"])
+    _set_rng_state(state["rng"])
+    return state
+
+
 def train_one(dataset, table: str, copy: str, row: str, seed: int, steps: int, eval_every: int, episodes: int, out: str) -> str:
-    """One run: d3rlpy's IQL on the copy's rewards of `row`, evaluated every eval_every steps; its curve written at the end."""
+    """One run: d3rlpy's IQL on the copy's rewards of `row`, evaluated every eval_every steps and checkpointed there
+    (OUT/runs/<row>-seed<S>.ckpt), so a stopped run continues where it was, as if never stopped; its curve (with the
+    epoch's mean losses) written at the end, the checkpoint then removed."""
     import d3rlpy
     import torch
 
@@ -121,23 +198,35 @@ def train_one(dataset, table: str, copy: str, row: str, seed: int, steps: int, e
     data, scaler = d3rlpy_inputs(copy, ROWS[row][0], setup.settings.max_episode_steps, setup.settings.normalize_reward)
     d3rlpy.seed(seed)
     algo = d3rlpy_iql(setup, steps, scaler)
+    checkpoint = Path(out).with_suffix(".ckpt")
+    state = _load_checkpoint(checkpoint, algo, data) if checkpoint.is_file() else {"step": 0, "curve": [], "segments": []}
+    done, curve, segments = state["step"], state["curve"], state["segments"]
+    if done > steps or done % eval_every:  # settings.json pins the folder's budget: a checkpoint copied in from another
+        raise UserError(f"{checkpoint}: at step {done:,}, not an evaluation of a {steps:,}-step run evaluated every "
+                        f"{eval_every:,} steps; remove it")
     dims = setup.transitions.obs_dim
     evaluator = make_evaluator(setup, np.zeros(dims, np.float32), np.ones(dims, np.float32))
-    curve: list[tuple[int, float]] = []
-
-    def evaluate(algo, epoch, step):
-        curve.append((step, float(evaluator.evaluate(_Actor(algo), step)["score"][0])))
-
+    segment = {"machine": cpu.describe(), "torch": str(torch.__version__), "from": done, "to": done, "wall_s": 0.0}
     started = time.perf_counter()
-    algo.fit(data, n_steps=steps, n_steps_per_epoch=eval_every, show_progress=False, epoch_callback=evaluate,
-             logger_adapter=d3rlpy.logging.NoopAdapterFactory())  # fmt: skip
-    wall = time.perf_counter() - started
+    for epoch, losses in algo.fitter(data, n_steps=steps - done, n_steps_per_epoch=eval_every, show_progress=False,
+                                     logger_adapter=d3rlpy.logging.NoopAdapterFactory()):  # fmt: skip
+        step = done + epoch * eval_every
+        curve.append({"step": step, "score": float(evaluator.evaluate(_Actor(algo), step)["score"][0]),
+                      **{k: float(v) for k, v in sorted(losses.items()) if k.endswith("loss")}})
+        segment.update(to=step, wall_s=round(time.perf_counter() - started, 1))
+        _save_checkpoint(checkpoint, algo, step, curve, [*segments, segment])
     evaluator.close()
+    segments = [*segments, segment] if segment["to"] > segment["from"] else segments
+    wall = sum(s["wall_s"] for s in segments)
     ran = {"row": row, "seed": seed, "steps": steps, "wall_time_s": round(wall, 1), "steps_per_s": round(steps / wall, 2),
-           "machine": cpu.describe(), "torch_threads": 1, "d3rlpy": d3rlpy.__version__, "torch": torch.__version__,
+           "machine": " → ".join(dict.fromkeys(s["machine"] for s in segments)), "segments": segments,
+           "torch_threads": 1, "d3rlpy": d3rlpy.__version__, "torch": torch.__version__,
            "config": json.loads(algo.config.serialize())}
     write_text_atomic(Path(out).with_suffix(".json"), json.dumps(ran, indent=1) + "\n")
-    write_text_atomic(out, "step,seed,score\n" + "".join(f"{s},{seed},{v!r}\n" for s, v in curve))  # last: the run is done
+    columns = list(dict.fromkeys(k for point in curve for k in point))
+    write_text_atomic(out, ",".join(["step", "seed", *columns[1:]]) + "\n" + "".join(
+        ",".join([str(p["step"]), str(seed), *(repr(p.get(k, "")) for k in columns[1:])]) + "\n" for p in curve))
+    checkpoint.unlink(missing_ok=True)  # the curve is the finished run's record
     return out
 
 
@@ -258,7 +347,8 @@ def _seeds(ctx, param, value: str) -> tuple[int, ...]:
               f"the same data and budget, set beside the d3rlpy rows (default: the checkout's docs/results/{OURS}).")
 @click.option("--jobs", type=click.IntRange(min=1), default=1, help="Runs trained side by side, one process and one thread each.")
 @click.option("--out", type=click.Path(path_type=Path), required=True,
-              help="The results folder: settings.json, runs/*.csv, REPORT.md (the penalised copy is a temporary file).")
+              help="The results folder: settings.json, runs/*.csv (an unfinished run's checkpoint: runs/*.ckpt), REPORT.md "
+              "(the penalised copy is a temporary file).")
 @cli_errors
 def cli(penalties: str | None, ours: Path | None, **options) -> None:
     committed = checkout_results()
@@ -351,8 +441,11 @@ def train_all(req: Request, copy: Path, found: dict) -> dict[tuple[str, int], Pa
     write_text_atomic(recorded, json.dumps(settings, indent=1) + "\n")
     (req.out / "runs").mkdir(parents=True, exist_ok=True)
     paths = {(row, s): req.out / "runs" / f"{ROWS[row][1]}-seed{s}.csv" for row in ROWS for s in req.seeds}
+    finished = {key for key, path in paths.items() if path.is_file() and max(read_curve(path), default=0) == req.steps}
+    for key in finished:  # a run stopped between writing its curve and removing its checkpoint
+        paths[key].with_suffix(".ckpt").unlink(missing_ok=True)
     jobs = [(req.dataset, req.penalties, str(copy), row, s, req.steps, req.eval_every, req.eval_episodes, str(path))
-            for (row, s), path in paths.items() if not (path.is_file() and max(read_curve(path), default=0) == req.steps)]
+            for (row, s), path in paths.items() if (row, s) not in finished]
     if req.jobs == 1:
         for job in jobs:
             print(f"trained {train_one(*job)}", flush=True)

@@ -142,6 +142,49 @@ def test_the_comparison_command_trains_both_rows_and_reports_the_claim(hopper, t
         assert stop.value.code == 2 and said in capsys.readouterr().err and not (tmp_path / "wrong").exists()
 
 
+def test_a_stopped_run_continues_from_its_checkpoint_as_if_never_stopped(hopper, tmp_path, monkeypatch):
+    """Stopped after its second evaluation (Ctrl-C, the session's end), a run continues from its checkpoint to the
+    curve and losses of the run never stopped; the checkpoint goes when the run finishes; a damaged one is one error."""
+    import json
+
+    data, table = hopper
+    copy = penalised_copy(data, table, tmp_path / "copy.hdf5", lambda_base=0.3)
+
+    def run(name: str) -> str:
+        return Path(peers.train_one(str(data), str(table), str(copy), list(peers.ROWS)[1], 0, 30, 10, 1,
+                                    str(tmp_path / f"{name}.csv"))).read_text()
+
+    straight = run("straight")
+    assert straight.splitlines()[0].split(",")[:3] == ["step", "seed", "score"] and "actor_loss" in straight
+    saved = peers._save_checkpoint
+
+    def stopped_after_20(path, algo, done, *rest):
+        saved(path, algo, done, *rest)
+        if done == 20:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(peers, "_save_checkpoint", stopped_after_20)
+    with pytest.raises(KeyboardInterrupt):
+        run("stopped")
+    assert (tmp_path / "stopped.ckpt").is_file() and not (tmp_path / "stopped.csv").exists()
+    monkeypatch.setattr(peers, "_save_checkpoint", saved)
+    import torch
+
+    older = torch.load(tmp_path / "stopped.ckpt", weights_only=True)
+    torch.save({**older, "d3rlpy": "2.0.0"}, tmp_path / "older.ckpt")
+    shutil.copy(tmp_path / "stopped.ckpt", tmp_path / "cut.ckpt")
+    assert run("stopped") == straight  # bit for bit: networks, optimisers, the cosine schedule, the generators
+    assert not (tmp_path / "stopped.ckpt").exists()
+    ran = json.loads((tmp_path / "stopped.json").read_text())
+    assert [(s["from"], s["to"]) for s in ran["segments"]] == [(0, 20), (20, 30)] and ran["steps_per_s"] > 0
+    with pytest.raises(peers.UserError, match="older.ckpt: trained by d3rlpy 2.0.0 up to step 20; this is d3rlpy"):
+        run("older")
+    with open(tmp_path / "cut.ckpt", "r+b") as f:
+        f.truncate(1000)
+    with pytest.raises(peers.UserError, match="cut.ckpt: not a readable checkpoint.*remove it"):
+        run("cut")
+
+
 def test_fewer_than_four_seeds_decide_no_claim():
     """As the report: with 3 seeds a 95% bootstrap CI decides null pairs far too often (pairs.MIN_SEEDS)."""
     three, four = np.array([1.0, 2.0, 3.0]), np.array([1.0, 2.0, 3.0, 2.0])
