@@ -39,6 +39,7 @@ from geo_common.atomic import atomic_path, write_text_atomic
 from geo_common.digest import file_sha256
 from geo_common.errors import UserError, cli_errors, console_script
 from geo_common.jsonfile import read_json
+from geo_common.lock import ProcessLock
 from geo_common.seeds import parse_seeds
 from geo_data.export import penalised_copy, read_provenance
 from geo_reproduce.plan import ALPHA, K, TABLES, checkout_results
@@ -397,7 +398,10 @@ def write_report(req: Request) -> None:
                       "the report compares the d3rlpy rows with each other only", stacklevel=2)
     # The copy lives while the runs do (≈ 50 MB for hopper: not for a results folder that is committed), made anew
     # each time from the same inputs, so a rerun trains on the same rewards.
-    with tempfile.TemporaryDirectory(prefix="geo-peers-") as folder:
+    req.out.mkdir(parents=True, exist_ok=True)
+    with ProcessLock(req.out / ".lock", req.out, "wait for that comparison to end, or stop it (Ctrl-C: its unfinished "
+                     "runs continue from their checkpoints when it is run again, with any --jobs)",
+                     "--out must be writable"), tempfile.TemporaryDirectory(prefix="geo-peers-") as folder:
         copy = penalised_copy(setup.transitions, req.penalties, Path(folder) / "penalised.hdf5",
                               lambda_base=setup.settings.lambda_base)
         found = read_provenance(copy)

@@ -133,6 +133,11 @@ def test_the_comparison_command_trains_both_rows_and_reports_the_claim(hopper, t
     with pytest.raises(SystemExit) as stop:  # --ours mistyped: said before any training
         peers.main([*elsewhere[:-1], str(tmp_path / "fresh")])
     assert stop.value.code == 2 and "--ours" in capsys.readouterr().err and not (tmp_path / "fresh").exists()
+    from geo_common.lock import ProcessLock
+
+    with ProcessLock(out / ".lock", out, "wait"), pytest.raises(SystemExit) as stop:  # another comparison writing it
+        peers.main(args)
+    assert stop.value.code == 2 and f"{out} is in use by pid" in capsys.readouterr().err
     (out / "runs" / "iql-seed3.csv").write_text("step,seed,score\n")  # a run cut before its first evaluation
     peers.main(args)  # is trained again, not read as finished
     assert list(peers.read_curve(out / "runs" / "iql-seed3.csv")) == [10, 20]
