@@ -216,6 +216,8 @@ def train_one(dataset, table: str, copy: str, row: str, seed: int, steps: int, e
                       **{k: float(v) for k, v in sorted(losses.items()) if k.endswith("loss")}})
         segment.update(to=step, wall_s=round(time.perf_counter() - started, 1))
         _save_checkpoint(checkpoint, algo, step, curve, [*segments, segment])
+        print(f"{Path(out).stem}: step {step:,}/{steps:,}, score {curve[-1]['score']:.1f} "
+              f"({(step - done) / max(segment['wall_s'], 1e-9):.0f} steps/s with its evaluations)", flush=True)
     evaluator.close()
     segments = [*segments, segment] if segment["to"] > segment["from"] else segments
     wall = sum(s["wall_s"] for s in segments)

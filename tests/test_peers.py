@@ -147,7 +147,7 @@ def test_the_comparison_command_trains_both_rows_and_reports_the_claim(hopper, t
         assert stop.value.code == 2 and said in capsys.readouterr().err and not (tmp_path / "wrong").exists()
 
 
-def test_a_stopped_run_continues_from_its_checkpoint_as_if_never_stopped(hopper, tmp_path, monkeypatch):
+def test_a_stopped_run_continues_from_its_checkpoint_as_if_never_stopped(hopper, tmp_path, monkeypatch, capsys):
     """Stopped after its second evaluation (Ctrl-C, the session's end), a run continues from its checkpoint to the
     curve and losses of the run never stopped; the checkpoint goes when the run finishes; a damaged one is one error."""
     import json
@@ -178,7 +178,10 @@ def test_a_stopped_run_continues_from_its_checkpoint_as_if_never_stopped(hopper,
     older = torch.load(tmp_path / "stopped.ckpt", weights_only=True)
     torch.save({**older, "d3rlpy": "2.0.0"}, tmp_path / "older.ckpt")
     shutil.copy(tmp_path / "stopped.ckpt", tmp_path / "cut.ckpt")
+    capsys.readouterr()
     assert run("stopped") == straight  # bit for bit: networks, optimisers, the cosine schedule, the generators
+    said = capsys.readouterr().out  # one line an evaluation, from where it continued
+    assert "stopped: step 30/30, score" in said and "step 20/30" not in said
     assert not (tmp_path / "stopped.ckpt").exists()
     ran = json.loads((tmp_path / "stopped.json").read_text())
     assert [(s["from"], s["to"]) for s in ran["segments"]] == [(0, 20), (20, 30)] and ran["steps_per_s"] > 0
