@@ -113,6 +113,11 @@ def publish(plan: Plan, fps: Fingerprints, out: Path, commands: list[str]) -> Pa
         if parked is not None and found is not None and found.resolve() == target.resolve():
             shutil.rmtree(parked)  # the published copy is the one later plans find
             print(f"{job.data.label} {job.algo}: published in {target}, {parked} removed")
+    interim = None if plan.published is None else plan.published / PARKED / plan.profile.name  # --park's report
+    if (interim is not None and (interim / "REPORT.md").is_file() and report_profile(interim / "REPORT.md") == plan.profile.name
+            and not any((plan.published / PARKED / "runs" / key).exists() for _, key, _ in ready)):
+        shutil.rmtree(interim)  # its runs are published: the report beside them says where they ended
+        print(f"interim report {interim} removed")
     for line in commit_tables(plan):
         print(line)
     return report(plan, fps, {}, commands, out, run_dirs=targets)

@@ -405,10 +405,16 @@ def test_publish_copies_finished_runs_and_reports_from_the_copies(d4rl_plan, tmp
     with pytest.raises(UserError, match=f"holds the report of profile cpu-cql; publishing profile {plan.profile.name}"):
         results.publish(plan, fps, theirs, ["cmd"])
     assert [p.name for p in theirs.iterdir()] == ["REPORT.md"]
+    interim = plan.published / "in-progress" / plan.profile.name  # --park's interim report of these runs
+    interim.mkdir(parents=True)
+    (interim / "REPORT.md").write_text(f"# Reproduction report: Geometric Pessimism (profile `{plan.profile.name}`)\n")
+    other = plan.published / "in-progress" / "cpu-cql"  # another profile's: still under way
+    shutil.copytree(theirs, other)
     out = tmp_path / "docs" / "results" / "cpu-test"
     results.publish(plan, fps, out, ["cmd"])
     assert seen["out"] == out and seen["runs"] == [out / "runs" / fps.key(job) for job in plan.train]
     assert not any(p.exists() for p in parked)  # published: the in-progress copies go
+    assert not interim.exists() and (other / "REPORT.md").is_file()  # and the interim report with them, no other
     for run in seen["runs"]:
         assert sorted(p.name for p in run.iterdir()) == ["reproduce.json", "summary.json"]  # what the fake run wrote
     assert len(plan.train) > 1
