@@ -43,6 +43,12 @@ def generation() -> str | None:
     return f"family {family}, model {model}" if family and model else None
 
 
+def kind() -> str:
+    """'AMD EPYC (family 26, model 2)': the model and its family and model numbers, what a speed or a precision's
+    validation holds for (describe() without the units, which these imply)."""
+    return model_name() + (f" ({numbers})" if (numbers := generation()) else "")
+
+
 def describe() -> str:
     """'AMD EPYC (family 26, model 2), AVX-512, AVX512-BF16, no AMX' — the model and the matmul units that set its
     speed."""
@@ -50,8 +56,7 @@ def describe() -> str:
     units = [name for flag, name in (("avx512f", "AVX-512"), ("avx512_bf16", "AVX512-BF16"), ("amx_bf16", "AMX-BF16")) if flag in have]
     if "amx_bf16" not in have:
         units.append("no AMX")
-    name = model_name() + (f" ({numbers})" if (numbers := generation()) else "")
-    return ", ".join([name, *units])
+    return ", ".join([kind(), *units])
 
 
 def same(recorded: str, now: str) -> bool:

@@ -97,7 +97,7 @@ def _split(value: str, allowed: tuple[str, ...]) -> list[str]:
               help="Time short probe runs before estimating (default: on for paper, off for quick and --dry-run).")
 @click.option("--tasks", help="Comma-separated subset of hopper, walker2d, halfcheetah, sepsis (default: the profile's).")
 @click.option("--algos", help="Comma-separated subset of bc, cql, iql, geo-iql (default: the profile's).")
-@click.option("--precision", type=click.Choice(REQUESTS), help="geo-train --precision of every run (default: the profile's): bf16 is oneDNN's bf16 mode on AMX, bf16 tensors on AVX512-BF16 CPUs without AMX and on CUDA; bf16-tensors is bf16 tensors on every machine; auto is bf16 where oneDNN's mode runs on bf16 units, else fp32. The precision computed is part of each run's hash.")
+@click.option("--precision", type=click.Choice(REQUESTS), help="geo-train --precision of every run (default: the profile's): bf16 is oneDNN's bf16 mode on AMX, bf16 tensors on AVX512-BF16 CPUs without AMX and on CUDA; bf16-tensors is bf16 tensors on every machine; auto is bf16 where oneDNN's mode runs on bf16 units, else bf16 tensors on a CPU kind where they are validated against fp32, else fp32. The precision computed is part of each run's hash.")
 @click.option("--device", default="auto", help="Every run's geo-train --device: auto (CUDA when present) | cpu | "
               "cuda[:i]. A run's hash names the device kind when it is not the CPU, so a GPU run is never a CPU one.")
 @click.option("--jobs", default="1", help="Training runs side by side: a count, or 'auto' for the cores no other process is using now. Each run trains with one torch thread and gives the same results as alone.")

@@ -99,6 +99,24 @@ def test_auto_is_bf16_only_where_onednns_mode_runs_on_bf16_units(monkeypatch, su
     assert plans.PROFILES["cpu"].budget("mujoco", "iql")["precision"] == "fp32"  # Table 1: one precision on every machine
 
 
+@pytest.mark.parametrize("support, units, auto", [("native", True, "bf16"), ("none", True, "bf16-tensors"),
+                                                  ("emulated", False, "fp32"), ("none", False, "fp32")])
+def test_auto_picks_bf16_tensors_only_on_a_cpu_kind_where_they_are_validated(monkeypatch, support, units, auto):
+    """Issue 46's rule: bf16 tensors validated against fp32 (and faster) on a CPU kind are auto's there, on bf16
+    units the mode does not use; AMX keeps the mode; no other kind, and no CPU without bf16 units, takes them."""
+    from geo_common import cpu
+    from trainer import nets
+
+    monkeypatch.setattr(nets, "bf16_support", lambda: support)
+    monkeypatch.setattr(nets, "bf16_tensor_units", lambda: units)
+    monkeypatch.setattr(cpu, "kind", lambda: "AMD EPYC (family 26, model 2)")
+    monkeypatch.setattr(nets, "BF16_TENSORS_VALIDATED", {"AMD EPYC (family 25, model 17)": "a Zen 4's validation"})
+    assert nets.effective_precision("auto", "cpu") == ("fp32" if auto == "bf16-tensors" else auto, None)  # another kind's
+    monkeypatch.setattr(nets, "BF16_TENSORS_VALIDATED", {"AMD EPYC (family 26, model 2)": "this kind's validation"})
+    assert nets.effective_precision("auto", "cpu") == (auto, None)
+    assert nets.effective_precision("auto", "cuda") == ("fp32", None)  # validated on CPUs, not on a GPU
+
+
 def test_a_run_keeps_its_precision_and_a_bf16_run_its_machine(data, tmp_path, monkeypatch):
     from geo_common import cpu
     from trainer import nets

@@ -213,14 +213,26 @@ def bf16_support() -> str:
     return "native" if bf16_tensor_units() else "emulated"
 
 
+# The CPU kinds (geo_common.cpu.kind()) where `auto` picks bf16 tensors, each with its evidence: bf16 tensors trained
+# as fp32 does by issue 46's rule (docs/notebook.md, 2026-12-24 17:50: IQL and Geo-IQL × 5 seeds × 50k on hopper and
+# walker2d, every Δ IQM's CI containing 0) and ran faster than fp32 in bench/bench_train.py, both on that kind. None
+# yet: the validation has not run (docs/training.md).
+BF16_TENSORS_VALIDATED: dict[str, str] = {}
+
+
+def bf16_tensors_validated() -> bool:
+    """Whether bf16 tensors are validated against fp32, and faster, on this CPU's kind (BF16_TENSORS_VALIDATED)."""
+    return cpu.kind() in BF16_TENSORS_VALIDATED
+
+
 def effective_precision(requested: str, device_type: str) -> tuple[str, str | None]:
     """The precision a run computes in for `--precision requested` on this device, and a warning to give, if any.
 
     bf16: oneDNN's mode ("bf16") where it runs on bf16 units (AMX), else bf16 tensors ("bf16-tensors") where the CPU
     has bf16 units the mode does not use (AVX512-BF16 without AMX) and on CUDA, else the mode where it emulates bf16,
     else fp32 (the mode would compute fp32 anyway). bf16-tensors: bf16 tensors everywhere (torch emulates them, slowly,
-    on a CPU without bf16 units). auto: the mode where it runs on bf16 units, else fp32 — bf16 tensors are not picked
-    by auto until their training is validated against fp32 (docs/training.md).
+    on a CPU without bf16 units). auto: the mode where it runs on bf16 units, else bf16 tensors on a CPU kind where
+    they are validated against fp32 and faster (BF16_TENSORS_VALIDATED), else fp32 (docs/training.md).
     """
     if requested not in REQUESTS:
         raise ValueError(f"precision {requested!r}: expected one of {', '.join(REQUESTS)}")
@@ -234,7 +246,8 @@ def effective_precision(requested: str, device_type: str) -> tuple[str, str | No
         return ("fp32" if requested == "auto" else "bf16-tensors"), None
     support = bf16_support()
     if requested == "auto":
-        return ("bf16" if support == "native" else "fp32"), None
+        return ("bf16" if support == "native" else "bf16-tensors" if bf16_tensor_units() and bf16_tensors_validated()
+                else "fp32"), None
     if support == "native":
         return "bf16", None
     if bf16_tensor_units():
