@@ -136,7 +136,7 @@ def glob_escape(name: str) -> str:
     return re.sub(r"([*?\[])", r"[\1]", name)
 
 
-def _ensure_folder(folder: Path, target: Path) -> list[Path]:
+def ensure_folder(folder: Path, target: Path) -> list[Path]:
     """Make `folder` (and its parents); the folders this call made, innermost first, for a failed write to remove
     (one made meanwhile by another writer is theirs: made one at a time, outermost first, each kept only if ours)."""
     made: list[Path] = []
@@ -147,14 +147,14 @@ def _ensure_folder(folder: Path, target: Path) -> list[Path]:
         except FileExistsError:
             pass
         except OSError as exc:
-            _remove_empty(made)
+            remove_empty(made)
             raise write_error(target, exc) from None
     if not folder.is_dir():
         raise UserError(f"cannot write {target} ({folder} is a file, not a folder)")
     return made
 
 
-def _remove_empty(folders: list[Path]) -> None:
+def remove_empty(folders: list[Path]) -> None:
     """rmdir each (innermost first) while it is empty: what a failed write made, never what another writer filled."""
     for folder in folders:
         try:
@@ -193,13 +193,13 @@ def atomic_path(target: str | os.PathLike) -> Iterator[Path]:
     `target`; the temp file is removed and an earlier `target` is left as it was.
     """
     target = Path(target)
-    made = _ensure_folder(target.parent, target)  # removed again if nothing is written (a failed download's)
+    made = ensure_folder(target.parent, target)  # removed again if nothing is written (a failed download's)
     clean_stale_temps(target)
     try:
         fd, name = tempfile.mkstemp(prefix=f".{target.name}.{os.getpid()}.", suffix=".tmp", dir=target.parent)
         os.close(fd)
     except OSError as exc:
-        _remove_empty(made)
+        remove_empty(made)
         raise write_error(target, exc) from None
     tmp, written = Path(name), False
     try:
@@ -217,7 +217,7 @@ def atomic_path(target: str | os.PathLike) -> Iterator[Path]:
         except OSError:
             pass
         if not written:
-            _remove_empty(made)
+            remove_empty(made)
 
 
 def _umask() -> int:
@@ -236,13 +236,13 @@ def atomic_folder(target: str | os.PathLike) -> Iterator[Path]:
     `target` is left as it was.
     """
     target = Path(target)
-    made = _ensure_folder(target.parent, target)
+    made = ensure_folder(target.parent, target)
     clean_stale_temps(target)
     prefix = f".{target.name}.{os.getpid()}."
     try:
         tmp = Path(tempfile.mkdtemp(prefix=prefix, suffix=".tmp", dir=target.parent))
     except OSError as exc:
-        _remove_empty(made)
+        remove_empty(made)
         raise write_error(target, exc) from None
     old: Path | None = None
     written = False
@@ -265,7 +265,7 @@ def atomic_folder(target: str | os.PathLike) -> Iterator[Path]:
             if leftover is not None and leftover.is_dir():
                 shutil.rmtree(leftover, ignore_errors=True)
         if not written:
-            _remove_empty(made)
+            remove_empty(made)
 
 
 def write_text_atomic(target: str | os.PathLike, text: str) -> None:

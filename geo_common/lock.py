@@ -4,6 +4,7 @@ Without torch or numpy, so that it loads in a moment.
 """
 from __future__ import annotations
 
+import contextlib
 import errno
 import fcntl
 import os
@@ -14,9 +15,9 @@ import sys
 import threading
 from pathlib import Path
 from types import FrameType
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
-from geo_common.atomic import pid_alive, write_error
+from geo_common.atomic import ensure_folder, pid_alive, remove_empty, write_error
 from geo_common.errors import UserError
 
 
@@ -107,6 +108,20 @@ class ProcessLock:
         if self._sigterm is not None and threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGTERM, self._sigterm)
         self._sigterm = None
+
+
+@contextlib.contextmanager
+def output_lock(target: str | os.PathLike, advice: str) -> Iterator[None]:
+    """Held while one process writes `target` (.<name>.lock beside it): a second writer of the same output is one
+    error, where both would work for minutes and the last rename would win, the first's summary stale. The folder the
+    lock needs is made, and removed again where the write put nothing in it."""
+    target = Path(target)
+    made = ensure_folder(target.parent, target)
+    try:
+        with ProcessLock(target.parent / f".{target.name}.lock", target, advice, "its folder must be writable"):
+            yield
+    finally:
+        remove_empty(made)
 
 
 def _exit_on_sigterm(signum, frame):

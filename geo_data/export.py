@@ -26,6 +26,7 @@ import numpy as np
 from geo_common.atomic import atomic_folder, check_writable, refuse_input
 from geo_common.digest import file_sha256
 from geo_common.errors import UserError
+from geo_common.lock import output_lock
 from geo_common.run_dirs import refuse_inside_run
 from geo_common.versions import versions
 from geo_data import minari_store
@@ -130,6 +131,14 @@ def penalised_copy(dataset: str | os.PathLike | Transitions | None, penalties: s
     named = meta["dataset"] if dataset is None else dataset
     source = named.source if isinstance(named, Transitions) else str(named)
     _check_out(out, format, [str(penalties), source])
+    with output_lock(out, "wait for that export to end (or stop it): a copy is written by one process at a time"):
+        _export(named, penalties, meta, out, lambda_base, format)
+    return out
+
+
+def _export(named: str | os.PathLike | Transitions, penalties: str | os.PathLike, meta: dict, out: Path,
+            lambda_base: float | None, format: str) -> None:
+    """penalised_copy's work once `out` is checked and locked: the data loaded and matched to its table, the copy written."""
     transitions = named if isinstance(named, Transitions) else load_dataset(named)
     refuse_input(out, [transitions.source], "--out")  # a name resolves to a file only now
     transitions.refuse_penalised_copy("exporting it with a penalty table")
@@ -142,11 +151,7 @@ def penalised_copy(dataset: str | os.PathLike | Transitions | None, penalties: s
     penalty = table.rescaled(lam).penalty
     rewards = transitions.rewards - penalty  # float32 − float32: geo-train's r − P (trainer/algos/geo_iql.py) before c
     found = provenance(transitions, table, lam)
-    if format == "d4rl":
-        _write_d4rl(out, transitions, rewards, penalty, found)
-    else:
-        _write_minari(out, transitions, rewards, penalty, found)
-    return out
+    (_write_d4rl if format == "d4rl" else _write_minari)(out, transitions, rewards, penalty, found)
 
 
 def _write_d4rl(out: Path, t: Transitions, rewards: np.ndarray, penalty: np.ndarray, found: dict[str, Any]) -> None:

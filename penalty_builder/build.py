@@ -38,6 +38,7 @@ from geo_common.atomic import atomic_path, begins_with, check_writable, refuse_f
 from geo_common.digest import file_sha256
 from geo_common.errors import UserError
 from geo_common.fields import is_int, is_real
+from geo_common.lock import output_lock
 from geo_common.run_dirs import refuse_inside_run
 from geo_common.versions import versions
 from geo_data.registry import known, load_dataset
@@ -350,17 +351,18 @@ def build_and_write(dataset: str | Path | Transitions, out: str | Path | None = 
     default = default_table_path(transitions.name, checked["k"], checked["alpha"])
     table_path = default if out_path is None else out_path / default.name if folder else out_path
     refuse_inside_run(table_path, "--out")
-    check_outputs(table_path, inputs | _input_files(transitions))  # before the build
+    check_outputs(table_path, inputs | _input_files(transitions))  # before the build (and the lock's folder)
     check_writable_outputs(table_path)
-    check_free_space(table_path, transitions)
-    result = build_penalties(transitions, **params)
-    result.timings = {"load": load_s, **result.timings}
-    result.meta["dataset"] = label
-    result.meta["stats"]["timings_s"] = {key: round(v, 4) for key, v in result.timings.items()}
+    with output_lock(table_path, "wait for that build to end (or stop it): a table is written by one process at a time"):
+        check_free_space(table_path, transitions)
+        result = build_penalties(transitions, **params)
+        result.timings = {"load": load_s, **result.timings}
+        result.meta["dataset"] = label
+        result.meta["stats"]["timings_s"] = {key: round(v, 4) for key, v in result.timings.items()}
 
-    t0 = time.perf_counter()
-    write_result(result, table_path)
-    result.timings["write"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        write_result(result, table_path)
+        result.timings["write"] = time.perf_counter() - t0
     return table_path, result
 
 

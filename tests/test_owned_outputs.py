@@ -300,3 +300,27 @@ def test_a_plan_names_a_table_of_another_build_at_its_path():
     assert _other_build({"params": {"index": "flat", "lambda_base": 0.1, "epsilon": 1e-6}}) == ""
     assert _other_build({"params": {"index": "ivf", "lambda_base": 0.3, "epsilon": 1e-6}}) == \
         "index 'ivf', not 'flat', lambda_base 0.3, not 0.1"
+
+
+def test_a_second_writer_of_one_table_or_copy_is_refused_while_the_first_writes(tmp_path):
+    """Two geo-builds (or exports) of one output at once: the second is one `error:` line before its work, where both
+    worked and the last rename won; the lock goes with the first, and so does a folder made only for it."""
+    from geo_common.lock import output_lock
+    from geo_data.cli import main as geo_data
+
+    data = d4rl_file(tmp_path / "toy.hdf5")
+    table, copy = tmp_path / "new" / "t.parquet", tmp_path / "copy.hdf5"
+    build = ["--dataset", str(data), "--k", "5", "--quiet", "--out", str(table)]
+    export = ["export", str(data), "--penalties", str(table), "--lambda-base", "0.1", "--out", str(copy)]
+    with output_lock(table, "wait"):
+        before = files(tmp_path)
+        line = one_error_line(CliRunner().invoke(build_cli.geo_build, build), "is in use by pid")
+        assert str(table) in line and "a table is written by one process at a time" in line and files(tmp_path) == before
+    assert not (tmp_path / "new").exists()  # made for the lock, empty: removed with it
+    assert CliRunner().invoke(build_cli.geo_build, build).exit_code == 0
+    assert sorted(p.name for p in table.parent.iterdir()) == ["t.faiss", "t.parquet"]  # no lock left
+    with output_lock(copy, "wait"):
+        line = one_error_line(CliRunner().invoke(geo_data, export), "is in use by pid")
+        assert "a copy is written by one process at a time" in line and not copy.exists()
+    assert CliRunner().invoke(geo_data, export).exit_code == 0 and copy.is_file()
+    assert not list(tmp_path.glob(".*.lock"))
