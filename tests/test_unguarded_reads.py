@@ -119,3 +119,15 @@ def test_a_metrics_row_with_an_infinite_step_is_one_error_naming_the_file(tmp_pa
     (tmp_path / "metrics.csv").write_text("step,seed,phase,metric,value\n10,0,eval,score,5.0\n1e400,0,eval,score,5.0\n")
     with pytest.raises(UserError, match="metrics.csv: a score row is not numbers"):  # not OverflowError from int(inf)
         RunDir(tmp_path).curve("score")
+
+
+def test_a_metric_logged_twice_for_one_seed_and_step_is_one_error_not_the_later_value(tmp_path):
+    """A row appended by hand (or a damaged merge) would replace the score a run logged: every reader refuses it."""
+    from trainer.run import RunDir
+
+    rows = "step,seed,phase,metric,value\n10,0,eval,score,5.0\n10,1,eval,score,6.0\n10,0,train,score,1.0\n"
+    (tmp_path / "metrics.csv").write_text(rows)
+    assert RunDir(tmp_path).curve("score").values.tolist() == [[5.0, 6.0]]  # one per seed and phase: fine
+    (tmp_path / "metrics.csv").write_text(rows + "10,0,eval,score,1e9\n")
+    with pytest.raises(UserError, match=r"metrics.csv: score of seed 0 at step 10 is there twice \(5.0, 1000000000.0\)"):
+        RunDir(tmp_path).curve("score")

@@ -416,9 +416,14 @@ class RunDir:
         for row in self.read_metrics():
             if row["metric"] == metric and (phase is None or row["phase"] == phase):
                 try:
-                    by_step.setdefault(int(float(row["step"])), {})[int(row["seed"])] = float(row["value"])
+                    step, seed, value = int(float(row["step"])), int(row["seed"]), float(row["value"])
                 except (ValueError, OverflowError):  # OverflowError: an infinite step (1e400, inf)
                     raise UserError(f"{self.metrics_path}: a {metric} row is not numbers: {row}") from None
+                at = by_step.setdefault(step, {})
+                if seed in at:  # geo-train logs each once (a resume drops the rows past its checkpoint first)
+                    raise UserError(f"{self.metrics_path}: {metric} of seed {seed} at step {step:,} is there twice "
+                                    f"({at[seed]!r}, {value!r}): the record was edited or damaged (geo-train logs each once)")
+                at[seed] = value
         if not by_step:
             return None
         seeds = seeds or sorted({s for values in by_step.values() for s in values})
