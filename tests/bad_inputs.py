@@ -944,12 +944,38 @@ def concurrent_resumes(ctx):
     return one_wins([ctx.popen("train", "--resume", run, "--no-progress") for _ in range(2)])
 
 
+def one_writer_at_a_time(procs) -> Result:
+    """Two writers of one output started at once: where their writes overlap, the second is one `error:` line naming
+    the first's lock (geo_common.lock.output_lock); where they do not, both succeed, one after the other."""
+    results = finished(procs)
+    lost = [r for r in results if r.code != 0]
+    said = [line for line in lost[0].err.splitlines() if line.strip()] if len(lost) == 1 else []
+    refused = lost and lost[0].code == 2 and "Traceback" not in lost[0].err and said[-1:] == [
+        line for line in said if line.startswith("error:") and "is in use by pid" in line]
+    return Result(0, "", "") if not lost or refused else unexpected(results)
+
+
 def concurrent_builds(ctx):
     data = ctx.copy("toy.hdf5")
     ctx.allow += ["o.parquet", "o.faiss"]
-    results = finished([ctx.popen("build", "--dataset", data, "--k", k, "--out", ctx.dir / "o.parquet", "--quiet")
-                        for k in (3, 5)])
-    return Result(0, "", "") if [r.code for r in results] == [0, 0] else unexpected(results)
+    return one_writer_at_a_time([ctx.popen("build", "--dataset", data, "--k", k, "--out", ctx.dir / "o.parquet", "--quiet")
+                                 for k in (3, 5)])
+
+
+def concurrent_exports(ctx):
+    data, table = ctx.copy("toy.hdf5"), ctx.copy("t.parquet")
+    ctx.allow += ["c.hdf5"]
+    return one_writer_at_a_time([ctx.popen("data", "export", data, "--penalties", table, "--lambda-base", lam, "--out",
+                                           ctx.dir / "c.hdf5") for lam in (0.3, 0.5)])
+
+
+def loss_logged_twice(ctx):
+    """The 8-step reference run with its last actor_loss row appended again, another value (a hand edit, a bad merge)."""
+    run = ctx.copy("ref8", "runs/a")
+    last = [line for line in (run / "metrics.csv").read_text().splitlines() if ",train,actor_loss," in line][-1]
+    with (run / "metrics.csv").open("a") as f:
+        f.write(last.rsplit(",", 1)[0] + ",1e9\n")
+    return run
 
 
 def table_and_index_agree(ctx):
@@ -1431,8 +1457,12 @@ def cases() -> list[Case]:
     # issue 20: concurrency --------------------------------------------------------------------------------------------
     add("two --resume of one run at once", "train", "20:concurrency", USAGE, concurrent_resumes, "in use by pid",
         recover=lambda c, r: no_double_rows(c) or same_as("ref1000")(c))
-    add("two geo-build at once onto one --out", "build", "20:concurrency", OK, concurrent_builds,
+    add("two geo-build at once onto one --out (the second refused while the first writes)", "build", "20:concurrency", OK, concurrent_builds,
         recover=lambda c, r: table_and_index_agree(c))
+    add("two geo-data export at once onto one --out (the second refused while the first writes)", "data",
+        "20:concurrency", OK, concurrent_exports)
+    add("plot a run whose metrics.csv logs one value twice", "plot", "20:hostile-files", USAGE,
+        cli("plot", loss_logged_twice, "--metric", "actor_loss", "--phase", "train", "--out", D("f.png")), "twice")
     add("a new run onto an interrupted run's --out", "train", "20:outputs", USAGE,
         lambda c: (interrupted(c), c.cli("train", *c.train_args(), "--out", c.dir / "run"))[1], "already holds a run")
     # issue 20: resume over changed inputs ------------------------------------------------------------------------------
