@@ -87,6 +87,10 @@ def publish(plan: Plan, fps: Fingerprints, out: Path, commands: list[str]) -> Pa
     """Commit-sized results under `out`: each finished run's small files (runs/<hash>/) and the report built from them."""
     from geo_reproduce.report.render import check_report_folder
 
+    if plan.published is not None and out.resolve().is_relative_to((plan.published / PARKED).resolve()):
+        raise UserError(f"--publish {out}: under {plan.published / PARKED}, where --park keeps unfinished runs and "
+                        f"interim reports (a publish removes them); nothing was published: publish to "
+                        f"{plan.published}/{plan.profile.name}-<date>")
     check_report_folder(out)  # before the runs are copied in
     if (existing := out / "REPORT.md").is_file() and (named := report_profile(existing)) not in (None, plan.profile.name):
         raise UserError(f"{out} holds the report of profile {named}; publishing profile {plan.profile.name} there would "
@@ -115,7 +119,7 @@ def publish(plan: Plan, fps: Fingerprints, out: Path, commands: list[str]) -> Pa
             print(f"{job.data.label} {job.algo}: published in {target}, {parked} removed")
     interim = None if plan.published is None else plan.published / PARKED / plan.profile.name  # --park's report
     if (interim is not None and (interim / "REPORT.md").is_file() and report_profile(interim / "REPORT.md") == plan.profile.name
-            and not any((plan.published / PARKED / "runs" / key).exists() for _, key, _ in ready)):
+            and not parked_runs(plan)):
         shutil.rmtree(interim)  # its runs are published: the report beside them says where they ended
         print(f"interim report {interim} removed")
     for line in commit_tables(plan):
@@ -173,6 +177,16 @@ def _replace_with_copy(source: Path, target: Path, checkpoint: bool) -> None:
     if target.exists():
         shutil.rmtree(target)
     staging.rename(target)
+
+
+def parked_runs(plan: Plan) -> list[Path]:
+    """The runs parked under the published folder (in-progress/runs/) by any plan of this one's profile, whichever of
+    its tasks and algorithms this plan names (their reproduce.json's budget)."""
+    from geo_common.jsonfile import read_json
+
+    assert plan.published is not None
+    return [record.parent for record in sorted((plan.published / PARKED / "runs").glob("*/reproduce.json"))
+            if ((read_json(record, "reproduce record") or {}).get("budget") or {}).get("profile") == plan.profile.name]
 
 
 def published_elsewhere(plan: Plan, key: str) -> Path | None:

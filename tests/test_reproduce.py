@@ -410,11 +410,19 @@ def test_publish_copies_finished_runs_and_reports_from_the_copies(d4rl_plan, tmp
     (interim / "REPORT.md").write_text(f"# Reproduction report: Geometric Pessimism (profile `{plan.profile.name}`)\n")
     other = plan.published / "in-progress" / "cpu-cql"  # another profile's: still under way
     shutil.copytree(theirs, other)
+    with pytest.raises(UserError, match="where --park keeps unfinished runs and interim reports"):
+        results.publish(plan, fps, interim, ["cmd"])  # it would remove the copies it had just made
+    leftover = plan.published / "in-progress" / "runs" / "0123456789abcdef"  # another task of the profile, parked
+    leftover.mkdir()
+    (leftover / "reproduce.json").write_text(json.dumps({"budget": {"profile": plan.profile.name}}))
     out = tmp_path / "docs" / "results" / "cpu-test"
     results.publish(plan, fps, out, ["cmd"])
     assert seen["out"] == out and seen["runs"] == [out / "runs" / fps.key(job) for job in plan.train]
     assert not any(p.exists() for p in parked)  # published: the in-progress copies go
-    assert not interim.exists() and (other / "REPORT.md").is_file()  # and the interim report with them, no other
+    assert interim.is_dir()  # but a run of its profile is still parked: its interim report stays
+    shutil.rmtree(leftover)
+    results.publish(plan, fps, out.with_name("cpu-test-again"), ["cmd"])
+    assert not interim.exists() and (other / "REPORT.md").is_file()  # none left: it goes, and no other profile's
     for run in seen["runs"]:
         assert sorted(p.name for p in run.iterdir()) == ["reproduce.json", "summary.json"]  # what the fake run wrote
     assert len(plan.train) > 1
