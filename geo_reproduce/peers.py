@@ -12,7 +12,8 @@ time-limit row's is not the next row's state). Each run is scored by geo-train's
 env seeds 1000·seed + e, D4RL-normalised) every --eval-every steps and checkpointed there; a finished run's curve is
 kept in OUT/runs/<row>-seed<S>.csv (and what it ran under beside it, .json) and skipped on a rerun, so an interrupted
 command continues: an unfinished run from its checkpoint (OUT/runs/<row>-seed<S>.ckpt, removed when it finishes), as
-if never stopped, on this machine or another (each segment's CPU recorded).
+if never stopped where it continues on the same machine and versions, from the same state on another (each segment's
+CPU recorded: its numbers are then that machine's kernels').
 
 Each d3rlpy row also stands beside this project's own run of its algorithm in --ours (the committed cpu report's
 runs, same data and budget): "this project's IQL ≈ IQL (d3rlpy)" by the report's ≈ rule (issue 43: the baseline
@@ -20,7 +21,6 @@ checked against an independent implementation). OUT/results.json holds the rows 
 """
 from __future__ import annotations
 
-import concurrent.futures
 import csv
 import json
 import multiprocessing
@@ -39,7 +39,7 @@ from geo_common.atomic import atomic_path, write_text_atomic
 from geo_common.digest import file_sha256
 from geo_common.errors import UserError, cli_errors, console_script
 from geo_common.jsonfile import read_json
-from geo_common.lock import ProcessLock
+from geo_common.lock import output_lock
 from geo_common.seeds import parse_seeds
 from geo_data.export import penalised_copy, read_provenance
 from geo_reproduce.plan import ALPHA, K, TABLES, checkout_results
@@ -165,23 +165,31 @@ def _load_checkpoint(path: Path, algo, data) -> dict:
     import torch
     from d3rlpy.algos.utility import build_scalers_with_transition_picker
 
+    def unfit(e: BaseException) -> UserError:
+        return UserError(f"{path}: not a checkpoint of this run ({type(e).__name__}: {e}); remove it to train the run "
+                         "from step 0")
+
     try:
         state = torch.load(path, weights_only=True)
-        model = state["model"]
-    except Exception as e:  # a cut file or not ours: torch raises several kinds
-        raise UserError(f"{path}: not a readable checkpoint of this comparison ({e}); remove it to train the run "
-                        "from step 0") from None
-    if state["d3rlpy"] != d3rlpy.__version__:
-        raise UserError(f"{path}: trained by d3rlpy {state['d3rlpy']} up to step {state['step']:,}; this is d3rlpy "
-                        f"{d3rlpy.__version__}: install {state['d3rlpy']} to continue it, or remove it to start again")
+        version, step = state["d3rlpy"], int(state["step"])
+        if missing := {"model", "rng", "curve", "segments"} - set(state):
+            raise KeyError(", ".join(sorted(missing)))
+    except Exception as e:  # a cut file or not ours: torch and the lookups raise several kinds
+        raise unfit(e) from None
+    if version != d3rlpy.__version__:
+        raise UserError(f"{path}: trained by d3rlpy {version} up to step {step:,}; this is d3rlpy {d3rlpy.__version__}: "
+                        f"install {version} to continue it, or remove it to start again")
     build_scalers_with_transition_picker(algo, data)
     algo.build_with_dataset(data)
-    buffer = io.BytesIO()
-    torch.save(model, buffer)
-    buffer.seek(0)
-    algo.impl.load_model(buffer)
-    algo.set_grad_step(state["step"])
-    _set_rng_state(state["rng"])
+    try:  # another task's or network's checkpoint: its tensors do not fit this run's networks
+        buffer = io.BytesIO()
+        torch.save(state["model"], buffer)
+        buffer.seek(0)
+        algo.impl.load_model(buffer)
+        _set_rng_state(state["rng"])
+    except Exception as e:
+        raise unfit(e) from None
+    algo.set_grad_step(step)
     return state
 
 
@@ -220,15 +228,16 @@ def train_one(dataset, table: str, copy: str, row: str, seed: int, steps: int, e
               f"({(step - done) / max(segment['wall_s'], 1e-9):.0f} steps/s with its evaluations)", flush=True)
     evaluator.close()
     segments = [*segments, segment] if segment["to"] > segment["from"] else segments
-    wall = sum(s["wall_s"] for s in segments)
+    wall = max(sum(s["wall_s"] for s in segments), 0.1)  # each rounded to 0.1 s
+    machines = [m for i, m in enumerate(s["machine"] for s in segments) if i == 0 or m != segments[i - 1]["machine"]]
     ran = {"row": row, "seed": seed, "steps": steps, "wall_time_s": round(wall, 1), "steps_per_s": round(steps / wall, 2),
-           "machine": " → ".join(dict.fromkeys(s["machine"] for s in segments)), "segments": segments,
+           "machine": " → ".join(machines), "segments": segments,
            "torch_threads": 1, "d3rlpy": d3rlpy.__version__, "torch": torch.__version__,
            "config": json.loads(algo.config.serialize())}
     write_text_atomic(Path(out).with_suffix(".json"), json.dumps(ran, indent=1) + "\n")
     columns = list(dict.fromkeys(k for point in curve for k in point))
     write_text_atomic(out, ",".join(["step", "seed", *columns[1:]]) + "\n" + "".join(
-        ",".join([str(p["step"]), str(seed), *(repr(p.get(k, "")) for k in columns[1:])]) + "\n" for p in curve))
+        ",".join([str(p["step"]), str(seed), *(repr(p[k]) if k in p else "" for k in columns[1:])]) + "\n" for p in curve))
     checkpoint.unlink(missing_ok=True)  # the curve is the finished run's record
     return out
 
@@ -400,10 +409,9 @@ def write_report(req: Request) -> None:
                       "the report compares the d3rlpy rows with each other only", stacklevel=2)
     # The copy lives while the runs do (≈ 50 MB for hopper: not for a results folder that is committed), made anew
     # each time from the same inputs, so a rerun trains on the same rewards.
-    req.out.mkdir(parents=True, exist_ok=True)
-    with ProcessLock(req.out / ".lock", req.out, "wait for that comparison to end, or stop it (Ctrl-C: its unfinished "
-                     "runs continue from their checkpoints when it is run again, with any --jobs)",
-                     "--out must be writable"), tempfile.TemporaryDirectory(prefix="geo-peers-") as folder:
+    with output_lock(req.out, "wait for that comparison to end, or stop it (Ctrl-C: its unfinished runs continue from "
+                     "their checkpoints when it is run again, with any --jobs)"), \
+            tempfile.TemporaryDirectory(prefix="geo-peers-") as folder:
         copy = penalised_copy(setup.transitions, req.penalties, Path(folder) / "penalised.hdf5",
                               lambda_base=setup.settings.lambda_base)
         found = read_provenance(copy)
@@ -456,11 +464,17 @@ def train_all(req: Request, copy: Path, found: dict) -> dict[tuple[str, int], Pa
         for job in jobs:
             print(f"trained {train_one(*job)}", flush=True)
     else:
-        spawn = multiprocessing.get_context("spawn")  # torch and MuJoCo in fresh processes, not forked threads
-        with concurrent.futures.ProcessPoolExecutor(req.jobs, mp_context=spawn) as pool:
-            for done in concurrent.futures.as_completed([pool.submit(train_one, *job) for job in jobs]):
-                print(f"trained {done.result()}", flush=True)
+        # torch and MuJoCo in fresh processes, not forked threads. Pool's exit terminates its workers: an error in one
+        # run, Ctrl-C or SIGTERM stops every run now (each continues from its checkpoint), where an executor's exit
+        # would wait for every queued run to train.
+        with multiprocessing.get_context("spawn").Pool(req.jobs, maxtasksperchild=1) as pool:
+            for done in pool.imap_unordered(_train_job, jobs):
+                print(f"trained {done}", flush=True)
     return paths
+
+
+def _train_job(job: tuple) -> str:
+    return train_one(*job)
 
 if __name__ == "__main__":
     main()

@@ -353,7 +353,8 @@ def build_and_write(dataset: str | Path | Transitions, out: str | Path | None = 
     refuse_inside_run(table_path, "--out")
     check_outputs(table_path, inputs | _input_files(transitions))  # before the build (and the lock's folder)
     check_writable_outputs(table_path)
-    with output_lock(table_path, "wait for that build to end (or stop it): a table is written by one process at a time"):
+    busy = "wait for that build to end (or stop it): a table and its index are written by one process at a time"
+    with output_lock(table_path, busy), output_lock(index_path_for(table_path), busy):  # `a` and `a.parquet` share a.faiss
         check_free_space(table_path, transitions)
         result = build_penalties(transitions, **params)
         result.timings = {"load": load_s, **result.timings}

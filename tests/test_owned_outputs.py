@@ -315,8 +315,10 @@ def test_a_second_writer_of_one_table_or_copy_is_refused_while_the_first_writes(
     with output_lock(table, "wait"):
         before = files(tmp_path)
         line = one_error_line(CliRunner().invoke(build_cli.geo_build, build), "is in use by pid")
-        assert str(table) in line and "a table is written by one process at a time" in line and files(tmp_path) == before
+        assert str(table) in line and "a table and its index are written by one process" in line and files(tmp_path) == before
     assert not (tmp_path / "new").exists()  # made for the lock, empty: removed with it
+    with output_lock(table.with_suffix(".faiss"), "wait"):  # `--out new/t` writes new/t.faiss too
+        one_error_line(CliRunner().invoke(build_cli.geo_build, build), "t.faiss is in use by pid")
     assert CliRunner().invoke(build_cli.geo_build, build).exit_code == 0
     assert sorted(p.name for p in table.parent.iterdir()) == ["t.faiss", "t.parquet"]  # no lock left
     with output_lock(copy, "wait"):

@@ -133,9 +133,9 @@ def test_the_comparison_command_trains_both_rows_and_reports_the_claim(hopper, t
     with pytest.raises(SystemExit) as stop:  # --ours mistyped: said before any training
         peers.main([*elsewhere[:-1], str(tmp_path / "fresh")])
     assert stop.value.code == 2 and "--ours" in capsys.readouterr().err and not (tmp_path / "fresh").exists()
-    from geo_common.lock import ProcessLock
+    from geo_common.lock import output_lock
 
-    with ProcessLock(out / ".lock", out, "wait"), pytest.raises(SystemExit) as stop:  # another comparison writing it
+    with output_lock(out, "wait"), pytest.raises(SystemExit) as stop:  # another comparison writing it
         peers.main(args)
     assert stop.value.code == 2 and f"{out} is in use by pid" in capsys.readouterr().err
     (out / "runs" / "iql-seed3.csv").write_text("step,seed,score\n")  # a run cut before its first evaluation
@@ -189,8 +189,31 @@ def test_a_stopped_run_continues_from_its_checkpoint_as_if_never_stopped(hopper,
         run("older")
     with open(tmp_path / "cut.ckpt", "r+b") as f:
         f.truncate(1000)
-    with pytest.raises(peers.UserError, match="cut.ckpt: not a readable checkpoint.*remove it"):
+    with pytest.raises(peers.UserError, match="cut.ckpt: not a checkpoint of this run.*remove it"):
         run("cut")
+
+
+def test_with_jobs_an_error_in_one_run_stops_them_all_at_once(hopper, tmp_path, capsys):
+    """--jobs 2 with one run's checkpoint damaged: one `error:` line as soon as that run fails, the other runs
+    stopped (they continue from their checkpoints on a rerun), not trained to the end first."""
+    import json
+
+    from geo_common.digest import file_sha256
+
+    data, table = hopper
+    out = tmp_path / "out"
+    (out / "runs").mkdir(parents=True)
+    setup = peers.prepared(str(data), str(table), 0, 1)
+    (out / "settings.json").write_text(json.dumps({  # as train_all records it: this folder is a comparison of ours
+        "dataset_fingerprint": setup.transitions.fingerprint, "table_sha256": file_sha256(table), "lambda_base": 0.3,
+        "steps": 200, "eval_every": 10, "eval_episodes": 1}))
+    (out / "runs" / "iql-seed0.ckpt").write_bytes(b"not a checkpoint")  # the first job
+    with pytest.raises(SystemExit) as stop:
+        peers.main(["--dataset", str(data), "--penalties", str(table), "--seeds", "0,1,2,3", "--steps", "200",
+                    "--eval-every", "10", "--eval-episodes", "1", "--ours", str(tmp_path), "--jobs", "2", "--out", str(out)])
+    assert stop.value.code == 2 and "iql-seed0.ckpt: not a checkpoint of this run" in capsys.readouterr().err
+    assert len(list((out / "runs").glob("*.csv"))) < 7  # 8 runs of 200 steps: stopped, not trained to the end
+    assert not list(tmp_path.glob(".*.lock"))
 
 
 def test_fewer_than_four_seeds_decide_no_claim():
