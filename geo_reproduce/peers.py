@@ -139,9 +139,10 @@ def _set_rng_state(state: dict) -> None:
                          "has_gauss": np_state["has_gauss"], "gauss": np_state["gauss"]})
 
 
-def _save_checkpoint(path: Path, algo, done: int, curve: list, segments: list) -> None:
-    """The run at step `done`, all a continuation needs to go on as if never stopped: d3rlpy's own model file (networks,
-    optimisers, the actor's learning-rate schedule), the generators, the curve so far and the segments run."""
+def _save_checkpoint(path: Path, run: str, algo, done: int, curve: list, segments: list) -> None:
+    """Run `run` (its row and seed) at step `done`, all a continuation needs to go on as if never stopped: d3rlpy's own
+    model file (networks, optimisers, the actor's learning-rate schedule), the generators, the curve so far and the
+    segments run."""
     import io
 
     import d3rlpy
@@ -150,15 +151,16 @@ def _save_checkpoint(path: Path, algo, done: int, curve: list, segments: list) -
     model = io.BytesIO()
     algo.impl.save_model(model)  # d3rlpy's Checkpointer: {module: state_dict}
     model.seek(0)
-    state = {"d3rlpy": d3rlpy.__version__, "step": done, "model": torch.load(model, weights_only=True),
+    state = {"run": run, "d3rlpy": d3rlpy.__version__, "step": done, "model": torch.load(model, weights_only=True),
              "rng": _rng_state(), "curve": curve, "segments": segments}
     with atomic_path(path) as tmp:
         torch.save(state, tmp)
 
 
-def _load_checkpoint(path: Path, algo, data) -> dict:
-    """A run's checkpoint (_save_checkpoint's) loaded into `algo`, built as d3rlpy's fit builds it (scalers, then its
-    networks); the generators restored. A damaged one, or one another d3rlpy wrote, is one error: nothing is mixed."""
+def _load_checkpoint(path: Path, run: str, algo, data) -> dict:
+    """Run `run`'s checkpoint (_save_checkpoint's) loaded into `algo`, built as d3rlpy's fit builds it (scalers, then
+    its networks); the generators restored. A damaged one, another run's (the same shapes: IQL's and Geo-IQL's) or one
+    another d3rlpy wrote is one error: nothing is mixed."""
     import io
 
     import d3rlpy
@@ -172,10 +174,13 @@ def _load_checkpoint(path: Path, algo, data) -> dict:
     try:
         state = torch.load(path, weights_only=True)
         version, step = state["d3rlpy"], int(state["step"])
-        if missing := {"model", "rng", "curve", "segments"} - set(state):
+        if missing := {"run", "model", "rng", "curve", "segments"} - set(state):
             raise KeyError(", ".join(sorted(missing)))
     except Exception as e:  # a cut file or not ours: torch and the lookups raise several kinds
         raise unfit(e) from None
+    if state["run"] != run:
+        raise UserError(f"{path}: the checkpoint of run {state['run']}, not of {run} (moved or copied?); put it back or "
+                        "remove it to train this run from step 0")
     if version != d3rlpy.__version__:
         raise UserError(f"{path}: trained by d3rlpy {version} up to step {step:,}; this is d3rlpy {d3rlpy.__version__}: "
                         f"install {version} to continue it, or remove it to start again")
@@ -207,8 +212,8 @@ def train_one(dataset, table: str, copy: str, row: str, seed: int, steps: int, e
     data, scaler = d3rlpy_inputs(copy, ROWS[row][0], setup.settings.max_episode_steps, setup.settings.normalize_reward)
     d3rlpy.seed(seed)
     algo = d3rlpy_iql(setup, steps, scaler)
-    checkpoint = Path(out).with_suffix(".ckpt")
-    state = _load_checkpoint(checkpoint, algo, data) if checkpoint.is_file() else {"step": 0, "curve": [], "segments": []}
+    checkpoint, run = Path(out).with_suffix(".ckpt"), f"{row}, seed {seed}"
+    state = _load_checkpoint(checkpoint, run, algo, data) if checkpoint.is_file() else {"step": 0, "curve": [], "segments": []}
     done, curve, segments = state["step"], state["curve"], state["segments"]
     if done > steps or done % eval_every:  # settings.json pins the folder's budget: a checkpoint copied in from another
         raise UserError(f"{checkpoint}: at step {done:,}, not an evaluation of a {steps:,}-step run evaluated every "
@@ -223,13 +228,13 @@ def train_one(dataset, table: str, copy: str, row: str, seed: int, steps: int, e
         curve.append({"step": step, "score": float(evaluator.evaluate(_Actor(algo), step)["score"][0]),
                       **{k: float(v) for k, v in sorted(losses.items()) if k.endswith("loss")}})
         segment.update(to=step, wall_s=round(time.perf_counter() - started, 1))
-        _save_checkpoint(checkpoint, algo, step, curve, [*segments, segment])
+        _save_checkpoint(checkpoint, run, algo, step, curve, [*segments, segment])
         print(f"{Path(out).stem}: step {step:,}/{steps:,}, score {curve[-1]['score']:.1f} "
               f"({(step - done) / max(segment['wall_s'], 1e-9):.0f} steps/s with its evaluations)", flush=True)
     evaluator.close()
     segments = [*segments, segment] if segment["to"] > segment["from"] else segments
     wall = max(sum(s["wall_s"] for s in segments), 0.1)  # each rounded to 0.1 s
-    machines = [m for i, m in enumerate(s["machine"] for s in segments) if i == 0 or m != segments[i - 1]["machine"]]
+    machines = [s["machine"] for i, s in enumerate(segments) if i == 0 or s["machine"] != segments[i - 1]["machine"]]
     ran = {"row": row, "seed": seed, "steps": steps, "wall_time_s": round(wall, 1), "steps_per_s": round(steps / wall, 2),
            "machine": " → ".join(machines), "segments": segments,
            "torch_threads": 1, "d3rlpy": d3rlpy.__version__, "torch": torch.__version__,

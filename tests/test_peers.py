@@ -163,8 +163,8 @@ def test_a_stopped_run_continues_from_its_checkpoint_as_if_never_stopped(hopper,
     assert straight.splitlines()[0].split(",")[:3] == ["step", "seed", "score"] and "actor_loss" in straight
     saved = peers._save_checkpoint
 
-    def stopped_after_20(path, algo, done, *rest):
-        saved(path, algo, done, *rest)
+    def stopped_after_20(path, run, algo, done, *rest):
+        saved(path, run, algo, done, *rest)
         if done == 20:
             raise KeyboardInterrupt
 
@@ -187,6 +187,9 @@ def test_a_stopped_run_continues_from_its_checkpoint_as_if_never_stopped(hopper,
     assert [(s["from"], s["to"]) for s in ran["segments"]] == [(0, 20), (20, 30)] and ran["steps_per_s"] > 0
     with pytest.raises(peers.UserError, match="older.ckpt: trained by d3rlpy 2.0.0 up to step 20; this is d3rlpy"):
         run("older")
+    torch.save({**older, "run": "IQL (d3rlpy), seed 0"}, tmp_path / "other.ckpt")  # IQL's, renamed as Geo-IQL's
+    with pytest.raises(peers.UserError, match=r"the checkpoint of run IQL \(d3rlpy\), seed 0, not of Geo-IQL"):
+        run("other")
     with open(tmp_path / "cut.ckpt", "r+b") as f:
         f.truncate(1000)
     with pytest.raises(peers.UserError, match="cut.ckpt: not a checkpoint of this run.*remove it"):
