@@ -425,6 +425,18 @@ def test_a_run_continued_on_another_cpu_has_no_speed_to_compare(tmp_path):
     assert rows["iql"][5].endswith("; CPUs Xeon, AVX-512, no AMX → AMD EPYC, no AMX")
 
 
+def test_a_resumed_run_has_no_speed_to_compare(tmp_path):
+    """A run continued in later sessions (config.json's resumes) averages their rates, shared cores or not: none is
+    set beside another's, though every resume ran on one CPU."""
+    resumed = {"resumes": [{"step": 500, "when": "2026-12-25T01:00:00+00:00", "machine": "vm", "changed": {}}]}
+    mujoco(tmp_path, "hopper-medium-replay", "geo-iql", 90.0, 5.0, steps_per_s=50.0, config=resumed)
+    mujoco(tmp_path, "hopper-medium-replay", "iql", 80.0, 21.0, steps_per_s=100.0)
+    runs = {(r.task, r.algo): r for r in find_runs([tmp_path])}
+    geo, _ = verdict_speed(runs)
+    assert geo.status == "not tested" and "0.50×" not in geo.evidence
+    assert "Geo-IQL (1 resume) continued in later sessions" in geo.evidence
+
+
 def test_runs_of_two_profiles_are_said_and_one_profile_picks_its_own(tmp_path):
     mujoco(tmp_path / "cpu", "hopper-medium-replay", "geo-iql", 90.0, 5.0, stamp={"budget": {"profile": "cpu"}})
     mujoco(tmp_path / "lambda", "hopper-medium-replay", "geo-iql", 70.0, 5.0, stamp={"budget": {"profile": "cpu-lambda"}})

@@ -11,6 +11,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from geo_common.run_dirs import RESUMES
 from geo_reproduce.report.paper import ALGO_NAMES
 from geo_reproduce.report.runs import Run, cpus_of, final_scores, machine_of
 
@@ -121,10 +122,14 @@ def scores_unfit(*scores: np.ndarray) -> str:
 
 def speeds_incomparable(a: Run, b: Run) -> str | None:
     """Why `a`'s and `b`'s steps/s cannot be set side by side (None when they can): each must have run on one CPU
-    from start to end (a rate averaged over two CPUs is neither's), and both on the same machine."""
+    from start to end (a rate averaged over two CPUs is neither's), both on the same machine, and each in one session
+    (a resumed run's rate averages sessions whose cores may have been shared)."""
     if moved := [r for r in (a, b) if len(set(cpus_of(r))) > 1]:
         return (f"{' and '.join(ALGO_NAMES.get(r.algo, r.algo) for r in moved)} continued on another CPU: "
                 f"{'; '.join(' → '.join(cpus_of(r)) for r in moved)}")
     if machine_of(a) != machine_of(b):
         return f"ran on {machine_of(a)}, {ALGO_NAMES.get(b.algo, b.algo)} on {machine_of(b)}"
+    if resumed := [r for r in (a, b) if r.config.get(RESUMES)]:  # each session's cores shared or not, unrecorded
+        said = [f"{ALGO_NAMES.get(r.algo, r.algo)} ({n} resume{'s' * (n > 1)})" for r in resumed if (n := len(r.config[RESUMES]))]
+        return f"{' and '.join(said)} continued in later sessions: a rate over sessions averages their cores' loads"
     return None
