@@ -104,7 +104,7 @@ def publish(plan: Plan, fps: Fingerprints, out: Path, commands: list[str]) -> Pa
             where = "data or table missing" if key is None else plan.run_path(key)
             raise UserError(f"{job.data.label} {job.algo}: no finished run to publish ({where}); nothing was published")
         ready.append((job, key, source))
-    targets = []
+    targets, superseded = [], []
     for job, key, source in ready:
         target = out / "runs" / key
         target.mkdir(parents=True, exist_ok=True)
@@ -115,16 +115,20 @@ def publish(plan: Plan, fps: Fingerprints, out: Path, commands: list[str]) -> Pa
         parked = None if plan.published is None else plan.published / PARKED / "runs" / key
         found = published_elsewhere(plan, key) if parked is not None and parked.exists() else None
         if parked is not None and found is not None and found.resolve() == target.resolve():
-            shutil.rmtree(parked)  # the published copy is the one later plans find
-            print(f"{job.data.label} {job.algo}: published in {target}, {parked} removed")
+            superseded.append((parked, f"{job.data.label} {job.algo}: published in {target}, {parked} removed"))
+    for line in commit_tables(plan):
+        print(line)
+    written = report(plan, fps, {}, commands, out, run_dirs=targets)
+    # Only now: a report that failed leaves the parked copies and the interim report as they were.
+    for parked, said in superseded:
+        shutil.rmtree(parked)  # the published copy is the one later plans find
+        print(said)
     interim = None if plan.published is None else plan.published / PARKED / plan.profile.name  # --park's report
     if (interim is not None and (interim / "REPORT.md").is_file() and report_profile(interim / "REPORT.md") == plan.profile.name
             and not parked_runs(plan)):
         shutil.rmtree(interim)  # its runs are published: the report beside them says where they ended
         print(f"interim report {interim} removed")
-    for line in commit_tables(plan):
-        print(line)
-    return report(plan, fps, {}, commands, out, run_dirs=targets)
+    return written
 
 
 def commit_tables(plan: Plan) -> list[str]:

@@ -389,7 +389,8 @@ def test_publish_copies_finished_runs_and_reports_from_the_copies(d4rl_plan, tmp
         stages.TrainStage(job, plan, fps, estimates.Rates(), train_fn=fake_train([])).run()
         (plan.runs_root / fps.key(job) / "checkpoints").mkdir()  # big files stay behind
     seen = {}
-    monkeypatch.setattr(results, "report", lambda plan, fps, timings, commands, out, run_dirs: seen.update(out=out, runs=run_dirs) or out / "REPORT.md")
+    fake_report = lambda plan, fps, timings, commands, out, run_dirs: seen.update(out=out, runs=run_dirs) or out / "REPORT.md"  # noqa: E731
+    monkeypatch.setattr(results, "report", fake_report)
     plan = dataclasses.replace(plan, published=tmp_path / "docs" / "results")
     assert any("its results kept in" in line for line in results.park(plan, fps))  # finished before the plan was
     parked = [plan.published / "in-progress" / "runs" / fps.key(job) for job in plan.train]
@@ -415,8 +416,19 @@ def test_publish_copies_finished_runs_and_reports_from_the_copies(d4rl_plan, tmp
     leftover = plan.published / "in-progress" / "runs" / "0123456789abcdef"  # another task of the profile, parked
     leftover.mkdir()
     (leftover / "reproduce.json").write_text(json.dumps({"budget": {"profile": plan.profile.name}}))
+    def failed_report(plan, fps, timings, commands, out, run_dirs):  # as build_report: its placeholder first
+        from geo_reproduce.report.render import HEADING
+
+        (out / "REPORT.md").write_text(f"{HEADING} (profile `{plan.profile.name}`)\n\n(being written)\n")
+        raise UserError("the report failed")
+
+    monkeypatch.setattr(results, "report", failed_report)
     out = tmp_path / "docs" / "results" / "cpu-test"
-    results.publish(plan, fps, out, ["cmd"])
+    with pytest.raises(UserError, match="the report failed"):
+        results.publish(plan, fps, out, ["cmd"])
+    assert all(p.exists() for p in parked) and interim.is_dir()  # nothing removed before the report is written
+    monkeypatch.setattr(results, "report", fake_report)
+    results.publish(plan, fps, out, ["cmd"])  # again, into the folder holding only the runs it copied
     assert seen["out"] == out and seen["runs"] == [out / "runs" / fps.key(job) for job in plan.train]
     assert not any(p.exists() for p in parked)  # published: the in-progress copies go
     assert interim.is_dir()  # but a run of its profile is still parked: its interim report stays
