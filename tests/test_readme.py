@@ -2,6 +2,7 @@
 rewrites that block alone."""
 from __future__ import annotations
 
+import re
 import time
 from pathlib import Path
 
@@ -62,6 +63,7 @@ def test_the_paper_budget_pair_is_in_progress_while_parked_and_decided_once_publ
     assert "1M steps: in progress" in text and "An unfinished pair decides nothing." in text
     assert "walker2d" not in text and "BC" not in text  # the pair's own rows only
     assert text.count("- **not tested**") == 3 and "interim, unfinished: at step 20" in text
+    assert "- IQL stands (interim) at IQM " in text and "against the paper's 80.09 ± 21.80 at 1M" in text
     for run in parked.glob("hopper-*"):  # both finished, not yet published: still in progress
         summary = json.loads((run / "summary.json").read_text())
         (run / "summary.json").write_text(json.dumps({**summary, "steps_done": 30, "finished": True}))
@@ -74,6 +76,14 @@ def test_the_paper_budget_pair_is_in_progress_while_parked_and_decided_once_publ
     text = "\n".join(readme.paper_budget_lines(tmp_path))
     assert "1M steps: finished" in text and f"(docs/results/{readme.PAPER_BUDGET}-2027-01-02/REPORT.md)" in text
     assert "- **held**: Geo-IQL beats IQL on hopper-medium-replay" in text and "interim" not in text
+    assert re.search(r"- IQL ends at IQM [\d.]+ \[[\d.]+, [\d.]+\] against the paper's 80.09 ± 21.80 .*: below it", text)
+    assert re.search(r"- Geo-IQL ends at IQM .* against the paper's 98.94 ± 5.33 .*: its CI holds it", text)
+    assert "![Fig. 6 at 1M" not in text  # no figure in that report's folder: none shown
+    figure = published.parent / "figures" / "fig6_learning_curves.png"
+    figure.parent.mkdir()
+    figure.write_bytes(b"\x89PNG")
+    text = "\n".join(readme.paper_budget_lines(tmp_path))
+    assert f"bootstrap band](docs/results/{readme.PAPER_BUDGET}-2027-01-02/figures/fig6_learning_curves.png)" in text
 
 
 def test_the_d3rlpy_rows_come_from_the_newest_committed_comparison(tmp_path):

@@ -17,9 +17,10 @@ from geo_common.atomic import write_text_atomic
 from geo_common.errors import UserError
 from geo_common.jsonfile import read_json
 from geo_reproduce.plan import ALGOS, PARKED, PUBLISHED
-from geo_reproduce.stats import Estimate
+from geo_reproduce.stats import Estimate, interval_estimates
 from geo_reproduce.report.paper import ALGO_NAMES, load_paper, paper_table1
-from geo_reproduce.report.runs import MUJOCO_TASKS, SEPSIS_TASK, Run, budget_of, dataset_short, dataset_source, find_runs
+from geo_reproduce.report.runs import (MUJOCO_TASKS, SEPSIS_TASK, Run, budget_of, dataset_short, dataset_source, final_scores,
+                                      find_runs)
 from geo_reproduce.report.tables import fmt_stat, statistics_table
 from geo_reproduce.report.verdicts import (Verdict, verdict_convergence, verdict_hopper_gain, verdict_hopper_spread,
                                            verdicts)
@@ -114,6 +115,10 @@ def paper_budget_lines(root: Path) -> list[str]:
     done = bool(published) and finished
     report = folder / "REPORT.md" if published else folder / PAPER_BUDGET / "REPORT.md"  # in-progress/cpu-1m/: --park's
     claims = [verdict_hopper_gain(runs), verdict_hopper_spread(runs), verdict_convergence(runs)]
+    against = [line for algo in ("iql", "geo-iql") if (line := against_paper(runs, algo, finished))]
+    figure = report.parent / "figures" / Path(FIGURE).name  # the report's own Fig. 6 of the pair's curves
+    shown = [f"![Fig. 6 at 1M steps{'' if done else ' (interim)'}: score over training, IQM over seeds with a 95% "
+             f"bootstrap band]({figure.relative_to(root)})", ""] if figure.is_file() else []
     return [f"### Hopper at the paper's budget, 1M steps: {'finished' if done else 'in progress'}", "",
             f"{'Runs and report' if published else 'Parked runs and their interim report'}: "
             f"[{report.relative_to(root).parent}]({report.relative_to(root)}); predictions fixed before either run "
@@ -122,7 +127,19 @@ def paper_budget_lines(root: Path) -> list[str]:
                 "" if done else " Both runs finished; not yet published (`--publish`)." if finished
                 else " An unfinished pair decides nothing."),
             "", *table1_lines(runs, tuple(a for a in ALGOS if a in algos)), "",
-            *(verdict_line(v, evidence=True) for v in claims), ""]
+            *(verdict_line(v, evidence=True) for v in claims), *against, "", *shown]
+
+
+def against_paper(runs: dict[tuple[str, str], Run], algo: str, finished: bool, task: str = "hopper-medium-replay") -> str:
+    """Where `algo`'s final IQM on hopper stands against the paper's mean at its budget (on D4RL's own file, not this
+    data): its 95% CI above, below or around it. A statement beside the claims, not a verdict on one."""
+    paper, run = paper_table1(load_paper()).get((task, algo)), runs.get((task, algo))
+    if paper is None or run is None or (scores := final_scores(run)) is None:
+        return ""
+    iqm = interval_estimates({algo: scores})[algo]["iqm"]
+    where = "above it" if iqm.low > paper.mean else "below it" if iqm.high < paper.mean else "its CI holds it"
+    return (f"- {ALGO_NAMES[algo]} {'ends at' if finished else 'stands (interim) at'} IQM {iqm} against the paper's "
+            f"{fmt_stat(paper)} at 1M (on D4RL's file, not this buffer): {where}")
 
 
 def peer_lines(root: Path) -> list[str]:
