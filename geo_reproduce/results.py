@@ -19,8 +19,9 @@ if TYPE_CHECKING:
 
 
 def report(plan: Plan, fps: Fingerprints, timings: dict[str, str], commands: list[str], out: Path | None = None,
-           run_dirs: list[Path] | None = None) -> Path:
-    """REPORT.md and its tables and figures under `out` (default artifacts/report/) from the plan's runs."""
+           run_dirs: list[Path] | None = None, policies: list[Path] | None = None) -> Path:
+    """REPORT.md and its tables and figures under `out` (default artifacts/report/) from the plan's runs; Fig. 1's
+    policy from `policies` (runs with their checkpoints) where given, else from those runs."""
     from geo_reproduce.report.render import build_report
     from geo_reproduce.report.runs import load_run
 
@@ -32,7 +33,8 @@ def report(plan: Plan, fps: Fingerprints, timings: dict[str, str], commands: lis
     tables = [path for d in plan.data if (path := table_at_hand(plan, d.table_path(plan.artifacts), fps.dataset(d))) is not None]
     context = {"profile": plan.profile.name, "commands": commands, "timings": timings, "machine": machine(),
                "note": plan.profile.note}
-    return build_report(runs, tables, out or plan.artifacts / "report", context=context, embeddings=embedding_loader(runs),
+    acting = [load_run(path) for path in policies] if policies is not None else runs
+    return build_report(runs, tables, out or plan.artifacts / "report", context=context, embeddings=embedding_loader(acting),
                         datasets=dataset_loader, variants=[r for r in companions if (r.task, r.algo) in own])
 
 
@@ -118,7 +120,8 @@ def publish(plan: Plan, fps: Fingerprints, out: Path, commands: list[str]) -> Pa
             superseded.append((parked, f"{job.data.label} {job.algo}: published in {target}, {parked} removed"))
     for line in commit_tables(plan):
         print(line)
-    written = report(plan, fps, {}, commands, out, run_dirs=targets)
+    written = report(plan, fps, {}, commands, out, run_dirs=targets,
+                     policies=[source for _, _, source in ready])  # a published copy keeps no checkpoint to act from
     # Only now: a report that failed leaves the parked copies and the interim report as they were.
     for parked, said in superseded:
         shutil.rmtree(parked)  # the published copy is the one later plans find

@@ -389,7 +389,8 @@ def test_publish_copies_finished_runs_and_reports_from_the_copies(d4rl_plan, tmp
         stages.TrainStage(job, plan, fps, estimates.Rates(), train_fn=fake_train([])).run()
         (plan.runs_root / fps.key(job) / "checkpoints").mkdir()  # big files stay behind
     seen = {}
-    fake_report = lambda plan, fps, timings, commands, out, run_dirs: seen.update(out=out, runs=run_dirs) or out / "REPORT.md"  # noqa: E731
+    fake_report = lambda plan, fps, timings, commands, out, run_dirs, policies: seen.update(  # noqa: E731
+        out=out, runs=run_dirs, policies=policies) or out / "REPORT.md"
     monkeypatch.setattr(results, "report", fake_report)
     plan = dataclasses.replace(plan, published=tmp_path / "docs" / "results")
     assert any("its results kept in" in line for line in results.park(plan, fps))  # finished before the plan was
@@ -416,7 +417,7 @@ def test_publish_copies_finished_runs_and_reports_from_the_copies(d4rl_plan, tmp
     leftover = plan.published / "in-progress" / "runs" / "0123456789abcdef"  # another task of the profile, parked
     leftover.mkdir()
     (leftover / "reproduce.json").write_text(json.dumps({"budget": {"profile": plan.profile.name}}))
-    def failed_report(plan, fps, timings, commands, out, run_dirs):  # as build_report: its placeholder first
+    def failed_report(plan, fps, timings, commands, out, run_dirs, policies):  # as build_report: its placeholder first
         from geo_reproduce.report.render import HEADING
 
         (out / "REPORT.md").write_text(f"{HEADING} (profile `{plan.profile.name}`)\n\n(being written)\n")
@@ -430,6 +431,7 @@ def test_publish_copies_finished_runs_and_reports_from_the_copies(d4rl_plan, tmp
     monkeypatch.setattr(results, "report", fake_report)
     results.publish(plan, fps, out, ["cmd"])  # again, into the folder holding only the runs it copied
     assert seen["out"] == out and seen["runs"] == [out / "runs" / fps.key(job) for job in plan.train]
+    assert seen["policies"] == [plan.runs_root / fps.key(job) for job in plan.train]  # Fig. 1's policy: with checkpoints
     assert not any(p.exists() for p in parked)  # published: the in-progress copies go
     assert interim.is_dir()  # but a run of its profile is still parked: its interim report stays
     shutil.rmtree(leftover)
