@@ -45,9 +45,7 @@ def cli(run_roots: tuple[Path, ...], table_root: Path, out: Path, profile: str |
         raise UserError(f"no runs of profile {profile} under {', '.join(map(str, run_roots))}")
     command = ["python", "-m", "geo_reproduce.report", *(a for r in run_roots for a in ("--runs", str(r))),
                "--tables", str(table_root), "--out", str(out), *(["--profile", profile] if profile else [])]
-    # How each run was made (its reproduce stamp), then how this report was: a rebuild keeps the runs' own commands.
-    made = dict.fromkeys(c for r in runs if (c := r.stamp.get("command")))
-    context = {"commands": [*made, shlex.join(command)]}
+    context = {"commands": [shlex.join(command)]}  # after each run's own (build_report: its reproduce stamp)
     if profile:  # a plan's profile: the note its own reports carry (what it cannot tell)
         context |= {"profile": profile, "note": PROFILES[profile].note if profile in PROFILES else ""}
     path = build_report(runs, tables, out, context=context, embeddings=embedding_loader(runs), datasets=dataset_loader)

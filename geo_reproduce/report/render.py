@@ -235,8 +235,11 @@ def render(sections: dict[str, tuple[str, TableSet]], figures: list[Path], runs:
     for name, (title, table) in sections.items():
         lines += [f"## {title}", "", table.md.markdown(), "", f"CSV: `{name}.csv`", ""]
     lines += ["## Figures", ""] + [f"- `{p.relative_to(out)}`" for p in figures] + [""]
-    lines += ["## Commands", ""] + [f"    {c}" for c in context.get("commands", [])] + [""]
+    made = [r.stamp["command"] for r in runs.values() if r.stamp.get("command")]
+    lines += ["## Commands", "", "How each run was made (its reproduce.json), then how this report's plan runs:", ""] + [
+        f"    {c}" for c in dict.fromkeys([*made, *context.get("commands", [])])] + [""]
     if context.get("timings"):
         lines += ["## Stage timings", ""] + [f"- {k}: {v}" for k, v in context["timings"].items()] + [""]
-    lines += ["## Versions", ""] + [f"- {k}: {v}" for k, v in {**versions(PACKAGES, missing="not installed"), **context.get("versions", {})}.items()]
+    lines += ["## Versions", "", "This report's environment (each run's own are in its config.json):", ""] + [
+        f"- {k}: {v}" for k, v in {**versions(PACKAGES, missing="not installed"), **context.get("versions", {})}.items()]
     return "\n".join(lines) + "\n"
