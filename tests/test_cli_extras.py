@@ -313,6 +313,14 @@ def test_geo_plot_draws_mean_and_band_over_seeds(tmp_path):
     assert "not a geo-train run" in CliRunner().invoke(plot.main, [str(tmp_path / "nope")]).output
 
 
+def test_geo_plots_legend_tells_runs_of_one_folder_name_apart(tmp_path):
+    low, high = (_fake_run(tmp_path / f"lam{v}" / "run", {0: [1.0, 2.0]}) for v in ("0.1", "0.3"))
+    other = _fake_run(tmp_path / "x" / "bc", {0: [1.0, 2.0]}, algo="bc")
+    assert plot.labels([low, high]) == ["iql lam0.1/run", "iql lam0.3/run"]
+    assert plot.labels([low, other]) == ["iql run", "bc bc"]  # apart already: the folder names alone
+    assert len(set(plot.labels([low, low]))) == 1  # one run given twice stays one name (no loop without end)
+
+
 def test_geo_plot_defaults_to_a_sepsis_runs_own_metric(tmp_path):
     run = _fake_run(tmp_path / "sepsis", {0: [0.78, 0.79], 1: [0.785, 0.795]}, metric="true_survival")
     result = CliRunner().invoke(plot.main, [str(run)])

@@ -4,7 +4,8 @@
 
 Each run is one line (its mean over seeds at each step) and a shaded band (± the sample std over seeds,
 ddof 1, what papers mean by ± over seeds; `--band minmax` for the seeds' range, `none` for no band).
-Rows come from metrics.csv's eval phase (`--phase train` for losses). A run's label is its algo and folder name.
+Rows come from metrics.csv's eval phase (`--phase train` for losses). A run's label is its algo and folder name
+(with its parents where two runs' would read alike).
 """
 from __future__ import annotations
 
@@ -56,9 +57,15 @@ def _recorded(run: Path, key: str) -> str | None:
         return None
 
 
-def _label(run: Path) -> str:
-    algo = _recorded(run, "algo")
-    return run.name if algo is None else f"{algo} {run.name}"
+def labels(runs: list[Path]) -> list[str]:
+    """Each run's legend entry: its algo and folder name, with as many parent folders as tell apart the runs that
+    would read alike (runs/lam0.1/iql and runs/lam0.3/iql: "iql lam0.1/iql", "iql lam0.3/iql")."""
+    parts = [Path(run).resolve().parts for run in runs]
+    algos = [_recorded(run, "algo") for run in runs]
+    depth = 1
+    while depth < max(map(len, parts)) and len({(a, p[-depth:]) for a, p in zip(algos, parts)}) < len(set(parts)):
+        depth += 1
+    return [" ".join(filter(None, (a, "/".join(p[-depth:])))) for a, p in zip(algos, parts)]
 
 
 def _datasets(runs: list[Path]) -> str:
@@ -95,10 +102,10 @@ def plot_runs(runs: list[str | Path], metric: str | None = None, out: str | Path
     figure_format(target)  # before drawing: a known suffix, and no file of someone else's replaced
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    for run, steps, values, seeds in curves:
+    for (run, steps, values, seeds), label in zip(curves, labels([c[0] for c in curves])):
         mean, low, high = band(values, kind)
         (line,) = ax.plot(steps, mean, marker="o" if len(steps) < 30 else None, ms=3,
-                          label=f"{_label(run)} ({len(seeds)} seed{'s' if len(seeds) != 1 else ''})")
+                          label=f"{label} ({len(seeds)} seed{'s' if len(seeds) != 1 else ''})")
         if kind != "none":
             ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.2, linewidth=0)
     what = {"std": "mean ± std over seeds", "minmax": "mean, min–max over seeds", "none": "mean over seeds"}[kind]
