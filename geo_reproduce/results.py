@@ -42,7 +42,7 @@ def report_profile(report: Path) -> str | None:
     """The profile a REPORT.md of ours names on its first line ("… (profile `cpu`)"), None if it names none."""
     first = report.read_text(errors="replace").partition("\n")[0]
     found = re.search(r"\(profile `([^`]+)`\)", first)
-    return found.group(1) if found and found.group(1) != "unknown" else None  # "unknown": a report outside a plan
+    return found.group(1) if found and found.group(1) != "unknown" else None  # "unknown": an older report outside a plan
 
 
 def table_at_hand(plan: Plan, local: Path, fingerprint: str | None) -> Path | None:

@@ -36,6 +36,12 @@ DatasetFn = Callable[[PenaltyTable], Any]  # table → its dataset (Transitions)
 HEADING = "# Reproduction report: Geometric Pessimism"  # REPORT.md's first line: how a report folder of ours is known
 
 
+def first_line(context: dict[str, Any]) -> str:
+    """REPORT.md's first line: HEADING, and the plan's profile where a plan made the report (a report of runs
+    gathered by hand has none)."""
+    return HEADING + (f" (profile `{context['profile']}`)" if context.get("profile") else "")
+
+
 def check_report_folder(out: Path) -> None:
     """A report goes only into a new or empty folder, one holding a report of ours (REPORT.md, HEADING first), or one
     holding only the runs a publish copied in before its report (runs/, run directories each): its CSVs, figures and
@@ -80,7 +86,7 @@ def build_report(runs: Iterable[Run], tables: Iterable[Path], out: Path, *, pape
     out.mkdir(parents=True, exist_ok=True)
     context = context or {}
     if not (out / "REPORT.md").is_file():  # marks the folder ours (and its profile) first: an interrupted build runs again
-        write_text_atomic(out / "REPORT.md", f"{HEADING} (profile `{context.get('profile', 'unknown')}`)\n\n"
+        write_text_atomic(out / "REPORT.md", f"{first_line(context)}\n\n"
                                              "(being written: an interrupted build; run it again)\n")
     by_key = {(r.task, r.algo): r for r in runs}
     paper = load_paper(paper_path)
@@ -213,9 +219,8 @@ def budgets(runs: dict[tuple[str, str], Run]) -> str:
 
 def render(sections: dict[str, tuple[str, TableSet]], figures: list[Path], runs: dict[tuple[str, str], Run],
            context: dict[str, Any], out: Path) -> str:
-    profile = context.get("profile", "unknown")
     lines = [
-        f"{HEADING} (profile `{profile}`)",
+        first_line(context),
         "",
         f"**Budget:** {budgets(runs)}. "
         f"**Data:** {'; '.join(sorted({dataset_source(r) for r in runs.values()})) or 'none'}.",
