@@ -43,7 +43,9 @@ def describe_plan(plan: Plan, prep: list[Stage], training: list[TrainStage], rat
                      f"`make reproduce PROFILE=<name>` trains them), not counted here")
     one_at_a_time = sum(s.estimate() for s in [*prep, *training])
     lines.append(f"estimated total: {hms(wall_estimate(prep, training, jobs))} with --jobs {jobs} "
-                 f"({hms(one_at_a_time)} one stage at a time; + the report, under a minute)")
+                 f"({hms(one_at_a_time)} one stage at a time; + the report, under a minute)"
+                 + ("; an upper bound: bf16 runs are estimated at fp32's speed (docs/training.md has bf16's measured "
+                    "ratios)" if computed != "fp32" and training else ""))
     return "\n".join(lines)
 
 

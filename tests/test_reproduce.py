@@ -134,8 +134,12 @@ def test_dry_run_prints_plan_and_estimate_and_runs_nothing(tmp_path, monkeypatch
     out = capsys.readouterr().out
     assert "profile quick" in out and "capped local regeneration" in out
     assert "train hopper-medium-replay-gen-cap" in out and "hash pending" in out
-    assert "estimated total:" in out
+    assert "estimated total:" in out and "upper bound" not in out  # fp32: the rates' own precision
     assert not (tmp_path / "reproduce").exists()
+    with pytest.raises(SystemExit):
+        cli.main(["--profile", "quick", "--dry-run", "--tasks", "hopper", "--artifacts", str(tmp_path), "--precision",
+                  "bf16-tensors"])
+    assert "an upper bound: bf16 runs are estimated at fp32's speed" in capsys.readouterr().out
 
 
 def test_two_modes_at_once_and_an_empty_subset_are_refused_before_anything_runs(tmp_path, monkeypatch, capsys):
