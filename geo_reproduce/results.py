@@ -188,12 +188,12 @@ def _replace_with_copy(source: Path, target: Path, checkpoint: bool) -> None:
 
 def parked_runs(plan: Plan) -> list[Path]:
     """The runs parked under the published folder (in-progress/runs/) by any plan of this one's profile, whichever of
-    its tasks and algorithms this plan names (their reproduce.json's budget)."""
-    from geo_common.jsonfile import read_json
+    its tasks and algorithms this plan names (report.runs.profile_of: their reproduce.json's budget)."""
+    from geo_reproduce.report.runs import load_run, profile_of
 
     assert plan.published is not None
-    return [record.parent for record in sorted((plan.published / PARKED / "runs").glob("*/reproduce.json"))
-            if ((read_json(record, "reproduce record") or {}).get("budget") or {}).get("profile") == plan.profile.name]
+    parked = sorted((plan.published / PARKED / "runs").glob("*/"))
+    return [run for run in parked if profile_of(load_run(run)) == plan.profile.name]
 
 
 def published_elsewhere(plan: Plan, key: str) -> Path | None:
