@@ -234,7 +234,7 @@ def train_one(dataset, table: str, copy: str, row: str, seed: int, steps: int, e
     evaluator.close()
     segments = [*segments, segment] if segment["to"] > segment["from"] else segments
     wall = max(sum(s["wall_s"] for s in segments), 0.1)  # each rounded to 0.1 s
-    machines = [s["machine"] for i, s in enumerate(segments) if i == 0 or s["machine"] != segments[i - 1]["machine"]]
+    machines = [name for _, name in cpu.stretches(s["machine"] for s in segments)]  # consecutive segments on one CPU: one
     ran = {"row": row, "seed": seed, "steps": steps, "wall_time_s": round(wall, 1), "steps_per_s": round(steps / wall, 2),
            "machine": " → ".join(machines), "segments": segments,
            "torch_threads": 1, "d3rlpy": d3rlpy.__version__, "torch": torch.__version__,
