@@ -221,7 +221,7 @@ def test_one_generation_of_a_file_at_a_time_and_its_checkpoint_kept(tmp_path):
         with h5py.File(out, "w") as f:  # a finished generation: returned as it is, without the lock (a read-only store)
             f["metadata/generated_locally"] = True
         assert gen.generate("hopper-medium-replay", max_steps=CAP, out=out, **SMALL) == out
-    assert not (tmp_path / ".locked.lock").exists()
+    assert not (tmp_path / ".locked.hdf5.lock").exists()
     with gen.generation_lock(out):  # released: free to take again
         pass
 
