@@ -384,7 +384,8 @@ def test_the_bc_floor_is_not_held_while_one_of_its_algorithms_has_no_step_in_com
     assert "CQL − BC on hopper-medium-replay: no step both evaluated yet (CQL at 7/200 steps, BC 20 steps)" in v.evidence
     del runs[("hopper-medium-replay", "cql")]
     v = verdict_bc_floor(runs)  # "each ... on every task": an algorithm not run is a pair untested, not left out
-    assert v.status == "not tested" and "held on 1 of 3 pairs" in v.evidence and "CQL − BC on hopper-medium-replay: CQL not run" in v.evidence
+    assert v.status == "not tested" and "held on 1 of 3 pairs" in v.evidence and "CQL − BC on hopper-medium-replay (CQL not run)" in v.evidence
+    assert v.evidence.count("CQL − BC on hopper-medium-replay") == 1  # named once with its reason
     curve_run(tmp_path / "more", "hopper-medium-replay", "cql", {10: [30, 31, 32], 20: [50, 51, 52]}, steps=20)
     curve_run(tmp_path / "more", "hopper-medium-replay", "geo-iql", {10: [30, 31, 32], 20: [70, 71, 72]}, steps=20)
     runs.update({(r.task, r.algo): r for r in find_runs([tmp_path / "more"])})
@@ -557,6 +558,12 @@ def test_a_report_holds_the_sections_of_the_domains_it_has_runs_of(tmp_path):
         assert ("## Table 2:" in text) == (runs == "sepsis") and ("## Table 1:" in text) == (runs == "hopper")
         claims = [r["claim"] for r in read_csv(out / "verdicts.csv")]
         assert any("sepsis" in c for c in claims) and any("hopper" in c for c in claims)  # every claim, each domain's
+        verdicts = text.split("## Verdicts on the paper's claims")[1].split("CSV: `verdicts.csv`")[0]
+        rows = [line for line in verdicts.splitlines() if line.startswith("| ") and "**" in line]
+        absent = next(line for line in verdicts.splitlines() if line.startswith("Not tested here"))
+        other = "hopper-medium-replay" if runs == "sepsis" else "sepsis"  # the other domain's claims: named once, no rows
+        assert rows and not any(other in row for row in rows) and other in absent
+        assert f"in this report ({len(claims) - len(rows)}): " in absent
     build_report([], [], tmp_path / "out-none")  # no runs at all: every section, each saying so
     assert (tmp_path / "out-none" / "table1.csv").is_file() and (tmp_path / "out-none" / "table2.csv").is_file()
 

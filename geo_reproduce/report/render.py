@@ -120,11 +120,11 @@ def build_report(runs: Iterable[Run], tables: Iterable[Path], out: Path, *, pape
         "quality": ("Penalty vs data quality (no training involved): Spearman's ρ of P with the return-to-go and the episode "
                     "return, and mean P by band of episode return. The penalty keeps a policy on good trajectories only "
                     "where these are dense: ρ < 0 and the best band's P lowest", quality_table(quality)),
-        "verdicts": ("Verdicts on the paper's claims", verdicts_table(verdicts(by_key))),
+        "verdicts": ("Verdicts on the paper's claims", verdicts_table(verdicts(by_key), (task for task, _ in by_key))),
     }
     present = {"sepsis" if task == SEPSIS_TASK else "mujoco" for task, _ in by_key} or set(DOMAIN_SECTIONS)
     for domain, names in DOMAIN_SECTIONS.items():
-        if domain not in present:  # a hopper-only report holds no sepsis tables of "not run"; its verdicts list all
+        if domain not in present:  # a hopper-only report holds no sepsis tables of "not run"; its verdicts table names the claims of absent tasks in one line
             for name in names:
                 del sections[name]
                 (out / f"{name}.csv").unlink(missing_ok=True)  # an earlier build's, into this folder

@@ -41,11 +41,12 @@ class Table:
     name: str
     columns: list[str]
     rows: list[list[Any]]
+    footnote: str = ""  # a paragraph under the table
 
     def markdown(self) -> str:
         lines = ["| " + " | ".join(self.columns) + " |", "|" + "---|" * len(self.columns)]
         lines += ["| " + " | ".join(str(v) for v in row) + " |" for row in self.rows]
-        return "\n".join(lines)
+        return "\n".join(lines + (["", self.footnote] if self.footnote else []))
 
 
 def csv_text(columns: list[str], rows: list[list[Any]]) -> str:

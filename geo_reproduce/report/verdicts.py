@@ -132,7 +132,7 @@ def verdict_bc_floor(runs: dict[tuple[str, str], Run]) -> Verdict:
                                                   f"({progress(runs[(task, algo)])}, {progress(runs[(task, 'bc')])})"))
             elif any(key[0] == task for key in runs):  # "on every task": a pair never run is a pair untested
                 missing = " and ".join(ALGO_NAMES[a] for a in (algo, "bc") if (task, a) not in runs)
-                found.append(("not tested", f"{name} ({missing} not run)", f"{name}: {missing} not run"))
+                found.append(("not tested", f"{name} ({missing} not run)", ""))  # named once, in `partly`
     if not found:
         return _missing(claim, "BC and an offline RL algorithm on one task")
     statuses = [status for status, _, _ in found]
@@ -141,7 +141,7 @@ def verdict_bc_floor(runs: dict[tuple[str, str], Run]) -> Verdict:
     partly = "" if status != "not tested" else (f"held on {statuses.count('held')} of {len(found)} pairs; untested: "
                                                + ", ".join(name for s, name, _ in found if s == "not tested"))
     numbers = " (IQM differences, 95% CIs)" if any(s != "not tested" for s, _, _ in found) else ""
-    evidence = "; ".join([*([partly] if partly else []), *(text for _, _, text in found)]) + numbers
+    evidence = "; ".join([*([partly] if partly else []), *(text for _, _, text in found if text)]) + numbers
     return Verdict(claim, status, evidence, at=partly)
 
 
@@ -316,7 +316,14 @@ def verdicts(runs: dict[tuple[str, str], Run]) -> list[Verdict]:
     return [verdict for _, verdict in found]
 
 
-def verdicts_table(found: list[Verdict]) -> TableSet:
+def verdicts_table(found: list[Verdict], ran: Iterable[str]) -> TableSet:
+    """Every claim in the CSV; in the markdown those with a run of one of their tasks among `ran`, the others (a
+    hopper-only report's sepsis claims) named in one line under it rather than as rows of "not tested"."""
+    ran = set(ran)
+    shown = [v for v in found if ran & set(v.tasks)] or found
+    absent = [v.claim for v in found if v not in shown]
+    footnote = (f"Not tested here, no run of their tasks in this report ({len(absent)}): " + "; ".join(absent) + "."
+                if absent else "")
     md = Table("Verdicts", ["Claim", "Verdict", "Numbers", "Ran on"],
-               [[v.claim, f"**{v.status}**", v.evidence, v.ran_on] for v in found])
+               [[v.claim, f"**{v.status}**", v.evidence, v.ran_on] for v in shown], footnote)
     return TableSet(md, ["claim", "status", "evidence", "ran_on"], [[v.claim, v.status, v.evidence, v.ran_on] for v in found])
