@@ -219,6 +219,21 @@ def test_sb3_evaluate_policy_runs_a_loaded_continuous_policy_as_the_runs_evaluat
         policy.predict(obs, deterministic=False)
 
 
+def test_the_torchscript_export_takes_one_observation_and_says_which_shape_it_takes(hopper_run, tmp_path):
+    """Used without this package, the file answers as load_policy does: one observation [ds] gives one action [da];
+    an observation of the wrong width or rank is an error naming the shape it takes, not a matmul's."""
+    _, run = hopper_run
+    policy = load_policy(run, 0)
+    scripted = torch.jit.load(str(policy.export(tmp_path / "p.pt")))
+    obs = np.random.default_rng(3).normal(size=(4, 11))
+    one = scripted(torch.from_numpy(obs[1]))
+    assert tuple(one.shape) == (3,)
+    np.testing.assert_allclose(one.numpy(), policy(obs[1]), rtol=0, atol=1e-6)
+    for bad in (torch.zeros(4, 12), torch.zeros(10), torch.zeros(2, 4, 11), torch.zeros(())):
+        with pytest.raises(Exception, match=r"observations must be \[M, 11\] or \[11\], got \[" + ", ".join(map(str, bad.shape))):
+            scripted(bad)
+
+
 def test_the_export_holds_the_seeds_actor_and_the_normalisation_only(hopper_run, tmp_path):
     _, run = hopper_run
     policy = load_policy(run, 1)

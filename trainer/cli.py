@@ -119,8 +119,8 @@ def export_main(run, seed, fmt, out) -> None:
 
     \b
     It holds that seed's actor and the run's state normalisation only, and maps raw observations [M, ds]
-    (TorchScript: float32 or float64; ONNX: float32, input "observations") to deterministic actions,
-    [M, da] float32 (continuous) or [M] int64 indices (discrete):
+    (TorchScript: float32 or float64, or one observation [ds]; ONNX: float32, input "observations") to
+    deterministic actions, [M, da] float32 (continuous) or [M] int64 indices (discrete):
       geo-export artifacts/runs/hopper-medium-replay-v2/geo-iql/20260101-120000 --seed 0 --out policy.pt
       python -c "import torch; print(torch.jit.load('policy.pt')(torch.zeros(1, 11)))"
       geo-export RUN --seed 0 --format onnx --out policy.onnx

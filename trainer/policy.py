@@ -151,11 +151,13 @@ class Policy:
             if format == "onnx":
                 _write_onnx(module, example, buffer, mark)
             else:
-                # TorchScript on purpose (geo-export's format): torch.jit.load runs the traced graph with no code of ours.
-                warnings.filterwarnings("ignore", message=r".*torch\.jit\.trace.* is deprecated", category=DeprecationWarning)
-                traced = torch.jit.trace(module, example, check_trace=False)
-                warnings.filterwarnings("ignore", message=r".*torch\.jit\.save.* is deprecated", category=DeprecationWarning)
-                torch.jit.save(traced, buffer, _extra_files={MARK: mark})
+                # TorchScript on purpose (geo-export's format): torch.jit.load runs it with no code of ours. The actor
+                # is traced (its algorithm's act is not scriptable); the shape checks around it are scripted.
+                warnings.filterwarnings("ignore", message=r".*torch\.jit\.(trace|script|save).* is deprecated",
+                                        category=DeprecationWarning)
+                normalised = ((example - module.obs_mean) / module.obs_std).to(torch.float32).unsqueeze(0)
+                module.actor = torch.jit.trace(module.actor, normalised, check_trace=False)
+                torch.jit.save(torch.jit.script(module), buffer, _extra_files={MARK: mark})
         with atomic_path(path) as tmp:
             tmp.write_bytes(buffer.getvalue())
         return path
@@ -202,20 +204,42 @@ def _device(networks: dict[str, nn.Module]) -> torch.device:
     return next(p.device for m in networks.values() for p in m.parameters())
 
 
-class _Exported(nn.Module):
-    """Raw observations [M, ds] → seed `member`'s deterministic actions; its parameters are that seed's actor only."""
+class _Actor(nn.Module):
+    """Seed `member`'s deterministic action of normalised observations [1, M, ds]; its parameters are that seed's
+    actor only (registered by the names the algorithm gives them)."""
 
     def __init__(self, policy: Policy):
         super().__init__()
         one, actor = seed_actor(policy.algo, len(policy.seeds), policy.member, policy.obs_dim)
-        self.actor = nn.ModuleDict(actor)  # registered, so the export holds exactly these weights
-        self.register_buffer("obs_mean", torch.as_tensor(policy.obs_mean, device=policy.device))
-        self.register_buffer("obs_std", torch.as_tensor(policy.obs_std, device=policy.device))
+        for name, network in actor.items():
+            setattr(self, name, network)
         self._act = one.act
 
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self._act(x)
+
+
+class _Exported(nn.Module):
+    """Raw observations [M, ds] or one [ds] (float32 or float64) → seed `member`'s deterministic actions. Its
+    checks are Python here; geo-export scripts them around the traced actor, so that a file used without this package
+    says what shape it takes rather than failing deep in a matmul."""
+
+    def __init__(self, policy: Policy):
+        super().__init__()
+        self.actor = _Actor(policy)
+        self.register_buffer("obs_mean", torch.as_tensor(policy.obs_mean, device=policy.device))
+        self.register_buffer("obs_std", torch.as_tensor(policy.obs_std, device=policy.device))
+        self.obs_dim = int(policy.obs_dim)
+
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        x = ((obs - self.obs_mean) / self.obs_std).to(torch.float32)  # float64 input: float64 arithmetic, as numpy
-        return self._act(x.unsqueeze(0))[0]
+        single = obs.dim() == 1
+        batch = obs.unsqueeze(0) if single else obs
+        if not torch.jit.is_tracing() and (batch.dim() != 2 or batch.size(1) != self.obs_dim):  # ONNX's graph has its own
+            raise ValueError("observations must be [M, " + str(self.obs_dim) + "] or [" + str(self.obs_dim)
+                             + "], got " + str(list(obs.shape)))
+        x = ((batch - self.obs_mean) / self.obs_std).to(torch.float32)  # float64 input: float64 arithmetic, as numpy
+        actions = self.actor(x.unsqueeze(0))[0]
+        return actions[0] if single else actions
 
 
 def _require_onnx() -> None:
