@@ -8,19 +8,17 @@ D4RL's names: it is a faithful regeneration, not D4RL's file, and reports must s
 
 Resumable and deterministic for a seed on the same machine (same thread count): a checkpoint holds the
 SB3 model and optimisers, its replay buffer, the recorded arrays, every RNG state and the full MuJoCo
-integration state, and is written between SAC's steps (every --checkpoint-every seconds, and on SIGINT/SIGTERM
+integration state (geo_data/sac_checkpoint.py), and is written between SAC's steps (every --checkpoint-every seconds, and on SIGINT/SIGTERM
 within STOP_CHECK_STEPS steps), so a resumed run replays exactly the step sequence an uninterrupted one would.
 SIGINT then raises GenerationInterrupted (a KeyboardInterrupt; geo-data exits 130), SIGTERM SystemExit(143).
 """
 from __future__ import annotations
 
 import contextlib
-import io
 import json
 import math
 import os
 import pickle
-import random
 import shutil
 import signal
 import sys
@@ -43,6 +41,8 @@ from geo_data.d4rl import BY_FILENAME as D4RL_FILENAMES, load_hdf5
 from geo_data.hdf5 import is_generation, write_file
 from geo_data.manifest import committed
 from geo_data.registry import HDF5_SUFFIXES, REGENERATION_RULES, TASKS, DatasetInfo, regeneration_path
+from geo_data.sac_checkpoint import (checkpoint_dir, checkpoint_progress, fill_replay, find_checkpoint, restore_env_state,
+                                     restore_rng_states, save_checkpoint)
 from geo_data.scores import GYMNASIUM_ENV, normalized_score
 from geo_data.shape import D4RL
 
@@ -117,10 +117,6 @@ def dataset_name(task: str, rule: str = "medium") -> str:
 
 def default_path(task: str, rule: str = "medium") -> Path:
     return regeneration_path(resolve_task(task), rule)
-
-
-def checkpoint_dir(out: Path) -> Path:
-    return out.parent / f".{out.stem}.ckpt"
 
 
 def resolve_task(task: str) -> str:
@@ -215,19 +211,11 @@ class _Recorder:
         self.episodes = bookkeeping["episodes"]
 
 
-def _mute_gyms_notice() -> None:
-    """Import the legacy gym (icu-sepsis depends on it; SB3 imports it where installed) with its stderr notice
-    muted, before SB3: three lines printed on import, that no user of this package can act on, where every CLI
-    here says a warning in one."""
-    with contextlib.redirect_stderr(io.StringIO()), contextlib.suppress(ImportError):
-        import gym  # noqa: F401
-
-
 def _recording_sac_class():
     """SB3's SAC, unchanged in what it learns, that records each step into `self.recorder`."""
     import torch
 
-    _mute_gyms_notice()
+    envs.mute_gyms_notice()
     from stable_baselines3 import SAC
 
     class RecordingSAC(SAC):
@@ -278,177 +266,6 @@ def _recording_sac_class():
             super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
 
     return RecordingSAC
-
-
-def _time_limit(env):
-    from gymnasium.wrappers import TimeLimit
-
-    while not isinstance(env, TimeLimit):
-        env = env.env
-    return env
-
-
-def _env_state(env) -> dict:
-    """Everything the training env carries from one step to the next."""
-    import mujoco
-
-    raw = env.unwrapped
-    state = np.empty(mujoco.mj_stateSize(raw.model, mujoco.mjtState.mjSTATE_INTEGRATION))
-    # The full integration state (incl. the solver's warm start), so stepping on is bit-identical.
-    mujoco.mj_getState(raw.model, raw.data, state, mujoco.mjtState.mjSTATE_INTEGRATION)
-    return {"mj_state": state, "elapsed_steps": _time_limit(env)._elapsed_steps, "np_random": raw.np_random.bit_generator.state}
-
-
-def _set_env_state(env, saved: dict) -> None:
-    import mujoco
-
-    raw = env.unwrapped
-    mujoco.mj_setState(raw.model, raw.data, saved["mj_state"], mujoco.mjtState.mjSTATE_INTEGRATION)
-    _time_limit(env)._elapsed_steps = saved["elapsed_steps"]
-    raw.np_random.bit_generator.state = saved["np_random"]
-
-
-def _rng_states(model) -> dict:
-    import torch
-
-    return {
-        "torch": torch.get_rng_state(),
-        "numpy": np.random.get_state(),  # SB3's replay buffer samples with the global numpy RNG
-        "python": random.getstate(),
-        "action_space": model.action_space.np_random.bit_generator.state,  # warm-up actions
-    }
-
-
-def _set_rng_states(model, saved: dict) -> None:
-    import torch
-
-    torch.set_rng_state(saved["torch"])
-    np.random.set_state(saved["numpy"])
-    random.setstate(saved["python"])
-    model.action_space.np_random.bit_generator.state = saved["action_space"]
-
-
-def _write_progress(ckpt: Path, steps: int, curve: list[dict]) -> None:
-    """progress.json: what listing a store shows, as JSON, so reading it never unpickles someone else's checkpoint."""
-    (ckpt / "progress.json").write_text(json.dumps({"steps": steps, "last_score": curve[-1]["score"] if curve else None}))
-
-
-def _save_checkpoint(ckpt: Path, model, env, recorder: _Recorder, progress_state: dict, settings: Settings) -> None:
-    """Write a complete checkpoint beside the old one, then swap; `state.pkl` is written last."""
-    new = ckpt.with_name(ckpt.name + ".new")
-    shutil.rmtree(new, ignore_errors=True)
-    new.mkdir(parents=True)
-    model.save(new / "model.zip")
-    model.save_replay_buffer(new / "replay.pkl")
-    np.savez(new / "record.npz", **recorder.filled())
-    state = {
-        "settings": asdict(settings),
-        "steps": model.num_timesteps,
-        "rng": _rng_states(model),
-        "env": _env_state(env),
-        "recorder": recorder.bookkeeping(),
-        **progress_state,
-    }
-    _write_progress(new, model.num_timesteps, progress_state.get("curve") or [])
-    with open(new / "state.pkl", "wb") as fh:
-        pickle.dump(state, fh)
-    shutil.rmtree(ckpt, ignore_errors=True)
-    os.replace(new, ckpt)
-
-
-REPLAY_FIELDS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
-
-
-def _rebuilt_replay(arrays: dict[str, np.ndarray], env_id: str) -> dict[str, np.ndarray]:
-    """SB3's replay arrays (one env, every step kept) as far as the record gives them back: observations in the
-    env's own float64, from the recorded MuJoCo states; next observations the next row's inside an episode;
-    actions in SB3's [-1, 1] scale; dones = terminals or time limits. What differs (an episode's true last next
-    observation, float rounding) is the checkpoint's patch."""
-    env = envs.make(env_id)
-    raw = env.unwrapped
-    n = len(arrays["rewards"])
-    obs = np.empty((n, *env.observation_space.shape), env.observation_space.dtype)
-    for i in range(n):
-        raw.set_state(arrays["infos/qpos"][i], arrays["infos/qvel"][i])
-        obs[i] = raw._get_obs()
-    next_obs = np.concatenate([obs[1:], obs[-1:]])
-    actions = (2.0 * ((arrays["actions"] - env.action_space.low) / (env.action_space.high - env.action_space.low)) - 1.0)
-    env.close()
-    return {"observations": obs, "next_observations": next_obs, "actions": actions.astype(np.float32),  # SB3's scale_action
-            "rewards": arrays["rewards"], "dones": arrays["terminals"] | arrays["timeouts"], "timeouts": arrays["timeouts"]}
-
-
-def _fill_replay(buffer, arrays: dict[str, np.ndarray], env_id: str, patch: Path) -> None:
-    """Refill SB3's buffer from a compact checkpoint: the rebuilt arrays with the patch's rows put back."""
-    n = len(arrays["rewards"])
-    if n > buffer.buffer_size:
-        raise UserError(f"a compact checkpoint of {n:,} steps needs a replay buffer of at least that size")
-    rebuilt = _rebuilt_replay(arrays, env_id)
-    with np.load(patch) as fixes:
-        for key in REPLAY_FIELDS:
-            target = getattr(buffer, key)[:n, 0]
-            target[:] = rebuilt[key].reshape(target.shape)
-            target[fixes[f"{key}_rows"]] = fixes[f"{key}_values"]
-    buffer.pos, buffer.full = n % buffer.buffer_size, n == buffer.buffer_size
-
-
-def compact_checkpoint(ckpt: Path) -> Path:
-    """Rewrite a generation checkpoint without SB3's pickled replay buffer (its 1M preallocated rows), which is
-    the recorded steps over again: the record compressed, plus a patch of the buffer rows the record does not
-    give back bit for bit. Small enough to commit, so a generation can continue on another machine. Checked:
-    the buffer rebuilt from the compact files equals the pickled one exactly, else nothing is changed."""
-    _mute_gyms_notice()
-    from stable_baselines3.common.save_util import load_from_pkl
-
-    found = _find_checkpoint(ckpt)
-    if found is None or not (found / "replay.pkl").is_file():
-        raise UserError(f"{ckpt}: no generation checkpoint with a replay buffer to compact")
-    buffer = load_from_pkl(found / "replay.pkl")
-    with np.load(found / "record.npz") as record:
-        arrays = {key: record[key] for key in record.files}
-    with open(found / "state.pkl", "rb") as fh:  # this generation's own checkpoint, being compacted on purpose
-        state = pickle.load(fh)
-    env_id, curve = state["settings"]["env_id"], state.get("curve") or []
-    n = len(arrays["rewards"])
-    if buffer.full or buffer.pos != n or buffer.n_envs != 1:
-        raise UserError(f"{found}: its replay buffer does not hold exactly the {n:,} recorded steps; not compacted")
-    rebuilt, patch = _rebuilt_replay(arrays, env_id), {}
-    for key in REPLAY_FIELDS:
-        stored = getattr(buffer, key)[:n, 0]
-        candidate = rebuilt[key].astype(stored.dtype).reshape(stored.shape)
-        rows = np.flatnonzero((candidate != stored).reshape(n, -1).any(axis=1))
-        patch[f"{key}_rows"], patch[f"{key}_values"] = rows, stored[rows]
-    limit = {"rewards": 0, "dones": 0, "timeouts": 0}  # these are the record itself: any difference is another run
-    if any(len(patch[f"{key}_rows"]) > most for key, most in limit.items()):
-        bad = next(key for key, most in limit.items() if len(patch[f"{key}_rows"]) > most)
-        raise UserError(f"{found}: the replay buffer's {bad} are not the recorded steps; not compacted")
-    np.savez_compressed(found / "replay_patch.npz", **patch)
-    _write_progress(found, state["steps"], curve)
-    np.savez_compressed(found / "record.new.npz", **arrays)
-    os.replace(found / "record.new.npz", found / "record.npz")
-    (found / "replay.pkl").unlink()
-    return found
-
-
-def _find_checkpoint(ckpt: Path) -> Path | None:
-    """The complete checkpoint, if any (a crash during the swap leaves only the `.new` one)."""
-    for candidate in (ckpt, ckpt.with_name(ckpt.name + ".new")):
-        if (candidate / "state.pkl").is_file():
-            return candidate
-    return None
-
-
-def checkpoint_progress(out: Path) -> dict | None:
-    """The progress.json of the checkpoint a generation writing `out` would continue from ({"steps", "last_score"}),
-    {} for a checkpoint without a readable one, None for none. Never reads the checkpoint's pickles."""
-    found = _find_checkpoint(checkpoint_dir(Path(out)))
-    if found is None:
-        return None
-    try:
-        progress = json.loads((found / "progress.json").read_text())
-        return {"steps": int(progress["steps"]), "last_score": progress.get("last_score")}
-    except (OSError, ValueError, KeyError, TypeError):  # a checkpoint from before progress.json, or a damaged one
-        return {}
 
 
 def complete(path: Path) -> bool:
@@ -572,7 +389,7 @@ def generate(
     out.parent.mkdir(parents=True, exist_ok=True)  # the lock and the checkpoint lie beside `out`
     # One process at a time: a second one would resume the same checkpoint and swap checkpoints under the first.
     with generation_lock(out):
-        found = _find_checkpoint(ckpt) if resume else None
+        found = find_checkpoint(ckpt) if resume else None
         if resume and _already_generated(out, progress, settings):
             return out
         if not resume:
@@ -586,7 +403,7 @@ def generate(
 def _already_generated(out: Path, progress: bool, settings: Settings) -> bool:
     """Whether `out` is a finished generation (the file, no checkpoint to continue), said on stderr with `progress`;
     one made with other settings (another seed, task, warm-up) is refused, never presented as the one asked for."""
-    done = out.is_file() and _find_checkpoint(checkpoint_dir(out)) is None
+    done = out.is_file() and find_checkpoint(checkpoint_dir(out)) is None
     now = json.loads(json.dumps(asdict(settings)))  # as the file records them (tuples as lists)
     if done and (recorded := _recorded_settings(out)) is not None and (other := {
             key: value for key, value in now.items() if key in recorded and recorded[key] != value}):
@@ -618,7 +435,7 @@ def generation_lock(out: Path) -> contextlib.AbstractContextManager[None]:
 def _run(settings: Settings, out: Path, found: Path | None, max_steps: int, progress: bool, threads: int,
          checkpoint_every_s: float) -> Path:
     """generate()'s run: a fresh SAC, or the one in checkpoint `found`, trained and recorded up to the stop."""
-    _mute_gyms_notice()
+    envs.mute_gyms_notice()
     from stable_baselines3.common.vec_env import DummyVecEnv
 
     family = settings.task.split("-")[0]
@@ -650,12 +467,12 @@ def _run(settings: Settings, out: Path, found: Path | None, max_steps: int, prog
         model = RecordingSAC.load(found / "model.zip", env=vec_env, device="cpu", force_reset=False)
         if (found / "replay.pkl").is_file():
             model.load_replay_buffer(found / "replay.pkl")
-        _set_env_state(env, state["env"])
-        _set_rng_states(model, state["rng"])
+        restore_env_state(env, state["env"])
+        restore_rng_states(model, state["rng"])
         with np.load(found / "record.npz") as record:
             recorder.restore({key: record[key] for key in record.files}, state["recorder"])
         if not (found / "replay.pkl").is_file():  # a compact checkpoint (compact_checkpoint): the buffer is the record
-            _fill_replay(model.replay_buffer, recorder.filled(), settings.env_id, found / "replay_patch.npz")
+            fill_replay(model.replay_buffer, recorder.filled(), settings.env_id, found / "replay_patch.npz")
         curve, wall_before = state["curve"], state["wall_time_s"]
         # A checkpoint from before sessions were recorded has each session's CPU only.
         sessions = state.get("sessions") or [{"from_step": None, "cpu": m, "versions": None} for m in state.get("machines", [])]
@@ -696,7 +513,7 @@ def _run(settings: Settings, out: Path, found: Path | None, max_steps: int, prog
 
     def checkpoint() -> None:
         wall = wall_before + time.monotonic() - started
-        _save_checkpoint(ckpt, model, env, recorder, {"curve": curve, "wall_time_s": wall, "sessions": sessions}, settings)
+        save_checkpoint(ckpt, model, env, recorder, {"curve": curve, "wall_time_s": wall, "sessions": sessions}, settings)
 
     try:
         with StopSignals() as signals:

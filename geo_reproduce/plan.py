@@ -185,7 +185,7 @@ class DataJob:
 
     def generated_steps(self) -> int:
         """Steps of the generation's checkpoint (0 when there is none, or it says nothing)."""
-        from geo_data.generate import checkpoint_progress
+        from geo_data.sac_checkpoint import checkpoint_progress
 
         return (checkpoint_progress(self.generated_file) or {}).get("steps", 0)
 

@@ -157,9 +157,9 @@ def commit_tables(plan: Plan) -> list[str]:
 
 def park_generations(plan: Plan) -> list[str]:
     """Each unfinished generation's checkpoint rewritten without SB3's pickled replay buffer (300 MB for 1M rows;
-    geo_data.generate.compact_checkpoint, which checks the rewrite gives the buffer back), so that it can be
+    geo_data.sac_checkpoint.compact_checkpoint, which checks the rewrite gives the buffer back), so that it can be
     committed where it lies and another machine continues the generation. Stop the generation first."""
-    from geo_data.generate import checkpoint_dir, compact_checkpoint
+    from geo_data.sac_checkpoint import checkpoint_dir, compact_checkpoint
 
     done = []
     for data in plan.data:

@@ -19,6 +19,7 @@ import pytest
 
 from geo_common.errors import UserError
 from geo_data import generate as gen
+from geo_data.sac_checkpoint import checkpoint_dir, compact_checkpoint
 
 pytestmark = pytest.mark.usefixtures("small_sac")
 
@@ -89,7 +90,7 @@ def test_layout_and_every_step_recorded(reference):
 def test_resume_is_bit_identical(reference, tmp_path, monkeypatch):
     """A max-steps stop continued to a larger cap, then a run killed mid-way and rerun, equal one uninterrupted run."""
     out = tmp_path / "resumed.hdf5"
-    ckpt = gen.checkpoint_dir(out)
+    ckpt = checkpoint_dir(out)
     gen.generate("hopper-medium-replay", max_steps=400, out=out, **SMALL)
     assert read(out)[1]["steps"] == 400 and (ckpt / "state.pkl").is_file()
     assert gen.unfinished("hopper-medium-replay", out) == "checkpoint at 400 steps, last score " + f"{read(out)[1]['learning_curve_scores'][-1]:.1f}"
@@ -136,7 +137,7 @@ def test_stop_signals_checkpoint_between_evaluations_and_resume_bit_identically(
         return add_then_signal
 
     def checkpointed_steps() -> int:
-        return json.loads((gen.checkpoint_dir(out) / "progress.json").read_text())["steps"]
+        return json.loads((checkpoint_dir(out) / "progress.json").read_text())["steps"]
 
     monkeypatch.setattr(gen._Recorder, "add", signalled_at(250, signal.SIGTERM))
     with pytest.raises(SystemExit) as stop:
@@ -164,13 +165,13 @@ def test_a_compact_checkpoint_resumes_bit_identically(reference, tmp_path):
     """compact_checkpoint drops SB3's pickled replay buffer; the run rebuilt from the record goes on exactly."""
     out = tmp_path / "compact.hdf5"
     gen.generate("hopper-medium-replay", max_steps=400, out=out, **SMALL)
-    ckpt = gen.checkpoint_dir(out)
-    gen.compact_checkpoint(ckpt)
+    ckpt = checkpoint_dir(out)
+    compact_checkpoint(ckpt)
     assert not (ckpt / "replay.pkl").exists()
     with np.load(ckpt / "replay_patch.npz") as patch:  # only the episodes' true last next observations differ
         assert len(patch["next_observations_rows"]) > 0 and len(patch["observations_rows"]) == len(patch["rewards_rows"]) == 0
     with pytest.raises(UserError, match="no generation checkpoint with a replay buffer"):
-        gen.compact_checkpoint(ckpt)  # already compact
+        compact_checkpoint(ckpt)  # already compact
     gen.generate("hopper-medium-replay", max_steps=CAP, out=out, **SMALL)
     resumed, expected = read(out)[0], read(reference)[0]
     for key in KEYS:
@@ -186,7 +187,7 @@ def test_each_session_records_its_cpu_and_versions(tmp_path, monkeypatch):
     [first] = json.loads(read(out)[1]["sessions"])
     assert first == {"from_step": 0, "cpu": gen.cpu.describe(), "versions": here} and here["mujoco_version"]
 
-    state_file = gen.checkpoint_dir(out) / "state.pkl"  # rewritten as a checkpoint of the older format
+    state_file = checkpoint_dir(out) / "state.pkl"  # rewritten as a checkpoint of the older format
     state = pickle.loads(state_file.read_bytes())
     state["machines"] = ["An older CPU"]
     del state["sessions"]
@@ -209,7 +210,7 @@ def test_one_generation_of_a_file_at_a_time_and_its_checkpoint_kept(tmp_path):
     """While a generation holds a file's lock, another (resuming, or --no-resume, which would delete the checkpoint)
     is refused before it touches anything; an --out that cannot be written is refused before SAC starts."""
     out = tmp_path / "locked.hdf5"
-    ckpt = gen.checkpoint_dir(out)
+    ckpt = checkpoint_dir(out)
     ckpt.mkdir()
     (ckpt / "state.pkl").write_bytes(b"the first generation's")
     with gen.generation_lock(out):
@@ -255,7 +256,7 @@ def test_geo_data_generate_beside_another_process_generating_the_file_is_one_err
     finally:
         holder.kill()
         holder.wait()
-    assert not gen.checkpoint_dir(out).exists()  # nothing started
+    assert not checkpoint_dir(out).exists()  # nothing started
 
 
 def test_a_replay_buffer_that_is_not_the_record_is_not_compacted(tmp_path):
@@ -263,13 +264,13 @@ def test_a_replay_buffer_that_is_not_the_record_is_not_compacted(tmp_path):
 
     out = tmp_path / "edited.hdf5"
     gen.generate("hopper-medium-replay", max_steps=300, out=out, **SMALL)
-    ckpt = gen.checkpoint_dir(out)
+    ckpt = checkpoint_dir(out)
     buffer = load_from_pkl(ckpt / "replay.pkl")
     buffer.rewards[5] += 1.0
     save_to_pkl(ckpt / "replay.pkl", buffer)
     files = {f.name: f.read_bytes() for f in ckpt.iterdir()}
     with pytest.raises(UserError, match="rewards are not the recorded steps"):
-        gen.compact_checkpoint(ckpt)
+        compact_checkpoint(ckpt)
     assert {f.name: f.read_bytes() for f in ckpt.iterdir()} == files
 
 
@@ -282,7 +283,7 @@ def test_stops_at_target_and_keeps_finished_file(tmp_path):
     assert torch.get_num_threads() == threads  # the run's own thread count does not leak out
     arrays, meta = read(path)
     assert meta["reached_target"] and meta["steps"] == 100 and len(arrays["rewards"]) == 100
-    assert not gen.checkpoint_dir(out).exists()  # finished: the checkpoint is gone
+    assert not checkpoint_dir(out).exists()  # finished: the checkpoint is gone
     stamp = out.stat().st_mtime_ns
     assert gen.generate("hopper", max_steps=CAP, target_score=-1000, out=out, **{**SMALL, "eval_every": 100}) == out
     assert out.stat().st_mtime_ns == stamp  # rerunning returns the finished file untouched
@@ -348,7 +349,7 @@ def test_cli_list_info_fetch(reference, tmp_path, monkeypatch):
     runner = CliRunner()
     monkeypatch.setenv("GEO_DATASETS_DIR", str(tmp_path))
     (tmp_path / "hopper-medium-replay-gen.hdf5").write_bytes(reference.read_bytes())
-    shutil.copytree(gen.checkpoint_dir(reference), tmp_path / ".halfcheetah-medium-replay-gen.ckpt")  # a run under way
+    shutil.copytree(checkpoint_dir(reference), tmp_path / ".halfcheetah-medium-replay-gen.ckpt")  # a run under way
     result = runner.invoke(main, ["list"])
     assert result.exit_code == 0, result.output
     rows = {line.split()[0]: line.split() for line in result.output.splitlines()[1:]}
@@ -509,7 +510,7 @@ def test_sb3s_import_says_nothing_of_the_legacy_gym(tmp_path):
     import sys
 
     pytest.importorskip("gym", reason="the legacy gym (icu-sepsis's dependency) is what prints the notice")
-    code = "from geo_data.generate import _mute_gyms_notice; _mute_gyms_notice(); import stable_baselines3"
+    code = "from geo_common.envs import mute_gyms_notice; mute_gyms_notice(); import stable_baselines3"
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path,
                           env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})
     assert done.returncode == 0 and "Gym has been unmaintained" not in done.stderr, done.stderr

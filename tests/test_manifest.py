@@ -12,6 +12,7 @@ from click.testing import CliRunner
 
 from geo_common.errors import UserError
 from geo_data import generate as gen
+from geo_data.sac_checkpoint import checkpoint_dir
 from geo_data import manifest
 from geo_data.cli import main
 from geo_data.d4rl import load_hdf5
@@ -99,7 +100,7 @@ def test_reaching_the_rules_size_finishes_for_good(tmp_path, monkeypatch):
     gen.generate("hopper", rule="d4rl-size", out=out, **TINY)
     with h5py.File(out) as f:
         assert f["metadata"]["complete"][()] and f["metadata"]["steps"][()] == 200
-    assert not gen.checkpoint_dir(out).exists()  # the run is done: nothing to resume
+    assert not checkpoint_dir(out).exists()  # the run is done: nothing to resume
 
 
 def test_shape_counts_episodes_time_limits_and_prefixes(generated):
@@ -147,7 +148,7 @@ def test_listing_a_store_never_unpickles_a_checkpoint_left_there(tmp_path, monke
             return (open, (str(tmp_path / "ran"), "w"))  # unpickling would create this file
 
     monkeypatch.setenv("GEO_DATASETS_DIR", str(tmp_path))
-    ckpt = gen.checkpoint_dir(gen.default_path("hopper", "d4rl-size"))
+    ckpt = checkpoint_dir(gen.default_path("hopper", "d4rl-size"))
     ckpt.mkdir(parents=True)
     (ckpt / "state.pkl").write_bytes(pickle.dumps(Hostile()))
     result = CliRunner().invoke(main, ["list"])

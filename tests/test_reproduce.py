@@ -533,7 +533,7 @@ def test_a_dry_run_on_another_machine_names_the_parked_runs_and_what_is_left_of_
 def test_a_dry_run_counts_only_the_steps_a_generation_has_left(tmp_path, monkeypatch, capsys):
     """A D4RL-sized regeneration with a checkpoint (a parked one, committed) is estimated from its remaining steps
     and the stage line says where it continues from."""
-    from geo_data.generate import checkpoint_dir
+    from geo_data.sac_checkpoint import checkpoint_dir
 
     monkeypatch.setattr(plans, "located", lambda name: None)
     monkeypatch.setenv("GEO_DATASETS_DIR", str(tmp_path / "store"))
@@ -643,6 +643,7 @@ def test_park_compacts_an_unfinished_generation_where_it_lies(tmp_path, small_sa
     """--park leaves a stopped generation's checkpoint commit-sized (no pickled replay buffer) and the generation
     continues from it to the same file as an uninterrupted one."""
     from geo_data import generate as gen
+    from geo_data.sac_checkpoint import checkpoint_dir
 
     small = dict(seed=3, eval_every=200, eval_episodes=1, learning_starts=300, buffer_size=2000, max_episode_steps=25,
                  progress=False)
@@ -650,7 +651,7 @@ def test_park_compacts_an_unfinished_generation_where_it_lies(tmp_path, small_sa
     data = plans.DataJob("hopper-medium-replay", "capped-regeneration", str(out), cap=500)
     plan = plans.Plan(plans.PROFILES["smoke"], [data], [], tmp_path / "artifacts", published=tmp_path / "results")
     gen.generate("hopper-medium-replay", max_steps=350, out=out, **small)  # stopped short of its cap: a checkpoint
-    ckpt = gen.checkpoint_dir(out)
+    ckpt = checkpoint_dir(out)
     assert (ckpt / "replay.pkl").is_file()
     assert results.park(plan, identity.Fingerprints()) == [f"{data.label}: generation checkpoint compacted in {ckpt} (commit it)"]
     assert not (ckpt / "replay.pkl").exists() and (ckpt / "replay_patch.npz").is_file()
