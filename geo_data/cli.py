@@ -89,7 +89,7 @@ def fetch(name: str, timeout: float, stall_timeout: float, progress: bool) -> No
 @click.option("--eval-episodes", type=int, default=5, help="Episodes per evaluation.")
 @click.option("--learning-starts", type=int, default=1000, help="Uniform-random warm-up steps before SAC's first update.")
 @click.option("--buffer-size", type=int, default=1_000_000, help="SAC's replay capacity (D4RL: 1M, i.e. every step kept).")
-@click.option("--out", type=click.Path(dir_okay=False), help="Output HDF5 (default: the store's <task>-gen.hdf5); its checkpoint sits beside it.")
+@click.option("--out", type=click.Path(dir_okay=False), help="Output HDF5 (default: the store's <task>-gen.hdf5, or <task>-d4rlsize-gen.hdf5 with --rule d4rl-size); its checkpoint sits beside it.")
 @click.option("--resume/--no-resume", default=True, help="Continue from the checkpoint beside --out if there is one (a finished file is kept).")
 @click.option("--threads", type=int, default=1, help="torch CPU threads (1 is fastest per core for 256-wide nets; results are reproducible per thread count).")
 @click.option("--checkpoint-every", type=float, default=300.0, help=f"Seconds between checkpoints (SIGINT/SIGTERM also write one, within {gen.STOP_CHECK_STEPS} SAC steps, then stop).")

@@ -82,7 +82,7 @@ def _split(value: str, allowed: tuple[str, ...]) -> list[str]:
 
 @click.command(context_settings={"show_default": True})
 @click.option("--profile", type=click.Choice(sorted(PROFILES)), default="paper",
-              help="paper: the paper's protocol (1M steps); quick: the same pipeline on reduced budgets.")
+              help="The budgets (geo_reproduce/plan.py; docs/reproducing.md says what each is for): paper, the paper's protocol (1M steps); cpu, Table 1 at 200k; quick and smoke, pipeline checks; the others, cpu's companions and issue runs.")
 @click.option("--dry-run", is_flag=True, help="Print the plan, the run hashes and the estimated time; run nothing.")
 @click.option("--report-only", is_flag=True, help="Build the report from the plan's runs as they stand; train nothing.")
 @click.option("--publish", "publish_to", type=click.Path(file_okay=False, path_type=Path),
@@ -96,7 +96,7 @@ def _split(value: str, allowed: tuple[str, ...]) -> list[str]:
                    "tables (docs/results/tables/) and an interim report (docs/results/in-progress/<profile>/); "
                    "train nothing.")
 @click.option("--measure/--no-measure", default=None,
-              help="Time short probe runs before estimating (default: on for paper, off for quick and --dry-run).")
+              help="Time short probe runs before estimating (default: on for paper without --dry-run, off for every other profile).")
 @click.option("--tasks", help="Comma-separated subset of hopper, walker2d, halfcheetah, sepsis (default: the profile's).")
 @click.option("--algos", help="Comma-separated subset of bc, cql, iql, geo-iql (default: the profile's).")
 @click.option("--precision", type=click.Choice(REQUESTS), help="geo-train --precision of every run (default: the profile's): bf16 is oneDNN's bf16 mode on AMX, bf16 tensors on AVX512-BF16 CPUs without AMX and on CUDA; bf16-tensors is bf16 tensors on every machine; auto is bf16 where oneDNN's mode runs on bf16 units, else bf16 tensors on a CPU kind where they are validated against fp32, else fp32. The precision computed is part of each run's hash.")
