@@ -6,10 +6,11 @@ with stable-baselines3's SAC and writes the buffer in D4RL's HDF5 layout, so the
 `geo_data.d4rl.load_hdf5` like D4RL's own. It registers under `<task>-medium-replay-gen`, never under
 D4RL's names: it is a faithful regeneration, not D4RL's file, and reports must say so.
 
-Resumable and deterministic for a seed on the same machine (same thread count): a checkpoint holds the
-SB3 model and optimisers, its replay buffer, the recorded arrays, every RNG state and the full MuJoCo
-integration state (geo_data/sac_checkpoint.py), and is written between SAC's steps (every --checkpoint-every seconds, and on SIGINT/SIGTERM
-within STOP_CHECK_STEPS steps), so a resumed run replays exactly the step sequence an uninterrupted one would.
+Resumable and deterministic for a seed on the same machine (same thread count): a checkpoint
+(geo_data/sac_checkpoint.py) holds the SB3 model and optimisers, its replay buffer, the recorded arrays, every
+RNG state and the full MuJoCo integration state, and is written between SAC's steps (every --checkpoint-every
+seconds, and on SIGINT/SIGTERM within STOP_CHECK_STEPS steps), so a resumed run replays exactly the step sequence
+an uninterrupted one would.
 SIGINT then raises GenerationInterrupted (a KeyboardInterrupt; geo-data exits 130), SIGTERM SystemExit(143).
 """
 from __future__ import annotations
