@@ -155,10 +155,13 @@ def ensure_folder(folder: Path, target: Path) -> list[Path]:
 
 
 def remove_empty(folders: list[Path]) -> None:
-    """rmdir each (innermost first) while it is empty: what a failed write made, never what another writer filled."""
+    """rmdir each (innermost first) while it is empty: what a failed write made, never what another writer filled.
+    One already gone is passed over."""
     for folder in folders:
         try:
             folder.rmdir()
+        except FileNotFoundError:
+            continue
         except OSError:
             return
 

@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
+from geo_common.atomic import remove_empty
 from geo_common.errors import UserError
 from geo_reproduce.estimates import machine
 from geo_reproduce.identity import Fingerprints
@@ -131,6 +132,8 @@ def publish(plan: Plan, fps: Fingerprints, out: Path, commands: list[str]) -> Pa
             and not parked_runs(plan)):
         shutil.rmtree(interim)  # its runs are published: the report beside them says where they ended
         print(f"interim report {interim} removed")
+    if plan.published is not None:  # nothing left under way: no empty in-progress/ to read as "something is"
+        remove_empty([plan.published / PARKED / "runs", plan.published / PARKED])
     return written
 
 

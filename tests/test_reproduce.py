@@ -441,6 +441,10 @@ def test_publish_copies_finished_runs_and_reports_from_the_copies(d4rl_plan, tmp
     shutil.rmtree(leftover)
     results.publish(plan, fps, out.with_name("cpu-test-again"), ["cmd"])
     assert not interim.exists() and (other / "REPORT.md").is_file()  # none left: it goes, and no other profile's
+    assert not (plan.published / "in-progress" / "runs").exists()  # emptied: removed, in-progress/ kept for cpu-cql's
+    shutil.rmtree(other)
+    results.publish(plan, fps, out.with_name("cpu-test-third"), ["cmd"])
+    assert not (plan.published / "in-progress").exists()  # nothing under way any more
     for run in seen["runs"]:
         assert sorted(p.name for p in run.iterdir()) == ["reproduce.json", "summary.json"]  # what the fake run wrote
     assert len(plan.train) > 1
