@@ -25,6 +25,8 @@ import csv
 import json
 import multiprocessing
 import os
+import signal
+import sys
 import tempfile
 import time
 import warnings
@@ -373,7 +375,13 @@ def cli(penalties: str | None, ours: Path | None, **options) -> None:
         penalties = str(committed / TABLES / f"{Path(options['dataset']).stem}-k{K}-a{ALPHA}.parquet")
         if not Path(penalties).is_file():
             raise UserError(f"--dataset {options['dataset']}: no committed penalty table ({penalties}); give --penalties TABLE")
-    write_report(Request(penalties=penalties, ours=committed / OURS if ours is None else ours, **options))
+    req = Request(penalties=penalties, ours=committed / OURS if ours is None else ours, **options)
+    try:
+        write_report(req)
+    except KeyboardInterrupt:  # click would say only "aborted": that the hours trained are kept is what the user needs
+        print(f"\ninterrupted: each unfinished run keeps its checkpoint of its last evaluation in {req.out / 'runs'}; "
+              "the same command continues them (with any --jobs)", file=sys.stderr)
+        sys.exit(128 + signal.SIGINT)
 
 
 main = console_script(cli, "python -m geo_reproduce.peers")  # a bad flag: one `error:` line, as every CLI here

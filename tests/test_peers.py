@@ -219,6 +219,31 @@ def test_with_jobs_an_error_in_one_run_stops_them_all_at_once(hopper, tmp_path, 
     assert not list(tmp_path.glob(".*.lock"))
 
 
+def test_ctrl_c_says_the_runs_are_kept_and_the_rerun_continues_them(hopper, tmp_path, monkeypatch, capsys):
+    """Ctrl-C after a run's first evaluation: exit 130, one line saying where its checkpoint is and that the same
+    command continues it (click alone said "aborted"), the lock released; the rerun starts from that checkpoint."""
+    data, table = hopper
+    out = tmp_path / "out"
+    saved = peers._save_checkpoint
+
+    def interrupted(*args, **kwargs):  # Ctrl-C as the first checkpoint is written
+        saved(*args, **kwargs)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(peers, "_save_checkpoint", interrupted)
+    command = ["--dataset", str(data), "--penalties", str(table), "--seeds", "0", "--steps", "20", "--eval-every", "10",
+               "--eval-episodes", "1", "--ours", str(tmp_path), "--out", str(out)]
+    with pytest.raises(SystemExit) as stop:
+        peers.main(command)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert stop.value.code == 130 and err[-1] == (f"interrupted: each unfinished run keeps its checkpoint of its last "
+                                                  f"evaluation in {out / 'runs'}; the same command continues them (with any --jobs)")
+    assert (out / "runs" / "iql-seed0.ckpt").is_file() and not list(tmp_path.glob(".*.lock"))
+    monkeypatch.setattr(peers, "_save_checkpoint", saved)
+    peers.main(command)
+    assert (out / "REPORT.md").is_file() and not list((out / "runs").glob("*.ckpt"))  # continued and finished
+
+
 def test_fewer_than_four_seeds_decide_no_claim():
     """As the report: with 3 seeds a 95% bootstrap CI decides null pairs far too often (pairs.MIN_SEEDS)."""
     three, four = np.array([1.0, 2.0, 3.0]), np.array([1.0, 2.0, 3.0, 2.0])
