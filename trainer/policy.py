@@ -155,8 +155,7 @@ class Policy:
                 # is traced (its algorithm's act is not scriptable); the shape checks around it are scripted.
                 warnings.filterwarnings("ignore", message=r".*torch\.jit\.(trace|script|save).* is deprecated",
                                         category=DeprecationWarning)
-                normalised = ((example - module.obs_mean) / module.obs_std).to(torch.float32).unsqueeze(0)
-                module.actor = torch.jit.trace(module.actor, normalised, check_trace=False)
+                module.actor = torch.jit.trace(module.actor, module.normalised(example).unsqueeze(0), check_trace=False)
                 torch.jit.save(torch.jit.script(module), buffer, _extra_files={MARK: mark})
         with atomic_path(path) as tmp:
             tmp.write_bytes(buffer.getvalue())
@@ -237,9 +236,12 @@ class _Exported(nn.Module):
         if not torch.jit.is_tracing() and (batch.dim() != 2 or batch.size(1) != self.obs_dim):  # ONNX's graph has its own
             raise ValueError("observations must be [M, " + str(self.obs_dim) + "] or [" + str(self.obs_dim)
                              + "], got " + str(list(obs.shape)))
-        x = ((batch - self.obs_mean) / self.obs_std).to(torch.float32)  # float64 input: float64 arithmetic, as numpy
-        actions = self.actor(x.unsqueeze(0))[0]
+        actions = self.actor(self.normalised(batch).unsqueeze(0))[0]
         return actions[0] if single else actions
+
+    def normalised(self, batch: torch.Tensor) -> torch.Tensor:
+        """Raw observations [M, ds] as the actor takes them: float64 input gets float64 arithmetic, as numpy's."""
+        return ((batch - self.obs_mean) / self.obs_std).to(torch.float32)
 
 
 def _require_onnx() -> None:

@@ -124,7 +124,8 @@ def build_report(runs: Iterable[Run], tables: Iterable[Path], out: Path, *, pape
     }
     present = {"sepsis" if task == SEPSIS_TASK else "mujoco" for task, _ in by_key} or set(DOMAIN_SECTIONS)
     for domain, names in DOMAIN_SECTIONS.items():
-        if domain not in present:  # a hopper-only report holds no sepsis tables of "not run"; its verdicts table names the claims of absent tasks in one line
+        # A hopper-only report holds no sepsis tables of "not run"; its verdicts table names those claims in one line.
+        if domain not in present:
             for name in names:
                 del sections[name]
                 (out / f"{name}.csv").unlink(missing_ok=True)  # an earlier build's, into this folder
