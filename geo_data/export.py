@@ -11,7 +11,9 @@ applied: the raw returns' range is in the metadata, for a library's reward scale
 Layouts: D4RL's HDF5 (observations, actions, rewards, next_observations, terminals, timeouts, infos/*,
 metadata/*) or Minari's folder (data/main_data.hdf5 and data/metadata.json, written by minari's own storage:
 the `minari` extra). Both keep the raw rewards (`infos/raw_rewards`) and P (`infos/penalties`), and say in
-their metadata which dataset and table made them (the `geo.*` keys of `provenance`).
+their metadata which dataset and table made them (the `geo.*` keys of `provenance`). Minari's fields hold no
+per-row side arrays and no dataset metadata, so its copy keeps them as step infos and geo.* keys
+(minari_store.source_description), and this project's loader gives them back: a sepsis copy keeps its patient split.
 """
 from __future__ import annotations
 
@@ -58,12 +60,12 @@ def read_provenance(path: str | os.PathLike) -> dict[str, Any]:
                 found = {key: _plain(obj[()]) for key, obj in f["metadata"].items() if isinstance(obj, h5py.Dataset)}
         else:
             return {}
-    except (OSError, ValueError):
+        if not isinstance(found, dict) or MARK not in found:
+            return {}
+        return {key: json.loads(found[key]) if key in JSON_KEYS and isinstance(found[key], str) else found[key]
+                for key in found if key.startswith("geo.") or key == "env_id"}
+    except (OSError, ValueError):  # ValueError: json's too (an edited geo.params)
         return {}
-    if not isinstance(found, dict) or MARK not in found:
-        return {}
-    return {key: json.loads(found[key]) if key in JSON_KEYS and isinstance(found[key], str) else found[key]
-            for key in found if key.startswith("geo.") or key == "env_id"}
 
 
 def _plain(value: Any) -> Any:
@@ -189,16 +191,19 @@ def _write_minari(out: Path, t: Transitions, rewards: np.ndarray, penalty: np.nd
     if len(moved):
         raise UserError(f"{t.where}: row {moved[0]}'s next observation is not row {moved[0] + 1}'s observation, so its "
                         "episodes cannot be laid out as Minari's (T + 1 observations an episode); use --format d4rl")
+    extras = minari_store.extras_infos(t.extras, t.where)
     nan = np.full(1, np.nan, np.float32)  # a Minari episode's infos[0] is the reset's: it has no reward
     buffers = [EpisodeBuffer(
         id=i, observations=np.concatenate([t.observations[s], t.next_observations[s.stop - 1:s.stop]]),
         actions=t.actions[s], rewards=rewards[s], terminations=t.terminals[s],
         truncations=t.episode_ends[s] & ~t.terminals[s],
-        infos={"raw_rewards": np.concatenate([nan, t.rewards[s]]), "penalties": np.concatenate([nan, penalty[s]])},
+        infos={"raw_rewards": np.concatenate([nan, t.rewards[s]]), "penalties": np.concatenate([nan, penalty[s]]),
+               **{name: np.concatenate([t.extras[key][s][:1], t.extras[key][s]]) for name, key in extras.items()}},
     ) for i, s in enumerate(slices)]  # fmt: skip
     box = lambda shape: gym.spaces.Box(-np.inf, np.inf, shape, np.float32)  # noqa: E731 (no bounds are recorded)
     actions = gym.spaces.Discrete(t.n_actions) if t.action_kind == DISCRETE else box((t.action_dim,))
     metadata = {"dataset_id": dataset_id, "minari_version": minari.__version__, **found,
+                **minari_store.source_description(t, extras),
                 "description": f"{t.name} with rewards r - P (geo-data export)", "algorithm_name": "geo-data export"}
     if (evaluation := _registered(gym, found.get("env_id"))) is not None:  # what this project's loader evaluates in
         metadata["eval_env_spec"] = evaluation.to_json()

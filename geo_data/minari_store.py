@@ -27,7 +27,7 @@ import numpy as np
 
 from geo_common.errors import UserError
 from geo_data.registry import DatasetInfo
-from geo_data.transitions import CONTINUOUS, DISCRETE, Transitions
+from geo_data.transitions import CONTINUOUS, DISCRETE, PENALISED_COPY, Transitions
 
 
 def _minari() -> Any | None:
@@ -61,6 +61,50 @@ def _spec_id(spec: Any) -> str | None:
         return spec if isinstance(spec, str) and spec else None
     found = getattr(spec, "id", None)
     return found if isinstance(found, str) and found else None
+
+
+# What geo-data export's Minari copy keeps of its dataset beside the geo.* provenance, for this loader to restore:
+# Minari's own fields hold none of it, and a sepsis copy without its patient split would train on its test patients.
+EXTRAS = "geo.extras"  # {infos name: the Transitions' extras key}: each per-row side array, as a step info
+SOURCE_METADATA = "geo.source_metadata"  # the dataset's metadata (its JSON-able entries: "mdp", reference scores)
+ACTION_ENCODING, ENV_ID = "geo.action_encoding", "geo.env_id"
+RESERVED_INFOS = ("raw_rewards", "penalties")  # the copy's own step infos
+
+
+def extras_infos(extras: dict[str, np.ndarray], where: str) -> dict[str, str]:
+    """{infos name: extras key} for a Minari copy's side arrays: D4RL's `infos/qpos` becomes the step info `qpos`."""
+    names = {key.removeprefix("infos/"): key for key in extras}
+    if len(names) < len(extras) or set(names) & set(RESERVED_INFOS) or any("/" in name for name in names):
+        raise UserError(f"{where}: its side arrays {', '.join(extras)} cannot be Minari step infos beside raw_rewards and "
+                        "penalties (a name taken twice, or nested with '/'); use --format d4rl")
+    return names
+
+
+def source_description(t: Transitions, extras: dict[str, str]) -> dict[str, Any]:
+    """The metadata entries (EXTRAS and the rest) that let `transitions` give back `t`'s own description."""
+    kept = {key: value for key, value in t.metadata.items() if not key.startswith("geo.") and key != "env_id" and _jsonable(value)}
+    return {EXTRAS: extras, SOURCE_METADATA: kept, ACTION_ENCODING: t.action_encoding, ENV_ID: t.env_id}
+
+
+def _step_infos(episodes: list, name: str, dataset_id: str) -> np.ndarray:
+    """A side array back from its step infos: entry 0 of each episode's is the reset's (a copy of step 0's)."""
+    try:
+        return np.concatenate([np.asarray(ep.infos[name])[1:] for ep in episodes])
+    except (KeyError, TypeError):
+        raise UserError(f"{dataset_id}: its metadata names the step info {name!r} ({EXTRAS}), which an episode lacks: "
+                        "an edited copy; export it again") from None
+
+
+def _jsonable(value: Any) -> bool:
+    try:
+        json.dumps(value, allow_nan=False)  # metadata.json is JSON: no NaN, no arrays
+    except (TypeError, ValueError):
+        return False
+    return True
+
+
+def _dict(value: Any) -> dict:
+    return value if isinstance(value, dict) else {}
 
 
 def _metadata(dataset: Any) -> dict:
@@ -168,8 +212,14 @@ def transitions(dataset: Any, dataset_id: str, source: str) -> Transitions:
     env_id = _env_id(dataset)
     eval_env_id = _env_id(dataset, "eval_env_spec") or env_id
     metadata = {"minari_total_episodes": len(episodes), **_reference_scores(dataset)}
+    own = _metadata(dataset)
+    copy = PENALISED_COPY in own  # geo-data export's: what the dataset said of itself comes back with it
+    if copy:
+        metadata = {**_dict(own.get(SOURCE_METADATA)), **metadata, **{k: v for k, v in own.items() if k.startswith("geo.")}}
+        eval_env_id = eval_env_id or own.get("env_id")  # its env need not be registered here (Sepsis/ICU-Sepsis-v2)
     if eval_env_id is not None:
         metadata["env_id"] = eval_env_id  # the evaluation env geo-train defaults to (trainer/setup.py make_evaluator)
+    extras = {key: _step_infos(episodes, name, dataset_id) for name, key in _dict(own.get(EXTRAS)).items()}
     return Transitions(
         observations=obs.reshape(len(obs), -1),
         actions=np.concatenate([ep.actions for ep in episodes]),
@@ -178,10 +228,11 @@ def transitions(dataset: Any, dataset_id: str, source: str) -> Transitions:
         terminals=np.concatenate([ep.terminations for ep in episodes]),
         episode_ends=ends,
         name=dataset_id,
-        env_id=env_id,
+        env_id=env_id or (own.get(ENV_ID) if copy else None),
         action_kind=DISCRETE if discrete else CONTINUOUS,
         n_actions=int(space.n) if discrete else None,
-        action_encoding="index" if discrete else "raw",
+        action_encoding=(copy and own.get(ACTION_ENCODING)) or ("index" if discrete else "raw"),
+        extras=extras,
         metadata=metadata,
         source=source,
     )

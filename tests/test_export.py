@@ -7,7 +7,6 @@ from __future__ import annotations
 import errno
 import json
 import math
-import os
 
 import h5py
 import numpy as np
@@ -237,6 +236,12 @@ def test_an_export_replaces_only_its_own_copies(inputs, tmp_path):
     assert export(data, "--penalties", table, "--lambda-base", "0.5", "--out", out).exit_code == 0  # its own: replaced
     with h5py.File(out) as f:
         assert np.array_equal(f["rewards"][:], expected_rewards(data, table, 0.5)[2])
+    with h5py.File(out, "a") as f:  # a copy whose JSON metadata was edited: no longer known for ours, kept, one line
+        del f["metadata/geo.params"]
+        f["metadata/geo.params"] = "{not json"
+    edited = out.read_bytes()
+    one_error_line(export(data, "--penalties", table, "--lambda-base", "0.3", "--out", out), "geo-data export did not write")
+    assert out.read_bytes() == edited
 
 
 def test_a_failed_write_leaves_the_earlier_copy_and_no_temp_file(inputs, tmp_path, monkeypatch):
@@ -340,15 +345,20 @@ def test_a_discrete_dataset_has_no_d4rl_layout_copy(tmp_path):
     assert not (tmp_path / "d.hdf5").exists()
 
 
-def test_a_penalised_copy_never_takes_a_second_penalty(inputs, tmp_path):
+@pytest.mark.parametrize("layout", ["d4rl", "minari"])
+def test_a_penalised_copy_never_takes_a_second_penalty(inputs, tmp_path, layout):
     """The copy's rewards are r − P: a table built from it, a table subtracted from it, or a re-export would count P
-    twice; each is refused in one line. IQL on the copy itself (other libraries' use) trains, its config.json saying
-    what the data is, and geo-data info says its returns are of r − P."""
+    twice; each is refused in one line, in either layout (Minari's loader once dropped the copy's geo.* keys, and all
+    three went through). IQL on the copy itself (other libraries' use) trains, its config.json saying what the data
+    is, and geo-data info says its returns are of r − P."""
     from penalty_builder import build_table
     from trainer import TrainConfig, train
 
+    if layout == "minari":
+        pytest.importorskip("minari", reason="the minari extra: pip install minari")
     data, table = inputs
-    copy = penalised_copy(data, table, tmp_path / "copy.hdf5", lambda_base=0.3)
+    copy = penalised_copy(data, table, tmp_path / ("copy.hdf5" if layout == "d4rl" else "copy-v0"), lambda_base=0.3,
+                          format=layout)
     for attempt, doing in ((lambda: build_table(str(copy), out=tmp_path / "c.parquet", progress=False), "a penalty table of it"),
                            (lambda: train(TrainConfig(dataset=str(copy), penalties=str(table), env="none", steps=2,
                                                       out=str(tmp_path / "run0"), progress=False)), "--penalties"),
@@ -362,3 +372,47 @@ def test_a_penalised_copy_never_takes_a_second_penalty(inputs, tmp_path):
     assert recorded["lambda_base"] == 0.3 and recorded["dataset"] == load_dataset(data).name
     info = CliRunner().invoke(geo_data, ["info", str(copy)])
     assert info.exit_code == 0 and "penalised copy (geo-data export) of" in info.output and "of r − P" in info.output
+
+
+def test_a_minari_copy_gives_back_the_datasets_side_arrays_and_description(inputs, tmp_path):
+    """Minari's fields hold no per-row side arrays and no dataset metadata: the copy keeps them (step infos, entry 0
+    the reset's; geo.source_metadata), so a D4RL file's infos/* and its reference returns come back with their names."""
+    pytest.importorskip("minari", reason="the minari extra: pip install minari")
+    data, table = inputs
+    qpos = np.random.default_rng(5).normal(size=(N, 2)).astype(np.float32)
+    with h5py.File(data, "a") as f:
+        f["infos/qpos"], f["infos/flag"] = qpos, np.arange(N) % 3 == 0
+        f["metadata/ref_min_score"], f["metadata/ref_max_score"] = -20.0, 3000.0
+    table = table_file(tmp_path / "toy2.parquet", data)
+    copy = load_dataset(penalised_copy(data, table, tmp_path / "toy-v0", lambda_base=0.3, format="minari"))
+    assert set(copy.extras) == {"infos/qpos", "infos/flag"} and np.array_equal(copy.extras["infos/qpos"], qpos)
+    assert np.array_equal(copy.extras["infos/flag"], np.arange(N) % 3 == 0)
+    assert copy.metadata["ref_min_score"] == -20.0 and copy.metadata["ref_max_score"] == 3000.0
+    assert copy.penalised_copy and copy.metadata["env_id"] == "Hopper-v5"
+
+
+def test_a_sepsis_copy_in_minaris_layout_keeps_its_patient_split_and_its_evaluation(tmp_path):
+    """icu-sepsis-v2 can be copied only in Minari's layout: without its split the copy trained on the held-out test
+    patients, without its "mdp" it was read as a MuJoCo dataset and the sepsis evaluation never ran."""
+    pytest.importorskip("minari", reason="the minari extra: pip install minari")
+    from geo_data.sepsis import sample_icu_sepsis
+    from trainer import TrainConfig, train
+
+    source = sample_icu_sepsis(n_patients=60, seed=0)
+    p = np.random.default_rng(3).exponential(0.05, len(source)).astype(np.float32)
+    zeros = np.zeros(len(source), np.float32)
+    table = write_table(tmp_path / "s.parquet", {"knn_distance": zeros, "uncertainty": zeros, "density": zeros,
+                                                  "lambda_adapt": zeros, "penalty": p},
+                        {"dataset": source.name, "dataset_fingerprint": source.fingerprint, "params": {"lambda_base": 0.1},
+                         "stats": {"n": len(source)}, "embedding": {}, "versions": {}})  # fmt: skip
+    copy = load_dataset(penalised_copy(source, table, tmp_path / "sepsis-penalised-v0", format="minari"))
+    assert set(copy.extras) == set(source.extras)
+    for key, value in source.extras.items():
+        assert np.array_equal(copy.extras[key], value) and copy.extras[key].dtype == value.dtype, key
+    assert np.array_equal(copy.training_rows(), source.training_rows()) and len(copy.training_rows()) < len(copy)
+    assert copy.domain == "sepsis" and copy.action_encoding == source.action_encoding == "dose-levels-5x5"
+    assert copy.env_id == source.env_id and copy.metadata["mdp"] == "icu-sepsis"
+    run = train(TrainConfig(dataset=str(tmp_path / "sepsis-penalised-v0"), algo="iql", steps=4, eval_every=4, seeds=(0,),
+                            out=str(tmp_path / "run"), progress=False))
+    summary = json.loads((run / "summary.json").read_text())
+    assert "survival" in json.dumps(summary), summary  # the sepsis evaluator scored it
