@@ -153,8 +153,8 @@ def _save_checkpoint(path: Path, run: str, algo, done: int, curve: list, segment
     model = io.BytesIO()
     algo.impl.save_model(model)  # d3rlpy's Checkpointer: {module: state_dict}
     model.seek(0)
-    state = {"run": run, "d3rlpy": d3rlpy.__version__, "step": done, "model": torch.load(model, weights_only=True),
-             "rng": _rng_state(), "curve": curve, "segments": segments}
+    state = {"run": run, "d3rlpy": d3rlpy.__version__, "config": _config(algo), "step": done,
+             "model": torch.load(model, weights_only=True), "rng": _rng_state(), "curve": curve, "segments": segments}
     with atomic_path(path) as tmp:
         torch.save(state, tmp)
 
@@ -187,6 +187,9 @@ def _load_checkpoint(path: Path, run: str, algo, data) -> dict:
         raise UserError(f"{path}: trained by d3rlpy {version} up to step {step:,}; this is d3rlpy {d3rlpy.__version__}: "
                         f"install {version} to continue it, or remove it to start again")
     build_scalers_with_transition_picker(algo, data)
+    if "config" in state and (changed := _changed(state["config"], _config(algo))):  # none before 2026-12-25's
+        raise UserError(f"{path}: trained up to step {step:,} with other settings ({', '.join(changed)}: the task file "
+                        "or this mapping changed since); restore them to continue it, or remove it to start again")
     algo.build_with_dataset(data)
     try:  # another task's or network's checkpoint: its tensors do not fit this run's networks
         buffer = io.BytesIO()
@@ -198,6 +201,24 @@ def _load_checkpoint(path: Path, run: str, algo, data) -> dict:
         raise unfit(e) from None
     algo.set_grad_step(step)
     return state
+
+
+def _config(algo) -> dict:
+    """d3rlpy's own record of an algorithm's settings (its hyperparameters, scalers, optimisers, networks)."""
+    return json.loads(algo.config.serialize())
+
+
+def _changed(recorded: dict, now: dict) -> list[str]:
+    """The settings (IQLConfig's parameters) in which two fitted d3rlpy configs differ. The observation scaler's mean
+    and std are not settings but the data's (checked by its fingerprint), and their last bits a CPU's."""
+    def settings(config: dict) -> dict:
+        found = dict(config)
+        if isinstance(scaler := found.get("observation_scaler"), dict) and isinstance(scaler.get("params"), dict):
+            found["observation_scaler"] = {**scaler, "params": {k: v for k, v in scaler["params"].items() if k not in ("mean", "std")}}
+        return found
+
+    old, new = settings(recorded), settings(now)
+    return sorted(k for k in {*old, *new} if old.get(k) != new.get(k))
 
 
 def train_one(dataset, table: str, copy: str, row: str, seed: int, steps: int, eval_every: int, episodes: int, out: str) -> str:
@@ -240,7 +261,7 @@ def train_one(dataset, table: str, copy: str, row: str, seed: int, steps: int, e
     ran = {"row": row, "seed": seed, "steps": steps, "wall_time_s": round(wall, 1), "steps_per_s": round(steps / wall, 2),
            "machine": " → ".join(machines), "segments": segments,
            "torch_threads": 1, "d3rlpy": d3rlpy.__version__, "torch": torch.__version__,
-           "config": json.loads(algo.config.serialize())}
+           "config": _config(algo)}
     write_text_atomic(Path(out).with_suffix(".json"), json.dumps(ran, indent=1) + "\n")
     columns = list(dict.fromkeys(k for point in curve for k in point))
     write_text_atomic(out, ",".join(["step", "seed", *columns[1:]]) + "\n" + "".join(
@@ -250,8 +271,12 @@ def train_one(dataset, table: str, copy: str, row: str, seed: int, steps: int, e
 
 
 def read_curve(path: Path) -> dict[int, float]:
-    with path.open() as f:
-        return {int(r["step"]): float(r["score"]) for r in csv.DictReader(f)}
+    try:
+        with path.open() as f:
+            return {int(r["step"]): float(r["score"]) for r in csv.DictReader(f)}
+    except (KeyError, TypeError, ValueError) as e:  # a cut or edited curve: no column, no number
+        raise UserError(f"{path}: not a readable curve ({type(e).__name__}: {e}); remove it (and its .json) to train "
+                        "that run again") from None
 
 
 def our_finals(folder: Path, setup, table_sha: str, steps: int, seeds: list[int], episodes: int) -> dict[str, np.ndarray]:
@@ -428,7 +453,7 @@ def write_report(req: Request) -> None:
         copy = penalised_copy(setup.transitions, req.penalties, Path(folder) / "penalised.hdf5",
                               lambda_base=setup.settings.lambda_base)
         found = read_provenance(copy)
-        paths = train_all(req, copy, found)
+        paths = train_all(req, copy, found, setup)
     from trainer.setup import make_evaluator
 
     dims = setup.transitions.obs_dim
@@ -456,8 +481,13 @@ def _shown(path: Path) -> str:
     return str(resolved.relative_to(checkout)) if checkout is not None and resolved.is_relative_to(checkout) else str(path)
 
 
-def train_all(req: Request, copy: Path, found: dict) -> dict[tuple[str, int], Path]:
-    """Every (row, seed) run not finished in req.out yet, --jobs at a time; each run's curve file, by (row, seed)."""
+def train_all(req: Request, copy: Path, found: dict, setup) -> dict[tuple[str, int], Path]:
+    """Every (row, seed) run not finished in req.out yet, --jobs at a time; each run's curve file, by (row, seed). A
+    finished run is one of these settings and this d3rlpy (its .json), or one error: a task file changed between
+    sessions would otherwise put two settings in one row."""
+    import d3rlpy
+    from d3rlpy.algos.utility import build_scalers_with_transition_picker
+
     # A rerun continues only the runs of the same settings: finished runs of others are never mixed in.
     settings = {"dataset_fingerprint": found["geo.dataset_fingerprint"], "table_sha256": found["geo.table_sha256"],
                 "lambda_base": found["geo.lambda_base"], "steps": req.steps, "eval_every": req.eval_every,
@@ -469,8 +499,18 @@ def train_all(req: Request, copy: Path, found: dict) -> dict[tuple[str, int], Pa
     (req.out / "runs").mkdir(parents=True, exist_ok=True)
     paths = {(row, s): req.out / "runs" / f"{ROWS[row][1]}-seed{s}.csv" for row in ROWS for s in req.seeds}
     finished = {key for key, path in paths.items() if path.is_file() and max(read_curve(path), default=0) == req.steps}
-    for key in finished:  # a run stopped between writing its curve and removing its checkpoint
-        paths[key].with_suffix(".ckpt").unlink(missing_ok=True)
+    data, scaler = d3rlpy_inputs(copy, max_episode_steps=setup.settings.max_episode_steps,
+                                 normalize_reward=setup.settings.normalize_reward)  # both rows': the raw returns' range
+    algo = d3rlpy_iql(setup, req.steps, scaler)
+    build_scalers_with_transition_picker(algo, data)  # d3rlpy's config serialises fitted scalers only
+    expected = _config(algo)
+    for key in finished:
+        ran = read_json(paths[key].with_suffix(".json"), "run record") or {}
+        if ran.get("d3rlpy") != d3rlpy.__version__ or (changed := _changed(ran.get("config") or {}, expected)):
+            why = f"d3rlpy {ran.get('d3rlpy')}" if ran.get("d3rlpy") != d3rlpy.__version__ else f"other settings ({', '.join(changed)})"
+            raise UserError(f"{paths[key]}: finished with {why}, not this d3rlpy {d3rlpy.__version__} with these settings; "
+                            f"choose another --out, or remove that run (.csv and .json) to train it again")
+        paths[key].with_suffix(".ckpt").unlink(missing_ok=True)  # a run stopped between its curve and this removal
     jobs = [(req.dataset, req.penalties, str(copy), row, s, req.steps, req.eval_every, req.eval_episodes, str(path))
             for (row, s), path in paths.items() if (row, s) not in finished]
     if req.jobs == 1:

@@ -141,6 +141,19 @@ def test_the_comparison_command_trains_both_rows_and_reports_the_claim(hopper, t
     (out / "runs" / "iql-seed3.csv").write_text("step,seed,score\n")  # a run cut before its first evaluation
     peers.main(args)  # is trained again, not read as finished
     assert list(peers.read_curve(out / "runs" / "iql-seed3.csv")) == [10, 20]
+    record = out / "runs" / "iql-seed2.json"  # a run finished under other settings (the task file changed since)
+    kept = record.read_text()
+    ran["config"]["batch_size"] = 128
+    record.write_text(json.dumps({**json.loads(kept), "config": ran["config"]}))
+    with pytest.raises(SystemExit) as stop:
+        peers.main(args)
+    assert stop.value.code == 2 and "iql-seed2.csv: finished with other settings (batch_size)" in capsys.readouterr().err
+    record.write_text(kept)
+    curve = out / "runs" / "iql-seed2.csv"
+    curve.write_text(curve.read_text() + "30,2,\n")  # an edited curve, a row without its score: one error line
+    with pytest.raises(SystemExit) as stop:
+        peers.main(args)
+    assert stop.value.code == 2 and "iql-seed2.csv: not a readable curve" in capsys.readouterr().err
     for wrong, said in ((["--steps", "25"], "not a multiple of --eval-every 10"), (["--seeds", "0,-1"], "negative")):
         with pytest.raises(SystemExit) as stop:
             peers.main([*args[:-2], "--out", str(tmp_path / "wrong"), *wrong])
@@ -187,6 +200,10 @@ def test_a_stopped_run_continues_from_its_checkpoint_as_if_never_stopped(hopper,
     assert [(s["from"], s["to"]) for s in ran["segments"]] == [(0, 20), (20, 30)] and ran["steps_per_s"] > 0
     with pytest.raises(peers.UserError, match="older.ckpt: trained by d3rlpy 2.0.0 up to step 20; this is d3rlpy"):
         run("older")
+    changed = {**older["config"], "expectile": 0.9}
+    torch.save({**older, "config": changed}, tmp_path / "changed.ckpt")  # the task file's expectile changed since
+    with pytest.raises(peers.UserError, match=r"changed.ckpt: trained up to step 20 with other settings \(expectile:"):
+        run("changed")
     torch.save({**older, "run": "IQL (d3rlpy), seed 0"}, tmp_path / "other.ckpt")  # IQL's, renamed as Geo-IQL's
     with pytest.raises(peers.UserError, match=r"the checkpoint of run IQL \(d3rlpy\), seed 0, not of Geo-IQL"):
         run("other")
