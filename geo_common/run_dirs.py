@@ -11,6 +11,9 @@ from geo_common.errors import UserError
 
 CONFIG_KEYS = {"train": dict, "hyperparameters": dict, "settings": dict, "config_files": list}  # what a resume reads
 RESUMES = "resumes"  # config.json's list of resume records (trainer/run.py)
+# Sections a resume reads where a run recorded them (older runs lack some): each of its type, or the config is damaged.
+RECORDED_KEYS = {"dataset": dict, "table": (dict, type(None)), "device_info": dict, "versions": dict, "precision": str,
+                 "device": str, "torch_threads": int, "code": (str, type(None))}
 
 
 def resumes_malformed(config: dict) -> bool:
@@ -26,6 +29,11 @@ def malformed_sections(config: Any) -> list[str]:
         return [*CONFIG_KEYS, RESUMES]
     return [key for key, kind in CONFIG_KEYS.items() if not isinstance(config.get(key), kind)] + \
         ([RESUMES] if resumes_malformed(config) else [])
+
+
+def mistyped_sections(config: dict) -> list[str]:
+    """The sections of RECORDED_KEYS a run config holds as another type (a hand edit, a damaged file)."""
+    return [key for key, kind in RECORDED_KEYS.items() if key in config and not isinstance(config[key], kind)]
 
 
 def is_run_dir(path: Path) -> bool:

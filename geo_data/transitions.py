@@ -195,6 +195,15 @@ class Transitions:
             h.update(arr.tobytes())
         return h.hexdigest()
 
+    @cached_property
+    def split_digest(self) -> str | None:
+        """sha256 of the per-row split (extras["split"]), None without one: the fingerprint is of the MDP sample, and
+        the split chooses the rows trained on and the statistics' rows, so a run records this beside it."""
+        split = self.extras.get("split")
+        if split is None:
+            return None
+        return hashlib.sha256(np.ascontiguousarray(split, dtype="<i8").tobytes()).hexdigest()
+
     def training_rows(self) -> np.ndarray | None:
         """Split 0 (train) where the dataset has a per-row split, else None (every row): what is trained on,
         and the only rows any statistic (state normalisation, the kNN index, τ, σ_MAD) may be fitted on."""

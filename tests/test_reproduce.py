@@ -283,6 +283,22 @@ def test_run_killed_before_its_first_checkpoint_restarts(d4rl_plan):
     assert Path(calls[0].out) == run_dir and not (run_dir / "config.json").exists()
 
 
+def test_a_run_with_only_a_step_checkpoint_is_resumed_not_removed(d4rl_plan):
+    """Killed between its first checkpoint's two writes (step_N.pt, then latest.pt), or latest.pt deleted: geo-train
+    --resume continues from step_N.pt, so the plan must too; it read the run as never begun and removed it."""
+    from geo_common.digest import file_sha256
+
+    plan, _ = d4rl_plan
+    job, fps, calls = plan.train[0], identity.Fingerprints(), []
+    run_dir = plan.runs_root / fps.key(job)
+    (run_dir / "checkpoints").mkdir(parents=True)
+    (run_dir / "checkpoints" / "step_100.pt").write_bytes(b"state")
+    (run_dir / "config.json").write_text(json.dumps({"table": {"sha256": file_sha256(job.table)}}))
+    assert run_state(run_dir) == "resume"
+    stages.TrainStage(job, plan, fps, estimates.Rates(), train_fn=fake_train(calls)).run()
+    assert (run_dir / "checkpoints" / "step_100.pt").read_bytes() == b"state" and calls[0].resume == str(run_dir)
+
+
 def test_penalty_stage_skips_a_matching_table(d4rl_plan, monkeypatch):
     plan, _ = d4rl_plan
     data = plan.data[0]

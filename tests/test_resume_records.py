@@ -205,3 +205,117 @@ def test_another_runs_checkpoint_of_the_same_settings_is_refused(finished, tmp_p
     del older["dataset"]["fingerprint"]
     (run / "config.json").write_text(json.dumps(older))
     load_policy(run, 0)  # not recorded on one side: not compared
+
+
+# -- what a run ran under, recorded; what it reads back, checked (an outside hostile read, 2026-12-25) ------------------
+
+def test_a_run_records_the_commit_of_its_code_and_a_resume_on_other_code_says_so(finished, tmp_path, monkeypatch):
+    """The package's version is one number across every commit: config.json names the commit (and uncommitted
+    changes); a resume on other code is recorded and warned, as a change of CPU is."""
+    import subprocess
+
+    from geo_common.versions import code_revision
+    from geo_data.registry import checkout_dir
+
+    recorded = json.loads((finished / "config.json").read_text())["code"]
+    assert recorded == code_revision(checkout_dir())
+    if recorded is not None:  # a git checkout (CI's clone, a worktree); None from a wheel
+        head = subprocess.run(["git", "-C", str(checkout_dir()), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+        assert recorded.split(" ")[0] == head and re.fullmatch(r"[0-9a-f]{40}( \(uncommitted changes\))?", recorded)
+    run = interrupted(finished, tmp_path / "run")
+    monkeypatch.setattr("trainer.loop.run_code", lambda: "f" * 40)
+    with pytest.warns(UserWarning, match=rf"trained on code {re.escape(str(recorded))} up to step 4; it continues on f{{40}}"):
+        train(TrainConfig(resume=str(run), progress=False))
+    [record] = json.loads((run / "config.json").read_text())["resumes"]
+    assert record["changed"]["code"] == [recorded, "f" * 40]
+
+
+def test_code_revision_is_none_outside_a_git_checkout(tmp_path):
+    from geo_common.versions import code_revision
+
+    assert code_revision(None) is None and code_revision(tmp_path) is None
+
+
+def test_the_summary_keeps_the_dataset_as_the_run_was_started_with_it(inputs, tmp_path, monkeypatch):
+    """Reports match runs by summary.json's dataset: a resume from another folder (where the file's recorded place is
+    absolute) rewrote it to that absolute path, and the run dropped out of its report."""
+    data, tiny = inputs
+    shutil.copy(data, tmp_path / "toy.hdf5")
+    monkeypatch.chdir(tmp_path)
+    run = train(TrainConfig(dataset="toy.hdf5", algo="iql", steps=6, env="none", config=str(tiny), out=str(tmp_path / "run"),
+                            seeds=(0,), checkpoint_every=2, progress=False))
+    run = interrupted(run, tmp_path / "again")
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    train(TrainConfig(resume=str(run), progress=False))
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["finished"] and summary["dataset"] == "toy.hdf5"
+
+
+def test_a_resume_on_the_same_rows_with_another_split_is_refused(tmp_path):
+    """The fingerprint is of the MDP sample; the split chooses the rows trained on and the normalisation's: a resume
+    whose data splits them otherwise trained on and normalised by other rows, unsaid."""
+    import dataclasses
+
+    import numpy as np
+
+    from geo_data.sepsis import sample_icu_sepsis
+
+    data = sample_icu_sepsis(n_patients=20, seed=0)
+    run = train(TrainConfig(dataset=data, algo="iql", steps=4, env="none", out=str(tmp_path / "run"), seeds=(0,),
+                            checkpoint_every=2, progress=False))
+    run = interrupted(run, tmp_path / "again", at=2)
+    split = np.asarray(data.extras["split"])
+    other = dataclasses.replace(data, extras={**data.extras, "split": np.where(split == 0, 2, np.where(split == 2, 0, split))})
+    assert other.fingerprint == data.fingerprint and other.split_digest != data.split_digest
+    before = files(run)
+    with pytest.raises(UserError, match=r"has split_sha256 [0-9a-f]{64} where .* trained on split_sha256 [0-9a-f]{64}"):
+        train(TrainConfig(resume=str(run), dataset=other, progress=False))
+    assert files(run) == before
+    train(TrainConfig(resume=str(run), dataset=data, progress=False))  # its own split: resumed
+    assert json.loads((run / "summary.json").read_text())["finished"]
+
+
+def test_a_config_json_section_of_another_type_is_one_error_line(finished, tmp_path):
+    """A hand edit that leaves the four sections every run has but gives another one a wrong type ("device_info":
+    "cpu") was an AttributeError deep in a resume, or ("precision": ["fp32"]) skipped the precision check."""
+    for key, value in (("device_info", "cpu"), ("dataset", "toy"), ("versions", None), ("precision", ["fp32"])):
+        run = interrupted(finished, tmp_path / key)
+        config = json.loads((run / "config.json").read_text())
+        (run / "config.json").write_text(json.dumps({**config, key: value}))
+        result = CliRunner().invoke(geo_train, ["--resume", str(run), "--no-progress"])
+        assert result.exit_code == 2 and result.output.startswith("error: ") and len(result.output.strip().splitlines()) == 1
+        assert f"a damaged run config ({key} missing or malformed)" in result.output, result.output
+
+
+def test_a_cuda_run_records_its_host_cpu(monkeypatch):
+    """Evaluation runs on the host: a CUDA run's first resume said its CPU was "(not recorded)" and recorded a change."""
+    from trainer import device as device_module
+
+    monkeypatch.setattr(torch.cuda, "get_device_capability", lambda device=None: (9, 0))
+    monkeypatch.setattr(torch.cuda, "get_device_name", lambda device=None: "NVIDIA H100")
+    monkeypatch.setattr(device_module, "_cublas_version", lambda: None)
+    monkeypatch.setattr(torch.backends.cudnn, "version", lambda: None)
+    info = device_module.describe(torch.device("cuda", 0))
+    from geo_common import cpu
+
+    assert info["kind"] == "cuda" and info["cpu"] == cpu.describe()
+
+
+def test_a_run_finished_by_another_process_while_this_resume_waited_is_left_as_it_is(finished, tmp_path, monkeypatch):
+    """Read "unfinished", then finished by another process before this one held the lock: read again under the lock,
+    so no resume record is added and no summary rewritten."""
+    import trainer.loop as loop
+
+    run = interrupted(finished, tmp_path / "run")
+    checked = loop.check_resume_precision
+
+    def finished_meanwhile(*args, **kwargs):
+        checked(*args, **kwargs)
+        shutil.copy(finished / "summary.json", run / "summary.json")  # the other process's last write
+
+    monkeypatch.setattr(loop, "check_resume_precision", finished_meanwhile)
+    config = (run / "config.json").read_bytes()
+    assert train(TrainConfig(resume=str(run), progress=False)) == run
+    assert (run / "config.json").read_bytes() == config and (run / "summary.json").read_bytes() == (finished / "summary.json").read_bytes()

@@ -84,6 +84,7 @@ def describe(device: torch.device) -> dict:
     major, minor = torch.cuda.get_device_capability(device)
     return {
         "kind": "cuda", "gpu": torch.cuda.get_device_name(device), "capability": f"{major}.{minor}",
+        "cpu": cpu.describe(),  # the host, where MuJoCo's evaluation runs
         "cuda": torch.version.cuda, "cublas": _cublas_version(), "cudnn": torch.backends.cudnn.version(),
         "matmul_precision": torch.backends.cuda.matmul.fp32_precision,
         "deterministic_algorithms": torch.are_deterministic_algorithms_enabled(),

@@ -36,7 +36,7 @@ from geo_common import cpu
 from geo_common.errors import UserError
 from geo_common.signals import StopSignals
 from geo_common.threads import oversubscription, torch_threads
-from geo_common.versions import versions
+from geo_common.versions import code_revision, versions
 from geo_data.transitions import STATE_STD_EPS, Transitions
 from trainer.algos import Dims, build_algorithm
 from trainer.device import describe, label, pinned_fp32_matmuls
@@ -68,6 +68,13 @@ def run_versions() -> dict[str, str]:
     return versions(("torch", "numpy", "geo-pessimism", "gymnasium", "mujoco", "faiss-cpu", "pyarrow"))
 
 
+def run_code() -> str | None:
+    """The commit of this project's code a run trains with (config.json's "code", and each resume's)."""
+    from geo_data.registry import checkout_dir
+
+    return code_revision(checkout_dir())
+
+
 def run_config(setup: Setup, obs_mean: np.ndarray, obs_std: np.ndarray) -> dict:
     t, table = setup.transitions, setup.table
     in_memory = isinstance(setup.cfg.dataset, Transitions)
@@ -83,7 +90,7 @@ def run_config(setup: Setup, obs_mean: np.ndarray, obs_std: np.ndarray) -> dict:
         "reward_scale": setup.reward_scale,
         "dataset": {
             "name": t.name, "where": os.path.abspath(t.where) if os.path.isfile(t.where) else t.where,  # as the table's
-            "fingerprint": t.fingerprint, "transitions": len(t),
+            "fingerprint": t.fingerprint, "split_sha256": t.split_digest, "transitions": len(t),
             "obs_dim": t.obs_dim, "action_kind": t.action_kind,
             "action_dim": t.algorithm_action_dim, "env_id": t.env_id,
             "in_memory": in_memory,
@@ -106,6 +113,7 @@ def run_config(setup: Setup, obs_mean: np.ndarray, obs_std: np.ndarray) -> dict:
             "penalty_used": setup.penalty is not None, "params": table.meta["params"], "stats": table.meta["stats"],
         },  # fmt: skip
         "versions": run_versions(),
+        "code": run_code(),
         "device": label(setup.device),
         "device_info": describe(setup.device),  # the GPU, CUDA/cuBLAS/cuDNN, matmul precision (trainer/device.py)
         "torch_threads": torch.get_num_threads(),
@@ -166,6 +174,9 @@ def _train(config: TrainConfig, stored: dict | None, held: contextlib.ExitStack)
     if not config.resume:
         run.check_new()
     held.enter_context(run.lock(remove_if_unused=made))
+    if config.resume and run_state(run.path) == "finished":  # finished by another process since the check above
+        print(f"{config.resume} finished already; nothing to resume", file=sys.stderr)
+        return run.path
     replay = DeviceReplay(t, setup.device, penalty=setup.penalty, reward_scale=setup.reward_scale,
                           scale_penalty=settings.scale_penalty)
     seeds = list(cfg.seeds)
@@ -188,7 +199,8 @@ def _train(config: TrainConfig, stored: dict | None, held: contextlib.ExitStack)
         step, train_time, wall_time = state["step"], state["train_time_s"], state["wall_time_s"]
         run.truncate_metrics(step)
         run.record_resume(step, {"device": label(setup.device), "precision": setup.precision, "threads": torch.get_num_threads(),
-                                 "progress": cfg.progress, "cpu": cpu.describe(), "versions": run_versions()},
+                                 "progress": cfg.progress, "cpu": cpu.describe(), "versions": run_versions(),
+                                 "code": run_code()},
                           cfg.penalties, None if isinstance(cfg.dataset, Transitions) else setup.transitions.where)
     else:
         run.create(run_config(setup, replay.obs_mean, replay.obs_std))
@@ -203,10 +215,12 @@ def _train(config: TrainConfig, stored: dict | None, held: contextlib.ExitStack)
             logger.log(at, phase, values)
 
     in_memory = isinstance(cfg.dataset, Transitions)
+    # As typed when the run began (a resume trains on where the file is now): what reports match runs by.
+    started_on = stored["train"]["dataset"] if stored is not None and stored["train"].get("dataset") else cfg.dataset
 
     def summary(finished: bool, stopped: str | None = None) -> None:
         base = {
-            "algo": setup.algo, "dataset": t.name if in_memory else cfg.dataset, "steps": settings.steps, "steps_done": step, "finished": finished,
+            "algo": setup.algo, "dataset": t.name if in_memory else started_on, "steps": settings.steps, "steps_done": step, "finished": finished,
             "wall_time_s": wall_time + (time.perf_counter() - session_start),
             "steps_per_s": step / train_time if train_time > 0 else None, "device": str(setup.device),
             **({"stopped": stopped} if stopped else {}),

@@ -33,7 +33,7 @@ from geo_common import cpu
 from geo_common.atomic import atomic_path, write_error, write_text_atomic
 from geo_common.errors import UserError
 from geo_common.jsonfile import read_json
-from geo_common.run_dirs import RESUMES, is_run_dir, malformed_sections, refuse_inside_run, resumes_malformed
+from geo_common.run_dirs import RESUMES, is_run_dir, malformed_sections, mistyped_sections, refuse_inside_run, resumes_malformed
 from trainer.runlock import RunLock
 
 METRICS_HEADER = ("step", "seed", "phase", "metric", "value")
@@ -141,6 +141,7 @@ STARTED = {
     "progress": lambda config: (config.get("train") or {}).get("progress", True),
     "cpu": lambda config: (config.get("device_info") or {}).get("cpu", "(not recorded)"),
     "versions": lambda config: config.get("versions", {}),
+    "code": lambda config: config.get("code", "(not recorded)"),  # the commit (trainer.loop.run_code)
 }
 # How a warning says each change (progress only draws a bar: recorded, not said).
 SAID = {
@@ -148,6 +149,7 @@ SAID = {
     "cpu": "trained on {before} up to step {step}; it continues on {now}",
     "threads": "trained with {before} torch threads up to step {step}; it continues with {now} (results are exact per thread count)",
     "versions": "continues at step {step} with {changes}",
+    "code": "trained on code {before} up to step {step}; it continues on {now}",
 }
 
 
@@ -250,8 +252,9 @@ class RunDir:
 
     @property
     def has_checkpoint(self) -> bool:
-        """checkpoints/latest.pt is there (a run published without its checkpoints has none)."""
-        return (self.checkpoints / "latest.pt").is_file()
+        """checkpoints/latest.pt or a step_<N>.pt is there, as load_latest resumes from (a run killed between a
+        first checkpoint's two writes has only the step one); a run published without its checkpoints has none."""
+        return (self.checkpoints / "latest.pt").is_file() or bool(self.step_checkpoints())
 
     # -- creation and config ------------------------------------------------------------------
     def is_run(self) -> bool:
@@ -302,7 +305,7 @@ class RunDir:
         except (OSError, ValueError) as exc:  # ValueError: JSONDecodeError, UnicodeDecodeError
             raise UserError(f"{self.config_path}: not a readable run config ({exc}); "
                             "the run cannot be resumed, start a new one") from None
-        if bad := malformed_sections(config):
+        if bad := malformed_sections(config) + mistyped_sections(config):
             raise UserError(f"{self.config_path}: a damaged run config ({', '.join(bad)} missing or malformed); "
                             "the run cannot be resumed, start a new one")
         return config

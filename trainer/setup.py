@@ -175,7 +175,8 @@ def prepare(cfg: TrainConfig, stored: dict | None = None) -> Setup:
         raise UserError("--algo geo-iql needs a penalty table: --penalties TABLE (build one with geo-build)")
     transitions = dataset if isinstance(dataset, Transitions) else load_dataset(dataset)
     if stored is not None:
-        check_unchanged(cfg.resume, transitions.where, stored.get("dataset"), {"fingerprint": transitions.fingerprint})
+        check_unchanged(cfg.resume, transitions.where, stored.get("dataset"),
+                        {"fingerprint": transitions.fingerprint, "split_sha256": transitions.split_digest})
     warn_out_of_reach(transitions)
     if cfg.penalties:
         transitions.refuse_penalised_copy("--penalties")
