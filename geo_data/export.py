@@ -144,8 +144,8 @@ def _export(named: str | os.PathLike | Transitions, penalties: str | os.PathLike
     transitions = named if isinstance(named, Transitions) else load_dataset(named)
     refuse_input(out, [transitions.source], "--out")  # a name resolves to a file only now
     transitions.refuse_penalised_copy("exporting it with a penalty table")
-    if format == "d4rl" and transitions.action_kind == "discrete":  # its indices would load as one continuous dimension,
-        raise UserError(f"{transitions.name}: its actions are discrete, and D4RL's layout holds continuous ones (a "  # out
+    if format == "d4rl" and transitions.action_kind == "discrete":  # its indices would load as one continuous dimension
+        raise UserError(f"{transitions.name}: its actions are discrete, and D4RL's layout holds continuous ones (out "
                         "of a tanh actor's reach, its split lost); nothing was written: use --format minari")
     table = read_table(penalties, fingerprint=transitions.fingerprint, dataset_where=transitions.where,
                        n=len(transitions), meta=meta)

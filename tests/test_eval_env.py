@@ -145,3 +145,19 @@ def test_the_summary_names_the_env_used(tmp_path):
     summary = json.loads((run / "summary.json").read_text())
     config = json.loads((run / "config.json").read_text())
     assert summary["reference"]["env"] == "Walker2d-v4" and config["dataset"]["env_id"] == "Walker2d-v4"
+
+
+@pytest.mark.parametrize("env", ["Hopper-v5", "CartPole-v1"])
+def test_an_env_of_other_spaces_is_refused_before_a_step_trains(tmp_path, env):
+    """A walker2d dataset scored in Hopper (11 observations, 3 actions) or CartPole (discrete actions) failed at the
+    first evaluation, a broadcast error thousands of steps in, and left a run that could neither resume nor be reused."""
+    from click.testing import CliRunner
+
+    from trainer.cli import main as geo_train
+
+    path = write_walker(tmp_path / "walker2d-medium-replay-gen.hdf5", metadata={"env_id": "Walker2d-v5"})
+    result = CliRunner().invoke(geo_train, ["--dataset", str(path), "--algo", "bc", "--env", env, "--steps", "4",
+                                            "--out", str(tmp_path / "run"), "--no-progress"])
+    assert result.exit_code == 2 and result.output.startswith(f"error: --env {env}: its observations are "), result.output
+    assert "the dataset's [17] and [6]: not the env its data came from" in result.output
+    assert not (tmp_path / "run").exists()

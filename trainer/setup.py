@@ -298,11 +298,12 @@ def make_evaluator(setup: Setup, obs_mean: np.ndarray, obs_std: np.ndarray) -> E
         raise UserError(f"{t.where}: no evaluation env known for this dataset; pass --env ENV_ID or --env none")
     from trainer.evaluation import MujocoEvaluator
 
+    where = f"--env {env_id}" if cfg.env else f"evaluation env {env_id} (of {t.where}; --env overrides)"
     try:
         with warnings.catch_warnings():
             # The v4 envs for D4RL's files are chosen on purpose (docs/datasets.md, "Evaluation envs").
             warnings.filterwarnings("ignore", message=r".*is out of date", category=DeprecationWarning)
-            return MujocoEvaluator(
+            evaluator = MujocoEvaluator(
                 env_id, obs_mean, obs_std, list(cfg.seeds), cfg.eval_episodes, setup.device,
                 scorer=_manifold_scorer(cfg.penalties, setup.table.meta if setup.table else None, t), max_episode_steps=cfg.eval_max_steps,
                 reference_scores=dataset_reference_scores(t.metadata),
@@ -310,8 +311,17 @@ def make_evaluator(setup: Setup, obs_mean: np.ndarray, obs_std: np.ndarray) -> E
     except Exception as exc:  # gymnasium's errors for unknown ids / missing extras have no common base
         if isinstance(exc, UserError):
             raise
-        where = f"--env {env_id}" if cfg.env else f"evaluation env {env_id} (of {t.where}; --env overrides)"
         raise UserError(f"{where}: cannot make it ({type(exc).__name__}: {exc})") from None
+    # Before a step trains: an env of other spaces failed only at the first evaluation, thousands of steps in.
+    obs_space, action_space = evaluator.envs.single_observation_space, evaluator.envs.single_action_space
+    if getattr(obs_space, "shape", None) != (t.obs_dim,) or getattr(action_space, "shape", None) != (t.action_dim,) \
+            or not hasattr(action_space, "low"):
+        evaluator.close()
+        shown = lambda space: list(space.shape) if hasattr(space, "low") else str(space)  # noqa: E731 (a Box's shape)
+        raise UserError(f"{where}: its observations are {shown(obs_space)} and its actions {shown(action_space)}, the "
+                        f"dataset's [{t.obs_dim}] and [{t.action_dim}]: not the env its data came from (pass that one, "
+                        "or --env none)")
+    return evaluator
 
 
 
