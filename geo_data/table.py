@@ -85,6 +85,8 @@ class PenaltyTable:
     def rescaled(self, lambda_base: float | None) -> PenaltyTable:
         """The table `lambda_base` would have given (this one for None or its own λ_base): P and λ_adapt rescaled,
         the other columns do not depend on λ_base."""
+        if lambda_base is not None and not valid_lambda_base(lambda_base):  # −1 gave negative penalties, True ×10
+            raise UserError(f"{self.path}: lambda_base {lambda_base!r}: λ_base must be a finite number >= 0")
         if lambda_base is None or lambda_base == self.lambda_base:
             return self
         try:

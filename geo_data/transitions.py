@@ -75,6 +75,16 @@ class Transitions:
         if self.action_kind == CONTINUOUS and self.actions.ndim == 1:
             self.actions = self.actions[:, None]
         self.validate()
+        for key in CANONICAL:  # read-only views: an edit in place (data.actions /= 2) would keep the old fingerprint
+            view = getattr(self, key).view()
+            view.flags.writeable = False
+            object.__setattr__(self, key, view)
+
+    def __setattr__(self, key: str, value: Any) -> None:
+        """A canonical array assigned anew (data.actions = data.actions / 2) is another dataset: its fingerprint goes."""
+        super().__setattr__(key, value)
+        if key in CANONICAL:
+            self.__dict__.pop("fingerprint", None)
 
     def __len__(self) -> int:
         return self.observations.shape[0]
@@ -195,7 +205,7 @@ class Transitions:
             h.update(arr.tobytes())
         return h.hexdigest()
 
-    @cached_property
+    @property
     def split_digest(self) -> str | None:
         """sha256 of the per-row split (extras["split"]), None without one: the fingerprint is of the MDP sample, and
         the split chooses the rows trained on and the statistics' rows, so a run records this beside it."""

@@ -42,7 +42,7 @@ from geo_common.lock import output_lock
 from geo_common.run_dirs import refuse_inside_run
 from geo_common.versions import versions
 from geo_data.registry import known, load_dataset
-from geo_data.table import INDEX_MAGICS, index_path_for, is_table, valid_lambda_base, write_table
+from geo_data.table import INDEX_MAGICS, index_path_for, is_table, read_meta, valid_lambda_base, write_table
 from geo_data.transitions import STATE_STD_EPS, Transitions
 from penalty_builder import knn
 from penalty_builder import penalty as pm
@@ -167,6 +167,11 @@ def build_penalties(
     if p.max() > 0 and not p.astype(np.float32).max() > 0:  # the table's float32 column would hold no penalty at all
         raise UserError(f"lambda_base {lambda_base:g} is too small for float32: every penalty rounds to 0 "
                         f"(the largest is {p.max():.3g}); give a larger one")
+    with np.errstate(over="ignore"):
+        overflows = not np.isfinite(p.astype(np.float32)).all()
+    if overflows:  # a table every reader refuses ("infinite penalties"): said before it is written
+        raise UserError(f"lambda_base {lambda_base:g} is too large for float32: penalties overflow (the largest is "
+                        f"{p.max():.3g}); give a smaller one")
     timings["penalty"] = time.perf_counter() - t0
     p_fit, u_fit = (p, u) if fit is None else (p[fit], u[fit])
     check = ({} if spec.kind == "flat" else
@@ -238,6 +243,15 @@ def index_check(z: np.ndarray, fit: np.ndarray | None, u_tilde: np.ndarray, p: n
 def default_table_path(dataset_name: str, k: int, alpha: float) -> Path:
     """artifacts/<dataset>-k<k>-a<alpha>.parquet, e.g. artifacts/icu-sepsis-v2-k10-a0.3.parquet."""
     return ARTIFACTS / f"{dataset_name}-k{k}-a{alpha:g}.parquet"
+
+
+def refuse_other_data_at_default(table_path: Path, transitions: Transitions) -> None:
+    """The default path is named by the dataset's name alone: a sample of icu-sepsis-v2 (sample_icu_sepsis(50)), or a
+    dataset edited under its name, would replace the table of the data itself there, unasked. Refused: say --out."""
+    if is_table(table_path) and (there := read_meta(table_path).get("dataset_fingerprint")) != transitions.fingerprint:
+        raise UserError(f"{table_path} holds the table of other data named {transitions.name} (fingerprint {str(there)[:12]}…, "
+                        f"this one's {transitions.fingerprint[:12]}…); nothing was written: give --out (out=) for this "
+                        "one, or remove that table")
 
 
 def _load(dataset: str | Path | Transitions) -> tuple[Transitions, str]:
@@ -352,6 +366,8 @@ def build_and_write(dataset: str | Path | Transitions, out: str | Path | None = 
     table_path = default if out_path is None else out_path / default.name if folder else out_path
     refuse_inside_run(table_path, "--out")
     check_outputs(table_path, inputs | _input_files(transitions))  # before the build (and the lock's folder)
+    if out_path is None:
+        refuse_other_data_at_default(table_path, transitions)
     check_writable_outputs(table_path)
     busy = "wait for that build to end (or stop it): a table and its index are written by one process at a time"
     with output_lock(table_path, busy), output_lock(index_path_for(table_path), busy):  # `a` and `a.parquet` share a.faiss

@@ -534,3 +534,18 @@ def test_a_negative_zero_lambda_base_is_recorded_as_zero():
 
     lam = B.build_penalties(toy(), k=5, lambda_base=-0.0, progress=False).meta["params"]["lambda_base"]
     assert lam == 0.0 and math.copysign(1.0, lam) == 1.0  # "-0" in a footer reads as a sign that means nothing
+
+
+def test_the_default_path_never_takes_the_table_of_other_data_of_the_same_name(tmp_path, monkeypatch):
+    """The default out is named by the dataset's name alone: a 50-patient sample of icu-sepsis-v2 replaced the full
+    dataset's table there (and its index), unasked. Refused; the same data rebuilds; --out writes it elsewhere."""
+    from penalty_builder import build_table
+
+    monkeypatch.chdir(tmp_path)
+    first = build_table(toy(), k=5, progress=False)
+    before = first.read_bytes()
+    with pytest.raises(UserError, match=r"holds the table of other data named toy .*; nothing was written: give --out"):
+        build_table(toy(seed=1), k=5, progress=False)
+    assert first.read_bytes() == before
+    assert build_table(toy(), k=5, progress=False) == first  # the same data: rebuilt in place
+    assert build_table(toy(seed=1), k=5, out=tmp_path / "other.parquet", progress=False).is_file()

@@ -164,6 +164,10 @@ def test_a_seed_device_observation_or_file_name_that_means_something_else_is_ref
             policy.export(tmp_path / name, fmt)
     assert not list(tmp_path.iterdir())
     assert policy.export(tmp_path / "p.ts").is_file()  # a name that says no format is any
+    stray = os.path.join(run, "checkpoints", "step_999999.pt")  # the Python export as geo-export: never inside a run
+    with pytest.raises(UserError, match="is inside the run directory"):
+        policy.export(stray)
+    assert not os.path.exists(stray)
 
 
 def test_a_checkpoint_holding_a_nan_weight_is_neither_loaded_nor_exported(hopper_run, tmp_path):

@@ -240,3 +240,17 @@ def test_a_table_of_zeros_rescales_to_zeros_and_geo_build_refuses_a_lambda_base_
     assert not zeros.rescaled(0.3).penalty.any()
     with pytest.raises(UserError, match=r"lambda_base 1e-300 is too small for float32: every penalty rounds to 0"):
         build_penalties(toy(), k=5, lambda_base=1e-300, progress=False)
+
+
+def test_geo_build_refuses_a_lambda_base_whose_penalties_overflow_float32_and_rescaled_checks_its_lambda():
+    """λ_base 1e300 wrote a table of infinite penalties (finite footer statistics) that every reader then refused;
+    rescaled(−1) gave negative penalties, rescaled(True) ×10, rescaled(nan) said "overflow"."""
+    from penalty_builder import build_penalties
+    from test_build import toy
+
+    with pytest.raises(UserError, match=r"lambda_base 1e\+300 is too large for float32: penalties overflow"):
+        build_penalties(toy(), k=5, lambda_base=1e300, progress=False)
+    table = _table(0.2)
+    for bad in (-1, True, float("nan"), "0.3", float("inf")):
+        with pytest.raises(UserError, match=r"λ_base must be a finite number >= 0"):
+            table.rescaled(bad)

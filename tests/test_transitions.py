@@ -105,3 +105,20 @@ def test_episode_slices_and_returns():
 def test_zero_width_observations_or_actions_are_refused(overrides, message):
     with pytest.raises(UserError, match=message):
         make(**overrides)
+
+
+def test_the_fingerprint_follows_the_data_edited_in_place_or_assigned_anew():
+    """The fingerprint is cached: an edit in place (data.actions /= 2, which the out-of-range warning invites) kept
+    the old one, so a table of the old data trained on the new. Edits in place are refused; a new array is a new
+    fingerprint, and the caller's own arrays stay theirs to write."""
+    obs = np.random.default_rng(0).normal(size=(20, 3)).astype(np.float32)
+    data = make(observations=obs)
+    before = data.fingerprint
+    with pytest.raises(ValueError, match="read-only"):
+        data.actions /= 2
+    with pytest.raises(ValueError, match="read-only"):
+        data.observations[:] = 0
+    assert data.fingerprint == before
+    data.actions = data.actions / 2
+    assert data.fingerprint != before and data.fingerprint == make(observations=obs, actions=data.actions).fingerprint
+    obs[0, 0] = 7.0  # the caller's array: still writable

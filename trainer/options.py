@@ -35,7 +35,8 @@ class TrainConfig:
     device: str = "auto"  # auto | cpu | cuda[:i]
     out: str | None = None  # run directory; default artifacts/runs/<dataset>/<algo>/<timestamp>/
     resume: str | None = None  # continue this run directory (its own config.json)
-    lambda_base: float | None = None  # rescale the table's P to this λ_base (P is linear in it)
+    lambda_base: float | None = None  # rescale the table's P to this λ_base (P is linear in it); None: the task
+    # file's [geo-iql] lambda_base where it sets one (each shipped <task>.toml does), else the table's own
     scale_penalty: bool | None = None  # r' = c·(r − P) (true) or c·r − P (false, the paper's Algorithm 1); default: task file
     batch_size: int | None = None
     checkpoint_every: int = 50_000

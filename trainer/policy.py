@@ -137,6 +137,7 @@ class Policy:
             raise UserError(f"--out {path}: a {path.suffix} name for a {format} file (onnxruntime and torch.jit.load "
                             f"tell them by their bytes, people by the name); give --format "
                             f"{'onnx' if path.suffix.lower() == '.onnx' else 'torchscript'} or another name")
+        refuse_inside_run(path, "--out")  # any run's folder: a .pt in its checkpoints/ would be read as a checkpoint
         if format == "onnx":
             _require_onnx()
         if self.precision != "fp32":  # both bf16 paths are Python-side autograd Functions: not scriptable
@@ -342,5 +343,4 @@ def export_policy(run_dir: str | Path, seed: int | None, out: str | Path, format
     if format not in FORMATS:
         raise UserError(f"--format {format!r}: expected one of {', '.join(FORMATS)}")
     refuse_input(out, run_files(run_dir), "--out")  # e.g. --out RUN/checkpoints/latest.pt
-    refuse_inside_run(out, "--out")  # any run's folder: a .pt in its checkpoints/ would be read as a checkpoint
     return load_policy(run_dir, seed).export(out, format)

@@ -43,7 +43,7 @@ class Settings:
     # CORL's normalize_reward: r × max_episode_steps / (max episode return − min episode return).
     normalize_reward: bool = False
     max_episode_steps: int = 1000
-    lambda_base: float | None = None  # Geo-IQL's λ_base; None keeps the table's own (no rescale)
+    lambda_base: float | None = None  # Geo-IQL's λ_base; None keeps the table's own (no rescale), unless a task file sets one
     # Where the reward scale c sits: true, r' = c·(r − P) (the table means the same whatever c); false,
     # r' = c·r − P, the paper's Algorithm 1 run on CORL's already-normalised batches (1/c times stronger).
     scale_penalty: bool = True
