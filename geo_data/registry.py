@@ -106,6 +106,8 @@ def _call(spec: str, *args):
 def load_dataset(name_or_path: str | Path) -> Transitions:
     """Load a registered dataset by name, a file by path (its layout chosen by suffix), or a Minari dataset
     by its folder or main_data.hdf5."""
+    if not isinstance(name_or_path, (str, os.PathLike)):
+        raise UserError(f"dataset {name_or_path!r}: expected a name or a path (str or Path), got {type(name_or_path).__name__}")
     path = Path(name_or_path).expanduser()
     if path.exists() and _call("geo_data.minari_store:dataset_folder", path) is not None:
         return _call("geo_data.minari_store:load_folder", path)

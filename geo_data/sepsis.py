@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from geo_common.errors import UserError
+from geo_common.fields import is_int, is_real
 from geo_data.registry import DatasetInfo
 from geo_data.transitions import DISCRETE, Transitions
 
@@ -139,10 +140,12 @@ def sample_icu_sepsis(
     Reward: at the stay's last transition, survival/death = (1, 0) for "survival", (1, −1) for "pm1".
     Split by patient, seeded: 70/10/20 → extras["split"] = 0/1/2.
     """
-    if n_patients < 10:
-        raise UserError(f"{NAME}: n_patients must be >= 10 (one patient per split at least), got {n_patients}")
-    if state_noise < 0:
-        raise UserError(f"{NAME}: state_noise must be >= 0, got {state_noise}")
+    for name, value, low in (("n_patients", n_patients, 10), ("seed", seed, 0), ("max_steps", max_steps, 1)):
+        if not is_int(value) or value < low:  # 50.5 patients, seed −1, 0 steps: numpy's errors from deep inside
+            raise UserError(f"{NAME}: {name} must be a whole number >= {low}"
+                            f"{' (one patient per split at least)' if name == 'n_patients' else ''}, got {value!r}")
+    if not is_real(state_noise) or not state_noise >= 0:
+        raise UserError(f"{NAME}: state_noise must be >= 0, got {state_noise!r}")
     if reward not in REWARDS:
         raise UserError(f"{NAME}: reward must be one of {', '.join(REWARDS)}, got {reward!r}")
     mdp = load_mdp()

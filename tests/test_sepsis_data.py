@@ -87,3 +87,22 @@ def test_bad_arguments():
         sample_icu_sepsis(n_patients=100, reward="dollars")
     with pytest.raises(UserError, match="state_noise"):
         sample_icu_sepsis(n_patients=100, state_noise=-1)
+
+
+@pytest.mark.parametrize("options", [{"n_patients": 50.5}, {"n_patients": "50"}, {"seed": 0.5}, {"seed": -1},
+                                     {"max_steps": 0}, {"state_noise": float("nan")}])
+def test_a_bad_sample_argument_is_one_error_naming_it(options):
+    """numpy's TypeError / ValueError / IndexError from deep inside the simulation, before."""
+    name = next(iter(options))
+    with pytest.raises(UserError, match=f"icu-sepsis-v2: {name} must be"):
+        sample_icu_sepsis(**options)
+
+
+def test_load_dataset_and_train_say_what_they_take():
+    from geo_data import load_dataset
+    from trainer import train
+
+    with pytest.raises(UserError, match=r"dataset 5: expected a name or a path \(str or Path\), got int"):
+        load_dataset(5)
+    with pytest.raises(UserError, match=r"train\(\) takes a TrainConfig, got dict"):
+        train({"dataset": "icu-sepsis-v2"})

@@ -146,6 +146,8 @@ def train(config: TrainConfig) -> Path:
 
     The run directory is locked (trainer.run.RunLock) while this call writes it: a second process
     gets a UserError, not a shared metrics.csv."""
+    if not isinstance(config, TrainConfig):  # a dict of options failed on its first attribute, deep inside
+        raise UserError(f"train() takes a TrainConfig, got {type(config).__name__}: train(TrainConfig(**options))")
     config, stored = with_stored(config)
     # One thread unless asked: torch's default (every core) collapses when another process holds a core,
     # and parallel runs (python -m geo_reproduce --jobs) are how a CPU's cores are used.
