@@ -68,10 +68,11 @@ def synthetic(n: int, ds: int = 11, da: int = 3):
 
     rng = np.random.default_rng(0)
     obs = rng.normal(size=(n, ds)).astype(np.float32)
+    actions, rewards = rng.uniform(-1, 1, (n, da)), rng.normal(3, 1, n)
+    next_obs, terminals = obs + rng.normal(0, 0.1, (n, ds)).astype(np.float32), rng.random(n) < 0.001
     t = Transitions(
-        observations=obs, actions=rng.uniform(-1, 1, (n, da)), rewards=rng.normal(3, 1, n),
-        next_observations=obs + rng.normal(0, 0.1, (n, ds)).astype(np.float32), terminals=rng.random(n) < 0.001,
-        episode_ends=np.arange(n) % 1000 == 999, name="bench-hopper-shaped",
+        observations=obs, actions=actions, rewards=rewards, next_observations=next_obs, terminals=terminals,
+        episode_ends=terminals | (np.arange(n) % 1000 == 999), name="bench-hopper-shaped",  # a terminal ends its episode
     )  # fmt: skip
     penalty = (0.1 * np.maximum(0, rng.standard_t(3, n) + 0.5)).astype(np.float32)
     return t, penalty

@@ -193,6 +193,9 @@ class Transitions:
         for key, arr in self.extras.items():
             if len(arr) != n:
                 raise UserError(f"{self.where}: ragged lengths: extra {key!r} has {len(arr)} rows, observations {n}")
+        if (inside := self.terminals & ~self.episode_ends).any():  # a return, c and a copy's episodes would run on past it
+            raise UserError(f"{self.where}: row {int(np.argmax(inside))} is a terminal but not an episode end (every terminal "
+                            f"ends its episode; {int(inside.sum())} such rows)")
 
     @cached_property
     def fingerprint(self) -> str:

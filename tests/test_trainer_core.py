@@ -23,13 +23,15 @@ torch.set_num_threads(1)
 def synthetic(n=3000, ds=11, da=3, seed=0, **extra) -> Transitions:
     rng = np.random.default_rng(seed)
     obs = rng.normal(2.0, 3.0, size=(n, ds)).astype(np.float32)
+    actions, rewards, next_obs = rng.uniform(-1, 1, (n, da)), rng.normal(1.0, 1.0, n), obs + rng.normal(0, 0.1, (n, ds))
+    terminals = rng.random(n) < 0.01
     return Transitions(
         observations=obs,
-        actions=rng.uniform(-1, 1, (n, da)),
-        rewards=rng.normal(1.0, 1.0, n),
-        next_observations=obs + rng.normal(0, 0.1, (n, ds)),
-        terminals=rng.random(n) < 0.01,
-        episode_ends=np.arange(n) % 100 == 99,
+        actions=actions,
+        rewards=rewards,
+        next_observations=next_obs,
+        terminals=terminals,
+        episode_ends=terminals | (np.arange(n) % 100 == 99),  # a terminal ends its episode
         name="hopper-medium-replay-v2",
         **extra,
     )

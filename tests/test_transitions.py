@@ -122,3 +122,12 @@ def test_the_fingerprint_follows_the_data_edited_in_place_or_assigned_anew():
     data.actions = data.actions / 2
     assert data.fingerprint != before and data.fingerprint == make(observations=obs, actions=data.actions).fingerprint
     obs[0, 0] = 7.0  # the caller's array: still writable
+
+
+def test_a_terminal_inside_an_episode_is_refused():
+    """The docstring's rule, unchecked: episode_returns() ran on past such a terminal into the next episode, and the
+    reward scale c and an exported copy's episodes with it."""
+    terminals = np.zeros(20, bool)
+    terminals[2] = True
+    with pytest.raises(UserError, match=r"toy: row 2 is a terminal but not an episode end"):
+        make(terminals=terminals)
