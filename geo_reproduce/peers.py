@@ -499,11 +499,12 @@ def train_all(req: Request, copy: Path, found: dict, setup) -> dict[tuple[str, i
     (req.out / "runs").mkdir(parents=True, exist_ok=True)
     paths = {(row, s): req.out / "runs" / f"{ROWS[row][1]}-seed{s}.csv" for row in ROWS for s in req.seeds}
     finished = {key for key, path in paths.items() if path.is_file() and max(read_curve(path), default=0) == req.steps}
-    data, scaler = d3rlpy_inputs(copy, max_episode_steps=setup.settings.max_episode_steps,
-                                 normalize_reward=setup.settings.normalize_reward)  # both rows': the raw returns' range
-    algo = d3rlpy_iql(setup, req.steps, scaler)
-    build_scalers_with_transition_picker(algo, data)  # d3rlpy's config serialises fitted scalers only
-    expected = _config(algo)
+    if finished:  # the settings they must have: the copy loaded and the scalers fitted once, only where it is needed
+        data, scaler = d3rlpy_inputs(copy, max_episode_steps=setup.settings.max_episode_steps,
+                                     normalize_reward=setup.settings.normalize_reward)  # both rows': the raw returns' range
+        algo = d3rlpy_iql(setup, req.steps, scaler)
+        build_scalers_with_transition_picker(algo, data)  # d3rlpy's config serialises fitted scalers only
+        expected = _config(algo)
     for key in finished:
         ran = read_json(paths[key].with_suffix(".json"), "run record") or {}
         if ran.get("d3rlpy") != d3rlpy.__version__ or (changed := _changed(ran.get("config") or {}, expected)):
